@@ -1,0 +1,81 @@
+"""The ``focusd`` command line: one subcommand per verb.
+
+Each verb lives in its own module exposing ``HELP`` (one line), ``add_arguments(parser)``
+and ``run(args) -> int``. Exit codes: 0 ok, 1 failure, 2 usage or configuration error.
+Expected failures print one line on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+
+from focusd.pipeline.errors import FocusdError
+
+# Verb -> module. Order is the order shown by --help.
+COMMANDS: dict[str, str] = {
+    "simulate": "focusd.daemon.cmd_simulate",
+    "info": "focusd.daemon.cmd_info",
+    "composite": "focusd.daemon.cmd_composite",
+    "capture": "focusd.daemon.cmd_capture",
+    "run": "focusd.daemon.cmd_run",
+    "trigger": "focusd.daemon.cmd_trigger",
+    "status": "focusd.daemon.cmd_status",
+    "replay": "focusd.daemon.cmd_replay",
+    "bench": "focusd.daemon.cmd_bench",
+    "demo": "focusd.daemon.cmd_demo",
+}
+
+
+class UsageError(FocusdError, ValueError):
+    """The command line itself is wrong (exit code 2)."""
+
+
+def available_commands() -> dict[str, str]:
+    """The verbs whose modules are installed."""
+    return {name: mod for name, mod in COMMANDS.items() if importlib.util.find_spec(mod)}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from focusd.daemon import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="focusd",
+        description="Focal-stack camera: capture sweeps, composite depth of field without halos.",
+    )
+    parser.add_argument("--version", action="version", version=f"focusd {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, modname in available_commands().items():
+        module = importlib.import_module(modname)
+        p = sub.add_parser(name, help=module.HELP, description=module.HELP)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def _exit_code_for(exc: BaseException) -> int:
+    # Configuration and usage mistakes are the user's to fix: exit 2, like argparse.
+    if isinstance(exc, UsageError) or type(exc).__name__ == "ConfigError":
+        return 2
+    return 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args._run(args) or 0)
+    except FocusdError as exc:
+        print(f"focusd {args.command}: error: {exc}", file=sys.stderr)
+        return _exit_code_for(exc)
+    except KeyboardInterrupt:
+        print(f"focusd {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""focusd.drivers: cameras and focus actuators behind two small interfaces."""

@@ -1,0 +1,1 @@
+"""focusd.drivers.sim: a simulated camera whose pictures obey thin-lens optics."""

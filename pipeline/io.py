@@ -1,0 +1,310 @@
+"""Image files: the only module that imports OpenImageIO.
+
+Reading returns pixels in the file's own dtype (``uint8``, ``uint16`` or ``float32``; half-float
+and other float files are read as ``float32``) with shape ``(row, col, ch)``. Writing picks the
+format from the extension and is atomic: the pixels go to a temporary sibling, are fsynced and
+renamed over the target, so a crash or a full disk never leaves a half-written file under the
+final name.
+
+Metadata travels as a JSON object in the standard ``ImageDescription`` attribute, which PNG, TIFF,
+JPEG and EXR all carry, and additionally as ``focusd:<key>`` attributes where the format keeps
+arbitrary attributes (EXR, PNG text chunks).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from focusd.pipeline.errors import ImageIOError
+
+#: Extensions that :func:`read_image` and :func:`write_image` accept.
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".exr")
+
+# dtype each output format stores; None means "keep uint8 or uint16 as given".
+_WRITE_DTYPES: dict[str, tuple[str, ...]] = {
+    ".png": ("uint8", "uint16"),
+    ".jpg": ("uint8",),
+    ".jpeg": ("uint8",),
+    ".tif": ("uint8", "uint16", "float32"),
+    ".tiff": ("uint8", "uint16", "float32"),
+    ".exr": ("float32",),
+}
+
+_EXIF_HINTS = {
+    "FNumber": "f_number",
+    "Exif:FocalLength": "focal_length_mm",
+    "Make": "make",
+    "Model": "model",
+}
+
+
+def _oiio():
+    import OpenImageIO as oiio  # noqa: N813 - the library's own name
+
+    return oiio
+
+
+def image_extension(path: str | os.PathLike) -> str:
+    ext = Path(path).suffix.lower()
+    if ext not in IMAGE_EXTENSIONS:
+        raise ImageIOError(
+            f"{path}: unsupported image extension {ext!r}; use one of {', '.join(IMAGE_EXTENSIONS)}"
+        )
+    return ext
+
+
+def _spec_metadata(spec) -> dict[str, Any]:
+    meta: dict[str, Any] = {}
+    desc = spec.getattribute("ImageDescription")
+    if isinstance(desc, str) and desc.startswith("{"):
+        try:
+            parsed = json.loads(desc)
+        except ValueError:
+            parsed = None
+        if isinstance(parsed, dict):
+            meta.update(parsed)
+    elif isinstance(desc, str) and desc:
+        meta["description"] = desc
+    for attr in spec.extra_attribs:
+        name = attr.name
+        if name.startswith("focusd:") and name[7:] not in meta:
+            meta[name[7:]] = attr.value
+    exif = {}
+    for attr_name, key in _EXIF_HINTS.items():
+        value = spec.getattribute(attr_name)
+        if value not in (None, ""):
+            exif[key] = value.strip() if isinstance(value, str) else float(value)
+    if exif:
+        meta["exif"] = exif
+    return meta
+
+
+def read_image_header(path: str | os.PathLike) -> tuple[int, int, int, np.dtype, dict[str, Any]]:
+    """Size, channels, dtype and metadata of an image without reading its pixels.
+
+    Returns ``(height, width, channels, dtype, metadata)``; dtype is what :func:`read_image`
+    will return (uint8, uint16 or float32).
+    """
+    oiio = _oiio()
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise ImageIOError(f"{path}: cannot open image ({oiio.geterror() or 'unknown error'})")
+    try:
+        spec = inp.spec()
+        return spec.height, spec.width, spec.nchannels, _read_dtype(spec), _spec_metadata(spec)
+    finally:
+        inp.close()
+
+
+def _read_dtype(spec) -> np.dtype:
+    fmt = str(spec.format)
+    if fmt == "uint8":
+        return np.dtype(np.uint8)
+    if fmt == "uint16":
+        return np.dtype(np.uint16)
+    if fmt in ("uint10", "uint12") or spec.getattribute("oiio:BitsPerSample") in (10, 12):
+        return np.dtype(np.uint16)
+    if fmt.startswith("uint") or fmt.startswith("int"):
+        return np.dtype(np.uint16)
+    return np.dtype(np.float32)
+
+
+def read_image(
+    path: str | os.PathLike, *, out: np.ndarray | None = None
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """Read an image file.
+
+    Parameters
+    ----------
+    path : path-like
+        ``.png``, ``.jpg``, ``.tif`` or ``.exr`` (anything OpenImageIO reads).
+    out : ndarray, optional
+        ``(row, col, ch)`` array of the right shape and dtype to read into (for example one slice
+        of a preallocated stack), so no second copy is made.
+
+    Returns
+    -------
+    pixels : ndarray ``(row, col, ch)``, uint8, uint16 or float32 (the file's own depth).
+    metadata : dict
+        The focusd metadata stored by :func:`write_image`, plus ``exif`` hints where present.
+    """
+    oiio = _oiio()
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise ImageIOError(f"{path}: cannot read image ({oiio.geterror() or 'unknown error'})")
+    try:
+        spec = inp.spec()
+        dtype = _read_dtype(spec)
+        typedesc = {np.uint8: oiio.UINT8, np.uint16: oiio.UINT16}.get(dtype.type, oiio.FLOAT)
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, typedesc)
+        if pixels is None:
+            raise ImageIOError(f"{path}: cannot decode pixels ({inp.geterror() or 'corrupt file?'})")
+        pixels = np.asarray(pixels, dtype=dtype)
+        if pixels.ndim == 2:
+            pixels = pixels[:, :, None]
+        meta = _spec_metadata(spec)
+    finally:
+        inp.close()
+    if out is not None:
+        if out.shape != pixels.shape or out.dtype != pixels.dtype:
+            raise ImageIOError(
+                f"{path}: is {pixels.shape} {pixels.dtype}, expected {out.shape} {out.dtype}"
+            )
+        out[...] = pixels
+        return out, meta
+    return pixels, meta
+
+
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"metadata value of type {type(value).__name__} is not JSON-serialisable")
+
+
+def write_image(
+    path: str | os.PathLike,
+    pixels: np.ndarray,
+    *,
+    metadata: Mapping[str, Any] | None = None,
+    overwrite: bool = False,
+    quality: int = 95,
+) -> Path:
+    """Write an image atomically; the extension picks the format.
+
+    Parameters
+    ----------
+    path : path-like
+        Target file. ``.png`` stores uint8 or uint16, ``.tif`` uint8, uint16 or float32, ``.jpg``
+        uint8, ``.exr`` float32 (linear). Convert before calling; a mismatch is an error, not a
+        silent conversion.
+    pixels : ndarray ``(row, col)`` or ``(row, col, ch)`` with 1, 3 or 4 channels.
+    metadata : mapping, optional
+        JSON-serialisable key/values stored in the file (see module docstring).
+    overwrite : bool
+        Replace an existing file. Without it an existing target is an error.
+    quality : int
+        JPEG quality, 1..100.
+
+    Returns
+    -------
+    The path written.
+    """
+    target = Path(path)
+    ext = image_extension(target)
+    arr = np.asarray(pixels)
+    if arr.ndim == 2:
+        arr = arr[:, :, None]
+    if arr.ndim != 3 or arr.shape[2] not in (1, 2, 3, 4) or arr.shape[0] < 1 or arr.shape[1] < 1:
+        raise ImageIOError(
+            f"{target}: pixels must be (row, col) or (row, col, 1|3|4), got shape {arr.shape}"
+        )
+    if arr.dtype.name not in _WRITE_DTYPES[ext]:
+        raise ImageIOError(
+            f"{target}: {ext} stores {' or '.join(_WRITE_DTYPES[ext])}, got {arr.dtype}; convert first"
+        )
+    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        raise ImageIOError(f"{target}: pixels contain NaN or infinity")
+    if target.exists() and not overwrite:
+        raise ImageIOError(f"{target}: already exists (pass overwrite=True / --overwrite to replace it)")
+    directory = target.parent if str(target.parent) else Path(".")
+    if not directory.is_dir():
+        raise ImageIOError(f"{target}: folder {directory} does not exist")
+
+    oiio = _oiio()
+    typedesc = {"uint8": oiio.UINT8, "uint16": oiio.UINT16}.get(arr.dtype.name, oiio.FLOAT)
+    spec = oiio.ImageSpec(arr.shape[1], arr.shape[0], arr.shape[2], typedesc)
+    meta = dict(metadata or {})
+    if meta:
+        spec.attribute("ImageDescription", json.dumps(meta, default=_jsonable, sort_keys=True))
+        for key, value in meta.items():
+            if isinstance(value, (str, int, float)) and not isinstance(value, bool):
+                spec.attribute(f"focusd:{key}", value)
+    if ext in (".jpg", ".jpeg"):
+        spec.attribute("Compression", f"jpeg:{int(quality)}")
+    if ext == ".exr":
+        spec.attribute("compression", "zip")
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=f".tmp{ext}", dir=directory)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None:
+            raise ImageIOError(f"{target}: no writer for {ext} ({oiio.geterror()})")
+        if not out.open(str(tmp), spec):
+            raise ImageIOError(f"{target}: cannot open for writing ({out.geterror()})")
+        written = out.write_image(np.ascontiguousarray(arr))
+        error = out.geterror()
+        closed = out.close()
+        if not (written and closed):
+            raise ImageIOError(f"{target}: write failed ({error or out.geterror() or 'disk full?'})")
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(directory)
+    return target
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, overwrite: bool = True) -> Path:
+    """Write a small file (JSON, text) atomically: temp sibling, fsync, rename."""
+    target = Path(path)
+    if target.exists() and not overwrite:
+        raise ImageIOError(f"{target}: already exists")
+    directory = target.parent if str(target.parent) else Path(".")
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp_name, target)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    _fsync_dir(directory)
+    return target
+
+
+def to_srgb8(linear: np.ndarray) -> np.ndarray:
+    """Encode linear-light values (0..1, clipped) as 8-bit sRGB."""
+    return (np.clip(linear_to_srgb(linear), 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function (IEC 61966-2-1), float in, float32 out; input clipped at 0."""
+    x = np.clip(np.asarray(linear, dtype=np.float32), 0.0, None)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(
+        np.float32
+    )
+
+
+def srgb_to_linear(encoded: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`linear_to_srgb` for values in 0..1 (float32 out)."""
+    x = np.asarray(encoded, dtype=np.float32)
+    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4)).astype(np.float32)

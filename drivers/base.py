@@ -1,0 +1,278 @@
+"""The two driver interfaces: :class:`Camera` (pixels + focus) and :class:`FocusActuator` (focus only).
+
+gpiozero-style split: these classes are the *devices* (the behaviour focusd relies on: range checks,
+open/closed state, context management, one error vocabulary); each backend module supplies the
+hardware-specific hooks (``_open``, ``_close``, ``_request_lens_position``, ``_next_frame``...) and, below
+them, an injectable device layer (a Picamera2 object, an OpenCV capture, a serial port URL), so the same
+driver code runs against real hardware and against the simulations in :mod:`focusd.drivers.sim`.
+
+Units: lens positions in dioptres (1/m, 0 = infinity, libcamera's ``LensPosition``), times in ns / us.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from focusd.drivers.errors import DriverError, FocusRangeError
+
+# Positions closer than this (dpt) are the same position: below any lens's repeatability.
+POSITION_TOLERANCE_DPT = 1e-6
+
+
+@dataclass(frozen=True)
+class FocusRange:
+    """The lens positions a device can reach, in dioptres.
+
+    ``near_dpt`` is the closest focus (largest dioptres), ``far_dpt`` the farthest (smallest; 0 means
+    infinity). Always ``near_dpt >= far_dpt >= 0``.
+    """
+
+    near_dpt: float
+    far_dpt: float
+
+    def __post_init__(self):
+        near, far = float(self.near_dpt), float(self.far_dpt)
+        if not (math.isfinite(near) and math.isfinite(far)) or far < 0 or near < far:
+            raise ValueError(
+                f"FocusRange needs finite near_dpt >= far_dpt >= 0 (dioptres), got near_dpt={near}, "
+                f"far_dpt={far}"
+            )
+        object.__setattr__(self, "near_dpt", near)
+        object.__setattr__(self, "far_dpt", far)
+
+    @property
+    def span_dpt(self) -> float:
+        return self.near_dpt - self.far_dpt
+
+    def contains(self, position_dpt: float, *, tolerance_dpt: float = POSITION_TOLERANCE_DPT) -> bool:
+        return self.far_dpt - tolerance_dpt <= position_dpt <= self.near_dpt + tolerance_dpt
+
+    def clamp(self, position_dpt: float) -> float:
+        return min(max(float(position_dpt), self.far_dpt), self.near_dpt)
+
+    def check(self, position_dpt: float, *, device: str) -> float:
+        """Return ``position_dpt`` as a float, or raise :class:`FocusRangeError` naming ``device``."""
+        p = float(position_dpt)
+        if not math.isfinite(p) or not self.contains(p):
+            raise FocusRangeError(
+                f"{device}: lens position {p} dpt is outside the focus range "
+                f"{self.far_dpt:g}..{self.near_dpt:g} dpt (0 = infinity; "
+                f"nearest focus {_distance_text(self.near_dpt)}); pick a position inside it"
+            )
+        return self.clamp(p)
+
+
+def _distance_text(dpt: float) -> str:
+    return "infinity" if dpt <= 0 else f"{1000.0 / dpt:.0f} mm"
+
+
+@dataclass(frozen=True)
+class Capabilities:
+    """What a device can do, so the sweep engine can plan without knowing the backend.
+
+    * ``pixels``: False for a focus actuator.
+    * ``reports_lens_position``: the device reports where the lens is (per frame for cameras).
+    * ``lens_lag_frames``: how many frames the pixels trail the reported position (> 0: the report runs
+      ahead of the pixels, as on the Camera Module 3); the driver already corrects
+      :attr:`Frame.lens_position_dpt` by it.
+    * ``lens_slew_dpt_per_frame``: how far the lens moves per frame at most (None: unknown/instant).
+    * ``frame_rate_fps``: nominal frame rate (None for an actuator).
+    * ``autofocus``: has a contrast-AF scan (:meth:`Camera.autofocus_scan`).
+    * ``position_units``: "dpt", or "raw" when the lens position is in device units without calibration.
+    """
+
+    pixels: bool = True
+    reports_lens_position: bool = True
+    lens_lag_frames: int = 0
+    lens_slew_dpt_per_frame: float | None = None
+    frame_rate_fps: float | None = None
+    autofocus: bool = False
+    position_units: str = "dpt"
+
+
+@dataclass
+class Frame:
+    """One captured frame. ``pixels`` is owned by the frame (copied out of device buffers).
+
+    ``lens_position_dpt`` is the position in effect during the exposure (lag-corrected by the driver);
+    ``lens_position_requested_dpt`` what was asked for; ``lens_position_reported_dpt`` what the device
+    said in this frame's metadata (None when it does not report).
+    """
+
+    pixels: np.ndarray
+    lens_position_dpt: float | None
+    lens_position_requested_dpt: float | None = None
+    lens_position_reported_dpt: float | None = None
+    timestamp_ns: int = 0
+    sensor_timestamp_ns: int | None = None
+    exposure_us: float | None = None
+    analogue_gain: float | None = None
+    f_number: float | None = None
+    colour_gains: tuple[float, float] | None = None
+    motor_steps: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class _Device(ABC):
+    """Open/closed state, context manager and the focus range check shared by both interfaces."""
+
+    #: The registry name ("sim", "picamera2", "serial"...), used in messages.
+    driver_name: str = "device"
+
+    def __init__(self):
+        self._is_open = False
+
+    @property
+    def name(self) -> str:
+        """Human-readable device name for error messages (backend + port/number)."""
+        return self.driver_name
+
+    @property
+    def is_open(self) -> bool:
+        return self._is_open
+
+    def open(self):
+        """Open the device (idempotent) and return self."""
+        if not self._is_open:
+            self._open()
+            self._is_open = True
+        return self
+
+    def close(self) -> None:
+        """Release the device (idempotent; safe after a failure)."""
+        if self._is_open:
+            self._is_open = False
+            self._close()
+
+    def __enter__(self):
+        return self.open()
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()
+
+    def _check_open(self) -> None:
+        if not self._is_open:
+            raise DriverError(f"{self.name}: device is not open; call open() or use it in a with block")
+
+    @property
+    @abstractmethod
+    def focus_range(self) -> FocusRange:
+        """The reachable lens positions (dioptres)."""
+
+    @property
+    @abstractmethod
+    def capabilities(self) -> Capabilities: ...
+
+    @abstractmethod
+    def _open(self) -> None: ...
+
+    @abstractmethod
+    def _close(self) -> None: ...
+
+
+class Camera(_Device):
+    """A camera with a focusable lens.
+
+    Use::
+
+        with open_camera("sim", scene="layers") as cam:
+            cam.set_lens_position(2.0)
+            frame = cam.capture_frame(timeout_s=1.0)
+
+    ``set_lens_position`` only *requests* a position: it takes effect as the device allows (control
+    latency, lens slew); every :class:`Frame` records the position actually in effect. A camera paired
+    with a :class:`FocusActuator` (``focus=...`` in the sweep engine) may have a fixed lens.
+    """
+
+    driver_name = "camera"
+
+    @property
+    @abstractmethod
+    def frame_shape(self) -> tuple[int, int, int]:
+        """(H, W, C) of the frames :meth:`capture_frame` returns."""
+
+    @property
+    @abstractmethod
+    def frame_dtype(self) -> np.dtype: ...
+
+    @property
+    def color(self) -> str:
+        """Encoding of the pixels: "srgb" (display-referred, what ISPs deliver) or "linear"."""
+        return "srgb"
+
+    @abstractmethod
+    def camera_info(self) -> dict[str, Any]:
+        """Optics and sensor facts for the stack: model, focal_length_mm, f_number, pixel_pitch_mm,
+        width, height (None where unknown) and ``extra``. Keys match ``focusd.pipeline.stack.CameraInfo``."""
+
+    def set_lens_position(self, position_dpt: float) -> None:
+        """Request a lens position (dioptres); raises FocusRangeError outside :attr:`focus_range`."""
+        self._check_open()
+        self._request_lens_position(self.focus_range.check(position_dpt, device=self.name))
+
+    def capture_frame(self, *, timeout_s: float = 5.0) -> Frame:
+        """The next frame; raises DriverTimeout when none arrives within ``timeout_s``."""
+        self._check_open()
+        return self._next_frame(timeout_s)
+
+    def lock_exposure(self) -> dict[str, Any]:
+        """Freeze exposure, gain, white balance and frame duration at their current (converged)
+        values for a sweep, so slices differ only in focus. Returns the frozen values."""
+        self._check_open()
+        return self._lock_exposure()
+
+    def autofocus_scan(self, *, timeout_s: float = 10.0) -> list[Frame]:
+        """Run one contrast-AF cycle and return every frame of the scan (with reported positions)."""
+        self._check_open()
+        if not self.capabilities.autofocus:
+            raise DriverError(f"{self.name}: this camera has no autofocus scan; plan a sweep instead")
+        return self._autofocus_scan(timeout_s)
+
+    def _lock_exposure(self) -> dict[str, Any]:
+        return {}
+
+    def _autofocus_scan(self, timeout_s: float) -> list[Frame]:  # pragma: no cover - capability gate
+        raise NotImplementedError
+
+    @abstractmethod
+    def _request_lens_position(self, position_dpt: float) -> None: ...
+
+    @abstractmethod
+    def _next_frame(self, timeout_s: float) -> Frame: ...
+
+
+class FocusActuator(_Device):
+    """A focus motor or macro rail: the focus half of a camera, paired with any camera.
+
+    :meth:`move_to` blocks until the move has finished (and settled) and returns the position reached;
+    :attr:`position_dpt` / :attr:`motor_steps` say where the actuator is now.
+    """
+
+    driver_name = "focus"
+
+    def move_to(self, position_dpt: float, *, timeout_s: float = 30.0) -> float:
+        """Move to ``position_dpt`` (dioptres), wait until done, return the position reached."""
+        self._check_open()
+        return self._move_to(self.focus_range.check(position_dpt, device=self.name), timeout_s)
+
+    @property
+    @abstractmethod
+    def position_dpt(self) -> float | None:
+        """Current focus position in dioptres (None before the first move/homing)."""
+
+    @property
+    def motor_steps(self) -> int | None:
+        """Current motor position in steps, when the actuator counts steps."""
+        return None
+
+    @property
+    def capabilities(self) -> Capabilities:
+        return Capabilities(pixels=False, reports_lens_position=True)
+
+    @abstractmethod
+    def _move_to(self, position_dpt: float, timeout_s: float) -> float: ...

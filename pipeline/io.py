@@ -79,8 +79,10 @@ def _spec_metadata(spec) -> dict[str, Any]:
     exif = {}
     for attr_name, key in _EXIF_HINTS.items():
         value = spec.getattribute(attr_name)
-        if value not in (None, ""):
-            exif[key] = value.strip() if isinstance(value, str) else float(value)
+        if isinstance(value, str) and value.strip():
+            exif[key] = value.strip()
+        elif isinstance(value, (int, float)) and value > 0:
+            exif[key] = float(f"{float(value):.4g}")
     if exif:
         meta["exif"] = exif
     return meta

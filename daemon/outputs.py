@@ -1,0 +1,240 @@
+"""Job folders: named by time and sequence, built hidden, renamed into place complete; retention.
+
+Layout under the output root::
+
+    20261213-051500-0003/        a finished job (status in job.json: ok, failed, partial...)
+        job.json
+        allfocus.jpg, allfocus.tif, depth.exr, depth.png, reduced-<name>.jpg, stack/...
+    .20261213-051501-0004.tmp/   a job being written (never counted, never deleted by retention)
+
+A job folder is written under its hidden temporary name, every file fsynced, ``job.json`` last,
+then renamed in one step, so readers see the complete folder or nothing. Retention deletes the
+oldest finished jobs first (renamed to a hidden name before removal, so deletion is atomic too).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import shutil
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from focusd.pipeline.errors import FocusdError
+from focusd.pipeline.io import write_bytes_atomic
+
+log = logging.getLogger("focusd.outputs")
+
+JOB_JSON = "job.json"
+JOB_ID_RE = re.compile(r"^(\d{8})-(\d{6})-(\d{4,})$")
+_TEMP_SUFFIX = ".tmp"
+_DELETING_PREFIX = ".deleting-"
+
+
+class OutputError(FocusdError, OSError):
+    """A job folder could not be written (disk full, permissions)."""
+
+
+def fsync_tree(path: Path) -> None:
+    """fsync every file and folder below ``path`` (files first, then their folders)."""
+    for dirpath, _dirnames, filenames in os.walk(path, topdown=False):
+        for name in filenames:
+            _fsync(Path(dirpath) / name, os.O_RDONLY)
+        _fsync(Path(dirpath), os.O_RDONLY)
+
+
+def _fsync(path: Path, flags: int) -> None:
+    try:
+        fd = os.open(path, flags)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def folder_bytes(path: Path) -> int:
+    total = 0
+    for dirpath, _dirnames, filenames in os.walk(path):
+        for name in filenames:
+            try:
+                total += (Path(dirpath) / name).lstat().st_size
+            except OSError:
+                pass
+    return total
+
+
+class JobStore:
+    """The output root: allocates job ids, builds job folders atomically, lists and prunes them.
+
+    Thread-safe. ``clock`` returns seconds since the epoch (injectable for tests); ids use UTC.
+    """
+
+    def __init__(self, root: str | os.PathLike, *, clock=time.time):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._sizes: dict[str, int] = {}
+        self._seq = max((self._seq_of(name) for name in self._job_names()), default=0)
+
+    # -- ids ----------------------------------------------------------------------------
+    @staticmethod
+    def _seq_of(name: str) -> int:
+        m = JOB_ID_RE.match(name)
+        return int(m.group(3)) if m else 0
+
+    def _job_names(self) -> list[str]:
+        try:
+            names = [e.name for e in os.scandir(self.root) if e.is_dir() and JOB_ID_RE.match(e.name)]
+        except FileNotFoundError:
+            return []
+        return sorted(names, key=lambda n: (self._seq_of(n), n))
+
+    def next_job_id(self) -> str:
+        """A new id ``YYYYMMDD-HHMMSS-NNNN`` (UTC time, sequence continuing the folder's)."""
+        with self._lock:
+            self._seq += 1
+            stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime(self._clock()))
+            return f"{stamp}-{self._seq:04d}"
+
+    # -- building -----------------------------------------------------------------------
+    def begin(self, job_id: str) -> Path:
+        """Create the hidden folder a job is built in."""
+        if not JOB_ID_RE.match(job_id):
+            raise ValueError(f"not a job id: {job_id!r}")
+        try:
+            return Path(tempfile.mkdtemp(prefix=f".{job_id}.", suffix=_TEMP_SUFFIX, dir=self.root))
+        except OSError as exc:
+            raise OutputError(f"{self.root}: cannot create a job folder ({exc.strerror or exc})") from exc
+
+    def commit(self, building: Path, job_id: str, doc: dict[str, Any]) -> Path:
+        """Write ``job.json`` into the building folder, fsync everything, rename it to ``job_id``.
+
+        On failure (e.g. ENOSPC) the building folder is removed and OutputError raised: the job
+        then leaves no folder at all, and earlier jobs are untouched.
+        """
+        target = self.root / job_id
+        try:
+            doc = dict(doc)
+            doc.setdefault("job", job_id)
+            data = (json.dumps(doc, indent=1, sort_keys=True, default=_json_default) + "\n").encode()
+            write_bytes_atomic(building / JOB_JSON, data)
+            fsync_tree(building)
+            os.rename(building, target)
+            _fsync(self.root, os.O_RDONLY)
+        except OSError as exc:
+            shutil.rmtree(building, ignore_errors=True)
+            raise OutputError(
+                f"job {job_id}: cannot finish its folder in {self.root} ({exc.strerror or exc}); "
+                "check free space and permissions"
+            ) from exc
+        with self._lock:
+            self._sizes.pop(job_id, None)
+        return target
+
+    def abandon(self, building: Path) -> None:
+        shutil.rmtree(building, ignore_errors=True)
+
+    def clean_stale(self) -> list[str]:
+        """Remove hidden folders left by a crash (building or deleting). Call before any job runs."""
+        removed = []
+        for entry in os.scandir(self.root):
+            if entry.is_dir() and entry.name.startswith(".") and (
+                entry.name.endswith(_TEMP_SUFFIX) or entry.name.startswith(_DELETING_PREFIX)
+            ):
+                shutil.rmtree(entry.path, ignore_errors=True)
+                removed.append(entry.name)
+        return removed
+
+    # -- reading ------------------------------------------------------------------------
+    def job_path(self, job_id: str) -> Path:
+        if not JOB_ID_RE.match(job_id):
+            raise OutputError(f"not a job id: {job_id!r} (expected YYYYMMDD-HHMMSS-NNNN)")
+        return self.root / job_id
+
+    def read_job(self, job_id: str) -> dict[str, Any]:
+        path = self.job_path(job_id) / JOB_JSON
+        try:
+            return json.loads(path.read_text())
+        except FileNotFoundError:
+            raise OutputError(f"job {job_id}: no such job in {self.root}") from None
+        except (OSError, ValueError) as exc:
+            raise OutputError(f"job {job_id}: unreadable job.json ({exc})") from None
+
+    def list_jobs(self) -> list[dict[str, Any]]:
+        """Finished jobs, oldest first: id, status, path."""
+        out = []
+        for name in self._job_names():
+            try:
+                doc = json.loads((self.root / name / JOB_JSON).read_text())
+                status = doc.get("status", "unknown")
+            except (OSError, ValueError):
+                status = "unreadable"
+            out.append({"job": name, "status": status, "path": str(self.root / name)})
+        return out
+
+    # -- retention ----------------------------------------------------------------------
+    def job_bytes(self, job_id: str) -> int:
+        with self._lock:
+            size = self._sizes.get(job_id)
+        if size is None:
+            size = folder_bytes(self.root / job_id)
+            with self._lock:
+                self._sizes[job_id] = size  # finished folders never change
+        return size
+
+    def enforce_retention(self, *, max_jobs: int = 0, max_bytes: int = 0,
+                          protect: set[str] | frozenset[str] = frozenset()) -> list[str]:
+        """Delete the oldest finished jobs until at most ``max_jobs`` remain and they take at
+        most ``max_bytes`` (0 = no limit). Jobs in ``protect`` and folders being built are kept.
+        Returns the ids removed."""
+        names = self._job_names()
+        removable = [n for n in names if n not in protect]
+        total = sum(self.job_bytes(n) for n in names) if max_bytes else 0
+        count = len(names)
+        removed = []
+        for name in removable:  # oldest first
+            over_count = max_jobs and count > max_jobs
+            over_bytes = max_bytes and total > max_bytes
+            if not (over_count or over_bytes):
+                break
+            size = self.job_bytes(name) if max_bytes else 0
+            doomed = self.root / f"{_DELETING_PREFIX}{name}"
+            try:
+                os.rename(self.root / name, doomed)
+            except OSError as exc:
+                log.warning("retention: cannot remove job %s: %s", name, exc)
+                continue
+            shutil.rmtree(doomed, ignore_errors=True)
+            with self._lock:
+                self._sizes.pop(name, None)
+            count -= 1
+            total -= size
+            removed.append(name)
+        return removed
+
+
+def _json_default(value: Any) -> Any:
+    try:
+        import numpy as np
+
+        if isinstance(value, np.generic):
+            return value.item()
+        if isinstance(value, np.ndarray):
+            return value.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, (set, frozenset, tuple)):
+        return list(value)
+    return repr(value)

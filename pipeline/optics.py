@@ -195,7 +195,9 @@ def flip_sensor_distance(object_dpt, *, focus_dpt: float, k: float, focal_length
     s_hat = np.asarray(sensor_distance_mm(object_dpt, focal_length_mm))
     out = s + k * (s - s_hat)
     if np.any(out <= 0):
-        raise StackError(f"k={k:g} flips some depths to a negative sensor distance; use a smaller k")
+        raise StackError(
+            f"k={k:g} flips some depths to a negative sensor distance; use a smaller k"
+        )
     return out if np.ndim(out) else float(out)
 
 

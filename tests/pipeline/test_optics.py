@@ -54,7 +54,9 @@ def test_blur_px_golden():
 
 def test_requested_defocus_extremes():
     obj = np.linspace(0, 5, 11)
-    z = optics.requested_defocus_mm(obj, focus_dpt=1.0, focal_length_mm=F, f_number_virtual=math.inf)
+    z = optics.requested_defocus_mm(
+        obj, focus_dpt=1.0, focal_length_mm=F, f_number_virtual=math.inf
+    )
     assert np.all(z == 0)
     wide = optics.requested_defocus_mm(obj, focus_dpt=1.0, focal_length_mm=F, f_number_virtual=0.05)
     assert np.all(np.isfinite(wide))
@@ -81,7 +83,9 @@ def test_eq3_inverts_eq1():
 )
 def test_flip_form_equals_eq2_plus_eq3(focus, n_star, obj):
     obj = np.array(obj)
-    c_star = optics.requested_defocus_mm(obj, focus_dpt=focus, focal_length_mm=F, f_number_virtual=n_star)
+    c_star = optics.requested_defocus_mm(
+        obj, focus_dpt=focus, focal_length_mm=F, f_number_virtual=n_star
+    )
     k = optics.flip_factor_from_f_numbers(N, n_star)
     try:
         s_eq3 = optics.preliminary_sensor_distance(obj, c_star, focal_length_mm=F, f_number=N)
@@ -104,7 +108,9 @@ def test_float32_agrees_with_float64():
     s32 = optics.sensor_distance_mm(p32, F)
     assert s32.dtype == np.float32
     np.testing.assert_allclose(s32, optics.sensor_distance_mm(p64, F), rtol=1e-6)
-    c32 = optics.blur_radius_px(p32, np.float32(2.0), focal_length_mm=F, f_number=N, pixel_pitch_mm=0.0014)
+    c32 = optics.blur_radius_px(
+        p32, np.float32(2.0), focal_length_mm=F, f_number=N, pixel_pitch_mm=0.0014
+    )
     c64 = optics.blur_radius_px(p64, 2.0, focal_length_mm=F, f_number=N, pixel_pitch_mm=0.0014)
     np.testing.assert_allclose(c32, c64, rtol=1e-5, atol=1e-4)
 

@@ -1,0 +1,555 @@
+"""Halo-free sensor distance maps (paper section 3.4, Eq. 4 and Algorithm 1).
+
+Units, which the paper's Algorithm 1 gets wrong by omission: Eq. 4 bounds the gradient of
+the sensor distance map ON THE SENSOR, ``|grad S| <= S / A`` per mm, while Algorithm 1 dilates
+in PIXELS, so one pixel step is worth ``pixel_pitch`` mm and the clamp is
+``s +/- (s / A) * r * pixel_pitch``. Dividing Eq. 4 by S gives its exact integrated form
+
+    |grad ln S| <= 1 / A   per mm on the sensor,   i.e.   ln S is Lipschitz with
+    constant  c = pixel_pitch / (factor * A)  per pixel,
+
+where ``factor`` (default 2, the paper's "halos twice as wide as the theory says") halves the
+allowed slope. In dioptres (dS/dP = S^2/1000) the bound reads
+``|grad P| <= 1000 * pitch / (factor * A * S)`` dpt per pixel: the inverse of the rate at which
+the blur radius in pixels grows per dioptre. With unknown optics the same bound in slice-index
+units is ``1 / (factor * blur_per_step_px)``, and the blur growth per slice step can be measured
+from the stack itself (:func:`estimate_blur_per_step`).
+
+With that reading, foreground-favoured Algorithm 1 (levels in decreasing S, nearest first)
+computes exactly the smallest c-Lipschitz map above the preliminary one, for the chessboard
+metric of its 3x3 dilations: a grayscale dilation by a cone. Later (farther) levels' clamps
+never bind, because every pixel a nearer level raised already satisfies their bounds by the
+triangle inequality. :func:`lipschitz_envelope` computes it directly, either by iterated 3x3
+max-plus dilation (exact for any values, chessboard metric) or with one distance transform
+per level present (chessboard, or true Euclidean). Background-favoured order is the mirror
+image: the largest c-Lipschitz map below.
+
+:func:`halo_violations` is an independent brute-force checker of Eq. 4 over pixel pairs with
+Euclidean distances, for tests and debugging.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from focusd.pipeline.errors import StackError
+
+__all__ = [
+    "BlurPerStep",
+    "HaloViolations",
+    "estimate_blur_per_step",
+    "halo_free_dpt",
+    "halo_free_index",
+    "halo_free_reference",
+    "halo_free_sensor_map",
+    "halo_slope_limit",
+    "halo_violations",
+    "index_slope_limit",
+    "lipschitz_envelope",
+    "lipschitz_violations",
+]
+
+_ORDERS = ("foreground", "background")
+_METRICS = ("chessboard", "euclidean")
+_KERNEL3 = np.ones((3, 3), np.uint8)
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
+    if value not in choices:
+        raise StackError(f"{name} must be one of {', '.join(choices)}; got {value!r}")
+    return value
+
+
+def _positive(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value) or value <= 0:
+        raise StackError(f"{name} must be a positive finite number, got {value!r}")
+    return value
+
+
+def _map2d(name: str, values) -> np.ndarray:
+    arr = np.asarray(values)
+    if arr.ndim != 2 or arr.size == 0:
+        raise StackError(f"{name} must be a non-empty 2-D (row, col) map, got shape {arr.shape}")
+    if not np.issubdtype(arr.dtype, np.floating):
+        arr = arr.astype(np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise StackError(f"{name} must be finite everywhere")
+    return arr
+
+
+def halo_slope_limit(
+    *, aperture_radius_mm: float, pixel_pitch_mm: float, factor: float = 2.0
+) -> float:
+    """Largest allowed change of ``ln S`` per pixel: ``pixel_pitch / (factor * A)``."""
+    a = _positive("aperture_radius_mm", aperture_radius_mm)
+    pitch = _positive("pixel_pitch_mm", pixel_pitch_mm)
+    return pitch / (_positive("factor", factor) * a)
+
+
+def index_slope_limit(*, blur_per_step_px: float, factor: float = 2.0) -> float:
+    """Largest allowed change of the fractional slice index per pixel when the blur radius
+    grows by ``blur_per_step_px`` pixels per slice step: ``1 / (factor * blur_per_step_px)``."""
+    return 1.0 / (_positive("factor", factor) * _positive("blur_per_step_px", blur_per_step_px))
+
+
+# --------------------------------------------------------------------------------------------
+# The fast exact envelope
+
+
+def _upper_envelope_dilate(u: np.ndarray, c: float) -> np.ndarray:
+    # Iterated max-plus dilation with the 3x3 structuring function (0 centre, -c around):
+    # after k rounds each pixel holds max over q within chessboard distance k of u(q) - c d.
+    # Stops when nothing changes, which is after (widest transition) rounds.
+    out = u.copy()
+    limit = int(math.ceil((float(out.max()) - float(out.min())) / c)) + 1
+    limit = min(limit, out.shape[0] + out.shape[1])
+    tmp = np.empty_like(out)
+    for _ in range(limit):
+        cv2.dilate(out, _KERNEL3, dst=tmp)
+        tmp -= c
+        raised = tmp > out
+        if not raised.any():
+            break
+        np.copyto(out, tmp, where=raised)
+    return out
+
+
+def _upper_envelope_levels(u: np.ndarray, c: float, metric: str, max_levels: int) -> np.ndarray:
+    levels = np.unique(u)
+    if levels.size > max_levels:
+        raise StackError(
+            f"the map has {levels.size} distinct levels (max_levels={max_levels}); quantise it "
+            "first or use method='dilate'"
+        )
+    dist_type = cv2.DIST_C if metric == "chessboard" else cv2.DIST_L2
+    mask_size = 3 if metric == "chessboard" else cv2.DIST_MASK_PRECISE
+    out = u.copy()
+    low = float(levels[0])
+    h, w = u.shape
+    # The lowest level can raise nothing; each higher level reaches (s - low) / c pixels.
+    for s in levels[1:][::-1]:
+        s = float(s)
+        at_level = u == s
+        reach = int(math.ceil((s - low) / c)) + 1
+        rows = np.flatnonzero(at_level.any(axis=1))
+        cols = np.flatnonzero(at_level.any(axis=0))
+        y0, y1 = max(rows[0] - reach, 0), min(rows[-1] + reach + 1, h)
+        x0, x1 = max(cols[0] - reach, 0), min(cols[-1] + reach + 1, w)
+        src = np.where(at_level[y0:y1, x0:x1], 0, 1).astype(np.uint8)
+        dist = cv2.distanceTransform(src, dist_type, mask_size).astype(np.float64)
+        if metric == "euclidean":
+            # squared pixel distances are integers: snap float32's rounding away
+            dist = np.sqrt(np.rint(dist * dist))
+        candidate = s - c * dist
+        view = out[y0:y1, x0:x1]
+        np.maximum(view, candidate.astype(out.dtype, copy=False), out=view)
+    return out
+
+
+def lipschitz_envelope(
+    values,
+    slope: float,
+    *,
+    order: str = "foreground",
+    metric: str = "chessboard",
+    method: str = "auto",
+    max_levels: int = 4096,
+) -> np.ndarray:
+    """The halo-free map in a quantity with a constant slope bound.
+
+    Parameters
+    ----------
+    values : (H, W) float array
+        Preliminary map (``ln S``, a fractional slice index, ...). Float32 stays float32.
+    slope : float
+        Largest allowed change per pixel (see :func:`halo_slope_limit`).
+    order : "foreground" | "background"
+        Foreground-favoured: the smallest ``slope``-Lipschitz map >= ``values`` (Algorithm 1
+        with decreasing S). Background-favoured: the largest one <= ``values``.
+    metric : "chessboard" | "euclidean"
+        Pixel distance. Chessboard is Algorithm 1's 3x3 dilation metric; since it never
+        exceeds the Euclidean distance, a chessboard-Lipschitz map also satisfies the
+        Euclidean bound (with up to sqrt(2) wider diagonal transitions).
+    method : "auto" | "dilate" | "levels"
+        "dilate": iterated 3x3 max-plus dilation, chessboard only, exact for any values.
+        "levels": one cv2.distanceTransform per distinct value present (exact for both
+        metrics; for quantised maps). "auto": dilate for chessboard, levels for euclidean.
+
+    Returns
+    -------
+    (H, W) array, dtype of ``values`` (float64 for non-float input).
+    """
+    u = _map2d("values", values)
+    c = _positive("slope", slope)
+    _check_choice("order", order, _ORDERS)
+    _check_choice("metric", metric, _METRICS)
+    _check_choice("method", method, ("auto", "dilate", "levels"))
+    if method == "auto":
+        method = "dilate" if metric == "chessboard" else "levels"
+    if method == "dilate" and metric != "chessboard":
+        raise StackError("method='dilate' computes the chessboard metric only; use 'levels'")
+    sign = 1.0 if order == "foreground" else -1.0
+    work = u if sign > 0 else -u
+    if method == "dilate":
+        out = _upper_envelope_dilate(work, c)
+    else:
+        out = _upper_envelope_levels(work, c, metric, max_levels)
+    return out if sign > 0 else -out
+
+
+def halo_free_sensor_map(
+    sensor_map_mm,
+    *,
+    aperture_radius_mm: float,
+    pixel_pitch_mm: float,
+    factor: float = 2.0,
+    order: str = "foreground",
+    metric: str = "chessboard",
+    method: str = "auto",
+) -> np.ndarray:
+    """Final sensor distance map ``S~`` (mm) from the preliminary one, satisfying Eq. 4 with
+    the halo width multiplied by ``factor``. Pixels the correction does not touch keep their
+    exact input value. Input and output: (H, W) float, mm; dtype preserved (float32/64)."""
+    s0 = _map2d("sensor_map_mm", sensor_map_mm)
+    if np.any(s0 <= 0):
+        raise StackError("sensor_map_mm must be > 0 mm everywhere")
+    c = halo_slope_limit(
+        aperture_radius_mm=aperture_radius_mm, pixel_pitch_mm=pixel_pitch_mm, factor=factor
+    )
+    u0 = np.log(s0)
+    u = lipschitz_envelope(u0, c, order=order, metric=metric, method=method)
+    return np.where(u != u0, np.exp(u), s0).astype(s0.dtype, copy=False)
+
+
+def halo_free_dpt(
+    dpt_map,
+    *,
+    focal_length_mm: float,
+    f_number: float,
+    pixel_pitch_mm: float,
+    factor: float = 2.0,
+    order: str = "foreground",
+    metric: str = "chessboard",
+    method: str = "auto",
+) -> np.ndarray:
+    """:func:`halo_free_sensor_map` for a map of focus positions in dioptres (H, W), e.g. a
+    depth map for all-in-focus. The output is in dpt, dtype preserved. Foreground-favoured
+    order raises the map (nearer focus) near the near side of depth edges."""
+    from focusd.pipeline import optics
+
+    p0 = _map2d("dpt_map", dpt_map)
+    a = optics.aperture_radius_mm(focal_length_mm, f_number)
+    s0 = np.asarray(optics.sensor_distance_mm(p0.astype(np.float64), focal_length_mm))
+    s = halo_free_sensor_map(
+        s0,
+        aperture_radius_mm=a,
+        pixel_pitch_mm=pixel_pitch_mm,
+        factor=factor,
+        order=order,
+        metric=metric,
+        method=method,
+    )
+    p = np.asarray(optics.dpt_from_sensor_distance(s, focal_length_mm))
+    return np.where(s != s0, p, p0).astype(p0.dtype, copy=False)
+
+
+def halo_free_index(
+    index_map,
+    *,
+    blur_per_step_px: float,
+    factor: float = 2.0,
+    order: str = "foreground",
+    metric: str = "chessboard",
+    method: str = "auto",
+    nearest_is_high: bool = True,
+) -> np.ndarray:
+    """Halo correction in slice-index units, for stacks without optics.
+
+    ``index_map`` (H, W) holds fractional slice indices into a stack whose blur radius grows
+    by ``blur_per_step_px`` pixels per slice step. ``nearest_is_high`` says higher indices are
+    focused nearer (so "foreground" raises the map); set False for stacks ordered far-to-near
+    the other way round.
+    """
+    c = index_slope_limit(blur_per_step_px=blur_per_step_px, factor=factor)
+    _check_choice("order", order, _ORDERS)
+    if not nearest_is_high:
+        order = "background" if order == "foreground" else "foreground"
+    return lipschitz_envelope(index_map, c, order=order, metric=metric, method=method)
+
+
+# --------------------------------------------------------------------------------------------
+# Algorithm 1 as written (slow; the reference the fast forms are tested against)
+
+
+def halo_free_reference(
+    sensor_map_mm,
+    *,
+    aperture_radius_mm: float,
+    pixel_pitch_mm: float,
+    factor: float = 2.0,
+    order: str = "foreground",
+    clamp: str = "log",
+) -> np.ndarray:
+    """Algorithm 1 literally: for each sensor distance s (decreasing for "foreground",
+    increasing for "background"), dilate the set ``S~ == s`` one pixel at a time with a 3x3
+    element up to the image diagonal and clamp each newly reached pixel at radius r.
+
+    ``clamp="log"`` clamps ``ln S~`` to ``ln s +/- c r`` (the exact integral of Eq. 4, the form
+    :func:`halo_free_sensor_map` computes); ``clamp="linear"`` is the paper's first-order
+    ``s +/- (s / A) r pitch / factor``. O(levels x diagonal x pixels): small images only.
+    """
+    s0 = _map2d("sensor_map_mm", sensor_map_mm).astype(np.float64)
+    if np.any(s0 <= 0):
+        raise StackError("sensor_map_mm must be > 0 mm everywhere")
+    _check_choice("order", order, _ORDERS)
+    _check_choice("clamp", clamp, ("log", "linear"))
+    c = halo_slope_limit(
+        aperture_radius_mm=aperture_radius_mm, pixel_pitch_mm=pixel_pitch_mm, factor=factor
+    )
+    work = np.log(s0) if clamp == "log" else s0.copy()
+    levels = np.unique(work)
+    if order == "foreground":
+        levels = levels[::-1]
+    h, w = work.shape
+    diagonal = int(math.ceil(math.hypot(h, w)))
+    for s in levels:
+        reached = work == s
+        if not reached.any():
+            continue
+        for r in range(1, diagonal + 1):
+            grown = cv2.dilate(reached.view(np.uint8), _KERNEL3).astype(bool)
+            ring = grown & ~reached
+            if not ring.any():
+                break
+            if clamp == "log":
+                lo, hi = s - c * r, s + c * r
+            else:
+                lo, hi = s - s * c * r, s + s * c * r
+            work[ring] = np.clip(work[ring], lo, hi)
+            reached = grown
+    out = np.exp(work) if clamp == "log" else work
+    return np.where(out != s0, out, s0)
+
+
+# --------------------------------------------------------------------------------------------
+# Independent checker
+
+
+@dataclass(frozen=True)
+class HaloViolations:
+    """Worst violation of the slope bound over pixel pairs (Euclidean pixel distances).
+
+    ``worst_ratio``: max over pairs of ``|delta value| / (slope * distance)``; <= 1 means
+    halo-free. ``n_violating_pairs``: pairs above the bound beyond the tolerance.
+    ``worst_pair``: ((row, col), (row, col)) of the worst pair. ``radius_px``: the largest
+    pair distance examined (pairs farther apart cannot violate the bound).
+    ``worst_log_slope_per_mm`` / ``allowed_log_slope_per_mm``: for sensor maps, the worst
+    ``|delta S| / (S |delta p|)`` on the sensor and Eq. 4's ``1 / (factor A)``, in 1/mm.
+    """
+
+    worst_ratio: float
+    n_violating_pairs: int
+    worst_pair: tuple[tuple[int, int], tuple[int, int]] | None
+    radius_px: int
+    worst_log_slope_per_mm: float | None = None
+    allowed_log_slope_per_mm: float | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.n_violating_pairs == 0
+
+
+def lipschitz_violations(
+    values, slope: float, *, max_radius_px: int | None = None, rtol: float = 1e-9
+) -> HaloViolations:
+    """Brute force over all pixel offsets within the relevant radius: every pair (p, q) with
+    ``0 < |p - q| <= R`` (Euclidean), ``R = ceil(range / slope)`` capped by ``max_radius_px``.
+    A pair violates when ``|u(p) - u(q)| > slope |p - q| (1 + rtol)``."""
+    u = _map2d("values", values).astype(np.float64)
+    c = _positive("slope", slope)
+    h, w = u.shape
+    span = float(u.max() - u.min())
+    radius = int(math.ceil(span / c)) if span > 0 else 0
+    radius = min(radius, int(math.ceil(math.hypot(h, w))))
+    if max_radius_px is not None:
+        radius = min(radius, int(max_radius_px))
+    worst, count, pair = 0.0, 0, None
+    for dy in range(0, radius + 1):
+        for dx in range(-radius, radius + 1):
+            if (dy == 0 and dx <= 0) or dy * dy + dx * dx > radius * radius:
+                continue
+            if dy >= h or abs(dx) >= w:
+                continue
+            dist = math.hypot(dy, dx)
+            a = u[dy:, max(dx, 0) : w + min(dx, 0)]
+            b = u[: h - dy, max(-dx, 0) : w - max(dx, 0)]
+            diff = np.abs(a - b)
+            allowed = c * dist
+            count += int(np.count_nonzero(diff > allowed * (1 + rtol)))
+            i = int(np.argmax(diff))
+            ratio = float(diff.flat[i]) / allowed
+            if ratio > worst:
+                worst = ratio
+                y, x = divmod(i, diff.shape[1])
+                pair = ((y + dy, x + max(dx, 0)), (y, x + max(-dx, 0)))
+    return HaloViolations(worst, count, pair, radius)
+
+
+def halo_violations(
+    sensor_map_mm,
+    *,
+    aperture_radius_mm: float,
+    pixel_pitch_mm: float,
+    factor: float = 2.0,
+    max_radius_px: int | None = None,
+    rtol: float = 1e-9,
+) -> HaloViolations:
+    """Check a sensor distance map (H, W, mm) against Eq. 4 with halo widths times
+    ``factor``: for every pixel pair, ``|ln S(p) - ln S(q)| <= |p - q| pitch / (factor A)``."""
+    s = _map2d("sensor_map_mm", sensor_map_mm).astype(np.float64)
+    if np.any(s <= 0):
+        raise StackError("sensor_map_mm must be > 0 mm everywhere")
+    c = halo_slope_limit(
+        aperture_radius_mm=aperture_radius_mm, pixel_pitch_mm=pixel_pitch_mm, factor=factor
+    )
+    v = lipschitz_violations(np.log(s), c, max_radius_px=max_radius_px, rtol=rtol)
+    allowed = 1.0 / (float(factor) * float(aperture_radius_mm))
+    return HaloViolations(
+        v.worst_ratio,
+        v.n_violating_pairs,
+        v.worst_pair,
+        v.radius_px,
+        worst_log_slope_per_mm=v.worst_ratio * allowed,
+        allowed_log_slope_per_mm=allowed,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# The bound from the stack itself (plain folders of images without optics)
+
+
+@dataclass(frozen=True)
+class BlurPerStep:
+    """Measured growth of the blur radius per slice step.
+
+    ``px_per_step``: median over tiles (the estimate). ``spread``: interquartile range over
+    tiles (px/step). ``n_tiles``: tiles used. ``per_tile``: each tile's estimate.
+    """
+
+    px_per_step: float
+    spread: float
+    n_tiles: int
+    per_tile: np.ndarray
+
+
+def _disc_kernel(radius: float) -> np.ndarray:
+    # Pillbox with anti-aliased rim (4x4 supersampling per pixel), unit sum.
+    if radius < 0.25:
+        return np.ones((1, 1), np.float32)
+    half = int(math.ceil(radius))
+    sub = (np.arange(4) + 0.5) / 4 - 0.5
+    grid = np.arange(-half, half + 1)
+    yy = (grid[:, None, None, None] + sub[None, None, :, None]) ** 2
+    xx = (grid[None, :, None, None] + sub[None, None, None, :]) ** 2
+    k = ((yy + xx) <= radius * radius).mean(axis=(2, 3)).astype(np.float32)
+    return k / k.sum()
+
+
+def estimate_blur_per_step(
+    stack_gray,
+    index_map,
+    *,
+    tile: int = 32,
+    max_offset: int = 2,
+    max_radius_px: float = 12.0,
+    n_tiles: int = 48,
+    max_index_spread: float = 0.75,
+) -> BlurPerStep:
+    """Estimate how many pixels the blur radius grows per slice step, from the stack itself.
+
+    For well-textured tiles whose sharpest slice ``k`` (median of ``index_map`` in the tile)
+    is nearly constant, the sharp slice is blurred with discs of increasing radius and
+    compared with its neighbours ``k +/- m``; the best radius ``rho_m`` gives
+    ``b^2 = sum(rho_m^2) / sum(m^2)`` over the offsets present on both sides (for which the
+    object's sub-slice offset cancels). The inverse of ``b`` (times the halo factor) is the
+    halo slope bound in index units (:func:`index_slope_limit`).
+
+    Parameters
+    ----------
+    stack_gray : (Z, H, W) array, any real dtype
+        Aligned luminance stack (a (Z, H, W, C) stack is reduced to its channel mean per tile).
+    index_map : (H, W) float
+        Fractional index of the sharpest slice (engineer B's ``DepthResult.index``).
+    tile, max_offset, max_radius_px, n_tiles, max_index_spread
+        Tile size (px), largest slice offset m used, largest disc radius tried (px), number of
+        best-textured tiles used, largest inter-quartile range of the index inside a tile.
+
+    Raises StackError when the stack has too few slices or no usable tile.
+    """
+    st = np.asarray(stack_gray)
+    if st.ndim not in (3, 4):
+        raise StackError(f"stack_gray must be (Z, H, W) or (Z, H, W, C), got shape {st.shape}")
+    z, h, w = st.shape[:3]
+    if z < 3:
+        raise StackError("estimate_blur_per_step needs at least 3 slices")
+    idx = _map2d("index_map", index_map)
+    if idx.shape != (h, w):
+        raise StackError(f"index_map shape {idx.shape} does not match the stack's {(h, w)}")
+    pad = int(math.ceil(max_radius_px)) + 1
+    candidates = []
+    for y in range(pad, h - tile - pad + 1, tile):
+        for x in range(pad, w - tile - pad + 1, tile):
+            t = idx[y : y + tile, x : x + tile]
+            q1, med, q3 = np.percentile(t, [25, 50, 75])
+            k = int(round(med))
+            if q3 - q1 > max_index_spread or k < 1 or k > z - 2:
+                continue
+            sharp = _gray(st[k, y : y + tile, x : x + tile])
+            lap = cv2.Laplacian(sharp, cv2.CV_32F)
+            candidates.append((float(np.mean(lap * lap)), y, x, k))
+    if not candidates:
+        raise StackError("no flat, textured tile to measure the blur growth on; give the optics")
+    candidates.sort(reverse=True)
+    radii = np.arange(0.0, max_radius_px + 1e-9, 0.25)
+    kernels = [_disc_kernel(r) for r in radii]
+    per_tile = []
+    for _, y, x, k in candidates[:n_tiles]:
+        region = _gray(st[k, y - pad : y + tile + pad, x - pad : x + tile + pad])
+        blurred = [cv2.filter2D(region, -1, kern)[pad:-pad, pad:-pad] for kern in kernels]
+        num, den = 0.0, 0.0
+        for m in range(1, max_offset + 1):
+            if k - m < 0 or k + m > z - 1:
+                break
+            for kk in (k - m, k + m):
+                target = _gray(st[kk, y : y + tile, x : x + tile])
+                errs = []
+                for b in blurred:
+                    gain = float(target.mean()) / max(float(b.mean()), 1e-12)
+                    errs.append(float(np.mean((b * gain - target) ** 2)))
+                errs = np.asarray(errs)
+                j = int(np.argmin(errs))
+                rho = radii[j]
+                if 0 < j < len(radii) - 1:  # parabolic refinement
+                    e0, e1, e2 = errs[j - 1], errs[j], errs[j + 1]
+                    curv = e0 - 2 * e1 + e2
+                    if curv > 0:
+                        rho += 0.25 * 0.5 * (e0 - e2) / curv
+                num += rho * rho
+                den += m * m
+        if den > 0:
+            per_tile.append(math.sqrt(num / den))
+    if not per_tile:
+        raise StackError("no tile with neighbours on both sides to measure the blur growth on")
+    arr = np.asarray(per_tile)
+    q1, med, q3 = np.percentile(arr, [25, 50, 75])
+    return BlurPerStep(float(med), float(q3 - q1), int(arr.size), arr)
+
+
+def _gray(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a, dtype=np.float32)
+    return a.mean(axis=2) if a.ndim == 3 else a

@@ -1,0 +1,184 @@
+import math
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from focusd.pipeline import halo, optics
+from focusd.pipeline.errors import StackError
+
+F = 4.74
+N = 1.8
+A = F / (2 * N)
+PITCH = 0.0014 * 4  # a 4x binned phone sensor
+
+
+def _blocky_sensor_map(seed: int, shape=(20, 22), n_levels=4, block=5) -> np.ndarray:
+    """Random piecewise-constant sensor map (mm) with a few depth levels and real edges."""
+    rng = np.random.default_rng(seed)
+    levels_dpt = np.sort(rng.choice(np.linspace(0.0, 9.0, 10), size=n_levels, replace=False))
+    small = rng.integers(0, n_levels, size=(shape[0] // block + 1, shape[1] // block + 1))
+    # irregular block sizes: nearest-neighbour upsample then jitter with a random shift
+    big = cv2.resize(
+        small.astype(np.uint8), None, fx=block, fy=block, interpolation=cv2.INTER_NEAREST
+    )
+    oy, ox = rng.integers(0, block, size=2)
+    lab = big[oy : oy + shape[0], ox : ox + shape[1]]
+    return np.asarray(optics.sensor_distance_mm(levels_dpt[lab], F))
+
+
+def _brute_upper_envelope(u: np.ndarray, c: float, metric: str) -> np.ndarray:
+    h, w = u.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    out = np.empty_like(u)
+    for y in range(h):
+        for x in range(w):
+            if metric == "euclidean":
+                d = np.hypot(yy - y, xx - x)
+            else:
+                d = np.maximum(np.abs(yy - y), np.abs(xx - x))
+            out[y, x] = np.max(u - c * d)
+    return out
+
+
+KW = dict(aperture_radius_mm=A, pixel_pitch_mm=PITCH, factor=2.0)
+SLOPE = halo.halo_slope_limit(**KW)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), order=st.sampled_from(["foreground", "background"]))
+def test_fast_equals_algorithm1_reference(seed, order):
+    s0 = _blocky_sensor_map(seed)
+    ref = halo.halo_free_reference(s0, order=order, **KW)
+    dilate = halo.halo_free_sensor_map(s0, order=order, method="dilate", **KW)
+    levels = halo.halo_free_sensor_map(s0, order=order, method="levels", **KW)
+    np.testing.assert_allclose(dilate, ref, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(levels, ref, rtol=1e-14, atol=0)
+    assert np.any(ref != s0)  # the maps do have edges to correct
+
+
+def test_euclidean_levels_equal_brute_force_envelope():
+    s0 = _blocky_sensor_map(7, shape=(18, 18))
+    u0 = np.log(s0)
+    fast = halo.lipschitz_envelope(u0, SLOPE, metric="euclidean")
+    brute = _brute_upper_envelope(u0, SLOPE, "euclidean")
+    np.testing.assert_allclose(fast, brute, rtol=0, atol=1e-6 * SLOPE)
+    cheb = halo.lipschitz_envelope(u0, SLOPE, metric="chessboard")
+    np.testing.assert_allclose(cheb, _brute_upper_envelope(u0, SLOPE, "chessboard"), atol=1e-12)
+    assert np.all(cheb >= fast - 1e-9)  # chessboard is the more conservative
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    order=st.sampled_from(["foreground", "background"]),
+    metric=st.sampled_from(["chessboard", "euclidean"]),
+)
+def test_properties_checked_by_independent_checker(seed, order, metric):
+    s0 = _blocky_sensor_map(seed)
+    before = halo.halo_violations(s0, **KW)
+    assert before.worst_ratio > 1 and not before.ok
+    s = halo.halo_free_sensor_map(s0, order=order, metric=metric, **KW)
+    after = halo.halo_violations(s, rtol=1e-6, **KW)
+    assert after.ok, after
+    assert after.worst_ratio <= 1 + 1e-6
+    if order == "foreground":
+        assert np.all(s >= s0)
+    else:
+        assert np.all(s <= s0)
+    # idempotent
+    again = halo.halo_free_sensor_map(s, order=order, metric=metric, **KW)
+    np.testing.assert_allclose(again, s, rtol=1e-13)
+    # unchanged exactly where nothing within reach pulls the pixel: compare with brute force
+    u0 = np.log(s0)
+    sign = 1 if order == "foreground" else -1
+    pulled = _brute_upper_envelope(sign * u0, SLOPE, metric) > sign * u0 + 1e-9
+    np.testing.assert_array_equal(s[~pulled], s0[~pulled])
+    assert np.all(s[pulled] != s0[pulled])
+
+
+def test_already_halo_free_map_is_untouched():
+    # A gentle ramp whose slope is half the bound: no pixel may change, bit for bit.
+    h, w = 16, 40
+    u = np.log(F) + 0.5 * SLOPE * np.arange(w)[None, :] + np.zeros((h, 1))
+    s0 = np.exp(u)
+    assert halo.halo_violations(s0, **KW).ok
+    for order in ("foreground", "background"):
+        np.testing.assert_array_equal(halo.halo_free_sensor_map(s0, order=order, **KW), s0)
+
+
+@pytest.mark.parametrize("pitch", [0.0014, 0.0056])
+def test_step_edge_transition_width_uses_pixel_pitch(pitch):
+    # Near half (2 dpt) on the left, far half (0.2 dpt) on the right.
+    p_near, p_far = 2.0, 0.2
+    s1, s2 = optics.sensor_distance_mm(p_near, F), optics.sensor_distance_mm(p_far, F)
+    w = 400
+    dpt = np.where(np.arange(w) < w // 2, p_near, p_far)[None, :].repeat(3, axis=0)
+    s0 = np.asarray(optics.sensor_distance_mm(dpt, F))
+    s = halo.halo_free_sensor_map(s0, aperture_radius_mm=A, pixel_pitch_mm=pitch, factor=2.0)
+    changed = np.count_nonzero(s[1] != s0[1])
+    analytic = (math.log(s1) - math.log(s2)) * A * 2.0 / pitch
+    assert analytic > 3  # a transition several pixels wide, so the test can tell
+    assert abs(changed - analytic) <= 1.0, (changed, analytic)
+    # the transition is on the far side, rising from the far level up to the near edge
+    assert np.all(s[1, : w // 2] == s0[1, : w // 2])
+
+
+def test_dpt_and_index_forms_agree_with_sensor_form():
+    s0 = _blocky_sensor_map(3)
+    p0 = np.asarray(optics.dpt_from_sensor_distance(s0, F))
+    p = halo.halo_free_dpt(p0, focal_length_mm=F, f_number=N, pixel_pitch_mm=PITCH)
+    s = halo.halo_free_sensor_map(s0, **KW)
+    np.testing.assert_allclose(optics.sensor_distance_mm(p, F), s, rtol=1e-12)
+    assert np.all(p >= p0 - 1e-12)  # foreground-favoured pushes focus nearer
+    idx = np.array([[0.0, 0.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0]])
+    out = halo.halo_free_index(idx, blur_per_step_px=1.0, factor=2.0)
+    np.testing.assert_allclose(out[0], [4.0, 4.5, 5, 5, 5, 5, 5, 5, 5, 5])
+    out = halo.halo_free_index(idx, blur_per_step_px=1.0, factor=2.0, order="background")
+    np.testing.assert_allclose(out[0, :4], [0.0, 0.0, 0.5, 1.0])
+
+
+def test_checker_finds_a_planted_violation():
+    u = np.zeros((9, 9))
+    u[4, 6] = 3 * SLOPE  # a spike three times steeper than allowed
+    v = halo.lipschitz_violations(u, SLOPE)
+    assert v.worst_ratio == pytest.approx(3.0)
+    assert (4, 6) in v.worst_pair
+    assert v.n_violating_pairs > 0
+
+
+def test_bad_inputs_name_the_parameter():
+    with pytest.raises(StackError, match="pixel_pitch_mm"):
+        halo.halo_slope_limit(aperture_radius_mm=1.0, pixel_pitch_mm=0.0)
+    with pytest.raises(StackError, match="order"):
+        halo.lipschitz_envelope(np.zeros((3, 3)), 0.1, order="nearest")
+    with pytest.raises(StackError, match="sensor_map_mm"):
+        halo.halo_free_sensor_map(np.zeros((3, 3)), **KW)
+    with pytest.raises(StackError, match="2-D"):
+        halo.lipschitz_envelope(np.zeros(3), 0.1)
+
+
+def _disc_blur(img, radius):
+    if radius < 0.25:
+        return img.copy()
+    r = int(math.ceil(radius))
+    yy, xx = np.mgrid[-r : r + 1, -r : r + 1]
+    k = (yy**2 + xx**2 <= radius**2).astype(np.float32)
+    return cv2.filter2D(img, -1, k / k.sum(), borderType=cv2.BORDER_REFLECT)
+
+
+def test_estimate_blur_per_step_recovers_known_growth():
+    rng = np.random.default_rng(1)
+    h, w, z, b = 128, 160, 7, 1.5
+    texture = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 0.7)
+    obj_index = np.where(np.arange(w)[None, :] < w // 2, 2, 4).repeat(h, axis=0)
+    stack = np.empty((z, h, w), np.float32)
+    for k in range(z):
+        left = _disc_blur(texture, b * abs(k - 2))
+        right = _disc_blur(texture, b * abs(k - 4))
+        stack[k] = np.where(obj_index == 2, left, right)
+    est = halo.estimate_blur_per_step((stack * 255).astype(np.uint8), obj_index.astype(np.float32))
+    assert est.n_tiles >= 4
+    assert est.px_per_step == pytest.approx(b, rel=0.15), est

@@ -1,0 +1,472 @@
+"""Depth from focus: where along the focal sweep each pixel is sharpest.
+
+The method is the contrast-detection step of Jacobs, Baek & Levoy (section 4), made
+sub-slice and robust:
+
+1. A focus measure per slice (:func:`focus_measure`) on luminance, computed slice by slice
+   while keeping only O(pixels) running state: for every pixel the best measure so far, the
+   measures of the slices just before and just after it, the running sum and minimum, and
+   the luminance of the sharpest slice (a free all-in-focus guide). The stack is never copied
+   to floating point.
+2. Sub-slice interpolation: a Gaussian (parabola in log-measure) through the peak and its two
+   neighbours, fitted in dioptres, so unevenly spaced sweeps are handled exactly.
+3. A confidence per pixel from the peak's contrast against the rest of the sweep and its
+   strength against the stack's noise floor.
+4. Edge-aware regularisation: low-confidence (textureless) pixels take their depth from
+   confident neighbours with an edge-aware filter guided by the all-in-focus luminance,
+   normalised by the filtered confidence (``filter(depth * conf) / filter(conf)``).
+
+The defaults (``measure="sml"``, ``window=9``, ``regularize="auto"`` -> fast global smoother)
+were chosen by measurement against the simulator's true depth; see
+``benchmarks/bench_depth_align.py``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from focusd.pipeline.errors import StackError
+
+__all__ = [
+    "DepthResult",
+    "FOCUS_MEASURES",
+    "REGULARIZERS",
+    "depth_from_focus",
+    "focus_measure",
+    "luminance",
+    "sharpest_slice_composite",
+]
+
+#: Focus measures :func:`focus_measure` knows, each a local sum over ``window``.
+#: ``sml``: sum-modified-Laplacian |d2/dx2| + |d2/dy2| (Nayar & Nakagawa);
+#: ``sml2``: its energy form (d2/dx2)^2 + (d2/dy2)^2;
+#: ``lape``: energy of the 3x3 Laplacian; ``tenengrad``: Sobel gradient energy;
+#: ``gvar``: local grey-level variance.
+FOCUS_MEASURES = ("sml", "sml2", "lape", "tenengrad", "gvar")
+
+#: Regularisers for :func:`depth_from_focus`; ``"auto"`` picks the measured best (``"fgs"``).
+REGULARIZERS = ("auto", "none", "fgs", "guided", "bilateral")
+
+_MAX_FOR_DTYPE = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0,
+                  np.dtype(np.float32): 1.0}
+
+_SECOND_DIFF_X = np.array([[1.0, -2.0, 1.0]], dtype=np.float32)
+_SECOND_DIFF_Y = _SECOND_DIFF_X.T.copy()
+_LAPLACIAN_3X3 = np.array([[1, 4, 1], [4, -20, 4], [1, 4, 1]], dtype=np.float32) / 6.0
+
+
+@dataclass(frozen=True)
+class DepthResult:
+    """What :func:`depth_from_focus` found. Every map is ``(H, W)`` float32.
+
+    Attributes
+    ----------
+    depth_dpt:
+        Regularised depth in dioptres (1000 / distance_mm; larger is nearer), or in fractional
+        slice-index units when the stack came without lens positions (then ``units`` is
+        ``"slice_index"``).
+    confidence:
+        Per-pixel confidence of the *measured* depth in [0, 1]; 0 means no usable focus peak
+        (textureless, single slice, identical slices) and the depth there was filled in.
+    index:
+        Fractional slice index of the focus peak, in the stack's own slice numbering. For a
+        monotonic sweep (either direction) the fraction interpolates between the two slices
+        the peak falls between; for a non-monotonic order it is rounded to the nearest slice.
+    sorted_index:
+        Fractional index of the peak in the slices sorted by ascending dioptres.
+    peak_measure:
+        Focus measure at the peak slice (luminance in [0, 1] units, summed over the window).
+    raw_depth:
+        Sub-slice depth before regularisation (same units as ``depth_dpt``).
+    guide:
+        Luminance in [0, 1] of each pixel's sharpest slice: a cheap all-in-focus image.
+    slices_used:
+        ``(Z,)`` bool in the stack's order: slices that are the confident focus peak of at
+        least ``min_used_fraction`` of the pixels.
+    order:
+        ``(Z,)`` int: stack indices sorted by ascending dioptres (``positions[order]``).
+    positions:
+        ``(Z,)`` float64 lens positions used, in the stack's order (slice indices when unknown).
+    units:
+        ``"dpt"`` or ``"slice_index"``.
+    measure, window, regularize:
+        The settings used (``regularize`` is resolved, never ``"auto"``).
+    noise_floor:
+        Estimated focus-measure level of a textureless pixel (same units as ``peak_measure``).
+    """
+
+    depth_dpt: np.ndarray
+    confidence: np.ndarray
+    index: np.ndarray
+    sorted_index: np.ndarray
+    peak_measure: np.ndarray
+    raw_depth: np.ndarray
+    guide: np.ndarray
+    slices_used: np.ndarray
+    order: np.ndarray
+    positions: np.ndarray
+    units: str
+    measure: str
+    window: int
+    regularize: str
+    noise_floor: float
+    extra: dict = field(default_factory=dict)
+
+
+def luminance(frame: np.ndarray) -> np.ndarray:
+    """Luminance of one frame as float32 in [0, 1] (BT.601 weights on the first 3 channels).
+
+    ``frame`` is ``(H, W)`` or ``(H, W, C)`` with C in 1..4, dtype uint8, uint16 or float32.
+    """
+    frame = np.asarray(frame)
+    scale = _MAX_FOR_DTYPE.get(frame.dtype)
+    if scale is None:
+        raise StackError(f"frame dtype {frame.dtype} unsupported: use uint8, uint16 or float32")
+    if frame.ndim == 3:
+        if frame.shape[2] >= 3:
+            gray = cv2.cvtColor(np.ascontiguousarray(frame[..., :3]), cv2.COLOR_RGB2GRAY)
+        else:
+            gray = frame[..., 0]
+    elif frame.ndim == 2:
+        gray = frame
+    else:
+        raise StackError(f"frame must be (H, W) or (H, W, C), got shape {frame.shape}")
+    out = gray.astype(np.float32)
+    if scale != 1.0:
+        out *= np.float32(1.0 / scale)
+    return out
+
+
+def focus_measure(gray: np.ndarray, *, measure: str = "sml", window: int = 9) -> np.ndarray:
+    """Local focus measure of a luminance image: large where the image is sharp.
+
+    Parameters
+    ----------
+    gray : (H, W) array
+        Luminance, any real dtype; float32 in [0, 1] (see :func:`luminance`) makes values
+        comparable across bit depths.
+    measure : str
+        One of :data:`FOCUS_MEASURES`.
+    window : int
+        Odd side length in pixels of the box over which the pointwise measure is averaged.
+
+    Returns
+    -------
+    (H, W) float32, non-negative, in (intensity units)^1 for ``sml`` and ^2 otherwise.
+    """
+    gray = np.asarray(gray)
+    if gray.ndim != 2:
+        raise StackError(f"gray must be a 2-D luminance image, got shape {gray.shape}")
+    if measure not in FOCUS_MEASURES:
+        raise StackError(f"measure={measure!r} unknown: choose one of {FOCUS_MEASURES}")
+    if not isinstance(window, int | np.integer) or window < 1 or window % 2 == 0:
+        raise StackError(f"window={window!r} must be a positive odd integer (pixels)")
+    if gray.dtype != np.float32:
+        gray = gray.astype(np.float32)
+    border = cv2.BORDER_REFLECT_101
+    if measure in ("sml", "sml2"):
+        dxx = cv2.filter2D(gray, cv2.CV_32F, _SECOND_DIFF_X, borderType=border)
+        dyy = cv2.filter2D(gray, cv2.CV_32F, _SECOND_DIFF_Y, borderType=border)
+        if measure == "sml":
+            np.abs(dxx, out=dxx)
+            np.abs(dyy, out=dyy)
+        else:
+            np.multiply(dxx, dxx, out=dxx)
+            np.multiply(dyy, dyy, out=dyy)
+        pointwise = cv2.add(dxx, dyy)
+    elif measure == "lape":
+        lap = cv2.filter2D(gray, cv2.CV_32F, _LAPLACIAN_3X3, borderType=border)
+        pointwise = cv2.multiply(lap, lap)
+    elif measure == "tenengrad":
+        gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, borderType=border)
+        gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, borderType=border)
+        pointwise = cv2.add(cv2.multiply(gx, gx), cv2.multiply(gy, gy))
+    else:  # gvar: E[I^2] - E[I]^2 over the window
+        mean = cv2.boxFilter(gray, cv2.CV_32F, (window, window), borderType=border)
+        mean_sq = cv2.boxFilter(cv2.multiply(gray, gray), cv2.CV_32F, (window, window),
+                                borderType=border)
+        var = cv2.subtract(mean_sq, cv2.multiply(mean, mean))
+        return np.maximum(var, 0.0, out=var)
+    if window == 1:
+        return pointwise
+    return cv2.boxFilter(pointwise, cv2.CV_32F, (window, window), borderType=border)
+
+
+def _check_positions(lens_positions_dpt, z: int) -> tuple[np.ndarray, str]:
+    if lens_positions_dpt is None:
+        return np.arange(z, dtype=np.float64), "slice_index"
+    positions = np.asarray(lens_positions_dpt, dtype=np.float64).reshape(-1)
+    if positions.shape[0] != z:
+        raise StackError(
+            f"lens_positions_dpt has {positions.shape[0]} values for a stack of {z} slices: "
+            "give one lens position (dioptres) per slice")
+    if not np.all(np.isfinite(positions)):
+        bad = np.flatnonzero(~np.isfinite(positions)).tolist()
+        raise StackError(f"lens_positions_dpt has non-finite values at slices {bad}: "
+                         "every slice needs a finite lens position in dioptres")
+    if z > 1:
+        ordered = np.sort(positions)
+        dup = np.flatnonzero(np.diff(ordered) <= 1e-9 * max(1.0, float(np.abs(ordered).max())))
+        if dup.size:
+            raise StackError(
+                f"lens_positions_dpt has duplicate positions ({ordered[dup].tolist()} dpt): "
+                "drop the repeated slices or fix their lens positions")
+    return positions, "dpt"
+
+
+def _frames_of(stack) -> np.ndarray:
+    frames = getattr(stack, "frames", stack)
+    frames = np.asarray(frames)
+    if frames.ndim not in (3, 4):
+        raise StackError(f"stack must be (Z, H, W) or (Z, H, W, C), got shape {frames.shape}")
+    if frames.shape[0] < 1:
+        raise StackError("stack has no slices")
+    if frames.dtype not in _MAX_FOR_DTYPE:
+        raise StackError(f"stack dtype {frames.dtype} unsupported: use uint8, uint16 or float32")
+    return frames
+
+
+def _fit_peak(x0, x1, x2, y0, y1, y2):
+    """Vertex abscissa of the parabola through three points (x ascending, y1 the max)."""
+    d10 = x1 - x0
+    d12 = x1 - x2
+    num = d10 * d10 * (y1 - y2) - d12 * d12 * (y1 - y0)
+    den = d10 * (y1 - y2) - d12 * (y1 - y0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        vertex = x1 - 0.5 * num / den
+    vertex = np.where(np.abs(den) > 1e-12, vertex, x1)
+    return np.clip(vertex, x0, x2)
+
+
+def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
+                sigma_color: float, min_weight_confidence: float) -> np.ndarray:
+    """Fill low-confidence pixels from confident neighbours, respecting guide edges."""
+    if method == "none":
+        return raw
+    # Weak peaks in textureless areas are mostly noise; they must not outvote the confident
+    # border around them. The floor keeps the normalisation finite everywhere.
+    weights = np.where(confidence >= min_weight_confidence, confidence, 0.0).astype(np.float32)
+    weights = np.maximum(weights, np.float32(1e-4))
+    weighted = (raw * weights).astype(np.float32)
+    guide8 = np.clip(guide * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    if method == "fgs":
+        fgs = cv2.ximgproc.createFastGlobalSmootherFilter(
+            guide8, float(smoothness), float(sigma_color * 255.0))
+        num = fgs.filter(weighted)
+        den = fgs.filter(weights)
+    elif method == "guided":
+        h, w = raw.shape
+        radius = max(4, round(0.02 * max(h, w)))
+        gf = cv2.ximgproc.createGuidedFilter(guide8, radius, float((sigma_color * 255.0) ** 2))
+        num = gf.filter(weighted)
+        den = gf.filter(weights)
+    elif method == "bilateral":
+        h, w = raw.shape
+        diameter = max(5, round(0.03 * max(h, w)) | 1)
+        g32 = guide.astype(np.float32)
+        num = cv2.ximgproc.jointBilateralFilter(g32, weighted, diameter, float(sigma_color),
+                                                diameter / 2.0)
+        den = cv2.ximgproc.jointBilateralFilter(g32, weights, diameter, float(sigma_color),
+                                                diameter / 2.0)
+    else:
+        raise StackError(f"regularize={method!r} unknown: choose one of {REGULARIZERS}")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        filled = num / np.maximum(den, np.float32(1e-6))
+    return filled.astype(np.float32)
+
+
+def depth_from_focus(
+    stack,
+    lens_positions_dpt=None,
+    *,
+    measure: str = "sml",
+    window: int = 9,
+    interpolate: str = "gaussian",
+    regularize: str = "auto",
+    smoothness: float = 300.0,
+    sigma_color: float = 0.04,
+    keep_confident: float = 0.5,
+    min_weight_confidence: float = 0.2,
+    min_used_fraction: float = 0.002,
+) -> DepthResult:
+    """Depth of every pixel from the slice where it is sharpest.
+
+    Parameters
+    ----------
+    stack : (Z, H, W) or (Z, H, W, C) array, uint8, uint16 or float32, or a ``FocalStack``
+        Aligned slices (see :func:`focusd.pipeline.align.align_stack`), in any order.
+    lens_positions_dpt : (Z,) array of float, optional
+        Focus position of each slice in dioptres, any order and spacing, finite and distinct.
+        Without it, depth is returned in slice-index units (``result.units == "slice_index"``).
+    measure : str
+        Focus measure, one of :data:`FOCUS_MEASURES` (see :func:`focus_measure`).
+    window : int
+        Odd window side in pixels for the focus measure.
+    interpolate : {"gaussian", "parabolic", "none"}
+        Sub-slice peak fit through the peak slice and its two neighbours, in dioptres.
+    regularize : str
+        One of :data:`REGULARIZERS`: edge-aware filling of low-confidence pixels. ``"auto"``
+        uses the measured best (``"fgs"``, fast global smoother).
+    smoothness : float
+        Regulariser strength (the FGS / bilateral-solver lambda).
+    sigma_color : float
+        Guide-edge scale of the regulariser, in luminance units ([0, 1]).
+    keep_confident : float
+        Confidence above which the measured depth is kept unchanged; below it the result
+        blends towards the filled-in depth (linearly in confidence).
+    min_weight_confidence : float
+        Pixels below this confidence do not vote in the regulariser (they only receive).
+    min_used_fraction : float
+        A slice is in ``slices_used`` when it is the confident peak of at least this fraction
+        of the pixels.
+
+    Returns
+    -------
+    DepthResult
+    """
+    frames = _frames_of(stack)
+    z = frames.shape[0]
+    h, w = frames.shape[1], frames.shape[2]
+    if interpolate not in ("gaussian", "parabolic", "none"):
+        raise StackError(f"interpolate={interpolate!r} unknown: use 'gaussian', 'parabolic' "
+                         "or 'none'")
+    if regularize not in REGULARIZERS:
+        raise StackError(f"regularize={regularize!r} unknown: choose one of {REGULARIZERS}")
+    method = "fgs" if regularize == "auto" else regularize
+    if lens_positions_dpt is None and hasattr(stack, "lens_positions_dpt"):
+        lens_positions_dpt = stack.lens_positions_dpt()
+    positions, units = _check_positions(lens_positions_dpt, z)
+    order = np.argsort(positions, kind="stable")
+    x_sorted = positions[order]
+
+    # Running state, O(pixels): best measure and its sorted index, the measures of the
+    # slices just before and after the peak, sum and minimum over the sweep, and the
+    # luminance of the sharpest slice.
+    best = np.full((h, w), -np.inf, dtype=np.float32)
+    best_prev = np.zeros((h, w), dtype=np.float32)
+    best_next = np.zeros((h, w), dtype=np.float32)
+    best_idx = np.zeros((h, w), dtype=np.int32)
+    total = np.zeros((h, w), dtype=np.float32)
+    lowest = np.full((h, w), np.inf, dtype=np.float32)
+    guide = np.zeros((h, w), dtype=np.float32)
+    prev = None
+    peak_was_prev = None
+    for k, src in enumerate(order):
+        gray = luminance(frames[src])
+        fm = focus_measure(gray, measure=measure, window=window)
+        if peak_was_prev is not None:
+            np.copyto(best_next, fm, where=peak_was_prev)
+        better = fm > best
+        np.copyto(best_prev, prev if prev is not None else fm, where=better)
+        np.copyto(best, fm, where=better)
+        np.copyto(best_idx, k, where=better)
+        np.copyto(guide, gray, where=better)
+        total += fm
+        np.minimum(lowest, fm, out=lowest)
+        prev = fm
+        peak_was_prev = better
+
+    # Sub-slice peak in dioptres.
+    x1 = x_sorted[best_idx].astype(np.float32)
+    if z >= 3 and interpolate != "none":
+        inner = (best_idx > 0) & (best_idx < z - 1)
+        x0 = x_sorted[np.maximum(best_idx - 1, 0)].astype(np.float32)
+        x2 = x_sorted[np.minimum(best_idx + 1, z - 1)].astype(np.float32)
+        if interpolate == "gaussian":
+            eps = np.float32(max(float(best.max()), 1e-30) * 1e-7)
+            y0, y1, y2 = (np.log(v + eps) for v in (best_prev, best, best_next))
+        else:
+            y0, y1, y2 = best_prev, best, best_next
+        raw = np.where(inner, _fit_peak(x0, x1, x2, y0, y1, y2), x1).astype(np.float32)
+    else:
+        raw = x1
+
+    # Confidence: contrast of the peak against the sweep's mean, times its strength against
+    # the noise floor (the level of the measure where nothing is sharp in any slice).
+    mean = total / np.float32(z)
+    noise_floor = float(np.percentile(lowest, 50)) if z > 1 else float(np.median(best))
+    # Energy measures grow with the square of contrast, SML linearly: compare in energy units
+    # so the confidence scale does not depend on the measure.
+    power = 2.0 if measure == "sml" else 1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(best > 0, mean / best, 1.0)
+        contrast = 1.0 - ratio**power
+        # float32 sums of equal measures differ from the peak by rounding only
+        contrast[contrast < 1e-4] = 0.0
+        strength = 1.0 / (1.0 + 4.0 * (np.float32(noise_floor) / best) ** power)
+    confidence = np.clip(contrast * strength, 0.0, 1.0).astype(np.float32)
+    confidence = np.nan_to_num(confidence, nan=0.0)
+    if z == 1:
+        confidence[...] = 0.0
+
+    if z == 1 or not np.any(confidence > 0):
+        depth = raw.copy()
+        if not np.any(confidence > 0):
+            # Nothing measurable: a constant depth (the middle of the sweep) is the honest answer.
+            depth[...] = np.float32(np.median(x_sorted))
+    else:
+        filled = _regularize(raw, confidence, guide, method, smoothness=smoothness,
+                             sigma_color=sigma_color, min_weight_confidence=min_weight_confidence)
+        keep = np.clip(confidence / max(keep_confident, 1e-6), 0.0, 1.0)
+        depth = (keep * raw + (1.0 - keep) * filled).astype(np.float32)
+        lo, hi = float(x_sorted[0]), float(x_sorted[-1])
+        np.clip(depth, lo, hi, out=depth)
+
+    # Indices: fractional in sorted order, then in the stack's own numbering.
+    ramp = np.arange(z, dtype=np.float64)
+    sorted_index = np.interp(depth, x_sorted, ramp).astype(np.float32) if z > 1 else \
+        np.zeros((h, w), np.float32)
+    steps = np.diff(positions)
+    if z == 1 or np.all(steps > 0):
+        index = sorted_index
+    elif np.all(steps < 0):
+        index = (np.float32(z - 1) - sorted_index).astype(np.float32)
+    else:
+        index = order[np.rint(sorted_index).astype(np.int64)].astype(np.float32)
+
+    confident_peak = confidence > 0.1
+    counts = np.bincount(best_idx[confident_peak], minlength=z)
+    used_sorted = counts >= max(1, min_used_fraction * h * w)
+    slices_used = np.zeros(z, dtype=bool)
+    slices_used[order] = used_sorted
+
+    return DepthResult(
+        depth_dpt=depth.astype(np.float32),
+        confidence=confidence,
+        index=np.ascontiguousarray(index, dtype=np.float32),
+        sorted_index=sorted_index,
+        peak_measure=np.where(np.isfinite(best), best, 0.0).astype(np.float32),
+        raw_depth=raw.astype(np.float32),
+        guide=guide,
+        slices_used=slices_used,
+        order=order,
+        positions=positions,
+        units=units,
+        measure=measure,
+        window=int(window),
+        regularize=method if z > 1 else "none",
+        noise_floor=noise_floor,
+    )
+
+
+def sharpest_slice_composite(stack, index: np.ndarray) -> np.ndarray:
+    """Each pixel from the slice nearest to ``index``: a quick all-in-focus preview.
+
+    ``stack`` is ``(Z, H, W[, C])`` in any dtype; ``index`` is ``(H, W)`` fractional slice
+    indices in the stack's own numbering (``DepthResult.index``). Returns ``(H, W[, C])`` in
+    the stack's dtype. It has halos at depth edges; use the compositing module for final
+    output.
+    """
+    frames = _frames_of(stack)
+    index = np.asarray(index)
+    if index.shape != frames.shape[1:3]:
+        raise StackError(f"index has shape {index.shape}, expected {frames.shape[1:3]}")
+    nearest = np.clip(np.rint(index), 0, frames.shape[0] - 1).astype(np.intp)
+    if frames.ndim == 4:
+        gathered = np.take_along_axis(frames, nearest[None, :, :, None], axis=0)
+    else:
+        gathered = np.take_along_axis(frames, nearest[None], axis=0)
+    return gathered[0]

@@ -1,0 +1,250 @@
+"""Depth from focus recovers the known depth of synthetic thin-lens stacks."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from focusd.pipeline.depth import (
+    FOCUS_MEASURES,
+    depth_from_focus,
+    focus_measure,
+    luminance,
+    sharpest_slice_composite,
+)
+from focusd.pipeline.errors import StackError
+
+PX_PER_DPT = 4.0  # blur radius per dioptre of defocus: f=4.74 mm, f/2, 1.4 um pixels
+
+
+def disc_kernel(radius: float) -> np.ndarray:
+    """Normalised, anti-aliased disc (pillbox) of ``radius`` pixels: thin-lens defocus."""
+    if radius < 0.25:
+        return np.ones((1, 1), np.float32)
+    n = int(np.ceil(radius)) + 1
+    ss = 8
+    g = (np.arange(-n * ss, (n + 1) * ss) + 0.5) / ss - 0.5
+    xx, yy = np.meshgrid(g, g)
+    inside = (xx**2 + yy**2 <= radius**2).astype(np.float32)
+    k = inside.reshape(2 * n + 1, ss, 2 * n + 1, ss).mean(axis=(1, 3))
+    return (k / k.sum()).astype(np.float32)
+
+
+def texture(h: int, w: int, seed: int) -> np.ndarray:
+    """Multi-scale random colour texture in [0, 1], (h, w, 3) float32."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w, 3), np.float32)
+    for s in (1, 2, 4, 8):
+        n = rng.standard_normal((h // s + 2, w // s + 2, 3)).astype(np.float32)
+        up = cv2.resize(n, (w + 2 * s, h + 2 * s), interpolation=cv2.INTER_CUBIC)
+        img += up[s:s + h, s:s + w] * s**0.3
+    img = (img - img.mean()) / img.std()
+    return np.clip(0.5 + 0.15 * img, 0, 1).astype(np.float32)
+
+
+def render(tex: np.ndarray, depth: np.ndarray, positions, *, levels: int = 40) -> np.ndarray:
+    """Thin-lens focal stack: each depth layer blurred by its disc for every lens position."""
+    q = np.linspace(depth.min(), depth.max(), levels)
+    label = np.abs(depth[..., None] - q).argmin(-1)
+    out = np.zeros((len(positions),) + tex.shape, np.float32)
+    for z, p in enumerate(positions):
+        for li, d in enumerate(q):
+            m = label == li
+            if m.any():
+                blurred = cv2.filter2D(tex, -1, disc_kernel(PX_PER_DPT * abs(d - p)),
+                                       borderType=cv2.BORDER_REFLECT)
+                out[z][m] = blurred[m]
+    return out
+
+
+def to_uint8(stack: np.ndarray, noise: float, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    noisy = stack + rng.normal(0, noise, stack.shape).astype(np.float32)
+    return np.clip(noisy * 255 + 0.5, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    """A wavy slanted surface 0.6..4.6 dpt with a textureless disc, swept 0..5.4 dpt."""
+    h, w = 96, 128
+    tex = texture(h, w, seed=3)
+    yy, xx = np.mgrid[0:h, 0:w]
+    depth = (0.6 + 3.6 * xx / w + 0.4 * np.sin(yy / 12.0)).astype(np.float32)
+    flat = (xx - 90) ** 2 + (yy - 40) ** 2 < 16**2
+    tex[flat] = 0.55
+    positions = np.linspace(0.0, 5.4, 10)
+    stack = render(tex, depth, positions)
+    gray = cv2.cvtColor(tex, cv2.COLOR_RGB2GRAY)
+    var = cv2.boxFilter(gray * gray, -1, (9, 9)) - cv2.boxFilter(gray, -1, (9, 9)) ** 2
+    textured = (var > 1e-4) & ~cv2.dilate(flat.astype(np.uint8), np.ones((5, 5))).astype(bool)
+    return {"stack": stack, "tex": tex, "depth": depth, "positions": positions, "flat": flat,
+            "textured": textured, "spacing": positions[1] - positions[0]}
+
+
+def errors_in_slices(result, scene):
+    return (result.depth_dpt - scene["depth"]) / scene["spacing"]
+
+
+def test_recovers_true_depth_on_textured_pixels(scene):
+    stack8 = to_uint8(scene["stack"], noise=0.01)
+    result = depth_from_focus(stack8, scene["positions"])
+    err = errors_in_slices(result, scene)[scene["textured"]]
+    rmse = float(np.sqrt(np.mean(err**2)))
+    off = float(np.mean(np.abs(err) > 1.0))
+    assert rmse <= 0.25, rmse
+    assert off < 0.02, off
+    assert result.units == "dpt"
+    assert result.depth_dpt.dtype == np.float32 and result.depth_dpt.shape == (96, 128)
+    assert 0.0 <= result.confidence.min() and result.confidence.max() <= 1.0
+    core = cv2.erode(scene["flat"].astype(np.uint8), np.ones((15, 15))).astype(bool)
+    assert result.confidence[scene["textured"]].mean() > 3 * result.confidence[core].mean()
+
+
+def test_textureless_region_is_filled_from_neighbours(scene):
+    stack8 = to_uint8(scene["stack"], noise=0.01)
+    raw = depth_from_focus(stack8, scene["positions"], regularize="none")
+    filled = depth_from_focus(stack8, scene["positions"], regularize="auto")
+    flat = scene["flat"]
+    raw_err = np.sqrt(np.mean(errors_in_slices(raw, scene)[flat] ** 2))
+    fill_err = np.sqrt(np.mean(errors_in_slices(filled, scene)[flat] ** 2))
+    assert fill_err < 1.0, fill_err
+    assert fill_err < 0.5 * raw_err, (fill_err, raw_err)
+
+
+@pytest.mark.parametrize("measure", FOCUS_MEASURES)
+def test_every_measure_finds_the_depth(scene, measure):
+    stack8 = to_uint8(scene["stack"], noise=0.005)
+    result = depth_from_focus(stack8, scene["positions"], measure=measure, regularize="none")
+    err = errors_in_slices(result, scene)[scene["textured"]]
+    assert np.sqrt(np.mean(err**2)) < 0.5
+    assert result.measure == measure
+
+
+def test_any_order_and_uneven_spacing(scene):
+    rng = np.random.default_rng(7)
+    # Uneven sweep: re-render at jittered positions, then shuffle the slices.
+    positions = np.sort(np.linspace(0.0, 5.4, 10) + rng.uniform(-0.15, 0.15, 10))
+    tex_stack = render(scene["tex"], scene["depth"], positions)
+    perm = rng.permutation(10)
+    stack8 = to_uint8(tex_stack, noise=0.005)
+    ordered = depth_from_focus(stack8, positions)
+    shuffled = depth_from_focus(stack8[perm], positions[perm])
+    np.testing.assert_allclose(shuffled.depth_dpt, ordered.depth_dpt, atol=1e-5)
+    err = (ordered.depth_dpt - scene["depth"])[scene["textured"]] / np.diff(positions).mean()
+    assert np.sqrt(np.mean(err**2)) <= 0.25
+    # Shuffled stack: index is rounded to a real slice whose position is near the depth.
+    assert np.all(shuffled.index == np.rint(shuffled.index))
+    np.testing.assert_array_equal(shuffled.order, np.argsort(positions[perm]))
+
+
+def test_descending_sweep_index_counts_in_stack_order(scene):
+    stack8 = to_uint8(scene["stack"], noise=0.005)
+    forward = depth_from_focus(stack8, scene["positions"])
+    backward = depth_from_focus(stack8[::-1], scene["positions"][::-1])
+    np.testing.assert_allclose(backward.depth_dpt, forward.depth_dpt, atol=1e-5)
+    np.testing.assert_allclose(backward.index, 9.0 - forward.index, atol=1e-4)
+    # index and depth agree through the lens positions.
+    np.testing.assert_allclose(np.interp(forward.index, np.arange(10), scene["positions"]),
+                               forward.depth_dpt, atol=1e-4)
+
+
+def test_without_positions_depth_is_in_slice_units(scene):
+    stack8 = to_uint8(scene["stack"], noise=0.005)
+    result = depth_from_focus(stack8)
+    assert result.units == "slice_index"
+    np.testing.assert_allclose(result.depth_dpt, result.index, atol=1e-5)
+    true_index = scene["depth"] / scene["spacing"]
+    err = (result.depth_dpt - true_index)[scene["textured"]]
+    assert np.sqrt(np.mean(err**2)) <= 0.25
+
+
+def test_dtypes_agree(scene):
+    f32 = np.clip(scene["stack"], 0, 1).astype(np.float32)
+    u8 = to_uint8(scene["stack"], noise=0.0)
+    u16 = np.clip(scene["stack"] * 65535 + 0.5, 0, 65535).astype(np.uint16)
+    results = [depth_from_focus(s, scene["positions"]) for s in (u8, u16, f32)]
+    tex = scene["textured"]
+    for r in results[1:]:
+        assert np.sqrt(np.mean(((r.depth_dpt - results[0].depth_dpt)[tex] / 0.6) ** 2)) < 0.1
+    gray = depth_from_focus(u8[..., 1], scene["positions"])  # (Z, H, W) single channel
+    assert gray.depth_dpt.shape == (96, 128)
+
+
+def test_slices_used_are_the_ones_with_in_focus_content(scene):
+    result = depth_from_focus(to_uint8(scene["stack"], noise=0.005), scene["positions"])
+    # The surface spans 0.2..5.0 dpt: slices at 0.0 and 5.4 dpt hold nothing in focus... mostly.
+    assert result.slices_used[1:8].all()
+    assert not result.slices_used[9]
+
+
+def test_single_slice_gives_constant_depth_and_zero_confidence(scene):
+    one = to_uint8(scene["stack"][3:4], noise=0.0)
+    result = depth_from_focus(one, [1.8])
+    assert np.all(result.confidence == 0)
+    assert np.all(result.depth_dpt == np.float32(1.8))
+    assert np.all(result.index == 0)
+
+
+def test_identical_slices_give_zero_confidence_and_finite_depth(scene):
+    same = np.repeat(to_uint8(scene["stack"][4:5], noise=0.0), 6, axis=0)
+    result = depth_from_focus(same, np.linspace(0, 3, 6))
+    assert np.all(result.confidence == 0)
+    assert np.all(np.isfinite(result.depth_dpt))
+    assert np.all((result.depth_dpt >= 0) & (result.depth_dpt <= 3))
+
+
+@pytest.mark.parametrize("positions, word", [
+    ([0.0, 1.0, 1.0, 2.0], "duplicate"),
+    ([0.0, np.nan, 1.0, 2.0], "non-finite"),
+    ([0.0, np.inf, 1.0, 2.0], "non-finite"),
+    ([0.0, 1.0, 2.0], "4 slices"),
+])
+def test_bad_positions_are_named(positions, word):
+    stack = np.zeros((4, 8, 8), np.uint8)
+    with pytest.raises(StackError, match=word):
+        depth_from_focus(stack, positions)
+
+
+def test_bad_parameters_are_named():
+    stack = np.zeros((3, 8, 8), np.uint8)
+    with pytest.raises(StackError, match="measure"):
+        depth_from_focus(stack, measure="bogus")
+    with pytest.raises(StackError, match="window"):
+        depth_from_focus(stack, window=4)
+    with pytest.raises(StackError, match="regularize"):
+        depth_from_focus(stack, regularize="bogus")
+    with pytest.raises(StackError, match="dtype"):
+        depth_from_focus(stack.astype(np.int32))
+    with pytest.raises(StackError, match="shape"):
+        depth_from_focus(np.zeros((8, 8), np.uint8))
+
+
+def test_sharpest_slice_composite_takes_the_indexed_slice():
+    stack = np.stack([np.full((4, 5, 3), v, np.uint16) for v in (10, 20, 30)])
+    index = np.array([[0, 1, 2, 1.4, 1.6]] * 4, np.float32)
+    out = sharpest_slice_composite(stack, index)
+    assert out.dtype == np.uint16 and out.shape == (4, 5, 3)
+    np.testing.assert_array_equal(out[0, :, 0], [10, 20, 30, 20, 30])
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), radius=st.floats(1.0, 4.0),
+       measure=st.sampled_from(FOCUS_MEASURES))
+def test_blur_lowers_every_focus_measure(seed, radius, measure):
+    gray = cv2.cvtColor(texture(40, 40, seed), cv2.COLOR_RGB2GRAY)
+    blurred = cv2.filter2D(gray, -1, disc_kernel(radius), borderType=cv2.BORDER_REFLECT)
+    sharp_fm = focus_measure(gray, measure=measure, window=9)
+    blur_fm = focus_measure(blurred, measure=measure, window=9)
+    assert sharp_fm.min() >= 0 and blur_fm.min() >= 0
+    assert blur_fm[8:-8, 8:-8].mean() < 0.8 * sharp_fm[8:-8, 8:-8].mean()
+
+
+def test_luminance_scales_dtypes_to_unit_range():
+    rgb8 = np.full((2, 2, 3), 255, np.uint8)
+    rgb16 = np.full((2, 2, 3), 65535, np.uint16)
+    np.testing.assert_allclose(luminance(rgb8), 1.0, atol=1e-6)
+    np.testing.assert_allclose(luminance(rgb16), 1.0, atol=1e-6)
+    np.testing.assert_allclose(luminance(np.full((2, 2), 0.25, np.float32)), 0.25)

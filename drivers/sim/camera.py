@@ -182,7 +182,7 @@ class SimCamera(Camera):
         self._render_fn = render
         if render is None:
             self._optics = _make_optics(optics, width=width, height=height, f_number=f_number)
-            preset_range = _default_focus_range(optics)
+            preset_range = _default_focus_range(self._optics)
             self._focal_length_mm = float(self._optics.focal_length_mm)
             self._f_number = float(self._optics.f_number)
             self._pixel_pitch_mm = float(self._optics.pixel_pitch_mm)
@@ -342,11 +342,12 @@ class SimCamera(Camera):
             if self._slew is not None:
                 step = float(np.clip(step, -self._slew, self._slew))
             commanded = previous + step
+        self._commanded.append(commanded)
+        if self._follows is None:
             glass_index = k - self._lens_lag
             if self._stuck_after is not None:
-                glass_index = min(glass_index, self._stuck_after - 1)
+                glass_index = min(glass_index, self._stuck_after - 1 - self._lens_lag)
             glass = self._commanded_at(glass_index)
-        self._commanded.append(commanded)
 
         timestamp = self._start_time_ns + k * self._frame_period_ns
         if self._realtime:
@@ -473,10 +474,6 @@ def _parabolic_peak(scores: list[tuple[float, float]]) -> float:
 # ------------------------------------------------------------------ the sim renderer behind the camera
 # (focusd.drivers.sim.scene / render, the sim engineer's thin-lens renderer; imported on first use.)
 
-# Lens ranges of the optics presets (near_dpt, far_dpt).
-PRESET_FOCUS_RANGES = {"picam3": (10.0, 0.0), "dslr": (2.5, 0.0)}
-
-
 def _make_optics(optics: Any, *, width: int, height: int, f_number: float | None):
     from focusd.drivers.sim import scene as sim_scene
 
@@ -492,13 +489,8 @@ def _make_optics(optics: Any, *, width: int, height: int, f_number: float | None
 
 
 def _default_focus_range(optics: Any) -> tuple[float, float]:
-    if isinstance(optics, str):
-        if optics not in PRESET_FOCUS_RANGES:
-            raise ValueError(
-                f"sim camera: unknown optics preset {optics!r}; valid: {', '.join(PRESET_FOCUS_RANGES)}"
-            )
-        return PRESET_FOCUS_RANGES[optics]
-    return PRESET_FOCUS_RANGES["picam3"]
+    """(near_dpt, far_dpt) of the optics' lens (SimOptics.lens_max_dpt / lens_min_dpt)."""
+    return float(optics.lens_max_dpt), float(optics.lens_min_dpt)
 
 
 def _make_renderer(scene: Any, optics: Any, *, bit_depth: int, samples: int | None, noise: bool,
@@ -520,5 +512,43 @@ def _make_renderer(scene: Any, optics: Any, *, bit_depth: int, samples: int | No
                                       read_noise=0.0, rng=rng, noise=False)
         return sim_render.capture(irradiance, f_number=optics.f_number,
                                   base_f_number=optics.f_number, bit_depth=bit_depth, rng=rng)
+
+    return render
+
+
+def banded_depth_render(
+    depths_dpt: tuple[float, ...] | list[float],
+    size: tuple[int, int] = (64, 48),
+    *,
+    blur_px_per_dpt: float = 2.0,
+    seed: int = 0,
+    bit_depth: int = 8,
+) -> RenderFn:
+    """A fast stand-in render function: vertical bands of random texture, band ``i`` sharp at
+    ``depths_dpt[i]`` and Gaussian-blurred by ``blur_px_per_dpt * |P - depth|`` pixels elsewhere.
+
+    Not thin-lens physics (no magnification change, no occlusion): for control-logic tests, daemon
+    tests and demos that need many frames quickly with a known "true depth" per column band.
+    Returns ``render(lens_position_dpt) -> (H, W, 3)`` uint8/uint16.
+    """
+    import cv2
+
+    width, height = size
+    rng = np.random.default_rng(seed)
+    texture = rng.random((height, width, 3), dtype=np.float32)
+    # Smooth a little so the texture has structure at several scales, like a photograph.
+    texture = 0.5 * texture + 0.5 * cv2.GaussianBlur(texture, (0, 0), 1.5)
+    bands = np.minimum((np.arange(width) * len(depths_dpt)) // width, len(depths_dpt) - 1)
+    scale = 255.0 if bit_depth == 8 else 65535.0
+    dtype = np.uint8 if bit_depth == 8 else np.uint16
+
+    def render(lens_position_dpt: float) -> np.ndarray:
+        out = np.empty_like(texture)
+        for i, depth in enumerate(depths_dpt):
+            sigma = blur_px_per_dpt * abs(float(lens_position_dpt) - float(depth))
+            img = cv2.GaussianBlur(texture, (0, 0), sigma) if sigma > 0.05 else texture
+            cols = bands == i
+            out[:, cols] = img[:, cols]
+        return np.clip(out * scale + 0.5, 0, scale).astype(dtype)
 
     return render

@@ -38,6 +38,7 @@ __all__ = [
     "refine_plan",
     "run_sweep",
     "merge_autofocus_ramp",
+    "run_autofocus_ramp",
 ]
 
 DEFAULT_SLICES = 16
@@ -555,3 +556,80 @@ def merge_autofocus_ramp(
             n_inner = int(math.ceil(gap / spacing_dpt - 1e-9)) - 1
             fills.extend(float(a + gap * (k + 1) / (n_inner + 1)) for k in range(n_inner))
     return kept, sorted(fills)
+
+
+def run_autofocus_ramp(
+    camera: Camera,
+    *,
+    spacing_dpt: float,
+    near_dpt: float | None = None,
+    far_dpt: float | None = None,
+    timeout_s: float = 5.0,
+    cancel: Any = None,
+    on_frame: Callable[[int, Frame], None] | None = None,
+    release_on_abort: bool = True,
+) -> FocalStack:
+    """Keep the frames of one AF cycle as slices and fill the gaps with a short planned sweep.
+
+    Triggers ``camera.autofocus_scan()`` (AfMode auto + AfTrigger start on libcamera), keeps every scan
+    frame with its lag-corrected position, drops near-duplicates (:func:`merge_autofocus_ramp`), sweeps the
+    gap positions wider than ``spacing_dpt`` inside ``far_dpt .. near_dpt`` (default the lens range), and
+    returns one stack sorted far -> near. ``extra["sweep"]["autofocus"]`` says how many slices came from
+    the scan and how many were filled.
+    """
+    rng = camera.focus_range
+    near = rng.near_dpt if near_dpt is None else rng.check(near_dpt, device="autofocus ramp")
+    far = rng.far_dpt if far_dpt is None else rng.check(far_dpt, device="autofocus ramp")
+    try:
+        scan = camera.autofocus_scan(timeout_s=timeout_s)
+    except Exception as exc:
+        if release_on_abort:
+            _release(camera, None)
+        raise SweepAborted(f"autofocus scan failed: {exc}", stack=None) from exc
+    kept, fills = merge_autofocus_ramp(scan, spacing_dpt=spacing_dpt, far_dpt=far, near_dpt=near)
+    kept_positions = {f.lens_position_dpt for f in kept}
+    fills = [p for p in fills if all(abs(p - q) > SETTLE_TOLERANCE_DPT for q in kept_positions)]
+    filled: list[FrameInfo] = []
+    fill_frames = None
+    if fills:
+        plan = SweepPlan(
+            positions_dpt=tuple(fills), near_dpt=near, far_dpt=far, spacing_dpt=float(spacing_dpt),
+            frame_shape=tuple(camera.frame_shape), frame_dtype=np.dtype(camera.frame_dtype).name,
+            lens_range=(rng.near_dpt, rng.far_dpt),
+        )
+        fill_stack = run_sweep(camera, plan, timeout_s=timeout_s, cancel=cancel, on_frame=on_frame,
+                               lock_exposure=False, release_on_abort=release_on_abort)
+        filled, fill_frames = fill_stack.info, fill_stack.frames
+    entries = [(f.lens_position_dpt, "scan", i) for i, f in enumerate(kept)]
+    entries += [(info.lens_position_dpt, "fill", i) for i, info in enumerate(filled)]
+    entries.sort()
+    frames = np.empty((len(entries), *camera.frame_shape), dtype=camera.frame_dtype)
+    info: list[FrameInfo] = []
+    for z, (_, source, i) in enumerate(entries):
+        if source == "scan":
+            frames[z] = kept[i].pixels
+            fi = _frame_info(kept[i])
+        else:
+            frames[z] = fill_frames[i]
+            fi = filled[i]
+        fi.extra = {**fi.extra, "source": "autofocus" if source == "scan" else "fill"}
+        info.append(fi)
+    positions = np.array([e[0] for e in entries])
+    gaps = np.diff(positions) if len(positions) > 1 else np.zeros(0)
+    plan = SweepPlan(
+        positions_dpt=tuple(float(p) for p in positions), near_dpt=near, far_dpt=far,
+        spacing_dpt=float(spacing_dpt), frame_shape=tuple(camera.frame_shape),
+        frame_dtype=np.dtype(camera.frame_dtype).name, lens_range=(rng.near_dpt, rng.far_dpt),
+    )
+    state = {"frames": frames, "info": info, "plan": plan, "locked": {}}
+    runner = _Runner(camera, None, timeout_s, None, 1, 0)
+    runner.frames_seen = len(scan) + (0 if fill_frames is None else len(filled))
+    stack = _make_stack(camera, state, runner, time.monotonic(), partial=False, count=len(info))
+    stack.extra["sweep"]["autofocus"] = {
+        "scan_frames": len(scan),
+        "kept_from_scan": len(kept),
+        "filled": len(filled),
+        "max_gap_dpt": float(gaps.max()) if gaps.size else 0.0,
+        "gap_std_dpt": float(gaps.std()) if gaps.size else 0.0,
+    }
+    return stack

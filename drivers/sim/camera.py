@@ -506,12 +506,8 @@ def _make_renderer(scene: Any, optics: Any, *, bit_depth: int, samples: int | No
 
     def render(lens_position_dpt: float) -> np.ndarray:
         irradiance = sim_render.render_irradiance(scene, optics, lens_position_dpt, samples=samples)
-        if not noise:
-            return sim_render.capture(irradiance, f_number=optics.f_number,
-                                      base_f_number=optics.f_number, bit_depth=bit_depth,
-                                      read_noise=0.0, rng=rng, noise=False)
-        return sim_render.capture(irradiance, f_number=optics.f_number,
-                                  base_f_number=optics.f_number, bit_depth=bit_depth, rng=rng)
+        return sim_render.capture(irradiance, f_number=optics.f_number, base_f_number=optics.f_number,
+                                  bit_depth=bit_depth, rng=rng, noise=noise)
 
     return render
 

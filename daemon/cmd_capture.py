@@ -1,0 +1,170 @@
+"""``focusd capture -o DIR``: one focus sweep from a camera, written as a recorded stack in DIR/stack/."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from focusd.daemon.cli import UsageError
+from focusd.daemon.sweep import plan_sweep, run_autofocus_ramp, run_sweep
+from focusd.drivers import CAMERAS, open_camera, open_focus
+from focusd.drivers.errors import SweepAborted
+from focusd.pipeline.errors import StackError
+from focusd.pipeline.stack import write_stack
+
+HELP = "capture one focus sweep (sim, picamera2, v4l2 or replay camera; optional serial focus motor)"
+
+STACK_SUBDIR = "stack"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("-o", "--output", required=True, metavar="DIR",
+                        help="output folder; the stack goes to DIR/stack/")
+    parser.add_argument("--driver", default="sim", choices=sorted(CAMERAS),
+                        help="camera backend (default: sim)")
+    parser.add_argument("--scene", default="layers", help="sim: scene name (default: layers)")
+    parser.add_argument("--size", default="320x240", metavar="WxH",
+                        help="sim/v4l2/picamera2: frame size (default 320x240)")
+    parser.add_argument("--camera-preset", default="picam3", choices=("picam3", "dslr"),
+                        help="sim: optics preset (default picam3)")
+    parser.add_argument("--seed", type=int, default=0, help="sim: noise and texture seed")
+    parser.add_argument("--replay-stack", metavar="STACK", help="replay: recorded stack to play back")
+    parser.add_argument("--device", metavar="DEV",
+                        help="v4l2: device index or path; picamera2: camera number")
+    parser.add_argument("--v4l2-calibration", metavar="FILE",
+                        help="v4l2: JSON table mapping focus_absolute units to dioptres")
+    parser.add_argument("--focus-port", metavar="URL",
+                        help="serial focus motor/rail (a port, loop://, or sim-grbl:// / sim-sangaboard://)")
+    parser.add_argument("--focus-protocol", choices=("grbl", "sangaboard"), default="grbl",
+                        help="serial focus protocol (default grbl)")
+    parser.add_argument("--slices", type=int, help="number of slices (default 16)")
+    parser.add_argument("--max-blur-px", type=float,
+                        help="instead of --slices: largest blur radius between slices, pixels")
+    parser.add_argument("--near-dpt", type=float, help="nearest focus, dioptres (default: lens limit)")
+    parser.add_argument("--far-dpt", type=float, help="farthest focus, dioptres, 0 = infinity")
+    parser.add_argument("--presweep", action="store_true",
+                        help="coarse pre-sweep first; fine slices only where the scene is")
+    parser.add_argument("--from-autofocus", action="store_true",
+                        help="keep the frames of an autofocus scan, fill gaps with a short sweep")
+    parser.add_argument("--timeout-s", type=float, default=5.0, help="per-frame timeout (default 5 s)")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing DIR/stack")
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"--size must look like 320x240 (WIDTHxHEIGHT), got {text!r}") from None
+    if w < 8 or h < 8:
+        raise UsageError(f"--size must be at least 8x8, got {text!r}")
+    return w, h
+
+
+def camera_options(args: argparse.Namespace, focus: Any = None) -> dict[str, Any]:
+    """Constructor options of the chosen camera backend from the command line."""
+    size = parse_size(args.size)
+    if args.driver == "sim":
+        from focusd.drivers.sim.scene import SCENES
+
+        if args.scene not in SCENES:
+            raise UsageError(f"--scene {args.scene!r} is unknown; valid: {', '.join(SCENES)}")
+        opts: dict[str, Any] = {"scene": args.scene, "size": size, "optics": args.camera_preset,
+                                "seed": args.seed}
+        if focus is not None:
+            opts["lens_follows"] = focus
+        return opts
+    if args.driver == "replay":
+        if not args.replay_stack:
+            raise UsageError("--driver replay needs --replay-stack STACK")
+        return {"stack": args.replay_stack}
+    if args.driver == "v4l2":
+        opts = {"size": size}
+        if args.device is not None:
+            opts["device"] = int(args.device) if args.device.isdigit() else args.device
+        if args.v4l2_calibration:
+            opts["calibration"] = args.v4l2_calibration
+        return opts
+    if args.driver == "picamera2":
+        opts = {"size": size}
+        if args.device is not None:
+            opts["camera_num"] = int(args.device)
+        return opts
+    raise UsageError(f"--driver {args.driver!r} is unknown; valid: {', '.join(sorted(CAMERAS))}")
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.output)
+    stack_dir = out / STACK_SUBDIR
+    if stack_dir.exists() and not args.overwrite:
+        raise StackError(f"{stack_dir}: already exists (pass --overwrite to replace it)")
+    if args.slices is not None and args.max_blur_px is not None:
+        raise UsageError("give either --slices or --max-blur-px, not both")
+    if args.from_autofocus and (args.presweep or args.focus_port):
+        raise UsageError("--from-autofocus uses the camera's own AF lens; drop --presweep/--focus-port")
+
+    focus = None
+    if args.focus_port:
+        focus = open_focus("serial", port=args.focus_port, protocol=args.focus_protocol)
+    try:
+        camera = open_camera(args.driver, **camera_options(args, focus))
+        try:
+            stack = _capture(camera, focus, args)
+        finally:
+            camera.close()
+    finally:
+        if focus is not None:
+            focus.close()
+    write_stack(stack, stack_dir, overwrite=args.overwrite)
+    positions = stack.lens_positions_dpt()
+    span = "" if positions is None else f", {positions.min():.3g}..{positions.max():.3g} dpt"
+    print(f"wrote {len(stack)} slices{span} to {stack_dir}")
+    return 0
+
+
+def _capture(camera, focus, args):
+    focus_range = focus.focus_range if focus is not None else camera.focus_range
+    optics = None
+    if args.max_blur_px is not None:
+        optics = _optics_of(camera)
+    plan = plan_sweep(
+        focus_range,
+        near_dpt=args.near_dpt,
+        far_dpt=args.far_dpt,
+        slices=args.slices,
+        max_blur_px=args.max_blur_px,
+        optics=optics,
+        presweep=args.presweep,
+        frame_shape=camera.frame_shape,
+        frame_dtype=camera.frame_dtype,
+    )
+    try:
+        if args.from_autofocus:
+            return run_autofocus_ramp(camera, spacing_dpt=plan.spacing_dpt or focus_range.span_dpt,
+                                      near_dpt=plan.near_dpt, far_dpt=plan.far_dpt,
+                                      timeout_s=args.timeout_s)
+        return run_sweep(camera, plan, focus=focus, timeout_s=args.timeout_s)
+    except SweepAborted as exc:
+        if exc.stack is not None:
+            partial_dir = Path(args.output) / STACK_SUBDIR
+            write_stack(exc.stack, partial_dir, overwrite=args.overwrite)
+            print(f"partial stack ({len(exc.stack)} slices) saved to {partial_dir}", file=sys.stderr)
+        raise
+
+
+class _Optics:
+    def __init__(self, info: dict[str, Any]):
+        self.focal_length_mm = info.get("focal_length_mm")
+        self.f_number = info.get("f_number")
+        self.pixel_pitch_mm = info.get("pixel_pitch_mm")
+
+
+def _optics_of(camera) -> _Optics:
+    optics = _Optics(camera.camera_info())
+    if None in (optics.focal_length_mm, optics.f_number, optics.pixel_pitch_mm):
+        raise UsageError(
+            f"{camera.name} does not know its optics (focal length, f-number, pixel pitch); "
+            "use --slices instead of --max-blur-px"
+        )
+    return optics

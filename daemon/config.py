@@ -177,7 +177,7 @@ SECTIONS: dict[str, type] = {
 }
 
 # The simulated camera's defaults when the user says nothing: a quick, visible first run.
-DEFAULT_SIM_OPTIONS = {"scene": "demo", "width": 960, "height": 640}
+DEFAULT_SIM_OPTIONS = {"scene": "layers", "size": [960, 640], "realtime": True}
 
 
 def _suggest(name: str, valid: Iterable[str]) -> str:

@@ -1,0 +1,462 @@
+"""Processing: one function turns a focal stack into a job's output files, run in a separate process.
+
+* :func:`process_stack` is THE processing step (the daemon, ``focusd replay`` and tests all use it):
+  it calls :func:`focusd.pipeline.process.composite_stack` and writes the all-in-focus image, the
+  depth map and the reduced depth-of-field presets, each with its metadata, into a job folder.
+* :class:`ProcessingWorker` runs it in a child process so a long composite never stalls the next
+  capture or the watchdog. The stack travels through :mod:`multiprocessing.shared_memory` (one
+  copy into the segment, none through pickling); a crash or a hang of the child fails that job
+  only, and the next job gets a fresh child.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import multiprocessing
+import multiprocessing.connection
+import os
+import signal
+import time
+import traceback
+from dataclasses import dataclass
+from multiprocessing import shared_memory
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from focusd.pipeline.errors import FocusdError
+from focusd.pipeline.stack import CameraInfo, FocalStack, FrameInfo
+
+log = logging.getLogger("focusd.worker")
+
+STACK_DIR = "stack"
+
+
+class ProcessingFailed(FocusdError, RuntimeError):
+    """Processing raised an error (the message carries the original type and text)."""
+
+
+class WorkerCrashed(FocusdError, RuntimeError):
+    """The processing process died (killed, out of memory, segfault) during a job."""
+
+
+class WorkerTimeout(FocusdError, TimeoutError):
+    """Processing exceeded its deadline; the process was killed."""
+
+
+@dataclass(frozen=True)
+class ProcessingSpec:
+    """What to compute and write for one stack: plain, picklable data (not the config object).
+
+    ``reduced`` holds dicts with ``name`` and ``focus_dpt`` + ``f_number`` or ``k``. Optics
+    overrides fill in what a stack does not carry. ``composite=False`` only records the stack
+    (used for partial stacks on shutdown).
+    """
+
+    preset: str = "balanced"
+    halo: bool = True
+    reduced: tuple[dict, ...] = ()
+    allfocus_formats: tuple[str, ...] = ("jpeg", "tiff")
+    reduced_formats: tuple[str, ...] = ("jpeg",)
+    depth: bool = True
+    save_stack: bool = False
+    jpeg_quality: int = 92
+    focal_length_mm: float | None = None
+    f_number: float | None = None
+    pixel_pitch_mm: float | None = None
+    composite: bool = True
+
+    @classmethod
+    def from_config(cls, config) -> ProcessingSpec:
+        p, o = config.processing, config.outputs
+        return cls(
+            preset=p.preset,
+            halo=p.halo,
+            reduced=tuple(dataclasses.asdict(r) for r in p.reduced),
+            allfocus_formats=tuple(o.allfocus_formats),
+            reduced_formats=tuple(o.reduced_formats),
+            depth=o.depth,
+            save_stack=o.save_stack,
+            jpeg_quality=o.jpeg_quality,
+            focal_length_mm=p.focal_length_mm,
+            f_number=p.f_number,
+            pixel_pitch_mm=p.pixel_pitch_mm,
+        )
+
+
+_EXTENSIONS = {"jpeg": ".jpg", "tiff": ".tif", "exr": ".exr", "png": ".png"}
+
+
+# -- pixel encodings for the output files -----------------------------------------------------
+
+def _as_float01(image: np.ndarray, color: str) -> tuple[np.ndarray, str]:
+    """The composite as float32 in 0..1 plus its encoding ("srgb" or "linear")."""
+    if image.dtype == np.uint8:
+        return image.astype(np.float32) / 255.0, "srgb"
+    if image.dtype == np.uint16:
+        return image.astype(np.float32) / 65535.0, "srgb"
+    img = image.astype(np.float32, copy=False)
+    if color == "srgb":
+        # A float composite of 8/16-bit frames keeps the frames' code values.
+        peak = float(np.nanmax(img)) if img.size else 1.0
+        scale = 255.0 if peak > 1.5 and peak <= 255.5 else (65535.0 if peak > 255.5 else 1.0)
+        return img / scale, "srgb"
+    return img, "linear"
+
+
+def encode_for(fmt: str, image: np.ndarray, color: str) -> np.ndarray:
+    """Convert a composite to what ``fmt`` stores: 8-bit sRGB (jpeg/png), 16-bit sRGB (tiff),
+    float32 linear (exr)."""
+    from focusd.pipeline.io import linear_to_srgb, srgb_to_linear
+
+    if fmt in ("jpeg", "png") and image.dtype == np.uint8:
+        return image
+    if fmt == "tiff" and image.dtype == np.uint16:
+        return image
+    values, encoding = _as_float01(image, color)
+    if fmt == "exr":
+        linear = srgb_to_linear(np.clip(values, 0, 1)) if encoding == "srgb" else values
+        return np.ascontiguousarray(linear, dtype=np.float32)
+    srgb = np.clip(linear_to_srgb(values) if encoding == "linear" else values, 0.0, 1.0)
+    if fmt == "tiff":
+        return (srgb * 65535.0 + 0.5).astype(np.uint16)
+    return (srgb * 255.0 + 0.5).astype(np.uint8)
+
+
+def colourise_depth(depth_dpt: np.ndarray, near_dpt: float, far_dpt: float) -> np.ndarray:
+    """Depth map (dioptres) as an 8-bit RGB picture: near = warm (red), far = cool (blue)."""
+    import cv2
+
+    span = max(near_dpt - far_dpt, 1e-9)
+    norm = np.clip((np.nan_to_num(depth_dpt, nan=far_dpt) - far_dpt) / span, 0.0, 1.0)
+    bgr = cv2.applyColorMap((norm * 255.0 + 0.5).astype(np.uint8), cv2.COLORMAP_TURBO)
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+# -- the processing step ----------------------------------------------------------------------
+
+def _optics_of(stack: FocalStack, spec: ProcessingSpec) -> FocalStack:
+    if any(v is not None for v in (spec.focal_length_mm, spec.f_number, spec.pixel_pitch_mm)):
+        cam = stack.camera
+        return stack.with_optics(
+            focal_length_mm=cam.focal_length_mm or spec.focal_length_mm,
+            f_number=cam.f_number or spec.f_number,
+            pixel_pitch_mm=cam.pixel_pitch_mm or spec.pixel_pitch_mm,
+        )
+    return stack
+
+
+def _version() -> str:
+    from focusd.daemon import __version__
+
+    return __version__
+
+
+def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: ProcessingSpec, *,
+                  job_id: str | None = None) -> dict[str, Any]:
+    """Compute and write a job's outputs for ``stack`` into ``out_dir`` (an existing folder).
+
+    Files: ``allfocus.<ext>`` per ``spec.allfocus_formats``, ``depth.exr`` (float32 dioptres) and
+    ``depth.png`` (colourised), ``reduced-<name>.<ext>`` per preset and format, ``stack/`` (the
+    recorded stack) when ``spec.save_stack`` or the stack is partial. Every image carries
+    metadata: job, focusd version, optics, lens positions, pipeline settings.
+
+    Returns a JSON-friendly dict: ``files`` (names), ``timings_s`` (per stage), ``settings``
+    (the pipeline's), ``reference_index``. Errors propagate (the caller records them).
+    """
+    from focusd.pipeline.io import write_image
+    from focusd.pipeline.stack import write_stack
+
+    out = Path(out_dir)
+    timings: dict[str, float] = {}
+    files: list[str] = []
+    result: dict[str, Any] = {"files": files, "timings_s": timings}
+    stack = _optics_of(stack, spec)
+    positions = stack.lens_positions_dpt()
+    base_meta: dict[str, Any] = {
+        "focusd_version": _version(),
+        "job": job_id,
+        "camera": stack.camera.to_json(),
+        "lens_positions_dpt": None if positions is None else [float(p) for p in positions],
+        "slices": len(stack),
+        "partial": stack.partial,
+        "source": stack.source,
+    }
+
+    if spec.save_stack or stack.partial:
+        t0 = time.perf_counter()
+        write_stack(stack, out / STACK_DIR)
+        timings["save_stack"] = round(time.perf_counter() - t0, 4)
+        files.append(f"{STACK_DIR}/")
+    if not spec.composite:
+        return result
+    if len(stack) < 2:
+        raise ProcessingFailed(f"a stack of {len(stack)} slice cannot be composited; "
+                               "capture at least 2 slices")
+
+    from focusd.pipeline.process import composite_stack
+
+    cam = stack.camera
+    optics = {"focal_length_mm": cam.focal_length_mm, "f_number": cam.f_number,
+              "pixel_pitch_mm": cam.pixel_pitch_mm}
+
+    t0 = time.perf_counter()
+    allfocus = composite_stack(stack.frames, positions, **optics, mode="allfocus",
+                               halo=spec.halo, preset=spec.preset)
+    timings["composite_allfocus"] = round(time.perf_counter() - t0, 4)
+    settings = _plain(getattr(allfocus, "settings", {}) or {})
+    result["settings"] = settings
+    result["reference_index"] = _plain(getattr(allfocus, "reference_index", None))
+    result["pipeline_timings_s"] = _plain(getattr(allfocus, "timings", {}) or {})
+
+    t0 = time.perf_counter()
+    meta = {**base_meta, "kind": "allfocus", "settings": settings}
+    for fmt in spec.allfocus_formats:
+        name = f"allfocus{_EXTENSIONS[fmt]}"
+        write_image(out / name, encode_for(fmt, np.asarray(allfocus.image), stack.color),
+                    metadata={**meta, "encoding": "linear" if fmt == "exr" else "srgb"},
+                    quality=spec.jpeg_quality)
+        files.append(name)
+    if spec.depth and getattr(allfocus, "depth_dpt", None) is not None:
+        depth = np.ascontiguousarray(allfocus.depth_dpt, dtype=np.float32)
+        depth_meta = {**base_meta, "kind": "depth", "units": "dpt", "settings": settings}
+        write_image(out / "depth.exr", np.nan_to_num(depth, nan=0.0), metadata=depth_meta)
+        files.append("depth.exr")
+        if positions is not None:
+            near, far = float(np.max(positions)), float(np.min(positions))
+        else:
+            near, far = float(np.nanmax(depth)), float(np.nanmin(depth))
+        write_image(out / "depth.png", colourise_depth(depth, near, far),
+                    metadata={**depth_meta, "kind": "depth-colour", "near_dpt": near,
+                              "far_dpt": far, "colormap": "turbo, red = near"})
+        files.append("depth.png")
+    timings["write_allfocus"] = round(time.perf_counter() - t0, 4)
+
+    for preset in spec.reduced:
+        t0 = time.perf_counter()
+        reduced = composite_stack(
+            stack.frames, positions, **optics, mode="reduced", focus_dpt=preset.get("focus_dpt"),
+            f_number_virtual=preset.get("f_number"), k=preset.get("k"), halo=spec.halo,
+            preset=spec.preset)
+        timings[f"composite_{preset['name']}"] = round(time.perf_counter() - t0, 4)
+        meta = {**base_meta, "kind": "reduced", "preset": dict(preset),
+                "settings": _plain(getattr(reduced, "settings", {}) or {})}
+        for fmt in spec.reduced_formats:
+            name = f"reduced-{preset['name']}{_EXTENSIONS[fmt]}"
+            write_image(out / name, encode_for(fmt, np.asarray(reduced.image), stack.color),
+                        metadata=meta, quality=spec.jpeg_quality)
+            files.append(name)
+    return result
+
+
+def _plain(value: Any) -> Any:
+    """Make pipeline settings JSON-friendly (numpy scalars/arrays, tuples, dataclasses)."""
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist() if value.size <= 64 else f"<array {value.shape} {value.dtype}>"
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return _plain(dataclasses.asdict(value))
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return str(value)
+
+
+# -- shared memory transfer -------------------------------------------------------------------
+
+class SharedStack:
+    """A stack's frames copied once into a shared-memory segment, plus its metadata.
+
+    The daemon owns the segment: it creates it, hands :attr:`descriptor` (small, picklable) to the
+    worker, and unlinks it when the job is over (:meth:`release`).
+    """
+
+    def __init__(self, stack: FocalStack):
+        frames = stack.frames
+        self.shm = shared_memory.SharedMemory(create=True, size=max(1, frames.nbytes))
+        view = np.ndarray(frames.shape, dtype=frames.dtype, buffer=self.shm.buf)
+        view[...] = frames
+        del view  # no exported buffers may outlive close()
+        self.descriptor = {
+            "shm": self.shm.name,
+            "shape": list(frames.shape),
+            "dtype": frames.dtype.str,
+            "info": [f.to_json() for f in stack.info],
+            "camera": stack.camera.to_json(),
+            "color": stack.color,
+            "partial": stack.partial,
+            "extra": stack.extra,
+            "source": stack.source,
+        }
+        self.nbytes = frames.nbytes
+
+    def release(self) -> None:
+        try:
+            self.shm.close()
+        finally:
+            try:
+                self.shm.unlink()
+            except FileNotFoundError:
+                pass
+
+
+def attach_stack(descriptor: dict[str, Any]) -> tuple[FocalStack, shared_memory.SharedMemory]:
+    """The worker's view of a shared stack (no copy). Close the returned segment when done."""
+    shm = shared_memory.SharedMemory(name=descriptor["shm"])
+    frames = np.ndarray(tuple(descriptor["shape"]), dtype=np.dtype(descriptor["dtype"]),
+                        buffer=shm.buf)
+    info = [FrameInfo.from_json(f, i) for i, f in enumerate(descriptor["info"])]
+    stack = FocalStack(frames, info, CameraInfo.from_json(descriptor["camera"]),
+                       color=descriptor["color"], partial=descriptor["partial"],
+                       extra=descriptor["extra"], source=descriptor["source"])
+    return stack, shm
+
+
+# -- the worker process -----------------------------------------------------------------------
+
+def _worker_main(conn) -> None:
+    # Ctrl-C reaches the whole process group: the daemon decides, the worker ignores it.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    conn.send(("ready", os.getpid()))
+    while True:
+        try:
+            message = conn.recv()
+        except EOFError:
+            return
+        if message is None:
+            return
+        descriptor, out_dir, spec, job_id = message
+        shm = None
+        try:
+            stack, shm = attach_stack(descriptor)
+            result = process_stack(stack, out_dir, spec, job_id=job_id)
+            del stack
+            conn.send(("ok", result))
+        except BaseException as exc:  # noqa: BLE001 - report everything to the daemon
+            conn.send(("error", {"type": type(exc).__name__, "message": str(exc),
+                                 "traceback": traceback.format_exc(limit=8)}))
+        finally:
+            if shm is not None:
+                try:
+                    shm.close()
+                except BufferError:
+                    pass  # a view still alive; the segment goes when the daemon unlinks it
+
+
+class ProcessingWorker:
+    """One long-lived child process running :func:`process_stack` for the daemon.
+
+    ``run(shared, out_dir, spec, job_id, timeout_s)`` blocks the calling thread (the daemon's
+    processing thread) until the result arrives, the child dies (:class:`WorkerCrashed`) or the
+    deadline passes (:class:`WorkerTimeout`, child killed). A dead child is replaced on the next
+    call.
+    """
+
+    def __init__(self, *, start_method: str = "spawn", start_timeout_s: float = 60.0):
+        self._ctx = multiprocessing.get_context(start_method)
+        self._start_timeout_s = start_timeout_s
+        self._proc = None
+        self._conn = None
+        self.deadline: float | None = None  # monotonic; set by shutdown to cut jobs short
+        self.starts = 0
+
+    @property
+    def pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None and self._proc.is_alive() else None
+
+    def start(self) -> None:
+        if self._proc is not None and self._proc.is_alive():
+            return
+        self._discard()
+        parent, child = self._ctx.Pipe(duplex=True)
+        proc = self._ctx.Process(target=_worker_main, args=(child,), name="focusd-worker",
+                                 daemon=True)
+        proc.start()
+        child.close()
+        ready = multiprocessing.connection.wait([parent, proc.sentinel],
+                                                timeout=self._start_timeout_s)
+        if parent not in ready:
+            proc.kill()
+            proc.join(5)
+            raise WorkerCrashed(f"processing worker did not start (exit code {proc.exitcode})")
+        kind, _pid = parent.recv()
+        self._proc, self._conn = proc, parent
+        self.starts += 1
+        log.info("worker: processing process %d started", proc.pid)
+
+    def _discard(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+        if self._proc is not None:
+            self._proc.join(0.1)
+        self._proc, self._conn = None, None
+
+    def run(self, shared: SharedStack, out_dir: Path, spec: ProcessingSpec, job_id: str,
+            timeout_s: float) -> dict[str, Any]:
+        self.start()
+        assert self._proc is not None and self._conn is not None
+        proc, conn = self._proc, self._conn
+        try:
+            conn.send((shared.descriptor, str(out_dir), spec, job_id))
+        except OSError as exc:
+            self._kill()
+            raise WorkerCrashed(f"processing worker unreachable ({exc})") from exc
+        give_up = time.monotonic() + timeout_s
+        while True:
+            limit = give_up if self.deadline is None else min(give_up, self.deadline)
+            remaining = limit - time.monotonic()
+            if remaining <= 0:
+                self._kill()
+                if self.deadline is not None and self.deadline < give_up:
+                    raise WorkerTimeout("processing stopped: shutdown deadline reached")
+                raise WorkerTimeout(f"processing took longer than {timeout_s:g} s "
+                                    "(processing.timeout_s); worker killed")
+            ready = multiprocessing.connection.wait([conn, proc.sentinel],
+                                                    timeout=min(remaining, 0.5))
+            if conn in ready:
+                try:
+                    kind, payload = conn.recv()
+                except (EOFError, OSError):
+                    ready = [proc.sentinel]
+                else:
+                    if kind == "ok":
+                        return payload
+                    raise ProcessingFailed(f"{payload['type']}: {payload['message']}",
+                                           ) from _RemoteError(payload["traceback"])
+            if proc.sentinel in ready:
+                proc.join(1)
+                code = proc.exitcode
+                self._discard()
+                how = f"killed by signal {-code}" if code is not None and code < 0 else \
+                    f"exit code {code}"
+                raise WorkerCrashed(f"processing worker died during the job ({how})")
+
+    def _kill(self) -> None:
+        if self._proc is not None:
+            self._proc.kill()
+            self._proc.join(5)
+        self._discard()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        if self._proc is None:
+            return
+        try:
+            self._conn.send(None)
+        except OSError:
+            pass
+        self._proc.join(timeout_s)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(5)
+        self._discard()
+
+
+class _RemoteError(Exception):
+    """The worker's traceback, chained to ProcessingFailed for the log."""

@@ -249,11 +249,14 @@ def occupied_depth_range(
     block: int = 8,
     texture_quantile: float = 0.5,
     coverage_quantile: float = 0.02,
+    min_response: float = 0.25,
 ) -> tuple[float, float]:
     """The (far_dpt, near_dpt) the scene occupies, from a coarse sweep.
 
     Each image block votes for the slice where it is sharpest (Laplacian energy); only blocks whose best
-    sharpness is in the top ``1 - texture_quantile`` vote (flat blocks have no depth). The range spans the
+    sharpness is in the top ``1 - texture_quantile`` and whose sharpness varies by more than
+    ``min_response`` (relative) across the sweep vote (flat blocks and blocks in focus everywhere have no
+    usable depth); with no votes the whole swept range is returned. The range spans the
     ``coverage_quantile`` .. ``1 - coverage_quantile`` quantiles of the votes, widened by one coarse step on
     each side (a surface between two coarse slices is sharpest in either).
 
@@ -268,7 +271,9 @@ def occupied_depth_range(
     best = maps.argmax(axis=0)
     peak = maps.max(axis=0)
     textured = peak >= np.quantile(peak, texture_quantile)
-    textured &= peak > 0
+    # A block votes only if focus visibly changes its sharpness; where the whole sweep is within the
+    # depth of field (or the block is noise), argmax is arbitrary.
+    textured &= peak > (1.0 + min_response) * maps.min(axis=0)
     if not np.any(textured):
         return float(positions[0]), float(positions[-1])
     votes = positions[best[textured]]

@@ -1,0 +1,76 @@
+"""``focusd capture``: a sweep on the simulated camera (real thin-lens renderer) written as a stack."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from focusd.daemon.cli import main
+from focusd.pipeline.stack import read_stack
+
+# The layers scene: cut-outs at 0.6, 1.0, 1.6 m over a background at 3.5 m.
+LAYERS_DPT = (1000 / 600, 1.0, 1000 / 1600, 1000 / 3500)
+
+
+def test_capture_writes_a_readable_stack_at_the_planned_positions(tmp_path):
+    out = tmp_path / "cap"
+    rc = main(["capture", "-o", str(out), "--size", "64x48", "--slices", "5",
+               "--near-dpt", "2", "--far-dpt", "0.2"])
+    assert rc == 0
+    stack = read_stack(out / "stack")
+    assert stack.frames.shape == (5, 48, 64, 3) and stack.frames.dtype == np.uint8
+    assert stack.lens_positions_dpt() == pytest.approx(np.linspace(0.2, 2.0, 5))
+    assert stack.camera.focal_length_mm == pytest.approx(4.74)
+    assert stack.camera.pixel_pitch_mm == pytest.approx(6.45 / 64)
+    assert not stack.partial
+    # Slices differ in focus: the pictures are not all the same frame.
+    assert np.abs(stack.frames[0].astype(int) - stack.frames[-1]).mean() > 1.0
+    doc = json.loads((out / "stack" / "stack.json").read_text())
+    assert doc["sweep"]["plan"]["slices"] == 5
+    # Refuses to overwrite without --overwrite (exit 1), then replaces with it.
+    assert main(["capture", "-o", str(out), "--size", "64x48", "--slices", "3"]) == 1
+    assert main(["capture", "-o", str(out), "--size", "64x48", "--slices", "3", "--overwrite"]) == 0
+    assert len(read_stack(out / "stack")) == 3
+
+
+def test_bad_arguments_exit_2_with_the_valid_names(tmp_path, capsys):
+    assert main(["capture", "-o", str(tmp_path / "a"), "--scene", "nope"]) == 2
+    assert "valid: occluder" in capsys.readouterr().err
+    assert main(["capture", "-o", str(tmp_path / "b"), "--size", "big"]) == 2
+    assert main(["capture", "-o", str(tmp_path / "c"), "--driver", "replay"]) == 2
+    assert not (tmp_path / "a").exists()
+
+
+def test_out_of_range_focus_is_a_one_line_error(tmp_path, capsys):
+    assert main(["capture", "-o", str(tmp_path / "x"), "--size", "32x24", "--near-dpt", "14"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "outside the focus range 0..10 dpt" in err[0]
+
+
+def test_presweep_narrows_the_fine_slices_to_the_scene_depths(tmp_path):
+    out = tmp_path / "pre"
+    assert main(["capture", "-o", str(out), "--size", "320x180", "--slices", "6", "--presweep"]) == 0
+    positions = read_stack(out / "stack").lens_positions_dpt()
+    assert len(positions) == 6
+    # Full range is 0..10 dpt; the scene occupies 0.29..1.67 dpt; coarse slices are 10/7 dpt apart.
+    assert positions.min() <= min(LAYERS_DPT) and positions.max() >= max(LAYERS_DPT)
+    assert positions.max() <= max(LAYERS_DPT) + 2 * 10 / 7
+
+
+def test_from_autofocus_keeps_scan_frames_and_fills_gaps(tmp_path):
+    out = tmp_path / "af"
+    rc = main(["capture", "-o", str(out), "--size", "64x48", "--from-autofocus", "--slices", "13",
+               "--near-dpt", "3", "--far-dpt", "0"])
+    assert rc == 0
+    doc = json.loads((out / "stack" / "stack.json").read_text())
+    af = doc["sweep"]["autofocus"]
+    sources = [f["source"] for f in doc["frames"]]
+    assert af["kept_from_scan"] == sources.count("autofocus") > 3
+    assert af["filled"] == sources.count("fill")
+    positions = np.array([f["lens_position_dpt"] for f in doc["frames"]])
+    assert np.all(np.diff(positions) > 0)
+    spacing = doc["sweep"]["plan"]["spacing_dpt"]
+    assert np.max(np.diff(positions)) <= spacing + 1e-9
+    assert positions[0] == pytest.approx(0.0) and positions[-1] == pytest.approx(3.0)

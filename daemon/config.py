@@ -327,6 +327,9 @@ def load_config(
     if path is not None:
         try:
             text = Path(path).read_text(encoding="utf-8")
+        except UnicodeDecodeError as exc:
+            raise ConfigError(f"{source}: not a UTF-8 text file ({exc.reason} at byte "
+                              f"{exc.start}); save it as UTF-8 TOML") from exc
         except OSError as exc:
             raise ConfigError(
                 f"{source}: cannot read config ({exc.strerror or exc}); check the path "

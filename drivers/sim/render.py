@@ -170,7 +170,11 @@ def _surface_rgba(surface: Surface, view: _View, u: np.ndarray, spacing_mm: floa
         pix = PIXEL_FOOTPRINT * view.pitch * z / view.s_mm * foreshorten
         lens = LENS_PREFILTER * spacing_mm * np.abs(1.0 - z * view.p_inv_mm)
         sigma = np.sqrt(pix**2 + lens**2) / texel
-        return np.clip(2.0 * np.log2(np.maximum(sigma, LEVEL0_SIGMA) / LEVEL0_SIGMA), 0.0, top)
+        lf = np.clip(2.0 * np.log2(np.maximum(sigma, LEVEL0_SIGMA) / LEVEL0_SIGMA), 0.0, top)
+        # Blend neighbouring levels (variances v and 2v) so the blended variance is sigma^2:
+        # the weight of the upper level is 2**frac - 1, not frac.
+        base = np.floor(lf)
+        return base + (np.exp2(lf - base) - 1.0)
 
     if surface.tilted:
         # Depth range over the texture rectangle bounds the levels needed.

@@ -215,7 +215,11 @@ def _build_levels(texture: np.ndarray, alpha: np.ndarray, *, mirror: bool) -> tu
     while True:
         index += 1
         target = level_sigma(index)
-        if target > 2.0 * size or min(image.shape[:2]) < 4:
+        # A mirrored texture blurred beyond its size is flat; a transparent one keeps spreading
+        # (a small sprite seen through a wide aperture), so its pyramid goes further.
+        if mirror and (target > 2.0 * size or min(image.shape[:2]) < 4):
+            break
+        if not mirror and target > 64.0 * size:
             break
         inc = math.sqrt(target**2 - sigma**2) * scale  # in this level's texels
         if not mirror:
@@ -227,6 +231,8 @@ def _build_levels(texture: np.ndarray, alpha: np.ndarray, *, mirror: bool) -> tu
         if sigma * scale >= 2.0 and min(image.shape[:2]) >= 8:
             h, w = image.shape[:2]
             image = cv2.resize(image, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+            # The 2x2 box adds a variance of 1/4 old texel^2; count it so errors do not pile up.
+            sigma = math.sqrt(sigma**2 + 0.25 / scale**2)
             # INTER_AREA: new texel j averages old texels 2j and 2j+1, centred at old 2j + 0.5.
             scale, offset = scale / 2.0, (offset - 0.5) / 2.0
         levels.append(TextureLevel(np.ascontiguousarray(image), scale, offset, sigma))

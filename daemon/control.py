@@ -209,6 +209,23 @@ class ControlServer:
         self.refused += 1
         log.warning("control: refused a request: %s", message)
         _send_quietly(conn, {"ok": False, "final": True, "error": message})
+        _drain(conn)
+
+
+def _drain(conn: socket.socket, *, limit_bytes: int = 1 << 20, limit_s: float = 0.5) -> None:
+    """Close our side, then discard (boundedly) what the client still sends: closing with unread
+    data would reset the connection and the client could lose the error reply."""
+    try:
+        conn.shutdown(socket.SHUT_WR)
+        conn.settimeout(limit_s)
+        seen = 0
+        while seen < limit_bytes:
+            chunk = conn.recv(65536)
+            if not chunk:
+                return
+            seen += len(chunk)
+    except OSError:
+        pass
 
 
 def _send_quietly(conn: socket.socket, reply: Mapping[str, Any]) -> None:

@@ -89,7 +89,8 @@ class ReducedPreset:
 @dataclass(frozen=True)
 class ProcessingConfig:
     preset: str = _opt("balanced", help="pipeline preset", choices=PRESETS)
-    halo: bool = _opt(True, help="halo-free correction (paper section 4)")
+    halo: bool | None = _opt(None, help="halo-free correction (paper section 4); unset: the "
+                             "preset decides (off for preview)")
     reduced: tuple[ReducedPreset, ...] = _opt((), help="reduced depth-of-field outputs")
     timeout_s: float = _opt(600.0, help="deadline for processing one stack", min=1.0)
     focal_length_mm: float | None = _opt(None, help="optics override when the camera does not "
@@ -396,8 +397,8 @@ def _finish(config: Config, checker: _Checker, raw: Mapping[str, Any]) -> Config
         if (preset.f_number is None) == (preset.k is None):
             checker.fail(where, "give exactly one of f_number (virtual aperture) or k (flip factor)",
                          "e.g. f_number = 1.4 for a shallower depth of field")
-        if preset.f_number is not None and preset.focus_dpt is None:
-            checker.fail(f"{where}.focus_dpt", "a virtual aperture needs a focus distance",
+        if preset.focus_dpt is None:
+            checker.fail(f"{where}.focus_dpt", "a reduced depth of field needs a focus distance",
                          "add focus_dpt (dioptres = 1000 / distance in mm)")
 
     outputs = config.outputs

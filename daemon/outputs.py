@@ -36,6 +36,16 @@ _TEMP_SUFFIX = ".tmp"
 _DELETING_PREFIX = ".deleting-"
 
 
+def _read_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+# Read once at import (single-threaded then): os.umask() can only be read by setting it.
+_UMASK = _read_umask()
+
+
 class OutputError(FocusdError, OSError):
     """A job folder could not be written (disk full, permissions)."""
 
@@ -128,6 +138,7 @@ class JobStore:
             doc.setdefault("job", job_id)
             data = (json.dumps(doc, indent=1, sort_keys=True, default=_json_default) + "\n").encode()
             write_bytes_atomic(building / JOB_JSON, data)
+            os.chmod(building, 0o777 & ~_UMASK)  # mkdtemp made it private
             fsync_tree(building)
             os.rename(building, target)
             _fsync(self.root, os.O_RDONLY)

@@ -1,7 +1,9 @@
 """Processing: one function turns a focal stack into a job's output files, run in a separate process.
 
 * :func:`process_stack` is THE processing step (the daemon, ``focusd replay`` and tests all use it):
-  it calls :func:`focusd.pipeline.process.composite_stack` and writes the all-in-focus image, the
+  it runs the pipeline of :func:`focusd.pipeline.process.composite_stack` (its cached form
+  :class:`~focusd.pipeline.process.PreparedStack`: align and depth once for every requested depth
+  of field) and writes the all-in-focus image, the
   depth map and the reduced depth-of-field presets, each with its metadata, into a job folder.
 * :class:`ProcessingWorker` runs it in a child process so a long composite never stalls the next
   capture or the watchdog. The stack travels through :mod:`multiprocessing.shared_memory` (one
@@ -50,13 +52,14 @@ class WorkerTimeout(FocusdError, TimeoutError):
 class ProcessingSpec:
     """What to compute and write for one stack: plain, picklable data (not the config object).
 
-    ``reduced`` holds dicts with ``name`` and ``focus_dpt`` + ``f_number`` or ``k``. Optics
+    ``reduced`` holds dicts with ``name`` and ``focus_dpt`` + ``f_number`` or ``k``; ``halo``
+    None follows the preset (off for "preview"). Optics
     overrides fill in what a stack does not carry. ``composite=False`` only records the stack
     (used for partial stacks on shutdown).
     """
 
     preset: str = "balanced"
-    halo: bool = True
+    halo: bool | None = None  # None: the preset decides
     reduced: tuple[dict, ...] = ()
     allfocus_formats: tuple[str, ...] = ("jpeg", "tiff")
     reduced_formats: tuple[str, ...] = ("jpeg",)
@@ -91,35 +94,30 @@ _EXTENSIONS = {"jpeg": ".jpg", "tiff": ".tif", "exr": ".exr", "png": ".png"}
 
 # -- pixel encodings for the output files -----------------------------------------------------
 
-def _as_float01(image: np.ndarray, color: str) -> tuple[np.ndarray, str]:
-    """The composite as float32 in 0..1 plus its encoding ("srgb" or "linear")."""
-    if image.dtype == np.uint8:
-        return image.astype(np.float32) / 255.0, "srgb"
-    if image.dtype == np.uint16:
-        return image.astype(np.float32) / 65535.0, "srgb"
-    img = image.astype(np.float32, copy=False)
-    if color == "srgb":
-        # A float composite of 8/16-bit frames keeps the frames' code values.
-        peak = float(np.nanmax(img)) if img.size else 1.0
-        scale = 255.0 if peak > 1.5 and peak <= 255.5 else (65535.0 if peak > 255.5 else 1.0)
-        return img / scale, "srgb"
-    return img, "linear"
+def value_scale(dtype: np.dtype) -> float:
+    """Full-scale value of frames of ``dtype`` (the composite comes in the frames' scale)."""
+    dtype = np.dtype(dtype)
+    if dtype == np.uint8:
+        return 255.0
+    if dtype == np.uint16:
+        return 65535.0
+    return 1.0
 
 
-def encode_for(fmt: str, image: np.ndarray, color: str) -> np.ndarray:
-    """Convert a composite to what ``fmt`` stores: 8-bit sRGB (jpeg/png), 16-bit sRGB (tiff),
-    float32 linear (exr)."""
+def encode_for(fmt: str, image: np.ndarray, color: str, scale: float) -> np.ndarray:
+    """Convert a composite (any dtype, full scale ``scale``, encoding ``color``) to what ``fmt``
+    stores: 8-bit sRGB (jpeg/png), 16-bit sRGB (tiff), float32 linear (exr)."""
     from focusd.pipeline.io import linear_to_srgb, srgb_to_linear
 
     if fmt in ("jpeg", "png") and image.dtype == np.uint8:
         return image
     if fmt == "tiff" and image.dtype == np.uint16:
         return image
-    values, encoding = _as_float01(image, color)
+    values = np.clip(image.astype(np.float32) / np.float32(scale), 0.0, None)
     if fmt == "exr":
-        linear = srgb_to_linear(np.clip(values, 0, 1)) if encoding == "srgb" else values
+        linear = srgb_to_linear(np.clip(values, 0, 1)) if color == "srgb" else values
         return np.ascontiguousarray(linear, dtype=np.float32)
-    srgb = np.clip(linear_to_srgb(values) if encoding == "linear" else values, 0.0, 1.0)
+    srgb = np.clip(linear_to_srgb(values) if color == "linear" else values, 0.0, 1.0)
     if fmt == "tiff":
         return (srgb * 65535.0 + 0.5).astype(np.uint16)
     return (srgb * 255.0 + 0.5).astype(np.uint8)
@@ -196,58 +194,59 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
         raise ProcessingFailed(f"a stack of {len(stack)} slice cannot be composited; "
                                "capture at least 2 slices")
 
-    from focusd.pipeline.process import composite_stack
+    from focusd.pipeline.process import PreparedStack
 
-    cam = stack.camera
-    optics = {"focal_length_mm": cam.focal_length_mm, "f_number": cam.f_number,
-              "pixel_pitch_mm": cam.pixel_pitch_mm}
-
+    scale = value_scale(stack.frames.dtype)
     t0 = time.perf_counter()
-    allfocus = composite_stack(stack.frames, positions, **optics, mode="allfocus",
-                               halo=spec.halo, preset=spec.preset)
+    # Align and measure depth once; every requested depth of field reuses them.
+    prepared = PreparedStack(stack, preset=spec.preset)
+    timings["prepare"] = round(time.perf_counter() - t0, 4)
+    t0 = time.perf_counter()
+    allfocus = prepared.composite(mode="allfocus", halo_correction=spec.halo)
     timings["composite_allfocus"] = round(time.perf_counter() - t0, 4)
-    settings = _plain(getattr(allfocus, "settings", {}) or {})
+    settings = _plain(allfocus.settings)
     result["settings"] = settings
-    result["reference_index"] = _plain(getattr(allfocus, "reference_index", None))
-    result["pipeline_timings_s"] = _plain(getattr(allfocus, "timings", {}) or {})
+    result["reference_index"] = int(allfocus.reference_index)
+    result["pipeline_timings_s"] = _plain(allfocus.timings)
+    result["units"] = allfocus.units
 
     t0 = time.perf_counter()
     meta = {**base_meta, "kind": "allfocus", "settings": settings}
     for fmt in spec.allfocus_formats:
         name = f"allfocus{_EXTENSIONS[fmt]}"
-        write_image(out / name, encode_for(fmt, np.asarray(allfocus.image), stack.color),
+        write_image(out / name, encode_for(fmt, allfocus.image, stack.color, scale),
                     metadata={**meta, "encoding": "linear" if fmt == "exr" else "srgb"},
                     quality=spec.jpeg_quality)
         files.append(name)
-    if spec.depth and getattr(allfocus, "depth_dpt", None) is not None:
-        depth = np.ascontiguousarray(allfocus.depth_dpt, dtype=np.float32)
-        depth_meta = {**base_meta, "kind": "depth", "units": "dpt", "settings": settings}
-        write_image(out / "depth.exr", np.nan_to_num(depth, nan=0.0), metadata=depth_meta)
+    if spec.depth:
+        depth = np.ascontiguousarray(np.nan_to_num(allfocus.depth_dpt, nan=0.0), dtype=np.float32)
+        units = "dpt" if allfocus.units == "dpt" else "slice_index"
+        depth_meta = {**base_meta, "kind": "depth", "units": units, "settings": settings}
+        write_image(out / "depth.exr", depth, metadata=depth_meta)
         files.append("depth.exr")
-        if positions is not None:
+        if units == "dpt" and positions is not None:
             near, far = float(np.max(positions)), float(np.min(positions))
         else:
-            near, far = float(np.nanmax(depth)), float(np.nanmin(depth))
+            near, far = float(len(stack) - 1), 0.0
         write_image(out / "depth.png", colourise_depth(depth, near, far),
-                    metadata={**depth_meta, "kind": "depth-colour", "near_dpt": near,
-                              "far_dpt": far, "colormap": "turbo, red = near"})
+                    metadata={**depth_meta, "kind": "depth-colour", "near": near, "far": far,
+                              "colormap": "turbo, red = near"})
         files.append("depth.png")
     timings["write_allfocus"] = round(time.perf_counter() - t0, 4)
 
     for preset in spec.reduced:
         t0 = time.perf_counter()
-        reduced = composite_stack(
-            stack.frames, positions, **optics, mode="reduced", focus_dpt=preset.get("focus_dpt"),
-            f_number_virtual=preset.get("f_number"), k=preset.get("k"), halo=spec.halo,
-            preset=spec.preset)
-        timings[f"composite_{preset['name']}"] = round(time.perf_counter() - t0, 4)
+        reduced = prepared.composite(mode="reduced", focus_dpt=preset.get("focus_dpt"),
+                                     f_number_virtual=preset.get("f_number"), k=preset.get("k"),
+                                     halo_correction=spec.halo)
         meta = {**base_meta, "kind": "reduced", "preset": dict(preset),
-                "settings": _plain(getattr(reduced, "settings", {}) or {})}
+                "settings": _plain(reduced.settings)}
         for fmt in spec.reduced_formats:
             name = f"reduced-{preset['name']}{_EXTENSIONS[fmt]}"
-            write_image(out / name, encode_for(fmt, np.asarray(reduced.image), stack.color),
+            write_image(out / name, encode_for(fmt, reduced.image, stack.color, scale),
                         metadata=meta, quality=spec.jpeg_quality)
             files.append(name)
+        timings[f"reduced_{preset['name']}"] = round(time.perf_counter() - t0, 4)
     return result
 
 

@@ -1,0 +1,132 @@
+"""Compositing a focal stack from a per-pixel focus map (paper section 3.3).
+
+Each pixel takes the two slices that bracket its requested focus position and blends them
+linearly, except where the object's own in-focus position lies between those two slices: a
+blend would then only add blur, so the slice nearer to the object is taken alone.
+
+Focus positions may be given in any unit that is monotonic along the sweep (sensor distance
+in mm, which makes the blend linear in S as the paper does; dioptres; or fractional slice
+index for stacks without optics), as long as ``positions``, ``target`` and ``object_position``
+use the same one. The stack is gathered pixel by pixel (two (H, W, C) gathers per output),
+never converted to float as a whole.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from focusd.pipeline.errors import StackError
+from focusd.pipeline.optics import sorted_lens_positions
+
+__all__ = ["BracketPlan", "bracket", "composite", "composite_from_plan"]
+
+_MODES = ("interpolate", "nearest")
+
+
+class BracketPlan:
+    """Per-pixel slice choice: ``lower``/``upper`` (H, W) int32 slice indices in the stack's
+    own order and ``weight`` (H, W) float32 in [0, 1] for the upper one."""
+
+    __slots__ = ("lower", "upper", "weight")
+
+    def __init__(self, lower: np.ndarray, upper: np.ndarray, weight: np.ndarray):
+        self.lower, self.upper, self.weight = lower, upper, weight
+
+    def effective_index(self, positions) -> np.ndarray:
+        """Fractional focus position actually used per pixel, in the units of ``positions``."""
+        p = np.asarray(positions, dtype=np.float64)
+        return (p[self.lower] * (1 - self.weight) + p[self.upper] * self.weight).astype(np.float32)
+
+
+def bracket(positions, target, *, object_position=None, mode: str = "interpolate") -> BracketPlan:
+    """Choose slices and weights for each pixel.
+
+    Parameters
+    ----------
+    positions : (Z,) float
+        Focus position of each slice (any order, distinct).
+    target : (H, W) float
+        Requested focus position per pixel; clamped to the stack's range.
+    object_position : (H, W) float, optional
+        Each pixel's own in-focus position (its depth, same units). Enables the
+        "sharper than both" rule of section 3.3.
+    mode : "interpolate" | "nearest"
+        Blend the bracketing pair, or quantise to the nearest slice.
+    """
+    if mode not in _MODES:
+        raise StackError(f"mode must be one of {', '.join(_MODES)}; got {mode!r}")
+    ps, order = sorted_lens_positions(positions)
+    t = np.asarray(target, dtype=np.float64)
+    if t.ndim != 2:
+        raise StackError(f"target must be an (H, W) map, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise StackError("target must be finite everywhere")
+    z = ps.size
+    if z == 1:
+        zeros = np.zeros(t.shape, np.int32)
+        return BracketPlan(zeros, zeros, np.zeros(t.shape, np.float32))
+    t = np.clip(t, ps[0], ps[-1])
+    j = np.clip(np.searchsorted(ps, t, side="right") - 1, 0, z - 2)
+    lo, hi = ps[j], ps[j + 1]
+    w = (t - lo) / (hi - lo)
+    if mode == "nearest":
+        w = (w >= 0.5).astype(np.float64)
+    elif object_position is not None:
+        o = np.asarray(object_position, dtype=np.float64)
+        if o.shape != t.shape:
+            raise StackError(f"object_position shape {o.shape} does not match target {t.shape}")
+        inside = (o >= lo) & (o <= hi) & (w > 0) & (w < 1)
+        nearer_upper = (hi - o) < (o - lo)
+        w = np.where(inside, nearer_upper.astype(np.float64), w)
+    return BracketPlan(
+        order[j].astype(np.int32), order[j + 1].astype(np.int32), w.astype(np.float32)
+    )
+
+
+def composite_from_plan(frames, plan: BracketPlan, *, out_dtype="float32") -> np.ndarray:
+    """Gather and blend. ``frames`` (Z, H, W, C) or (Z, H, W) uint8/uint16/float32.
+
+    Returns (H, W, C) (or (H, W)) float32 in the frames' value scale (0..255 for uint8), or
+    the frames' dtype (rounded and clipped) with ``out_dtype="input"``.
+    """
+    f = np.asarray(frames)
+    if f.ndim not in (3, 4):
+        raise StackError(f"frames must be (Z, H, W) or (Z, H, W, C), got shape {f.shape}")
+    if plan.lower.shape != f.shape[1:3]:
+        raise StackError(f"plan shape {plan.lower.shape} does not match frames {f.shape[1:3]}")
+    if out_dtype not in ("float32", "input"):
+        raise StackError(f"out_dtype must be 'float32' or 'input', got {out_dtype!r}")
+    h, w = plan.lower.shape
+    rows = np.arange(h)[:, None]
+    cols = np.arange(w)[None, :]
+    lower = f[plan.lower, rows, cols].astype(np.float32)
+    if np.any(plan.weight > 0):
+        upper = f[plan.upper, rows, cols].astype(np.float32)
+        wt = plan.weight if f.ndim == 3 else plan.weight[..., None]
+        upper -= lower
+        upper *= wt
+        lower += upper
+    if out_dtype == "input" and f.dtype != np.float32:
+        info = np.iinfo(f.dtype)
+        return np.clip(np.rint(lower), info.min, info.max).astype(f.dtype)
+    return lower
+
+
+def composite(
+    frames,
+    positions,
+    target,
+    *,
+    object_position=None,
+    mode: str = "interpolate",
+    out_dtype="float32",
+) -> np.ndarray:
+    """Composite ``frames`` (Z, H, W[, C]) at per-pixel focus ``target`` (H, W); see
+    :func:`bracket` and :func:`composite_from_plan`."""
+    f = np.asarray(frames)
+    if f.ndim not in (3, 4) or f.shape[0] != np.asarray(positions).size:
+        raise StackError(
+            f"frames shape {f.shape} needs one position per slice, got {np.asarray(positions).size}"
+        )
+    plan = bracket(positions, target, object_position=object_position, mode=mode)
+    return composite_from_plan(f, plan, out_dtype=out_dtype)

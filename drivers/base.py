@@ -276,3 +276,105 @@ class FocusActuator(_Device):
 
     @abstractmethod
     def _move_to(self, position_dpt: float, timeout_s: float) -> float: ...
+
+
+class TableCalibration:
+    """Device focus units <-> dioptres by linear interpolation in a monotonic table.
+
+    For lenses whose position is in device units (V4L2 ``focus_absolute``, motor steps): measure a few
+    (units, dpt) pairs, e.g. by focusing on targets at known distances, and interpolate between them.
+    Positions outside the table raise FocusRangeError: extrapolating a lens curve is a guess.
+    """
+
+    def __init__(self, units, dpt, *, name: str = "calibration"):
+        u = np.asarray(units, dtype=np.float64)
+        p = np.asarray(dpt, dtype=np.float64)
+        if u.ndim != 1 or u.shape != p.shape or u.size < 2:
+            raise ValueError(f"{name}: needs >= 2 (units, dpt) pairs of equal length")
+        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(p))) or np.any(p < 0):
+            raise ValueError(f"{name}: units and dioptres must be finite, dioptres >= 0")
+        order = np.argsort(u)
+        u, p = u[order], p[order]
+        dp = np.diff(p)
+        if np.any(np.diff(u) <= 0) or not (np.all(dp > 0) or np.all(dp < 0)):
+            raise ValueError(
+                f"{name}: the table must be strictly monotonic (one dioptre value per unit value)"
+            )
+        self.name = name
+        self.units = u
+        self.dpt = p
+        self._rising = bool(dp[0] > 0)
+
+    @classmethod
+    def from_mapping(cls, data: dict[str, Any], *, name: str = "calibration") -> TableCalibration:
+        """From ``{"units": [...], "dpt": [...]}`` (or ``{"points": [[units, dpt], ...]}``)."""
+        if "points" in data:
+            pts = np.asarray(data["points"], dtype=np.float64)
+            return cls(pts[:, 0], pts[:, 1], name=name)
+        return cls(data["units"], data["dpt"], name=name)
+
+    @property
+    def focus_range(self) -> FocusRange:
+        return FocusRange(float(self.dpt.max()), float(self.dpt.min()))
+
+    def to_dpt(self, units: float) -> float:
+        return float(np.interp(units, self.units, self.dpt))
+
+    def to_units(self, dpt: float) -> float:
+        self.focus_range.check(dpt, device=self.name)
+        if self._rising:
+            return float(np.interp(dpt, self.dpt, self.units))
+        return float(np.interp(dpt, self.dpt[::-1], self.units[::-1]))
+
+
+class RailGeometry:
+    """A focus rail (or motorised focus) as a travel in mm <-> plane of focus in dioptres.
+
+    ``mode="rail"``: the rail carries the whole camera, focused at a fixed ``focus_distance_mm`` in front
+    of the lens. At rail position ``z`` mm (positive = towards the subject) the plane of focus lies
+    ``focus_distance_mm + z`` from where the lens is at z = 0, so P = 1000 / (focus_distance_mm + z),
+    in dioptres measured from the rail-zero position (the magnification also changes: alignment must
+    handle scale, as it does for focus breathing).
+
+    ``mode="sensor"``: the motor moves the lens against the sensor (z = extension beyond infinity focus,
+    mm); thin lens: S = f + z, P = 1000 (1/f - 1/S).
+    """
+
+    def __init__(self, *, travel_mm: tuple[float, float], mode: str = "rail",
+                 focus_distance_mm: float | None = None, focal_length_mm: float | None = None):
+        lo, hi = (float(v) for v in travel_mm)
+        if not lo < hi:
+            raise ValueError(f"travel_mm must be (min, max) with min < max, got {travel_mm}")
+        if mode == "rail":
+            if not focus_distance_mm or focus_distance_mm <= 0:
+                raise ValueError("rail geometry needs focus_distance_mm > 0 (lens to plane of focus)")
+            if focus_distance_mm + lo <= 0:
+                raise ValueError("rail travel would put the plane of focus behind the lens")
+        elif mode == "sensor":
+            if not focal_length_mm or focal_length_mm <= 0 or lo < 0:
+                raise ValueError("sensor geometry needs focal_length_mm > 0 and travel_mm >= 0")
+        else:
+            raise ValueError(f"mode must be 'rail' or 'sensor', got {mode!r}")
+        self.mode = mode
+        self.travel_mm = (lo, hi)
+        self.focus_distance_mm = focus_distance_mm
+        self.focal_length_mm = focal_length_mm
+
+    def to_dpt(self, z_mm: float) -> float:
+        if self.mode == "rail":
+            return 1000.0 / (self.focus_distance_mm + z_mm)
+        f = self.focal_length_mm
+        return 1000.0 * z_mm / (f * (f + z_mm))
+
+    def to_mm(self, dpt: float) -> float:
+        self.focus_range.check(dpt, device="rail geometry")
+        if self.mode == "rail":
+            return 1000.0 / dpt - self.focus_distance_mm
+        f = self.focal_length_mm
+        # P = 1000 (1/f - 1/S), S = f + z  ->  z = f^2 P / (1000 - f P)
+        return f * f * dpt / (1000.0 - f * dpt)
+
+    @property
+    def focus_range(self) -> FocusRange:
+        a, b = self.to_dpt(self.travel_mm[0]), self.to_dpt(self.travel_mm[1])
+        return FocusRange(max(a, b), min(a, b))

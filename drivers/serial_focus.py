@@ -1,0 +1,433 @@
+"""Serial focus motors and macro rails: grbl 1.1 G-code controllers and Sangaboard/OpenFlexure boards.
+
+The port is opened with ``serial.serial_for_url(port)``, so a real port (``/dev/ttyUSB0``), ``loop://``
+or the simulated firmware (``simfw://NAME``, :mod:`focusd.drivers.sim.firmware`) run the same code.
+
+* grbl: wait for the ``Grbl 1.1`` banner (Arduinos reset when the port opens), ``$H`` homing (or ``$X``
+  unlock) out of the start-up Alarm, absolute moves ``G90 G1 Z.. F..`` answered by ``ok``/``error:N``,
+  then ``?`` status polling until ``Idle`` at the target; ``ALARM:N`` or an ``Alarm`` state is an error.
+* Sangaboard: banner ``Sangaboard Firmware ...`` (or ``version``), relative moves ``mrz N`` answered by
+  ``done`` when finished, ``p?`` for the position (steps).
+
+Native units are mm (grbl Z) or steps (Sangaboard). A :class:`~focusd.drivers.base.TableCalibration`
+(units -> dpt) or :class:`~focusd.drivers.base.RailGeometry` (mm -> dpt through the optics) maps them
+to dioptres. Every move approaches its target from the same side (``backlash`` overshoot first), waits
+``settle_s`` after arriving, times out with :class:`DriverTimeout`, and survives one dropped port by
+reconnecting (re-homing grbl, whose position a reset loses) and retrying.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from collections.abc import Callable
+from typing import Any
+
+from focusd.drivers.base import FocusActuator, FocusRange, RailGeometry, TableCalibration
+from focusd.drivers.errors import DriverError, DriverTimeout
+
+GRBL_ERRORS = {
+    1: "G-code words consist of a letter and a value",
+    2: "numeric value format is not valid",
+    9: "G-code locked out during alarm or jog state (home with $H or unlock with $X)",
+    15: "travel exceeds machine limits",
+    20: "unsupported or invalid G-code command",
+}
+GRBL_ALARMS = {
+    1: "hard limit triggered (a limit switch: check the rail is free and the switches)",
+    2: "soft limit: the target is outside the machine travel",
+    3: "reset while in motion (position lost: re-home)",
+    8: "homing fail: pull-off did not clear the limit switch",
+    9: "homing fail: could not find the limit switch",
+}
+_STATUS = re.compile(r"<(\w+)[|,].*?MPos:(-?[\d.]+),(-?[\d.]+),(-?[\d.]+)")
+
+
+class SerialLink:
+    """Line I/O on a pyserial port with deadlines on an injectable clock; drops garbage lines."""
+
+    def __init__(self, url: str, *, baudrate: int, name: str, clock: Callable[[], float],
+                 sleep: Callable[[float], None], poll_s: float):
+        self.url, self.baudrate, self.name = url, baudrate, name
+        self.clock, self.sleep, self.poll_s = clock, sleep, poll_s
+        self.port = None
+        self._rx = b""
+        self.garbage_lines = 0
+
+    def open(self) -> None:
+        import serial
+
+        try:
+            self.port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=0.02,
+                                              write_timeout=2.0)
+        except (serial.SerialException, OSError, ValueError) as exc:
+            raise DriverError(
+                f"{self.name}: cannot open {self.url}: {exc}; check the cable, the port name and "
+                "that you may use it (dialout group)"
+            ) from exc
+        self._rx = b""
+
+    def close(self) -> None:
+        if self.port is not None:
+            try:
+                self.port.close()
+            except Exception:  # noqa: BLE001 - closing a dead port
+                pass
+            self.port = None
+
+    def reopen(self) -> None:
+        self.close()
+        self.open()
+
+    def write(self, data: bytes) -> None:
+        self.port.write(data)
+
+    def send(self, line: str) -> None:
+        self.write(line.encode("ascii") + b"\n")
+
+    def read_line(self, deadline: float, what: str) -> str:
+        """The next printable line before ``deadline`` (clock seconds), else DriverTimeout."""
+        while True:
+            nl = self._rx.find(b"\n")
+            if nl >= 0:
+                raw, self._rx = self._rx[:nl], self._rx[nl + 1 :]
+                line = raw.strip(b"\r\x00 \t")
+                if not line:
+                    continue
+                try:
+                    text = line.decode("ascii")
+                except UnicodeDecodeError:
+                    self.garbage_lines += 1
+                    continue
+                if not text.isprintable():
+                    self.garbage_lines += 1
+                    continue
+                return text
+            chunk = self.port.read(max(1, self.port.in_waiting))
+            if chunk:
+                self._rx += chunk
+                continue
+            if self.clock() >= deadline:
+                raise DriverTimeout(
+                    f"{self.name}: no reply from {self.url} while waiting for {what}; check the "
+                    "baud rate, the cable and that the controller is powered"
+                )
+            self.sleep(self.poll_s)
+
+
+class GrblProtocol:
+    units = "mm"
+
+    def __init__(self, *, feed_mm_min: float, home: bool):
+        self.feed = feed_mm_min
+        self.home = home
+
+    def startup(self, link: SerialLink, timeout_s: float, homing_timeout_s: float) -> float:
+        deadline = link.clock() + timeout_s
+        while not link.read_line(deadline, "the grbl banner").startswith("Grbl "):
+            pass
+        state, z = self.status(link, timeout_s)
+        if state == "Alarm":
+            if self.home:
+                self.command(link, "$H", homing_timeout_s)
+            else:
+                self.command(link, "$X", timeout_s)
+            state, z = self.status(link, timeout_s)
+        return z
+
+    def command(self, link: SerialLink, line: str, timeout_s: float) -> None:
+        link.send(line)
+        deadline = link.clock() + timeout_s
+        while True:
+            reply = link.read_line(deadline, f"'ok' to {line!r}")
+            if reply == "ok":
+                return
+            if reply.startswith("error:"):
+                code = _int(reply[6:])
+                raise DriverError(
+                    f"{link.name}: grbl rejected {line!r}: {reply} "
+                    f"({GRBL_ERRORS.get(code, 'see the grbl 1.1 error codes')})"
+                )
+            if reply.startswith("ALARM:"):
+                raise DriverError(f"{link.name}: grbl {reply}: {_alarm_text(reply)}")
+            # [MSG:...], status reports and stray lines are not the answer.
+
+    def status(self, link: SerialLink, timeout_s: float) -> tuple[str, float]:
+        link.write(b"?")
+        deadline = link.clock() + timeout_s
+        while True:
+            reply = link.read_line(deadline, "a grbl status report")
+            m = _STATUS.match(reply)
+            if m:
+                return m.group(1), float(m.group(4))
+            if reply.startswith("ALARM:"):
+                raise DriverError(f"{link.name}: grbl {reply}: {_alarm_text(reply)}")
+
+    def move(self, link: SerialLink, target: float, timeout_s: float, reply_timeout_s: float) -> float:
+        self.command(link, f"G90 G1 Z{target:.4f} F{self.feed:g}", reply_timeout_s)
+        deadline = link.clock() + timeout_s
+        z, state = math.nan, "?"
+        while link.clock() < deadline:
+            state, z = self.status(link, reply_timeout_s)
+            if state == "Alarm":
+                raise DriverError(
+                    f"{link.name}: grbl went into Alarm during the move to Z{target:g} (at Z{z:g}); "
+                    "check limit switches, then home ($H)"
+                )
+            if state == "Idle" and abs(z - target) < 1e-3:
+                return z
+            link.sleep(link.poll_s)
+        raise DriverTimeout(
+            f"{link.name}: move to Z{target:g} mm not finished within {timeout_s:g} s (state {state}, "
+            f"Z{z:g}); the motor may be stalled or the feed rate too low"
+        )
+
+
+class SangaboardProtocol:
+    units = "steps"
+
+    def startup(self, link: SerialLink, timeout_s: float, homing_timeout_s: float) -> float:
+        deadline = link.clock() + timeout_s
+        try:
+            while not link.read_line(deadline, "the Sangaboard banner").startswith("Sangaboard"):
+                pass
+        except DriverTimeout:
+            # Boards on a USB-serial bridge that does not reset stay silent: ask instead.
+            link.send("version")
+            deadline = link.clock() + timeout_s
+            while not link.read_line(deadline, "a reply to 'version'").startswith("Sangaboard"):
+                pass
+        return self.position(link, timeout_s)
+
+    def position(self, link: SerialLink, timeout_s: float) -> float:
+        link.send("p?")
+        deadline = link.clock() + timeout_s
+        while True:
+            reply = link.read_line(deadline, "a reply to 'p?'")
+            parts = reply.split()
+            if len(parts) == 3 and all(_is_int(p) for p in parts):
+                return float(int(parts[2]))
+
+    def move(self, link: SerialLink, target: float, timeout_s: float, reply_timeout_s: float) -> float:
+        current = self.position(link, reply_timeout_s)
+        delta = int(round(target - current))
+        if delta:
+            link.send(f"mrz {delta}")
+            deadline = link.clock() + timeout_s
+            while True:
+                try:
+                    reply = link.read_line(deadline, f"'done' after 'mrz {delta}'")
+                except DriverTimeout as exc:
+                    raise DriverTimeout(
+                        f"{link.name}: move of {delta} steps not done within {timeout_s:g} s; the "
+                        "motor may be stalled or unpowered"
+                    ) from exc
+                if reply == "done":
+                    break
+                if reply.lower().startswith(("error", "type 'help'")):
+                    raise DriverError(f"{link.name}: Sangaboard rejected 'mrz {delta}': {reply}")
+        return self.position(link, reply_timeout_s)
+
+
+def _int(text: str) -> int | None:
+    try:
+        return int(text)
+    except ValueError:
+        return None
+
+
+def _is_int(text: str) -> bool:
+    return _int(text.lstrip("-+")) is not None
+
+
+def _alarm_text(reply: str) -> str:
+    return GRBL_ALARMS.get(_int(reply[6:]), "see the grbl 1.1 alarm codes")
+
+
+class SerialFocus(FocusActuator):
+    """A focus motor or macro rail on a serial port (``open_focus("serial", port=..., protocol=...)``).
+
+    Parameters
+    ----------
+    port : str
+        Anything ``serial.serial_for_url`` opens: ``/dev/ttyUSB0``, ``loop://``, ``simfw://NAME``.
+    protocol : "grbl" | "sangaboard"
+    calibration : TableCalibration or dict, optional
+        Native units (grbl mm / Sangaboard steps) -> dioptres.
+    rail : RailGeometry or dict, optional
+        Instead of ``calibration``: the optics of a rail (mm; Sangaboard steps via ``steps_per_mm``).
+    steps_per_mm : float, optional
+        Sangaboard: steps per mm for ``rail``; grbl: to report ``motor_steps``.
+    backlash : float
+        Overshoot (native units) so that every move ends approaching in the ``+`` direction.
+    settle_s : float
+        Wait after each move (vibration of a rail).
+    feed_mm_min : float
+        grbl feed rate.
+    home : bool
+        grbl: home with ``$H`` out of the start-up Alarm (else unlock with ``$X``).
+    clock, sleep : callables
+        Time source (seconds) and sleep, injectable so tests run on simulated time.
+    """
+
+    driver_name = "serial"
+
+    def __init__(
+        self,
+        port: str,
+        *,
+        protocol: str = "grbl",
+        calibration: TableCalibration | dict[str, Any] | None = None,
+        rail: RailGeometry | dict[str, Any] | None = None,
+        steps_per_mm: float | None = None,
+        baudrate: int = 115200,
+        backlash: float = 0.0,
+        settle_s: float = 0.1,
+        feed_mm_min: float = 200.0,
+        home: bool = True,
+        startup_timeout_s: float = 5.0,
+        reply_timeout_s: float = 2.0,
+        homing_timeout_s: float = 60.0,
+        poll_s: float = 0.02,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+    ):
+        super().__init__()
+        if protocol not in ("grbl", "sangaboard"):
+            raise ValueError(f"serial focus: protocol must be 'grbl' or 'sangaboard', got {protocol!r}")
+        if (calibration is None) == (rail is None):
+            raise ValueError(
+                "serial focus: give exactly one of calibration= (a units->dioptres table) or rail= "
+                "(rail geometry), so motor positions can be turned into dioptres"
+            )
+        if isinstance(calibration, dict):
+            calibration = TableCalibration.from_mapping(calibration, name=f"serial focus {port}")
+        if isinstance(rail, dict):
+            rail = RailGeometry(**rail)
+        if protocol == "sangaboard" and rail is not None and not steps_per_mm:
+            raise ValueError("serial focus: a Sangaboard with rail geometry needs steps_per_mm")
+        if backlash < 0 or settle_s < 0:
+            raise ValueError("serial focus: backlash and settle_s must be >= 0")
+        self.port = port
+        self.protocol_name = protocol
+        self._calibration = calibration
+        self._rail = rail
+        self._steps_per_mm = steps_per_mm
+        self._backlash = float(backlash)
+        self._settle_s = float(settle_s)
+        self._timeouts = (startup_timeout_s, reply_timeout_s, homing_timeout_s)
+        self._clock, self._sleep = clock, sleep
+        self._link = SerialLink(port, baudrate=baudrate, name=self.name, clock=clock, sleep=sleep,
+                                poll_s=poll_s)
+        self._protocol = (GrblProtocol(feed_mm_min=feed_mm_min, home=home) if protocol == "grbl"
+                          else SangaboardProtocol())
+        self._native: float | None = None
+        #: Moves made (native target, native reached), backlash overshoots included.
+        self.moves: list[tuple[float, float]] = []
+        self.reconnects = 0
+
+    @property
+    def name(self) -> str:
+        return f"{getattr(self, 'protocol_name', 'serial')} focus on {getattr(self, 'port', '?')}"
+
+    # -- mapping
+    def _to_dpt(self, native: float) -> float:
+        if self._calibration is not None:
+            return self._calibration.to_dpt(native)
+        mm = native / self._steps_per_mm if self._protocol.units == "steps" else native
+        return self._rail.to_dpt(mm)
+
+    def _to_native(self, dpt: float) -> float:
+        if self._calibration is not None:
+            return self._calibration.to_units(dpt)
+        mm = self._rail.to_mm(dpt)
+        return mm * self._steps_per_mm if self._protocol.units == "steps" else mm
+
+    def _native_min(self) -> float:
+        if self._calibration is not None:
+            return float(self._calibration.units[0])
+        lo = self._rail.travel_mm[0]
+        return lo * self._steps_per_mm if self._protocol.units == "steps" else lo
+
+    @property
+    def focus_range(self) -> FocusRange:
+        return (self._calibration or self._rail).focus_range
+
+    @property
+    def position_dpt(self) -> float | None:
+        return None if self._native is None else self._to_dpt(self._native)
+
+    @property
+    def position_native(self) -> float | None:
+        """Position in native units (grbl mm, Sangaboard steps)."""
+        return self._native
+
+    @property
+    def motor_steps(self) -> int | None:
+        if self._native is None:
+            return None
+        if self._protocol.units == "steps":
+            return int(round(self._native))
+        return None if self._steps_per_mm is None else int(round(self._native * self._steps_per_mm))
+
+    # -- device
+    def _open(self) -> None:
+        self._link.open()
+        try:
+            self._startup()
+        except BaseException:
+            self._link.close()
+            raise
+
+    def _startup(self) -> None:
+        startup, _, homing = self._timeouts
+        self._native = self._protocol.startup(self._link, startup, homing)
+
+    def _close(self) -> None:
+        self._link.close()
+
+    def _with_reconnect(self, operation: Callable[[], float]) -> float:
+        import serial
+
+        try:
+            return operation()
+        except (serial.SerialException, OSError) as exc:
+            if isinstance(exc, DriverError):
+                raise
+            self.reconnects += 1
+            try:
+                self._link.reopen()
+                self._startup()
+                return operation()
+            except (serial.SerialException, OSError) as again:
+                if isinstance(again, DriverError):
+                    raise
+                raise DriverError(
+                    f"{self.name}: port dropped and did not come back after one reconnect ({again}); "
+                    "check the USB cable and the controller's power"
+                ) from again
+
+    def _move_native(self, target: float, timeout_s: float) -> float:
+        _, reply, _ = self._timeouts
+        reached = self._protocol.move(self._link, target, timeout_s, reply)
+        self.moves.append((target, reached))
+        self._native = reached
+        return reached
+
+    def _move_to(self, position_dpt: float, timeout_s: float) -> float:
+        target = self._to_native(position_dpt)
+
+        def operation() -> float:
+            current = self._native
+            if self._backlash and current is not None and target < current:
+                # Approach from below: overshoot past the target, then come back up.
+                below = max(target - self._backlash, self._native_min())
+                if below < target:
+                    self._move_native(below, timeout_s)
+            return self._move_native(target, timeout_s)
+
+        self._with_reconnect(operation)
+        if self._settle_s:
+            self._sleep(self._settle_s)
+        return self.position_dpt

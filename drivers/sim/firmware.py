@@ -1,0 +1,462 @@
+"""Simulated focus-motor firmware (grbl 1.1, Sangaboard) and a pyserial URL handler for it.
+
+The firmware objects are line-oriented state machines with a motion model on an injectable clock, so a
+test can drive a "stalled motor" or a 30 s homing cycle without sleeping. They are reached through
+pyserial exactly like a real port::
+
+    fw = GrblFirmware(clock=clock.now)
+    url = register(fw)                      # "simfw://grbl-1"
+    port = serial.serial_for_url(url, timeout=0.05)
+
+(``register`` installs the handler: ``serial.protocol_handler_packages`` gets this package and the
+``simfw`` scheme resolves to :class:`Serial` below.) :func:`serve_pty` runs the same firmware behind a
+pseudo-terminal pair in a thread, for a test of the real-port path.
+
+Faults (attributes, settable at any time): ``garbage_every`` (inject a junk line before every N-th reply),
+``stall`` (moves never finish), ``alarm_on_move`` (grbl: a hard-limit ALARM:1 during the next move),
+``disconnect_after`` (the port drops after N more received lines; reopening "resets the Arduino").
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import re
+import sys
+import threading
+import time
+from collections.abc import Callable
+
+import serial
+from serial.serialutil import PortNotOpenError, SerialBase, SerialException
+
+SCHEME = "simfw"
+_HANDLER_PACKAGE = "focusd.drivers.sim"
+_REGISTRY: dict[str, Firmware] = {}
+_COUNTER = itertools.count(1)
+_GARBAGE = b"\xfe\x00~#@!\r\n"
+
+
+class Firmware:
+    """Shared machinery: output queue with release times, line assembly, faults, reset."""
+
+    kind = "firmware"
+
+    def __init__(self, *, clock: Callable[[], float] = time.monotonic, boot_s: float = 0.5,
+                 noise_lines: int = 1):
+        self.clock = clock
+        self.boot_s = boot_s
+        self.noise_lines = noise_lines
+        self.garbage_every: int | None = None
+        self.stall = False
+        self.disconnect_after: int | None = None
+        self.connected = False
+        self.resets = 0
+        #: Every line received, in order (what the driver sent).
+        self.received: list[str] = []
+        self._out: list[tuple[float, bytes]] = []
+        self._inbuf = b""
+        self._replies = 0
+        self.lock = threading.Lock()
+
+    # -- transport side
+    def connect(self) -> None:
+        """Port opened: the Arduino resets, prints boot noise and then its banner after ``boot_s``."""
+        with self.lock:
+            self.connected = True
+            self.resets += 1
+            self._out.clear()
+            self._inbuf = b""
+            self.reset_state()
+            t = self.clock()
+            for _ in range(self.noise_lines):
+                self._out.append((t, b"\x00\xf0\x8c"))  # bootloader noise, no newline
+            self._out.append((t + self.boot_s, self.banner()))
+
+    def disconnect(self) -> None:
+        with self.lock:
+            self.connected = False
+
+    def write(self, data: bytes) -> None:
+        with self.lock:
+            if not self.connected:
+                raise SerialException(f"{self.kind}: device disconnected")
+            self._inbuf += data
+            while True:
+                realtime = self.realtime_bytes()
+                hits = [i for i in (self._inbuf.find(c) for c in realtime) if i >= 0]
+                nl = self._inbuf.find(b"\n")
+                if hits and (nl < 0 or min(hits) < nl):
+                    i = min(hits)
+                    char = self._inbuf[i : i + 1]
+                    self._inbuf = self._inbuf[:i] + self._inbuf[i + 1 :]
+                    self.handle_realtime(char)
+                    continue
+                if nl < 0:
+                    break
+                line, self._inbuf = self._inbuf[:nl], self._inbuf[nl + 1 :]
+                text = line.decode("ascii", "replace").strip()
+                if not text:
+                    continue
+                self.received.append(text)
+                if self.disconnect_after is not None:
+                    self.disconnect_after -= 1
+                    if self.disconnect_after < 0:
+                        self.disconnect_after = None
+                        self.connected = False
+                        raise SerialException(f"{self.kind}: device disconnected (cable pulled)")
+                self.handle_line(text)
+
+    def read_available(self, size: int) -> bytes:
+        with self.lock:
+            if not self.connected:
+                raise SerialException(f"{self.kind}: device disconnected")
+            now = self.clock()
+            out = bytearray()
+            while self._out and self._out[0][0] <= now and len(out) < size:
+                t, chunk = self._out[0]
+                take = chunk[: size - len(out)]
+                out += take
+                rest = chunk[len(take) :]
+                if rest:
+                    self._out[0] = (t, rest)
+                else:
+                    self._out.pop(0)
+            return bytes(out)
+
+    def waiting(self) -> int:
+        with self.lock:
+            now = self.clock()
+            return sum(len(c) for t, c in self._out if t <= now)
+
+    # -- firmware side helpers
+    def reply(self, text: str, *, at: float | None = None) -> None:
+        """Queue a reply line (called with the lock held), possibly preceded by garbage."""
+        self._replies += 1
+        t = self.clock() if at is None else at
+        if self.garbage_every and self._replies % self.garbage_every == 0:
+            self._out.append((t, _GARBAGE))
+        self._out.append((t, text.encode("ascii") + b"\r\n"))
+        self._out.sort(key=lambda e: e[0])
+
+    def realtime_bytes(self) -> tuple[bytes, ...]:
+        return ()
+
+    def handle_realtime(self, char: bytes) -> None:  # pragma: no cover - grbl overrides
+        pass
+
+    def reset_state(self) -> None:
+        raise NotImplementedError
+
+    def banner(self) -> bytes:
+        raise NotImplementedError
+
+    def handle_line(self, text: str) -> None:
+        raise NotImplementedError
+
+
+class _Axis:
+    """One axis moving at constant speed from ``start`` to ``target`` from time ``t0``."""
+
+    def __init__(self, position: float = 0.0):
+        self.start = self.target = position
+        self.t0 = 0.0
+        self.speed = 1.0  # units per second
+        self.frozen_at: float | None = None
+
+    def move(self, target: float, speed: float, now: float) -> float:
+        """Start a move; returns the time it will finish."""
+        self.start = self.position(now)
+        self.target, self.speed, self.t0 = target, speed, now
+        return now + abs(target - self.start) / speed
+
+    def position(self, now: float) -> float:
+        if self.frozen_at is not None:
+            now = min(now, self.frozen_at)
+        travelled = (now - self.t0) * self.speed
+        d = self.target - self.start
+        if abs(d) <= travelled:
+            return self.target
+        return self.start + travelled * (1 if d > 0 else -1)
+
+    def moving(self, now: float) -> bool:
+        return self.position(now) != self.target
+
+
+class GrblFirmware(Firmware):
+    """grbl 1.1 (Z axis only), with homing, soft limits, alarms and ``?`` status reports.
+
+    ``max_travel_mm``: soft limit (0 .. max); ``homing=True``: starts in Alarm until ``$H`` (or ``$X``).
+    """
+
+    kind = "grbl"
+
+    def __init__(self, *, max_travel_mm: float = 50.0, homing: bool = True, homing_s: float = 3.0,
+                 **kw):
+        self.max_travel_mm = max_travel_mm
+        self.homing = homing
+        self.homing_s = homing_s
+        self.alarm_on_move = False
+        super().__init__(**kw)
+
+    def reset_state(self) -> None:
+        self.state = "Alarm" if self.homing else "Idle"
+        self.axis = _Axis(0.0)  # position is lost on reset
+        self.feed = 100.0
+        self.busy_until = 0.0
+
+    def banner(self) -> bytes:
+        text = "\r\nGrbl 1.1h ['$' for help]\r\n"
+        if self.state == "Alarm":
+            text += "[MSG:'$H'|'$X' to unlock]\r\n"
+        return text.encode()
+
+    def realtime_bytes(self) -> tuple[bytes, ...]:
+        return (b"?", b"!", b"~", b"\x18")
+
+    def status_state(self, now: float) -> str:
+        if self.state == "Alarm":
+            return "Alarm"
+        if now < self.busy_until:
+            return "Home"
+        if self.stall and self.axis.frozen_at is not None:
+            return "Run"
+        return "Run" if self.axis.moving(now) else "Idle"
+
+    def handle_realtime(self, char: bytes) -> None:
+        now = self.clock()
+        if char == b"?":
+            z = self.axis.position(now)
+            self.reply(
+                f"<{self.status_state(now)}|MPos:0.000,0.000,{z:.3f}|FS:{self.feed:.0f},0>"
+            )
+        elif char == b"\x18":
+            self.reset_state()
+            self._out.append((now, self.banner()))
+
+    def handle_line(self, text: str) -> None:
+        now = self.clock()
+        cmd = text.upper().replace(" ", "")
+        if cmd == "$X":
+            self.state = "Idle"
+            self.reply("[MSG:Caution: Unlocked]")
+            self.reply("ok")
+            return
+        if cmd == "$H":
+            done = now + self.homing_s
+            self.axis = _Axis(0.0)
+            self.state = "Idle"
+            self.busy_until = done
+            self.reply("ok", at=done)  # grbl answers $H when the cycle completes
+            return
+        if cmd.startswith("$"):
+            self.reply("ok")
+            return
+        if self.state == "Alarm":
+            self.reply("error:9")  # G-code locked out during alarm or jog state
+            return
+        m = re.fullmatch(r"(?:G90)?(?:G[01])?Z(-?[\d.]+)(?:F([\d.]+))?", cmd)
+        if not m:
+            if re.fullmatch(r"G9[01]|G21|G4P[\d.]+", cmd):
+                self.reply("ok")
+            else:
+                self.reply("error:20")  # unsupported or invalid g-code command
+            return
+        z = float(m.group(1))
+        if m.group(2):
+            self.feed = float(m.group(2))
+        if not 0.0 <= z <= self.max_travel_mm:
+            self.state = "Alarm"
+            self.reply("ALARM:2")  # soft limit
+            self.reply("ok")
+            return
+        finish = self.axis.move(z, self.feed / 60.0, max(now, self.busy_until))
+        self.reply("ok")
+        if self.stall:
+            self.axis.frozen_at = now + 0.5 * (finish - now)
+        if self.alarm_on_move:
+            self.alarm_on_move = False
+            at = now + 0.5 * (finish - now)
+            self.axis.frozen_at = at
+            self.state = "Alarm"
+            self.reply("ALARM:1", at=at)  # hard limit triggered
+
+
+class SangaboardFirmware(Firmware):
+    """Sangaboard / OpenFlexure motor board: ``mrz N`` / ``mr x y z`` (relative steps, "done" when
+    finished), ``p?`` ("x y z"), ``version``, ``zero``."""
+
+    kind = "sangaboard"
+
+    def __init__(self, *, steps_per_s: float = 1000.0, **kw):
+        self.steps_per_s = steps_per_s
+        super().__init__(**kw)
+
+    def reset_state(self) -> None:
+        self.axis = _Axis(0.0)
+        self.busy_until = 0.0
+
+    def banner(self) -> bytes:
+        return b"Sangaboard Firmware v0.5.1\r\n"
+
+    def handle_line(self, text: str) -> None:
+        now = self.clock()
+        parts = text.split()
+        cmd = parts[0].lower()
+        if cmd == "version":
+            self.reply("Sangaboard Firmware v0.5.1")
+        elif cmd == "p?":
+            self.reply(f"0 0 {int(round(self.axis.position(now)))}")
+        elif cmd == "zero":
+            self.axis = _Axis(0.0)
+            self.reply("done")
+        elif cmd in ("mrz", "mr") and len(parts) in (2, 4):
+            try:
+                delta = int(parts[-1])
+            except ValueError:
+                self.reply("Error: could not parse steps")
+                return
+            start_at = max(now, self.busy_until)
+            target = self.axis.position(now) + delta
+            finish = self.axis.move(target, self.steps_per_s, start_at)
+            self.busy_until = finish
+            if self.stall:
+                self.axis.frozen_at = now + 0.5 * (finish - now)
+                return  # never says done
+            self.reply("done", at=finish)
+        else:
+            self.reply(f"Type 'help' for a list of commands. Unknown command: {text}")
+
+
+# --------------------------------------------------------------------------- pyserial glue
+class Serial(SerialBase):
+    """pyserial port for ``simfw://NAME``: reads return what the firmware has released by now
+    (never blocking: the firmware clock, not the wall clock, decides when replies exist)."""
+
+    def open(self):
+        if self._port is None:
+            raise SerialException("Port must be configured before it can be used.")
+        if self.is_open:
+            raise SerialException("Port is already open.")
+        name = self.from_url(self._port)
+        if name not in _REGISTRY:
+            raise SerialException(f"{self._port}: no simulated firmware registered as {name!r}")
+        self.firmware = _REGISTRY[name]
+        self.firmware.connect()
+        self.is_open = True
+
+    def from_url(self, url: str) -> str:
+        if not url.startswith(f"{SCHEME}://"):
+            raise SerialException(f"expected a {SCHEME}:// URL, got {url!r}")
+        return url.split("://", 1)[1].split("?", 1)[0]
+
+    def close(self):
+        if self.is_open:
+            self.is_open = False
+            self.firmware.disconnect()
+
+    def _reconfigure_port(self):
+        pass
+
+    @property
+    def in_waiting(self):
+        if not self.is_open:
+            raise PortNotOpenError()
+        return self.firmware.waiting()
+
+    def read(self, size=1):
+        if not self.is_open:
+            raise PortNotOpenError()
+        return self.firmware.read_available(size)
+
+    def write(self, data):
+        if not self.is_open:
+            raise PortNotOpenError()
+        self.firmware.write(bytes(data))
+        return len(data)
+
+    def reset_input_buffer(self):
+        if not self.is_open:
+            raise PortNotOpenError()
+        with self.firmware.lock:
+            now = self.firmware.clock()
+            self.firmware._out = [(t, c) for t, c in self.firmware._out if t > now]
+
+    def reset_output_buffer(self):
+        pass
+
+    def flush(self):
+        pass
+
+
+def _install_handler() -> None:
+    # pyserial imports "<package>.protocol_<scheme>"; point that name at this module.
+    sys.modules.setdefault(f"{_HANDLER_PACKAGE}.protocol_{SCHEME}", sys.modules[__name__])
+    if _HANDLER_PACKAGE not in serial.protocol_handler_packages:
+        serial.protocol_handler_packages.append(_HANDLER_PACKAGE)
+
+
+def register(firmware: Firmware, name: str | None = None) -> str:
+    """Make ``firmware`` reachable as ``simfw://NAME``; returns the URL."""
+    _install_handler()
+    name = name or f"{firmware.kind}-{next(_COUNTER)}"
+    _REGISTRY[name] = firmware
+    return f"{SCHEME}://{name}"
+
+
+def unregister(url_or_name: str) -> None:
+    _REGISTRY.pop(url_or_name.split("://", 1)[-1], None)
+
+
+def serve_pty(firmware: Firmware) -> tuple[str, Callable[[], None]]:
+    """Run ``firmware`` behind a pseudo-terminal pair in a thread; returns (slave path, stop).
+
+    The driver opens the slave path like a real serial port. The firmware thread copies bytes both
+    ways; replies are written when the firmware clock releases them.
+    """
+    import termios
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    attrs = termios.tcgetattr(slave)
+    attrs[3] &= ~termios.ECHO
+    termios.tcsetattr(slave, termios.TCSANOW, attrs)
+    path = os.ttyname(slave)
+    stop = threading.Event()
+    firmware.connect()
+
+    def pump():
+        import select
+
+        while not stop.is_set():
+            ready, _, _ = select.select([master], [], [], 0.005)
+            if ready:
+                try:
+                    data = os.read(master, 1024)
+                except OSError:
+                    break
+                try:
+                    firmware.write(data)
+                except SerialException:
+                    break
+            try:
+                out = firmware.read_available(4096)
+            except SerialException:
+                break
+            if out:
+                os.write(master, out)
+
+    thread = threading.Thread(target=pump, name=f"sim-{firmware.kind}-pty", daemon=True)
+    thread.start()
+
+    def shutdown():
+        stop.set()
+        thread.join(timeout=2)
+        for fd in (master, slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    return path, shutdown

@@ -1,0 +1,240 @@
+"""Serial focus (grbl, Sangaboard) against the simulated firmware, on simulated time.
+
+The firmware and the driver share one fake clock whose ``sleep`` advances time, so stalls, homing and
+timeouts take no real time. One test per protocol also runs over a real pseudo-terminal pair.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from focusd.daemon.sweep import plan_sweep, run_sweep
+from focusd.drivers import open_focus
+from focusd.drivers.base import RailGeometry, TableCalibration
+from focusd.drivers.errors import DriverError, DriverTimeout, FocusRangeError, SweepAborted
+from focusd.drivers.serial_focus import SerialFocus
+from focusd.drivers.sim.camera import SimCamera
+from focusd.drivers.sim.firmware import GrblFirmware, SangaboardFirmware, register, serve_pty
+
+# grbl: 0..20 mm of a motorised focus <-> 0..5 dpt; Sangaboard: 0..5000 steps <-> 0..5 dpt.
+GRBL_CAL = {"units": [0.0, 20.0], "dpt": [0.0, 5.0]}
+SANGA_CAL = {"units": [0, 5000], "dpt": [0.0, 5.0]}
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 1000.0
+        self.slept = 0.0
+
+    def now(self) -> float:
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += s
+        self.slept += s
+
+
+@pytest.fixture
+def clock():
+    return FakeClock()
+
+
+def grbl(clock, **fw_kw):
+    fw = GrblFirmware(clock=clock.now, **fw_kw)
+    return fw, register(fw)
+
+
+def sanga(clock, **fw_kw):
+    fw = SangaboardFirmware(clock=clock.now, **fw_kw)
+    return fw, register(fw)
+
+
+def focus(url, clock, protocol="grbl", **kw):
+    kw.setdefault("calibration", GRBL_CAL if protocol == "grbl" else SANGA_CAL)
+    return open_focus("serial", port=url, protocol=protocol, clock=clock.now, sleep=clock.sleep, **kw)
+
+
+# ------------------------------------------------------------------------------ grbl
+def test_grbl_waits_for_banner_homes_and_moves_to_dioptres(clock):
+    fw, url = grbl(clock, boot_s=1.5, homing_s=4.0)
+    with focus(url, clock, backlash=0.5, settle_s=0.2) as rail:
+        assert fw.received[:1] == ["$H"]  # start-up Alarm -> home
+        assert clock.t - 1000.0 >= 1.5 + 4.0  # waited for the banner and the homing cycle
+        assert rail.move_to(2.5) == pytest.approx(2.5)
+        assert fw.axis.position(clock.now()) == pytest.approx(10.0)
+        assert "G90 G1 Z10.0000 F200" in fw.received
+        # Moving down approaches from below: overshoot by the backlash, then up.
+        rail.move_to(1.25)
+        assert rail.moves[-2:] == [(pytest.approx(4.5), pytest.approx(4.5)),
+                                   (pytest.approx(5.0), pytest.approx(5.0))]
+        assert rail.position_dpt == pytest.approx(1.25)
+        assert rail.focus_range.near_dpt == 5.0
+        with pytest.raises(FocusRangeError, match="grbl focus on simfw"):
+            rail.move_to(6.0)
+
+
+def test_grbl_unlocks_without_homing_and_reports_motor_steps(clock):
+    fw, url = grbl(clock)
+    with focus(url, clock, home=False, steps_per_mm=80) as rail:
+        assert "$X" in fw.received and "$H" not in fw.received
+        rail.move_to(1.0)
+        assert rail.motor_steps == 4.0 * 80
+
+
+def test_grbl_survives_garbage_lines(clock):
+    fw, url = grbl(clock)
+    fw.garbage_every = 2
+    with focus(url, clock) as rail:
+        for p in (0.5, 3.0, 4.5):
+            assert rail.move_to(p) == pytest.approx(p)
+        assert rail._link.garbage_lines > 3
+
+
+def test_grbl_stalled_motor_times_out_with_a_clear_error(clock):
+    fw, url = grbl(clock)
+    with focus(url, clock) as rail:
+        fw.stall = True
+        start = clock.t
+        with pytest.raises(DriverTimeout, match=r"not finished within 3 s.*stalled"):
+            rail.move_to(4.0, timeout_s=3.0)
+        assert clock.t - start == pytest.approx(3.0, abs=0.1)  # simulated seconds, not real ones
+
+
+def test_grbl_alarm_mid_move_is_an_error_naming_the_alarm(clock):
+    fw, url = grbl(clock)
+    with focus(url, clock) as rail:
+        fw.alarm_on_move = True
+        with pytest.raises(DriverError, match="Alarm|ALARM:1"):
+            rail.move_to(4.0)
+
+
+def test_grbl_soft_limit_and_rejected_gcode(clock):
+    fw, url = grbl(clock, max_travel_mm=10.0)
+    with focus(url, clock) as rail:
+        with pytest.raises(DriverError, match="ALARM:2.*soft limit"):
+            rail.move_to(4.0)  # 16 mm > 10 mm travel
+
+
+def test_grbl_reconnects_once_after_a_dropped_port_and_rehomes(clock):
+    fw, url = grbl(clock)
+    with focus(url, clock) as rail:
+        rail.move_to(1.0)
+        fw.disconnect_after = 0  # the next line kills the port
+        assert rail.move_to(2.0) == pytest.approx(2.0)
+        assert rail.reconnects == 1 and fw.resets == 2
+        assert fw.received.count("$H") == 2  # a reset loses grbl's position: home again
+
+
+def test_grbl_missing_banner_times_out(clock):
+    fw, url = grbl(clock, boot_s=100.0)
+    with pytest.raises(DriverTimeout, match="grbl banner"):
+        focus(url, clock)
+
+
+# ------------------------------------------------------------------------ sangaboard
+def test_sangaboard_moves_in_steps_and_waits_for_done(clock):
+    fw, url = sanga(clock, steps_per_s=500.0)
+    with focus(url, clock, "sangaboard", settle_s=0.0) as stage:
+        t0 = clock.t
+        assert stage.move_to(4.0) == pytest.approx(4.0)
+        assert stage.motor_steps == 4000
+        assert "mrz 4000" in fw.received
+        assert clock.t - t0 >= 8.0  # 4000 steps at 500 steps/s on the firmware clock
+        stage.move_to(1.0)
+        assert "mrz -3000" in fw.received
+
+
+def test_sangaboard_garbage_stall_and_disconnect(clock):
+    fw, url = sanga(clock)
+    fw.garbage_every = 3
+    with focus(url, clock, "sangaboard", backlash=100) as stage:
+        stage.move_to(3.0)
+        stage.move_to(2.0)  # down: overshoot to 1900 steps, then up to 2000
+        assert [t for t, _ in stage.moves[-2:]] == [1900, 2000]
+        fw.disconnect_after = 1
+        assert stage.move_to(2.5) == pytest.approx(2.5)
+        assert stage.reconnects == 1
+        fw.stall = True
+        with pytest.raises(DriverTimeout, match="not done within 2 s"):
+            stage.move_to(4.0, timeout_s=2.0)
+
+
+def test_rail_geometry_maps_mm_through_the_optics(clock):
+    fw, url = sanga(clock)
+    rail = RailGeometry(mode="rail", travel_mm=(0.0, 50.0), focus_distance_mm=200.0)
+    assert rail.focus_range.near_dpt == pytest.approx(5.0)
+    assert rail.focus_range.far_dpt == pytest.approx(4.0)
+    with focus(url, clock, "sangaboard", calibration=None, rail=rail, steps_per_mm=100) as stage:
+        stage.move_to(4.5)
+        # 1000/4.5 - 200 = 22.22 mm = 2222 steps
+        assert stage.motor_steps == 2222
+    sensor = RailGeometry(mode="sensor", travel_mm=(0.0, 0.3), focal_length_mm=4.74)
+    assert sensor.to_dpt(sensor.to_mm(7.0)) == pytest.approx(7.0)
+
+
+def test_table_calibration_rejects_non_monotonic_tables():
+    with pytest.raises(ValueError, match="monotonic"):
+        TableCalibration([0, 1, 2], [0, 2, 1])
+    cal = TableCalibration([0, 100, 300], [10.0, 5.0, 0.0])
+    assert cal.to_units(2.5) == pytest.approx(200.0)
+    assert cal.to_dpt(50) == pytest.approx(7.5)
+
+
+def test_constructor_needs_a_mapping():
+    with pytest.raises(ValueError, match="calibration= .* or rail="):
+        SerialFocus("loop://")
+
+
+# ------------------------------------------------------------- sweep with a paired motor
+def test_sweep_with_sim_camera_following_the_motor_records_steps(clock):
+    fw, url = sanga(clock)
+    with focus(url, clock, "sangaboard") as stage:
+        cam = SimCamera(render=lambda p: np.full((8, 8, 3), int(p * 40), np.uint8), size=(8, 8),
+                        lens_follows=stage).open()
+        plan = plan_sweep(cam.focus_range, slices=6, near_dpt=5.0, far_dpt=0.0)
+        stack = run_sweep(cam, plan, focus=stage)
+        assert stack.lens_positions_dpt() == pytest.approx(np.linspace(0, 5, 6))
+        assert [f.motor_steps for f in stack.info] == [0, 1000, 2000, 3000, 4000, 5000]
+        assert [int(stack.frames[i, 0, 0, 0]) for i in range(6)] == [0, 40, 80, 120, 160, 200]
+
+
+def test_disconnect_for_good_mid_sweep_aborts_with_partial_stack(clock):
+    fw, url = grbl(clock)
+    with focus(url, clock) as rail:
+        cam = SimCamera(render=lambda p: np.full((8, 8, 3), 1, np.uint8), size=(8, 8),
+                        lens_follows=rail).open()
+        plan = plan_sweep(cam.focus_range, slices=5)
+        fw.disconnect_after = 2  # drop after two moves...
+        original_connect = fw.connect
+
+        def dead_connect():  # ...and never come back
+            original_connect()
+            fw.connected = False
+
+        fw.connect = dead_connect
+        with pytest.raises(SweepAborted) as info:
+            run_sweep(cam, plan, focus=rail)
+        assert "did not come back" in str(info.value) or "disconnected" in str(info.value)
+        assert info.value.stack is not None and info.value.stack.partial
+        assert 0 < len(info.value.stack) < 5
+
+
+# ---------------------------------------------------------------------- pseudo-terminal
+@pytest.mark.parametrize("protocol", ["grbl", "sangaboard"])
+def test_real_port_path_over_a_pty(protocol):
+    fw = (GrblFirmware(boot_s=0.05, homing_s=0.05) if protocol == "grbl"
+          else SangaboardFirmware(boot_s=0.05, steps_per_s=1e6))
+    path, stop = serve_pty(fw)
+    try:
+        cal = GRBL_CAL if protocol == "grbl" else SANGA_CAL
+        start = time.monotonic()
+        # The port was opened (and the banner queued) before the driver connects: no reset on open.
+        with SerialFocus(path, protocol=protocol, calibration=cal, settle_s=0.0,
+                         feed_mm_min=60000.0, startup_timeout_s=0.3).open() as dev:
+            assert dev.move_to(2.0) == pytest.approx(2.0)
+        assert time.monotonic() - start < 5.0
+    finally:
+        stop()

@@ -1,0 +1,635 @@
+"""The high-level pipeline: stack in, halo-free composite out.
+
+One entry point for ``focusd composite`` and the daemon::
+
+    result = composite_stack(frames, lens_positions_dpt, focal_length_mm=..., f_number=...,
+                             pixel_pitch_mm=..., mode="allfocus")
+
+and a cached form for re-compositing one stack with new depth-of-field requests quickly
+(alignment and depth are computed once)::
+
+    prepared = PreparedStack(frames, lens_positions_dpt, focal_length_mm=..., ...)
+    sharp = prepared.composite(mode="allfocus")
+    shallow = prepared.composite(mode="reduced", focus_dpt=1.2, f_number_virtual=1.0)
+
+Stages: align (engineer B's :func:`focusd.pipeline.align.align_stack`) -> depth from focus
+(:func:`focusd.pipeline.depth.depth_from_focus`) -> requested defocus ``C*`` and preliminary
+sensor map (Eqs. 2-3 or the flip form) -> halo-free sensor map (Eq. 4,
+:mod:`focusd.pipeline.halo`) -> compositing (section 3.3).
+
+Units. With full optics (focal length, f-number, pixel pitch, lens positions) maps are sensor
+distances in mm and the halo bound is physical. Without them the pipeline works in
+fractional slice-index units (slices sorted by focus): the halo bound comes from the blur
+growth per slice measured on the stack (:func:`focusd.pipeline.halo.estimate_blur_per_step`);
+all-in-focus and the flip form (``k``) work, Eq. 2 with ``f_number_virtual`` needs the optics.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from focusd.pipeline import composite as compositing
+from focusd.pipeline import defocus, halo, optics
+from focusd.pipeline.errors import MissingOpticsError, StackError
+
+__all__ = ["PIPELINE_VERSION", "PRESETS", "CompositeResult", "PreparedStack", "composite_stack"]
+
+PIPELINE_VERSION = "focusd-pipeline/1"
+
+#: Processing presets. ``depth_scale``: resolution factor for depth from focus;
+#: ``halo``: whether halo correction runs by default; ``halo_metric``: pixel metric of Eq. 4.
+PRESETS: dict[str, dict[str, Any]] = {
+    "preview": {"depth_scale": 0.5, "halo": False, "halo_metric": "chessboard", "align_size": 256},
+    "balanced": {"depth_scale": 1.0, "halo": True, "halo_metric": "chessboard", "align_size": 512},
+    "best": {"depth_scale": 1.0, "halo": True, "halo_metric": "euclidean", "align_size": 1024},
+}
+MODES = ("allfocus", "reduced", "freeform")
+OPTICS_FLAGS = {
+    "focal_length_mm": "--focal-length-mm",
+    "f_number": "--f-number-stack",
+    "pixel_pitch_mm": "--pixel-pitch-mm",
+    "lens_positions_dpt": "--lens-positions-dpt",
+}
+
+
+@dataclass
+class CompositeResult:
+    """Everything one composite produced.
+
+    Attributes
+    ----------
+    image : (H, W, C) float32 in the frames' value scale (0..255 for uint8 frames, 0..65535
+        for uint16, linear 0..1 for float32), in the geometry of slice ``reference_index``.
+    depth_dpt : (H, W) float32 depth in dioptres (fractional sorted slice index when
+        ``units == "slice_index"``).
+    confidence : (H, W) float32 in [0, 1].
+    preliminary_map, final_map : (H, W) float64 sensor distances in mm
+        (``units == "dpt"``) or fractional sorted slice indices; ``final_map`` is halo-free
+        when halo correction ran, else equal to ``preliminary_map``.
+    requested_defocus : (H, W) float64 ``C*`` in pixels of blur radius (signed).
+    achieved_defocus : (H, W) float64 blur radius (pixels, signed) the final map gives.
+    alignment : the AlignmentResult, or None when alignment was skipped.
+    timings : seconds per stage ("align", "depth", "blur_estimate", "defocus", "halo",
+        "composite").
+    settings : JSON-able dict of everything that determined the result (for metadata).
+    reference_index : stack index of the slice whose geometry the outputs are in.
+    units : "dpt" (physical optics) or "slice_index".
+    blur_per_step : halo.BlurPerStep when measured on the stack, else None.
+    """
+
+    image: np.ndarray
+    depth_dpt: np.ndarray
+    confidence: np.ndarray
+    preliminary_map: np.ndarray
+    final_map: np.ndarray
+    requested_defocus: np.ndarray
+    achieved_defocus: np.ndarray
+    alignment: Any
+    timings: dict[str, float]
+    settings: dict[str, Any]
+    reference_index: int
+    units: str
+    blur_per_step: halo.BlurPerStep | None = None
+    depth: Any = field(default=None, repr=False)
+
+
+def _frames_and_optics(stack, lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm):
+    """Accept a FocalStack (its optics fill in what the caller did not give) or an array."""
+    color = None
+    if hasattr(stack, "frames") and hasattr(stack, "camera"):
+        cam = stack.camera
+        if lens_positions_dpt is None:
+            lens_positions_dpt = stack.lens_positions_dpt()
+        focal_length_mm = focal_length_mm if focal_length_mm is not None else cam.focal_length_mm
+        pixel_pitch_mm = pixel_pitch_mm if pixel_pitch_mm is not None else cam.pixel_pitch_mm
+        if f_number is None:
+            f_number = cam.f_number
+            if f_number is None and (fn := stack.f_numbers()) is not None:
+                f_number = float(np.max(fn))
+        color = stack.color
+        frames = stack.frames
+    else:
+        frames = np.asarray(stack)
+    if frames.ndim == 3:
+        frames = frames[..., None]
+    if frames.ndim != 4 or frames.shape[0] < 1:
+        raise StackError(f"frames must be (Z, H, W[, C]) with Z >= 1, got shape {frames.shape}")
+    if frames.dtype not in (np.uint8, np.uint16, np.float32):
+        raise StackError(f"frames dtype {frames.dtype} unsupported: use uint8, uint16 or float32")
+    if lens_positions_dpt is not None:
+        lens_positions_dpt = np.asarray(lens_positions_dpt, dtype=np.float64).reshape(-1)
+        if lens_positions_dpt.size != frames.shape[0]:
+            raise StackError(
+                f"lens_positions_dpt has {lens_positions_dpt.size} values for "
+                f"{frames.shape[0]} slices: give one per slice ({OPTICS_FLAGS['lens_positions_dpt']})"
+            )
+        optics.sorted_lens_positions(lens_positions_dpt)
+    for name, value in (
+        ("focal_length_mm", focal_length_mm),
+        ("f_number", f_number),
+        ("pixel_pitch_mm", pixel_pitch_mm),
+    ):
+        if value is not None and not (math.isfinite(float(value)) and float(value) > 0):
+            raise StackError(
+                f"{name} must be a positive number ({OPTICS_FLAGS[name]}), got {value!r}"
+            )
+    if color is None:
+        color = "linear" if frames.dtype == np.float32 else "srgb"
+    return frames, lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm, color
+
+
+def _resize_map(m: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    return cv2.resize(
+        np.ascontiguousarray(m, dtype=np.float32),
+        (shape[1], shape[0]),
+        interpolation=cv2.INTER_LINEAR,
+    )
+
+
+class PreparedStack:
+    """A stack aligned and measured once, ready for any number of composites.
+
+    Parameters
+    ----------
+    stack : (Z, H, W[, C]) uint8/uint16/float32 array or a FocalStack
+    lens_positions_dpt : (Z,) float, optional (taken from a FocalStack when omitted)
+    focal_length_mm, f_number, pixel_pitch_mm : float, optional
+        The stack's optics (``f_number`` is the stack's, not the virtual camera's).
+    align : "auto" | "none" | an alignment model name | "calibration"
+        "calibration" needs ``calibration`` (a ``ScaleCalibration`` or a path to one).
+    preset : "preview" | "balanced" | "best" (see :data:`PRESETS`)
+    depth_options : dict, optional
+        Extra keyword arguments for ``depth_from_focus``.
+    progress : callable(stage: str, fraction: float), optional
+        Called as stages start and finish (for a progress display).
+    """
+
+    def __init__(
+        self,
+        stack,
+        lens_positions_dpt=None,
+        *,
+        focal_length_mm: float | None = None,
+        f_number: float | None = None,
+        pixel_pitch_mm: float | None = None,
+        align: str = "auto",
+        calibration=None,
+        preset: str = "balanced",
+        depth_options: dict | None = None,
+        progress=None,
+    ):
+        if preset not in PRESETS:
+            raise StackError(f"preset must be one of {', '.join(PRESETS)}; got {preset!r}")
+        frames, positions, f_mm, n, pitch, color = _frames_and_optics(
+            stack, lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm
+        )
+        self.preset = preset
+        self._preset = PRESETS[preset]
+        self.color = color
+        self.lens_positions_dpt = positions
+        self.focal_length_mm = None if f_mm is None else float(f_mm)
+        self.f_number = None if n is None else float(n)
+        self.pixel_pitch_mm = None if pitch is None else float(pitch)
+        self.timings: dict[str, float] = {}
+        self._progress = progress or (lambda stage, fraction: None)
+        z = frames.shape[0]
+
+        self._report("align", 0.0)
+        t0 = time.perf_counter()
+        self.alignment = None
+        if align == "none" or z == 1:
+            self.frames = frames
+            ref = int(np.argmax(positions)) if positions is not None else 0
+        else:
+            self.frames, self.alignment = self._align(frames, align, calibration)
+            ref = int(self.alignment.reference_index)
+        self.reference_index = ref
+        self.align = align
+        self.timings["align"] = time.perf_counter() - t0
+
+        self._report("depth", 0.2)
+        t0 = time.perf_counter()
+        self.depth = self._depth(depth_options or {})
+        self.timings["depth"] = time.perf_counter() - t0
+        self._report("depth", 0.7)
+
+        # Sorted focus order; in slice-index units, which way is "near"?
+        if positions is not None:
+            self.order = np.argsort(positions, kind="stable")
+            self.nearest_is_high = True
+        else:
+            self.order = np.arange(z)
+            # the reference (most magnified, registration's choice) is the nearest focus
+            self.nearest_is_high = not (z > 1 and self.reference_index == 0)
+        self.rank = np.empty(z, np.float64)
+        self.rank[self.order] = np.arange(z, dtype=np.float64)
+        self.physical = all(
+            v is not None
+            for v in (positions, self.focal_length_mm, self.f_number, self.pixel_pitch_mm)
+        )
+        self.units = "dpt" if self.physical else "slice_index"
+        self.blur_per_step: halo.BlurPerStep | None = None
+        self.notes: list[str] = []
+        if self.physical:
+            f = self.focal_length_mm
+            self.slice_sensor_mm = np.asarray(optics.sensor_distance_mm(positions, f), np.float64)
+            self.object_sensor_mm = np.asarray(
+                optics.sensor_distance_mm(self.depth.depth_dpt.astype(np.float64), f)
+            )
+        if not self.nearest_is_high:
+            self.notes.append("no lens positions: slice 0 taken as the nearest focus (alignment)")
+
+    # ---- stages -----------------------------------------------------------------------
+    def _report(self, stage: str, fraction: float) -> None:
+        self._progress(stage, fraction)
+
+    def _align(self, frames, align, calibration):
+        from focusd.pipeline import align as aligning
+
+        kwargs: dict[str, Any] = {
+            "focal_length_mm": self.focal_length_mm,
+            "pixel_pitch_mm": self.pixel_pitch_mm,
+            "max_size": int(self._preset["align_size"]),
+        }
+        if align == "calibration":
+            if calibration is None:
+                raise StackError(
+                    "align='calibration' needs a calibration file (--align calibration FILE)"
+                )
+            if not isinstance(calibration, aligning.ScaleCalibration):
+                calibration = aligning.load_calibration(calibration)
+            kwargs["calibration"] = calibration
+            model = "auto"
+        else:
+            model = align
+        aligned, result = aligning.align_stack(
+            frames, self.lens_positions_dpt, model=model, **kwargs
+        )
+        return aligned, result
+
+    def _depth(self, options: dict):
+        from focusd.pipeline import depth as depthing
+
+        scale = float(self._preset["depth_scale"])
+        z, h, w = self.frames.shape[:3]
+        if scale >= 1.0 or min(h, w) * scale < 32:
+            return depthing.depth_from_focus(self.frames, self.lens_positions_dpt, **options)
+        small_size = (max(1, round(w * scale)), max(1, round(h * scale)))
+        small = np.stack(
+            [cv2.resize(f, small_size, interpolation=cv2.INTER_AREA) for f in self.frames]
+        )
+        if small.ndim == 3:
+            small = small[..., None]
+        d = depthing.depth_from_focus(small, self.lens_positions_dpt, **options)
+        import dataclasses
+
+        return dataclasses.replace(
+            d,
+            depth_dpt=_resize_map(d.depth_dpt, (h, w)),
+            confidence=_resize_map(d.confidence, (h, w)),
+            index=_resize_map(d.index, (h, w)),
+            sorted_index=_resize_map(d.sorted_index, (h, w)),
+            raw_depth=_resize_map(d.raw_depth, (h, w)),
+            guide=_resize_map(d.guide, (h, w)),
+            peak_measure=_resize_map(d.peak_measure, (h, w)),
+        )
+
+    def measure_blur_per_step(self) -> halo.BlurPerStep:
+        """Blur growth per slice step measured on the stack (cached)."""
+        if self.blur_per_step is None:
+            t0 = time.perf_counter()
+            aligned_sorted_index = self.depth.sorted_index
+            # the estimator walks slices in sorted focus order
+            frames = (
+                self.frames
+                if np.all(self.order == np.arange(len(self.order)))
+                else self.frames[self.order]
+            )
+            self.blur_per_step = halo.estimate_blur_per_step(frames, aligned_sorted_index)
+            self.timings["blur_estimate"] = time.perf_counter() - t0
+        return self.blur_per_step
+
+    def _require(self, what: str, *names: str) -> None:
+        values = {
+            "focal_length_mm": self.focal_length_mm,
+            "f_number": self.f_number,
+            "pixel_pitch_mm": self.pixel_pitch_mm,
+            "lens_positions_dpt": self.lens_positions_dpt,
+        }
+        missing = [n for n in names if values[n] is None]
+        if missing:
+            flags = ", ".join(f"{OPTICS_FLAGS[m]} ({m})" for m in missing)
+            raise MissingOpticsError(
+                f"{what} needs optics the stack does not carry; supply {flags}"
+            )
+
+    # ---- compositing --------------------------------------------------------------------
+    def composite(
+        self,
+        *,
+        mode: str = "allfocus",
+        focus_dpt: float | None = None,
+        f_number_virtual: float | None = None,
+        k: float | None = None,
+        defocus_mm=None,
+        halo_correction: bool | None = None,
+        halo_order: str = "foreground",
+        halo_factor: float = 2.0,
+        halo_metric: str | None = None,
+        halo_min_confidence: float = 0.5,
+        interpolation: str = "interpolate",
+        out_dtype: str = "float32",
+    ) -> CompositeResult:
+        """Composite with a depth-of-field request.
+
+        Parameters
+        ----------
+        mode : "allfocus" | "reduced" | "freeform"
+            all-in-focus (``C* = 0``); a virtual camera focused at ``focus_dpt`` with
+            ``f_number_virtual`` (Eq. 2) or the flip factor ``k`` (section 5.1); or a given
+            defocus map ``defocus_mm`` (H, W, mm, signed).
+        halo_correction : bool, optional
+            Default from the preset (off for "preview").
+        halo_order, halo_factor, halo_metric
+            See :func:`focusd.pipeline.halo.lipschitz_envelope`; ``halo_factor`` widens the
+            assumed halo (paper: 2).
+        halo_min_confidence : float
+            Only pixels whose depth confidence reaches this value constrain their
+            neighbours; the others take the constraint from around them (their focus is
+            free to move, since a textureless pixel looks alike in every slice). This keeps
+            a spurious near depth in a textureless region from refocusing a whole disc
+            around it. 0 trusts every pixel (plain Algorithm 1 on the depth map).
+        interpolation : "interpolate" | "nearest"
+            Blend bracketing slices (section 3.3) or take the nearest slice only.
+        out_dtype : "float32" | "input"
+        """
+        if mode not in MODES:
+            raise StackError(f"mode must be one of {', '.join(MODES)}; got {mode!r}")
+        do_halo = self._preset["halo"] if halo_correction is None else bool(halo_correction)
+        metric = halo_metric or self._preset["halo_metric"]
+        timings = dict(self.timings)
+        h, w = self.frames.shape[1:3]
+
+        t0 = time.perf_counter()
+        if self.physical:
+            prelim, requested_px = self._preliminary_physical(
+                mode, focus_dpt, f_number_virtual, k, defocus_mm
+            )
+        else:
+            prelim, requested_px = self._preliminary_index(
+                mode, focus_dpt, f_number_virtual, k, defocus_mm
+            )
+        timings["defocus"] = time.perf_counter() - t0
+
+        self._report("halo", 0.75)
+        t0 = time.perf_counter()
+        final = prelim
+        slope = None
+        if do_halo and len(self.rank) > 1:
+            final, slope = self._halo(prelim, halo_order, halo_factor, metric, halo_min_confidence)
+        timings["halo"] = time.perf_counter() - t0
+
+        self._report("composite", 0.85)
+        t0 = time.perf_counter()
+        if self.physical:
+            positions, obj = self.slice_sensor_mm, self.object_sensor_mm
+        else:
+            positions, obj = self.rank, self.depth.sorted_index
+        plan = compositing.bracket(positions, final, object_position=obj, mode=interpolation)
+        image = compositing.composite_from_plan(self.frames, plan, out_dtype=out_dtype)
+        timings["composite"] = time.perf_counter() - t0
+        achieved = self._achieved_px(plan.effective_index(positions))
+        self._report("done", 1.0)
+
+        settings = {
+            "pipeline_version": PIPELINE_VERSION,
+            "mode": mode,
+            "focus_dpt": focus_dpt,
+            "f_number_virtual": f_number_virtual,
+            "k": k,
+            "halo": do_halo,
+            "halo_order": halo_order,
+            "halo_factor": halo_factor,
+            "halo_metric": metric,
+            "halo_min_confidence": halo_min_confidence,
+            "halo_slope_per_px": slope,
+            "interpolation": interpolation,
+            "preset": self.preset,
+            "units": self.units,
+            "focal_length_mm": self.focal_length_mm,
+            "f_number": self.f_number,
+            "pixel_pitch_mm": self.pixel_pitch_mm,
+            "lens_positions_dpt": None
+            if self.lens_positions_dpt is None
+            else [float(p) for p in self.lens_positions_dpt],
+            "reference_index": self.reference_index,
+            "alignment_model": None if self.alignment is None else self.alignment.model,
+            "align": self.align,
+            "blur_per_step_px": None
+            if self.blur_per_step is None
+            else self.blur_per_step.px_per_step,
+            "color": self.color,
+            "size": [int(w), int(h)],
+            "slices": int(len(self.rank)),
+            "notes": list(self.notes),
+        }
+        return CompositeResult(
+            image=image,
+            depth_dpt=self.depth.depth_dpt,
+            confidence=self.depth.confidence,
+            preliminary_map=prelim,
+            final_map=final,
+            requested_defocus=requested_px,
+            achieved_defocus=achieved,
+            alignment=self.alignment,
+            timings=timings,
+            settings=settings,
+            reference_index=self.reference_index,
+            units=self.units,
+            blur_per_step=self.blur_per_step,
+            depth=self.depth,
+        )
+
+    def _preliminary_physical(self, mode, focus_dpt, f_number_virtual, k, defocus_mm):
+        f, n, pitch = self.focal_length_mm, self.f_number, self.pixel_pitch_mm
+        depth = self.depth.depth_dpt.astype(np.float64)
+        s_hat = self.object_sensor_mm
+        if mode == "allfocus":
+            c_star = np.zeros_like(depth)
+            return s_hat.copy(), c_star
+        if mode == "freeform":
+            c_star = self._check_defocus_map(defocus_mm, depth.shape)
+            s0 = defocus.preliminary_sensor_map(depth, c_star, focal_length_mm=f, f_number=n)
+            return s0, c_star / pitch
+        focus = self._focus(focus_dpt)
+        if (f_number_virtual is None) == (k is None):
+            raise StackError(
+                "reduced mode needs exactly one of f_number_virtual (--f-number) or k (--k)"
+            )
+        if f_number_virtual is not None:
+            c_star = defocus.reduced_defocus(
+                depth, focus_dpt=focus, f_number_virtual=f_number_virtual, focal_length_mm=f
+            )
+            s0 = defocus.preliminary_sensor_map(depth, c_star, focal_length_mm=f, f_number=n)
+        else:
+            s0 = defocus.flip_sensor_map(depth, focus_dpt=focus, k=k, focal_length_mm=f)
+            c_star = defocus.achieved_defocus_mm(depth, s0, focal_length_mm=f, f_number=n)
+        return s0, c_star / pitch
+
+    def _preliminary_index(self, mode, focus_dpt, f_number_virtual, k, defocus_mm):
+        obj = self.depth.sorted_index.astype(np.float64)
+        if mode == "allfocus":
+            return obj.copy(), np.zeros_like(obj)
+        if mode == "freeform" or f_number_virtual is not None:
+            self._require(
+                f"mode={mode!r}" + (" with f_number_virtual" if mode == "reduced" else ""),
+                "focal_length_mm",
+                "f_number",
+                "pixel_pitch_mm",
+                "lens_positions_dpt",
+            )
+        if k is None:
+            raise StackError("reduced mode needs f_number_virtual (--f-number) or k (--k)")
+        self._require("reduced mode (focus_dpt)", "lens_positions_dpt")
+        focus = self._focus(focus_dpt)
+        ps = self.lens_positions_dpt[self.order]
+        focus_index = float(np.interp(focus, ps, np.arange(ps.size)))
+        t = defocus.flip_index_map(obj, focus_index=focus_index, k=k)
+        b = self.measure_blur_per_step().px_per_step if len(self.rank) > 2 else float("nan")
+        return t, (t - obj) * b
+
+    def _focus(self, focus_dpt) -> float:
+        if focus_dpt is None:
+            raise StackError(
+                "reduced mode needs a focus distance (focus_dpt, --focus-dpt or --focus-m)"
+            )
+        focus = float(focus_dpt)
+        if not math.isfinite(focus):
+            raise StackError(f"focus_dpt must be finite, got {focus_dpt!r}")
+        return focus
+
+    @staticmethod
+    def _check_defocus_map(defocus_mm, shape) -> np.ndarray:
+        if defocus_mm is None:
+            raise StackError("freeform mode needs a defocus map defocus_mm (H, W) in mm")
+        c = np.asarray(defocus_mm, dtype=np.float64)
+        if c.shape != shape or not np.all(np.isfinite(c)):
+            raise StackError(f"defocus_mm must be a finite {shape} map, got shape {c.shape}")
+        return c
+
+    def _gate(self, u0: np.ndarray, order: str, min_confidence: float) -> np.ndarray:
+        if min_confidence <= 0:
+            return u0
+        trusted = self.depth.confidence >= min_confidence
+        if not trusted.any():
+            return u0
+        # untrusted pixels become the weakest possible source for this order
+        weakest = u0.min() if order == "foreground" else u0.max()
+        return np.where(trusted, u0, weakest)
+
+    def _halo(self, prelim, order, factor, metric, min_confidence):
+        if self.physical:
+            a = optics.aperture_radius_mm(self.focal_length_mm, self.f_number)
+            slope = halo.halo_slope_limit(
+                aperture_radius_mm=a, pixel_pitch_mm=self.pixel_pitch_mm, factor=factor
+            )
+            u0 = np.log(prelim)
+            u = _envelope(self._gate(u0, order, min_confidence), slope, order, metric)
+            return np.where(u != u0, np.exp(u), prelim), slope
+        if len(self.rank) < 3:
+            self.notes.append("halo correction skipped: too few slices to measure blur growth")
+            return prelim, None
+        b = self.measure_blur_per_step().px_per_step
+        slope = halo.index_slope_limit(blur_per_step_px=max(b, 1e-3), factor=factor)
+        if not self.nearest_is_high:
+            order = "background" if order == "foreground" else "foreground"
+        return _envelope(self._gate(prelim, order, min_confidence), slope, order, metric), slope
+
+    def _achieved_px(self, effective):
+        if self.physical:
+            c = defocus.achieved_defocus_mm(
+                self.depth.depth_dpt,
+                effective,
+                focal_length_mm=self.focal_length_mm,
+                f_number=self.f_number,
+            )
+            return c / self.pixel_pitch_mm
+        b = self.blur_per_step.px_per_step if self.blur_per_step is not None else float("nan")
+        return (effective.astype(np.float64) - self.depth.sorted_index) * b
+
+
+def _envelope(u0: np.ndarray, slope: float, order: str, metric: str) -> np.ndarray:
+    if metric == "chessboard":
+        return halo.lipschitz_envelope(u0, slope, order=order, metric="chessboard", method="dilate")
+    # Euclidean: one distance transform per level, so quantise to a grid of a quarter of
+    # one pixel's allowed change, rounding outward (up for foreground) so the result still
+    # bounds the preliminary map.
+    step = slope / 4.0
+    q = np.ceil(u0 / step) if order == "foreground" else np.floor(u0 / step)
+    levels = np.unique(q).size
+    if levels > 4096:
+        return halo.lipschitz_envelope(u0, slope, order=order, metric="chessboard", method="dilate")
+    return halo.lipschitz_envelope(
+        q * step, slope, order=order, metric="euclidean", method="levels"
+    )
+
+
+def composite_stack(
+    stack,
+    lens_positions_dpt=None,
+    *,
+    focal_length_mm: float | None = None,
+    f_number: float | None = None,
+    pixel_pitch_mm: float | None = None,
+    mode: str = "allfocus",
+    focus_dpt: float | None = None,
+    f_number_virtual: float | None = None,
+    k: float | None = None,
+    defocus_mm=None,
+    halo: bool | None = None,
+    halo_order: str = "foreground",
+    halo_factor: float = 2.0,
+    halo_metric: str | None = None,
+    halo_min_confidence: float = 0.5,
+    align: str = "auto",
+    calibration=None,
+    preset: str = "balanced",
+    interpolation: str = "interpolate",
+    out_dtype: str = "float32",
+    depth_options: dict | None = None,
+    progress=None,
+) -> CompositeResult:
+    """Align, measure depth and composite in one call; see :class:`PreparedStack` and
+    :meth:`PreparedStack.composite` for the parameters. ``halo=None`` follows the preset."""
+    prepared = PreparedStack(
+        stack,
+        lens_positions_dpt,
+        focal_length_mm=focal_length_mm,
+        f_number=f_number,
+        pixel_pitch_mm=pixel_pitch_mm,
+        align=align,
+        calibration=calibration,
+        preset=preset,
+        depth_options=depth_options,
+        progress=progress,
+    )
+    return prepared.composite(
+        mode=mode,
+        focus_dpt=focus_dpt,
+        f_number_virtual=f_number_virtual,
+        k=k,
+        defocus_mm=defocus_mm,
+        halo_correction=halo,
+        halo_order=halo_order,
+        halo_factor=halo_factor,
+        halo_metric=halo_metric,
+        halo_min_confidence=halo_min_confidence,
+        interpolation=interpolation,
+        out_dtype=out_dtype,
+    )

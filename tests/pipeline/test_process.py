@@ -1,0 +1,119 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from focusd.pipeline import halo, io, optics, process
+from focusd.pipeline.errors import MissingOpticsError, StackError
+
+W, H, Z = 192, 128, 10
+F_NUMBER = 1.4
+
+
+@pytest.fixture(scope="module")
+def sim():
+    render = pytest.importorskip("focusd.drivers.sim.render")
+    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    opt = scene.SimOptics(28.0, F_NUMBER, 22.3 / W, W, H, 0.0, 2.5)
+    sc = scene.make_scene("occluder")
+    ss = render.simulate_stack(sc, opt, np.linspace(0, 2.5, Z), seed=5)
+    return render, sc, ss
+
+
+@pytest.fixture(scope="module")
+def prepared(sim):
+    _, _, ss = sim
+    return process.PreparedStack(ss.to_focal_stack())
+
+
+def _psnr(a, b):
+    return float(10 * np.log10(1 / np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2)))
+
+
+def _to_reference(img, s_from, s_ref):
+    # thin-lens breathing: an image taken at sensor distance s_from, in the reference geometry
+    m = s_from / s_ref
+    c = ((W - 1) / 2, (H - 1) / 2)
+    mat = np.array([[m, 0, (1 - m) * c[0]], [0, m, (1 - m) * c[1]]])
+    return cv2.warpAffine(
+        img,
+        mat,
+        (W, H),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+
+
+def test_allfocus_beats_every_slice_and_is_halo_free(sim, prepared):
+    _, _, ss = sim
+    truth = io.linear_to_srgb(np.clip(ss.allinfocus, 0, 1))
+    assert prepared.reference_index == ss.reference_index
+    assert prepared.units == "dpt"
+    best_slice = max(_psnr(f / 255, truth) for f in prepared.frames)
+    for halo_on in (False, True):
+        r = prepared.composite(mode="allfocus", halo_correction=halo_on)
+        assert r.image.shape == (H, W, 3) and r.image.dtype == np.float32
+        p = _psnr(r.image / 255, truth)
+        assert p > best_slice + 2.0, (halo_on, p, best_slice)
+        assert r.depth is prepared.depth  # cached, not recomputed
+    a = optics.aperture_radius_mm(28.0, F_NUMBER)
+    check = halo.halo_violations(r.final_map, aperture_radius_mm=a, pixel_pitch_mm=22.3 / W)
+    assert check.ok, check
+    assert np.any(r.final_map != r.preliminary_map)
+    json.dumps(r.settings)  # metadata-ready
+    assert r.settings["halo"] is True and r.settings["units"] == "dpt"
+    assert set(r.timings) >= {"align", "depth", "defocus", "halo", "composite"}
+
+
+def test_reduced_dof_matches_the_wide_aperture_renderer(sim, prepared):
+    render, sc, ss = sim
+    focus, n_star = 1.25, F_NUMBER / 2  # k = 1: two stops wider than the stack
+    wide = render.simulate_stack(sc, ss.optics, [focus], f_numbers=[n_star], noise=False)
+    s = lambda p: optics.sensor_distance_mm(p, 28.0)  # noqa: E731
+    truth = _to_reference(wide.frames[0], s(focus), s(2.5)).astype(np.float32) / 255
+    r = prepared.composite(mode="reduced", focus_dpt=focus, f_number_virtual=n_star)
+    k = prepared.composite(mode="reduced", focus_dpt=focus, k=1.0)
+    np.testing.assert_allclose(k.preliminary_map, r.preliminary_map, rtol=1e-12)
+    sharp = prepared.composite(mode="allfocus")
+    same_focus_slice = prepared.frames[int(np.argmin(np.abs(ss.lens_positions_dpt() - focus)))]
+    p_reduced = _psnr(r.image / 255, truth)
+    assert p_reduced > _psnr(sharp.image / 255, truth) + 1.0
+    assert p_reduced > _psnr(same_focus_slice / 255, truth) + 0.5
+    # C* is zero on the focus plane and grows with distance from it
+    assert np.all(np.sign(r.requested_defocus) == np.sign(r.depth_dpt - focus))
+
+
+def test_without_optics_works_in_slice_index_units(sim):
+    _, _, ss = sim
+    truth = io.linear_to_srgb(np.clip(ss.allinfocus, 0, 1))
+    r = process.composite_stack(ss.frames, preset="balanced")
+    assert r.units == "slice_index"
+    assert r.settings["lens_positions_dpt"] is None
+    assert r.blur_per_step is not None
+    o = ss.optics
+    s_mid = optics.sensor_distance_mm(1.25, o.focal_length_mm)
+    true_b = o.aperture_radius_mm() * s_mid * (2.5 / (Z - 1)) / 1000 / o.pixel_pitch_mm
+    assert r.blur_per_step.px_per_step == pytest.approx(true_b, rel=0.35), (r.blur_per_step, true_b)
+    assert _psnr(r.image / 255, truth) > 26
+    with pytest.raises(MissingOpticsError, match="--focal-length-mm"):
+        process.PreparedStack(ss.frames).composite(
+            mode="reduced", focus_dpt=1.0, f_number_virtual=1.0
+        )
+
+
+def test_preview_preset_and_bad_requests(sim, prepared):
+    _, _, ss = sim
+    r = process.composite_stack(ss.to_focal_stack(), preset="preview", out_dtype="input")
+    assert r.settings["halo"] is False and r.image.dtype == np.uint8
+    assert r.depth_dpt.shape == (H, W)
+    with pytest.raises(StackError, match="focus"):
+        prepared.composite(mode="reduced", f_number_virtual=1.0)
+    with pytest.raises(StackError, match="exactly one"):
+        prepared.composite(mode="reduced", focus_dpt=1.0)
+    with pytest.raises(StackError, match="mode"):
+        prepared.composite(mode="tilt")
+    with pytest.raises(StackError, match="preset"):
+        process.PreparedStack(ss.frames, preset="fast")
+    with pytest.raises(StackError, match="lens_positions_dpt"):
+        process.PreparedStack(ss.frames, [1.0, 2.0])

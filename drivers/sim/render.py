@@ -153,11 +153,12 @@ def _roi(surface: Surface, m_base: np.ndarray, view: _View, levels_used) -> tupl
     return c0, r0, c1, r1
 
 
-def _surface_rgba(surface: Surface, view: _View, u: np.ndarray, spacing_mm: float):
+def _surface_rgba(surface: Surface, view: _View, u: np.ndarray, spacing_mm: float, want_depth: bool = False, transmit: np.ndarray | None = None):
     """Premultiplied RGBA of one surface seen through lens point u, on its image ROI.
 
-    Returns ``(rgba (h, w, 4) float32, depth_mm (h, w) or scalar, (c0, r0, c1, r1))`` or None
-    when the surface is outside the image.
+    Returns ``(rgba (h, w, 4) float32, depth_mm, (c0, r0, c1, r1))`` or None when the surface is
+    outside the image or hidden (``transmit``, the light still passing, is ~0 on its box).
+    ``depth_mm`` is a scalar for fronto-parallel planes, else ``(h, w)`` (only if ``want_depth``).
     """
     m_base, w_row, zg = _homography(surface, view, u)
     levels = surface.levels
@@ -189,40 +190,61 @@ def _surface_rgba(surface: Surface, view: _View, u: np.ndarray, spacing_mm: floa
     c0, r0, c1, r1 = _roi(surface, m_base, view, used)
     if c1 <= c0 or r1 <= r0:
         return None
+    if transmit is not None and transmit[r0:r1, c0:c1].max() < 1e-5:
+        return None  # hidden behind opaque surfaces for this lens sample
     w, h = c1 - c0, r1 - r0
-    shift = np.array([[1.0, 0, c0], [0, 1.0, r0], [0, 0, 1.0]])
-    if surface.tilted:
-        cols = np.arange(c0, c1, dtype=np.float64)
-        rows = np.arange(r0, r1, dtype=np.float64)
-        denom = w_row[0] * cols[None, :] + w_row[1] * rows[:, None] + w_row[2]
-        # Where the ray runs parallel to or away from the plane it never hits it.
-        behind = denom <= 1e-12
-        depth = (zg / np.where(behind, 1.0, denom)).astype(np.float32)
-        depth[behind] = np.inf
-        lf = level_index(np.where(behind, zg, depth)).astype(np.float32)
-    else:
-        depth = surface.z0_mm
     border = cv2.BORDER_REFLECT_101 if surface.border == "mirror" else cv2.BORDER_CONSTANT
-    out = None
-    for index in range(lo, hi + 1):
+
+    def warp(index, cb, rb, ce, re):
+        # Level `index` seen on the image box [cb, ce) x [rb, re) (absolute pixel coordinates).
         lev = levels[index]
-        weight = np.clip(1.0 - np.abs(lf - index), 0.0, 1.0)
-        if np.isscalar(weight) or weight.ndim == 0:
+        to_level = np.array([[lev.scale, 0, lev.offset], [0, lev.scale, lev.offset], [0, 0, 1.0]])
+        shift = np.array([[1.0, 0, cb], [0, 1.0, rb], [0, 0, 1.0]])
+        return cv2.warpPerspective(
+            lev.image, to_level @ m_base @ shift, (ce - cb, re - rb),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=border, borderValue=0,
+        )
+
+    if not surface.tilted:
+        out = None
+        for index in range(lo, hi + 1):
+            weight = float(np.clip(1.0 - abs(lf - index), 0.0, 1.0))
             if weight <= 1e-6:
                 continue
-        elif weight.max() <= 1e-6:
+            img = warp(index, c0, r0, c1, r1)
+            out = img * np.float32(weight) if out is None else out + img * np.float32(weight)
+        return (None if out is None else (out, surface.z0_mm, (c0, r0, c1, r1)))
+
+    # Tilted: 1/z is affine in the pixel, z = zg / denom. The level varies smoothly with z, so
+    # it is interpolated from a 1-D table over denom, and each level is warped only on the box
+    # where its weight is non-zero (levels form bands across the image).
+    cols = np.arange(c0, c1, dtype=np.float32)
+    rows = np.arange(r0, r1, dtype=np.float32)
+    denom = (np.float32(w_row[0]) * cols)[None, :] + (np.float32(w_row[1]) * rows + np.float32(w_row[2]))[:, None]
+    corners = [w_row[0] * c + w_row[1] * r + w_row[2] for c in (c0, c1 - 1) for r in (r0, r1 - 1)]
+    dmin, dmax = min(corners), max(corners)
+    # Where the ray runs parallel to or away from the plane it never hits it.
+    behind = denom <= 1e-12 if dmin <= 1e-12 else None
+    table_d = np.linspace(max(dmin, 1e-9), max(dmax, 2e-9), 257)
+    lf = np.interp(denom, table_d, level_index(zg / table_d)).astype(np.float32)
+    out = np.zeros((h, w, 4), np.float32)
+    step = 8
+    coarse = lf[::step, ::step]
+    for index in range(lo, hi + 1):
+        near = np.abs(coarse - index) < 1.0 + 0.1
+        if not near.any():
             continue
-        to_level = np.array([[lev.scale, 0, lev.offset], [0, lev.scale, lev.offset], [0, 0, 1.0]])
-        m = to_level @ m_base @ shift
-        img = cv2.warpPerspective(
-            lev.image, m, (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=border, borderValue=0
-        )
-        contrib = img * (weight[:, :, None] if np.ndim(weight) else np.float32(weight))
-        out = contrib if out is None else out + contrib
-    if out is None:
-        return None
-    if surface.tilted and behind.any():
+        rr = np.flatnonzero(near.any(axis=1))
+        cc = np.flatnonzero(near.any(axis=0))
+        rb, re = max(rr[0] * step - step, 0), min(rr[-1] * step + 2 * step, h)
+        cb, ce = max(cc[0] * step - step, 0), min(cc[-1] * step + 2 * step, w)
+        weight = np.clip(1.0 - np.abs(lf[rb:re, cb:ce] - index), 0.0, 1.0)
+        out[rb:re, cb:ce] += warp(index, c0 + cb, r0 + rb, c0 + ce, r0 + re) * weight[:, :, None]
+    if behind is not None:
         out[behind] = 0.0
+    depth = zg / np.where(denom > 1e-12, denom, np.float32(np.nan)) if want_depth else None
+    if want_depth:
+        depth = np.where(np.isfinite(depth), depth, np.inf).astype(np.float32)
     return out, depth, (c0, r0, c1, r1)
 
 
@@ -233,13 +255,11 @@ def _composite(scene: Scene, view: _View, samples: np.ndarray, spacing_mm: float
     for u in samples:
         transmit = np.ones((height, width), np.float32)
         for surface in scene.surfaces:
-            got = _surface_rgba(surface, view, u, spacing_mm)
+            got = _surface_rgba(surface, view, u, spacing_mm, want_depth, transmit)
             if got is None:
                 continue
             rgba, depth, (c0, r0, c1, r1) = got
             t = transmit[r0:r1, c0:c1]
-            if t.max() < 1e-5:
-                continue
             total[r0:r1, c0:c1] += t[:, :, None] * rgba[:, :, :3]
             if want_depth:
                 # First surface along the chief ray that is at least half opaque.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -11,7 +12,7 @@ from focusd.daemon.cli import UsageError
 from focusd.daemon.sweep import plan_sweep, run_autofocus_ramp, run_sweep
 from focusd.drivers import CAMERAS, open_camera, open_focus
 from focusd.drivers.errors import SweepAborted
-from focusd.pipeline.errors import StackError
+from focusd.pipeline.errors import FocusdError, StackError
 from focusd.pipeline.stack import write_stack
 
 HELP = "capture one focus sweep (sim, picamera2, v4l2 or replay camera; optional serial focus motor)"
@@ -39,6 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="serial focus motor/rail (a port, loop://, or sim-grbl:// / sim-sangaboard://)")
     parser.add_argument("--focus-protocol", choices=("grbl", "sangaboard"), default="grbl",
                         help="serial focus protocol (default grbl)")
+    parser.add_argument("--focus-calibration", metavar="FILE",
+                        help='serial focus: JSON {"units": [...], "dpt": [...]} (grbl mm or Sangaboard '
+                             'steps -> dioptres) or {"rail": {"travel_mm": [0, 50], '
+                             '"focus_distance_mm": 200}, "steps_per_mm": 100}; simfw:// ports default '
+                             "to 2 mm (grbl) or 1000 steps (Sangaboard) per dioptre over 0..10 dpt")
     parser.add_argument("--slices", type=int, help="number of slices (default 16)")
     parser.add_argument("--max-blur-px", type=float,
                         help="instead of --slices: largest blur radius between slices, pixels")
@@ -104,9 +110,7 @@ def run(args: argparse.Namespace) -> int:
     if args.from_autofocus and (args.presweep or args.focus_port):
         raise UsageError("--from-autofocus uses the camera's own AF lens; drop --presweep/--focus-port")
 
-    focus = None
-    if args.focus_port:
-        focus = open_focus("serial", port=args.focus_port, protocol=args.focus_protocol)
+    focus = open_focus_from_args(args) if args.focus_port else None
     try:
         camera = open_camera(args.driver, **camera_options(args, focus))
         try:
@@ -121,6 +125,55 @@ def run(args: argparse.Namespace) -> int:
     span = "" if positions is None else f", {positions.min():.3g}..{positions.max():.3g} dpt"
     print(f"wrote {len(stack)} slices{span} to {stack_dir}")
     return 0
+
+
+# A simulated rail for simfw:// ports: units per dioptre over the sim lens range 0..10 dpt.
+SIM_FOCUS_CALIBRATION = {
+    "grbl": {"units": [0.0, 20.0], "dpt": [0.0, 10.0]},
+    "sangaboard": {"units": [0, 10000], "dpt": [0.0, 10.0]},
+}
+
+
+def open_focus_from_args(args: argparse.Namespace):
+    """Open the serial focus actuator named by --focus-port/--focus-protocol/--focus-calibration.
+
+    A ``simfw://NAME`` port that no test registered gets a fresh simulated firmware of that protocol
+    (fast boot and homing), so ``focusd capture --focus-port simfw://rail`` works from a shell.
+    """
+    protocol = args.focus_protocol
+    options: dict[str, Any] = {"port": args.focus_port, "protocol": protocol}
+    if args.focus_calibration:
+        try:
+            doc = json.loads(Path(args.focus_calibration).read_text())
+        except (OSError, ValueError) as exc:
+            raise UsageError(f"--focus-calibration {args.focus_calibration}: {exc}") from None
+        if "rail" in doc:
+            options["rail"] = doc["rail"]
+            if "steps_per_mm" in doc:
+                options["steps_per_mm"] = doc["steps_per_mm"]
+        else:
+            options["calibration"] = doc
+    elif args.focus_port.startswith("simfw://"):
+        options["calibration"] = SIM_FOCUS_CALIBRATION[protocol]
+    else:
+        raise UsageError("--focus-port needs --focus-calibration FILE (motor units -> dioptres)")
+    if args.focus_port.startswith("simfw://"):
+        from focusd.drivers.sim import firmware
+
+        name = args.focus_port.split("://", 1)[1]
+        if not firmware.is_registered(name):
+            fw = (firmware.GrblFirmware(boot_s=0.05, homing_s=0.05) if protocol == "grbl"
+                  else firmware.SangaboardFirmware(boot_s=0.05, steps_per_s=100000.0))
+            firmware.register(fw, name)
+        options.setdefault("settle_s", 0.0)
+        if protocol == "grbl":
+            options["feed_mm_min"] = 60000.0
+    try:
+        return open_focus("serial", **options)
+    except ValueError as exc:
+        if isinstance(exc, FocusdError):
+            raise
+        raise UsageError(f"--focus-calibration: {exc}") from None
 
 
 def _capture(camera, focus, args):

@@ -404,6 +404,10 @@ def register(firmware: Firmware, name: str | None = None) -> str:
     return f"{SCHEME}://{name}"
 
 
+def is_registered(url_or_name: str) -> bool:
+    return url_or_name.split("://", 1)[-1] in _REGISTRY
+
+
 def unregister(url_or_name: str) -> None:
     _REGISTRY.pop(url_or_name.split("://", 1)[-1], None)
 

@@ -74,3 +74,21 @@ def test_from_autofocus_keeps_scan_frames_and_fills_gaps(tmp_path):
     spacing = doc["sweep"]["plan"]["spacing_dpt"]
     assert np.max(np.diff(positions)) <= spacing + 1e-9
     assert positions[0] == pytest.approx(0.0) and positions[-1] == pytest.approx(3.0)
+
+
+@pytest.mark.parametrize("protocol", ["grbl", "sangaboard"])
+def test_focus_port_pairs_a_serial_motor_with_the_sim_camera(tmp_path, protocol):
+    out = tmp_path / protocol
+    rc = main(["capture", "-o", str(out), "--size", "32x24", "--slices", "4", "--near-dpt", "3",
+               "--focus-port", f"simfw://capture-test-{protocol}", "--focus-protocol", protocol])
+    assert rc == 0
+    doc = json.loads((out / "stack" / "stack.json").read_text())
+    positions = [f["lens_position_dpt"] for f in doc["frames"]]
+    assert positions == pytest.approx([0.0, 1.0, 2.0, 3.0])
+    if protocol == "sangaboard":  # 1000 steps per dioptre on the simulated board
+        assert [f["motor_steps"] for f in doc["frames"]] == [0, 1000, 2000, 3000]
+
+
+def test_real_focus_port_without_calibration_is_a_usage_error(tmp_path, capsys):
+    assert main(["capture", "-o", str(tmp_path / "x"), "--focus-port", "/dev/ttyUSB9"]) == 2
+    assert "--focus-calibration" in capsys.readouterr().err

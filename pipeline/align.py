@@ -1,0 +1,626 @@
+"""Alignment of focal-stack slices: focus breathing and small camera shifts.
+
+As a lens refocuses its magnification changes (the image scales with the sensor distance S,
+so slice ``i`` is scaled by ``S_i / S_j`` against slice ``j``), and a hand-held or rail-mounted
+camera also shifts a little between frames. :func:`align_stack` warps every slice into the
+geometry of a reference slice, by default the one focused nearest (largest dioptres, largest
+magnification: every other slice covers its view).
+
+How the transforms are found:
+
+* from a :class:`ScaleCalibration` (the paper's approach: per-lens-position scale factors
+  measured once on a textured scene) - no registration at all; or
+* by registration: inverse-compositional Lucas-Kanade (Baker & Matthews) on a downscaled
+  pyramid of normalised luminance, between NEIGHBOURING slices in focus order (they look
+  alike even though their blur differs), composed along the chain to the reference. When the
+  optics are known, the thin-lens breathing predicts each pair's scale and seeds the fit.
+
+``model="auto"`` fits the models none < translation < scale+translation < similarity < affine
+in turn and keeps the simplest one that no more complex model beats by a clear margin of
+residual. Transforms are 2x3 matrices mapping reference pixel coordinates to slice pixel
+coordinates (pixel centres at integer coordinates), so ``cv2.warpAffine(slice, M,
+flags=WARP_INVERSE_MAP)`` brings a slice into the reference geometry.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from focusd.pipeline.errors import StackError
+
+__all__ = [
+    "MODELS",
+    "AlignmentResult",
+    "ScaleCalibration",
+    "align_stack",
+    "fit_scale_calibration",
+    "load_calibration",
+    "predicted_scales",
+    "save_calibration",
+    "warp_slice",
+]
+
+#: Motion models in order of complexity (``"auto"`` chooses among these).
+MODELS = ("none", "translation", "scale+translation", "similarity", "affine")
+
+_CALIBRATION_FORMAT = "focusd-scale-calibration"
+
+# Gaussian pre-blur (pixels, at every pyramid level). Interpolating a warped image smooths
+# it unevenly across the frame, which biases the scale; removing the content near Nyquist
+# first keeps that bias small (measured on band-limited test images: bias 1e-4 at sigma 1,
+# 2.5e-5 at 2.5; warping both images half-way instead did not help).
+_PRE_BLUR_SIGMA = 2.5
+
+# Parameter order of the full affine increment: d = Q (x - c) / L + t, with
+# q = (Q11, Q12, Q21, Q22, t1, t2). Each model is a subspace (columns) of it.
+_BASES = {
+    "translation": np.array([[0, 0, 0, 0, 1, 0], [0, 0, 0, 0, 0, 1]], float).T,
+    "scale": np.array([[1, 0, 0, 1, 0, 0]], float).T,
+    "scale+translation": np.array(
+        [[1, 0, 0, 1, 0, 0], [0, 0, 0, 0, 1, 0], [0, 0, 0, 0, 0, 1]], float).T,
+    "similarity": np.array(
+        [[1, 0, 0, 1, 0, 0], [0, -1, 1, 0, 0, 0], [0, 0, 0, 0, 1, 0], [0, 0, 0, 0, 0, 1]],
+        float).T,
+    "affine": np.eye(6),
+}
+
+
+@dataclass(frozen=True)
+class AlignmentResult:
+    """What :func:`align_stack` did.
+
+    Attributes
+    ----------
+    model:
+        Motion model used: one of :data:`MODELS`, or ``"scale"`` when a calibration was applied.
+    transforms:
+        ``(Z, 2, 3)`` float64, in the stack's order: reference pixel coords -> slice pixel coords.
+    reference_index:
+        Index (stack order) of the slice whose geometry the output has.
+    scales:
+        ``(Z,)`` relative magnification of each slice against the reference (sqrt of the
+        transform's determinant; < 1 for slices focused farther than the reference).
+    residuals:
+        ``(Z,)`` RMS intensity residual (in units of the image's standard deviation) of each
+        slice against its predecessor in the chain after alignment; 0 for the chain start
+        and NaN when nothing was registered (calibration).
+    residual_before, residual_after:
+        RMS over the chain of the pair residuals with no motion (or the optics prediction)
+        and with the chosen model.
+    candidates:
+        Model name -> chain RMS residual for every model tried.
+    scale_source:
+        ``"registration"``, ``"optics+registration"``, ``"calibration"`` or ``"none"``.
+    chain:
+        ``(Z,)`` slice indices in the order they were chained (focus order).
+    """
+
+    model: str
+    transforms: np.ndarray
+    reference_index: int
+    scales: np.ndarray
+    residuals: np.ndarray
+    residual_before: float
+    residual_after: float
+    candidates: dict
+    scale_source: str
+    chain: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ScaleCalibration:
+    """Relative magnification of a camera-lens pair against lens position.
+
+    ``positions_dpt`` ascending (dioptres) and ``magnification`` relative to the nearest
+    calibrated position (1.0 there). Between calibrated positions the reciprocal
+    magnification is interpolated linearly in dioptres (exact for a thin lens, where
+    1/S = 1/f - P/1000); outside, it follows the least-squares line through all of them.
+    """
+
+    positions_dpt: np.ndarray
+    magnification: np.ndarray
+    residual: float = float("nan")
+    image_size: tuple[int, int] | None = None
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        pos = np.asarray(self.positions_dpt, dtype=np.float64).reshape(-1)
+        mag = np.asarray(self.magnification, dtype=np.float64).reshape(-1)
+        if pos.size < 2 or pos.shape != mag.shape:
+            raise StackError("a ScaleCalibration needs >= 2 lens positions and one "
+                             "magnification per position")
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(mag)) and np.all(mag > 0)):
+            raise StackError("ScaleCalibration positions and magnifications must be finite "
+                             "(and magnifications positive)")
+        order = np.argsort(pos)
+        pos, mag = pos[order], mag[order]
+        if np.any(np.diff(pos) <= 0):
+            raise StackError("ScaleCalibration has duplicate lens positions")
+        object.__setattr__(self, "positions_dpt", pos)
+        object.__setattr__(self, "magnification", mag)
+
+    def magnification_at(self, lens_positions_dpt) -> np.ndarray:
+        """Relative magnification at the given lens positions (dioptres), float64."""
+        p = np.asarray(lens_positions_dpt, dtype=np.float64)
+        inv = 1.0 / self.magnification
+        inside = np.interp(p, self.positions_dpt, inv)
+        slope, intercept = np.polyfit(self.positions_dpt, inv, 1)
+        outside = (p < self.positions_dpt[0]) | (p > self.positions_dpt[-1])
+        inv_at = np.where(outside, slope * p + intercept, inside)
+        return 1.0 / inv_at
+
+
+def _frames_of(stack) -> np.ndarray:
+    frames = np.asarray(getattr(stack, "frames", stack))
+    if frames.ndim not in (3, 4):
+        raise StackError(f"stack must be (Z, H, W) or (Z, H, W, C), got shape {frames.shape}")
+    if frames.shape[0] < 1:
+        raise StackError("stack has no slices")
+    if frames.dtype not in (np.uint8, np.uint16, np.float32):
+        raise StackError(f"stack dtype {frames.dtype} unsupported: use uint8, uint16 or float32")
+    if frames.ndim == 4 and frames.shape[3] > 4:
+        raise StackError(f"stack has {frames.shape[3]} channels; at most 4 can be warped")
+    return frames
+
+
+def _positions(lens_positions_dpt, z: int) -> np.ndarray | None:
+    if lens_positions_dpt is None:
+        return None
+    pos = np.asarray(lens_positions_dpt, dtype=np.float64).reshape(-1)
+    if pos.shape[0] != z:
+        raise StackError(f"lens_positions_dpt has {pos.shape[0]} values for {z} slices: give "
+                         "one lens position (dioptres) per slice")
+    if not np.all(np.isfinite(pos)):
+        raise StackError("lens_positions_dpt has non-finite values: every slice needs a "
+                         "finite lens position in dioptres")
+    return pos
+
+
+def predicted_scales(lens_positions_dpt, focal_length_mm: float, reference_index: int
+                     ) -> np.ndarray:
+    """Thin-lens focus breathing: magnification of each slice against the reference.
+
+    ``S = 1 / (1/f - P/1000)`` (mm) for lens position ``P`` (dpt) and focal length ``f``
+    (mm); the image of a fixed scene scales with ``S``, so slice ``i`` is ``S_i / S_ref``.
+    """
+    if not (focal_length_mm and math.isfinite(focal_length_mm) and focal_length_mm > 0):
+        raise StackError(f"focal_length_mm={focal_length_mm!r} must be a positive number (mm)")
+    pos = np.asarray(lens_positions_dpt, dtype=np.float64)
+    inv = 1.0 / focal_length_mm - pos / 1000.0
+    if np.any(inv <= 0):
+        raise StackError(f"lens positions up to {pos.max():g} dpt are closer than the focal "
+                         f"length {focal_length_mm:g} mm allows: check focal_length_mm")
+    s = 1.0 / inv
+    return s / s[reference_index]
+
+
+def _centre_scale(scale: float, w: int, h: int) -> np.ndarray:
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    return np.array([[scale, 0.0, cx - scale * cx], [0.0, scale, cy - scale * cy], [0, 0, 1]])
+
+
+def _increment_matrix(q: np.ndarray, cx: float, cy: float, length: float) -> np.ndarray:
+    """Pixel-coordinate 3x3 matrix of x -> x + Q (x - c) / L + t (t in pixels)."""
+    a = np.eye(2) + np.array([[q[0], q[1]], [q[2], q[3]]]) / length
+    c = np.array([cx, cy])
+    t = c - a @ c + q[4:6]
+    return np.array([[a[0, 0], a[0, 1], t[0]], [a[1, 0], a[1, 1], t[1]], [0.0, 0.0, 1.0]])
+
+
+def _luminance_small(frame: np.ndarray, max_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Downscaled luminance (float32) and the 3x3 map full-res pixel -> small pixel."""
+    if frame.ndim == 3 and frame.shape[2] >= 3:
+        gray = cv2.cvtColor(np.ascontiguousarray(frame[..., :3]), cv2.COLOR_RGB2GRAY)
+    elif frame.ndim == 3:
+        gray = np.ascontiguousarray(frame[..., 0])
+    else:
+        gray = frame
+    h, w = gray.shape
+    k = min(1.0, max_size / max(h, w))
+    if k < 1.0:
+        w0, h0 = max(8, round(w * k)), max(8, round(h * k))
+        gray = cv2.resize(gray, (w0, h0), interpolation=cv2.INTER_AREA)
+        kx, ky = w0 / w, h0 / h
+        to_small = np.array([[kx, 0, 0.5 * kx - 0.5], [0, ky, 0.5 * ky - 0.5], [0, 0, 1.0]])
+    else:
+        to_small = np.eye(3)
+    return gray.astype(np.float32), to_small
+
+
+class _Pyramid:
+    """Normalised, lightly smoothed luminance pyramid of one slice (level 0 finest)."""
+
+    def __init__(self, gray: np.ndarray, levels: int, margin: float):
+        self.levels = []
+        img = gray
+        for lev in range(levels):
+            if lev:
+                img = cv2.pyrDown(img)
+            self.levels.append(img)
+        # Zero mean, unit deviation over the central region: insensitive to exposure changes.
+        self.rois = []
+        for i, img in enumerate(self.levels):
+            h, w = img.shape
+            my, mx = max(2, int(margin * h)), max(2, int(margin * w))
+            roi = (slice(my, h - my), slice(mx, w - mx))
+            centre = img[roi]
+            mean, std = float(centre.mean()), float(centre.std())
+            norm = (img - mean) / (std if std > 1e-12 else 1.0)
+            self.levels[i] = cv2.GaussianBlur(norm.astype(np.float32), (0, 0), _PRE_BLUR_SIGMA)
+            self.rois.append(roi)
+
+
+class _Template:
+    """Precomputed steepest-descent images of the template for one pyramid level."""
+
+    def __init__(self, image: np.ndarray, roi):
+        h, w = image.shape
+        self.shape = (h, w)
+        self.roi = roi
+        self.cx, self.cy = (w - 1) / 2.0, (h - 1) / 2.0
+        self.length = max(w, h) / 2.0
+        gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
+        gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
+        ys, xs = np.mgrid[roi[0], roi[1]]
+        ux = ((xs - self.cx) / self.length).astype(np.float32).ravel()
+        uy = ((ys - self.cy) / self.length).astype(np.float32).ravel()
+        tx, ty = gx[roi].ravel(), gy[roi].ravel()
+        # Columns match q = (Q11, Q12, Q21, Q22, t1, t2) with d = Q u + t, u = (x - c) / L:
+        # every parameter moves the image corners by about the same number of pixels.
+        self.jac = np.stack([tx * ux, tx * uy, ty * ux, ty * uy, tx, ty], axis=1)
+        self.hessian = (self.jac.T.astype(np.float64) @ self.jac.astype(np.float64))
+        self.values = image[roi]
+        self.count = self.values.size
+
+
+def _residual(template: _Template, image: np.ndarray, matrix: np.ndarray) -> float:
+    h, w = template.shape
+    warped = cv2.warpAffine(image, matrix[:2], (w, h),
+                            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                            borderMode=cv2.BORDER_REPLICATE)
+    err = warped[template.roi] - template.values
+    return float(np.sqrt(np.mean(err * err)))
+
+
+def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, model: str,
+                  *, iterations: int, tolerance_px: float) -> np.ndarray:
+    """Inverse-compositional Gauss-Newton: refine ``matrix`` (template -> image pixels)."""
+    basis = _BASES[model]
+    hess = basis.T @ template.hessian @ basis
+    try:
+        hess_inv = np.linalg.inv(hess)
+    except np.linalg.LinAlgError:
+        return matrix
+    if not np.all(np.isfinite(hess_inv)) or np.linalg.cond(hess) > 1e12:
+        return matrix  # textureless template: nothing to register against
+    h, w = template.shape
+    cx, cy, length = template.cx, template.cy, template.length
+    jac = template.jac
+    for _ in range(iterations):
+        warped = cv2.warpAffine(image, matrix[:2], (w, h),
+                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                borderMode=cv2.BORDER_REPLICATE)
+        err = (warped[template.roi] - template.values).ravel()
+        grad = jac.T @ err
+        dq = hess_inv @ (basis.T @ grad.astype(np.float64))
+        step = basis @ dq
+        inc = _increment_matrix(step, cx, cy, length)
+        matrix = matrix @ np.linalg.inv(inc)
+        # Largest displacement of the increment over the image corners, in pixels.
+        corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float).T
+        moved = float(np.abs((inc @ corners - corners)[:2]).max())
+        if moved < tolerance_px:
+            break
+    return matrix
+
+
+def _level_matrix(matrix: np.ndarray, level: int) -> np.ndarray:
+    """Convert a level-0 pixel matrix to pyramid ``level`` (pyrDown: x_coarse = x_fine/2)."""
+    d = np.diag([0.5**level, 0.5**level, 1.0])
+    return d @ matrix @ np.linalg.inv(d)
+
+
+def _register_pair(tpl_pyr: _Pyramid, img_pyr: _Pyramid, templates: list[_Template],
+                   init: np.ndarray, models: list[str]) -> dict[str, tuple[np.ndarray, float]]:
+    """Fit each model in ``models`` (in order, each seeded by the previous); level-0 matrices."""
+    out = {"none": (init, _residual(templates[0], img_pyr.levels[0], init))}
+    current = init
+    for n, model in enumerate(models):
+        if model == "none":
+            continue
+        # The first model descends the whole pyramid; the next ones start close already.
+        top = len(templates) - 1 if n <= 1 else 0
+        matrix = current
+        for lev in range(top, -1, -1):
+            m_lev = _level_matrix(matrix, lev)
+            m_lev = _lucas_kanade(templates[lev], img_pyr.levels[lev], m_lev, model,
+                                  iterations=40 if lev else 25, tolerance_px=2e-3)
+            matrix = _level_matrix(m_lev, -lev)
+        res = _residual(templates[0], img_pyr.levels[0], matrix)
+        out[model] = (matrix, res)
+        current = matrix
+    return out
+
+
+def warp_slice(frame: np.ndarray, transform: np.ndarray, *, out: np.ndarray | None = None
+               ) -> np.ndarray:
+    """Warp one slice (``(H, W[, C])``, any supported dtype) into the reference geometry.
+
+    ``transform`` is 2x3 (reference pixel -> slice pixel). Bilinear, border replicated, in the
+    frame's own dtype.
+    """
+    h, w = frame.shape[:2]
+    m = np.asarray(transform, dtype=np.float64)[:2]
+    return cv2.warpAffine(frame, m, (w, h), dst=out,
+                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
+def _choose(candidates: dict[str, float], margin: float) -> str:
+    chosen = "none"
+    for model in MODELS[1:]:
+        if model not in candidates:
+            continue
+        # A more complex model must beat the chosen one by a clear relative margin, and the
+        # chosen one must have something left to explain (identical slices have ~0).
+        if candidates[chosen] > 1e-4 and candidates[model] < candidates[chosen] * (1 - margin):
+            chosen = model
+    return chosen
+
+
+def _register_chain(frames, chain, pair_init, *, models, max_size,
+                    levels=4, roi_margin=0.04):
+    """Register neighbours along ``chain``; returns per-model chains of level-0 matrices."""
+    gray0, to_small = _luminance_small(frames[chain[0]], max_size)
+    small_h, small_w = gray0.shape
+    n_levels = max(1, min(levels, int(math.log2(max(1, min(small_h, small_w) / 40))) + 1))
+    pyr_prev = _Pyramid(gray0, n_levels, roi_margin)
+    per_model = {m: [] for m in models}
+    for k in range(1, len(chain)):
+        gray, _ = _luminance_small(frames[chain[k]], max_size)
+        pyr = _Pyramid(gray, n_levels, roi_margin)
+        templates = [_Template(pyr_prev.levels[lev], pyr_prev.rois[lev]) for lev in
+                     range(n_levels)]
+        init_small = to_small @ pair_init[k] @ np.linalg.inv(to_small)
+        fits = _register_pair(pyr_prev, pyr, templates, init_small, models)
+        for m in models:
+            mat, res = fits[m]
+            per_model[m].append((np.linalg.inv(to_small) @ mat @ to_small, res))
+        pyr_prev = pyr
+    return per_model
+
+
+def _pair_inits(positions, chain, focal_length_mm, w: int, h: int) -> list[np.ndarray]:
+    """Starting transform of each chain pair: thin-lens breathing when optics are known."""
+    z = len(chain)
+    if positions is None or focal_length_mm is None:
+        return [np.eye(3)] * z
+    pred = predicted_scales(positions, float(focal_length_mm), int(chain[0]))
+    return [np.eye(3)] + [_centre_scale(pred[chain[k]] / pred[chain[k - 1]], w, h)
+                          for k in range(1, z)]
+
+
+def _compose(chain, pair_mats, z: int) -> np.ndarray:
+    """Slice-chain[0] coords -> slice coords for every slice (stack order), 3x3 each."""
+    mats = np.zeros((z, 3, 3))
+    mats[chain[0]] = np.eye(3)
+    for k in range(1, len(chain)):
+        mats[chain[k]] = pair_mats[k - 1] @ mats[chain[k - 1]]
+    return mats
+
+
+def align_stack(
+    stack,
+    lens_positions_dpt=None,
+    *,
+    focal_length_mm: float | None = None,
+    pixel_pitch_mm: float | None = None,
+    model: str = "auto",
+    reference: int | None = None,
+    calibration: ScaleCalibration | None = None,
+    max_size: int = 512,
+    out: np.ndarray | None = None,
+    margin: float = 0.03,
+) -> tuple[np.ndarray, AlignmentResult]:
+    """Warp every slice into the reference slice's geometry.
+
+    Parameters
+    ----------
+    stack : (Z, H, W) or (Z, H, W, C) array (uint8, uint16 or float32), or a ``FocalStack``
+    lens_positions_dpt : (Z,) float, optional
+        Lens position of each slice (dioptres). Orders the registration chain and picks the
+        default reference (largest dioptres). Without it, slices are chained in stack order.
+    focal_length_mm : float, optional
+        With lens positions, predicts each slice's breathing scale (thin lens) to seed the
+        registration (and is the whole answer for ``model="none"``).
+    pixel_pitch_mm : float, optional
+        Accepted so callers can pass the full optics; the transforms are in pixels and do not
+        depend on it, it is only checked to be positive.
+    model : {"auto", "none", "translation", "scale+translation", "similarity", "affine"}
+    reference : int, optional
+        Stack index of the reference slice. Default: the nearest-focused slice; without lens
+        positions, the slice registration finds most magnified.
+    calibration : ScaleCalibration, optional
+        Apply calibrated per-position scales (needs ``lens_positions_dpt``); no registration.
+    max_size : int
+        Longest side in pixels of the luminance used for registration.
+    out : array like ``stack``, optional
+        Destination; pass the stack itself to align in place (memory stays ~1x the stack).
+    margin : float
+        Relative residual reduction a more complex model needs to be chosen in ``"auto"``.
+
+    Returns
+    -------
+    (aligned, AlignmentResult): ``aligned`` has the stack's shape and dtype.
+    """
+    frames = _frames_of(stack)
+    z, h, w = frames.shape[:3]
+    if lens_positions_dpt is None and hasattr(stack, "lens_positions_dpt"):
+        lens_positions_dpt = stack.lens_positions_dpt()
+    positions = _positions(lens_positions_dpt, z)
+    if model != "auto" and model not in MODELS:
+        raise StackError(f"model={model!r} unknown: choose 'auto' or one of {MODELS}")
+    if pixel_pitch_mm is not None and not (math.isfinite(pixel_pitch_mm) and pixel_pitch_mm > 0):
+        raise StackError(f"pixel_pitch_mm={pixel_pitch_mm!r} must be a positive number (mm)")
+    if not isinstance(max_size, int | np.integer) or max_size < 32:
+        raise StackError(f"max_size={max_size!r} must be an integer >= 32 (pixels)")
+    if reference is not None and not (0 <= int(reference) < z):
+        raise StackError(f"reference={reference!r} is not a slice index (0..{z - 1})")
+    if out is not None and (out.shape != frames.shape or out.dtype != frames.dtype):
+        raise StackError(f"out has shape {out.shape} {out.dtype}; it must match the stack "
+                         f"{frames.shape} {frames.dtype}")
+
+    chain = np.argsort(positions, kind="stable") if positions is not None else np.arange(z)
+    if positions is not None and reference is None:
+        reference = int(np.argmax(positions))
+
+    candidates: dict[str, float] = {}
+    residuals = np.zeros(z)
+    extra: dict = {}
+    if calibration is not None:
+        if positions is None:
+            raise StackError("calibration needs lens_positions_dpt to look the scales up")
+        ref = int(reference)
+        mags = calibration.magnification_at(positions)
+        mats = np.stack([_centre_scale(mags[i] / mags[ref], w, h) for i in range(z)])
+        chosen, source = "scale", "calibration"
+        residuals[:] = np.nan
+        before = after = float("nan")
+    elif z == 1:
+        mats = np.eye(3)[None].copy()
+        chosen, source, before, after = "none", "none", 0.0, 0.0
+        reference = 0
+    else:
+        use_optics = positions is not None and focal_length_mm is not None
+        pair_init = _pair_inits(positions if use_optics else None, chain, focal_length_mm, w, h)
+        models = list(MODELS) if model == "auto" else ["none", model]
+        fits = _register_chain(frames, chain, pair_init, models=models, max_size=max_size)
+        for m in models:
+            res = np.array([r for _, r in fits[m]])
+            candidates[m] = float(np.sqrt(np.mean(res**2)))
+        chosen = _choose(candidates, margin) if model == "auto" else model
+        pair_mats = [mat for mat, _ in fits[chosen]]
+        mats = _compose(chain, pair_mats, z)
+        residuals[chain[1:]] = [r for _, r in fits[chosen]]
+        before, after = candidates["none"], candidates[chosen]
+        if chosen == "none":
+            source = "optics" if use_optics else "none"
+        else:
+            source = "optics+registration" if use_optics else "registration"
+        if reference is None:
+            dets = np.linalg.det(mats[:, :2, :2])
+            # Most magnified slice; ties (no scale in the model) go to the chain start.
+            reference = int(chain[0]) if np.ptp(dets) < 1e-9 else int(np.argmax(dets))
+        mats = mats @ np.linalg.inv(mats[int(reference)])
+        extra["pairs"] = [(int(chain[k - 1]), int(chain[k])) for k in range(1, z)]
+
+    transforms = mats[:, :2, :].copy()
+    scales = np.sqrt(np.abs(np.linalg.det(mats[:, :2, :2])))
+    aligned = _apply(frames, transforms, out)
+    return aligned, AlignmentResult(
+        model=chosen, transforms=transforms, reference_index=int(reference), scales=scales,
+        residuals=residuals, residual_before=float(before), residual_after=float(after),
+        candidates=candidates, scale_source=source, chain=np.asarray(chain), extra=extra)
+
+
+def _apply(frames: np.ndarray, transforms: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    identity = np.array([[1.0, 0, 0], [0, 1.0, 0]])
+    in_place = out is not None and np.shares_memory(out, frames)
+    if out is None:
+        out = np.empty_like(frames)
+    buffer = np.empty_like(frames[0]) if in_place else None
+    for i in range(frames.shape[0]):
+        if np.allclose(transforms[i], identity, atol=1e-9):
+            if not in_place:
+                out[i] = frames[i]
+            continue
+        if in_place:
+            warp_slice(frames[i], transforms[i], out=buffer)
+            out[i] = buffer
+        else:
+            dst = out[i]
+            warped = warp_slice(frames[i], transforms[i], out=dst)
+            if not np.shares_memory(warped, dst):  # OpenCV could not write in place
+                dst[...] = warped
+    return out
+
+
+def fit_scale_calibration(stack, lens_positions_dpt, *, max_size: int = 512,
+                          focal_length_mm: float | None = None) -> ScaleCalibration:
+    """Measure per-lens-position magnification once, from a textured focal stack.
+
+    Registers neighbouring slices with the scale+translation model (translation absorbs
+    any drift and is discarded), composes the scales, and normalises them to 1.0 at the
+    nearest position. ``focal_length_mm``, when known, seeds the fit with the thin-lens
+    prediction.
+    """
+    frames = _frames_of(stack)
+    if lens_positions_dpt is None:
+        raise StackError("fit_scale_calibration needs lens_positions_dpt (one per slice)")
+    positions = _positions(lens_positions_dpt, frames.shape[0])
+    if frames.shape[0] < 2 or len(np.unique(positions)) != positions.size:
+        raise StackError("fit_scale_calibration needs >= 2 slices at distinct lens positions")
+    z, h, w = frames.shape[:3]
+    chain = np.argsort(positions, kind="stable")
+    pair_init = _pair_inits(positions if focal_length_mm is not None else None, chain,
+                            focal_length_mm, w, h)
+    fits = _register_chain(frames, chain, pair_init, models=["none", "scale+translation"],
+                           max_size=max_size)
+    pairs = fits["scale+translation"]
+    mats = _compose(chain, [m for m, _ in pairs], z)
+    scales = np.sqrt(np.abs(np.linalg.det(mats[:, :2, :2])))
+    residual = float(np.sqrt(np.mean(np.array([r for _, r in pairs]) ** 2)))
+    return ScaleCalibration(
+        positions_dpt=positions[chain], magnification=scales[chain] / scales[chain[-1]],
+        residual=residual, image_size=(w, h), extra={"model": "scale+translation"})
+
+
+def save_calibration(calibration: ScaleCalibration, path: str | os.PathLike) -> Path:
+    """Write a calibration as JSON (atomically: temp file, fsync, rename). Returns the path."""
+    path = Path(path)
+    doc = {
+        "format": _CALIBRATION_FORMAT,
+        "version": 1,
+        "positions_dpt": [float(p) for p in calibration.positions_dpt],
+        "magnification": [float(m) for m in calibration.magnification],
+        "residual": None if not math.isfinite(calibration.residual) else calibration.residual,
+        "image_size": list(calibration.image_size) if calibration.image_size else None,
+        "extra": calibration.extra,
+    }
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(doc, fh, indent=1)
+        fh.write("\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    return path
+
+
+def load_calibration(path: str | os.PathLike) -> ScaleCalibration:
+    """Read a calibration written by :func:`save_calibration`."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise StackError(f"cannot read scale calibration {path}: {exc}") from exc
+    if not isinstance(doc, dict) or doc.get("format") != _CALIBRATION_FORMAT:
+        raise StackError(f"{path} is not a focusd scale calibration (format "
+                         f"{_CALIBRATION_FORMAT!r} expected)")
+    try:
+        return ScaleCalibration(
+            positions_dpt=np.asarray(doc["positions_dpt"], float),
+            magnification=np.asarray(doc["magnification"], float),
+            residual=float("nan") if doc.get("residual") is None else float(doc["residual"]),
+            image_size=tuple(doc["image_size"]) if doc.get("image_size") else None,
+            extra=dict(doc.get("extra") or {}))
+    except KeyError as exc:
+        raise StackError(f"scale calibration {path} lacks the field {exc}") from exc

@@ -501,9 +501,10 @@ def estimate_blur_per_step(
     if idx.shape != (h, w):
         raise StackError(f"index_map shape {idx.shape} does not match the stack's {(h, w)}")
     pad = int(math.ceil(max_radius_px)) + 1
+    tile = int(max(8, min(tile, min(h, w) // 4)))
     candidates = []
-    for y in range(pad, h - tile - pad + 1, tile):
-        for x in range(pad, w - tile - pad + 1, tile):
+    for y in range(0, h - tile + 1, tile):
+        for x in range(0, w - tile + 1, tile):
             t = idx[y : y + tile, x : x + tile]
             q1, med, q3 = np.percentile(t, [25, 50, 75])
             k = int(round(med))
@@ -519,8 +520,14 @@ def estimate_blur_per_step(
     kernels = [_disc_kernel(r) for r in radii]
     per_tile = []
     for _, y, x, k in candidates[:n_tiles]:
-        region = _gray(st[k, y - pad : y + tile + pad, x - pad : x + tile + pad])
-        blurred = [cv2.filter2D(region, -1, kern)[pad:-pad, pad:-pad] for kern in kernels]
+        # padded region, clipped to the image (the blur reflects at the image border)
+        y0, x0 = max(y - pad, 0), max(x - pad, 0)
+        y1, x1 = min(y + tile + pad, h), min(x + tile + pad, w)
+        region = _gray(st[k, y0:y1, x0:x1])
+        inner = (slice(y - y0, y - y0 + tile), slice(x - x0, x - x0 + tile))
+        blurred = [
+            cv2.filter2D(region, -1, kern, borderType=cv2.BORDER_REFLECT)[inner] for kern in kernels
+        ]
         num, den = 0.0, 0.0
         for m in range(1, max_offset + 1):
             if k - m < 0 or k + m > z - 1:

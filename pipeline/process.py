@@ -501,8 +501,7 @@ class PreparedStack:
         ps = self.lens_positions_dpt[self.order]
         focus_index = float(np.interp(focus, ps, np.arange(ps.size)))
         t = defocus.flip_index_map(obj, focus_index=focus_index, k=k)
-        b = self.measure_blur_per_step().px_per_step if len(self.rank) > 2 else float("nan")
-        return t, (t - obj) * b
+        return t, (t - obj) * self._blur_or_nan()
 
     def _focus(self, focus_dpt) -> float:
         if focus_dpt is None:
@@ -545,7 +544,11 @@ class PreparedStack:
         if len(self.rank) < 3:
             self.notes.append("halo correction skipped: too few slices to measure blur growth")
             return prelim, None
-        b = self.measure_blur_per_step().px_per_step
+        try:
+            b = self.measure_blur_per_step().px_per_step
+        except StackError as exc:
+            self.notes.append(f"halo correction skipped: {exc}")
+            return prelim, None
         slope = halo.index_slope_limit(blur_per_step_px=max(b, 1e-3), factor=factor)
         if not self.nearest_is_high:
             order = "background" if order == "foreground" else "foreground"
@@ -560,8 +563,16 @@ class PreparedStack:
                 f_number=self.f_number,
             )
             return c / self.pixel_pitch_mm
-        b = self.blur_per_step.px_per_step if self.blur_per_step is not None else float("nan")
-        return (effective.astype(np.float64) - self.depth.sorted_index) * b
+        return (effective.astype(np.float64) - self.depth.sorted_index) * self._blur_or_nan()
+
+    def _blur_or_nan(self) -> float:
+        # blur growth per slice for reporting defocus in pixels; NaN when not measurable
+        if len(self.rank) < 3:
+            return float("nan")
+        try:
+            return self.measure_blur_per_step().px_per_step
+        except StackError:
+            return float("nan")
 
 
 def _envelope(u0: np.ndarray, slope: float, order: str, metric: str) -> np.ndarray:

@@ -1,0 +1,346 @@
+"""``focusd composite STACK -o OUT``: a halo-free all-in-focus or reduced depth-of-field image.
+
+STACK is a recorded stack or a plain folder of images (optics flags fill in what it lacks).
+OUT's extension picks the format: ``.exr`` float32 linear, ``.tif`` 16-bit sRGB, ``.png`` and
+``.jpg`` 8-bit sRGB. The optics, lens positions, alignment model, halo settings, reference slice
+and pipeline version go into the file's metadata. Nothing that exists is overwritten without
+``--overwrite``; every output path is checked before any processing starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from focusd.daemon.cli import UsageError
+from focusd.daemon.stack_args import add_stack_arguments, load_stack_from_args
+from focusd.pipeline.errors import FocusdError
+
+HELP = (
+    "composite a focal stack: halo-free all-in-focus or reduced depth of field, optional depth map"
+)
+
+_IMAGE_FORMATS = {
+    ".exr": "exr",
+    ".tif": "tiff",
+    ".tiff": "tiff",
+    ".png": "png",
+    ".jpg": "jpeg",
+    ".jpeg": "jpeg",
+}
+_DEPTH_FORMATS = (".exr", ".tif", ".tiff")
+_ALIGN_MODES = (
+    "auto",
+    "none",
+    "translation",
+    "scale+translation",
+    "similarity",
+    "affine",
+    "calibration",
+)
+
+DEBUG_FILES = (
+    "focus_measure.png",
+    "depth.png",
+    "confidence.png",
+    "sensor_preliminary.png",
+    "sensor_final.png",
+    "halo_correction.png",
+    "defocus_requested.png",
+    "defocus_achieved.png",
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_stack_arguments(parser)
+    parser.add_argument(
+        "-o", "--output", required=True, metavar="OUT", help="output image (.exr, .tif, .png, .jpg)"
+    )
+    parser.add_argument(
+        "--depth-out",
+        metavar="DEPTH",
+        help="also write the depth map, float32 dioptres (.exr or .tif)",
+    )
+    parser.add_argument(
+        "--mode",
+        choices=("allfocus", "reduced"),
+        default="allfocus",
+        help="depth of field to make (default allfocus)",
+    )
+    focus = parser.add_mutually_exclusive_group()
+    focus.add_argument(
+        "--focus-dpt",
+        type=float,
+        metavar="D",
+        help="reduced mode: focus distance in dioptres (1/m)",
+    )
+    focus.add_argument(
+        "--focus-m",
+        type=float,
+        metavar="Z",
+        help="reduced mode: focus distance in metres (inf allowed)",
+    )
+    aperture = parser.add_mutually_exclusive_group()
+    aperture.add_argument(
+        "--f-number",
+        type=float,
+        metavar="N",
+        help="reduced mode: f-number of the virtual camera (Eq. 2)",
+    )
+    aperture.add_argument(
+        "--k",
+        type=float,
+        metavar="K",
+        help="reduced mode: depth-flip factor instead (k=1 is about two stops wider)",
+    )
+    parser.add_argument(
+        "--halo",
+        choices=("on", "off"),
+        help="halo correction (default: on, off for --preset preview)",
+    )
+    parser.add_argument(
+        "--halo-order",
+        choices=("foreground", "background"),
+        default="foreground",
+        help="which side of a depth edge stays sharp",
+    )
+    parser.add_argument(
+        "--halo-factor",
+        type=float,
+        default=2.0,
+        metavar="X",
+        help="assumed halo width relative to thin-lens theory (default 2)",
+    )
+    parser.add_argument(
+        "--align",
+        nargs="+",
+        default=["auto"],
+        metavar="MODE",
+        help="alignment: auto, none, a model (translation, scale+translation, similarity, affine) or 'calibration FILE'",
+    )
+    parser.add_argument(
+        "--preset",
+        choices=("preview", "balanced", "best"),
+        default="balanced",
+        help="speed/quality trade-off",
+    )
+    parser.add_argument(
+        "--nearest",
+        action="store_true",
+        help="take each pixel from one slice (no blending between slices)",
+    )
+    parser.add_argument(
+        "--debug-dir", metavar="DIR", help="write every stage's intermediate as PNG here"
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
+
+
+def _parse_align(values: list[str]) -> tuple[str, str | None]:
+    mode = values[0]
+    if mode not in _ALIGN_MODES:
+        raise UsageError(f"--align {mode!r}: choose one of {', '.join(_ALIGN_MODES)}")
+    if mode == "calibration":
+        if len(values) != 2:
+            raise UsageError("--align calibration needs exactly one FILE (a scale calibration)")
+        if not Path(values[1]).is_file():
+            raise UsageError(f"--align calibration {values[1]}: no such file")
+        return mode, values[1]
+    if len(values) != 1:
+        raise UsageError(f"--align {mode} takes no further argument (got {' '.join(values[1:])})")
+    return mode, None
+
+
+def _check_outputs(args) -> tuple[Path, str, Path | None, Path | None]:
+    out = Path(args.output)
+    fmt = _IMAGE_FORMATS.get(out.suffix.lower())
+    if fmt is None:
+        raise UsageError(
+            f"-o {out}: unknown image format; use one of {', '.join(sorted(_IMAGE_FORMATS))}"
+        )
+    depth = Path(args.depth_out) if args.depth_out else None
+    if depth is not None and depth.suffix.lower() not in _DEPTH_FORMATS:
+        raise UsageError(f"--depth-out {depth}: depth is float32; use .exr or .tif")
+    debug = Path(args.debug_dir) if args.debug_dir else None
+    targets = (
+        [out] + ([depth] if depth else []) + ([debug / n for n in DEBUG_FILES] if debug else [])
+    )
+    if len({t.resolve() for t in targets}) != len(targets):
+        raise UsageError("the output, --depth-out and --debug-dir files must be different paths")
+    if not args.overwrite:
+        for t in targets:
+            if t.exists():
+                raise FocusdError(f"{t} exists; pass --overwrite to replace it")
+    for t in targets:
+        if not t.parent.is_dir() and t.parent != debug:
+            raise FocusdError(f"{t.parent}: no such directory for {t.name}")
+    return out, fmt, depth, debug
+
+
+def _request(args) -> dict:
+    if args.mode == "allfocus":
+        if any(v is not None for v in (args.focus_dpt, args.focus_m, args.f_number, args.k)):
+            raise UsageError("--focus-dpt/--focus-m/--f-number/--k apply to --mode reduced only")
+        return {"mode": "allfocus"}
+    if args.focus_m is not None:
+        if not args.focus_m > 0:
+            raise UsageError(f"--focus-m must be > 0 metres (or inf), got {args.focus_m}")
+        focus = 0.0 if math.isinf(args.focus_m) else 1.0 / args.focus_m
+    elif args.focus_dpt is not None:
+        focus = args.focus_dpt
+    else:
+        raise UsageError("--mode reduced needs a focus distance: --focus-dpt D or --focus-m Z")
+    if args.f_number is None and args.k is None:
+        raise UsageError(
+            "--mode reduced needs --f-number N (virtual camera) or --k K (flip factor)"
+        )
+    if args.f_number is not None and not args.f_number > 0:
+        raise UsageError(f"--f-number must be > 0, got {args.f_number}")
+    return {"mode": "reduced", "focus_dpt": focus, "f_number_virtual": args.f_number, "k": args.k}
+
+
+class _Progress:
+    """One self-overwriting line on a terminal; silent when stderr is not one."""
+
+    def __init__(self, stream=None):
+        self.stream = stream or sys.stderr
+        self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        if self.enabled:
+            bar = "#" * int(20 * fraction)
+            self.stream.write(f"\rfocusd composite: [{bar:<20}] {100 * fraction:3.0f}% {stage:<10}")
+            self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _gray8(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    v = np.nan_to_num(np.asarray(values, dtype=np.float64))
+    lo = float(v.min()) if lo is None else lo
+    hi = float(v.max()) if hi is None else hi
+    norm = np.clip((v - lo) / (hi - lo), 0, 1) if hi > lo else np.zeros_like(v)
+    return (norm * 255 + 0.5).astype(np.uint8)
+
+
+def _write_debug(debug: Path, result, positions, overwrite: bool, meta: dict) -> None:
+    from focusd.daemon.worker import colourise_depth
+    from focusd.pipeline.defocus import defocus_to_rgb
+    from focusd.pipeline.io import write_image
+
+    debug.mkdir(parents=True, exist_ok=True)
+    d = result.depth
+    if result.units == "dpt" and positions is not None:
+        near, far = float(np.max(positions)), float(np.min(positions))
+    else:
+        near, far = float(len(d.order) - 1), 0.0
+    measure = np.log1p(np.maximum(d.peak_measure, 0) / max(float(d.noise_floor), 1e-9))
+    lo = float(min(result.preliminary_map.min(), result.final_map.min()))
+    hi = float(max(result.preliminary_map.max(), result.final_map.max()))
+    top = float(
+        max(np.abs(result.requested_defocus).max(), np.abs(result.achieved_defocus).max(), 1e-9)
+    )
+    change = np.abs(result.final_map - result.preliminary_map)
+    images = {
+        "focus_measure.png": _gray8(measure),
+        "depth.png": colourise_depth(result.depth_dpt, near, far),
+        "confidence.png": _gray8(result.confidence, 0.0, 1.0),
+        "sensor_preliminary.png": _gray8(result.preliminary_map, lo, hi),
+        "sensor_final.png": _gray8(result.final_map, lo, hi),
+        "halo_correction.png": _gray8(change, 0.0, float(change.max()) or 1.0),
+        "defocus_requested.png": defocus_to_rgb(
+            np.nan_to_num(result.requested_defocus), max_abs=top
+        ),
+        "defocus_achieved.png": defocus_to_rgb(np.nan_to_num(result.achieved_defocus), max_abs=top),
+    }
+    for name, img in images.items():
+        write_image(
+            debug / name, img, metadata={**meta, "kind": f"debug:{name[:-4]}"}, overwrite=overwrite
+        )
+
+
+def run(args: argparse.Namespace) -> int:
+    from focusd.daemon.worker import encode_for, value_scale
+    from focusd.pipeline.io import write_image
+    from focusd.pipeline.process import PreparedStack
+
+    out, fmt, depth_out, debug = _check_outputs(args)
+    request = _request(args)
+    align, calibration = _parse_align(args.align)
+    if not (math.isfinite(args.halo_factor) and args.halo_factor > 0):
+        raise UsageError(f"--halo-factor must be > 0, got {args.halo_factor}")
+    stack = load_stack_from_args(args)
+    if len(stack) < 2:
+        raise FocusdError(
+            f"{stack.source or 'stack'}: {len(stack)} slice; compositing needs at least 2"
+        )
+
+    progress = _Progress()
+    try:
+        prepared = PreparedStack(
+            stack, align=align, calibration=calibration, preset=args.preset, progress=progress
+        )
+        result = prepared.composite(
+            **request,
+            halo_correction=None if args.halo is None else args.halo == "on",
+            halo_order=args.halo_order,
+            halo_factor=args.halo_factor,
+            interpolation="nearest" if args.nearest else "interpolate",
+        )
+    finally:
+        progress.close()
+
+    from focusd.daemon import __version__
+
+    meta = {
+        "software": f"focusd {__version__}",
+        "kind": request["mode"],
+        "source": str(stack.source or ""),
+        "settings": _plain(result.settings),
+        "timings_s": {k: round(float(v), 4) for k, v in result.timings.items()},
+    }
+    image = encode_for(fmt, result.image, stack.color, value_scale(stack.frames.dtype))
+    if fmt == "exr":
+        meta["encoding"] = "linear"
+    else:
+        meta["encoding"] = "srgb"
+    write_image(out, image, metadata=meta, overwrite=args.overwrite)
+    if depth_out is not None:
+        units = "dioptres" if result.units == "dpt" else "slice_index"
+        depth = np.ascontiguousarray(np.nan_to_num(result.depth_dpt), dtype=np.float32)
+        write_image(
+            depth_out,
+            depth,
+            metadata={**meta, "kind": "depth", "units": units},
+            overwrite=args.overwrite,
+        )
+    if debug is not None:
+        _write_debug(debug, result, prepared.lens_positions_dpt, args.overwrite, meta)
+    t = result.timings
+    total = sum(t.values())
+    print(
+        f"{out}: {request['mode']}, {result.image.shape[1]}x{result.image.shape[0]} from {len(stack)} slices, "
+        f"halo {'on' if result.settings['halo'] else 'off'}, reference slice {result.reference_index}, "
+        f"{total:.2f} s"
+    )
+    for note in result.settings.get("notes", []):
+        print(f"note: {note}")
+    return 0
+
+
+def _plain(value):
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value

@@ -1,0 +1,165 @@
+import numpy as np
+import pytest
+
+from focusd.daemon import cmd_composite
+from focusd.daemon.cli import main
+from focusd.pipeline import io
+from focusd.pipeline.stack import write_stack
+
+W, H, Z = 128, 96, 7
+
+
+@pytest.fixture(scope="module")
+def sim():
+    render = pytest.importorskip("focusd.drivers.sim.render")
+    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    opt = scene.SimOptics(28.0, 1.4, 22.3 / W, W, H, 0.0, 2.5)
+    return render.simulate_stack(scene.make_scene("occluder"), opt, np.linspace(0, 2.5, Z), seed=2)
+
+
+@pytest.fixture(scope="module")
+def recorded(sim, tmp_path_factory):
+    return write_stack(sim.to_focal_stack(), tmp_path_factory.mktemp("rec") / "stack")
+
+
+@pytest.fixture(scope="module")
+def plain(sim, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("plain")
+    for i, frame in enumerate(sim.frames):
+        io.write_image(folder / f"slice_{i:02d}.png", frame)
+    return folder
+
+
+def test_allfocus_png_with_depth_and_metadata(sim, recorded, tmp_path, capsys):
+    out, depth = tmp_path / "sharp.png", tmp_path / "depth.exr"
+    assert main(["composite", str(recorded), "-o", str(out), "--depth-out", str(depth)]) == 0
+    img, meta = io.read_image(out)
+    assert img.shape == (H, W, 3) and img.dtype == np.uint8
+    settings = meta["settings"]
+    assert settings["mode"] == "allfocus" and settings["halo"] is True
+    assert (
+        settings["focal_length_mm"] == 28.0 and settings["reference_index"] == sim.reference_index
+    )
+    assert settings["pipeline_version"] and len(settings["lens_positions_dpt"]) == Z
+    assert "alignment_model" in settings
+    d, dmeta = io.read_image(depth)
+    assert d.dtype == np.float32 and dmeta["units"] == "dioptres"
+    near = sim.depth_dpt > 1.5  # the occluder (2.2 dpt) against the background (0.5 dpt)
+    assert np.median(d[..., 0][near]) - np.median(d[..., 0][~near]) > 1.0
+    # the composite is close to the pinhole truth
+    truth = io.to_srgb8(sim.allinfocus).astype(np.float64)
+    psnr = 10 * np.log10(255**2 / np.mean((img.astype(np.float64) - truth) ** 2))
+    assert psnr > 24, psnr
+    assert "sharp.png" in capsys.readouterr().out
+
+
+def test_nothing_is_overwritten_without_the_flag(recorded, tmp_path, capsys):
+    out = tmp_path / "x.tif"
+    out.write_bytes(b"keep me")
+    assert main(["composite", str(recorded), "-o", str(out)]) == 1
+    assert "--overwrite" in capsys.readouterr().err
+    assert out.read_bytes() == b"keep me"
+    assert (
+        main(["composite", str(recorded), "-o", str(out), "--overwrite", "--preset", "preview"])
+        == 0
+    )
+    img, meta = io.read_image(out)
+    assert img.dtype == np.uint16 and meta["settings"]["halo"] is False
+
+
+def test_reduced_exr_and_debug_dir(recorded, tmp_path):
+    out, dbg = tmp_path / "shallow.exr", tmp_path / "dbg"
+    argv = [
+        "composite",
+        str(recorded),
+        "-o",
+        str(out),
+        "--mode",
+        "reduced",
+        "--focus-m",
+        "0.8",
+        "--f-number",
+        "0.7",
+        "--debug-dir",
+        str(dbg),
+    ]
+    assert main(argv) == 0
+    img, meta = io.read_image(out)
+    assert img.dtype == np.float32 and meta["encoding"] == "linear"
+    assert meta["settings"]["focus_dpt"] == pytest.approx(1.25)
+    assert meta["settings"]["f_number_virtual"] == 0.7
+    for name in cmd_composite.DEBUG_FILES:
+        dimg, _ = io.read_image(dbg / name)
+        assert dimg.dtype == np.uint8, name
+    defocus, _ = io.read_image(dbg / "defocus_requested.png")
+    assert defocus.max() == 255 and defocus[..., 2].min() < 50  # orange where blurry
+
+
+def test_plain_folder_needs_optics_for_reduced_and_names_the_flag(plain, tmp_path, capsys):
+    out = tmp_path / "r.png"
+    argv = [
+        "composite",
+        str(plain),
+        "-o",
+        str(out),
+        "--mode",
+        "reduced",
+        "--focus-dpt",
+        "1",
+        "--f-number",
+        "1",
+    ]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "--focal-length-mm" in err and "Traceback" not in err
+    assert not out.exists()
+    # all-in-focus works without optics, in slice-index units
+    assert main(["composite", str(plain), "-o", str(out)]) == 0
+    _, meta = io.read_image(out)
+    assert meta["settings"]["units"] == "slice_index"
+    assert meta["settings"]["blur_per_step_px"] > 0
+    # and with the optics flags it is physical
+    positions = ",".join(f"{p:g}" for p in np.linspace(0, 2.5, Z))
+    argv = [
+        "composite",
+        str(plain),
+        "-o",
+        str(out),
+        "--overwrite",
+        "--mode",
+        "reduced",
+        "--focus-dpt",
+        "1",
+        "--k",
+        "1",
+        "--focal-length-mm",
+        "28",
+        "--f-number-stack",
+        "1.4",
+        "--pixel-pitch-mm",
+        str(22.3 / W),
+        "--lens-positions-dpt",
+        positions,
+    ]
+    assert main(argv) == 0
+    _, meta = io.read_image(out)
+    assert meta["settings"]["units"] == "dpt" and meta["settings"]["k"] == 1.0
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["-o", "out.bmp"], "unknown image format"),
+        (["-o", "out.png", "--depth-out", "d.png"], ".exr or .tif"),
+        (["-o", "out.png", "--mode", "reduced", "--f-number", "1"], "focus distance"),
+        (["-o", "out.png", "--mode", "reduced", "--focus-dpt", "1"], "--f-number N"),
+        (["-o", "out.png", "--focus-dpt", "1"], "reduced only"),
+        (["-o", "out.png", "--align", "calibration"], "exactly one FILE"),
+        (["-o", "out.png", "--align", "sideways"], "choose one of"),
+    ],
+)
+def test_usage_errors_exit_2(recorded, tmp_path, capsys, monkeypatch, extra, message):
+    monkeypatch.chdir(tmp_path)
+    assert main(["composite", str(recorded), *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out.png").exists()

@@ -230,6 +230,9 @@ def _build_levels(texture: np.ndarray, alpha: np.ndarray, *, mirror: bool) -> tu
         sigma = target
         if sigma * scale >= 2.0 and min(image.shape[:2]) >= 8:
             h, w = image.shape[:2]
+            if h % 2 or w % 2:  # an odd edge row or column would be dropped (and its light lost)
+                image = cv2.copyMakeBorder(image, 0, h % 2, 0, w % 2, border, value=0)
+                h, w = image.shape[:2]
             image = cv2.resize(image, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
             # The 2x2 box adds a variance of 1/4 old texel^2; count it so errors do not pile up.
             sigma = math.sqrt(sigma**2 + 0.25 / scale**2)

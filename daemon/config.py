@@ -143,8 +143,8 @@ class ServiceConfig:
                           choices=("debug", "info", "warning", "error"))
     shutdown_deadline_s: float = _opt(30.0, help="on SIGTERM, how long the worker may finish",
                                       min=0.0)
-    max_pending_stacks: int = _opt(2, help="captured stacks held in RAM awaiting processing",
-                                   min=1, max=16)
+    max_pending_stacks: int = _opt(2, help="stacks held in RAM at once (sweeping, awaiting and "
+                                   "in processing); a capture waits for a free one", min=1, max=16)
 
 
 @dataclass(frozen=True)

@@ -108,8 +108,11 @@ class Service:
         self.control = None
         self.button = None
         self._triggers: queue.Queue[Job] = queue.Queue(maxsize=max(1, config.triggers.queue_size))
-        self._processing: queue.Queue[Job | None] = queue.Queue(
-            maxsize=config.service.max_pending_stacks)
+        # Stacks in RAM (sweeping, awaiting or in processing) are bounded by these slots; the
+        # processing queue itself holds only jobs that own a slot (or no stack at all).
+        self._stack_slots = threading.Semaphore(config.service.max_pending_stacks)
+        self._processing: queue.Queue[Job | None] = queue.Queue()
+        self._stacks_in_ram = 0
         self._lock = threading.RLock()
         self._current: Job | None = None
         self._jobs: dict[str, Job] = {}  # in flight (queued, sweeping, processing)
@@ -259,17 +262,17 @@ class Service:
         """Queue a capture; raises Busy when the queue is full or the daemon is stopping."""
         if self._stopping.is_set():
             raise Busy("focusd is shutting down")
-        with self._lock:
-            if self.config.triggers.queue_size == 0 and (self._current or not self._triggers.empty()):
+        with self._lock:  # the only producer: a full check here cannot race another put
+            busy = self._triggers.full() or (
+                self.config.triggers.queue_size == 0 and self._current is not None)
+            if busy:
                 self._counts["refused"] += 1
-                raise Busy("a capture is running (triggers.queue_size = 0)")
-            job = Job(self.store.next_job_id(), source)
-            try:
-                self._triggers.put_nowait(job)
-            except queue.Full:
-                self._counts["refused"] += 1
+                if self.config.triggers.queue_size == 0:
+                    raise Busy("a capture is running (triggers.queue_size = 0)")
                 raise Busy(f"a capture is running and {self._triggers.maxsize} more are queued; "
-                           "try again when it finishes") from None
+                           "try again when it finishes")
+            job = Job(self.store.next_job_id(), source)
+            self._triggers.put_nowait(job)
             self._jobs[job.id] = job
         log.info("job %s: queued (trigger: %s)", job.id, source)
         return job
@@ -304,7 +307,14 @@ class Service:
                 job.status = "failed"
                 self._queue_processing(job)
                 continue
+            job.state = job.stage = "waiting for memory"
+            while not self._stack_slots.acquire(timeout=self.ping_interval_s):
+                self._ping()  # back-pressure from processing, not a fault
+            with self._lock:
+                self._stacks_in_ram += 1
             self._sweep(job)
+            if job.shared is None:
+                self._release_slot()
         while True:  # shutting down: queued jobs never start
             try:
                 self._finish_unstarted(self._triggers.get_nowait(), "daemon shutting down")
@@ -383,12 +393,12 @@ class Service:
         job.state = "processing"
         job.stage = "waiting for the worker" if job.shared is not None else "recording"
         self._status()
-        while True:  # back-pressure: stacks waiting for the worker are bounded
-            try:
-                self._processing.put(job, timeout=self.ping_interval_s)
-                return
-            except queue.Full:
-                self._ping()
+        self._processing.put(job)
+
+    def _release_slot(self) -> None:
+        with self._lock:
+            self._stacks_in_ram -= 1
+        self._stack_slots.release()
 
     def _camera_failed(self, exc: BaseException) -> None:
         self._camera_ok = False
@@ -440,12 +450,16 @@ class Service:
                         job.status = "ok"
                 except FocusdError as exc:
                     job.status = "failed"
-                    job.error("processing", exc)
-                    log.error("job %s: processing failed: %s", job.id, exc)
+                    # name files by where they will be, not by the hidden build folder
+                    message = str(exc).replace(str(building), str(self.store.job_path(job.id)))
+                    job.errors.append({"stage": "processing", "type": type(exc).__name__,
+                                       "message": message})
+                    log.error("job %s: processing failed: %s", job.id, message)
                 finally:
                     job.timings["process_s"] = round(time.monotonic() - t0, 4)
                     job.shared.release()
                     job.shared = None
+                    self._release_slot()
             if job.status is None:
                 job.status = "failed"
             job.timings["total_s"] = round(time.monotonic() - job.marks["triggered"], 4)
@@ -462,6 +476,7 @@ class Service:
             if job.shared is not None:
                 job.shared.release()
                 job.shared = None
+                self._release_slot()
         self._retention(job)
         job.state = "done"
         job.stage = job.status or "failed"
@@ -545,6 +560,8 @@ class Service:
             "current": current,
             "jobs": jobs,
             "queued": self._triggers.qsize(),
+            "stacks_in_ram": self._stacks_in_ram,
+            "max_stacks_in_ram": self.config.service.max_pending_stacks,
             "queue_size": self._triggers.maxsize,
             "recent": recent,
             "counts": dict(self._counts),

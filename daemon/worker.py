@@ -323,6 +323,8 @@ def _worker_main(conn) -> None:
     # Ctrl-C reaches the whole process group: the daemon decides, the worker ignores it.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # A file-size limit must fail the write (EFBIG, like a full disk), not kill the process.
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     conn.send(("ready", os.getpid()))
     while True:
         try:

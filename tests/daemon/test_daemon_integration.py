@@ -1,0 +1,380 @@
+"""``focusd run`` as a real process: sd_notify, control socket, button, job folders, faults.
+
+Every test starts the daemon with the simulated camera at 160x120 and a NOTIFY_SOCKET we bind
+ourselves, and talks to it only from outside (socket, signals, fifo, /proc).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from focusd.daemon.control import request
+from focusd.pipeline.io import read_image
+from focusd.pipeline.stack import read_stack
+
+SIM = 'camera.options={scene="layers", size=[160, 120], realtime=false}'
+
+
+class Daemon:
+    """A ``focusd run`` subprocess plus the sd_notify messages it sends."""
+
+    def __init__(self, tmp_path: Path, *overrides: str, watchdog_usec: int | None = 400_000):
+        self.dir = tmp_path
+        self.out = tmp_path / "out"
+        self.sock = tmp_path / "c.sock"
+        self.fifo = tmp_path / "button.fifo"
+        self.notify_path = tmp_path / "notify.sock"
+        self.messages: list[tuple[float, str]] = []
+        self._notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._notify.bind(str(self.notify_path))
+        self._notify.settimeout(0.2)
+        self._stop = threading.Event()
+        self._reader = threading.Thread(target=self._read_notify, daemon=True)
+        self._reader.start()
+        env = dict(os.environ, NOTIFY_SOCKET=str(self.notify_path), PYTHONUNBUFFERED="1")
+        env.pop("WATCHDOG_PID", None)
+        if watchdog_usec:
+            env["WATCHDOG_USEC"] = str(watchdog_usec)
+        args = [sys.executable, "-m", "focusd.daemon.cli", "run", "--output", str(self.out),
+                "--socket", str(self.sock), "--set", SIM, "--set", "sweep.slices=6"]
+        for o in overrides:
+            args += ["--set", o]
+        self.log_path = tmp_path / "daemon.log"
+        self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, env=env,
+                                     cwd=tmp_path)
+        self.wait_message("READY=1", timeout=60)
+
+    def _read_notify(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self._notify.recv(65536)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            now = time.monotonic()
+            for line in data.decode().split("\n"):
+                self.messages.append((now, line))
+
+    def lines(self, prefix: str) -> list[tuple[float, str]]:
+        return [(t, m) for t, m in list(self.messages) if m.startswith(prefix)]
+
+    def wait_message(self, prefix: str, *, timeout: float = 20, after: float = 0.0) -> str:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for t, m in self.lines(prefix):
+                if t >= after:
+                    return m
+            if self.proc.poll() is not None:
+                raise AssertionError(f"daemon exited ({self.proc.returncode}):\n{self.log()}")
+            time.sleep(0.02)
+        raise AssertionError(f"no {prefix!r} within {timeout} s; got {self.messages[-10:]}\n"
+                             f"{self.log()}")
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+    def ask(self, **req):
+        return request(self.sock, req, timeout_s=30)
+
+    def wait_job(self, job_id: str, timeout: float = 60) -> dict:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            reply = self.ask(cmd="get", job=job_id)
+            if reply.get("state") == "done":
+                return reply
+            time.sleep(0.05)
+        raise AssertionError(f"job {job_id} not done within {timeout} s:\n{self.log()}")
+
+    def wait_idle(self, timeout: float = 60) -> dict:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            status = self.ask(cmd="status")
+            if not status["jobs"]:
+                return status
+            time.sleep(0.05)
+        raise AssertionError(f"daemon not idle within {timeout} s")
+
+    def rss_kb(self) -> int:
+        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+        raise AssertionError("no VmRSS")
+
+    def stop(self, sig=signal.SIGTERM, timeout: float = 60) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+        try:
+            rc = self.proc.wait(timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+                self.proc.wait()
+            self._stop.set()
+            self._reader.join(2)
+            self._notify.close()
+            self._log.close()
+        return rc
+
+
+def _hidden_leftovers(out: Path) -> list[str]:
+    return [p.name for p in out.rglob(".*")]
+
+
+def _check_image_outputs(folder: Path, job_id: str) -> dict:
+    doc = json.loads((folder / "job.json").read_text())
+    assert doc["status"] == "ok", doc
+    for name in ("allfocus.jpg", "allfocus.tif", "depth.exr", "depth.png"):
+        assert name in doc["files"]
+        pixels, meta = read_image(folder / name)
+        assert pixels.shape[:2] == (120, 160)
+        assert meta["job"] == job_id and meta["focusd_version"]
+        assert len(meta["lens_positions_dpt"]) == 6
+        assert meta["camera"]["focal_length_mm"] > 0
+        assert meta["settings"]["preset"] == "balanced"
+    assert read_image(folder / "allfocus.jpg")[0].dtype == np.uint8
+    assert read_image(folder / "allfocus.tif")[0].dtype == np.uint16
+    depth, meta = read_image(folder / "depth.exr")
+    assert depth.dtype == np.float32 and meta["units"] == "dpt"
+    positions = meta["lens_positions_dpt"]
+    assert min(positions) - 0.5 <= float(np.median(depth)) <= max(positions) + 0.5
+    assert {"sweep_s", "process_s", "capture_to_result_s"} <= set(doc["timings_s"])
+    return doc
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("d")
+    d = Daemon(tmp, "triggers.button=\"fifo\"", f"triggers.button_fifo=\"{tmp / 'button.fifo'}\"",
+               "triggers.debounce_ms=20", 'processing.reduced=[{name="near", focus_dpt=6.0, '
+               'f_number=1.0}, {name="far", focus_dpt=1.0, f_number=1.0}]')
+    yield d
+    assert d.stop() == 0, d.log()
+
+
+def test_ready_watchdog_and_a_socket_capture(daemon):
+    ready = daemon.wait_message("READY=1")
+    assert ready == "READY=1"
+    start = time.monotonic()
+    daemon.wait_message("WATCHDOG=1", after=start)
+    time.sleep(1.0)
+    pings = [t for t, _ in daemon.lines("WATCHDOG=1") if t >= start]
+    assert len(pings) >= 3, "WATCHDOG_USEC=400000 asks for a ping every 0.2 s"
+    assert daemon.lines("STATUS=idle")
+
+    cli = subprocess.run([sys.executable, "-m", "focusd.daemon.cli", "trigger", "--socket",
+                          str(daemon.sock), "--wait"], capture_output=True, text=True, timeout=120)
+    assert cli.returncode == 0, cli.stderr + daemon.log()
+    folder = Path(cli.stdout.strip())
+    assert folder.parent == daemon.out and folder.is_dir()
+    doc = _check_image_outputs(folder, folder.name)
+    for name in ("reduced-near.jpg", "reduced-far.jpg"):
+        pixels, meta = read_image(folder / name)
+        assert meta["kind"] == "reduced" and meta["preset"]["focus_dpt"] in (6.0, 1.0)
+    assert doc["trigger"] == "socket" and doc["stack"]["slices"] == 6
+    statuses = [m for _, m in daemon.lines("STATUS=")]
+    assert any("sweeping" in s for s in statuses) and any("processing" in s for s in statuses)
+    assert not _hidden_leftovers(daemon.out)
+
+    status = subprocess.run([sys.executable, "-m", "focusd.daemon.cli", "status", "--socket",
+                             str(daemon.sock)], capture_output=True, text=True, timeout=60)
+    assert status.returncode == 0 and folder.name in status.stdout
+    listed = daemon.ask(cmd="list")
+    assert folder.name in [j["job"] for j in listed["jobs"]]
+
+
+def test_button_press_through_fifo(daemon):
+    before = set(os.listdir(daemon.out))
+    fd = os.open(daemon.fifo, os.O_WRONLY)
+    try:
+        os.write(fd, b"1\n0\n1\n")  # a bouncing contact...
+        time.sleep(0.15)  # ...held
+        os.write(fd, b"0\n")
+    finally:
+        os.close(fd)
+    end = time.monotonic() + 60
+    new = set()
+    while time.monotonic() < end and not new:
+        time.sleep(0.1)
+        new = {n for n in set(os.listdir(daemon.out)) - before if not n.startswith(".")}
+    daemon.wait_idle()
+    new = {n for n in set(os.listdir(daemon.out)) - before if not n.startswith(".")}
+    assert len(new) == 1, "one press, one job"
+    doc = json.loads((daemon.out / new.pop() / "job.json").read_text())
+    assert doc["trigger"] == "button" and doc["status"] == "ok"
+
+
+def test_malformed_and_oversized_requests(daemon):
+    for payload in (b"{not json\n", b'{"cmd": "rm -rf"}\n', b"x" * 10_000):
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+            s.settimeout(5)
+            s.connect(str(daemon.sock))
+            s.sendall(payload)
+            s.shutdown(socket.SHUT_WR)
+            data = b""
+            while chunk := s.recv(4096):
+                data += chunk
+        replies = [json.loads(line) for line in data.splitlines()]
+        assert len(replies) == 1 and replies[0]["ok"] is False, replies
+    assert daemon.ask(cmd="status")["ok"]
+    assert daemon.proc.poll() is None
+
+
+def test_burst_of_100_triggers_is_bounded(daemon):
+    daemon.wait_idle()
+    rss_before = daemon.rss_kb()
+    replies = []
+    for i in range(100):
+        replies.append(daemon.ask(cmd="capture"))
+        if i % 10 == 0:
+            status = daemon.ask(cmd="status")
+            assert status["queued"] <= 1, "queue_size = 1"
+            # stacks in RAM (sweeping or processing) <= service.max_pending_stacks = 2; besides
+            # them one job waits for a free slot and one is queued
+            assert status["stacks_in_ram"] <= 2, status
+            # + one writing its job.json, one waiting for a slot, one queued
+            assert len(status["jobs"]) <= 5, status["jobs"]
+    accepted = [r["job"] for r in replies if r["ok"]]
+    busy = [r for r in replies if not r["ok"]]
+    assert all(r["status"] == "busy" and "queued" in r["error"] for r in busy)
+    assert 1 <= len(accepted) <= 50 and len(busy) == 100 - len(accepted)
+    # refused triggers consume no job number
+    seqs = sorted(int(j.rsplit("-", 1)[1]) for j in accepted)
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    for job_id in accepted:
+        assert daemon.wait_job(job_id)["status"] == "ok"
+    assert daemon.rss_kb() - rss_before < 150_000, "memory must stay bounded"
+    assert daemon.ask(cmd="status")["counts"]["refused"] >= len(busy)
+
+
+def test_worker_killed_mid_job_fails_that_job_only(daemon):
+    daemon.wait_idle()
+    pid_before = daemon.ask(cmd="status")["worker_pid"]
+    job_id = daemon.ask(cmd="capture")["job"]
+    end = time.monotonic() + 60
+    killed = False
+    while time.monotonic() < end:
+        reply = daemon.ask(cmd="get", job=job_id)
+        if reply.get("stage") == "processing":
+            os.kill(pid_before, signal.SIGKILL)
+            killed = True
+            break
+        time.sleep(0.003)
+    assert killed, "never saw the job in its processing stage"
+    done = daemon.wait_job(job_id)
+    assert done["status"] == "failed"
+    assert "worker died during the job (killed by signal 9)" in json.dumps(done["doc"]["errors"])
+    next_job = daemon.ask(cmd="capture")["job"]
+    assert daemon.wait_job(next_job)["status"] == "ok"
+    pid_after = daemon.ask(cmd="status")["worker_pid"]
+    assert pid_after and pid_after != pid_before
+
+
+def test_file_size_limit_during_output(daemon):
+    """A write layer that fails (RLIMIT_FSIZE on the worker: EFBIG, as ENOSPC would): the job
+    fails with the error recorded, no half-written file exists, earlier jobs are intact."""
+    daemon.wait_idle()
+    earlier = daemon.ask(cmd="capture")["job"]
+    assert daemon.wait_job(earlier)["status"] == "ok"
+    earlier_files = {p.name: p.stat().st_size for p in (daemon.out / earlier).iterdir()}
+    worker = daemon.ask(cmd="status")["worker_pid"]
+    resource.prlimit(worker, resource.RLIMIT_FSIZE, (20_000, resource.RLIM_INFINITY))
+    try:
+        job_id = daemon.ask(cmd="capture")["job"]
+        done = daemon.wait_job(job_id)
+    finally:
+        resource.prlimit(worker, resource.RLIMIT_FSIZE,
+                         (resource.RLIM_INFINITY, resource.RLIM_INFINITY))
+    assert done["status"] == "failed"
+    errors = json.dumps(done["doc"]["errors"])
+    assert f"{job_id}/allfocus.tif" in errors and "rit" in errors, errors  # "write", "Write"
+    folder = daemon.out / job_id
+    for path in folder.rglob("*"):
+        assert not path.name.startswith("."), f"half-written {path}"
+        if path.suffix in (".jpg", ".tif", ".exr", ".png"):
+            read_image(path)  # every file that exists is complete
+    assert not _hidden_leftovers(daemon.out)
+    assert {p.name: p.stat().st_size for p in (daemon.out / earlier).iterdir()} == earlier_files
+    _check_image_outputs(daemon.out / earlier, earlier)
+    after = daemon.ask(cmd="capture")["job"]
+    assert daemon.wait_job(after)["status"] == "ok"
+
+
+def test_sigterm_mid_sweep_saves_a_partial_stack(tmp_path):
+    d = Daemon(tmp_path, 'camera.options={scene="layers", size=[160, 120], realtime=true, '
+               'frame_rate_fps=8.0}', "sweep.slices=12")
+    try:
+        job_id = d.ask(cmd="capture")["job"]
+        end = time.monotonic() + 60
+        while time.monotonic() < end:
+            reply = d.ask(cmd="get", job=job_id)
+            if reply.get("frames", "0/").split("/")[0] not in ("", "0", "1"):
+                break
+            time.sleep(0.05)
+        else:
+            raise AssertionError("sweep never got going")
+    finally:
+        rc = d.stop()
+    assert rc == 0, d.log()
+    assert d.lines("STOPPING=1")
+    doc = json.loads((d.out / job_id / "job.json").read_text())
+    assert doc["status"] == "partial"
+    stack = read_stack(d.out / job_id / "stack")
+    assert stack.partial and 2 <= len(stack) < 12
+    assert len(stack) == doc["stack"]["slices"]
+    assert not _hidden_leftovers(d.out)
+    assert not d.sock.exists()
+
+
+def _frames_per_sweep(slices: int) -> int:
+    """Frames the simulated camera delivers for one sweep (independent of what it renders)."""
+    from focusd.daemon.sweep import plan_sweep, run_sweep
+    from focusd.drivers.sim.camera import SimCamera
+
+    cam = SimCamera(render=lambda p: np.zeros((120, 160, 3), np.uint8), size=(160, 120)).open()
+    plan = plan_sweep(cam.focus_range, slices=slices, frame_shape=cam.frame_shape)
+    stack = run_sweep(cam, plan)
+    return stack.extra["sweep"]["frames_read"]
+
+
+def test_camera_stops_delivering_frames_then_returns(tmp_path):
+    per_sweep = _frames_per_sweep(6)
+    # frames: sweep 1 fits, sweep 2 runs out; reopening resets the simulated camera, whose probe
+    # frame plus sweep 3 fit again.
+    stop_after = per_sweep + per_sweep // 2
+    assert per_sweep + 1 <= stop_after < 2 * per_sweep
+    d = Daemon(tmp_path, 'camera.options={scene="layers", size=[160, 120], realtime=true, '
+               f'frame_rate_fps=60.0, stop_after_frames={stop_after}}}',
+               "camera.frame_timeout_s=1.5", "camera.recover_interval_s=0.2")
+    try:
+        first = d.ask(cmd="capture")["job"]
+        assert d.wait_job(first)["status"] == "ok", d.log()
+        outage_start = time.monotonic()
+        second = d.ask(cmd="capture")["job"]
+        failed = d.wait_job(second)
+        assert failed["status"] == "failed"
+        errors = json.dumps(failed["doc"]["errors"])
+        assert "no frame within 1.5 s" in errors and "check the camera" in errors
+        pings = [t for t, _ in d.lines("WATCHDOG=1") if t >= outage_start]
+        gaps = np.diff(pings)
+        assert gaps.max() >= 1.2, "pings must stop while the camera hangs"
+        third = d.ask(cmd="capture")["job"]
+        assert d.wait_job(third)["status"] == "ok", d.log()
+        resumed = time.monotonic()
+        d.wait_message("WATCHDOG=1", after=resumed)
+        assert "camera: recovered" in d.log()
+    finally:
+        assert d.stop() == 0

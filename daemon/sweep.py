@@ -527,7 +527,7 @@ def merge_autofocus_ramp(
 
     The scan's frames (each with its lag-corrected position) are sorted by position; frames within
     ``duplicate_tolerance_dpt`` (default a quarter of ``spacing_dpt``) of an already kept one are dropped
-    (the later frame wins: it is the settled one). Within ``far_dpt .. near_dpt`` every gap wider than
+    (the first one is kept). Within ``far_dpt .. near_dpt`` every gap wider than
     ``spacing_dpt`` (including the ends) gets evenly spaced fill positions.
 
     Returns (kept frames sorted by ascending position, fill positions ascending).
@@ -540,11 +540,8 @@ def merge_autofocus_ramp(
         p = frame.lens_position_dpt
         if p is None or not (far_dpt - tol <= p <= near_dpt + tol):
             continue
-        for j, other in enumerate(kept):
-            if abs(other.lens_position_dpt - p) <= tol:
-                kept[j] = frame
-                break
-        else:
+        # First come, first kept: replacing would let a chain of close frames drift the anchor.
+        if all(abs(other.lens_position_dpt - p) > tol for other in kept):
             kept.append(frame)
     kept.sort(key=lambda f: f.lens_position_dpt)
     positions = [f.lens_position_dpt for f in kept]

@@ -378,3 +378,42 @@ class RailGeometry:
     def focus_range(self) -> FocusRange:
         a, b = self.to_dpt(self.travel_mm[0]), self.to_dpt(self.travel_mm[1])
         return FocusRange(max(a, b), min(a, b))
+
+
+def measure_lens_lag(camera: Camera, *, frames: int | None = None, timeout_s: float = 5.0,
+                     threshold_dn: float = 0.5) -> int:
+    """Frames by which the pixels trail the lens position the camera reports, measured from pixels.
+
+    Settles the lens at the far end, requests the near end, and compares the first frame whose
+    *reported* position moved with the first frame whose *pixels* changed (mean absolute difference
+    to the previous frame above ``threshold_dn`` and above the settled frames' own noise). Needs a
+    textured scene whose sharpness differs between the ends of the range. Leaves the lens at the near
+    end. Raises DriverError when neither change is seen.
+    """
+    rng = camera.focus_range
+    caps = camera.capabilities
+    if frames is None:
+        slew = caps.lens_slew_dpt_per_frame
+        frames = (int(math.ceil(rng.span_dpt / slew)) if slew else 1) + 12
+    camera.set_lens_position(rng.far_dpt)
+    settled = [camera.capture_frame(timeout_s=timeout_s) for _ in range(frames)]
+    noise = float(np.mean(np.abs(settled[-1].pixels.astype(np.float32) - settled[-2].pixels)))
+    camera.set_lens_position(rng.near_dpt)
+    previous = settled[-1]
+    first_report = first_pixels = None
+    for k in range(frames):
+        frame = camera.capture_frame(timeout_s=timeout_s)
+        if first_report is None and frame.lens_position_reported_dpt is not None and abs(
+            frame.lens_position_reported_dpt - (previous.lens_position_reported_dpt or 0.0)
+        ) > POSITION_TOLERANCE_DPT:
+            first_report = k
+        diff = float(np.mean(np.abs(frame.pixels.astype(np.float32) - previous.pixels)))
+        if first_pixels is None and diff > max(threshold_dn, 3.0 * noise):
+            first_pixels = k
+        previous = frame
+    if first_report is None or first_pixels is None:
+        raise DriverError(
+            f"{camera.name}: could not measure the lens lag (report changed: {first_report is not None}, "
+            f"pixels changed: {first_pixels is not None}); point the camera at a textured scene"
+        )
+    return max(first_pixels - first_report, 0)

@@ -194,7 +194,8 @@ def test_merge_autofocus_ramp_drops_duplicates_and_fills_gaps():
     scan = [_frame(p) for p in (0.0, 1.0, 2.0, 3.0, 4.0, 2.5, 2.75, 3.0, 3.25, 3.5, 3.1)]
     kept, fills = merge_autofocus_ramp(scan, spacing_dpt=0.5, far_dpt=0.0, near_dpt=6.0)
     kept_positions = [f.lens_position_dpt for f in kept]
-    assert kept_positions == [0.0, 1.0, 2.0, 2.5, 2.75, 3.1, 3.25, 3.5, 4.0]
+    # 3.1 is within 0.125 of the first 3.0; 3.25 of neither kept neighbour.
+    assert kept_positions == [0.0, 1.0, 2.0, 2.5, 2.75, 3.0, 3.25, 3.5, 4.0]
     assert fills == pytest.approx([0.5, 1.5, 4.5, 5.0, 5.5, 6.0])
     everything = np.sort(np.array(kept_positions + fills))
     assert np.max(np.diff(everything)) <= 0.5 + 1e-12

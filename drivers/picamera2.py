@@ -1,0 +1,289 @@
+"""Raspberry Pi cameras through picamera2/libcamera (Camera Module 3, Arducam motorised-focus lenses).
+
+* Manual focus: ``AfMode`` manual and ``LensPosition`` (dioptres, libcamera's own unit) inside
+  ``camera_controls["LensPosition"]``.
+* For a sweep, exposure, gain, white balance and frame duration are frozen from converged auto values
+  (:meth:`lock_exposure`), so slices differ only in focus.
+* Every frame: ``capture_request()``, pixels copied out with ``request.make_array("main")``, metadata
+  read, and the request released at once, so the buffer queue never runs dry.
+* The Camera Module 3's VCM moves ~1.5 dpt per frame and its reported ``LensPosition`` is the commanded
+  value, which runs ahead of the pixels. The lag (frames) is measured at open from the pixels
+  (:func:`~focusd.drivers.base.measure_lens_lag`) unless given, and each frame records the position
+  reported ``lag`` frames earlier as the one in effect during its exposure.
+* ``--from-autofocus``: :meth:`autofocus_scan` triggers one AF cycle (``AfMode`` auto, ``AfTrigger``
+  start) and returns every frame of the scan with its position.
+
+picamera2 is imported only when this backend is opened. Tests inject
+:class:`focusd.drivers.sim.libcamera_emu.EmulatedPicamera2` through ``picamera2_factory``.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from focusd.drivers.base import Camera, Capabilities, FocusRange, Frame, measure_lens_lag
+from focusd.drivers.errors import DriverError, DriverTimeout
+
+AF_MODE_MANUAL, AF_MODE_AUTO = 0, 1
+AF_TRIGGER_START = 0
+AF_STATE_SCANNING, AF_STATE_FOCUSED, AF_STATE_FAILED = 1, 2, 3
+
+# Camera Module 3 (IMX708) lens: f = 4.74 mm, f/1.8.
+CM3_FOCAL_LENGTH_MM = 4.74
+CM3_F_NUMBER = 1.8
+
+
+def _import_picamera2():
+    try:
+        from picamera2 import Picamera2
+    except ImportError as exc:
+        raise DriverError(
+            "picamera2 camera: the picamera2 module is not installed. On Raspberry Pi OS install "
+            "python3-picamera2 with apt and make the venv with --system-site-packages (it needs the "
+            "system's libcamera bindings), then `pip install -e '.[pi]'`"
+        ) from exc
+    return Picamera2
+
+
+class Picamera2Camera(Camera):
+    """A libcamera camera through picamera2.
+
+    Parameters
+    ----------
+    camera_num : int
+    size : (width, height)
+        Main stream size (e.g. 4608x2592 at ~14 fps, 2304x1296 at ~56 fps, 1536x864 at ~120 fps on CM3).
+    lens_lag_frames : int, optional
+        Frames the pixels trail the reported LensPosition; measured at open when None.
+    focal_length_mm, f_number : float
+        Lens facts for the stack (defaults: Camera Module 3).
+    buffer_count : int
+    frame_duration_us : int, optional
+        Fixed frame duration for the sweep (default: the converged one).
+    picamera2_factory : callable(camera_num) -> Picamera2-like, optional
+        Injected device layer (the emulator in tests).
+    """
+
+    driver_name = "picamera2"
+
+    def __init__(
+        self,
+        camera_num: int = 0,
+        *,
+        size: tuple[int, int] = (2304, 1296),
+        lens_lag_frames: int | None = None,
+        focal_length_mm: float = CM3_FOCAL_LENGTH_MM,
+        f_number: float = CM3_F_NUMBER,
+        buffer_count: int = 4,
+        frame_duration_us: int | None = None,
+        ae_settle_frames: int = 30,
+        af_max_frames: int = 200,
+        picamera2_factory: Callable[[int], Any] | None = None,
+    ):
+        super().__init__()
+        self.camera_num = int(camera_num)
+        self._size = (int(size[0]), int(size[1]))
+        self._lag_arg = lens_lag_frames
+        self._lag = 0 if lens_lag_frames is None else int(lens_lag_frames)
+        self._focal_length_mm = float(focal_length_mm)
+        self._f_number = float(f_number)
+        self._buffer_count = int(buffer_count)
+        self._frame_duration_us = frame_duration_us
+        self._ae_settle_frames = ae_settle_frames
+        self._af_max_frames = af_max_frames
+        self._factory = picamera2_factory
+        self._cam = None
+        self._reported: deque[float] = deque(maxlen=16)
+        self._requested: float | None = None
+        self._locked: dict[str, Any] = {}
+
+    @property
+    def name(self) -> str:
+        return f"picamera2 camera {self.camera_num}"
+
+    # ----------------------------------------------------------------------- device
+    def _open(self) -> None:
+        factory = self._factory or _import_picamera2()
+        try:
+            cam = factory(self.camera_num)
+        except (RuntimeError, IndexError, OSError) as exc:
+            raise DriverError(
+                f"{self.name}: cannot open ({exc}); check the ribbon cable, `rpicam-hello --list-cameras`"
+                " and that no other process holds the camera"
+            ) from exc
+        self._cam = cam
+        if "LensPosition" not in cam.camera_controls:
+            cam.close()
+            raise DriverError(
+                f"{self.name}: this camera has no LensPosition control (fixed-focus module?); use a "
+                "Camera Module 3 / motorised lens, or pair a focus motor (--focus-port)"
+            )
+        config = cam.create_video_configuration(
+            main={"size": self._size, "format": "RGB888"}, buffer_count=self._buffer_count
+        )
+        cam.configure(config)
+        cam.start()
+        self._reported.clear()
+        cam.set_controls({"AfMode": AF_MODE_MANUAL})
+        if self._lag_arg is None:
+            self._is_open = True  # measure_lens_lag drives the public API
+            try:
+                self._lag = measure_lens_lag(self)
+            finally:
+                self._is_open = False
+
+    def _close(self) -> None:
+        if self._cam is not None:
+            cam, self._cam = self._cam, None
+            try:
+                cam.stop()
+            finally:
+                cam.close()
+
+    @property
+    def focus_range(self) -> FocusRange:
+        lo, hi, _ = self._cam.camera_controls["LensPosition"] if self._cam else (0.0, 15.0, None)
+        return FocusRange(float(hi), float(lo))
+
+    @property
+    def capabilities(self) -> Capabilities:
+        return Capabilities(
+            pixels=True,
+            reports_lens_position=True,
+            lens_lag_frames=self._lag,
+            lens_slew_dpt_per_frame=1.5,
+            frame_rate_fps=None,
+            autofocus=True,
+        )
+
+    @property
+    def lens_lag_frames(self) -> int:
+        return self._lag
+
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        return (self._size[1], self._size[0], 3)
+
+    @property
+    def frame_dtype(self) -> np.dtype:
+        return np.dtype(np.uint8)
+
+    def camera_info(self) -> dict[str, Any]:
+        props = self._cam.camera_properties if self._cam else {}
+        pitch = None
+        if "UnitCellSize" in props and "PixelArraySize" in props:
+            # Output pixels cover the full array width (binned/scaled modes keep the field of view).
+            pitch = props["UnitCellSize"][0] * 1e-6 * props["PixelArraySize"][0] / self._size[0]
+        return {
+            "model": props.get("Model"),
+            "focal_length_mm": self._focal_length_mm,
+            "f_number": self._f_number,
+            "pixel_pitch_mm": pitch,
+            "width": self._size[0],
+            "height": self._size[1],
+            "extra": {"driver": "picamera2", "camera_num": self.camera_num,
+                      "lens_lag_frames": self._lag},
+        }
+
+    # ------------------------------------------------------------------------ frames
+    def _capture(self, timeout_s: float) -> tuple[np.ndarray, dict[str, Any]]:
+        try:
+            request = self._cam.capture_request(wait=timeout_s)
+        except TimeoutError as exc:
+            raise DriverTimeout(
+                f"{self.name}: no frame within {timeout_s:g} s; check the camera cable and that the "
+                "frame duration is shorter than the timeout"
+            ) from exc
+        try:
+            array = request.make_array("main")
+            metadata = request.get_metadata()
+        finally:
+            request.release()  # give the buffer back before any processing
+        # "RGB888" is B, G, R in memory; the copy makes the frame own its pixels.
+        return np.ascontiguousarray(array[..., 2::-1]), metadata
+
+    def _to_frame(self, pixels: np.ndarray, md: dict[str, Any]) -> Frame:
+        reported = md.get("LensPosition")
+        if reported is not None:
+            self._reported.append(float(reported))
+        in_effect = None
+        if len(self._reported) > self._lag:
+            in_effect = self._reported[-1 - self._lag]
+        timestamp = int(md.get("SensorTimestamp", 0))
+        gains = md.get("ColourGains")
+        return Frame(
+            pixels=pixels,
+            lens_position_dpt=in_effect,
+            lens_position_requested_dpt=self._requested,
+            lens_position_reported_dpt=None if reported is None else float(reported),
+            timestamp_ns=timestamp,
+            sensor_timestamp_ns=timestamp,
+            exposure_us=md.get("ExposureTime"),
+            analogue_gain=md.get("AnalogueGain"),
+            f_number=self._f_number,
+            colour_gains=None if gains is None else (float(gains[0]), float(gains[1])),
+            extra={k: md[k] for k in ("AfState", "FocusFoM", "FrameDuration") if k in md},
+        )
+
+    def _next_frame(self, timeout_s: float) -> Frame:
+        return self._to_frame(*self._capture(timeout_s))
+
+    def _request_lens_position(self, position_dpt: float) -> None:
+        self._requested = position_dpt
+        self._cam.set_controls({"AfMode": AF_MODE_MANUAL, "LensPosition": float(position_dpt)})
+
+    def _lock_exposure(self) -> dict[str, Any]:
+        """Let AE/AWB converge (AeLocked, or exposure stable within 1% for 3 frames), then freeze."""
+        history: list[dict[str, Any]] = []
+        for _ in range(self._ae_settle_frames):
+            _, md = self._capture(5.0)
+            history.append(md)
+            if md.get("AeLocked"):
+                break
+            if len(history) >= 3:
+                e = [h["ExposureTime"] for h in history[-3:]]
+                if max(e) - min(e) <= 0.01 * max(e):
+                    break
+        md = history[-1]
+        frame_duration = int(self._frame_duration_us or md.get("FrameDuration", 33333))
+        locked = {
+            "AeEnable": False,
+            "AwbEnable": False,
+            "ExposureTime": int(md["ExposureTime"]),
+            "AnalogueGain": float(md["AnalogueGain"]),
+            "ColourGains": tuple(float(g) for g in md.get("ColourGains", (1.0, 1.0))),
+            "FrameDurationLimits": (frame_duration, frame_duration),
+        }
+        # Converged values can sit a rounding error outside the advertised limits: clamp into them.
+        for key in ("ExposureTime", "AnalogueGain"):
+            lo, hi, _ = self._cam.camera_controls.get(key, (None, None, None))
+            if lo is not None:
+                locked[key] = type(locked[key])(min(max(locked[key], lo), hi))
+        self._cam.set_controls(locked)
+        self._locked = locked
+        return {"exposure_us": locked["ExposureTime"], "analogue_gain": locked["AnalogueGain"],
+                "colour_gains": locked["ColourGains"], "frame_duration_us": frame_duration}
+
+    def _autofocus_scan(self, timeout_s: float) -> list[Frame]:
+        self._cam.set_controls({"AfMode": AF_MODE_AUTO, "AfTrigger": AF_TRIGGER_START})
+        frames: list[Frame] = []
+        scanning_seen = False
+        for _ in range(self._af_max_frames):
+            frame = self._next_frame(timeout_s)
+            frames.append(frame)
+            state = frame.extra.get("AfState")
+            scanning_seen |= state == AF_STATE_SCANNING
+            if scanning_seen and state in (AF_STATE_FOCUSED, AF_STATE_FAILED):
+                break
+        else:
+            raise DriverTimeout(f"{self.name}: AF scan did not finish within {self._af_max_frames} frames")
+        self._cam.set_controls({"AfMode": AF_MODE_MANUAL})
+        for frame in frames:
+            frame.extra["af_state"] = {AF_STATE_FOCUSED: "focused", AF_STATE_FAILED: "failed"}.get(
+                frame.extra.get("AfState"), "scanning")
+        # Frames before the first lag-corrected position cannot be placed.
+        return [f for f in frames if f.lens_position_dpt is not None]

@@ -40,7 +40,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -464,6 +465,7 @@ def simulate_stack(
     samples: int | None = None,
     noise: bool = True,
     exposure_scale: float = 1.0,
+    progress: Callable[[int, float, int, float], None] | None = None,
 ) -> SimulatedStack:
     """Render and capture a focal sweep with constant exposure, plus its ground truth.
 
@@ -482,6 +484,8 @@ def simulate_stack(
     noise : bool
     exposure_scale : float
         Light multiplier (1.0: radiance 1 at the widest aperture reaches full scale).
+    progress : callable, optional
+        Called after each frame as ``progress(index, lens_position_dpt, samples, seconds)``.
 
     Returns
     -------
@@ -507,6 +511,7 @@ def simulate_stack(
     frames = np.empty((len(positions), optics.height, optics.width, 3), np.uint8 if bit_depth == 8 else np.uint16)
     info, used = [], []
     for i, (p, n) in enumerate(zip(positions, fnums, strict=True)):
+        started = time.monotonic()
         k = int(samples) if samples is not None else auto_samples(scene, optics, p, n)
         irr = render_irradiance(scene, optics, p, f_number=n, samples=k)
         frames[i] = capture(
@@ -523,6 +528,8 @@ def simulate_stack(
             }
         )
         used.append(k)
+        if progress is not None:
+            progress(i, p, k, time.monotonic() - started)
     ref = int(np.argmax(positions))
     allinfocus, depth = render_pinhole(scene, optics, positions[ref])
     return SimulatedStack(frames, info, depth, allinfocus, ref, optics, scene.name, int(seed), used)

@@ -282,7 +282,7 @@ def _background(texture: np.ndarray, z: float, width: float, name: str = "backgr
 
 def _scene_occluder(seed: int) -> list[Surface]:
     back = _background(tx.photo("coffee", seed=seed), 2000.0, 2000.0)
-    tex = tx.photo("astronaut", seed=seed + 1)
+    tex = tx.photo("rocket", seed=seed + 1)  # blue sky and steel: unlike the brown table behind
     horse = _fit(tx.silhouette_mask("horse"), (tex.shape[0] * 328 // 400, tex.shape[1]))
     tex = cv2.resize(tex, (horse.shape[1], horse.shape[0]), interpolation=cv2.INTER_AREA)
     front = _card("occluder", tex, horse, 450.0, (-40.0, 10.0), 260.0)

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from focusd.daemon.cli import UsageError
-from focusd.daemon.sweep import plan_sweep, run_autofocus_ramp, run_sweep
+from focusd.daemon.sweep import plan_positions, plan_sweep, run_autofocus_ramp, run_sweep
 from focusd.drivers import CAMERAS, open_camera, open_focus
 from focusd.drivers.errors import SweepAborted
 from focusd.pipeline.errors import FocusdError, StackError
@@ -181,6 +181,15 @@ def _capture(camera, focus, args):
     optics = None
     if args.max_blur_px is not None:
         optics = _optics_of(camera)
+    if (args.driver == "replay" and focus is None and args.slices is None and args.max_blur_px is None
+            and not args.presweep and not args.from_autofocus):
+        # Replaying: by default visit exactly the recorded positions (within --near/--far-dpt).
+        lo = focus_range.far_dpt if args.far_dpt is None else args.far_dpt
+        hi = focus_range.near_dpt if args.near_dpt is None else args.near_dpt
+        recorded = [p for p in camera.recorded_positions_dpt() if lo - 1e-9 <= p <= hi + 1e-9]
+        plan = plan_positions(focus_range, recorded, frame_shape=camera.frame_shape,
+                              frame_dtype=camera.frame_dtype)
+        return run_sweep(camera, plan, timeout_s=args.timeout_s)
     plan = plan_sweep(
         focus_range,
         near_dpt=args.near_dpt,

@@ -24,7 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from focusd.drivers.base import Camera, FocusActuator, FocusRange, Frame
-from focusd.drivers.errors import DriverError, SweepAborted
+from focusd.drivers.errors import DriverError, DriverTimeout, SweepAborted
 from focusd.pipeline.errors import FocusdError
 from focusd.pipeline.stack import CameraInfo, FocalStack, FrameInfo, available_memory_bytes
 
@@ -34,6 +34,7 @@ __all__ = [
     "LensNotSettledError",
     "max_spacing_dpt",
     "occupied_depth_range",
+    "plan_positions",
     "plan_sweep",
     "refine_plan",
     "run_sweep",
@@ -98,6 +99,23 @@ class SweepPlan:
         out = asdict(self)
         out["slices"] = self.slices
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in out.items()}
+
+
+def plan_positions(focus_range: FocusRange, positions_dpt: Sequence[float], *,
+                   frame_shape: Sequence[int] | None = None, frame_dtype: Any = np.uint8) -> SweepPlan:
+    """A plan visiting exactly ``positions_dpt`` (sorted far -> near), each checked against the range."""
+    positions = sorted(focus_range.check(p, device="sweep plan") for p in positions_dpt)
+    if not positions:
+        raise SweepPlanError("positions_dpt is empty; give at least one lens position")
+    if len(positions) > MAX_SLICES:
+        raise SweepPlanError(f"{len(positions)} positions is more than {MAX_SLICES}")
+    gaps = np.diff(positions)
+    return SweepPlan(
+        positions_dpt=tuple(float(p) for p in positions), near_dpt=positions[-1], far_dpt=positions[0],
+        spacing_dpt=float(gaps.max()) if gaps.size else 0.0,
+        frame_shape=None if frame_shape is None else tuple(int(v) for v in frame_shape),
+        frame_dtype=np.dtype(frame_dtype).name, lens_range=(focus_range.near_dpt, focus_range.far_dpt),
+    )
 
 
 def max_spacing_dpt(max_blur_px: float, optics: _Optics, near_dpt: float) -> float:
@@ -330,8 +348,11 @@ class _Cancelled(Exception):
 class _Runner:
     """One sweep's state: the preallocated stack and the frame loop."""
 
-    def __init__(self, camera, focus, timeout_s, cancel, max_settle_frames, settle_frames):
+    def __init__(self, camera, focus, timeout_s, cancel, max_settle_frames, settle_frames,
+                 frame_retries=0):
         self.camera: Camera = camera
+        self.frame_retries = int(frame_retries)
+        self.frames_dropped = 0
         self.focus: FocusActuator | None = focus
         self.timeout_s = timeout_s
         self.cancel = cancel
@@ -350,10 +371,19 @@ class _Runner:
             raise _Cancelled()
 
     def grab(self) -> Frame:
-        self.check_cancel()
-        frame = self.camera.capture_frame(timeout_s=self.timeout_s)
-        self.frames_seen += 1
-        return frame
+        for attempt in range(self.frame_retries + 1):
+            self.check_cancel()
+            try:
+                frame = self.camera.capture_frame(timeout_s=self.timeout_s)
+            except DriverTimeout:
+                # One lost frame is not a dead camera: retry, and give up after frame_retries.
+                if attempt == self.frame_retries:
+                    raise
+                self.frames_dropped += 1
+                continue
+            self.frames_seen += 1
+            return frame
+        raise AssertionError("unreachable")
 
     def frame_at(self, position: float) -> Frame:
         """Move to ``position`` and return the first frame exposed entirely there."""
@@ -399,6 +429,7 @@ def run_sweep(
     lock_exposure: bool = True,
     settle_frames: int = 1,
     max_settle_frames: int | None = None,
+    frame_retries: int = 1,
     release_on_abort: bool = True,
 ) -> FocalStack:
     """Capture ``plan`` into an in-RAM :class:`FocalStack` (frames ``(Z, H, W, C)`` in the camera dtype).
@@ -422,6 +453,9 @@ def run_sweep(
         Frames dropped after a move when the position cannot be read back per frame.
     max_settle_frames : int, optional
         Frame budget to reach each position (default from the lens slew and lag).
+    frame_retries : int
+        Consecutive frame timeouts tolerated (a dropped frame) before the sweep aborts; the count
+        of dropped frames goes into ``extra["sweep"]["frames_dropped"]``.
     release_on_abort : bool
         Close the camera (and actuator) when the sweep fails or is cancelled.
 
@@ -431,7 +465,8 @@ def run_sweep(
         On cancel or any device error; ``.stack`` holds the slices captured so far (``partial=True``),
         or None if none was; ``__cause__`` is the original error.
     """
-    runner = _Runner(camera, focus, float(timeout_s), cancel, max_settle_frames, int(settle_frames))
+    runner = _Runner(camera, focus, float(timeout_s), cancel, max_settle_frames, int(settle_frames),
+                     frame_retries)
     started = time.monotonic()
     state: dict[str, Any] = {"frames": None, "info": [], "plan": plan, "locked": {}}
     try:
@@ -493,6 +528,7 @@ def _make_stack(camera, state, runner, started, *, partial: bool, count: int) ->
     sweep = {
         "plan": plan.to_json(),
         "frames_read": runner.frames_seen,
+        "frames_dropped": runner.frames_dropped,
         "slices_kept": count,
         "wall_time_s": round(time.monotonic() - started, 6),
         "locked": {k: (list(v) if isinstance(v, tuple) else v) for k, v in state["locked"].items()},

@@ -461,3 +461,53 @@ class ProcessingWorker:
 
 class _RemoteError(Exception):
     """The worker's traceback, chained to ProcessingFailed for the log."""
+
+
+# -- replay: the same processing path on recorded stacks --------------------------------------
+
+def replay_one(source: str, out_root: str, job_id: str, spec: ProcessingSpec,
+               read_options: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Read one stack (recorded, or a plain folder of images) and process it into a job folder
+    exactly as a live capture would be. Runs in the caller's process (a pool worker for
+    ``focusd replay --workers N``). Returns the job summary; failures are recorded, not raised.
+    """
+    from focusd.daemon.outputs import JobStore, OutputError
+    from focusd.pipeline.stack import describe_stack, read_stack
+
+    store = JobStore(out_root)
+    building = store.begin(job_id)
+    started = time.time()
+    doc: dict[str, Any] = {"job": job_id, "trigger": "replay", "source": str(source),
+                           "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(started)),
+                           "processing": dataclasses.asdict(spec), "errors": [],
+                           "focusd_version": _version()}
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    try:
+        stack = read_stack(source, **(read_options or {}))
+        timings["read_s"] = round(time.perf_counter() - t0, 4)
+        doc["stack"] = _plain(describe_stack(stack))
+        doc["camera"] = stack.camera.to_json()
+        t1 = time.perf_counter()
+        result = process_stack(stack, building, spec, job_id=job_id)
+        timings["process_s"] = round(time.perf_counter() - t1, 4)
+        timings.update({f"{k}_s": v for k, v in result["timings_s"].items()})
+        doc.update(files=result["files"], pipeline={
+            "settings": result.get("settings"), "reference_index": result.get("reference_index"),
+            "timings_s": result.get("pipeline_timings_s")})
+        doc["status"] = "ok"
+    except Exception as exc:  # noqa: BLE001 - one bad stack must not stop the others
+        doc["status"] = "failed"
+        message = str(exc).replace(str(building), str(store.job_path(job_id)))
+        doc["errors"].append({"stage": "replay", "type": type(exc).__name__, "message": message})
+    timings["total_s"] = round(time.perf_counter() - t0, 4)
+    doc["timings_s"] = timings
+    summary = {"job": job_id, "source": str(source), "status": doc["status"],
+               "errors": doc["errors"], "timings_s": timings, "path": None}
+    try:
+        summary["path"] = str(store.commit(building, job_id, doc))
+    except OutputError as exc:
+        summary["status"] = "failed"
+        summary["errors"] = [*doc["errors"], {"stage": "outputs", "type": type(exc).__name__,
+                                              "message": str(exc)}]
+    return summary

@@ -1,0 +1,401 @@
+"""Benchmark: quality and speed of focusd's compositing against the simulator's ground truth.
+
+Quality (per scene, simulated with the thin-lens renderer):
+
+* all-in-focus PSNR (dB, sRGB) against the pinhole truth, overall and in the band around depth
+  edges (pixels within twice the local blur radius of a depth discontinuity), with and without
+  halo correction, with the estimated depth and with the true depth;
+* colour bleeding: the mean fraction of the local foreground colour mixed into background
+  pixels of that band (0 = none; halos make it positive);
+* halo violations of the final sensor map by the independent brute-force checker;
+* reduced depth of field: PSNR against the renderer at the virtual f-number N*;
+* baselines: per-pixel argmax of Laplacian energy, and enfuse (hard mask, contrast only) if
+  installed.
+
+Speed: per-stage seconds for the whole pipeline, megapixel-slices per second, the time to
+re-composite a prepared stack, peak memory (tracemalloc peak of Python/numpy allocations and
+the process's ru_maxrss).
+
+Run::
+
+    .venv/bin/python benchmarks/bench_composite.py                 # 960x640x32, two scenes
+    .venv/bin/python benchmarks/bench_composite.py --large         # + 4608x2592x32 speed
+    .venv/bin/python benchmarks/bench_composite.py --size 480x320 --slices 16 --scenes occluder
+
+Simulated stacks are cached in ``--cache`` (default: a folder in the system temp directory).
+"""
+
+from __future__ import annotations
+
+import argparse
+import pickle
+import resource
+import shutil
+import subprocess
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from focusd.drivers.sim.render import simulate_stack
+from focusd.drivers.sim.scene import SimOptics, make_scene
+from focusd.pipeline import composite, halo, io, optics, process
+
+FOCUS_DPT = 1.25
+
+
+# ---- metrics ---------------------------------------------------------------------------------
+
+
+def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    d2 = (np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2
+    if mask is not None:
+        d2 = d2[mask]
+    return float(10 * np.log10(1.0 / max(float(np.mean(d2)), 1e-12)))
+
+
+def edge_band(depth_dpt: np.ndarray, opt: SimOptics, *, jump_dpt: float = 0.2):
+    """(band mask, near-side mask, radius): pixels within twice the local blur radius of a
+    depth discontinuity; the local blur radius is that of the depth jump across the edge."""
+    kernel = np.ones((3, 3), np.uint8)
+    d = depth_dpt.astype(np.float32)
+    hi, lo = cv2.dilate(d, kernel), cv2.erode(d, kernel)
+    edge = (hi - lo) > jump_dpt
+    jump = np.where(edge, hi - lo, 0).astype(np.float32)
+    a_px = opt.aperture_radius_mm() * opt.sensor_distance_mm(FOCUS_DPT) / 1000 / opt.pixel_pitch_mm
+    radius = float(2 * a_px * (jump.max() if edge.any() else 0.0))
+    dist, labels = cv2.distanceTransformWithLabels(
+        (~edge).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    # local radius: twice the blur of the nearest edge pixel's jump
+    ys, xs = np.nonzero(edge)
+    lut = np.zeros(labels.max() + 1, np.float32)
+    if ys.size:
+        edge_labels = labels[ys, xs]
+        lut[edge_labels] = 2 * a_px * jump[ys, xs]
+    band = edge.copy() if not ys.size else dist <= np.maximum(lut[labels], 1.0)
+    near = d >= cv2.dilate(d, np.ones((2 * int(radius) + 1,) * 2, np.uint8)) - jump_dpt
+    return band, near, int(np.ceil(radius))
+
+
+def bleeding(
+    img: np.ndarray, truth: np.ndarray, near: np.ndarray, band: np.ndarray, radius: int
+) -> float:
+    """Mean fraction of the local foreground colour in far-side band pixels."""
+    k = (2 * radius + 1, 2 * radius + 1)
+    m = near.astype(np.float32)
+    fg = cv2.boxFilter(truth * m[..., None], -1, k, normalize=False)
+    cnt = cv2.boxFilter(m, -1, k, normalize=False)[..., None]
+    fg = fg / np.maximum(cnt, 1e-6)
+    diff = fg - truth
+    norm2 = np.sum(diff * diff, axis=2)
+    use = band & ~near & (cnt[..., 0] > 0) & (norm2 > 0.02)
+    if not use.any():
+        return float("nan")
+    return float(np.mean(np.sum((img - truth) * diff, axis=2)[use] / norm2[use]))
+
+
+# ---- baselines -------------------------------------------------------------------------------
+
+
+def argmax_laplacian(frames: np.ndarray, window: int = 9) -> np.ndarray:
+    """Naive all-in-focus: each pixel from the slice of largest local Laplacian energy."""
+    best = None
+    out = np.empty(frames.shape[1:], np.uint8)
+    for f in frames:
+        g = cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        e = cv2.boxFilter(cv2.Laplacian(g, cv2.CV_32F) ** 2, -1, (window, window))
+        if best is None:
+            best, out[...] = e, f
+        else:
+            better = e > best
+            best = np.where(better, e, best)
+            out[better] = f[better]
+    return out
+
+
+def enfuse(frames: np.ndarray) -> np.ndarray | None:
+    exe = shutil.which("enfuse")
+    if exe is None:
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        names = []
+        for i, f in enumerate(frames):
+            name = str(Path(tmp) / f"s{i:03d}.tif")
+            cv2.imwrite(name, cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+            names.append(name)
+        out = str(Path(tmp) / "out.tif")
+        cmd = [
+            exe,
+            "--exposure-weight=0",
+            "--saturation-weight=0",
+            "--contrast-weight=1",
+            "--hard-mask",
+            "-o",
+            out,
+            *names,
+        ]
+        subprocess.run(cmd, check=True, capture_output=True)
+        img = cv2.imread(out, cv2.IMREAD_UNCHANGED)
+        img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
+        return img.astype(np.uint8) if img.dtype == np.uint8 else (img / 257).astype(np.uint8)
+
+
+# ---- data ------------------------------------------------------------------------------------
+
+
+def cached(cache: Path, key: str, make):
+    path = cache / f"{key}.pkl"
+    if path.exists():
+        with path.open("rb") as fh:
+            return pickle.load(fh)
+    value = make()
+    cache.mkdir(parents=True, exist_ok=True)
+    with path.open("wb") as fh:
+        pickle.dump(value, fh)
+    return value
+
+
+def breathing_aligned(frames, positions, f_mm, ref):
+    """Thin-lens breathing correction (the truth's geometry), to test compositing alone."""
+    s = np.asarray(optics.sensor_distance_mm(positions, f_mm))
+    h, w = frames.shape[1:3]
+    c = ((w - 1) / 2, (h - 1) / 2)
+    out = np.empty_like(frames)
+    for i in range(len(frames)):
+        m = s[i] / s[ref]
+        mat = np.array([[m, 0, (1 - m) * c[0]], [0, m, (1 - m) * c[1]]])
+        out[i] = cv2.warpAffine(
+            frames[i],
+            mat,
+            (w, h),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+    return out, s
+
+
+# ---- runs ------------------------------------------------------------------------------------
+
+
+def quality(scene: str, opt: SimOptics, z: int, cache: Path, rows: list, *, use_enfuse: bool):
+    key = f"{scene}_{opt.width}x{opt.height}_{z}_{opt.f_number:g}"
+    ss = cached(cache, key, lambda: simulate_stack(make_scene(scene), opt, np.linspace(0, 2.5, z)))
+    truth = io.linear_to_srgb(np.clip(ss.allinfocus, 0, 1))
+    band, near, radius = edge_band(ss.depth_dpt, opt)
+    a = opt.aperture_radius_mm()
+
+    def add(method, img, final_map=None):
+        row = {
+            "scene": scene,
+            "method": method,
+            "psnr": psnr(img, truth),
+            "psnr_edge": psnr(img, truth, band),
+            "bleed": bleeding(img, truth, near, band, radius),
+            "viol": "",
+        }
+        if final_map is not None:
+            v = halo.halo_violations(
+                final_map, aperture_radius_mm=a, pixel_pitch_mm=opt.pixel_pitch_mm, rtol=1e-6
+            )
+            row["viol"] = v.n_violating_pairs
+        rows.append(row)
+
+    prepared = process.PreparedStack(ss.to_focal_stack())
+    for on in (False, True):
+        r = prepared.composite(mode="allfocus", halo_correction=on)
+        add(f"focusd {'halo' if on else 'no-halo'}", r.image / 255, r.final_map if on else None)
+    r = prepared.composite(mode="allfocus", halo_correction=True, halo_min_confidence=0.0)
+    add("focusd halo, all px trusted", r.image / 255, r.final_map)
+    # compositing alone, with the TRUE depth
+    aligned, s_slices = breathing_aligned(
+        ss.frames, ss.lens_positions_dpt(), opt.focal_length_mm, ss.reference_index
+    )
+    s_hat = np.asarray(
+        optics.sensor_distance_mm(ss.depth_dpt.astype(np.float64), opt.focal_length_mm)
+    )
+    add(
+        "true depth no-halo",
+        composite.composite(aligned, s_slices, s_hat, object_position=s_hat) / 255,
+    )
+    s_free = halo.halo_free_sensor_map(
+        s_hat, aperture_radius_mm=a, pixel_pitch_mm=opt.pixel_pitch_mm
+    )
+    add(
+        "true depth halo",
+        composite.composite(aligned, s_slices, s_free, object_position=s_hat) / 255,
+        s_free,
+    )
+    add("argmax Laplacian", argmax_laplacian(aligned) / 255)
+    if use_enfuse:
+        e = enfuse(aligned)
+        if e is None:
+            print("note: enfuse not installed (apt-get install enfuse); baseline skipped")
+        else:
+            add("enfuse hard-mask", e / 255)
+    # reduced depth of field: k = 1 (N* = N/2) focused at FOCUS_DPT, vs the renderer at N*
+    n_star = opt.f_number / 2
+    wide = cached(
+        cache,
+        f"{key}_wide_{FOCUS_DPT:g}_{n_star:g}",
+        lambda: simulate_stack(
+            make_scene(scene), opt, [FOCUS_DPT], f_numbers=[n_star], noise=False
+        ),
+    )
+    wt, _ = breathing_aligned(
+        np.concatenate([wide.frames, ss.frames[ss.reference_index : ss.reference_index + 1]]),
+        [FOCUS_DPT, float(ss.lens_positions_dpt()[ss.reference_index])],
+        opt.focal_length_mm,
+        1,
+    )
+    wide_truth = wt[0] / 255
+    for on in (False, True):
+        r = prepared.composite(
+            mode="reduced", focus_dpt=FOCUS_DPT, f_number_virtual=n_star, halo_correction=on
+        )
+        rows.append(
+            {
+                "scene": scene,
+                "method": f"reduced f/{n_star:g} {'halo' if on else 'no-halo'}",
+                "psnr": psnr(r.image / 255, wide_truth),
+                "psnr_edge": float("nan"),
+                "bleed": float("nan"),
+                "viol": "",
+            }
+        )
+    nearest = int(np.argmin(np.abs(ss.lens_positions_dpt() - FOCUS_DPT)))
+    rows.append(
+        {
+            "scene": scene,
+            "method": f"reduced: stack slice at {FOCUS_DPT} dpt",
+            "psnr": psnr(prepared.frames[nearest] / 255, wide_truth),
+            "psnr_edge": float("nan"),
+            "bleed": float("nan"),
+            "viol": "",
+        }
+    )
+    return ss
+
+
+def speed(frames, positions, opt: SimOptics, label: str, rows: list, *, repeats: int = 5):
+    z, h, w = frames.shape[:3]
+    mps = z * h * w / 1e6
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    prepared = process.PreparedStack(
+        frames,
+        positions,
+        focal_length_mm=opt.focal_length_mm,
+        f_number=opt.f_number,
+        pixel_pitch_mm=opt.pixel_pitch_mm,
+    )
+    r = prepared.composite(mode="allfocus")
+    total = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    recomposite = []
+    for _ in range(repeats):
+        t1 = time.perf_counter()
+        prepared.composite(mode="reduced", focus_dpt=FOCUS_DPT, f_number_virtual=opt.f_number / 2)
+        recomposite.append(time.perf_counter() - t1)
+    t = r.timings
+    rows.append(
+        {
+            "stack": label,
+            "align": t["align"],
+            "depth": t["depth"],
+            "halo": t["halo"],
+            "composite": t["composite"] + t["defocus"],
+            "total": total,
+            "mps_per_s": mps / total,
+            "mps_per_s_no_align": mps / (total - t["align"]),
+            "recomposite": float(np.median(recomposite)),
+            "halo_share": t["halo"] / (t["composite"] + t["defocus"] + t["halo"]),
+            "peak_mb": peak / 1e6,
+            "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "model": r.settings["alignment_model"],
+        }
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--scenes", default="occluder,layers")
+    ap.add_argument("--size", default="960x640")
+    ap.add_argument("--slices", type=int, default=32)
+    ap.add_argument("--camera", default="dslr", choices=SimOptics.PRESETS)
+    ap.add_argument("--f-number", type=float, help="override the camera's f-number")
+    ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "focusd-bench-cache"))
+    ap.add_argument("--large", action="store_true", help="also time 4608x2592x32 (upscaled frames)")
+    ap.add_argument("--no-enfuse", action="store_true")
+    args = ap.parse_args()
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    opt = SimOptics.preset(args.camera, width=w, height=h)
+    if args.f_number:
+        opt = SimOptics(
+            opt.focal_length_mm,
+            args.f_number,
+            opt.pixel_pitch_mm,
+            w,
+            h,
+            opt.lens_min_dpt,
+            opt.lens_max_dpt,
+            opt.model,
+        )
+    cache = Path(args.cache)
+
+    qrows: list = []
+    last = None
+    for scene in args.scenes.split(","):
+        last = quality(scene, opt, args.slices, cache, qrows, use_enfuse=not args.no_enfuse)
+    print(
+        f"\nQuality: {opt.model} f/{opt.f_number:g}, {w}x{h}x{args.slices}, PSNR dB vs the simulator "
+        "(edge = band of 2x blur radius around depth edges; bleed = fraction of foreground colour)"
+    )
+    print(f"{'scene':<10} {'method':<32} {'PSNR':>6} {'edge':>6} {'bleed':>6} {'halo viol.':>10}")
+    for r in qrows:
+        print(
+            f"{r['scene']:<10} {r['method']:<32} {r['psnr']:6.2f} {r['psnr_edge']:6.2f} {r['bleed']:6.3f} "
+            f"{r['viol']!s:>10}"
+        )
+
+    srows: list = []
+    speed(last.frames, last.lens_positions_dpt(), opt, f"{w}x{h}x{args.slices}", srows)
+    if args.large:
+        big = np.stack(
+            [cv2.resize(f, (4608, 2592), interpolation=cv2.INTER_LINEAR) for f in last.frames]
+        )
+        big_opt = SimOptics(
+            opt.focal_length_mm,
+            opt.f_number,
+            opt.pixel_pitch_mm * w / 4608,
+            4608,
+            2592,
+            opt.lens_min_dpt,
+            opt.lens_max_dpt,
+            opt.model,
+        )
+        speed(big, last.lens_positions_dpt(), big_opt, f"4608x2592x{args.slices}", srows, repeats=2)
+    print(
+        "\nSpeed (s; MP-slices/s = width*height*slices/1e6 / total; recomposite = a new C* on a "
+        "PreparedStack)"
+    )
+    print(
+        f"{'stack':<16} {'align':>6} {'depth':>6} {'halo':>6} {'comp':>6} {'total':>7} {'MPs/s':>6} "
+        f"{'w/o al':>6} {'recomp':>6} {'halo%':>5} {'peakMB':>7} {'rssMB':>6} model"
+    )
+    for r in srows:
+        print(
+            f"{r['stack']:<16} {r['align']:6.2f} {r['depth']:6.2f} {r['halo']:6.3f} {r['composite']:6.3f} "
+            f"{r['total']:7.2f} {r['mps_per_s']:6.1f} {r['mps_per_s_no_align']:6.1f} {r['recomposite']:6.3f} "
+            f"{100 * r['halo_share']:5.1f} {r['peak_mb']:7.0f} {r['maxrss_mb']:6.0f} {r['model']}"
+        )
+
+
+if __name__ == "__main__":
+    main()

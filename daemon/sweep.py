@@ -361,7 +361,8 @@ class _Runner:
         if max_settle_frames is None:
             travel = camera.focus_range.span_dpt
             slew = caps.lens_slew_dpt_per_frame
-            moving = int(math.ceil(travel / slew)) if slew else 1
+            # Unknown speed: leave room for drivers that detect settling themselves (V4L2).
+            moving = int(math.ceil(travel / slew)) if slew else 64
             max_settle_frames = moving + caps.lens_lag_frames + 8
         self.max_settle_frames = int(max_settle_frames)
         self.frames_seen = 0
@@ -405,11 +406,20 @@ class _Runner:
             frame = self.grab()
             frame.lens_position_dpt = position
             return frame
+        raw = self.camera.capabilities.position_units != "dpt"
         last = None
         for _ in range(self.max_settle_frames):
             frame = self.grab()
+            if raw:
+                # Uncalibrated device units: the driver says when it settled; no dioptres to record.
+                if frame.extra.get("settled"):
+                    frame.lens_position_dpt = None
+                    frame.extra["lens_position_raw"] = position
+                    return frame
+                continue
             last = frame.lens_position_dpt
-            if last is not None and abs(last - position) <= SETTLE_TOLERANCE_DPT:
+            if (last is not None and abs(last - position) <= SETTLE_TOLERANCE_DPT
+                    and frame.extra.get("settled", True)):
                 frame.lens_position_requested_dpt = position
                 return frame
         raise LensNotSettledError(

@@ -501,7 +501,7 @@ def align_stack(
     else:
         use_optics = positions is not None and focal_length_mm is not None
         pair_init = _pair_inits(positions if use_optics else None, chain, focal_length_mm, w, h)
-        models = list(MODELS) if model == "auto" else ["none", model]
+        models = list(MODELS) if model == "auto" else list(dict.fromkeys(["none", model]))
         fits = _register_chain(frames, chain, pair_init, models=models, max_size=max_size)
         for m in models:
             res = np.array([r for _, r in fits[m]])

@@ -229,6 +229,73 @@ def _frames_of(stack) -> np.ndarray:
     return frames
 
 
+def _scan(measures, h: int, w: int) -> dict:
+    """Stream the focus measures, keeping O(pixels) state: the best measure and its sorted
+    index, the measures of the slices just before and after the peak, the sum and minimum
+    over the sweep, and the luminance of the sharpest slice."""
+    best = np.full((h, w), -np.inf, dtype=np.float32)
+    best_prev = np.zeros((h, w), dtype=np.float32)
+    best_next = np.zeros((h, w), dtype=np.float32)
+    best_idx = np.zeros((h, w), dtype=np.int32)
+    total = np.zeros((h, w), dtype=np.float32)
+    lowest = np.full((h, w), np.inf, dtype=np.float32)
+    guide = np.zeros((h, w), dtype=np.float32)
+    prev = None
+    peak_was_prev = None
+    for k, fm, gray in measures:
+        if peak_was_prev is not None:
+            np.copyto(best_next, fm, where=peak_was_prev)
+        better = fm > best
+        np.copyto(best_prev, prev if prev is not None else fm, where=better)
+        np.copyto(best, fm, where=better)
+        np.copyto(best_idx, k, where=better)
+        np.copyto(guide, gray, where=better)
+        total += fm
+        np.minimum(lowest, fm, out=lowest)
+        prev = fm
+        peak_was_prev = better
+    return {"best": best, "best_prev": best_prev, "best_next": best_next,
+            "best_idx": best_idx, "total": total, "lowest": lowest, "guide": guide}
+
+
+def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guided=None):
+    """Yield (k, focus measure, luminance) for slices in sorted order, in the reference
+    geometry; with ``z_smooth`` the measure is smoothed [1, 2, 1] / 4 along the sweep (one
+    slice of delay, three maps of state) to steady the broad focus curves of dense sweeps."""
+
+    def raw():
+        for src in order:
+            gray = luminance(frames[src])
+            fm = focus_measure(gray, measure=measure, window=3 if guided else window)
+            if transforms is not None:
+                fm = _to_reference(fm, transforms[src])
+                gray = _to_reference(gray, transforms[src])
+            if guided is not None:
+                fm = np.maximum(guided.filter(fm), 0.0)
+            yield fm, gray
+
+    if not z_smooth:
+        for k, (fm, gray) in enumerate(raw()):
+            yield k, fm, gray
+        return
+    prev = cur = cur_gray = None
+    k = 0
+    for fm, gray in raw():
+        if cur is not None:
+            left = prev if prev is not None else cur
+            yield k, (left + 2.0 * cur + fm) * np.float32(0.25), cur_gray
+            k += 1
+        prev, cur, cur_gray = cur, fm, gray
+    yield k, (prev + 3.0 * cur) * np.float32(0.25), cur_gray
+
+
+def _to_reference(image: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    h, w = image.shape
+    return cv2.warpAffine(image, transform, (w, h),
+                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
+
+
 def _fit_peak(x0, x1, x2, y0, y1, y2):
     """Vertex abscissa of the parabola through three points (x ascending, y1 the max)."""
     d10 = x1 - x0
@@ -291,6 +358,10 @@ def depth_from_focus(
     keep_confident: float = 0.5,
     min_weight_confidence: float = 0.2,
     min_used_fraction: float = 0.002,
+    transforms=None,
+    z_smooth: bool = True,
+    aggregate: str = "box",
+    guide_eps: float = 1e-3,
 ) -> DepthResult:
     """Depth of every pixel from the slice where it is sharpest.
 
@@ -322,6 +393,21 @@ def depth_from_focus(
     min_used_fraction : float
         A slice is in ``slices_used`` when it is the confident peak of at least this fraction
         of the pixels.
+    z_smooth : bool
+        Smooth each pixel's focus curve [1, 2, 1] / 4 along the sweep before finding its
+        peak (needs Z >= 3).
+    aggregate : {"box", "guided"}
+        How the pointwise measure is summed over the window: a box, or (two passes) a
+        guided filter steered by the first pass's all-in-focus luminance.
+    guide_eps : float
+        Guided-filter regularisation (luminance units squared) for ``aggregate="guided"``.
+    transforms : (Z, 2, 3) array, optional
+        When given, ``stack`` is NOT aligned and ``transforms[i]`` maps reference pixel
+        coordinates to slice ``i``'s (``AlignmentResult.transforms``). Each slice's focus
+        measure is computed in its own geometry and then warped to the reference. This is
+        more accurate than measuring on warped frames: interpolating an image smooths it by
+        an amount that varies across the frame (and between slices with different scales),
+        which modulates any sharpness measure; the measure itself is smooth and warps safely.
 
     Returns
     -------
@@ -333,6 +419,8 @@ def depth_from_focus(
     if interpolate not in ("gaussian", "parabolic", "none"):
         raise StackError(f"interpolate={interpolate!r} unknown: use 'gaussian', 'parabolic' "
                          "or 'none'")
+    if aggregate not in ("box", "guided"):
+        raise StackError(f"aggregate={aggregate!r} unknown: use 'box' or 'guided'")
     if regularize not in REGULARIZERS:
         raise StackError(f"regularize={regularize!r} unknown: choose one of {REGULARIZERS}")
     method = "fgs" if regularize == "auto" else regularize
@@ -342,32 +430,25 @@ def depth_from_focus(
     order = np.argsort(positions, kind="stable")
     x_sorted = positions[order]
 
-    # Running state, O(pixels): best measure and its sorted index, the measures of the
-    # slices just before and after the peak, sum and minimum over the sweep, and the
-    # luminance of the sharpest slice.
-    best = np.full((h, w), -np.inf, dtype=np.float32)
-    best_prev = np.zeros((h, w), dtype=np.float32)
-    best_next = np.zeros((h, w), dtype=np.float32)
-    best_idx = np.zeros((h, w), dtype=np.int32)
-    total = np.zeros((h, w), dtype=np.float32)
-    lowest = np.full((h, w), np.inf, dtype=np.float32)
-    guide = np.zeros((h, w), dtype=np.float32)
-    prev = None
-    peak_was_prev = None
-    for k, src in enumerate(order):
-        gray = luminance(frames[src])
-        fm = focus_measure(gray, measure=measure, window=window)
-        if peak_was_prev is not None:
-            np.copyto(best_next, fm, where=peak_was_prev)
-        better = fm > best
-        np.copyto(best_prev, prev if prev is not None else fm, where=better)
-        np.copyto(best, fm, where=better)
-        np.copyto(best_idx, k, where=better)
-        np.copyto(guide, gray, where=better)
-        total += fm
-        np.minimum(lowest, fm, out=lowest)
-        prev = fm
-        peak_was_prev = better
+    if transforms is not None:
+        transforms = np.asarray(transforms, dtype=np.float64)
+        if transforms.shape != (z, 2, 3) or not np.all(np.isfinite(transforms)):
+            raise StackError(f"transforms must be a finite (Z, 2, 3) array for Z={z} slices "
+                             f"(AlignmentResult.transforms), got shape {transforms.shape}")
+    smooth_z = bool(z_smooth and z >= 3)
+    scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z), h, w)
+    if aggregate == "guided" and z > 1:
+        # Second pass: aggregate the pointwise measure with a guided filter steered by the
+        # first pass's all-in-focus luminance, so a sharp foreground edge does not lend its
+        # contrast to the background pixels inside the window (the "fattening" of box
+        # windows at depth edges).
+        radius = max(1, window // 2)
+        gf = cv2.ximgproc.createGuidedFilter(scan["guide"], radius, float(guide_eps))
+        scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
+                                      guided=gf), h, w)
+    best, best_prev, best_next = scan["best"], scan["best_prev"], scan["best_next"]
+    best_idx, total, lowest, guide = (scan["best_idx"], scan["total"], scan["lowest"],
+                                      scan["guide"])
 
     # Sub-slice peak in dioptres.
     x1 = x_sorted[best_idx].astype(np.float32)

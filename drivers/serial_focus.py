@@ -41,6 +41,7 @@ GRBL_ALARMS = {
     8: "homing fail: pull-off did not clear the limit switch",
     9: "homing fail: could not find the limit switch",
 }
+_NOT_PRINTABLE = re.compile(r"[^\x20-\x7e]")
 _STATUS = re.compile(r"<(\w+)[|,].*?MPos:(-?[\d.]+),(-?[\d.]+),(-?[\d.]+)")
 
 
@@ -95,14 +96,14 @@ class SerialLink:
                 line = raw.strip(b"\r\x00 \t")
                 if not line:
                     continue
-                try:
-                    text = line.decode("ascii")
-                except UnicodeDecodeError:
+                text = line.decode("ascii", "replace")
+                if _NOT_PRINTABLE.search(text):
+                    # Boot noise often shares a line with the banner: keep the printable tail.
                     self.garbage_lines += 1
-                    continue
-                if not text.isprintable():
-                    self.garbage_lines += 1
-                    continue
+                    tail = _NOT_PRINTABLE.split(text)[-1].strip()
+                    if len(tail) < 2:
+                        continue
+                    text = tail
                 return text
             chunk = self.port.read(max(1, self.port.in_waiting))
             if chunk:

@@ -138,6 +138,8 @@ def test_grbl_missing_banner_times_out(clock):
 def test_sangaboard_moves_in_steps_and_waits_for_done(clock):
     fw, url = sanga(clock, steps_per_s=500.0)
     with focus(url, clock, "sangaboard", settle_s=0.0) as stage:
+        # The banner shares its line with bootloader noise and is still recognised.
+        assert "version" not in fw.received
         t0 = clock.t
         assert stage.move_to(4.0) == pytest.approx(4.0)
         assert stage.motor_steps == 4000

@@ -65,19 +65,23 @@ def bracket(positions, target, *, object_position=None, mode: str = "interpolate
     if z == 1:
         zeros = np.zeros(t.shape, np.int32)
         return BracketPlan(zeros, zeros, np.zeros(t.shape, np.float32))
-    t = np.clip(t, ps[0], ps[-1])
-    j = np.clip(np.searchsorted(ps, t, side="right") - 1, 0, z - 2)
-    lo, hi = ps[j], ps[j + 1]
-    w = (t - lo) / (hi - lo)
+    # fractional rank of the target among the sorted positions (linear between slices)
+    ranks = np.arange(z, dtype=np.float64)
+    frac = np.interp(t, ps, ranks)
+    j = np.minimum(frac.astype(np.int64), z - 2)
+    w = frac - j
     if mode == "nearest":
         w = (w >= 0.5).astype(np.float64)
     elif object_position is not None:
         o = np.asarray(object_position, dtype=np.float64)
         if o.shape != t.shape:
             raise StackError(f"object_position shape {o.shape} does not match target {t.shape}")
-        inside = (o >= lo) & (o <= hi) & (w > 0) & (w < 1)
-        nearer_upper = (hi - o) < (o - lo)
-        w = np.where(inside, nearer_upper.astype(np.float64), w)
+        # the object's own rank; inside [j, j+1] means it is focused between the two slices
+        # (interpolation is monotonic, so comparing ranks is comparing positions)
+        o_rank = np.interp(o, ps, ranks, left=-1.0, right=float(z))
+        o_in = o_rank - j
+        inside = (o_in >= 0) & (o_in <= 1) & (w > 0) & (w < 1)
+        w = np.where(inside, (o_in > 0.5).astype(np.float64), w)
     return BracketPlan(
         order[j].astype(np.int32), order[j + 1].astype(np.int32), w.astype(np.float32)
     )
@@ -97,11 +101,15 @@ def composite_from_plan(frames, plan: BracketPlan, *, out_dtype="float32") -> np
     if out_dtype not in ("float32", "input"):
         raise StackError(f"out_dtype must be 'float32' or 'input', got {out_dtype!r}")
     h, w = plan.lower.shape
-    rows = np.arange(h)[:, None]
-    cols = np.arange(w)[None, :]
-    lower = f[plan.lower, rows, cols].astype(np.float32)
+    # Gather from a flat (Z*H*W, C) view: one np.take per bracket side, in the frames' dtype.
+    flat = f.reshape(f.shape[0] * h * w, -1)
+    pixel = np.arange(h * w, dtype=np.int64)
+    out_shape = (h, w) if f.ndim == 3 else (h, w, f.shape[3])
+    lower = np.take(flat, plan.lower.ravel().astype(np.int64) * (h * w) + pixel, axis=0)
+    lower = lower.astype(np.float32).reshape(out_shape)
     if np.any(plan.weight > 0):
-        upper = f[plan.upper, rows, cols].astype(np.float32)
+        upper = np.take(flat, plan.upper.ravel().astype(np.int64) * (h * w) + pixel, axis=0)
+        upper = upper.astype(np.float32).reshape(out_shape)
         wt = plan.weight if f.ndim == 3 else plan.weight[..., None]
         upper -= lower
         upper *= wt

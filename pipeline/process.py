@@ -577,7 +577,13 @@ class PreparedStack:
 
 def _envelope(u0: np.ndarray, slope: float, order: str, metric: str) -> np.ndarray:
     if metric == "chessboard":
-        return halo.lipschitz_envelope(u0, slope, order=order, metric="chessboard", method="dilate")
+        # float32 relative to the minimum (small magnitudes keep the digits; 4x faster than
+        # float64), with the slope shaved by 1e-5 so float32 rounding cannot break the bound;
+        # untouched pixels keep their exact float64 value
+        base = float(u0.min())
+        v = (u0 - base).astype(np.float32)
+        e = halo.lipschitz_envelope(v, slope * (1 - 1e-5), order=order, method="dilate")
+        return np.where(e != v, e.astype(np.float64) + base, u0)
     # Euclidean: one distance transform per level, so quantise to a grid of a quarter of
     # one pixel's allowed change, rounding outward (up for foreground) so the result still
     # bounds the preliminary map.

@@ -11,10 +11,10 @@ $(BIN)/python:
 
 # Reinstall every time: a strict editable install links files, so new modules need it.
 install: $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[test]' --config-settings editable_mode=strict
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test]' --config-settings editable_mode=strict
 
 demo: install
-	$(BIN)/focusd demo -o demo-out
+	$(BIN)/focusd demo -o demo-out --overwrite
 
 test: install
 	$(BIN)/ruff check .

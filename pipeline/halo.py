@@ -469,6 +469,7 @@ def estimate_blur_per_step(
     max_radius_px: float = 12.0,
     n_tiles: int = 48,
     max_index_spread: float = 0.75,
+    order=None,
 ) -> BlurPerStep:
     """Estimate how many pixels the blur radius grows per slice step, from the stack itself.
 
@@ -488,6 +489,9 @@ def estimate_blur_per_step(
     tile, max_offset, max_radius_px, n_tiles, max_index_spread
         Tile size (px), largest slice offset m used, largest disc radius tried (px), number of
         best-textured tiles used, largest inter-quartile range of the index inside a tile.
+    order : (Z,) int, optional
+        Stack index of each rank when ``index_map`` counts slices in sorted focus order
+        (e.g. ``DepthResult.order`` with ``DepthResult.sorted_index``); default identity.
 
     Raises StackError when the stack has too few slices or no usable tile.
     """
@@ -497,6 +501,9 @@ def estimate_blur_per_step(
     z, h, w = st.shape[:3]
     if z < 3:
         raise StackError("estimate_blur_per_step needs at least 3 slices")
+    rank_to_slice = np.arange(z) if order is None else np.asarray(order, dtype=np.int64)
+    if rank_to_slice.shape != (z,):
+        raise StackError(f"order must have one entry per slice ({z}), got {rank_to_slice.shape}")
     idx = _map2d("index_map", index_map)
     if idx.shape != (h, w):
         raise StackError(f"index_map shape {idx.shape} does not match the stack's {(h, w)}")
@@ -510,7 +517,7 @@ def estimate_blur_per_step(
             k = int(round(med))
             if q3 - q1 > max_index_spread or k < 1 or k > z - 2:
                 continue
-            sharp = _gray(st[k, y : y + tile, x : x + tile])
+            sharp = _gray(st[rank_to_slice[k], y : y + tile, x : x + tile])
             lap = cv2.Laplacian(sharp, cv2.CV_32F)
             candidates.append((float(np.mean(lap * lap)), y, x, k))
     if not candidates:
@@ -523,7 +530,7 @@ def estimate_blur_per_step(
         # padded region, clipped to the image (the blur reflects at the image border)
         y0, x0 = max(y - pad, 0), max(x - pad, 0)
         y1, x1 = min(y + tile + pad, h), min(x + tile + pad, w)
-        region = _gray(st[k, y0:y1, x0:x1])
+        region = _gray(st[rank_to_slice[k], y0:y1, x0:x1])
         inner = (slice(y - y0, y - y0 + tile), slice(x - x0, x - x0 + tile))
         blurred = [
             cv2.filter2D(region, -1, kern, borderType=cv2.BORDER_REFLECT)[inner] for kern in kernels
@@ -533,7 +540,7 @@ def estimate_blur_per_step(
             if k - m < 0 or k + m > z - 1:
                 break
             for kk in (k - m, k + m):
-                target = _gray(st[kk, y : y + tile, x : x + tile])
+                target = _gray(st[rank_to_slice[kk], y : y + tile, x : x + tile])
                 errs = []
                 for b in blurred:
                     gain = float(target.mean()) / max(float(b.mean()), 1e-12)

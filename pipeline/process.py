@@ -304,14 +304,10 @@ class PreparedStack:
         """Blur growth per slice step measured on the stack (cached)."""
         if self.blur_per_step is None:
             t0 = time.perf_counter()
-            aligned_sorted_index = self.depth.sorted_index
-            # the estimator walks slices in sorted focus order
-            frames = (
-                self.frames
-                if np.all(self.order == np.arange(len(self.order)))
-                else self.frames[self.order]
+            # the estimator walks slices in sorted focus order (no copy of the stack)
+            self.blur_per_step = halo.estimate_blur_per_step(
+                self.frames, self.depth.sorted_index, order=self.order
             )
-            self.blur_per_step = halo.estimate_blur_per_step(frames, aligned_sorted_index)
             self.timings["blur_estimate"] = time.perf_counter() - t0
         return self.blur_per_step
 

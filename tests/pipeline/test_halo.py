@@ -182,3 +182,11 @@ def test_estimate_blur_per_step_recovers_known_growth():
     est = halo.estimate_blur_per_step((stack * 255).astype(np.uint8), obj_index.astype(np.float32))
     assert est.n_tiles >= 4
     assert est.px_per_step == pytest.approx(b, rel=0.15), est
+    # the same stack in another capture order, described by `order` (rank -> stack index)
+    perm = np.array([3, 0, 6, 1, 5, 2, 4])
+    shuffled = np.empty_like(stack)
+    shuffled[perm] = stack  # rank k lives at stack index perm[k]
+    again = halo.estimate_blur_per_step(
+        (shuffled * 255).astype(np.uint8), obj_index.astype(np.float32), order=perm
+    )
+    assert again.px_per_step == pytest.approx(est.px_per_step, rel=1e-9)

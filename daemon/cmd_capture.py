@@ -18,6 +18,7 @@ from focusd.pipeline.stack import write_stack
 HELP = "capture one focus sweep (sim, picamera2, v4l2 or replay camera; optional serial focus motor)"
 
 STACK_SUBDIR = "stack"
+COMPOSITE_NAME = "allinfocus.png"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,6 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--from-autofocus", action="store_true",
                         help="keep the frames of an autofocus scan, fill gaps with a short sweep")
     parser.add_argument("--timeout-s", type=float, default=5.0, help="per-frame timeout (default 5 s)")
+    parser.add_argument("--composite", action="store_true",
+                        help="also write the default all-in-focus composite to DIR/allinfocus.png")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing DIR/stack")
 
 
@@ -120,11 +123,33 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if focus is not None:
             focus.close()
+    composite_path = out / COMPOSITE_NAME
+    if args.composite and composite_path.exists() and not args.overwrite:
+        raise StackError(f"{composite_path}: already exists (pass --overwrite to replace it)")
     write_stack(stack, stack_dir, overwrite=args.overwrite)
     positions = stack.lens_positions_dpt()
     span = "" if positions is None else f", {positions.min():.3g}..{positions.max():.3g} dpt"
     print(f"wrote {len(stack)} slices{span} to {stack_dir}")
+    if args.composite:
+        write_composite(stack, composite_path, overwrite=args.overwrite)
+        print(f"wrote the all-in-focus composite to {composite_path}")
     return 0
+
+
+def write_composite(stack, path: Path, *, overwrite: bool) -> None:
+    """The default all-in-focus composite of ``stack`` (focusd.pipeline.process) as an 8-bit PNG."""
+    from focusd.daemon import __version__
+    from focusd.daemon.worker import encode_for, value_scale
+    from focusd.pipeline.io import write_image
+    from focusd.pipeline.process import composite_stack
+
+    if len(stack) < 2:
+        raise StackError(f"--composite needs at least 2 slices, the sweep gave {len(stack)}")
+    result = composite_stack(stack, mode="allfocus")
+    image = encode_for("png", result.image, stack.color, value_scale(stack.frames.dtype))
+    meta = {"software": f"focusd {__version__}", "kind": "allfocus", "encoding": "srgb",
+            "source": str(path.parent / STACK_SUBDIR), "reference_index": int(result.reference_index)}
+    write_image(path, image, metadata=meta, overwrite=overwrite)
 
 
 # A simulated rail for simfw:// ports: units per dioptre over the sim lens range 0..10 dpt.

@@ -92,3 +92,18 @@ def test_focus_port_pairs_a_serial_motor_with_the_sim_camera(tmp_path, protocol)
 def test_real_focus_port_without_calibration_is_a_usage_error(tmp_path, capsys):
     assert main(["capture", "-o", str(tmp_path / "x"), "--focus-port", "/dev/ttyUSB9"]) == 2
     assert "--focus-calibration" in capsys.readouterr().err
+
+
+def test_composite_is_written_beside_the_stack(tmp_path):
+    from focusd.pipeline.io import read_image
+
+    out = tmp_path / "comp"
+    rc = main(["capture", "-o", str(out), "--size", "64x48", "--slices", "4", "--near-dpt", "2",
+               "--far-dpt", "0.2", "--composite"])
+    assert rc == 0
+    image, meta = read_image(out / "allinfocus.png")
+    assert image.shape == (48, 64, 3) and image.dtype == np.uint8
+    stack = read_stack(out / "stack")
+    # The composite is built from the slices: its mean brightness matches theirs within a few DN.
+    assert abs(float(image.mean()) - float(stack.frames.mean())) < 8.0
+    assert main(["capture", "-o", str(out), "--size", "64x48", "--slices", "4", "--composite"]) == 1

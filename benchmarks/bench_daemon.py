@@ -4,6 +4,9 @@ Starts ``focusd run`` with the simulated camera in real time (frame clock at the
 mode's rate, lens slew 1.5 dpt/frame), warms the simulator's render cache with two sweeps (the
 renderer is far slower than a camera; cached frames are delivered on the frame clock), then
 triggers timed sweeps and reads each job's ``job.json``. Prints one table row per size.
+``capture_to_result_s`` = the sweep on the camera's frame clock (frame timestamps) + the measured
+transfer into shared memory, processing and job-folder writing. RSS "after" includes the
+simulator's render cache (a benchmark artefact, not the daemon's).
 
     .venv/bin/python benchmarks/bench_daemon.py [--sizes 960x640,2304x1296] [--runs 2]
 """
@@ -85,18 +88,23 @@ def bench(width: int, height: int, runs: int, slices: int, tmp: Path) -> dict:
             wall = time.monotonic() - t0
             doc = json.loads((Path(reply["path"]) / "job.json").read_text())
             assert doc["status"] == "ok", doc["errors"]
-            rows.append((wall, doc["timings_s"]))
+            rows.append((wall, doc["timings_s"], doc["sweep"]))
         idle_cpu_after, rss_after, worker_rss_after = idle_figures(proc.pid, 5.0)
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.wait(120)
     best = min(rows, key=lambda r: r[0])
-    t = best[1]
+    t, sweep = best[1], best[2]
+    # The simulator's real-time pacing is not trusted across idle gaps (its frame clock origin is
+    # set once): the sweep time on the camera's frame clock is the span of the frame timestamps.
+    clock_sweep_s = sweep["capture_span_ns"] / 1e9 + 1.0 / fps
     mpix_slices = width * height * slices / 1e6
     return {
         "size": f"{width}x{height}", "fps": fps, "slices": slices,
-        "sweep_s": t["sweep_s"], "share_s": t["share_s"], "process_s": t["process_s"],
-        "capture_to_result_s": t["capture_to_result_s"], "trigger_to_folder_s": round(best[0], 3),
+        "frames_read": sweep["frames_read"], "sweep_frame_clock_s": round(clock_sweep_s, 3),
+        "sweep_wall_s": t["sweep_s"], "share_s": t["share_s"], "process_s": t["process_s"],
+        "capture_to_result_s": round(clock_sweep_s + t["capture_to_result_s"] - t["sweep_s"], 3),
+        "trigger_to_folder_wall_s": round(best[0], 3),
         "mpix_slices_per_s": round(mpix_slices / t["process_s"], 2),
         "idle_cpu_pct": round(idle_cpu, 2), "daemon_rss_mb": round(rss, 1),
         "worker_rss_mb": round(worker_rss, 1), "rss_after_mb": round(rss_after, 1),
@@ -121,8 +129,9 @@ def main() -> int:
             w, h = (int(v) for v in size.split("x"))
             results.append(bench(w, h, args.runs, args.slices, Path(tmp)))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
-    cols = ["size", "fps", "slices", "sweep_s", "share_s", "process_s", "capture_to_result_s",
-            "trigger_to_folder_s", "mpix_slices_per_s", "idle_cpu_pct", "daemon_rss_mb",
+    cols = ["size", "fps", "slices", "frames_read", "sweep_frame_clock_s", "sweep_wall_s",
+            "share_s", "process_s", "capture_to_result_s", "mpix_slices_per_s", "idle_cpu_pct",
+            "daemon_rss_mb",
             "worker_rss_mb", "rss_after_mb", "worker_rss_after_mb"]
     print("| " + " | ".join(cols) + " |")
     print("|" + "---|" * len(cols))

@@ -217,6 +217,17 @@ def test_button_press_through_fifo(daemon):
     assert doc["trigger"] == "button" and doc["status"] == "ok"
 
 
+def test_sigusr1_triggers_a_capture(daemon):
+    daemon.wait_idle()
+    before = daemon.ask(cmd="status")["counts"]["ok"]
+    daemon.proc.send_signal(signal.SIGUSR1)
+    end = time.monotonic() + 60
+    while time.monotonic() < end and daemon.ask(cmd="status")["counts"]["ok"] == before:
+        time.sleep(0.05)
+    recent = daemon.ask(cmd="status")["recent"][-1]
+    assert recent["trigger"] == "signal" and recent["status"] == "ok"
+
+
 def test_malformed_and_oversized_requests(daemon):
     for payload in (b"{not json\n", b'{"cmd": "rm -rf"}\n', b"x" * 10_000):
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
@@ -313,30 +324,47 @@ def test_file_size_limit_during_output(daemon):
     assert daemon.wait_job(after)["status"] == "ok"
 
 
-def test_sigterm_mid_sweep_saves_a_partial_stack(tmp_path):
+def _wait_frames(d: Daemon, job_id: str, at_least: int) -> None:
+    end = time.monotonic() + 60
+    while time.monotonic() < end:
+        frames = d.ask(cmd="get", job=job_id).get("frames", "0/")
+        if int(frames.split("/")[0] or 0) >= at_least:
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"job {job_id}: sweep never reached {at_least} frames\n{d.log()}")
+
+
+def test_cancel_then_sigterm_mid_sweep_keep_partial_stacks(tmp_path):
     d = Daemon(tmp_path, 'camera.options={scene="layers", size=[160, 120], realtime=true, '
                'frame_rate_fps=8.0}', "sweep.slices=12")
     try:
+        cancelled = d.ask(cmd="capture")["job"]
+        _wait_frames(d, cancelled, 2)
+        assert d.ask(cmd="cancel")["cancelled"] == cancelled
+        assert d.wait_job(cancelled)["status"] == "partial"
         job_id = d.ask(cmd="capture")["job"]
-        end = time.monotonic() + 60
-        while time.monotonic() < end:
-            reply = d.ask(cmd="get", job=job_id)
-            if reply.get("frames", "0/").split("/")[0] not in ("", "0", "1"):
-                break
-            time.sleep(0.05)
-        else:
-            raise AssertionError("sweep never got going")
+        _wait_frames(d, job_id, 2)
     finally:
         rc = d.stop()
     assert rc == 0, d.log()
     assert d.lines("STOPPING=1")
-    doc = json.loads((d.out / job_id / "job.json").read_text())
-    assert doc["status"] == "partial"
-    stack = read_stack(d.out / job_id / "stack")
-    assert stack.partial and 2 <= len(stack) < 12
-    assert len(stack) == doc["stack"]["slices"]
+    for job in (cancelled, job_id):
+        doc = json.loads((d.out / job / "job.json").read_text())
+        assert doc["status"] == "partial"
+        stack = read_stack(d.out / job / "stack")
+        assert stack.partial and 2 <= len(stack) < 12
+        assert len(stack) == doc["stack"]["slices"]
     assert not _hidden_leftovers(d.out)
     assert not d.sock.exists()
+
+
+def test_sweep_outside_the_lens_range_exits_2(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "focusd.daemon.cli", "run", "--output", str(tmp_path / "o"),
+         "--socket", str(tmp_path / "c.sock"), "--set", SIM, "--set", "sweep.near_dpt=50"],
+        capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert "[sweep]" in result.stderr and "0..10 dpt" in result.stderr
 
 
 def _frames_per_sweep(slices: int) -> int:
@@ -363,7 +391,10 @@ def test_camera_stops_delivering_frames_then_returns(tmp_path):
         first = d.ask(cmd="capture")["job"]
         assert d.wait_job(first)["status"] == "ok", d.log()
         outage_start = time.monotonic()
-        second = d.ask(cmd="capture")["job"]
+        cli = subprocess.run([sys.executable, "-m", "focusd.daemon.cli", "trigger", "--socket",
+                              str(d.sock), "--wait"], capture_output=True, text=True, timeout=120)
+        assert cli.returncode == 1 and "failed" in cli.stderr, cli.stderr
+        second = d.ask(cmd="status")["recent"][-1]["job"]
         failed = d.wait_job(second)
         assert failed["status"] == "failed"
         errors = json.dumps(failed["doc"]["errors"])

@@ -121,7 +121,8 @@ class Service:
         self._stopping = threading.Event()
         self._camera_ok = False
         self._camera_error: str | None = None
-        self._counts = {"ok": 0, "failed": 0, "partial": 0, "cancelled": 0, "refused": 0}
+        self._counts = {"ok": 0, "failed": 0, "partial": 0, "recorded": 0, "cancelled": 0,
+                        "refused": 0}
         self._threads: list[threading.Thread] = []
         self._fatal: BaseException | None = None
         self.started_at = time.time()
@@ -435,6 +436,13 @@ class Service:
         building = None
         try:
             building = self.store.begin(job.id)
+            if job.shared is not None and self._stopping.is_set() and job.spec.composite:
+                # Shutting down: the worker's deadline is for the job it already has; a stack
+                # still waiting is recorded for `focusd replay` instead of being lost.
+                job.spec = dataclasses.replace(job.spec, composite=False, save_stack=True)
+                job.status = "recorded"
+                job.error("processing", "skipped: the daemon was shutting down; the stack is "
+                          "saved in stack/ (process it with focusd replay)")
             if job.shared is not None:
                 job.stage = "processing"
                 self._status()
@@ -523,7 +531,8 @@ class Service:
             self._jobs.pop(job.id, None)
             self._recent.append(job)
             self._counts[job.status or "failed"] = self._counts.get(job.status or "failed", 0) + 1
-        level = logging.INFO if job.status in ("ok", "partial", "cancelled") else logging.ERROR
+        level = logging.INFO if job.status in ("ok", "partial", "recorded", "cancelled") \
+            else logging.ERROR
         log.log(level, "job %s: %s%s", job.id, job.status,
                 f" -> {job.path}" if job.path else "")
         job.done.set()

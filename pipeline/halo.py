@@ -54,8 +54,12 @@ __all__ = [
 ]
 
 _ORDERS = ("foreground", "background")
-_METRICS = ("chessboard", "euclidean")
+_METRICS = ("chessboard", "euclidean", "octagonal")
 _KERNEL3 = np.ones((3, 3), np.uint8)
+_KERNEL_CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
+_KERNEL_DIAG = np.array([[1, 0, 1], [0, 1, 0], [1, 0, 1]], np.uint8)
+#: The (1, sqrt 2) chamfer distance exceeds the Euclidean one by at most 1/cos(22.5 deg).
+OCTAGONAL_EXCESS = 1.0 / math.cos(math.pi / 8)
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> str:
@@ -101,17 +105,27 @@ def index_slope_limit(*, blur_per_step_px: float, factor: float = 2.0) -> float:
 # The fast exact envelope
 
 
-def _upper_envelope_dilate(u: np.ndarray, c: float) -> np.ndarray:
+def _upper_envelope_dilate(u: np.ndarray, c: float, metric: str = "chessboard") -> np.ndarray:
     # Iterated max-plus dilation with the 3x3 structuring function (0 centre, -c around):
     # after k rounds each pixel holds max over q within chessboard distance k of u(q) - c d.
-    # Stops when nothing changes, which is after (widest transition) rounds.
+    # "octagonal": axis steps cost c, diagonal steps c*sqrt(2) (the (1, sqrt 2) chamfer
+    # metric). Stops when nothing changes, which is after (widest transition) rounds.
     out = u.copy()
     limit = int(math.ceil((float(out.max()) - float(out.min())) / c)) + 1
-    limit = min(limit, out.shape[0] + out.shape[1])
+    limit = min(limit, 2 * (out.shape[0] + out.shape[1]))
     tmp = np.empty_like(out)
+    diag = np.empty_like(out) if metric == "octagonal" else None
+    c_diag = out.dtype.type(c * math.sqrt(2.0))
     for _ in range(limit):
-        cv2.dilate(out, _KERNEL3, dst=tmp)
-        tmp -= c
+        if diag is None:
+            cv2.dilate(out, _KERNEL3, dst=tmp)
+            tmp -= c
+        else:
+            cv2.dilate(out, _KERNEL_CROSS, dst=tmp)
+            tmp -= c
+            cv2.dilate(out, _KERNEL_DIAG, dst=diag)
+            diag -= c_diag
+            np.maximum(tmp, diag, out=tmp)
         raised = tmp > out
         if not raised.any():
             break
@@ -171,14 +185,17 @@ def lipschitz_envelope(
     order : "foreground" | "background"
         Foreground-favoured: the smallest ``slope``-Lipschitz map >= ``values`` (Algorithm 1
         with decreasing S). Background-favoured: the largest one <= ``values``.
-    metric : "chessboard" | "euclidean"
+    metric : "chessboard" | "euclidean" | "octagonal"
         Pixel distance. Chessboard is Algorithm 1's 3x3 dilation metric; since it never
         exceeds the Euclidean distance, a chessboard-Lipschitz map also satisfies the
-        Euclidean bound (with up to sqrt(2) wider diagonal transitions).
+        Euclidean bound (with up to sqrt(2) wider diagonal transitions, square "cones").
+        Octagonal: the (1, sqrt 2) chamfer metric with the slope divided by
+        :data:`OCTAGONAL_EXCESS` (1.082), so it also satisfies the Euclidean bound, with
+        transitions at most 8 % wider than Euclidean ones (round-looking cones).
     method : "auto" | "dilate" | "levels"
-        "dilate": iterated 3x3 max-plus dilation, chessboard only, exact for any values.
-        "levels": one cv2.distanceTransform per distinct value present (exact for both
-        metrics; for quantised maps). "auto": dilate for chessboard, levels for euclidean.
+        "dilate": iterated 3x3 max-plus dilation (chessboard, octagonal), exact for any
+        values. "levels": one cv2.distanceTransform per distinct value present (chessboard,
+        euclidean; exact, for quantised maps). "auto": levels for euclidean, else dilate.
 
     Returns
     -------
@@ -190,13 +207,17 @@ def lipschitz_envelope(
     _check_choice("metric", metric, _METRICS)
     _check_choice("method", method, ("auto", "dilate", "levels"))
     if method == "auto":
-        method = "dilate" if metric == "chessboard" else "levels"
-    if method == "dilate" and metric != "chessboard":
-        raise StackError("method='dilate' computes the chessboard metric only; use 'levels'")
+        method = "levels" if metric == "euclidean" else "dilate"
+    if method == "dilate" and metric == "euclidean":
+        raise StackError("method='dilate' computes chessboard/octagonal metrics; use 'levels'")
+    if method == "levels" and metric == "octagonal":
+        raise StackError("the octagonal metric is computed by method='dilate'")
     sign = 1.0 if order == "foreground" else -1.0
     work = u if sign > 0 else -u
     if method == "dilate":
-        out = _upper_envelope_dilate(work, c)
+        if metric == "octagonal":
+            c = c / OCTAGONAL_EXCESS
+        out = _upper_envelope_dilate(work, c, metric)
     else:
         out = _upper_envelope_levels(work, c, metric, max_levels)
     return out if sign > 0 else -out

@@ -46,7 +46,7 @@ PIPELINE_VERSION = "focusd-pipeline/1"
 #: ``halo``: whether halo correction runs by default; ``halo_metric``: pixel metric of Eq. 4.
 PRESETS: dict[str, dict[str, Any]] = {
     "preview": {"depth_scale": 0.5, "halo": False, "halo_metric": "chessboard", "align_size": 256},
-    "balanced": {"depth_scale": 1.0, "halo": True, "halo_metric": "chessboard", "align_size": 512},
+    "balanced": {"depth_scale": 1.0, "halo": True, "halo_metric": "octagonal", "align_size": 512},
     "best": {"depth_scale": 1.0, "halo": True, "halo_metric": "euclidean", "align_size": 1024},
 }
 MODES = ("allfocus", "reduced", "freeform")
@@ -572,13 +572,15 @@ class PreparedStack:
 
 
 def _envelope(u0: np.ndarray, slope: float, order: str, metric: str) -> np.ndarray:
-    if metric == "chessboard":
+    if metric in ("chessboard", "octagonal"):
         # float32 relative to the minimum (small magnitudes keep the digits; 4x faster than
         # float64), with the slope shaved by 1e-5 so float32 rounding cannot break the bound;
         # untouched pixels keep their exact float64 value
         base = float(u0.min())
         v = (u0 - base).astype(np.float32)
-        e = halo.lipschitz_envelope(v, slope * (1 - 1e-5), order=order, method="dilate")
+        e = halo.lipschitz_envelope(
+            v, slope * (1 - 1e-5), order=order, metric=metric, method="dilate"
+        )
         return np.where(e != v, e.astype(np.float64) + base, u0)
     # Euclidean: one distance transform per level, so quantise to a grid of a quarter of
     # one pixel's allowed change, rounding outward (up for foreground) so the result still

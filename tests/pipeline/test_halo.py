@@ -37,6 +37,9 @@ def _brute_upper_envelope(u: np.ndarray, c: float, metric: str) -> np.ndarray:
         for x in range(w):
             if metric == "euclidean":
                 d = np.hypot(yy - y, xx - x)
+            elif metric == "octagonal":
+                ay, ax = np.abs(yy - y), np.abs(xx - x)
+                d = np.maximum(ay, ax) + (np.sqrt(2) - 1) * np.minimum(ay, ax)
             else:
                 d = np.maximum(np.abs(yy - y), np.abs(xx - x))
             out[y, x] = np.max(u - c * d)
@@ -68,13 +71,17 @@ def test_euclidean_levels_equal_brute_force_envelope():
     cheb = halo.lipschitz_envelope(u0, SLOPE, metric="chessboard")
     np.testing.assert_allclose(cheb, _brute_upper_envelope(u0, SLOPE, "chessboard"), atol=1e-12)
     assert np.all(cheb >= fast - 1e-9)  # chessboard is the more conservative
+    octo = halo.lipschitz_envelope(u0, SLOPE, metric="octagonal")
+    brute = _brute_upper_envelope(u0, SLOPE / halo.OCTAGONAL_EXCESS, "octagonal")
+    np.testing.assert_allclose(octo, brute, rtol=0, atol=1e-12)
+    assert np.all(octo >= fast - 1e-9)  # conservative w.r.t. the Euclidean bound too
 
 
 @settings(max_examples=25, deadline=None)
 @given(
     seed=st.integers(0, 10_000),
     order=st.sampled_from(["foreground", "background"]),
-    metric=st.sampled_from(["chessboard", "euclidean"]),
+    metric=st.sampled_from(["chessboard", "euclidean", "octagonal"]),
 )
 def test_properties_checked_by_independent_checker(seed, order, metric):
     s0 = _blocky_sensor_map(seed)
@@ -94,7 +101,8 @@ def test_properties_checked_by_independent_checker(seed, order, metric):
     # unchanged exactly where nothing within reach pulls the pixel: compare with brute force
     u0 = np.log(s0)
     sign = 1 if order == "foreground" else -1
-    pulled = _brute_upper_envelope(sign * u0, SLOPE, metric) > sign * u0 + 1e-9
+    eff = SLOPE / halo.OCTAGONAL_EXCESS if metric == "octagonal" else SLOPE
+    pulled = _brute_upper_envelope(sign * u0, eff, metric) > sign * u0 + 1e-9
     np.testing.assert_array_equal(s[~pulled], s0[~pulled])
     assert np.all(s[pulled] != s0[pulled])
 

@@ -326,6 +326,10 @@ def _worker_main(conn) -> None:
     # A file-size limit must fail the write (EFBIG, like a full disk), not kill the process.
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     conn.send(("ready", os.getpid()))
+    try:  # load the pipeline now, while idle, not on the first capture's clock
+        import focusd.pipeline.process  # noqa: F401
+    except ImportError:
+        pass  # reported with the first job that needs it
     while True:
         try:
             message = conn.recv()

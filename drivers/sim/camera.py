@@ -389,9 +389,17 @@ class SimCamera(Camera):
             self._sleep((due - now) / 1e9)
 
     def _render(self, glass_dpt: float) -> np.ndarray:
-        # Settling repeats positions: render each glass position once (noise differs per call only
-        # through the render function's own rng, which the cache deliberately freezes).
+        # Settling repeats positions: render each glass position once, unless the render function
+        # draws fresh sensor noise per frame (the default renderer), which it caches itself.
         key = round(float(glass_dpt), 6)
+        if getattr(self._render_fn, "fresh_noise", False):
+            image = np.asarray(self._render_fn(key))
+            if image.shape != self.frame_shape:
+                raise DriverError(
+                    f"{self.name}: render function returned shape {image.shape}, expected "
+                    f"{self.frame_shape}"
+                )
+            return image
         image = self._render_cache.get(key)
         if image is None:
             if len(self._render_cache) > 256:
@@ -503,12 +511,21 @@ def _make_renderer(scene: Any, optics: Any, *, bit_depth: int, samples: int | No
     if isinstance(scene, str):
         scene = sim_scene.make_scene(scene, seed=seed)
     rng = np.random.default_rng(seed)
+    cache: dict[float, np.ndarray] = {}
 
     def render(lens_position_dpt: float) -> np.ndarray:
-        irradiance = sim_render.render_irradiance(scene, optics, lens_position_dpt, samples=samples)
+        # The optics are deterministic, the sensor is not: cache the irradiance per lens position
+        # (settling revisits positions) and draw fresh noise for every frame.
+        irradiance = cache.get(lens_position_dpt)
+        if irradiance is None:
+            if len(cache) > 64:
+                cache.clear()
+            irradiance = sim_render.render_irradiance(scene, optics, lens_position_dpt, samples=samples)
+            cache[lens_position_dpt] = irradiance
         return sim_render.capture(irradiance, f_number=optics.f_number, base_f_number=optics.f_number,
                                   bit_depth=bit_depth, rng=rng, noise=noise)
 
+    render.fresh_noise = noise  # tells SimCamera not to cache whole frames
     return render
 
 

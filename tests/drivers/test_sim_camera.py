@@ -205,3 +205,14 @@ def test_autofocus_scan_coarse_then_fine_finds_the_subject():
     assert [f.lens_position_dpt for f in frames] == pytest.approx(
         [h.glass_dpt for h in cam.history]
     )
+
+
+@pytest.mark.parametrize("lag", [1, 2])
+def test_lens_lag_is_measured_from_the_pixels_of_the_thin_lens_sim(lag):
+    from focusd.drivers.base import measure_lens_lag
+
+    cam = SimCamera("layers", size=(320, 180), lens_lag_frames=lag, lag_correction=False).open()
+    assert measure_lens_lag(cam) == lag
+    # Fresh sensor noise in every frame, as on a real sensor (same lens position, different pixels).
+    a, b = cam.capture_frame().pixels, cam.capture_frame().pixels
+    assert 0.3 < np.abs(a.astype(int) - b).mean() < 5

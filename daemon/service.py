@@ -313,6 +313,10 @@ class Service:
                 self._ping()  # back-pressure from processing, not a fault
             with self._lock:
                 self._stacks_in_ram += 1
+            if self._stopping.is_set():
+                self._release_slot()
+                self._finish_unstarted(job, "daemon shutting down")
+                break
             self._sweep(job)
             if job.shared is None:
                 self._release_slot()
@@ -335,6 +339,8 @@ class Service:
         with self._lock:
             self._current = job
             self._cancel.clear()
+            if self._stopping.is_set():  # shutdown began meanwhile: abort at the first frame
+                self._cancel.set()
         job.state = job.stage = "sweeping"
         job.frames_total = self.plan.slices
         self._status()
@@ -644,7 +650,8 @@ class Service:
             self.control.stop()
         if self.button is not None:
             self.button.stop()
-        self._cancel.set()
+        with self._lock:
+            self._cancel.set()
         deadline = time.monotonic() + self.config.service.shutdown_deadline_s
         self.worker.deadline = deadline
         for thread in self._threads:

@@ -643,15 +643,15 @@ class Service:
     def shutdown(self) -> None:
         if self._stopping.is_set() and not self._threads:
             return
-        self._stopping.set()
+        with self._lock:
+            self._stopping.set()
+            self._cancel.set()
         self.notifier.stopping("stopping")
         log.info("stopping: no new triggers; aborting any running sweep")
         if self.control is not None:
             self.control.stop()
         if self.button is not None:
             self.button.stop()
-        with self._lock:
-            self._cancel.set()
         deadline = time.monotonic() + self.config.service.shutdown_deadline_s
         self.worker.deadline = deadline
         for thread in self._threads:

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from focusd.daemon.cli import UsageError
-from focusd.drivers.sim.render import simulate_stack
+from focusd.drivers.sim.render import simulate_stack, sweep_positions
 from focusd.drivers.sim.scene import SCENES, SimOptics, make_scene
 from focusd.pipeline.errors import FocusdError
 from focusd.pipeline.io import to_srgb8, write_bytes_atomic, write_image
@@ -75,27 +75,17 @@ def _optics_from_args(args: argparse.Namespace) -> SimOptics:
     return optics
 
 
-def lens_positions(near_dpt: float, far_dpt: float, slices: int) -> list[float]:
-    """Evenly spaced in dioptres, far to near (the order of the sweep)."""
-    if slices == 1:
-        return [float(near_dpt)]
-    return [float(v) for v in np.linspace(far_dpt, near_dpt, slices)]
-
-
 def run(args: argparse.Namespace) -> int:
     if args.scene not in SCENES:
         raise UsageError(f"unknown scene {args.scene!r}; choose one of: {', '.join(SCENES)}")
     optics = _optics_from_args(args)
-    near = optics.lens_max_dpt if args.near_dpt is None else args.near_dpt
-    far = optics.lens_min_dpt if args.far_dpt is None else args.far_dpt
-    limit = 1000.0 / optics.focal_length_mm
-    if not (math.isfinite(near) and math.isfinite(far) and 0 <= far <= near < limit):
-        raise UsageError(
-            f"--near-dpt {near} / --far-dpt {far}: need 0 <= far <= near < {limit:.1f} dpt "
-            f"(focus beyond the {args.camera} lens's focal length is impossible)"
-        )
     if args.slices < 1:
         raise UsageError(f"--slices must be >= 1, got {args.slices}")
+    try:
+        positions = sweep_positions(optics, args.slices, near_dpt=args.near_dpt, far_dpt=args.far_dpt)
+    except ValueError as exc:
+        raise UsageError(f"--near-dpt / --far-dpt: {exc} (the {args.camera} lens range is "
+                         f"{optics.lens_min_dpt:g}..{optics.lens_max_dpt:g} dpt)") from None
     if args.samples is not None and args.samples < 4:
         raise UsageError(f"--samples must be >= 4, got {args.samples}")
     stack_dir, truth_dir = args.output / "stack", args.output / "truth"
@@ -104,7 +94,6 @@ def run(args: argparse.Namespace) -> int:
             raise FocusdError(f"{target}: already exists (pass --overwrite to replace it)")
 
     scene = make_scene(args.scene, seed=args.seed)
-    positions = lens_positions(near, far, args.slices)
     started = time.monotonic()
 
     def progress(i: int, p: float, k: int, seconds: float) -> None:

@@ -207,14 +207,18 @@ def _surface_rgba(surface: Surface, view: _View, u: np.ndarray, spacing_mm: floa
         )
 
     if not surface.tilted:
-        out = None
-        for index in range(lo, hi + 1):
-            weight = float(np.clip(1.0 - abs(lf - index), 0.0, 1.0))
-            if weight <= 1e-6:
-                continue
-            img = warp(index, c0, r0, c1, r1)
-            out = img * np.float32(weight) if out is None else out + img * np.float32(weight)
-        return (None if out is None else (out, surface.z0_mm, (c0, r0, c1, r1)))
+        weights = [(i, float(np.clip(1.0 - abs(lf - i), 0.0, 1.0))) for i in range(lo, hi + 1)]
+        weights = [(i, wt) for i, wt in weights if wt > 1e-6]
+        if not weights:
+            return None
+        if len(weights) == 1:
+            out = warp(weights[0][0], c0, r0, c1, r1)
+            if weights[0][1] < 1.0:
+                out *= np.float32(weights[0][1])
+        else:
+            (i0, w0), (i1, w1) = weights
+            out = cv2.addWeighted(warp(i0, c0, r0, c1, r1), w0, warp(i1, c0, r0, c1, r1), w1, 0.0)
+        return out, surface.z0_mm, (c0, r0, c1, r1)
 
     # Tilted: 1/z is affine in the pixel, z = zg / denom. The level varies smoothly with z, so
     # it is interpolated from a 1-D table over denom, and each level is warped only on the box
@@ -262,6 +266,8 @@ def _composite(scene: Scene, view: _View, samples: np.ndarray, spacing_mm: float
             rgba, depth, (c0, r0, c1, r1) = got
             t = transmit[r0:r1, c0:c1]
             total[r0:r1, c0:c1] += t[:, :, None] * rgba[:, :, :3]
+            if surface is scene.surfaces[-1] and not want_depth:
+                break  # nothing behind the last surface: no need to attenuate
             if want_depth:
                 # First surface along the chief ray that is at least half opaque.
                 d = depth_mm[r0:r1, c0:c1]
@@ -533,6 +539,48 @@ def simulate_stack(
     ref = int(np.argmax(positions))
     allinfocus, depth = render_pinhole(scene, optics, positions[ref])
     return SimulatedStack(frames, info, depth, allinfocus, ref, optics, scene.name, int(seed), used)
+
+
+def sweep_positions(optics: SimOptics, slices: int, *, near_dpt: float | None = None, far_dpt: float | None = None) -> list[float]:
+    """``slices`` lens positions evenly spaced in dioptres from ``far_dpt`` to ``near_dpt``
+    (defaults: the optics' lens range), in sweep order far to near."""
+    near = optics.lens_max_dpt if near_dpt is None else float(near_dpt)
+    far = optics.lens_min_dpt if far_dpt is None else float(far_dpt)
+    limit = 1000.0 / optics.focal_length_mm
+    if not (math.isfinite(near) and math.isfinite(far) and 0 <= far <= near < limit):
+        raise ValueError(f"near_dpt={near}, far_dpt={far}: need 0 <= far <= near < {limit:.1f} dpt")
+    if int(slices) < 1:
+        raise ValueError(f"slices must be >= 1, got {slices}")
+    if int(slices) == 1:
+        return [near]
+    return [float(v) for v in np.linspace(far, near, int(slices))]
+
+
+def simulate_scene(
+    name: str,
+    *,
+    width: int = 160,
+    height: int = 120,
+    slices: int = 8,
+    camera: str = "dslr",
+    f_number: float | None = None,
+    near_dpt: float | None = None,
+    far_dpt: float | None = None,
+    seed: int = 0,
+    **kwargs,
+) -> SimulatedStack:
+    """One-call sweep of a named scene (see :data:`~focusd.drivers.sim.scene.SCENES`) with a
+    preset camera; ``kwargs`` go to :func:`simulate_stack` (bit_depth, samples, noise...).
+
+    Example: ``simulate_scene("occluder", width=240, height=160, slices=10, f_number=2.0)``.
+    """
+    from focusd.drivers.sim.scene import make_scene
+
+    optics = SimOptics.preset(camera, width=width, height=height)
+    if f_number is not None:
+        optics = dataclasses.replace(optics, f_number=float(f_number))
+    positions = sweep_positions(optics, slices, near_dpt=near_dpt, far_dpt=far_dpt)
+    return simulate_stack(make_scene(name, seed=seed), optics, positions, seed=seed, **kwargs)
 
 
 def with_size(optics: SimOptics, width: int, height: int) -> SimOptics:

@@ -169,8 +169,11 @@ class Surface:
         lo, hi = self.depth_range_mm()
         if lo <= 0 or not math.isfinite(hi):
             raise ValueError(f"surface {self.name!r}: its depth must be > 0 mm everywhere, got {lo:.1f}..{hi:.1f}")
-        object.__setattr__(self, "texture", np.ascontiguousarray(tex))
-        object.__setattr__(self, "alpha", np.ascontiguousarray(alpha))
+        # Private read-only copies: scenes are cached and shared (see make_scene).
+        tex, alpha = np.array(tex, order="C"), np.array(alpha, order="C")
+        tex.flags.writeable = alpha.flags.writeable = False
+        object.__setattr__(self, "texture", tex)
+        object.__setattr__(self, "alpha", alpha)
 
     @property
     def tilted(self) -> bool:
@@ -239,6 +242,8 @@ def _build_levels(texture: np.ndarray, alpha: np.ndarray, *, mirror: bool) -> tu
             # INTER_AREA: new texel j averages old texels 2j and 2j+1, centred at old 2j + 0.5.
             scale, offset = scale / 2.0, (offset - 0.5) / 2.0
         levels.append(TextureLevel(np.ascontiguousarray(image), scale, offset, sigma))
+    for level in levels:
+        level.image.flags.writeable = False
     return tuple(levels)
 
 
@@ -349,8 +354,17 @@ SCENES: dict[str, str] = {name: desc for name, (_, desc) in _BUILDERS.items()}
 
 
 def make_scene(name: str, *, seed: int = 0) -> Scene:
-    """Build a named scene (see :data:`SCENES`). ``seed`` varies texture grain and light placement."""
+    """A named scene (see :data:`SCENES`). ``seed`` varies texture grain and light placement.
+
+    Scenes are cached per (name, seed) and shared, with their prefiltered texture pyramids
+    (building one takes about a second); their arrays are read-only.
+    """
     if name not in _BUILDERS:
         raise ValueError(f"scene {name!r} is unknown; choose one of: {', '.join(SCENES)}")
+    return _cached_scene(name, int(seed))
+
+
+@functools.lru_cache(maxsize=8)
+def _cached_scene(name: str, seed: int) -> Scene:
     builder, description = _BUILDERS[name]
-    return Scene(name, tuple(builder(int(seed))), description)
+    return Scene(name, tuple(builder(seed)), description)

@@ -19,7 +19,9 @@ from focusd.drivers.sim.render import (
     lens_samples,
     render_irradiance,
     render_pinhole,
+    simulate_scene,
     simulate_stack,
+    sweep_positions,
 )
 from focusd.drivers.sim.scene import Scene, SimOptics, Surface, make_scene
 
@@ -217,14 +219,14 @@ def occluder_scene(background_texture, occluder_radiance=0.1):
 
 
 def test_defocused_occluder_edge_shows_partial_occlusion():
-    opt = optics(480, 320, f_number=1.4)
+    opt = optics(360, 240, f_number=1.2)
     bright = occluder_scene(tx.flat((8, 8), (1.0,) * 3), occluder_radiance=0.0)
     textured = occluder_scene(tx.noise((512, 768), seed=1), occluder_radiance=0.1)
     radius = abs(float(opt.blur_radius_px(1000 / 450, 0.5)))
     assert radius > 8
     # Focused on the background: the card's edge blurs over it.
-    visible = render_irradiance(bright, opt, 0.5)[..., 0]  # fraction of the aperture that sees the wall
-    image = render_irradiance(textured, opt, 0.5)
+    visible = render_irradiance(bright, opt, 0.5, samples=64)[..., 0]  # aperture fraction seeing the wall
+    image = render_irradiance(textured, opt, 0.5, samples=64)
     _, depth = render_pinhole(textured, opt, 0.5)
     wall_sharp, _ = render_pinhole(Scene("wall", textured.surfaces[-1:]), opt, 0.5)
     edge_col = opt.width / 2  # the card's edge is on the optical axis
@@ -262,7 +264,9 @@ def test_named_scene_renders_without_holes():
     assert img.shape == (64, 96, 3) and img.dtype == np.float32
     assert np.isfinite(img).all() and img.min() >= 0
     # The same view with every material made uniform: no pixel misses the scene.
-    flat = Scene("flat", tuple(dataclasses.replace(s, texture=np.full_like(s.texture, 0.5)) for s in scene.surfaces))
+    flat = Scene("flat", tuple(
+        dataclasses.replace(s, texture=np.full((*s.alpha.shape[:2], 3), 0.5, np.float32)) for s in scene.surfaces
+    ))
     np.testing.assert_allclose(render_irradiance(flat, opt, 1.0, samples=16), 0.5, rtol=1e-3)
 
 
@@ -349,3 +353,16 @@ def test_focus_aperture_blocks_are_darker_at_smaller_apertures():
     assert means[0] == pytest.approx(0.4, rel=1e-3)
     with pytest.raises(ValueError, match="one per"):
         simulate_stack(scene, opt, [1.0, 2.0], f_numbers=[2.0])
+
+
+def test_sweep_positions_and_one_call_simulation():
+    opt = SimOptics.preset("dslr", width=64, height=48)
+    assert sweep_positions(opt, 5) == pytest.approx([0.0, 0.625, 1.25, 1.875, 2.5])
+    assert sweep_positions(opt, 3, near_dpt=2.0, far_dpt=1.0) == pytest.approx([1.0, 1.5, 2.0])
+    assert sweep_positions(opt, 1) == [2.5]
+    with pytest.raises(ValueError, match="far <= near"):
+        sweep_positions(opt, 3, near_dpt=1.0, far_dpt=2.0)
+    sim = simulate_scene("occluder", width=48, height=32, slices=3, f_number=2.0, samples=8, bit_depth=16)
+    assert sim.frames.shape == (3, 32, 48, 3) and sim.frames.dtype == np.uint16
+    assert sim.reference_index == 2 and sim.optics.f_number == 2.0
+    assert sim.depth_dpt.max() == pytest.approx(1000 / 450)

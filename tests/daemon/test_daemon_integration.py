@@ -386,7 +386,8 @@ def test_camera_stops_delivering_frames_then_returns(tmp_path):
     assert per_sweep + 1 <= stop_after < 2 * per_sweep
     d = Daemon(tmp_path, 'camera.options={scene="layers", size=[160, 120], realtime=true, '
                f'frame_rate_fps=60.0, stop_after_frames={stop_after}}}',
-               "camera.frame_timeout_s=1.5", "camera.recover_interval_s=0.2")
+               "camera.frame_timeout_s=1.5", "camera.recover_interval_s=0.2",
+               "retention.max_jobs=2")
     try:
         first = d.ask(cmd="capture")["job"]
         assert d.wait_job(first)["status"] == "ok", d.log()
@@ -407,5 +408,8 @@ def test_camera_stops_delivering_frames_then_returns(tmp_path):
         resumed = time.monotonic()
         d.wait_message("WATCHDOG=1", after=resumed)
         assert "camera: recovered" in d.log()
+        # retention (max_jobs = 2) removed the oldest job once the third was written
+        assert sorted(p.name for p in d.out.iterdir() if p.is_dir()) == [second, third]
+        assert f"job {first}: removed by retention" in d.log()
     finally:
         assert d.stop() == 0

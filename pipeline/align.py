@@ -251,8 +251,7 @@ class _Pyramid:
             h, w = img.shape
             my, mx = max(2, int(margin * h)), max(2, int(margin * w))
             roi = (slice(my, h - my), slice(mx, w - mx))
-            centre = img[roi]
-            mean, std = float(centre.mean()), float(centre.std())
+            mean, std = (float(v[0, 0]) for v in cv2.meanStdDev(img[roi]))
             norm = (img - mean) / (std if std > 1e-12 else 1.0)
             self.levels[i] = cv2.GaussianBlur(norm.astype(np.float32), (0, 0), _PRE_BLUR_SIGMA)
             self.rois.append(roi)
@@ -267,16 +266,22 @@ class _Template:
         self.roi = roi
         self.cx, self.cy = (w - 1) / 2.0, (h - 1) / 2.0
         self.length = max(w, h) / 2.0
-        gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
-        gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
-        ys, xs = np.mgrid[roi[0], roi[1]]
-        ux = ((xs - self.cx) / self.length).astype(np.float32).ravel()
-        uy = ((ys - self.cy) / self.length).astype(np.float32).ravel()
-        tx, ty = gx[roi].ravel(), gy[roi].ravel()
-        # Columns match q = (Q11, Q12, Q21, Q22, t1, t2) with d = Q u + t, u = (x - c) / L:
+        gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)[roi]
+        gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)[roi]
+        ux = ((np.arange(w, dtype=np.float32)[roi[1]] - self.cx) / self.length)[None, :]
+        uy = ((np.arange(h, dtype=np.float32)[roi[0]] - self.cy) / self.length)[:, None]
+        # Rows match q = (Q11, Q12, Q21, Q22, t1, t2) with d = Q u + t, u = (x - c) / L:
         # every parameter moves the image corners by about the same number of pixels.
-        self.jac = np.stack([tx * ux, tx * uy, ty * ux, ty * uy, tx, ty], axis=1)
-        self.hessian = (self.jac.T.astype(np.float64) @ self.jac.astype(np.float64))
+        jac_t = np.empty((6,) + gx.shape, np.float32)
+        np.multiply(gx, ux, out=jac_t[0])
+        np.multiply(gx, uy, out=jac_t[1])
+        np.multiply(gy, ux, out=jac_t[2])
+        np.multiply(gy, uy, out=jac_t[3])
+        jac_t[4] = gx
+        jac_t[5] = gy
+        jac_t = jac_t.reshape(6, -1)
+        self.jac_t = jac_t
+        self.hessian = np.dot(jac_t, jac_t.T).astype(np.float64)
         self.values = image[roi]
         self.count = self.values.size
 
@@ -303,14 +308,16 @@ def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, mo
         return matrix  # textureless template: nothing to register against
     h, w = template.shape
     cx, cy, length = template.cx, template.cy, template.length
-    jac = template.jac
+    jac_t = template.jac_t
     for _ in range(iterations):
         warped = cv2.warpAffine(image, matrix[:2], (w, h),
                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                 borderMode=cv2.BORDER_REPLICATE)
         err = (warped[template.roi] - template.values).ravel()
-        grad = jac.T @ err
-        dq = hess_inv @ (basis.T @ grad.astype(np.float64))
+        # Six BLAS dots, not one (6, N) @ (N,) product: a multi-threaded gemv is many times
+        # slower on a busy 2-core machine.
+        grad = np.array([np.dot(row, err) for row in jac_t], dtype=np.float64)
+        dq = hess_inv @ (basis.T @ grad)
         step = basis @ dq
         inc = _increment_matrix(step, cx, cy, length)
         matrix = matrix @ np.linalg.inv(inc)
@@ -342,7 +349,8 @@ def _register_pair(tpl_pyr: _Pyramid, img_pyr: _Pyramid, templates: list[_Templa
         for lev in range(top, -1, -1):
             m_lev = _level_matrix(matrix, lev)
             m_lev = _lucas_kanade(templates[lev], img_pyr.levels[lev], m_lev, model,
-                                  iterations=40 if lev else 25, tolerance_px=2e-3)
+                                  iterations=30 if lev else 20,
+                                  tolerance_px=1e-2 if lev else 3e-3)
             matrix = _level_matrix(m_lev, -lev)
         res = _residual(templates[0], img_pyr.levels[0], matrix)
         out[model] = (matrix, res)
@@ -376,25 +384,40 @@ def _choose(candidates: dict[str, float], margin: float) -> str:
     return chosen
 
 
-def _register_chain(frames, chain, pair_init, *, models, max_size,
-                    levels=4, roi_margin=0.04):
-    """Register neighbours along ``chain``; returns per-model chains of level-0 matrices."""
-    gray0, to_small = _luminance_small(frames[chain[0]], max_size)
+def _register_chain(frames, chain, pair_init, *, models, max_size, pairs=None,
+                    grays=None, levels=4, roi_margin=0.04):
+    """Register neighbours along ``chain``: pair ``k`` is (chain[k-1] -> chain[k]).
+
+    Returns ``{model: {k: (full-res 3x3 matrix, residual)}}`` for the pairs asked for (all
+    by default). ``grays`` caches the downscaled luminance per slice between calls.
+    """
+    grays = {} if grays is None else grays
+    wanted = list(range(1, len(chain))) if pairs is None else sorted(pairs)
+
+    def small(k):
+        if k not in grays:
+            grays[k] = _luminance_small(frames[chain[k]], max_size)
+        return grays[k]
+
+    gray0, to_small = small(wanted[0] - 1) if wanted else small(0)
     small_h, small_w = gray0.shape
     n_levels = max(1, min(levels, int(math.log2(max(1, min(small_h, small_w) / 40))) + 1))
-    pyr_prev = _Pyramid(gray0, n_levels, roi_margin)
-    per_model = {m: [] for m in models}
-    for k in range(1, len(chain)):
-        gray, _ = _luminance_small(frames[chain[k]], max_size)
-        pyr = _Pyramid(gray, n_levels, roi_margin)
+    from_small = np.linalg.inv(to_small)
+    per_model: dict = {m: {} for m in models}
+    pyramids: dict = {}
+    for k in wanted:
+        for j in (k - 1, k):
+            if j not in pyramids:
+                pyramids[j] = _Pyramid(small(j)[0], n_levels, roi_margin)
+        pyr_prev, pyr = pyramids[k - 1], pyramids[k]
         templates = [_Template(pyr_prev.levels[lev], pyr_prev.rois[lev]) for lev in
                      range(n_levels)]
-        init_small = to_small @ pair_init[k] @ np.linalg.inv(to_small)
+        init_small = to_small @ pair_init[k] @ from_small
         fits = _register_pair(pyr_prev, pyr, templates, init_small, models)
         for m in models:
             mat, res = fits[m]
-            per_model[m].append((np.linalg.inv(to_small) @ mat @ to_small, res))
-        pyr_prev = pyr
+            per_model[m][k] = (from_small @ mat @ to_small, res)
+        pyramids.pop(k - 1)  # keep O(1) pyramids alive
     return per_model
 
 
@@ -501,16 +524,39 @@ def align_stack(
     else:
         use_optics = positions is not None and focal_length_mm is not None
         pair_init = _pair_inits(positions if use_optics else None, chain, focal_length_mm, w, h)
-        models = list(MODELS) if model == "auto" else list(dict.fromkeys(["none", model]))
-        fits = _register_chain(frames, chain, pair_init, models=models, max_size=max_size)
-        for m in models:
-            res = np.array([r for _, r in fits[m]])
-            candidates[m] = float(np.sqrt(np.mean(res**2)))
-        chosen = _choose(candidates, margin) if model == "auto" else model
-        pair_mats = [mat for mat, _ in fits[chosen]]
+        grays: dict = {}
+        all_pairs = list(range(1, z))
+        if model == "auto":
+            # Choose the model on a few pairs spread over the sweep, then fit only that one
+            # everywhere else.
+            probe = sorted({int(round(k)) for k in np.linspace(1, z - 1, min(z - 1, 6))})
+            fits = _register_chain(frames, chain, pair_init, models=list(MODELS),
+                                   max_size=max_size, pairs=probe, grays=grays)
+            for m in MODELS:
+                res = np.array([fits[m][k][1] for k in probe])
+                candidates[m] = float(np.sqrt(np.mean(res**2)))
+            chosen = _choose(candidates, margin)
+            rest = [k for k in all_pairs if k not in probe]
+            if rest:
+                more = _register_chain(frames, chain, pair_init,
+                                       models=list(dict.fromkeys(["none", chosen])),
+                                       max_size=max_size, pairs=rest, grays=grays)
+                for m in more:
+                    fits[m].update(more[m])
+        else:
+            chosen = model
+            fits = _register_chain(frames, chain, pair_init,
+                                   models=list(dict.fromkeys(["none", model])),
+                                   max_size=max_size, grays=grays)
+        del grays
+        chain_res = {m: np.array([fits[m][k][1] for k in all_pairs]) for m in ("none", chosen)}
+        for m, res in chain_res.items():
+            candidates.setdefault(m, float(np.sqrt(np.mean(res**2))))
+        pair_mats = [fits[chosen][k][0] for k in all_pairs]
         mats = _compose(chain, pair_mats, z)
-        residuals[chain[1:]] = [r for _, r in fits[chosen]]
-        before, after = candidates["none"], candidates[chosen]
+        residuals[chain[1:]] = chain_res[chosen]
+        before = float(np.sqrt(np.mean(chain_res["none"] ** 2)))
+        after = float(np.sqrt(np.mean(chain_res[chosen] ** 2)))
         if chosen == "none":
             source = "optics" if use_optics else "none"
         else:
@@ -574,7 +620,7 @@ def fit_scale_calibration(stack, lens_positions_dpt, *, max_size: int = 512,
                             focal_length_mm, w, h)
     fits = _register_chain(frames, chain, pair_init, models=["none", "scale+translation"],
                            max_size=max_size)
-    pairs = fits["scale+translation"]
+    pairs = [fits["scale+translation"][k] for k in range(1, z)]
     mats = _compose(chain, [m for m, _ in pairs], z)
     scales = np.sqrt(np.abs(np.linalg.det(mats[:, :2, :2])))
     residual = float(np.sqrt(np.mean(np.array([r for _, r in pairs]) ** 2)))

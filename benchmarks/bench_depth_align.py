@@ -1,0 +1,214 @@
+"""Benchmark depth from focus and alignment on simulated stacks with known truth.
+
+Usage::
+
+    python benchmarks/bench_depth_align.py                # 960x640x32, all scenes
+    python benchmarks/bench_depth_align.py --width 480 --height 320 --slices 16 --quick
+    python benchmarks/bench_depth_align.py --out bench-out  # also writes depth-map PNGs
+
+Simulated stacks (``focusd.drivers.sim``, the paper's Canon 7D + 28 mm f/4.5 preset, lens
+positions evenly over 0..2.5 dpt) are rendered once and cached in ``--cache`` (default: the
+system temp folder), as they take minutes at full size.
+
+Depth error is in slice spacings against the simulator's true depth, on **textured** pixels
+(local luminance variance of the true all-in-focus image above a threshold), reported
+
+* ``int``: textured pixels farther than ``window/2 + the largest defocus radius`` from a
+  depth discontinuity (> 2 slice spacings). Inside that band depth from focus is ambiguous
+  by physics: a defocused occluder's blur spreads over the background and lets the
+  background's sharp texture show through its own rim.
+* ``all``: every textured pixel.
+
+Timing is wall-clock on this machine (2 cores); MP-slices/s = width x height x Z / 1e6 / s;
+peak memory is the Python/numpy peak allocation during the call (tracemalloc; OpenCV's own
+buffers are not counted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from focusd.pipeline.align import (
+    MODELS,
+    align_stack,
+    fit_scale_calibration,
+    predicted_scales,
+)
+from focusd.pipeline.depth import FOCUS_MEASURES, depth_from_focus
+
+SCENES = ("tilted", "layers", "occluder", "textureless")
+
+
+def simulated(name: str, width: int, height: int, slices: int, cache: Path, seed: int = 0):
+    from focusd.drivers.sim.render import simulate_stack
+    from focusd.drivers.sim.scene import SimOptics, make_scene
+
+    optics = SimOptics.preset("dslr", width=width, height=height)
+    positions = np.linspace(optics.lens_min_dpt, optics.lens_max_dpt, slices)
+    path = cache / f"focusd-sim-{name}-{width}x{height}x{slices}-s{seed}.npz"
+    if not path.exists():
+        t = time.perf_counter()
+        sim = simulate_stack(make_scene(name, seed=seed), optics, positions, seed=seed)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, frames=sim.frames, depth=sim.depth_dpt, allinfocus=sim.allinfocus)
+        os.replace(tmp, path)
+        print(f"# rendered {name} {width}x{height}x{slices} in {time.perf_counter() - t:.0f} s")
+    data = np.load(path)
+    return data["frames"], data["depth"], data["allinfocus"], positions, optics
+
+
+def evaluation_masks(depth, allinfocus, spacing, blur_px, window):
+    gray = cv2.cvtColor(np.clip(allinfocus, 0, 1).astype(np.float32), cv2.COLOR_RGB2GRAY)
+    gray = gray ** (1 / 2.2)
+    var = cv2.boxFilter(gray * gray, -1, (9, 9)) - cv2.boxFilter(gray, -1, (9, 9)) ** 2
+    textured = var > 2e-4
+    jump = cv2.morphologyEx(depth, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 2 * spacing
+    band = 2 * int(np.ceil(window / 2 + blur_px)) + 1
+    near = cv2.dilate(jump.astype(np.uint8), np.ones((band, band), np.uint8)) > 0
+    return textured & ~near, textured
+
+
+def timed(fn, *args, **kwargs):
+    tracemalloc.start()
+    t = time.perf_counter()
+    out = fn(*args, **kwargs)
+    dt = time.perf_counter() - t
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return out, dt, peak / 2**20
+
+
+def depth_errors(result, depth, spacing, interior, textured):
+    err = (result.depth_dpt - depth) / spacing
+    rows = []
+    for mask in (interior, textured):
+        e = err[mask]
+        rows += [float(np.sqrt(np.mean(e**2))), 100.0 * float(np.mean(np.abs(e) > 1.0))]
+    return rows
+
+
+def save_png(path: Path, depth, result, lo, hi):
+    from focusd.pipeline.io import write_image
+
+    def norm(x):
+        return np.clip((x - lo) / (hi - lo), 0, 1)
+
+    top = np.hstack([norm(depth), norm(result.raw_depth), norm(result.depth_dpt)])
+    err = np.clip(np.abs(result.depth_dpt - depth) / (hi - lo) * 8, 0, 1)
+    bottom = np.hstack([result.confidence, result.guide, err])
+    img = (np.vstack([top, bottom]) * 255 + 0.5).astype(np.uint8)
+    write_image(path, np.repeat(img[..., None], 3, axis=2), overwrite=True)
+
+
+def bench_depth(stacks, args):
+    print("\n## Depth from focus (aligned by the optics' breathing, measured per slice geometry)")
+    print("scene        measure    win reg      agg    time_s  MPsl/s  peakMiB"
+          "  rmse_int  off1_int%  rmse_all  off1_all%")
+    measures = ("sml", "tenengrad") if args.quick else FOCUS_MEASURES
+    windows = (9,) if args.quick else (5, 9, 15)
+    regs = ("none", "fgs") if args.quick else ("none", "fgs", "guided")
+    summary: dict = {}
+    for name, (frames, depth, aif, positions, optics, transforms) in stacks.items():
+        z, h, w = frames.shape[:3]
+        spacing = float(positions[1] - positions[0])
+        blur = float(np.max(np.abs(optics.blur_radius_px(depth, positions[0]))))
+        blur = max(blur, float(np.max(np.abs(optics.blur_radius_px(depth, positions[-1])))))
+        configs = [(m, win, reg, "box") for m in measures for win in windows for reg in regs]
+        configs.append(("sml", 9, "bilateral", "box"))
+        configs.append(("sml", 9, "fgs", "guided"))
+        for measure, window, reg, agg in configs:
+            interior, textured = evaluation_masks(depth, aif, spacing, blur, window)
+            result, dt, peak = timed(depth_from_focus, frames, positions, measure=measure,
+                                     window=window, regularize=reg, aggregate=agg,
+                                     transforms=transforms)
+            errs = depth_errors(result, depth, spacing, interior, textured)
+            rate = w * h * z / 1e6 / dt
+            summary.setdefault((measure, window, reg, agg), []).append(errs + [rate])
+            print(f"{name:12s} {measure:10s} {window:3d} {reg:8s} {agg:6s} {dt:6.2f} "
+                  f"{rate:7.1f} {peak:8.0f}  {errs[0]:8.3f}  {errs[1]:9.2f}  {errs[2]:8.3f}"
+                  f"  {errs[3]:9.2f}")
+            if args.out and (measure, window, reg, agg) == ("sml", 9, "fgs", "box"):
+                save_png(Path(args.out) / f"depth-{name}.png", depth, result,
+                         float(positions.min()), float(positions.max()))
+        # The same on frames warped to the reference first (what interpolation does to it).
+        aligned = np.empty_like(frames)
+        for i in range(z):
+            cv2.warpAffine(frames[i], transforms[i], (w, h), dst=aligned[i],
+                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                           borderMode=cv2.BORDER_REPLICATE)
+        interior, textured = evaluation_masks(depth, aif, spacing, blur, 9)
+        result, dt, peak = timed(depth_from_focus, aligned, positions)
+        errs = depth_errors(result, depth, spacing, interior, textured)
+        print(f"{name:12s} {'sml*warped':10s} {9:3d} {'fgs':8s} {'box':6s} {dt:6.2f} "
+              f"{w * h * z / 1e6 / dt:7.1f} {peak:8.0f}  {errs[0]:8.3f}  {errs[1]:9.2f}  "
+              f"{errs[2]:8.3f}  {errs[3]:9.2f}")
+    print("\n## Depth summary over scenes (mean): rmse_int off1_int% rmse_all off1_all% MPsl/s")
+    for key, rows in sorted(summary.items(), key=lambda kv: np.mean([r[0] for r in kv[1]])):
+        m = np.mean(np.array(rows), axis=0)
+        print(f"{key[0]:10s} w{key[1]:<3d} {key[2]:9s} {key[3]:6s} {m[0]:7.3f} {m[1]:7.2f} "
+              f"{m[2]:7.3f} {m[3]:7.2f} {m[4]:7.1f}")
+
+
+def bench_align(stacks, args):
+    print("\n## Alignment (truth: thin-lens breathing about the image centre, no shift)")
+    print("scene        how                      model               time_s  MPsl/s  "
+          "residual  scale_err  shift_px")
+    for name, (frames, _depth, _aif, positions, optics, _tr) in stacks.items():
+        z, h, w = frames.shape[:3]
+        ref = int(np.argmax(positions))
+        truth = predicted_scales(positions, optics.focal_length_mm, ref)
+        centre = np.array([(w - 1) / 2, (h - 1) / 2, 1.0])
+        cal = fit_scale_calibration(frames, positions)
+        runs = [("auto", {}), ("auto+optics", {"focal_length_mm": optics.focal_length_mm}),
+                ("calibration", {"calibration": cal})]
+        if not args.quick:
+            runs += [(m, {"model": m}) for m in MODELS[1:]]
+        for how, kwargs in runs:
+            (_, result), dt, _ = timed(align_stack, frames, positions, **kwargs)
+            scale_err = float(np.max(np.abs(result.scales / truth - 1)))
+            shift = float(np.max(np.abs(result.transforms @ centre - centre[:2])))
+            res = result.residual_after
+            print(f"{name:12s} {how:24s} {result.model:18s} {dt:6.2f} "
+                  f"{w * h * z / 1e6 / dt:7.1f}  {res:8.4f}  {scale_err:9.2e}  {shift:8.3f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--width", type=int, default=960)
+    parser.add_argument("--height", type=int, default=640)
+    parser.add_argument("--slices", type=int, default=32)
+    parser.add_argument("--scenes", nargs="+", default=list(SCENES))
+    parser.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "focusd-bench"))
+    parser.add_argument("--out", help="folder for depth-map PNGs (truth|raw|regularised over "
+                                      "confidence|guide|error)")
+    parser.add_argument("--quick", action="store_true", help="fewer configurations")
+    parser.add_argument("--skip-align", action="store_true")
+    args = parser.parse_args()
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+    stacks = {}
+    for name in args.scenes:
+        frames, depth, aif, positions, optics = simulated(name, args.width, args.height,
+                                                          args.slices, cache)
+        _, prediction = align_stack(frames, positions, focal_length_mm=optics.focal_length_mm,
+                                    model="none")
+        stacks[name] = (frames, depth, aif, positions, optics, prediction.transforms)
+    print(f"# {args.width}x{args.height}x{args.slices}, dslr preset (28 mm f/4.5), "
+          f"{cv2.getNumThreads()} OpenCV threads")
+    bench_depth(stacks, args)
+    if not args.skip_align:
+        bench_align(stacks, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -10,6 +10,9 @@ speed models: 1.5 dpt/frame at every frame rate, and a VCM with a fixed physical
 and peak traced memory for the engine itself (full-size frames copied into the preallocated stack; the
 pixels are a constant test card so rendering cost is excluded).
 
+"pos err" is the largest |recorded - true| lens position (dpt) of a kept slice. "ramp" keeps frames while
+the lens moves continuously (recorded at its lag-corrected, true position).
+
 Table 2 - position error |recorded - true glass position| per kept slice, with and without lag correction.
 
 Table 3 - keeping the autofocus ramp (thin-lens renderer, "layers" scene): slices from the scan, slices
@@ -37,14 +40,15 @@ def constant_card(width: int, height: int):
     return lambda p: card
 
 
-def sweep_row(size: str, fps: float, slew: float, label: str, slices: int) -> str:
+def sweep_row(size: str, fps: float, slew: float, label: str, slices: int,
+              mode: str = "settle") -> str:
     w, h = (int(v) for v in size.split("x"))
     cam = SimCamera(render=constant_card(w, h), size=(w, h), frame_rate_fps=fps,
                     lens_slew_dpt_per_frame=slew, control_delay_frames=2, lens_lag_frames=1).open()
     plan = plan_sweep(cam.focus_range, slices=slices, frame_shape=cam.frame_shape)
     tracemalloc.start()
     t0 = time.perf_counter()
-    stack = run_sweep(cam, plan)
+    stack = run_sweep(cam, plan, mode=mode)
     wall = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
@@ -52,8 +56,10 @@ def sweep_row(size: str, fps: float, slew: float, label: str, slices: int) -> st
     # Start of the first frame to end of the last: frames read x frame period.
     sim_s = frames * cam.frame_period_ns / 1e9
     mp_slices = slices * w * h / 1e6
-    return (f"| {size:>9} | {fps:5.0f} | {label:<13} | {frames:6d} | {frames / slices:5.2f} | "
-            f"{sim_s:7.2f} | {wall:8.3f} | {mp_slices / wall:11.0f} | {peak / 2**20:8.0f} |")
+    truth = np.array([cam.history[i.extra["frame_index"]].glass_dpt for i in stack.info])
+    err = float(np.abs(stack.lens_positions_dpt() - truth).max())
+    return (f"| {size:>9} | {fps:5.0f} | {label:<13} | {mode:<6} | {frames:6d} | {frames / slices:5.2f} | "
+            f"{sim_s:7.2f} | {wall:8.3f} | {mp_slices / wall:11.0f} | {peak / 2**20:8.0f} | {err:7.3f} |")
 
 
 def lag_rows(slices: int) -> list[str]:
@@ -97,12 +103,13 @@ def main() -> None:
     args = parser.parse_args()
     slices = 32
     modes = MODES[-1:] if args.quick else MODES
-    print(f"## 1. {slices}-slice sweep over 0..10 dpt (settle mode: control delay 2, lens lag 1)\n")
-    print("|      mode |   fps | lens model    | frames | fr/sl | sweep s | engine s | MP-slices/s | peak MiB |")
-    print("|-----------|-------|---------------|--------|-------|---------|----------|-------------|----------|")
+    print(f"## 1. {slices}-slice sweep over 0..10 dpt (control delay 2 frames, lens lag 1 frame)\n")
+    print("|      mode |   fps | lens model    | sweep  | frames | fr/sl | sweep s | engine s | MP-slices/s | peak MiB | pos err |")
+    print("|-----------|-------|---------------|--------|--------|-------|---------|----------|-------------|----------|---------|")
     for size, fps in modes:
-        print(sweep_row(size, fps, 1.5, "1.5 dpt/frame", slices))
-        print(sweep_row(size, fps, 45.0 / fps, f"45 dpt/s={45 / fps:.2f}", slices))
+        for sweep_mode in ("settle", "ramp"):
+            print(sweep_row(size, fps, 1.5, "1.5 dpt/frame", slices, sweep_mode))
+            print(sweep_row(size, fps, 45.0 / fps, f"45 dpt/s={45 / fps:.2f}", slices, sweep_mode))
     print("\n## 2. Recorded lens position error vs. the glass position during the exposure\n")
     print("| correction | lag (fr.) | mean dpt   | max dpt   | frames |")
     print("|------------|-----------|------------|-----------|--------|")

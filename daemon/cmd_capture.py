@@ -51,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="instead of --slices: largest blur radius between slices, pixels")
     parser.add_argument("--near-dpt", type=float, help="nearest focus, dioptres (default: lens limit)")
     parser.add_argument("--far-dpt", type=float, help="farthest focus, dioptres, 0 = infinity")
+    parser.add_argument("--mode", choices=("settle", "ramp"), default="settle",
+                        help="settle at every slice (default) or ramp the lens continuously, keeping "
+                             "each frame at its lag-corrected position (faster; camera lens only)")
     parser.add_argument("--presweep", action="store_true",
                         help="coarse pre-sweep first; fine slices only where the scene is")
     parser.add_argument("--from-autofocus", action="store_true",
@@ -231,7 +234,7 @@ def _capture(camera, focus, args):
             return run_autofocus_ramp(camera, spacing_dpt=plan.spacing_dpt or focus_range.span_dpt,
                                       near_dpt=plan.near_dpt, far_dpt=plan.far_dpt,
                                       timeout_s=args.timeout_s)
-        return run_sweep(camera, plan, focus=focus, timeout_s=args.timeout_s)
+        return run_sweep(camera, plan, focus=focus, timeout_s=args.timeout_s, mode=args.mode)
     except SweepAborted as exc:
         if exc.stack is not None:
             partial_dir = Path(args.output) / STACK_SUBDIR

@@ -386,6 +386,28 @@ class _Runner:
             return frame
         raise AssertionError("unreachable")
 
+    def ramp(self, positions: Sequence[float]):
+        """Yield one frame per planned position while the lens moves continuously (see run_sweep)."""
+        yield self.frame_at(positions[0])
+        requests = list(positions[1:])
+        budget = len(positions) + self.max_settle_frames
+        for target in positions[1:]:
+            while True:
+                if requests:
+                    self.camera.set_lens_position(requests.pop(0))
+                frame = self.grab()
+                budget -= 1
+                p = frame.lens_position_dpt
+                if p is not None and p >= target - SETTLE_TOLERANCE_DPT:
+                    frame.lens_position_requested_dpt = target
+                    yield frame
+                    break
+                if budget <= 0:
+                    raise LensNotSettledError(
+                        f"{self.camera.name}: ramp did not reach {target:g} dpt (last in effect: {p}); "
+                        "check the lens or use mode='settle'"
+                    )
+
     def frame_at(self, position: float) -> Frame:
         """Move to ``position`` and return the first frame exposed entirely there."""
         if self.focus is not None:
@@ -441,6 +463,7 @@ def run_sweep(
     max_settle_frames: int | None = None,
     frame_retries: int = 1,
     release_on_abort: bool = True,
+    mode: str = "settle",
 ) -> FocalStack:
     """Capture ``plan`` into an in-RAM :class:`FocalStack` (frames ``(Z, H, W, C)`` in the camera dtype).
 
@@ -468,6 +491,12 @@ def run_sweep(
         of dropped frames goes into ``extra["sweep"]["frames_dropped"]``.
     release_on_abort : bool
         Close the camera (and actuator) when the sweep fails or is cancelled.
+    mode : "settle" | "ramp"
+        ``settle`` (default): wait at every position until a frame is exposed there. ``ramp``: settle at
+        the first position, then request the next position every frame and keep each frame as soon as
+        its lag-corrected position reaches the next planned one, recording where the lens actually was
+        (one frame per slice when the spacing is within the lens slew: ~4x fewer frames on a Camera
+        Module 3). Needs a camera that reports its lens position per frame; not with ``focus``.
 
     Raises
     ------
@@ -475,6 +504,14 @@ def run_sweep(
         On cancel or any device error; ``.stack`` holds the slices captured so far (``partial=True``),
         or None if none was; ``__cause__`` is the original error.
     """
+    if mode not in ("settle", "ramp"):
+        raise SweepPlanError(f"mode must be 'settle' or 'ramp', got {mode!r}")
+    if mode == "ramp" and (focus is not None or not camera.capabilities.reports_lens_position
+                           or camera.capabilities.position_units != "dpt"):
+        raise SweepPlanError(
+            f"{camera.name}: ramp mode needs the camera's own lens reporting dioptres per frame; "
+            "use mode='settle'"
+        )
     runner = _Runner(camera, focus, float(timeout_s), cancel, max_settle_frames, int(settle_frames),
                      frame_retries)
     started = time.monotonic()
@@ -492,8 +529,9 @@ def run_sweep(
             state["presweep"] = {"far_dpt": far, "near_dpt": near}
         frames = np.empty((plan.slices, *camera.frame_shape), dtype=camera.frame_dtype)
         state["frames"] = frames
-        for i, position in enumerate(plan.positions_dpt):
-            frame = runner.frame_at(position)
+        slices = (runner.ramp(plan.positions_dpt) if mode == "ramp"
+                  else (runner.frame_at(p) for p in plan.positions_dpt))
+        for i, frame in enumerate(slices):
             if frame.pixels.shape != frames.shape[1:]:
                 raise DriverError(
                     f"{camera.name}: frame {i} has shape {frame.pixels.shape}, expected "

@@ -199,3 +199,28 @@ def test_merge_autofocus_ramp_drops_duplicates_and_fills_gaps():
     assert fills == pytest.approx([0.5, 1.5, 4.5, 5.0, 5.5, 6.0])
     everything = np.sort(np.array(kept_positions + fills))
     assert np.max(np.diff(everything)) <= 0.5 + 1e-12
+
+
+@pytest.mark.parametrize(("slew", "max_plan_error"), [(1.5, 0.0), (0.2, 0.2)])
+def test_ramp_keeps_one_frame_per_slice_at_the_true_positions(slew, max_plan_error):
+    cam = sim(lens_slew_dpt_per_frame=slew, control_delay_frames=2, lens_lag_frames=1)
+    plan = plan_sweep(cam.focus_range, slices=32)
+    stack = run_sweep(cam, plan, mode="ramp")
+    truth = np.array([cam.history[i.extra["frame_index"]].glass_dpt for i in stack.info])
+    positions = stack.lens_positions_dpt()
+    assert positions == pytest.approx(truth)  # what the pixels show, always
+    assert np.all(np.diff(positions) > 0)
+    assert np.abs(positions - np.array(plan.positions_dpt)).max() <= max_plan_error + 1e-9
+    if slew >= plan.spacing_dpt:
+        # 1 frame per slice plus the control delay and the lag, instead of ~4 per slice settling.
+        assert stack.extra["sweep"]["frames_read"] == 32 + 2 + 1
+        settle = run_sweep(sim(lens_slew_dpt_per_frame=slew, control_delay_frames=2), plan)
+        assert settle.extra["sweep"]["frames_read"] > 3 * 32
+
+
+def test_ramp_needs_a_reporting_camera_lens():
+    cam = sim()
+    with pytest.raises(SweepPlanError, match="ramp"):
+        run_sweep(cam, plan_sweep(cam.focus_range, slices=3), mode="ramp", focus=object())
+    with pytest.raises(SweepPlanError, match="settle' or 'ramp"):
+        run_sweep(cam, plan_sweep(cam.focus_range, slices=3), mode="fast")

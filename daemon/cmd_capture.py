@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--v4l2-calibration", metavar="FILE",
                         help="v4l2: JSON table mapping focus_absolute units to dioptres")
     parser.add_argument("--focus-port", metavar="URL",
-                        help="serial focus motor/rail (a port, loop://, or sim-grbl:// / sim-sangaboard://)")
+                        help="serial focus motor/rail: a port (/dev/ttyUSB0) or simfw://NAME (simulated controller)")
     parser.add_argument("--focus-protocol", choices=("grbl", "sangaboard"), default="grbl",
                         help="serial focus protocol (default grbl)")
     parser.add_argument("--focus-calibration", metavar="FILE",

@@ -23,7 +23,9 @@ Sampling and its error (documented choice):
 * To avoid "K discrete copies" of sharp detail at large blur, each surface's texture is
   sampled from a Gaussian-prefiltered level whose width on the surface is half the lens-sample
   spacing, ``sigma = 0.5 h |1 - z P|`` with ``h = A sqrt(pi/K)`` (the area per sample), plus the
-  pixel footprint ``0.4 pitch z / S`` (anti-aliasing, like an optical low-pass filter). Levels
+  pixel footprint ``0.5 pitch z / S`` (anti-aliasing, like an optical low-pass filter; a
+  Gaussian this wide, point-sampled once per pixel, keeps the flux of sub-pixel lights within
+  about 1 %, which a box-sized 0.3 would not). Levels
   are half an octave apart and blended linearly per pixel (tilted planes vary in depth).
 * The prefilter widens the blur kernel; the spiral is shrunk by ``c = sqrt(1 - pi/K)`` so that
   the kernel's second moment still equals a uniform disc of radius ``|C|`` exactly
@@ -50,7 +52,7 @@ import numpy as np
 from focusd.drivers.sim.scene import LEVEL0_SIGMA, Scene, SimOptics, Surface
 from focusd.drivers.sim.textures import linear_to_srgb
 
-PIXEL_FOOTPRINT = 0.4  # Gaussian sigma of the pixel's anti-aliasing filter, in pixels
+PIXEL_FOOTPRINT = 0.5  # Gaussian sigma of the pixel anti-aliasing filter (pixels); see module doc
 LENS_PREFILTER = 0.5  # prefilter sigma as a fraction of the lens-sample spacing
 AUTO_SPACING_PX = 1.5
 AUTO_MIN_SAMPLES = 8

@@ -366,3 +366,17 @@ def test_sweep_positions_and_one_call_simulation():
     assert sim.frames.shape == (3, 32, 48, 3) and sim.frames.dtype == np.uint16
     assert sim.reference_index == 2 and sim.optics.f_number == 2.0
     assert sim.depth_dpt.max() == pytest.approx(1000 / 450)
+
+
+@settings(max_examples=12, deadline=None)
+@given(focus=st.floats(0.0, 2.5), f_number=st.floats(1.4, 16.0), samples=st.integers(4, 48))
+def test_point_light_flux_follows_magnification(focus, f_number, samples):
+    # A small light of radiance L and radius r at depth z covers pi r^2 (S / z)^2 / pitch^2
+    # pixels in focus; defocus spreads that light but keeps its total.
+    opt = optics(96, 64, f_number=f_number)
+    radius_mm, radiance, z = 10.0, 10.0, 1000.0  # 1.2 pixels in radius
+    scene = Scene("flux", (point_light(150.0, 60.0, z, radius_mm=radius_mm, radiance=radiance), black_wall()))
+    s = opt.sensor_distance_mm(focus)
+    expected = radiance * math.pi * radius_mm**2 * (s / z) ** 2 / opt.pixel_pitch_mm**2
+    flux = float(render_irradiance(scene, opt, focus, samples=samples)[..., 0].sum())
+    assert flux == pytest.approx(expected, rel=0.01)

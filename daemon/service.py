@@ -170,10 +170,12 @@ class Service:
         cam = self.config.camera
         try:
             if cam.focus_driver:
-                self.focus = open_focus(cam.focus_driver, **cam.focus_options)
+                self.focus = self._open_focus(open_focus)
             options = dict(cam.options)
             if "size" in options and isinstance(options["size"], list):
                 options["size"] = tuple(options["size"])
+            if self.focus is not None and cam.driver == "sim":
+                options["lens_follows"] = self.focus  # the simulated lens shows the motor's focus
             self.camera = open_camera(cam.driver, **options)
         except TypeError as exc:
             raise ConfigError(f"{self.config.source}: camera.options: {exc}; see the driver's "
@@ -183,6 +185,21 @@ class Service:
                 raise
             raise ConfigError(f"{self.config.source}: camera: {exc}") from exc
         self._camera_ok = True
+
+    def _open_focus(self, open_focus):
+        options = dict(self.config.camera.focus_options)
+        port = str(options.get("port", ""))
+        if self.config.camera.focus_driver == "serial" and port.startswith("simfw://") \
+                and "calibration" not in options:
+            # A simulated firmware (what `focusd capture --focus-port simfw://NAME` uses).
+            import argparse
+
+            from focusd.daemon.cmd_capture import open_focus_from_args
+
+            return open_focus_from_args(argparse.Namespace(
+                focus_port=port, focus_protocol=options.get("protocol", "grbl"),
+                focus_calibration=None))
+        return open_focus(self.config.camera.focus_driver, **options)
 
     def _plan(self) -> None:
         from focusd.daemon.sweep import plan_sweep

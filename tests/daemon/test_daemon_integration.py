@@ -413,3 +413,20 @@ def test_camera_stops_delivering_frames_then_returns(tmp_path):
         assert f"job {first}: removed by retention" in d.log()
     finally:
         assert d.stop() == 0
+
+
+def test_serial_focus_motor_paired_with_the_camera(tmp_path):
+    """camera.focus_driver = "serial" on a simulated Sangaboard motor: the lens
+    follows the motor and every slice records its motor steps."""
+    d = Daemon(tmp_path, 'camera.focus_driver="serial"',
+               'camera.focus_options={port="simfw://daemon-rail", protocol="sangaboard"}',
+               "outputs.save_stack=true", watchdog_usec=None)
+    try:
+        job_id = d.ask(cmd="capture")["job"]
+        assert d.wait_job(job_id)["status"] == "ok", d.log()
+    finally:
+        assert d.stop() == 0
+    stack = read_stack(d.out / job_id / "stack")
+    steps = [f.motor_steps for f in stack.info]
+    assert all(s is not None for s in steps) and steps == sorted(steps) and steps[0] < steps[-1]
+    np.testing.assert_allclose(stack.lens_positions_dpt(), np.linspace(0, 10, 6), atol=0.05)

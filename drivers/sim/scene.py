@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import numbers
 from dataclasses import dataclass
 
 import cv2
@@ -46,14 +47,19 @@ class SimOptics:
     model: str = "focusd-sim"
 
     def __post_init__(self):
-        for name in ("focal_length_mm", "f_number", "pixel_pitch_mm"):
+        for name in ("focal_length_mm", "f_number", "pixel_pitch_mm", "lens_min_dpt", "lens_max_dpt"):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
-                raise ValueError(f"SimOptics.{name} must be a finite number > 0, got {value!r}")
+            if not (isinstance(value, numbers.Real) and math.isfinite(value)):
+                raise ValueError(f"SimOptics.{name} must be a finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))  # plain floats: JSON-ready
+        for name in ("focal_length_mm", "f_number", "pixel_pitch_mm"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"SimOptics.{name} must be > 0, got {getattr(self, name)!r}")
         for name in ("width", "height"):
             value = getattr(self, name)
-            if not (isinstance(value, int | np.integer) and value >= 8):
+            if not (isinstance(value, numbers.Integral) and value >= 8):
                 raise ValueError(f"SimOptics.{name} must be an integer >= 8 pixels, got {value!r}")
+            object.__setattr__(self, name, int(value))
         if not 0 <= self.lens_min_dpt < self.lens_max_dpt < 1000.0 / self.focal_length_mm:
             raise ValueError(
                 f"SimOptics lens range {self.lens_min_dpt}..{self.lens_max_dpt} dpt must satisfy "

@@ -7,6 +7,8 @@ import json
 import os
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from focusd.daemon import outputs
 from focusd.daemon.outputs import JOB_ID_RE, JobStore, OutputError
@@ -82,3 +84,25 @@ def test_retention_by_count_and_bytes(tmp_path):
     assert [j["job"] for j in store.list_jobs()] == [ids[2], ids[5]]
     assert building.exists()
     assert store.enforce_retention(max_jobs=0, max_bytes=0) == []
+
+
+@settings(max_examples=25, deadline=None)
+@given(sizes=st.lists(st.integers(0, 5000), min_size=0, max_size=8),
+       max_jobs=st.integers(0, 9), max_bytes=st.sampled_from([0, 3000, 8000, 20000]),
+       protect_index=st.integers(-1, 7))
+def test_retention_invariants(tmp_path_factory, sizes, max_jobs, max_bytes, protect_index):
+    store = JobStore(tmp_path_factory.mktemp("r"))
+    ids = [_job(store, payload=b"p" * n) for n in sizes]
+    protect = {ids[protect_index]} if ids and protect_index >= 0 and protect_index < len(ids) \
+        else set()
+    removed = store.enforce_retention(max_jobs=max_jobs, max_bytes=max_bytes, protect=protect)
+    kept = [j["job"] for j in store.list_jobs()]
+    assert not (protect & set(removed))
+    assert sorted(kept + removed) == sorted(ids)
+    # what goes is always the oldest of the unprotected
+    unprotected = [i for i in ids if i not in protect]
+    assert removed == unprotected[: len(removed)]
+    over_count = max_jobs and len(kept) > max_jobs
+    over_bytes = max_bytes and sum(store.job_bytes(k) for k in kept) > max_bytes
+    if over_count or over_bytes:
+        assert set(kept) <= protect, "limits may only be exceeded by protected jobs"

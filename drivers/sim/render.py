@@ -25,17 +25,32 @@ Sampling and its error (documented choice):
   spacing, ``sigma = 0.5 h |1 - z P|`` with ``h = A sqrt(pi/K)`` (the area per sample), plus the
   pixel footprint ``0.5 pitch z / S`` (anti-aliasing, like an optical low-pass filter; a
   Gaussian this wide, point-sampled once per pixel, keeps the flux of sub-pixel lights within
-  about 1 %, which a box-sized 0.3 would not). Levels
-  are half an octave apart and blended linearly per pixel (tilted planes vary in depth).
+  about 1 %, which a box-sized 0.3 would not). Levels are half an octave apart; neighbours are
+  blended per pixel with weights that make the blended variance exactly ``sigma^2`` (tilted
+  planes vary in depth, so their level varies across the image).
 * The prefilter widens the blur kernel; the spiral is shrunk by ``c = sqrt(1 - pi/K)`` so that
   the kernel's second moment still equals a uniform disc of radius ``|C|`` exactly
   (``E[r^2] = C^2/2``). The remaining error is the shape: the disc's rim is softened by a
   Gaussian of ``0.5 h`` = ``0.89 |C| / sqrt(K)`` pixels (e.g. 8 % of the radius at K = 128).
+  Measured (point light, radius from the second moment): +0.1..0.3 % at K = 128, +1..3 % at
+  K = 16, about +0.1 px absolute for radii near 1 px. With few samples the bokeh of a bright
+  light turns polygonal/star-like (smooth, not K copies); at K = 128 it is a round disc.
 * ``samples=None`` picks ``K = pi (R_max / 1.5 px)^2`` (1.5-pixel spacing at the largest blur
-  radius in the scene), clipped to 8..128.
+  radius in the scene), clipped to 8..128. Against a K = 512 render this gives 40-60 dB PSNR
+  (sRGB) on the named scenes, ~40 dB on ``highlights`` at f/1.4 (see
+  ``benchmarks/bench_sim_render.py``).
 
-Irradiance is normalised so a uniform scene of radiance L renders as L at any aperture (no
-vignetting or cos^4 falloff); :func:`capture` applies the aperture's light loss.
+Limits: no vignetting, cos^4 falloff, lens aberrations or diffraction; a texture's resolution is
+the sharpness of its alpha edge; surfaces are composited in a fixed front-to-back order, so
+they must not interpenetrate where they overlap in the view.
+
+Irradiance is normalised so a uniform scene of radiance L renders as L at any aperture;
+:func:`capture` applies the aperture's light loss, shot and read noise, clipping and sRGB.
+
+API: :func:`render_irradiance`, :func:`render_pinhole` (all-in-focus + true depth),
+:func:`capture` (sensor), :func:`simulate_stack` / :func:`simulate_scene` (a sweep with
+ground truth, :class:`SimulatedStack`), :func:`sweep_positions`, :func:`focus_aperture_grid`,
+:func:`auto_samples`, :func:`lens_samples`.
 """
 
 from __future__ import annotations

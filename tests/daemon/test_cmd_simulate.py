@@ -74,3 +74,14 @@ def test_bad_arguments_exit_2_with_a_clear_message(tmp_path, capsys, extra, mess
     assert main(["simulate", scene, "-o", str(tmp_path / "x"), *rest]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_picam3_preset_and_custom_range(tmp_path):
+    out = tmp_path / "pi"
+    assert main(["simulate", "tilted", "-o", str(out), "--camera", "picam3", "--slices", "3",
+                 "--near-dpt", "8", "--far-dpt", "2", "--no-noise", *SMALL]) == 0
+    stack = read_stack(out / "stack")
+    assert stack.camera.focal_length_mm == 4.74 and stack.camera.f_number == 1.8
+    np.testing.assert_allclose(stack.lens_positions_dpt(), [2.0, 5.0, 8.0])
+    truth = json.loads((out / "truth" / "truth.json").read_text())
+    assert truth["camera_preset"] == "picam3" and truth["noise"] is False

@@ -248,3 +248,93 @@ def test_luminance_scales_dtypes_to_unit_range():
     np.testing.assert_allclose(luminance(rgb8), 1.0, atol=1e-6)
     np.testing.assert_allclose(luminance(rgb16), 1.0, atol=1e-6)
     np.testing.assert_allclose(luminance(np.full((2, 2), 0.25, np.float32)), 0.25)
+
+
+# --- On the simulator's thin-lens scenes (true depth in the nearest-focus geometry) ---------
+
+
+def _simulated(name: str, width: int, height: int, slices: int):
+    sim_render = pytest.importorskip("focusd.drivers.sim.render")
+    sim_scene = pytest.importorskip("focusd.drivers.sim.scene")
+    optics = sim_scene.SimOptics.preset("dslr", width=width, height=height)
+    positions = np.linspace(optics.lens_min_dpt, optics.lens_max_dpt, slices)
+    sim = sim_render.simulate_stack(sim_scene.make_scene(name), optics, positions, seed=0)
+    return sim, optics, positions
+
+
+def _evaluation_masks(sim, optics, positions, window):
+    """Textured pixels, and those away from depth jumps by window/2 + the largest blur."""
+    spacing = positions[1] - positions[0]
+    gray = cv2.cvtColor(np.clip(sim.allinfocus, 0, 1).astype(np.float32), cv2.COLOR_RGB2GRAY)
+    gray = gray ** (1 / 2.2)
+    var = cv2.boxFilter(gray * gray, -1, (9, 9)) - cv2.boxFilter(gray, -1, (9, 9)) ** 2
+    textured = var > 2e-4
+    blur = max(np.abs(optics.blur_radius_px(sim.depth_dpt, p)).max() for p in positions[[0, -1]])
+    jump = cv2.morphologyEx(sim.depth_dpt, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))
+    band = 2 * int(np.ceil(window / 2 + blur)) + 1
+    near = cv2.dilate((jump > 2 * spacing).astype(np.uint8), np.ones((band, band), np.uint8))
+    return textured, textured & (near == 0)
+
+
+def test_simulated_tilted_plane_meets_the_depth_targets():
+    from focusd.pipeline.align import align_stack
+
+    sim, optics, positions = _simulated("tilted", 360, 240, 12)
+    spacing = positions[1] - positions[0]
+    # Breathing from the optics; the measure is taken in each slice's own geometry.
+    _, alignment = align_stack(sim.frames, positions, focal_length_mm=optics.focal_length_mm,
+                               model="none")
+    result = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
+    textured, _ = _evaluation_masks(sim, optics, positions, 9)
+    err = ((result.depth_dpt - sim.depth_dpt) / spacing)[textured]
+    assert textured.mean() > 0.9
+    assert np.sqrt(np.mean(err**2)) <= 0.25
+    assert np.mean(np.abs(err) > 1) < 0.02
+
+
+def test_simulated_layers_away_from_depth_edges():
+    from focusd.pipeline.align import align_stack
+
+    sim, optics, positions = _simulated("layers", 360, 240, 12)
+    spacing = positions[1] - positions[0]
+    aligned, alignment = align_stack(sim.frames, positions,
+                                     focal_length_mm=optics.focal_length_mm, model="none")
+    per_slice = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
+    on_warped = depth_from_focus(aligned, positions)
+    textured, interior = _evaluation_masks(sim, optics, positions, 9)
+    err = ((per_slice.depth_dpt - sim.depth_dpt) / spacing)[interior]
+    warped_err = ((on_warped.depth_dpt - sim.depth_dpt) / spacing)[interior]
+    # Measured: RMSE 0.42 slices, 4.9 % off by > 1 slice at this small size; the
+    # targets (0.25, 2 %) are met from 480x320x16 up (see the benchmark).
+    assert np.sqrt(np.mean(err**2)) < 0.6
+    assert np.mean(np.abs(err) > 1) < 0.08
+    # Measuring on interpolated (warped) frames is clearly worse: warping smooths unevenly.
+    assert np.sqrt(np.mean(warped_err**2)) > 1.2 * np.sqrt(np.mean(err**2))
+    # The nearest cut-out (0.6 m = 1.67 dpt) is found at its depth.
+    nearest = (sim.depth_dpt > 1.5) & interior
+    assert nearest.sum() > 1000
+    assert abs(np.median(per_slice.depth_dpt[nearest]) - 1000 / 600) < 0.5 * spacing
+
+
+def test_transforms_measure_in_slice_geometry(scene):
+    """Depth of an unaligned, breathing stack with transforms equals the true depth."""
+    from focusd.pipeline.align import predicted_scales
+
+    positions = scene["positions"]
+    scales = predicted_scales(positions, 4.74, int(np.argmax(positions)))
+    h, w = scene["depth"].shape
+    c = np.array([(w - 1) / 2, (h - 1) / 2])
+    transforms = np.array([[[s, 0, c[0] * (1 - s)], [0, s, c[1] * (1 - s)]] for s in scales])
+    breathing = np.stack([
+        cv2.warpAffine(sl, np.linalg.inv(np.vstack([t, [0, 0, 1]]))[:2], (w, h),
+                       flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                       borderMode=cv2.BORDER_REFLECT)
+        for sl, t in zip(scene["stack"], transforms, strict=True)])
+    result = depth_from_focus(to_uint8(breathing, noise=0.005), positions,
+                              transforms=transforms)
+    inner = scene["textured"].copy()
+    inner[:8], inner[-8:], inner[:, :8], inner[:, -8:] = False, False, False, False
+    err = errors_in_slices(result, scene)[inner]
+    assert np.sqrt(np.mean(err**2)) <= 0.25
+    with pytest.raises(StackError, match="transforms"):
+        depth_from_focus(breathing, positions, transforms=transforms[:3])

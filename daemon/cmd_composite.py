@@ -229,7 +229,9 @@ def _gray8(values: np.ndarray, lo: float | None = None, hi: float | None = None)
     return (norm * 255 + 0.5).astype(np.uint8)
 
 
-def _write_debug(debug: Path, result, positions, overwrite: bool, meta: dict) -> None:
+def _write_debug(
+    debug: Path, result, positions, nearest_is_high: bool, overwrite: bool, meta: dict
+) -> None:
     from focusd.daemon.worker import colourise_depth
     from focusd.pipeline.defocus import defocus_to_rgb
     from focusd.pipeline.io import write_image
@@ -249,7 +251,10 @@ def _write_debug(debug: Path, result, positions, overwrite: bool, meta: dict) ->
     change = np.abs(result.final_map - result.preliminary_map)
     images = {
         "focus_measure.png": _gray8(measure),
-        "depth.png": colourise_depth(result.depth_dpt, near, far),
+        # red = near: with slice 0 nearest (no lens positions), flip the index scale
+        "depth.png": colourise_depth(result.depth_dpt, near, far)
+        if nearest_is_high
+        else colourise_depth(-result.depth_dpt, -far, -near),
         "confidence.png": _gray8(result.confidence, 0.0, 1.0),
         "sensor_preliminary.png": _gray8(result.preliminary_map, lo, hi),
         "sensor_final.png": _gray8(result.final_map, lo, hi),
@@ -321,7 +326,14 @@ def run(args: argparse.Namespace) -> int:
             overwrite=args.overwrite,
         )
     if debug is not None:
-        _write_debug(debug, result, prepared.lens_positions_dpt, args.overwrite, meta)
+        _write_debug(
+            debug,
+            result,
+            prepared.lens_positions_dpt,
+            prepared.nearest_is_high,
+            args.overwrite,
+            meta,
+        )
     t = result.timings
     total = sum(t.values())
     print(

@@ -18,7 +18,7 @@ import numpy as np
 from focusd.pipeline.errors import StackError
 from focusd.pipeline.optics import sorted_lens_positions
 
-__all__ = ["BracketPlan", "bracket", "composite", "composite_from_plan"]
+__all__ = ["BracketPlan", "bracket", "composite", "composite_from_plan", "object_rank"]
 
 _MODES = ("interpolate", "nearest")
 
@@ -38,7 +38,24 @@ class BracketPlan:
         return (p[self.lower] * (1 - self.weight) + p[self.upper] * self.weight).astype(np.float32)
 
 
-def bracket(positions, target, *, object_position=None, mode: str = "interpolate") -> BracketPlan:
+def object_rank(positions, object_position) -> np.ndarray:
+    """Fractional rank (0..Z-1, float32) of each pixel's in-focus position among the sorted
+    slice positions; -1 / Z outside the stack's range. Constant for a stack, so callers that
+    composite repeatedly compute it once and pass it to :func:`bracket`."""
+    ps, _ = sorted_lens_positions(positions)
+    o = np.asarray(object_position, dtype=np.float64)
+    ranks = np.arange(ps.size, dtype=np.float64)
+    return np.interp(o, ps, ranks, left=-1.0, right=float(ps.size)).astype(np.float32)
+
+
+def bracket(
+    positions,
+    target,
+    *,
+    object_position=None,
+    object_rank_map=None,
+    mode: str = "interpolate",
+) -> BracketPlan:
     """Choose slices and weights for each pixel.
 
     Parameters
@@ -50,6 +67,8 @@ def bracket(positions, target, *, object_position=None, mode: str = "interpolate
     object_position : (H, W) float, optional
         Each pixel's own in-focus position (its depth, same units). Enables the
         "sharper than both" rule of section 3.3.
+    object_rank_map : (H, W) float32, optional
+        :func:`object_rank` of ``object_position``, precomputed (takes precedence).
     mode : "interpolate" | "nearest"
         Blend the bracketing pair, or quantise to the nearest slice.
     """
@@ -66,25 +85,29 @@ def bracket(positions, target, *, object_position=None, mode: str = "interpolate
         zeros = np.zeros(t.shape, np.int32)
         return BracketPlan(zeros, zeros, np.zeros(t.shape, np.float32))
     # fractional rank of the target among the sorted positions (linear between slices)
-    ranks = np.arange(z, dtype=np.float64)
-    frac = np.interp(t, ps, ranks)
-    j = np.minimum(frac.astype(np.int64), z - 2)
-    w = frac - j
+    frac = np.interp(t, ps, np.arange(z, dtype=np.float64)).astype(np.float32)
+    j = frac.astype(np.int32)
+    np.minimum(j, z - 2, out=j)
+    w = frac
+    w -= j
     if mode == "nearest":
-        w = (w >= 0.5).astype(np.float64)
-    elif object_position is not None:
-        o = np.asarray(object_position, dtype=np.float64)
-        if o.shape != t.shape:
-            raise StackError(f"object_position shape {o.shape} does not match target {t.shape}")
-        # the object's own rank; inside [j, j+1] means it is focused between the two slices
+        w = (w >= 0.5).astype(np.float32)
+    elif object_position is not None or object_rank_map is not None:
+        if object_rank_map is None:
+            if np.shape(object_position) != t.shape:
+                raise StackError(
+                    f"object_position shape {np.shape(object_position)} does not match target {t.shape}"
+                )
+            object_rank_map = object_rank(positions, object_position)
+        elif np.shape(object_rank_map) != t.shape:
+            raise StackError(f"object_rank_map shape does not match target {t.shape}")
+        # the object's own rank inside [j, j+1] means it is focused between the two slices
         # (interpolation is monotonic, so comparing ranks is comparing positions)
-        o_rank = np.interp(o, ps, ranks, left=-1.0, right=float(z))
-        o_in = o_rank - j
+        o_in = object_rank_map - j
         inside = (o_in >= 0) & (o_in <= 1) & (w > 0) & (w < 1)
-        w = np.where(inside, (o_in > 0.5).astype(np.float64), w)
-    return BracketPlan(
-        order[j].astype(np.int32), order[j + 1].astype(np.int32), w.astype(np.float32)
-    )
+        w[inside] = o_in[inside] > 0.5
+    order32 = order.astype(np.int32)
+    return BracketPlan(order32[j], order32[j + 1], w)
 
 
 def composite_from_plan(frames, plan: BracketPlan, *, out_dtype="float32") -> np.ndarray:

@@ -116,7 +116,11 @@ def _upper_envelope_dilate(u: np.ndarray, c: float, metric: str = "chessboard") 
     tmp = np.empty_like(out)
     diag = np.empty_like(out) if metric == "octagonal" else None
     c_diag = out.dtype.type(c * math.sqrt(2.0))
-    for _ in range(limit):
+    previous = np.empty_like(out)
+    for i in range(limit):
+        check = i % 4 == 3  # convergence test every 4 rounds (one extra pass each)
+        if check:
+            np.copyto(previous, out)
         if diag is None:
             cv2.dilate(out, _KERNEL3, dst=tmp)
             tmp -= c
@@ -126,10 +130,9 @@ def _upper_envelope_dilate(u: np.ndarray, c: float, metric: str = "chessboard") 
             cv2.dilate(out, _KERNEL_DIAG, dst=diag)
             diag -= c_diag
             np.maximum(tmp, diag, out=tmp)
-        raised = tmp > out
-        if not raised.any():
+        np.maximum(out, tmp, out=out)
+        if check and np.array_equal(out, previous):
             break
-        np.copyto(out, tmp, where=raised)
     return out
 
 

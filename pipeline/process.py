@@ -73,7 +73,8 @@ class CompositeResult:
         (``units == "dpt"``) or fractional sorted slice indices; ``final_map`` is halo-free
         when halo correction ran, else equal to ``preliminary_map``.
     requested_defocus : (H, W) float64 ``C*`` in pixels of blur radius (signed).
-    achieved_defocus : (H, W) float64 blur radius (pixels, signed) the final map gives.
+    achieved_defocus : (H, W) float64 blur radius (pixels, signed) the final map gives
+        (computed on first access).
     alignment : the AlignmentResult, or None when alignment was skipped.
     timings : seconds per stage ("align", "depth", "blur_estimate", "defocus", "halo",
         "composite").
@@ -89,7 +90,6 @@ class CompositeResult:
     preliminary_map: np.ndarray
     final_map: np.ndarray
     requested_defocus: np.ndarray
-    achieved_defocus: np.ndarray
     alignment: Any
     timings: dict[str, float]
     settings: dict[str, Any]
@@ -97,6 +97,14 @@ class CompositeResult:
     units: str
     blur_per_step: halo.BlurPerStep | None = None
     depth: Any = field(default=None, repr=False)
+    _achieved_fn: Any = field(default=None, repr=False)
+    _achieved: Any = field(default=None, repr=False)
+
+    @property
+    def achieved_defocus(self) -> np.ndarray:
+        if self._achieved is None and self._achieved_fn is not None:
+            self._achieved = self._achieved_fn()
+        return self._achieved
 
 
 def _frames_and_optics(stack, lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm):
@@ -236,6 +244,7 @@ class PreparedStack:
         self.units = "dpt" if self.physical else "slice_index"
         self.blur_per_step: halo.BlurPerStep | None = None
         self.notes: list[str] = []
+        self._object_rank = None  # cached fractional slice rank of every pixel's depth
         if self.physical:
             f = self.focal_length_mm
             self.slice_sensor_mm = np.asarray(optics.sensor_distance_mm(positions, f), np.float64)
@@ -397,10 +406,14 @@ class PreparedStack:
             positions, obj = self.slice_sensor_mm, self.object_sensor_mm
         else:
             positions, obj = self.rank, self.depth.sorted_index
-        plan = compositing.bracket(positions, final, object_position=obj, mode=interpolation)
+        if self._object_rank is None:
+            self._object_rank = compositing.object_rank(positions, obj)
+        plan = compositing.bracket(
+            positions, final, object_rank_map=self._object_rank, mode=interpolation
+        )
         image = compositing.composite_from_plan(self.frames, plan, out_dtype=out_dtype)
         timings["composite"] = time.perf_counter() - t0
-        achieved = self._achieved_px(plan.effective_index(positions))
+        achieved = lambda: self._achieved_px(plan.effective_index(positions))  # noqa: E731
         self._report("done", 1.0)
 
         settings = {
@@ -442,7 +455,7 @@ class PreparedStack:
             preliminary_map=prelim,
             final_map=final,
             requested_defocus=requested_px,
-            achieved_defocus=achieved,
+            _achieved_fn=achieved,
             alignment=self.alignment,
             timings=timings,
             settings=settings,

@@ -44,7 +44,7 @@ def test_nearest_mode_and_unsorted_positions():
     out = composite.composite(frames[:, :1, :4], positions, target, mode="nearest")
     np.testing.assert_allclose(out[0, :, 0], [20, 40, 10, 30])
     out = composite.composite(frames[:, :1, :4], positions, target)
-    np.testing.assert_allclose(out[0, :, 0], [28, 32, 12, 40])
+    np.testing.assert_allclose(out[0, :, 0], [28, 32, 12, 40], rtol=1e-6)
 
 
 def test_one_slice_and_dtypes():

@@ -226,7 +226,7 @@ class Picamera2Camera(Camera):
             analogue_gain=md.get("AnalogueGain"),
             f_number=self._f_number,
             colour_gains=None if gains is None else (float(gains[0]), float(gains[1])),
-            extra={k: md[k] for k in ("AfState", "FocusFoM", "FrameDuration") if k in md},
+            extra={k: md[k] for k in ("AfState", "FocusFoM", "FrameDuration", "AeLocked") if k in md},
         )
 
     def _next_frame(self, timeout_s: float) -> Frame:
@@ -238,24 +238,25 @@ class Picamera2Camera(Camera):
 
     def _lock_exposure(self) -> dict[str, Any]:
         """Let AE/AWB converge (AeLocked, or exposure stable within 1% for 3 frames), then freeze."""
-        history: list[dict[str, Any]] = []
+        # Through _next_frame, so the lens-position history used for lag correction stays complete.
+        history: list[Frame] = []
         for _ in range(self._ae_settle_frames):
-            _, md = self._capture(5.0)
-            history.append(md)
-            if md.get("AeLocked"):
+            frame = self._next_frame(5.0)
+            history.append(frame)
+            if frame.extra.get("AeLocked"):
                 break
             if len(history) >= 3:
-                e = [h["ExposureTime"] for h in history[-3:]]
+                e = [h.exposure_us for h in history[-3:]]
                 if max(e) - min(e) <= 0.01 * max(e):
                     break
-        md = history[-1]
-        frame_duration = int(self._frame_duration_us or md.get("FrameDuration", 33333))
+        last = history[-1]
+        frame_duration = int(self._frame_duration_us or last.extra.get("FrameDuration", 33333))
         locked = {
             "AeEnable": False,
             "AwbEnable": False,
-            "ExposureTime": int(md["ExposureTime"]),
-            "AnalogueGain": float(md["AnalogueGain"]),
-            "ColourGains": tuple(float(g) for g in md.get("ColourGains", (1.0, 1.0))),
+            "ExposureTime": int(last.exposure_us),
+            "AnalogueGain": float(last.analogue_gain),
+            "ColourGains": tuple(float(g) for g in (last.colour_gains or (1.0, 1.0))),
             "FrameDurationLimits": (frame_duration, frame_duration),
         }
         # Converged values can sit a rounding error outside the advertised limits: clamp into them.

@@ -110,3 +110,14 @@ def test_autofocus_scan_and_ramp_cover_the_range():
     assert positions[0] == pytest.approx(0.0) and positions[-1] == pytest.approx(10.0)
     af = stack.extra["sweep"]["autofocus"]
     assert af["kept_from_scan"] >= 8 and af["filled"] >= 1
+
+
+def test_ramp_sweep_on_the_emulated_camera_module_3():
+    cam, emu = driver({"lens_lag_frames": 1, "control_delay_frames": 2}, lens_lag_frames=None)
+    plan = plan_sweep(cam.focus_range, near_dpt=10.0, far_dpt=0.0, slices=21)
+    stack = run_sweep(cam, plan, mode="ramp")
+    truth = {e["metadata"]["SensorTimestamp"]: e["glass_dpt"] for e in emu.frame_log}
+    assert [truth[i.timestamp_ns] for i in stack.info] == pytest.approx(stack.lens_positions_dpt())
+    assert stack.lens_positions_dpt() == pytest.approx(plan.positions_dpt)  # 0.5 dpt <= 1.5 slew
+    # The lag measurement left the lens at 15 dpt: 10 frames back to 0, then ~1 frame per slice.
+    assert stack.extra["sweep"]["frames_read"] <= 10 + 2 + 1 + 1 + 21 + 1

@@ -28,6 +28,7 @@ Simulated stacks are cached in ``--cache`` (default: a folder in the system temp
 from __future__ import annotations
 
 import argparse
+import os
 import pickle
 import resource
 import shutil
@@ -284,7 +285,7 @@ def speed(frames, positions, opt: SimOptics, label: str, rows: list, *, repeats:
     z, h, w = frames.shape[:3]
     mps = z * h * w / 1e6
     tracemalloc.start()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     prepared = process.PreparedStack(
         frames,
         positions,
@@ -293,14 +294,15 @@ def speed(frames, positions, opt: SimOptics, label: str, rows: list, *, repeats:
         pixel_pitch_mm=opt.pixel_pitch_mm,
     )
     r = prepared.composite(mode="allfocus")
-    total = time.perf_counter() - t0
+    total, cpu = time.perf_counter() - t0, time.process_time() - c0
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    recomposite = []
+    wall, cpus = [], []
     for _ in range(repeats):
-        t1 = time.perf_counter()
+        t1, c1 = time.perf_counter(), time.process_time()
         prepared.composite(mode="reduced", focus_dpt=FOCUS_DPT, f_number_virtual=opt.f_number / 2)
-        recomposite.append(time.perf_counter() - t1)
+        wall.append(time.perf_counter() - t1)
+        cpus.append(time.process_time() - c1)
     t = r.timings
     rows.append(
         {
@@ -310,12 +312,15 @@ def speed(frames, positions, opt: SimOptics, label: str, rows: list, *, repeats:
             "halo": t["halo"],
             "composite": t["composite"] + t["defocus"],
             "total": total,
+            "cpu": cpu,
             "mps_per_s": mps / total,
             "mps_per_s_no_align": mps / (total - t["align"]),
-            "recomposite": float(np.median(recomposite)),
+            "recomposite": float(np.median(wall)),
+            "recomposite_cpu": float(np.median(cpus)),
             "halo_share": t["halo"] / (t["composite"] + t["defocus"] + t["halo"]),
             "peak_mb": peak / 1e6,
             "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            "load": os.getloadavg()[0],
             "model": r.settings["alignment_model"],
         }
     )
@@ -382,18 +387,21 @@ def main() -> None:
         )
         speed(big, last.lens_positions_dpt(), big_opt, f"4608x2592x{args.slices}", srows, repeats=2)
     print(
-        "\nSpeed (s; MP-slices/s = width*height*slices/1e6 / total; recomposite = a new C* on a "
-        "PreparedStack)"
+        "\nSpeed (wall s unless noted; MP-slices/s = width*height*slices/1e6 / total; recomp = a new"
+        " C* on a PreparedStack, wall and CPU s; load = 1-min load average of the machine)"
     )
     print(
-        f"{'stack':<16} {'align':>6} {'depth':>6} {'halo':>6} {'comp':>6} {'total':>7} {'MPs/s':>6} "
-        f"{'w/o al':>6} {'recomp':>6} {'halo%':>5} {'peakMB':>7} {'rssMB':>6} model"
+        f"{'stack':<16} {'align':>6} {'depth':>6} {'halo':>6} {'comp':>6} {'total':>7} {'cpu':>7} "
+        f"{'MPs/s':>6} {'w/o al':>6} {'recomp':>6} {'r.cpu':>6} {'halo%':>5} {'peakMB':>7} "
+        f"{'rssMB':>6} {'load':>5} model"
     )
     for r in srows:
         print(
-            f"{r['stack']:<16} {r['align']:6.2f} {r['depth']:6.2f} {r['halo']:6.3f} {r['composite']:6.3f} "
-            f"{r['total']:7.2f} {r['mps_per_s']:6.1f} {r['mps_per_s_no_align']:6.1f} {r['recomposite']:6.3f} "
-            f"{100 * r['halo_share']:5.1f} {r['peak_mb']:7.0f} {r['maxrss_mb']:6.0f} {r['model']}"
+            f"{r['stack']:<16} {r['align']:6.2f} {r['depth']:6.2f} {r['halo']:6.3f} "
+            f"{r['composite']:6.3f} {r['total']:7.2f} {r['cpu']:7.2f} {r['mps_per_s']:6.1f} "
+            f"{r['mps_per_s_no_align']:6.1f} {r['recomposite']:6.3f} {r['recomposite_cpu']:6.3f} "
+            f"{100 * r['halo_share']:5.1f} {r['peak_mb']:7.0f} {r['maxrss_mb']:6.0f} "
+            f"{r['load']:5.1f} {r['model']}"
         )
 
 

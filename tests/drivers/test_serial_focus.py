@@ -240,3 +240,11 @@ def test_real_port_path_over_a_pty(protocol):
         assert time.monotonic() - start < 5.0
     finally:
         stop()
+
+
+def test_focus_registry_lists_valid_names():
+    from focusd.drivers import UnknownDriverError, focus_class
+
+    assert focus_class("serial") is SerialFocus
+    with pytest.raises(UnknownDriverError, match="valid names: serial"):
+        focus_class("stepper")

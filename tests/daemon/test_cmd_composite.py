@@ -163,3 +163,15 @@ def test_usage_errors_exit_2(recorded, tmp_path, capsys, monkeypatch, extra, mes
     assert main(["composite", str(recorded), *extra]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "out.png").exists()
+
+
+def test_align_with_a_scale_calibration_file(sim, recorded, tmp_path):
+    align = pytest.importorskip("focusd.pipeline.align")
+    cal = align.fit_scale_calibration(sim.frames, sim.lens_positions_dpt(), focal_length_mm=28.0)
+    path = align.save_calibration(cal, tmp_path / "cal.json")
+    out = tmp_path / "cal.png"
+    assert (
+        main(["composite", str(recorded), "-o", str(out), "--align", "calibration", str(path)]) == 0
+    )
+    _, meta = io.read_image(out)
+    assert meta["settings"]["align"] == "calibration"

@@ -119,3 +119,12 @@ def test_preview_preset_and_bad_requests(sim, prepared):
         process.PreparedStack(ss.frames, preset="fast")
     with pytest.raises(StackError, match="lens_positions_dpt"):
         process.PreparedStack(ss.frames, [1.0, 2.0])
+
+
+def test_best_preset_is_halo_free_in_the_euclidean_metric(sim):
+    _, _, ss = sim
+    r = process.composite_stack(ss.to_focal_stack(), preset="best")
+    assert r.settings["halo_metric"] == "euclidean"
+    a = optics.aperture_radius_mm(28.0, F_NUMBER)
+    check = halo.halo_violations(r.final_map, aperture_radius_mm=a, pixel_pitch_mm=22.3 / W)
+    assert check.ok, check

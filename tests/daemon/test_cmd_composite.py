@@ -175,3 +175,20 @@ def test_align_with_a_scale_calibration_file(sim, recorded, tmp_path):
     )
     _, meta = io.read_image(out)
     assert meta["settings"]["align"] == "calibration"
+
+
+def test_progress_only_on_a_terminal():
+    import io as stdio
+
+    class Tty(stdio.StringIO):
+        def isatty(self):
+            return True
+
+    tty, pipe = Tty(), stdio.StringIO()
+    for stream in (tty, pipe):
+        p = cmd_composite._Progress(stream)
+        p("depth", 0.5)
+        p("done", 1.0)
+        p.close()
+    assert "50%" in tty.getvalue() and "100%" in tty.getvalue() and tty.getvalue().endswith("\n")
+    assert pipe.getvalue() == ""

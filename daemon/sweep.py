@@ -33,11 +33,13 @@ __all__ = [
     "SweepPlanError",
     "LensNotSettledError",
     "max_spacing_dpt",
+    "depth_range_from_sharpness",
     "occupied_depth_range",
     "plan_positions",
     "plan_sweep",
     "refine_plan",
     "run_sweep",
+    "sharpness_map",
     "merge_autofocus_ramp",
     "run_autofocus_ramp",
 ]
@@ -246,18 +248,15 @@ def plan_sweep(
     return plan
 
 
-def _sharpness_maps(frames: np.ndarray, *, block: int) -> np.ndarray:
-    """Per-block local contrast energy (Z, h, w) float32 of a small stack (green channel)."""
+def sharpness_map(frame: np.ndarray, *, block: int = 8) -> np.ndarray:
+    """Per-block local contrast energy (h, w) float32 of one frame (green channel, Laplacian^2)."""
     import cv2
 
-    out = []
-    for frame in frames:
-        g = frame[..., 1] if frame.ndim == 3 and frame.shape[2] >= 3 else frame.reshape(frame.shape[:2])
-        g = g.astype(np.float32)
-        lap = cv2.Laplacian(g, cv2.CV_32F, ksize=3)
-        energy = cv2.blur(lap * lap, (block, block))
-        out.append(energy[block // 2 :: block, block // 2 :: block])
-    return np.stack(out)
+    g = frame[..., 1] if frame.ndim == 3 and frame.shape[2] >= 3 else frame.reshape(frame.shape[:2])
+    g = g.astype(np.float32)
+    lap = cv2.Laplacian(g, cv2.CV_32F, ksize=3)
+    energy = cv2.blur(lap * lap, (block, block))
+    return energy[block // 2 :: block, block // 2 :: block]
 
 
 def occupied_depth_range(
@@ -278,14 +277,32 @@ def occupied_depth_range(
     ``coverage_quantile`` .. ``1 - coverage_quantile`` quantiles of the votes, widened by one coarse step on
     each side (a surface between two coarse slices is sharpest in either).
 
-    frames : (Z, H, W, C) ndarray, any dtype; positions_dpt : (Z,) dioptres, ascending.
+    frames : (Z, H, W, C) ndarray or sequence of (H, W, C) frames, any dtype;
+    positions_dpt : (Z,) dioptres.
     """
     positions = np.asarray(positions_dpt, dtype=np.float64)
-    if frames.shape[0] != positions.size or positions.size < 2:
+    if len(frames) != positions.size or positions.size < 2:
         raise SweepPlanError("occupied_depth_range needs >= 2 frames with one position each")
+    return depth_range_from_sharpness(
+        np.stack([sharpness_map(f, block=block) for f in frames]), positions,
+        texture_quantile=texture_quantile, coverage_quantile=coverage_quantile,
+        min_response=min_response,
+    )
+
+
+def depth_range_from_sharpness(
+    maps: np.ndarray,
+    positions_dpt: Sequence[float],
+    *,
+    texture_quantile: float = 0.5,
+    coverage_quantile: float = 0.02,
+    min_response: float = 0.25,
+) -> tuple[float, float]:
+    """:func:`occupied_depth_range` from per-slice :func:`sharpness_map` s ``(Z, h, w)``."""
+    positions = np.asarray(positions_dpt, dtype=np.float64)
     order = np.argsort(positions)
     positions = positions[order]
-    maps = _sharpness_maps(frames[order], block=block)
+    maps = np.asarray(maps)[order]
     best = maps.argmax(axis=0)
     peak = maps.max(axis=0)
     textured = peak >= np.quantile(peak, texture_quantile)
@@ -520,10 +537,13 @@ def run_sweep(
         if lock_exposure:
             state["locked"] = camera.lock_exposure()
         if plan.presweep_positions_dpt:
-            coarse = [runner.frame_at(p) for p in plan.presweep_positions_dpt]
-            far, near = occupied_depth_range(
-                np.stack([f.pixels for f in coarse]), [f.lens_position_dpt for f in coarse]
-            )
+            # Keep only each coarse frame's small sharpness map, not its pixels.
+            maps, coarse_positions = [], []
+            for p in plan.presweep_positions_dpt:
+                frame = runner.frame_at(p)
+                maps.append(sharpness_map(frame.pixels))
+                coarse_positions.append(frame.lens_position_dpt)
+            far, near = depth_range_from_sharpness(np.stack(maps), coarse_positions)
             plan = refine_plan(plan, far, near)
             state["plan"] = plan
             state["presweep"] = {"far_dpt": far, "near_dpt": near}

@@ -36,6 +36,7 @@ _DEPTH_FORMATS = (".exr", ".tif", ".tiff")
 _ALIGN_MODES = (
     "auto",
     "none",
+    "optics",
     "translation",
     "scale+translation",
     "similarity",
@@ -120,7 +121,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="+",
         default=["auto"],
         metavar="MODE",
-        help="alignment: auto, none, a model (translation, scale+translation, similarity, affine) or 'calibration FILE'",
+        help="alignment: auto, none (frames as they are), optics (thin-lens breathing only), a model "
+        "(translation, scale+translation, similarity, affine) or 'calibration FILE'",
     )
     parser.add_argument(
         "--preset",

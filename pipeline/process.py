@@ -169,7 +169,9 @@ class PreparedStack:
     lens_positions_dpt : (Z,) float, optional (taken from a FocalStack when omitted)
     focal_length_mm, f_number, pixel_pitch_mm : float, optional
         The stack's optics (``f_number`` is the stack's, not the virtual camera's).
-    align : "auto" | "none" | an alignment model name | "calibration"
+    align : "auto" | "none" | "optics" | an alignment model name | "calibration"
+        "none" uses the frames as they are; "optics" applies the thin-lens breathing scale
+        predicted from the focal length and lens positions (no registration, fast);
         "calibration" needs ``calibration`` (a ``ScaleCalibration`` or a path to one).
     preset : "preview" | "balanced" | "best" (see :data:`PRESETS`)
     depth_options : dict, optional
@@ -266,6 +268,13 @@ class PreparedStack:
             "pixel_pitch_mm": self.pixel_pitch_mm,
             "max_size": int(self._preset["align_size"]),
         }
+        if align == "optics":
+            # thin-lens breathing predicted from the optics, no registration (fast)
+            self._require("align='optics'", "focal_length_mm", "lens_positions_dpt")
+            aligned, result = aligning.align_stack(
+                frames, self.lens_positions_dpt, model="none", **kwargs
+            )
+            return aligned, result
         if align == "calibration":
             if calibration is None:
                 raise StackError(

@@ -128,3 +128,14 @@ def test_best_preset_is_halo_free_in_the_euclidean_metric(sim):
     a = optics.aperture_radius_mm(28.0, F_NUMBER)
     check = halo.halo_violations(r.final_map, aperture_radius_mm=a, pixel_pitch_mm=22.3 / W)
     assert check.ok, check
+
+
+def test_optics_alignment_is_the_thin_lens_breathing(sim):
+    _, _, ss = sim
+    truth = io.linear_to_srgb(np.clip(ss.allinfocus, 0, 1))
+    r = process.composite_stack(ss.to_focal_stack(), align="optics", halo=False)
+    assert r.settings["align"] == "optics" and r.reference_index == ss.reference_index
+    best_slice = max(_psnr(f / 255, truth) for f in ss.frames)
+    assert _psnr(r.image / 255, truth) > best_slice + 2.0
+    with pytest.raises(MissingOpticsError, match="--focal-length-mm"):
+        process.PreparedStack(ss.frames, ss.lens_positions_dpt(), align="optics")

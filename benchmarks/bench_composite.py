@@ -281,7 +281,9 @@ def quality(scene: str, opt: SimOptics, z: int, cache: Path, rows: list, *, use_
     return ss
 
 
-def speed(frames, positions, opt: SimOptics, label: str, rows: list, *, repeats: int = 5):
+def speed(
+    frames, positions, opt: SimOptics, label: str, rows: list, *, repeats: int = 5, align="auto"
+):
     z, h, w = frames.shape[:3]
     mps = z * h * w / 1e6
     tracemalloc.start()
@@ -292,6 +294,7 @@ def speed(frames, positions, opt: SimOptics, label: str, rows: list, *, repeats:
         focal_length_mm=opt.focal_length_mm,
         f_number=opt.f_number,
         pixel_pitch_mm=opt.pixel_pitch_mm,
+        align=align,
     )
     r = prepared.composite(mode="allfocus")
     total, cpu = time.perf_counter() - t0, time.process_time() - c0
@@ -321,7 +324,7 @@ def speed(frames, positions, opt: SimOptics, label: str, rows: list, *, repeats:
             "peak_mb": peak / 1e6,
             "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "load": os.getloadavg()[0],
-            "model": r.settings["alignment_model"],
+            "model": f"{align}: {r.settings['alignment_model']}",
         }
     )
 
@@ -338,6 +341,7 @@ def main() -> None:
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "focusd-bench-cache"))
     ap.add_argument("--large", action="store_true", help="also time 4608x2592x32 (upscaled frames)")
     ap.add_argument("--no-enfuse", action="store_true")
+    ap.add_argument("--speed-only", action="store_true", help="skip the quality table")
     args = ap.parse_args()
     w, h = (int(v) for v in args.size.lower().split("x"))
     opt = SimOptics.preset(args.camera, width=w, height=h)
@@ -357,6 +361,16 @@ def main() -> None:
     qrows: list = []
     last = None
     for scene in args.scenes.split(","):
+        if args.speed_only:
+            key = f"{scene}_{opt.width}x{opt.height}_{args.slices}_{opt.f_number:g}"
+            last = cached(
+                cache,
+                key,
+                lambda s=scene: simulate_stack(
+                    make_scene(s), opt, np.linspace(0, 2.5, args.slices)
+                ),
+            )
+            continue
         last = quality(scene, opt, args.slices, cache, qrows, use_enfuse=not args.no_enfuse)
     print(
         f"\nQuality: {opt.model} f/{opt.f_number:g}, {w}x{h}x{args.slices}, PSNR dB vs the simulator "
@@ -370,7 +384,15 @@ def main() -> None:
         )
 
     srows: list = []
-    speed(last.frames, last.lens_positions_dpt(), opt, f"{w}x{h}x{args.slices}", srows)
+    for align in ("auto", "optics"):
+        speed(
+            last.frames,
+            last.lens_positions_dpt(),
+            opt,
+            f"{w}x{h}x{args.slices}",
+            srows,
+            align=align,
+        )
     if args.large:
         big = np.stack(
             [cv2.resize(f, (4608, 2592), interpolation=cv2.INTER_LINEAR) for f in last.frames]
@@ -385,7 +407,16 @@ def main() -> None:
             opt.lens_max_dpt,
             opt.model,
         )
-        speed(big, last.lens_positions_dpt(), big_opt, f"4608x2592x{args.slices}", srows, repeats=2)
+        for align in ("auto", "optics"):
+            speed(
+                big,
+                last.lens_positions_dpt(),
+                big_opt,
+                f"4608x2592x{args.slices}",
+                srows,
+                repeats=2,
+                align=align,
+            )
     print(
         "\nSpeed (wall s unless noted; MP-slices/s = width*height*slices/1e6 / total; recomp = a new"
         " C* on a PreparedStack, wall and CPU s; load = 1-min load average of the machine)"

@@ -24,7 +24,10 @@ COMPOSITE_NAME = "allinfocus.png"
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", required=True, metavar="DIR",
                         help="output folder; the stack goes to DIR/stack/")
-    parser.add_argument("--driver", default="sim", choices=sorted(CAMERAS),
+    parser.add_argument("--config", metavar="FILE",
+                        help="focusd.toml: camera, focus actuator and sweep from its [camera] and "
+                             "[sweep] sections (sweep flags given here override it)")
+    parser.add_argument("--driver", default=None, choices=sorted(CAMERAS),
                         help="camera backend (default: sim)")
     parser.add_argument("--scene", default="layers", help="sim: scene name (default: layers)")
     parser.add_argument("--size", default="320x240", metavar="WxH",
@@ -58,7 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="coarse pre-sweep first; fine slices only where the scene is")
     parser.add_argument("--from-autofocus", action="store_true",
                         help="keep the frames of an autofocus scan, fill gaps with a short sweep")
-    parser.add_argument("--timeout-s", type=float, default=5.0, help="per-frame timeout (default 5 s)")
+    parser.add_argument("--timeout-s", type=float, default=None,
+                        help="per-frame timeout (default 5 s, or the config's frame_timeout_s)")
     parser.add_argument("--composite", action="store_true",
                         help="also write the default all-in-focus composite to DIR/allinfocus.png")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing DIR/stack")
@@ -116,6 +120,10 @@ def run(args: argparse.Namespace) -> int:
     if args.from_autofocus and (args.presweep or args.focus_port):
         raise UsageError("--from-autofocus uses the camera's own AF lens; drop --presweep/--focus-port")
 
+    if args.config:
+        return _run_with_config(args, out, stack_dir)
+    args.driver = args.driver or "sim"
+    args.timeout_s = 5.0 if args.timeout_s is None else args.timeout_s
     focus = open_focus_from_args(args) if args.focus_port else None
     try:
         camera = open_camera(args.driver, **camera_options(args, focus))
@@ -126,6 +134,52 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if focus is not None:
             focus.close()
+    return _write_outputs(stack, args, out, stack_dir)
+
+
+CAMERA_FLAGS = ("driver", "replay_stack", "device", "v4l2_calibration", "focus_port",
+                "focus_calibration")
+
+
+def _run_with_config(args: argparse.Namespace, out: Path, stack_dir: Path) -> int:
+    """Camera, focus actuator and sweep defaults from a focusd.toml (the daemon's configuration)."""
+    from focusd.daemon.config import load_config
+
+    given = [f"--{name.replace('_', '-')}" for name in CAMERA_FLAGS if getattr(args, name)]
+    if given:
+        raise UsageError(f"--config sets the camera; drop {', '.join(given)} (or drop --config)")
+    config = load_config(args.config)
+    cam, sweep = config.camera, config.sweep
+    if args.slices is None and args.max_blur_px is None:  # spacing rule from the config
+        if sweep.max_blur_px is not None:
+            args.max_blur_px = sweep.max_blur_px
+        else:
+            args.slices = sweep.slices
+    for name in ("near_dpt", "far_dpt"):
+        if getattr(args, name) is None:
+            setattr(args, name, getattr(sweep, name))
+    args.presweep = args.presweep or sweep.presweep
+    args.timeout_s = cam.frame_timeout_s if args.timeout_s is None else args.timeout_s
+    args.driver = cam.driver
+    options = dict(cam.options)
+    if isinstance(options.get("size"), list):
+        options["size"] = tuple(options["size"])
+    focus = open_focus(cam.focus_driver, **cam.focus_options) if cam.focus_driver else None
+    try:
+        if focus is not None and cam.driver == "sim":
+            options["lens_follows"] = focus
+        camera = open_camera(cam.driver, **options)
+        try:
+            stack = _capture(camera, focus, args)
+        finally:
+            camera.close()
+    finally:
+        if focus is not None:
+            focus.close()
+    return _write_outputs(stack, args, out, stack_dir)
+
+
+def _write_outputs(stack, args: argparse.Namespace, out: Path, stack_dir: Path) -> int:
     composite_path = out / COMPOSITE_NAME
     if args.composite and composite_path.exists() and not args.overwrite:
         raise StackError(f"{composite_path}: already exists (pass --overwrite to replace it)")

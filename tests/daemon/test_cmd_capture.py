@@ -107,3 +107,22 @@ def test_composite_is_written_beside_the_stack(tmp_path):
     # The composite is built from the slices: its mean brightness matches theirs within a few DN.
     assert abs(float(image.mean()) - float(stack.frames.mean())) < 8.0
     assert main(["capture", "-o", str(out), "--size", "64x48", "--slices", "4", "--composite"]) == 1
+
+
+def test_config_file_supplies_camera_and_sweep_flags_override(tmp_path, capsys):
+    cfg = tmp_path / "focusd.toml"
+    cfg.write_text(
+        '[camera]\ndriver = "sim"\noptions = { scene = "tilted", size = [32, 24] }\n'
+        "[sweep]\nslices = 3\nnear_dpt = 2.0\nfar_dpt = 0.5\n"
+    )
+    out = tmp_path / "cfg"
+    assert main(["capture", "-o", str(out), "--config", str(cfg)]) == 0
+    stack = read_stack(out / "stack")
+    assert stack.frames.shape[1:3] == (24, 32)
+    assert stack.lens_positions_dpt() == pytest.approx([0.5, 1.25, 2.0])
+    assert stack.camera.extra["scene"] == "tilted"
+    assert main(["capture", "-o", str(out), "--config", str(cfg), "--slices", "4",
+                 "--overwrite"]) == 0
+    assert len(read_stack(out / "stack")) == 4
+    assert main(["capture", "-o", str(tmp_path / "x"), "--config", str(cfg), "--driver", "sim"]) == 2
+    assert "--config sets the camera" in capsys.readouterr().err

@@ -331,21 +331,32 @@ def _scene_textureless(seed: int) -> list[Surface]:
     return [disc, card, wall, back]
 
 
+def point_lights(name: str, z_mm: float, centres_mm, *, radius_mm: float, radiance, colour=(1.0, 1.0, 1.0)) -> list[Surface]:
+    """Emissive discs at depth ``z_mm``, one small surface each (so each costs only its own
+    few pixels to render). ``centres_mm`` is ``(n, 2)`` lateral (X, Y); ``radiance`` scalar or
+    ``(n,)`` linear radiance (well above 1 saturates)."""
+    centres = np.asarray(centres_mm, np.float64).reshape(-1, 2)
+    radiances = np.broadcast_to(np.asarray(radiance, np.float64), (len(centres),))
+    size = (4.0 * radius_mm, 4.0 * radius_mm)
+    out = []
+    for i, ((x, y), rad) in enumerate(zip(centres, radiances, strict=True)):
+        tex, alpha = tx.emissive_discs((32, 32), size, [(0.0, 0.0)], radius_mm=radius_mm, radiance=rad, colour=colour)
+        out.append(Surface(f"{name}-{i}", tex, alpha, float(z_mm), (float(x), float(y)), size))
+    return out
+
+
 def _scene_highlights(seed: int) -> list[Surface]:
     rng = np.random.default_rng(seed)
     back = _background(tx.photo("hubble", tint=(0.5, 0.5, 0.5), seed=seed), 3000.0, 3000.0)
-    sheets = []
-    for name, z, count, radius in (("lights-far", 1500.0, 14, 4.0), ("lights-near", 700.0, 6, 2.0)):
+    lights = []
+    for name, z, count, radius in (("light-far", 1500.0, 14, 4.0), ("light-near", 700.0, 6, 2.0)):
         half_w, half_h = 0.40 * z, 0.27 * z
         centres = np.stack([rng.uniform(-half_w, half_w, count), rng.uniform(-half_h, half_h, count)], 1)
         radiance = rng.uniform(5.0, 50.0, count)
-        size_mm = (2 * half_w, 2 * half_h)
-        texels = (int(size_mm[0] / (radius / 4)), int(size_mm[1] / (radius / 4)))
-        tex, alpha = tx.emissive_discs(texels, size_mm, centres, radius_mm=radius, radiance=radiance, colour=(1.0, 0.85, 0.6))
-        sheets.append(Surface(name, tex, alpha, z, (0.0, 0.0), size_mm))
+        lights += point_lights(name, z, centres, radius_mm=radius, radiance=radiance, colour=(1.0, 0.85, 0.6))
     cat = tx.photo("chelsea", seed=seed + 1)
     obj = _card("cat", cat, tx.rounded_rect_mask(cat.shape[:2]), 900.0, (-120.0, 40.0), 300.0)
-    return [*sheets, obj, back]
+    return [*lights, obj, back]
 
 
 _BUILDERS = {

@@ -283,7 +283,6 @@ class _Template:
         self.jac_t = jac_t
         self.hessian = np.dot(jac_t, jac_t.T).astype(np.float64)
         self.values = image[roi]
-        self.count = self.values.size
 
 
 def _residual(template: _Template, image: np.ndarray, matrix: np.ndarray) -> float:
@@ -335,7 +334,7 @@ def _level_matrix(matrix: np.ndarray, level: int) -> np.ndarray:
     return d @ matrix @ np.linalg.inv(d)
 
 
-def _register_pair(tpl_pyr: _Pyramid, img_pyr: _Pyramid, templates: list[_Template],
+def _register_pair(img_pyr: _Pyramid, templates: list[_Template],
                    init: np.ndarray, models: list[str]) -> dict[str, tuple[np.ndarray, float]]:
     """Fit each model in ``models`` (in order, each seeded by the previous); level-0 matrices."""
     out = {"none": (init, _residual(templates[0], img_pyr.levels[0], init))}
@@ -413,7 +412,7 @@ def _register_chain(frames, chain, pair_init, *, models, max_size, pairs=None,
         templates = [_Template(pyr_prev.levels[lev], pyr_prev.rois[lev]) for lev in
                      range(n_levels)]
         init_small = to_small @ pair_init[k] @ from_small
-        fits = _register_pair(pyr_prev, pyr, templates, init_small, models)
+        fits = _register_pair(pyr, templates, init_small, models)
         for m in models:
             mat, res = fits[m]
             per_model[m][k] = (from_small @ mat @ to_small, res)

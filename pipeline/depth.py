@@ -236,22 +236,25 @@ def _scan(measures, h: int, w: int) -> dict:
     best = np.full((h, w), -np.inf, dtype=np.float32)
     best_prev = np.zeros((h, w), dtype=np.float32)
     best_next = np.zeros((h, w), dtype=np.float32)
-    best_idx = np.zeros((h, w), dtype=np.int32)
+    best_idx = np.zeros((h, w), dtype=np.uint16)
     total = np.zeros((h, w), dtype=np.float32)
     lowest = np.full((h, w), np.inf, dtype=np.float32)
     guide = np.zeros((h, w), dtype=np.float32)
+    index_k = np.empty((h, w), dtype=np.uint16)
     prev = None
     peak_was_prev = None
+    # OpenCV's masked copies are ~20x faster than np.copyto(where=) on scattered masks.
     for k, fm, gray in measures:
         if peak_was_prev is not None:
-            np.copyto(best_next, fm, where=peak_was_prev)
-        better = fm > best
-        np.copyto(best_prev, prev if prev is not None else fm, where=better)
-        np.copyto(best, fm, where=better)
-        np.copyto(best_idx, k, where=better)
-        np.copyto(guide, gray, where=better)
-        total += fm
-        np.minimum(lowest, fm, out=lowest)
+            cv2.copyTo(fm, peak_was_prev, best_next)
+        better = cv2.compare(fm, best, cv2.CMP_GT)
+        cv2.copyTo(prev if prev is not None else fm, better, best_prev)
+        cv2.copyTo(fm, better, best)
+        index_k.fill(k)
+        cv2.copyTo(index_k, better, best_idx)
+        cv2.copyTo(gray, better, guide)
+        cv2.add(total, fm, dst=total)
+        cv2.min(lowest, fm, dst=lowest)
         prev = fm
         peak_was_prev = better
     return {"best": best, "best_prev": best_prev, "best_next": best_next,
@@ -447,8 +450,8 @@ def depth_from_focus(
         scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
                                       guided=gf), h, w)
     best, best_prev, best_next = scan["best"], scan["best_prev"], scan["best_next"]
-    best_idx, total, lowest, guide = (scan["best_idx"], scan["total"], scan["lowest"],
-                                      scan["guide"])
+    best_idx = scan["best_idx"].astype(np.intp)
+    total, lowest, guide = scan["total"], scan["lowest"], scan["guide"]
 
     # Sub-slice peak in dioptres.
     x1 = x_sorted[best_idx].astype(np.float32)

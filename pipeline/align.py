@@ -357,17 +357,27 @@ def _register_pair(img_pyr: _Pyramid, templates: list[_Template],
     return out
 
 
-def warp_slice(frame: np.ndarray, transform: np.ndarray, *, out: np.ndarray | None = None
-               ) -> np.ndarray:
+_INTERPOLATIONS = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC,
+                   "lanczos": cv2.INTER_LANCZOS4}
+
+
+def warp_slice(frame: np.ndarray, transform: np.ndarray, *, out: np.ndarray | None = None,
+               interpolation: str = "cubic") -> np.ndarray:
     """Warp one slice (``(H, W[, C])``, any supported dtype) into the reference geometry.
 
-    ``transform`` is 2x3 (reference pixel -> slice pixel). Bilinear, border replicated, in the
-    frame's own dtype.
+    ``transform`` is 2x3 (reference pixel -> slice pixel); border replicated, in the frame's
+    own dtype (integer results saturate). ``interpolation`` is ``"linear"``, ``"cubic"`` or
+    ``"lanczos"``: bilinear smooths by an amount that varies across the frame with the
+    sub-pixel phase, which shows in any later sharpness measure (depth from focus on
+    bilinear-warped slices was 2-3x worse on the simulator); cubic nearly removes that.
     """
+    if interpolation not in _INTERPOLATIONS:
+        raise StackError(f"interpolation={interpolation!r} unknown: use one of "
+                         f"{tuple(_INTERPOLATIONS)}")
     h, w = frame.shape[:2]
     m = np.asarray(transform, dtype=np.float64)[:2]
     return cv2.warpAffine(frame, m, (w, h), dst=out,
-                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          flags=_INTERPOLATIONS[interpolation] | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_REPLICATE)
 
 
@@ -451,6 +461,7 @@ def align_stack(
     max_size: int = 512,
     out: np.ndarray | None = None,
     margin: float = 0.03,
+    interpolation: str = "cubic",
 ) -> tuple[np.ndarray, AlignmentResult]:
     """Warp every slice into the reference slice's geometry.
 
@@ -478,6 +489,10 @@ def align_stack(
         Destination; pass the stack itself to align in place (memory stays ~1x the stack).
     margin : float
         Relative residual reduction a more complex model needs to be chosen in ``"auto"``.
+    interpolation : {"cubic", "linear", "lanczos"}
+        Resampling of the output slices (see :func:`warp_slice`). For depth from focus the
+        most accurate path is not to warp at all: pass the unaligned frames and
+        ``result.transforms`` to ``depth_from_focus(..., transforms=...)``.
 
     Returns
     -------
@@ -496,6 +511,9 @@ def align_stack(
         raise StackError(f"max_size={max_size!r} must be an integer >= 32 (pixels)")
     if reference is not None and not (0 <= int(reference) < z):
         raise StackError(f"reference={reference!r} is not a slice index (0..{z - 1})")
+    if interpolation not in _INTERPOLATIONS:
+        raise StackError(f"interpolation={interpolation!r} unknown: use one of "
+                         f"{tuple(_INTERPOLATIONS)}")
     if out is not None and (out.shape != frames.shape or out.dtype != frames.dtype):
         raise StackError(f"out has shape {out.shape} {out.dtype}; it must match the stack "
                          f"{frames.shape} {frames.dtype}")
@@ -569,14 +587,15 @@ def align_stack(
 
     transforms = mats[:, :2, :].copy()
     scales = np.sqrt(np.abs(np.linalg.det(mats[:, :2, :2])))
-    aligned = _apply(frames, transforms, out)
+    aligned = _apply(frames, transforms, out, interpolation)
     return aligned, AlignmentResult(
         model=chosen, transforms=transforms, reference_index=int(reference), scales=scales,
         residuals=residuals, residual_before=float(before), residual_after=float(after),
         candidates=candidates, scale_source=source, chain=np.asarray(chain), extra=extra)
 
 
-def _apply(frames: np.ndarray, transforms: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+def _apply(frames: np.ndarray, transforms: np.ndarray, out: np.ndarray | None,
+           interpolation: str) -> np.ndarray:
     identity = np.array([[1.0, 0, 0], [0, 1.0, 0]])
     in_place = out is not None and np.shares_memory(out, frames)
     if out is None:
@@ -588,11 +607,11 @@ def _apply(frames: np.ndarray, transforms: np.ndarray, out: np.ndarray | None) -
                 out[i] = frames[i]
             continue
         if in_place:
-            warp_slice(frames[i], transforms[i], out=buffer)
+            warp_slice(frames[i], transforms[i], out=buffer, interpolation=interpolation)
             out[i] = buffer
         else:
             dst = out[i]
-            warped = warp_slice(frames[i], transforms[i], out=dst)
+            warped = warp_slice(frames[i], transforms[i], out=dst, interpolation=interpolation)
             if not np.shares_memory(warped, dst):  # OpenCV could not write in place
                 dst[...] = warped
     return out

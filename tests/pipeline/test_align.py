@@ -189,6 +189,11 @@ def test_dtype_preserved_and_in_place_matches(scene, dtype):
     np.testing.assert_array_equal(in_place, aligned)
     gray, _ = align_stack(stack[..., 0], positions)  # (Z, H, W) works too
     assert gray.shape == stack.shape[:3]
+    linear, _ = align_stack(stack, positions, interpolation="linear")
+    assert linear.dtype == dtype
+    inner = (slice(10, -10), slice(10, -10))
+    np.testing.assert_allclose(linear[0][inner].astype(float), aligned[0][inner].astype(float),
+                               atol=0.08 * (1 if dtype == np.float32 else np.iinfo(dtype).max))
 
 
 def test_calibration_round_trip_and_application(scene, tmp_path):
@@ -240,6 +245,8 @@ def test_bad_inputs_are_named(scene, tmp_path):
         align_stack(stack, [0.0, 1.0, 2.0], focal_length_mm=-4.0)
     with pytest.raises(StackError, match="dtype"):
         align_stack(stack.astype(np.int16))
+    with pytest.raises(StackError, match="interpolation"):
+        align_stack(stack, interpolation="nearest")
     bad = tmp_path / "bad.json"
     bad.write_text('{"format": "something else"}')
     with pytest.raises(StackError, match="not a focusd scale calibration"):

@@ -299,17 +299,23 @@ def test_simulated_layers_away_from_depth_edges():
     spacing = positions[1] - positions[0]
     aligned, alignment = align_stack(sim.frames, positions,
                                      focal_length_mm=optics.focal_length_mm, model="none")
+    bilinear, _ = align_stack(sim.frames, positions, focal_length_mm=optics.focal_length_mm,
+                              model="none", interpolation="linear")
     per_slice = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
-    on_warped = depth_from_focus(aligned, positions)
+    on_cubic = depth_from_focus(aligned, positions)
+    on_bilinear = depth_from_focus(bilinear, positions)
     textured, interior = _evaluation_masks(sim, optics, positions, 9)
     err = ((per_slice.depth_dpt - sim.depth_dpt) / spacing)[interior]
-    warped_err = ((on_warped.depth_dpt - sim.depth_dpt) / spacing)[interior]
-    # Measured: RMSE 0.42 slices, 4.9 % off by > 1 slice at this small size; the
+    cubic_err = ((on_cubic.depth_dpt - sim.depth_dpt) / spacing)[interior]
+    bilinear_err = ((on_bilinear.depth_dpt - sim.depth_dpt) / spacing)[interior]
+    # Measured: RMSE 0.37 slices, ~5 % off by > 1 slice at this small size; the
     # targets (0.25, 2 %) are met from 480x320x16 up (see the benchmark).
-    assert np.sqrt(np.mean(err**2)) < 0.6
+    rmse = np.sqrt(np.mean(err**2))
+    assert rmse < 0.6
     assert np.mean(np.abs(err) > 1) < 0.08
-    # Measuring on interpolated (warped) frames is clearly worse: warping smooths unevenly.
-    assert np.sqrt(np.mean(warped_err**2)) > 1.2 * np.sqrt(np.mean(err**2))
+    # Bilinear-warped frames are clearly worse (the warp smooths unevenly); cubic is close.
+    assert np.sqrt(np.mean(bilinear_err**2)) > 1.3 * rmse
+    assert np.sqrt(np.mean(cubic_err**2)) < 1.3 * rmse
     # The nearest cut-out (0.6 m = 1.67 dpt) is found at its depth.
     nearest = (sim.depth_dpt > 1.5) & interior
     assert nearest.sum() > 1000

@@ -113,7 +113,7 @@ def bench_depth(stacks, args):
     print("scene        measure    win reg      agg    time_s  MPsl/s  peakMiB"
           "  rmse_int  off1_int%  rmse_all  off1_all%")
     measures = ("sml", "tenengrad") if args.quick else FOCUS_MEASURES
-    windows = (9,) if args.quick else (5, 9, 15)
+    windows = (9,) if args.quick else (5, 9, 15, 25)
     regs = ("none", "fgs") if args.quick else ("none", "fgs", "guided")
     summary: dict = {}
     for name, (frames, depth, aif, positions, optics, transforms) in stacks.items():

@@ -16,8 +16,9 @@ How the transforms are found:
   optics are known, the thin-lens breathing predicts each pair's scale and seeds the fit.
 
 ``model="auto"`` fits the models none < translation < scale+translation < similarity < affine
-in turn and keeps the simplest one that no more complex model beats by a clear margin of
-residual. Transforms are 2x3 matrices mapping reference pixel coordinates to slice pixel
+on up to six pairs spread over the sweep and keeps the simplest one that no more complex
+model beats by a clear margin of residual per added parameter; then only that model is
+fitted on the remaining pairs. Transforms are 2x3 matrices mapping reference pixel coordinates to slice pixel
 coordinates (pixel centres at integer coordinates), so ``cv2.warpAffine(slice, M,
 flags=WARP_INVERSE_MAP)`` brings a slice into the reference geometry.
 """
@@ -381,14 +382,19 @@ def warp_slice(frame: np.ndarray, transform: np.ndarray, *, out: np.ndarray | No
                           borderMode=cv2.BORDER_REPLICATE)
 
 
+_DOF = {"none": 0, "translation": 2, "scale+translation": 3, "similarity": 4, "affine": 6}
+
+
 def _choose(candidates: dict[str, float], margin: float) -> str:
     chosen = "none"
     for model in MODELS[1:]:
         if model not in candidates:
             continue
-        # A more complex model must beat the chosen one by a clear relative margin, and the
-        # chosen one must have something left to explain (identical slices have ~0).
-        if candidates[chosen] > 1e-4 and candidates[model] < candidates[chosen] * (1 - margin):
+        # A more complex model must beat the chosen one by a clear relative margin for each
+        # parameter it adds (so small gains cannot add up to an affine), and the chosen one
+        # must have something left to explain (identical slices have ~0).
+        needed = margin * (_DOF[model] - _DOF[chosen])
+        if candidates[chosen] > 1e-4 and candidates[model] < candidates[chosen] * (1 - needed):
             chosen = model
     return chosen
 
@@ -460,7 +466,7 @@ def align_stack(
     calibration: ScaleCalibration | None = None,
     max_size: int = 512,
     out: np.ndarray | None = None,
-    margin: float = 0.03,
+    margin: float = 0.015,
     interpolation: str = "cubic",
 ) -> tuple[np.ndarray, AlignmentResult]:
     """Warp every slice into the reference slice's geometry.
@@ -488,7 +494,9 @@ def align_stack(
     out : array like ``stack``, optional
         Destination; pass the stack itself to align in place (memory stays ~1x the stack).
     margin : float
-        Relative residual reduction a more complex model needs to be chosen in ``"auto"``.
+        Relative residual reduction, per added parameter, a more complex model needs to be
+        chosen in ``"auto"`` (translation over none: 2 x margin; affine over translation:
+        4 x margin).
     interpolation : {"cubic", "linear", "lanczos"}
         Resampling of the output slices (see :func:`warp_slice`). For depth from focus the
         most accurate path is not to warp at all: pass the unaligned frames and

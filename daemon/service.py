@@ -37,6 +37,7 @@ from focusd.daemon.outputs import JobStore, OutputError
 from focusd.daemon.worker import (
     ProcessingSpec,
     ProcessingWorker,
+    SegmentPool,
     SharedStack,
 )
 from focusd.pipeline.errors import FocusdError
@@ -113,6 +114,7 @@ class Service:
         self._stack_slots = threading.Semaphore(config.service.max_pending_stacks)
         self._processing: queue.Queue[Job | None] = queue.Queue()
         self._stacks_in_ram = 0
+        self._segments = SegmentPool(keep=config.service.max_pending_stacks)
         self._lock = threading.RLock()
         self._current: Job | None = None
         self._jobs: dict[str, Job] = {}  # in flight (queued, sweeping, processing)
@@ -403,7 +405,7 @@ class Service:
                                  "dtype": stack.frames.dtype.name, "partial": stack.partial,
                                  "lens_positions_dpt": [f.lens_position_dpt for f in stack.info]}
             t1 = time.monotonic()
-            job.shared = SharedStack(stack)
+            job.shared = SharedStack(stack, pool=self._segments)
             job.timings["share_s"] = round(time.monotonic() - t1, 4)
             # Partial stacks are recorded, not composited (replay them later if wanted).
             job.spec = self.spec if not stack.partial else \
@@ -679,6 +681,7 @@ class Service:
 
     def _teardown(self) -> None:
         self.worker.stop()
+        self._segments.close()
         for device in (self.camera, self.focus):
             if device is not None:
                 try:

@@ -19,6 +19,7 @@ import multiprocessing
 import multiprocessing.connection
 import os
 import signal
+import threading
 import time
 import traceback
 from dataclasses import dataclass
@@ -269,16 +270,66 @@ def _plain(value: Any) -> Any:
 
 # -- shared memory transfer -------------------------------------------------------------------
 
+class SegmentPool:
+    """Shared-memory segments kept for reuse: a fresh segment costs a page fault per 4 KiB on
+    the first copy (about 0.5 s for a 32-slice 2304x1296 stack), a reused one only the memcpy.
+
+    Holds at most ``keep`` idle segments; :meth:`close` unlinks them.
+    """
+
+    def __init__(self, keep: int = 2):
+        self.keep = keep
+        self._idle: list[shared_memory.SharedMemory] = []
+        self._lock = threading.Lock()
+        self.created = 0
+
+    def take(self, nbytes: int) -> shared_memory.SharedMemory:
+        with self._lock:
+            fitting = [s for s in self._idle if s.size >= nbytes]
+            if fitting:
+                shm = min(fitting, key=lambda s: s.size)
+                self._idle.remove(shm)
+                return shm
+        self.created += 1
+        return shared_memory.SharedMemory(create=True, size=max(1, nbytes))
+
+    def give(self, shm: shared_memory.SharedMemory) -> None:
+        with self._lock:
+            if len(self._idle) < self.keep:
+                self._idle.append(shm)
+                return
+        _unlink(shm)
+
+    def close(self) -> None:
+        with self._lock:
+            idle, self._idle = self._idle, []
+        for shm in idle:
+            _unlink(shm)
+
+
+def _unlink(shm: shared_memory.SharedMemory) -> None:
+    try:
+        shm.close()
+    finally:
+        try:
+            shm.unlink()
+        except FileNotFoundError:
+            pass
+
+
 class SharedStack:
     """A stack's frames copied once into a shared-memory segment, plus its metadata.
 
-    The daemon owns the segment: it creates it, hands :attr:`descriptor` (small, picklable) to the
-    worker, and unlinks it when the job is over (:meth:`release`).
+    The daemon owns the segment: it creates it (or takes one from ``pool``), hands
+    :attr:`descriptor` (small, picklable) to the worker, and gives it back or unlinks it when
+    the job is over (:meth:`release`).
     """
 
-    def __init__(self, stack: FocalStack):
+    def __init__(self, stack: FocalStack, *, pool: SegmentPool | None = None):
         frames = stack.frames
-        self.shm = shared_memory.SharedMemory(create=True, size=max(1, frames.nbytes))
+        self.pool = pool
+        self.shm = pool.take(frames.nbytes) if pool is not None else \
+            shared_memory.SharedMemory(create=True, size=max(1, frames.nbytes))
         view = np.ndarray(frames.shape, dtype=frames.dtype, buffer=self.shm.buf)
         view[...] = frames
         del view  # no exported buffers may outlive close()
@@ -296,13 +347,13 @@ class SharedStack:
         self.nbytes = frames.nbytes
 
     def release(self) -> None:
-        try:
-            self.shm.close()
-        finally:
-            try:
-                self.shm.unlink()
-            except FileNotFoundError:
-                pass
+        if self.shm is None:
+            return
+        shm, self.shm = self.shm, None
+        if self.pool is not None:
+            self.pool.give(shm)
+        else:
+            _unlink(shm)
 
 
 def attach_stack(descriptor: dict[str, Any]) -> tuple[FocalStack, shared_memory.SharedMemory]:

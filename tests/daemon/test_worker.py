@@ -137,3 +137,31 @@ def test_encodings_preserve_values(code):
     assert abs(back - code) <= 1.0
     linear = np.full((1, 1, 3), code / 65535.0, np.float32)
     np.testing.assert_allclose(encode_for("exr", linear, "linear", 1.0), linear)
+
+
+def test_segment_pool_reuses_segments():
+    from multiprocessing import shared_memory
+
+    from focusd.daemon.worker import SegmentPool
+
+    pool = SegmentPool(keep=1)
+    stack = _stack(z=3, h=8, w=8, dtype=np.uint8)
+    first = SharedStack(stack, pool=pool)
+    name = first.descriptor["shm"]
+    first.release()
+    first.release()  # idempotent
+    smaller = SharedStack(_stack(z=2, h=8, w=8, dtype=np.uint8), pool=pool)
+    assert smaller.descriptor["shm"] == name and pool.created == 1  # reused, a partial fits
+    view, shm = attach_stack(smaller.descriptor)
+    assert view.frames.shape == (2, 8, 8, 3)
+    del view
+    shm.close()
+    bigger = SharedStack(_stack(z=6, h=8, w=8, dtype=np.uint8), pool=pool)
+    assert pool.created == 2
+    smaller.release()
+    bigger.release()  # only one is kept: this one is unlinked
+    with pytest.raises(FileNotFoundError):
+        shared_memory.SharedMemory(name=bigger.descriptor["shm"])
+    pool.close()
+    with pytest.raises(FileNotFoundError):
+        shared_memory.SharedMemory(name=name)

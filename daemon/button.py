@@ -172,7 +172,11 @@ class GpiodSource(LevelSource):
             from gpiod.line import Bias, Direction, Edge
         except ImportError as exc:
             raise ButtonError("triggers.button = 'gpiod' needs libgpiod v2's Python binding: "
-                              "pip install gpiod (or apt install python3-libgpiod)") from exc
+                              "pip install gpiod (in the service's venv)") from exc
+        if not hasattr(gpiod, "request_lines"):
+            raise ButtonError("triggers.button = 'gpiod' needs the libgpiod v2 Python binding "
+                              "(gpiod >= 2, e.g. pip install gpiod); this one is v1 (Debian's "
+                              "python3-libgpiod), or use button = 'gpiozero'")
         self._gpiod = gpiod
         self._pin = pin
         settings = gpiod.LineSettings(direction=Direction.INPUT, edge_detection=Edge.BOTH,

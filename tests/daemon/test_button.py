@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import threading
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -110,3 +111,31 @@ def test_fifo_watcher_end_to_end(tmp_path):
     finally:
         watcher.stop()
     assert count == [1]
+
+
+def test_gpiozero_source_on_mock_pins():
+    gpiozero = pytest.importorskip("gpiozero")
+    from gpiozero.pins.mock import MockFactory
+
+    from focusd.daemon.button import GpiozeroSource
+
+    previous = gpiozero.Device.pin_factory
+    gpiozero.Device.pin_factory = MockFactory()
+    try:
+        source = GpiozeroSource(17, active_low=True)
+        pin = gpiozero.Device.pin_factory.pin(17)
+        pressed = threading.Event()
+        watcher = ButtonWatcher(source, 0.03, pressed.set)
+        watcher.start()
+        try:
+            for _ in range(3):  # bounce: mock pins deliver every edge, our debouncer sorts it out
+                pin.drive_low()
+                pin.drive_high()
+            pin.drive_low()  # pressed (active low) and held
+            assert pressed.wait(3)
+            pin.drive_high()
+        finally:
+            watcher.stop()
+        assert watcher.debouncer.presses == 1
+    finally:
+        gpiozero.Device.pin_factory = previous

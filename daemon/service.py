@@ -405,7 +405,13 @@ class Service:
                                  "dtype": stack.frames.dtype.name, "partial": stack.partial,
                                  "lens_positions_dpt": [f.lens_position_dpt for f in stack.info]}
             t1 = time.monotonic()
-            job.shared = SharedStack(stack, pool=self._segments)
+            try:
+                job.shared = SharedStack(stack, pool=self._segments)
+            except OSError as exc:  # /dev/shm full or too small: this job fails, not the daemon
+                job.status = "failed"
+                job.error("share", f"cannot hand the stack to the worker through shared memory "
+                          f"({exc.strerror or exc}); check free space in /dev/shm")
+                log.error("job %s: %s", job.id, job.errors[-1]["message"])
             job.timings["share_s"] = round(time.monotonic() - t1, 4)
             # Partial stacks are recorded, not composited (replay them later if wanted).
             job.spec = self.spec if not stack.partial else \

@@ -23,9 +23,8 @@ Sampling and its error (documented choice):
 * To avoid "K discrete copies" of sharp detail at large blur, each surface's texture is
   sampled from a Gaussian-prefiltered level whose width on the surface is half the lens-sample
   spacing, ``sigma = 0.5 h |1 - z P|`` with ``h = A sqrt(pi/K)`` (the area per sample), plus the
-  pixel footprint ``0.5 pitch z / S`` (anti-aliasing, like an optical low-pass filter; a
-  Gaussian this wide, point-sampled once per pixel, keeps the flux of sub-pixel lights within
-  about 1 %, which a box-sized 0.3 would not). Levels are half an octave apart; neighbours are
+  pixel footprint ``0.5 pitch z / S`` (anti-aliasing, like a camera's optical low-pass filter;
+  MTF50 at 0.37 cycles/pixel). Levels are half an octave apart; neighbours are
   blended per pixel with weights that make the blended variance exactly ``sigma^2`` (tilted
   planes vary in depth, so their level varies across the image).
 * The prefilter widens the blur kernel; the spiral is shrunk by ``c = sqrt(1 - pi/K)`` so that
@@ -40,7 +39,10 @@ Sampling and its error (documented choice):
   (sRGB) on the named scenes, ~40 dB on ``highlights`` at f/1.4 (see
   ``benchmarks/bench_sim_render.py``).
 
-Limits: no vignetting, cos^4 falloff, lens aberrations or diffraction; a texture's resolution is
+Limits: each pixel point-samples the (bilinearly interpolated) prefiltered texture once per
+lens sample instead of integrating over its area, so the total light of a light source about
+a pixel across varies by up to ~1.5 % with its sub-pixel position (extended textures average
+this out). No vignetting, cos^4 falloff, lens aberrations or diffraction; a texture's resolution is
 the sharpness of its alpha edge; surfaces are composited in a fixed front-to-back order, so
 they must not interpenetrate where they overlap in the view.
 
@@ -64,7 +66,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from focusd.drivers.sim.scene import LEVEL0_SIGMA, Scene, SimOptics, Surface
+from focusd.drivers.sim.scene import LEVEL0_SIGMA, Scene, SimOptics, Surface, TextureLevel
 from focusd.drivers.sim.textures import linear_to_srgb
 
 PIXEL_FOOTPRINT = 0.5  # Gaussian sigma of the pixel anti-aliasing filter (pixels); see module doc
@@ -171,12 +173,48 @@ def _roi(surface: Surface, m_base: np.ndarray, view: _View, levels_used) -> tupl
     return c0, r0, c1, r1
 
 
-def _surface_rgba(surface: Surface, view: _View, u: np.ndarray, spacing_mm: float, want_depth: bool = False, transmit: np.ndarray | None = None):
+def _exact_level(surface: Surface, view: _View, spacing_mm: float) -> TextureLevel:
+    """A fronto-parallel surface's prefilter is the same for every lens sample of a frame, so it
+    is made once per frame with the exact Gaussian width: the nearest coarser-or-equal pyramid
+    level plus a small residual blur."""
+    z = surface.z0_mm
+    texel = math.sqrt(surface.texel_mm[0] * surface.texel_mm[1])
+    pix = PIXEL_FOOTPRINT * view.pitch * z / view.s_mm
+    lens = LENS_PREFILTER * spacing_mm * abs(1.0 - z * view.p_inv_mm)
+    sigma = max(math.hypot(pix, lens) / texel, LEVEL0_SIGMA)
+    base = surface.levels[0]
+    for lev in surface.levels:
+        if lev.sigma <= sigma:
+            base = lev
+    extra = math.sqrt(max(sigma**2 - base.sigma**2, 0.0)) * base.scale  # in the level's texels
+    if extra < 0.05:
+        return base
+    image, offset = base.image, base.offset
+    if surface.border == "mirror":
+        border = cv2.BORDER_REFLECT_101
+    else:
+        border = cv2.BORDER_CONSTANT
+        pad = int(math.ceil(3.0 * extra)) + 1
+        image = cv2.copyMakeBorder(image, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=0)
+        offset += pad
+    return TextureLevel(cv2.GaussianBlur(image, (0, 0), extra, borderType=border), base.scale, offset, sigma)
+
+
+def _surface_rgba(
+    surface: Surface,
+    view: _View,
+    u: np.ndarray,
+    spacing_mm: float,
+    want_depth: bool = False,
+    transmit: np.ndarray | None = None,
+    frame_level: TextureLevel | None = None,
+):
     """Premultiplied RGBA of one surface seen through lens point u, on its image ROI.
 
     Returns ``(rgba (h, w, 4) float32, depth_mm, (c0, r0, c1, r1))`` or None when the surface is
     outside the image or hidden (``transmit``, the light still passing, is ~0 on its box).
     ``depth_mm`` is a scalar for fronto-parallel planes, else ``(h, w)`` (only if ``want_depth``).
+    ``frame_level``: the fronto-parallel surface's exact prefiltered level for this frame.
     """
     m_base, w_row, zg = _homography(surface, view, u)
     levels = surface.levels
@@ -201,10 +239,13 @@ def _surface_rgba(surface: Surface, view: _View, u: np.ndarray, spacing_mm: floa
         zs = np.linspace(lo_z, hi_z, 9)
         lf_range = level_index(zs)
         lo, hi = int(math.floor(lf_range.min())), int(math.ceil(lf_range.max()))
+        used = levels[lo : hi + 1]
+    elif frame_level is not None:
+        used = [frame_level]
     else:
         lf = float(level_index(surface.z0_mm))
         lo, hi = int(math.floor(lf)), int(math.ceil(lf))
-    used = levels[lo : hi + 1]
+        used = levels[lo : hi + 1]
     c0, r0, c1, r1 = _roi(surface, m_base, view, used)
     if c1 <= c0 or r1 <= r0:
         return None
@@ -214,8 +255,8 @@ def _surface_rgba(surface: Surface, view: _View, u: np.ndarray, spacing_mm: floa
     border = cv2.BORDER_REFLECT_101 if surface.border == "mirror" else cv2.BORDER_CONSTANT
 
     def warp(index, cb, rb, ce, re):
-        # Level `index` seen on the image box [cb, ce) x [rb, re) (absolute pixel coordinates).
-        lev = levels[index]
+        # Level `index` (or a TextureLevel) seen on the image box [cb, ce) x [rb, re).
+        lev = levels[index] if isinstance(index, int) else index
         to_level = np.array([[lev.scale, 0, lev.offset], [0, lev.scale, lev.offset], [0, 0, 1.0]])
         shift = np.array([[1.0, 0, cb], [0, 1.0, rb], [0, 0, 1.0]])
         return cv2.warpPerspective(
@@ -223,6 +264,8 @@ def _surface_rgba(surface: Surface, view: _View, u: np.ndarray, spacing_mm: floa
             flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=border, borderValue=0,
         )
 
+    if frame_level is not None and not surface.tilted:
+        return warp(frame_level, c0, r0, c1, r1), surface.z0_mm, (c0, r0, c1, r1)
     if not surface.tilted:
         weights = [(i, float(np.clip(1.0 - abs(lf - i), 0.0, 1.0))) for i in range(lo, hi + 1)]
         weights = [(i, wt) for i, wt in weights if wt > 1e-6]
@@ -274,10 +317,11 @@ def _composite(scene: Scene, view: _View, samples: np.ndarray, spacing_mm: float
     height, width = view.height, view.width
     total = np.zeros((height, width, 3), np.float32)
     depth_mm = np.full((height, width), np.inf, np.float32) if want_depth else None
+    exact = {id(s): _exact_level(s, view, spacing_mm) for s in scene.surfaces if not s.tilted}
     for u in samples:
         transmit = np.ones((height, width), np.float32)
         for surface in scene.surfaces:
-            got = _surface_rgba(surface, view, u, spacing_mm, want_depth, transmit)
+            got = _surface_rgba(surface, view, u, spacing_mm, want_depth, transmit, exact.get(id(surface)))
             if got is None:
                 continue
             rgba, depth, (c0, r0, c1, r1) = got

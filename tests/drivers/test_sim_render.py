@@ -379,4 +379,5 @@ def test_point_light_flux_follows_magnification(focus, f_number, samples):
     s = opt.sensor_distance_mm(focus)
     expected = radiance * math.pi * radius_mm**2 * (s / z) ** 2 / opt.pixel_pitch_mm**2
     flux = float(render_irradiance(scene, opt, focus, samples=samples)[..., 0].sum())
-    assert flux == pytest.approx(expected, rel=0.01)
+    # Point sampling a 1-pixel light costs up to ~1.5 % depending on its sub-pixel phase.
+    assert flux == pytest.approx(expected, rel=0.02)

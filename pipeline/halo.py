@@ -136,6 +136,44 @@ def _upper_envelope_dilate(u: np.ndarray, c: float, metric: str = "chessboard") 
     return out
 
 
+def _upper_envelope_scan(u: np.ndarray, c: float, metric: str = "chessboard") -> np.ndarray:
+    # Two raster passes of the 3x3 chamfer mask (Rosenfeld-Pfaltz / Borgefors) in max-plus
+    # form: forward (rows top-down, reading the row above and the left neighbour), then
+    # backward (bottom-up, the row below and the right neighbour). Exact for the mask's
+    # metric and any values: every minimal path can be reordered into forward-mask moves
+    # followed by backward-mask moves. Cost O(pixels), independent of the transition width;
+    # rows are vectorised, the in-row recurrence u(x) = max(t(x), u(x-1) - c) is a running
+    # maximum of t(x) + c x. Row arithmetic is float64 whatever the map's dtype.
+    h, w = u.shape
+    c_diag = c * (math.sqrt(2.0) if metric == "octagonal" else 1.0)
+    ramp = c * np.arange(w, dtype=np.float64)
+    out = u.astype(np.float64)  # a copy
+    t = np.empty(w, np.float64)
+    for rows, flip in ((range(h), False), (range(h - 1, -1, -1), True)):
+        prev = None
+        for y in rows:
+            row = out[y]
+            np.copyto(t, row)
+            if prev is not None:
+                np.maximum(t, prev - c, out=t)
+                if w > 1:
+                    np.maximum(t[1:], prev[:-1] - c_diag, out=t[1:])
+                    np.maximum(t[:-1], prev[1:] - c_diag, out=t[:-1])
+            if flip:  # right-to-left: reverse, scan, reverse
+                t = t[::-1]
+            t += ramp
+            np.maximum.accumulate(t, out=t)
+            t -= ramp
+            if flip:
+                t = t[::-1].copy()
+            np.copyto(row, t)
+            prev = row
+    # adding and removing the ramp rounds by an ulp or two: keep untouched pixels exact
+    src = u.astype(np.float64, copy=False)
+    out = np.where(out - src > 8 * np.spacing(np.abs(src) + np.abs(ramp[-1])), out, src)
+    return out.astype(u.dtype, copy=False)
+
+
 def _upper_envelope_levels(u: np.ndarray, c: float, metric: str, max_levels: int) -> np.ndarray:
     levels = np.unique(u)
     if levels.size > max_levels:
@@ -195,10 +233,13 @@ def lipschitz_envelope(
         Octagonal: the (1, sqrt 2) chamfer metric with the slope divided by
         :data:`OCTAGONAL_EXCESS` (1.082), so it also satisfies the Euclidean bound, with
         transitions at most 8 % wider than Euclidean ones (round-looking cones).
-    method : "auto" | "dilate" | "levels"
-        "dilate": iterated 3x3 max-plus dilation (chessboard, octagonal), exact for any
-        values. "levels": one cv2.distanceTransform per distinct value present (chessboard,
-        euclidean; exact, for quantised maps). "auto": levels for euclidean, else dilate.
+    method : "auto" | "scan" | "dilate" | "levels"
+        "scan": two raster passes of the 3x3 chamfer mask (chessboard, octagonal), exact for
+        any values, O(pixels) whatever the transition width. "dilate": iterated 3x3 max-plus
+        dilation (same metrics and result; O(pixels x transition width), simple, the
+        reference for "scan"). "levels": one cv2.distanceTransform per distinct value
+        (chessboard, euclidean; exact, for quantised maps). "auto": levels for euclidean,
+        else scan.
 
     Returns
     -------
@@ -208,19 +249,22 @@ def lipschitz_envelope(
     c = _positive("slope", slope)
     _check_choice("order", order, _ORDERS)
     _check_choice("metric", metric, _METRICS)
-    _check_choice("method", method, ("auto", "dilate", "levels"))
+    _check_choice("method", method, ("auto", "dilate", "scan", "levels"))
     if method == "auto":
-        method = "levels" if metric == "euclidean" else "dilate"
-    if method == "dilate" and metric == "euclidean":
-        raise StackError("method='dilate' computes chessboard/octagonal metrics; use 'levels'")
+        method = "levels" if metric == "euclidean" else "scan"
+    if method in ("dilate", "scan") and metric == "euclidean":
+        raise StackError(f"method={method!r} computes chessboard/octagonal metrics; use 'levels'")
     if method == "levels" and metric == "octagonal":
-        raise StackError("the octagonal metric is computed by method='dilate'")
+        raise StackError("the octagonal metric is computed by method='scan' or 'dilate'")
     sign = 1.0 if order == "foreground" else -1.0
     work = u if sign > 0 else -u
-    if method == "dilate":
+    if method in ("dilate", "scan"):
         if metric == "octagonal":
             c = c / OCTAGONAL_EXCESS
-        out = _upper_envelope_dilate(work, c, metric)
+        if method == "scan":
+            out = _upper_envelope_scan(work, c, metric)
+        else:
+            out = _upper_envelope_dilate(work, c, metric)
     else:
         out = _upper_envelope_levels(work, c, metric, max_levels)
     return out if sign > 0 else -out

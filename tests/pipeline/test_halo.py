@@ -57,7 +57,9 @@ def test_fast_equals_algorithm1_reference(seed, order):
     ref = halo.halo_free_reference(s0, order=order, **KW)
     dilate = halo.halo_free_sensor_map(s0, order=order, method="dilate", **KW)
     levels = halo.halo_free_sensor_map(s0, order=order, method="levels", **KW)
+    scan = halo.halo_free_sensor_map(s0, order=order, method="scan", **KW)
     np.testing.assert_allclose(dilate, ref, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(scan, ref, rtol=1e-12, atol=0)
     np.testing.assert_allclose(levels, ref, rtol=1e-14, atol=0)
     assert np.any(ref != s0)  # the maps do have edges to correct
 
@@ -71,9 +73,10 @@ def test_euclidean_levels_equal_brute_force_envelope():
     cheb = halo.lipschitz_envelope(u0, SLOPE, metric="chessboard")
     np.testing.assert_allclose(cheb, _brute_upper_envelope(u0, SLOPE, "chessboard"), atol=1e-12)
     assert np.all(cheb >= fast - 1e-9)  # chessboard is the more conservative
-    octo = halo.lipschitz_envelope(u0, SLOPE, metric="octagonal")
     brute = _brute_upper_envelope(u0, SLOPE / halo.OCTAGONAL_EXCESS, "octagonal")
-    np.testing.assert_allclose(octo, brute, rtol=0, atol=1e-12)
+    for method in ("scan", "dilate"):
+        octo = halo.lipschitz_envelope(u0, SLOPE, metric="octagonal", method=method)
+        np.testing.assert_allclose(octo, brute, rtol=0, atol=1e-12)
     assert np.all(octo >= fast - 1e-9)  # conservative w.r.t. the Euclidean bound too
 
 

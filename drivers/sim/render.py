@@ -31,8 +31,8 @@ Sampling and its error (documented choice):
   the kernel's second moment still equals a uniform disc of radius ``|C|`` exactly
   (``E[r^2] = C^2/2``). The remaining error is the shape: the disc's rim is softened by a
   Gaussian of ``0.5 h`` = ``0.89 |C| / sqrt(K)`` pixels (e.g. 8 % of the radius at K = 128).
-  Measured (point light, radius from the second moment): +0.1..0.3 % at K = 128, +1..3 % at
-  K = 16, about +0.1 px absolute for radii near 1 px. With few samples the bokeh of a bright
+  Measured (point light, radius from the second moment): +0.03..0.1 % at K = 128, +0.4 % at
+  K = 16, +0.03 px absolute for radii of 0.5-1.3 px. With few samples the bokeh of a bright
   light turns polygonal/star-like (smooth, not K copies); at K = 128 it is a round disc.
 * ``samples=None`` picks ``K = pi (R_max / 1.5 px)^2`` (1.5-pixel spacing at the largest blur
   radius in the scene), clipped to 8..128. Against a K = 512 render this gives 40-60 dB PSNR

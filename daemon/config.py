@@ -148,6 +148,29 @@ class ServiceConfig:
 
 
 @dataclass(frozen=True)
+class HttpConfig:
+    listen: str = _opt("", help="web interface address HOST:PORT ('' = off; 127.0.0.1:8080 for "
+                       "this machine only); any other address requires the token")
+    token_file: str = _opt("", help="token file, created with mode 0600 at first start ('' = "
+                           "<outputs>/http-token)")
+    require_token: bool | None = _opt(None, help="unset: required unless bound to loopback; "
+                                      "true: always")
+    max_body_bytes: int = _opt(262144, help="largest accepted request body", min=1024,
+                               max=16 << 20)
+    max_strokes: int = _opt(64, help="strokes per render request", min=1, max=256)
+    max_points: int = _opt(8192, help="stroke points per render request", min=1, max=65536)
+    max_sessions: int = _opt(2, help="jobs kept prepared in RAM for editing", min=1, max=16)
+    render_threads: int = _opt(2, help="threads compositing edits", min=1, max=16)
+    max_pending_renders: int = _opt(8, help="renders queued or running; more get 503", min=1,
+                                    max=256)
+    max_event_clients: int = _opt(16, help="concurrent progress streams (/api/events)", min=1,
+                                  max=1024)
+    preview_max_px: int = _opt(480, help="longest side of preview renders", min=64, max=8192)
+    keep_last_stack: bool = _opt(True, help="keep the last capture's stack in RAM so it is "
+                                 "editable without outputs.save_stack")
+
+
+@dataclass(frozen=True)
 class Config:
     camera: CameraConfig = field(default_factory=CameraConfig)
     sweep: SweepConfig = field(default_factory=SweepConfig)
@@ -156,6 +179,7 @@ class Config:
     retention: RetentionConfig = field(default_factory=RetentionConfig)
     triggers: TriggersConfig = field(default_factory=TriggersConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
+    http: HttpConfig = field(default_factory=HttpConfig)
     source: str = "<default>"
 
     @property
@@ -175,6 +199,7 @@ SECTIONS: dict[str, type] = {
     "retention": RetentionConfig,
     "triggers": TriggersConfig,
     "service": ServiceConfig,
+    "http": HttpConfig,
 }
 
 # The simulated camera's defaults when the user says nothing: a quick, visible first run.
@@ -420,8 +445,25 @@ def _finish(config: Config, checker: _Checker, raw: Mapping[str, Any]) -> Config
     if triggers.button == "fifo" and not triggers.button_fifo:
         checker.fail("triggers.button_fifo", "button = \"fifo\" needs a path",
                      "set button_fifo to a named pipe path")
+    http = config.http
+    if http.listen:
+        try:
+            parse_listen(http.listen)
+        except ValueError as exc:
+            checker.fail("http.listen", str(exc), 'write HOST:PORT, e.g. "127.0.0.1:8080"')
+    if not http.token_file:
+        http = dataclasses.replace(http, token_file=str(Path(outputs.directory) / "http-token"))
     return dataclasses.replace(config, camera=camera, sweep=sweep, outputs=outputs,
-                               triggers=triggers)
+                               triggers=triggers, http=http)
+
+
+def parse_listen(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (``[v6]:PORT`` for IPv6) -> (host, port); port 0 picks a free one."""
+    host, sep, port = text.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    if not sep or not host or not port.isdigit() or int(port) > 65535:
+        raise ValueError(f"{text!r} is not HOST:PORT")
+    return host, int(port)
 
 
 def socket_mode(config: Config) -> int:

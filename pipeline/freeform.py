@@ -138,7 +138,9 @@ def parse_strokes(data, *, shape: tuple[int, int], source: str = "strokes") -> l
             )
         kind = item.get("kind")
         if kind not in STROKE_KINDS:
-            raise StrokeError(f"{where}: kind {kind!r} is unknown; use one of {', '.join(STROKE_KINDS)}")
+            raise StrokeError(
+                f"{where}: kind {kind!r} is unknown; use one of {', '.join(STROKE_KINDS)}"
+            )
         points = item.get("points")
         if not isinstance(points, (list, tuple)) or not points:
             raise StrokeError(f"{where}: points must be a non-empty list of [x, y]")
@@ -247,7 +249,9 @@ def pilot_range(
     if confidence is not None:
         conf = np.asarray(confidence, np.float64)
         if conf.shape != d.shape:
-            raise StackError(f"confidence shape {conf.shape} does not match the depth map {d.shape}")
+            raise StackError(
+                f"confidence shape {conf.shape} does not match the depth map {d.shape}"
+            )
         if not 0 < keep_fraction <= 1:
             raise StackError(f"keep_fraction must be in (0, 1], got {keep_fraction}")
         c = conf[m]
@@ -264,7 +268,9 @@ def pilot_range(
 
 def _require_physical(prepared, what: str) -> None:
     if not getattr(prepared, "physical", False):
-        prepared._require(what, "focal_length_mm", "f_number", "pixel_pitch_mm", "lens_positions_dpt")
+        prepared._require(
+            what, "focal_length_mm", "f_number", "pixel_pitch_mm", "lens_positions_dpt"
+        )
         raise MissingOpticsError(f"{what} needs the stack's full optics")
 
 
@@ -349,8 +355,12 @@ def spread_markup(
     sigma_space = float(sigma_space_px) if sigma_space_px else 0.25 * math.hypot(h, w)
     weight = np.where(m, np.float32(marked_weight), np.float32(unmarked_weight))
     mode = cv2.ximgproc.DTF_RF  # recursive: long reach inside regions, stops hard at edges
-    num = cv2.ximgproc.dtFilter(joint, np.ascontiguousarray(v * weight), sigma_space, sigma_color, mode=mode)
-    den = cv2.ximgproc.dtFilter(joint, np.ascontiguousarray(weight), sigma_space, sigma_color, mode=mode)
+    num = cv2.ximgproc.dtFilter(
+        joint, np.ascontiguousarray(v * weight), sigma_space, sigma_color, mode=mode
+    )
+    den = cv2.ximgproc.dtFilter(
+        joint, np.ascontiguousarray(weight), sigma_space, sigma_color, mode=mode
+    )
     out = num / np.maximum(den, np.float32(1e-6))
     if median_px > 1:
         out = cv2.medianBlur(np.ascontiguousarray(out, np.float32), median_px)

@@ -122,14 +122,14 @@ def test_no_strokes_is_allfocus_and_pilot_mask_works(sim):
     )
     assert result.settings["mode"] == "freeform"
     assert result.settings["freeform"]["strokes"] == 1
-    assert np.median(e2.markup[_inner(masks["cup"])]) > 0.5  # measured 0.79 (the cup has strong colour edges)
+    assert (
+        np.median(e2.markup[_inner(masks["cup"])]) > 0.5
+    )  # measured 0.79 (the cup has strong colour edges)
 
 
 def test_max_blur_px_sets_the_blur_at_full_strength(sim):
     _, prepared, masks = sim
-    edit = freeform.freeform_defocus(
-        prepared, [_stroke("defocus", masks["cat"])], max_blur_px=12.0
-    )
+    edit = freeform.freeform_defocus(prepared, [_stroke("defocus", masks["cat"])], max_blur_px=12.0)
     cat = _inner(masks["cat"])
     assert np.median(edit.markup[cat]) > 0.8
     # all-in-focus pilot (C0* = 0): the requested blur is D times max_blur_px

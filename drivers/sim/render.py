@@ -200,21 +200,67 @@ def _exact_level(surface: Surface, view: _View, spacing_mm: float) -> TextureLev
     return TextureLevel(cv2.GaussianBlur(image, (0, 0), extra, borderType=border), base.scale, offset, sigma)
 
 
-def _surface_rgba(
+@dataclass
+class _FrontoPlan:
+    """A fronto-parallel surface for one frame. Its pixel -> texel map is affine, and the lens
+    point u only shifts it (by ``u (1 - z0 P)`` on the plane), so each sample is one warpAffine
+    of the frame's exact prefiltered level, on a box that holds the surface for every sample."""
+
+    level: TextureLevel
+    m0: np.ndarray  # (2, 3): box pixel -> level texel, for u = 0
+    shift_per_mm: tuple[float, float]  # level texels per mm of lens position, x and y
+    roi: tuple[int, int, int, int]
+    border: int
+    depth_mm: float
+
+    def render(self, u: np.ndarray, transmit: np.ndarray):
+        c0, r0, c1, r1 = self.roi
+        if transmit[r0:r1, c0:c1].max() < 1e-5:
+            return None  # hidden behind opaque surfaces for this lens sample
+        m = self.m0.copy()
+        m[0, 2] += self.shift_per_mm[0] * u[0]
+        m[1, 2] += self.shift_per_mm[1] * u[1]
+        rgba = cv2.warpAffine(
+            self.level.image, m, (c1 - c0, r1 - r0),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=self.border, borderValue=0,
+        )
+        return rgba, self.depth_mm, self.roi
+
+
+def _fronto_plan(surface: Surface, view: _View, spacing_mm: float, lens_reach_mm: float) -> _FrontoPlan | None:
+    level = _exact_level(surface, view, spacing_mm)
+    m_base, _, _ = _homography(surface, view, np.zeros(2))
+    c0, r0, c1, r1 = _roi(surface, m_base, view, [level])
+    if surface.border != "mirror":
+        # Widen the box by the largest lens-sample shift, in pixels.
+        reach = lens_reach_mm * abs(1.0 - surface.z0_mm * view.p_inv_mm) * view.s_mm / (surface.z0_mm * view.pitch)
+        margin = int(math.ceil(reach)) + 1
+        c0, r0 = max(c0 - margin, 0), max(r0 - margin, 0)
+        c1, r1 = min(c1 + margin, view.width), min(r1 + margin, view.height)
+    if c1 <= c0 or r1 <= r0:
+        return None
+    to_level = np.array([[level.scale, 0, level.offset], [0, level.scale, level.offset], [0, 0, 1.0]])
+    box = np.array([[1.0, 0, c0], [0, 1.0, r0], [0, 0, 1.0]])
+    m0 = (to_level @ m_base @ box)[:2]
+    k = 1.0 - surface.z0_mm * view.p_inv_mm
+    tx_mm, ty_mm = surface.texel_mm
+    border = cv2.BORDER_REFLECT_101 if surface.border == "mirror" else cv2.BORDER_CONSTANT
+    return _FrontoPlan(level, m0, (k * level.scale / tx_mm, k * level.scale / ty_mm), (c0, r0, c1, r1), border, surface.z0_mm)
+
+
+def _tilted_rgba(
     surface: Surface,
     view: _View,
     u: np.ndarray,
     spacing_mm: float,
     want_depth: bool = False,
     transmit: np.ndarray | None = None,
-    frame_level: TextureLevel | None = None,
 ):
-    """Premultiplied RGBA of one surface seen through lens point u, on its image ROI.
+    """Premultiplied RGBA of a tilted surface seen through lens point u, on its image box.
 
-    Returns ``(rgba (h, w, 4) float32, depth_mm, (c0, r0, c1, r1))`` or None when the surface is
-    outside the image or hidden (``transmit``, the light still passing, is ~0 on its box).
-    ``depth_mm`` is a scalar for fronto-parallel planes, else ``(h, w)`` (only if ``want_depth``).
-    ``frame_level``: the fronto-parallel surface's exact prefiltered level for this frame.
+    Returns ``(rgba (h, w, 4) float32, depth_mm (h, w) or None, (c0, r0, c1, r1))`` or None when
+    the surface is outside the image or hidden (``transmit``, the light still passing, is ~0 on
+    its box). ``depth_mm`` is computed only if ``want_depth``.
     """
     m_base, w_row, zg = _homography(surface, view, u)
     levels = surface.levels
@@ -223,8 +269,7 @@ def _surface_rgba(
 
     def level_index(z):
         # Prefilter width on the surface (mm): pixel footprint (with foreshortening) + lens spacing.
-        foreshorten = np.sqrt(z / zg) if surface.tilted else 1.0
-        pix = PIXEL_FOOTPRINT * view.pitch * z / view.s_mm * foreshorten
+        pix = PIXEL_FOOTPRINT * view.pitch * z / view.s_mm * np.sqrt(z / zg)
         lens = LENS_PREFILTER * spacing_mm * np.abs(1.0 - z * view.p_inv_mm)
         sigma = np.sqrt(pix**2 + lens**2) / texel
         lf = np.clip(2.0 * np.log2(np.maximum(sigma, LEVEL0_SIGMA) / LEVEL0_SIGMA), 0.0, top)
@@ -233,52 +278,26 @@ def _surface_rgba(
         base = np.floor(lf)
         return base + (np.exp2(lf - base) - 1.0)
 
-    if surface.tilted:
-        # Depth range over the texture rectangle bounds the levels needed.
-        lo_z, hi_z = surface.depth_range_mm()
-        zs = np.linspace(lo_z, hi_z, 9)
-        lf_range = level_index(zs)
-        lo, hi = int(math.floor(lf_range.min())), int(math.ceil(lf_range.max()))
-        used = levels[lo : hi + 1]
-    elif frame_level is not None:
-        used = [frame_level]
-    else:
-        lf = float(level_index(surface.z0_mm))
-        lo, hi = int(math.floor(lf)), int(math.ceil(lf))
-        used = levels[lo : hi + 1]
-    c0, r0, c1, r1 = _roi(surface, m_base, view, used)
+    # The depth range over the texture rectangle bounds the levels needed.
+    lo_z, hi_z = surface.depth_range_mm()
+    lf_range = level_index(np.linspace(lo_z, hi_z, 9))
+    lo, hi = int(math.floor(lf_range.min())), int(math.ceil(lf_range.max()))
+    c0, r0, c1, r1 = _roi(surface, m_base, view, levels[lo : hi + 1])
     if c1 <= c0 or r1 <= r0:
         return None
     if transmit is not None and transmit[r0:r1, c0:c1].max() < 1e-5:
         return None  # hidden behind opaque surfaces for this lens sample
     w, h = c1 - c0, r1 - r0
-    border = cv2.BORDER_REFLECT_101 if surface.border == "mirror" else cv2.BORDER_CONSTANT
 
     def warp(index, cb, rb, ce, re):
-        # Level `index` (or a TextureLevel) seen on the image box [cb, ce) x [rb, re).
-        lev = levels[index] if isinstance(index, int) else index
+        # Level `index` seen on the image box [cb, ce) x [rb, re) (absolute pixel coordinates).
+        lev = levels[index]
         to_level = np.array([[lev.scale, 0, lev.offset], [0, lev.scale, lev.offset], [0, 0, 1.0]])
         shift = np.array([[1.0, 0, cb], [0, 1.0, rb], [0, 0, 1.0]])
         return cv2.warpPerspective(
             lev.image, to_level @ m_base @ shift, (ce - cb, re - rb),
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=border, borderValue=0,
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0,
         )
-
-    if frame_level is not None and not surface.tilted:
-        return warp(frame_level, c0, r0, c1, r1), surface.z0_mm, (c0, r0, c1, r1)
-    if not surface.tilted:
-        weights = [(i, float(np.clip(1.0 - abs(lf - i), 0.0, 1.0))) for i in range(lo, hi + 1)]
-        weights = [(i, wt) for i, wt in weights if wt > 1e-6]
-        if not weights:
-            return None
-        if len(weights) == 1:
-            out = warp(weights[0][0], c0, r0, c1, r1)
-            if weights[0][1] < 1.0:
-                out *= np.float32(weights[0][1])
-        else:
-            (i0, w0), (i1, w1) = weights
-            out = cv2.addWeighted(warp(i0, c0, r0, c1, r1), w0, warp(i1, c0, r0, c1, r1), w1, 0.0)
-        return out, surface.z0_mm, (c0, r0, c1, r1)
 
     # Tilted: 1/z is affine in the pixel, z = zg / denom. The level varies smoothly with z, so
     # it is interpolated from a 1-D table over denom, and each level is warped only on the box
@@ -317,11 +336,15 @@ def _composite(scene: Scene, view: _View, samples: np.ndarray, spacing_mm: float
     height, width = view.height, view.width
     total = np.zeros((height, width, 3), np.float32)
     depth_mm = np.full((height, width), np.inf, np.float32) if want_depth else None
-    exact = {id(s): _exact_level(s, view, spacing_mm) for s in scene.surfaces if not s.tilted}
+    reach = float(np.hypot(samples[:, 0], samples[:, 1]).max()) if len(samples) else 0.0
+    plans = [None if s.tilted else _fronto_plan(s, view, spacing_mm, reach) for s in scene.surfaces]
     for u in samples:
         transmit = np.ones((height, width), np.float32)
-        for surface in scene.surfaces:
-            got = _surface_rgba(surface, view, u, spacing_mm, want_depth, transmit, exact.get(id(surface)))
+        for surface, plan in zip(scene.surfaces, plans, strict=True):
+            if surface.tilted:
+                got = _tilted_rgba(surface, view, u, spacing_mm, want_depth, transmit)
+            else:
+                got = None if plan is None else plan.render(u, transmit)
             if got is None:
                 continue
             rgba, depth, (c0, r0, c1, r1) = got

@@ -248,88 +248,92 @@ def _fronto_plan(surface: Surface, view: _View, spacing_mm: float, lens_reach_mm
     return _FrontoPlan(level, m0, (k * level.scale / tx_mm, k * level.scale / ty_mm), (c0, r0, c1, r1), border, surface.z0_mm)
 
 
-def _tilted_rgba(
-    surface: Surface,
-    view: _View,
-    u: np.ndarray,
-    spacing_mm: float,
-    want_depth: bool = False,
-    transmit: np.ndarray | None = None,
-):
-    """Premultiplied RGBA of a tilted surface seen through lens point u, on its image box.
+class _TiltedPlan:
+    """A tilted surface for one frame. ``1/z`` is affine in the pixel (``z = zg / denom``); the
+    prefilter level varies smoothly with depth, so the per-pixel level weights are computed once
+    per frame along the chief rays (u = 0) and reused for every lens sample (the ray through u
+    meets the plane within a blur radius of the chief ray's point, where the level is nearly
+    the same). Each level is warped only on the band of pixels where its weight is non-zero."""
 
-    Returns ``(rgba (h, w, 4) float32, depth_mm (h, w) or None, (c0, r0, c1, r1))`` or None when
-    the surface is outside the image or hidden (``transmit``, the light still passing, is ~0 on
-    its box). ``depth_mm`` is computed only if ``want_depth``.
-    """
-    m_base, w_row, zg = _homography(surface, view, u)
-    levels = surface.levels
-    texel = math.sqrt(surface.texel_mm[0] * surface.texel_mm[1])
-    top = len(levels) - 1
+    STEP = 8  # coarse grid (pixels) used to find each level's band
 
-    def level_index(z):
-        # Prefilter width on the surface (mm): pixel footprint (with foreshortening) + lens spacing.
-        pix = PIXEL_FOOTPRINT * view.pitch * z / view.s_mm * np.sqrt(z / zg)
-        lens = LENS_PREFILTER * spacing_mm * np.abs(1.0 - z * view.p_inv_mm)
-        sigma = np.sqrt(pix**2 + lens**2) / texel
-        lf = np.clip(2.0 * np.log2(np.maximum(sigma, LEVEL0_SIGMA) / LEVEL0_SIGMA), 0.0, top)
-        # Blend neighbouring levels (variances v and 2v) so the blended variance is sigma^2:
-        # the weight of the upper level is 2**frac - 1, not frac.
-        base = np.floor(lf)
-        return base + (np.exp2(lf - base) - 1.0)
+    def __init__(self, surface: Surface, view: _View, spacing_mm: float, lens_reach_mm: float):
+        self.surface, self.view = surface, view
+        m_base, w_row, zg = _homography(surface, view, np.zeros(2))
+        levels = surface.levels
+        texel = math.sqrt(surface.texel_mm[0] * surface.texel_mm[1])
+        top = len(levels) - 1
 
-    # The depth range over the texture rectangle bounds the levels needed.
-    lo_z, hi_z = surface.depth_range_mm()
-    lf_range = level_index(np.linspace(lo_z, hi_z, 9))
-    lo, hi = int(math.floor(lf_range.min())), int(math.ceil(lf_range.max()))
-    c0, r0, c1, r1 = _roi(surface, m_base, view, levels[lo : hi + 1])
-    if c1 <= c0 or r1 <= r0:
-        return None
-    if transmit is not None and transmit[r0:r1, c0:c1].max() < 1e-5:
-        return None  # hidden behind opaque surfaces for this lens sample
-    w, h = c1 - c0, r1 - r0
+        def level_index(z):
+            # Prefilter width on the surface (mm): pixel footprint (with foreshortening) + lens spacing.
+            pix = PIXEL_FOOTPRINT * view.pitch * z / view.s_mm * np.sqrt(z / zg)
+            lens = LENS_PREFILTER * spacing_mm * np.abs(1.0 - z * view.p_inv_mm)
+            sigma = np.sqrt(pix**2 + lens**2) / texel
+            lf = np.clip(2.0 * np.log2(np.maximum(sigma, LEVEL0_SIGMA) / LEVEL0_SIGMA), 0.0, top)
+            # Blend neighbouring levels (variances v and 2v) so the blended variance is sigma^2:
+            # the weight of the upper level is 2**frac - 1, not frac.
+            base = np.floor(lf)
+            return base + (np.exp2(lf - base) - 1.0)
 
-    def warp(index, cb, rb, ce, re):
-        # Level `index` seen on the image box [cb, ce) x [rb, re) (absolute pixel coordinates).
-        lev = levels[index]
-        to_level = np.array([[lev.scale, 0, lev.offset], [0, lev.scale, lev.offset], [0, 0, 1.0]])
-        shift = np.array([[1.0, 0, cb], [0, 1.0, rb], [0, 0, 1.0]])
-        return cv2.warpPerspective(
-            lev.image, to_level @ m_base @ shift, (ce - cb, re - rb),
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0,
-        )
+        lo_z, hi_z = surface.depth_range_mm()
+        zs = np.linspace(lo_z, hi_z, 9)
+        lf_range = level_index(zs)
+        lo, hi = int(math.floor(lf_range.min())), int(math.ceil(lf_range.max()))
+        c0, r0, c1, r1 = _roi(surface, m_base, view, levels[lo : hi + 1])
+        reach = lens_reach_mm * view.s_mm / view.pitch * float(np.abs(1.0 / zs - view.p_inv_mm).max())
+        margin = int(math.ceil(reach)) + 1
+        c0, r0 = max(c0 - margin, 0), max(r0 - margin, 0)
+        c1, r1 = min(c1 + margin, view.width), min(r1 + margin, view.height)
+        self.roi = (c0, r0, c1, r1)
+        self.bands: list[tuple[TextureLevel, int, int, int, int, np.ndarray]] = []
+        self.behind = None
+        self.depth_mm = None
+        if c1 <= c0 or r1 <= r0:
+            return
+        h, w = r1 - r0, c1 - c0
+        cols = np.arange(c0, c1, dtype=np.float32)
+        rows = np.arange(r0, r1, dtype=np.float32)
+        denom = (np.float32(w_row[0]) * cols)[None, :] + (np.float32(w_row[1]) * rows + np.float32(w_row[2]))[:, None]
+        corners = [w_row[0] * c + w_row[1] * r + w_row[2] for c in (c0, c1 - 1) for r in (r0, r1 - 1)]
+        dmin, dmax = min(corners), max(corners)
+        if dmin <= 1e-12:
+            # Where the ray runs parallel to or away from the plane it never hits it.
+            self.behind = denom <= 1e-12
+        table_d = np.linspace(max(dmin, 1e-9), max(dmax, 2e-9), 257)
+        lf = np.interp(denom, table_d, level_index(zg / table_d)).astype(np.float32)
+        step = self.STEP
+        coarse = lf[::step, ::step]
+        for index in range(lo, hi + 1):
+            near = np.abs(coarse - index) < 1.0 + 0.1
+            if not near.any():
+                continue
+            rr = np.flatnonzero(near.any(axis=1))
+            cc = np.flatnonzero(near.any(axis=0))
+            rb, re = max(rr[0] * step - step, 0), min(rr[-1] * step + 2 * step, h)
+            cb, ce = max(cc[0] * step - step, 0), min(cc[-1] * step + 2 * step, w)
+            weight = np.clip(1.0 - np.abs(lf[rb:re, cb:ce] - index), 0.0, 1.0)[:, :, None]
+            self.bands.append((levels[index], rb, re, cb, ce, np.ascontiguousarray(weight)))
+        depth = zg / np.where(denom > 1e-12, denom, np.float32(np.nan))
+        self.depth_mm = np.where(np.isfinite(depth), depth, np.inf).astype(np.float32)
 
-    # Tilted: 1/z is affine in the pixel, z = zg / denom. The level varies smoothly with z, so
-    # it is interpolated from a 1-D table over denom, and each level is warped only on the box
-    # where its weight is non-zero (levels form bands across the image).
-    cols = np.arange(c0, c1, dtype=np.float32)
-    rows = np.arange(r0, r1, dtype=np.float32)
-    denom = (np.float32(w_row[0]) * cols)[None, :] + (np.float32(w_row[1]) * rows + np.float32(w_row[2]))[:, None]
-    corners = [w_row[0] * c + w_row[1] * r + w_row[2] for c in (c0, c1 - 1) for r in (r0, r1 - 1)]
-    dmin, dmax = min(corners), max(corners)
-    # Where the ray runs parallel to or away from the plane it never hits it.
-    behind = denom <= 1e-12 if dmin <= 1e-12 else None
-    table_d = np.linspace(max(dmin, 1e-9), max(dmax, 2e-9), 257)
-    lf = np.interp(denom, table_d, level_index(zg / table_d)).astype(np.float32)
-    out = np.zeros((h, w, 4), np.float32)
-    step = 8
-    coarse = lf[::step, ::step]
-    for index in range(lo, hi + 1):
-        near = np.abs(coarse - index) < 1.0 + 0.1
-        if not near.any():
-            continue
-        rr = np.flatnonzero(near.any(axis=1))
-        cc = np.flatnonzero(near.any(axis=0))
-        rb, re = max(rr[0] * step - step, 0), min(rr[-1] * step + 2 * step, h)
-        cb, ce = max(cc[0] * step - step, 0), min(cc[-1] * step + 2 * step, w)
-        weight = np.clip(1.0 - np.abs(lf[rb:re, cb:ce] - index), 0.0, 1.0)
-        out[rb:re, cb:ce] += warp(index, c0 + cb, r0 + rb, c0 + ce, r0 + re) * weight[:, :, None]
-    if behind is not None:
-        out[behind] = 0.0
-    depth = zg / np.where(denom > 1e-12, denom, np.float32(np.nan)) if want_depth else None
-    if want_depth:
-        depth = np.where(np.isfinite(depth), depth, np.inf).astype(np.float32)
-    return out, depth, (c0, r0, c1, r1)
+    def render(self, u: np.ndarray, transmit: np.ndarray):
+        """``(rgba (h, w, 4), depth_mm (h, w) along the chief rays, roi)``, or None if hidden."""
+        c0, r0, c1, r1 = self.roi
+        if not self.bands or transmit[r0:r1, c0:c1].max() < 1e-5:
+            return None
+        m_base = _homography(self.surface, self.view, u)[0]
+        out = np.zeros((r1 - r0, c1 - c0, 4), np.float32)
+        for lev, rb, re, cb, ce, weight in self.bands:
+            to_level = np.array([[lev.scale, 0, lev.offset], [0, lev.scale, lev.offset], [0, 0, 1.0]])
+            shift = np.array([[1.0, 0, c0 + cb], [0, 1.0, r0 + rb], [0, 0, 1.0]])
+            img = cv2.warpPerspective(
+                lev.image, to_level @ m_base @ shift, (ce - cb, re - rb),
+                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=0,
+            )
+            out[rb:re, cb:ce] += img * weight
+        if self.behind is not None:
+            out[self.behind] = 0.0
+        return out, self.depth_mm, self.roi
 
 
 def _composite(scene: Scene, view: _View, samples: np.ndarray, spacing_mm: float, *, want_depth: bool = False):
@@ -337,14 +341,14 @@ def _composite(scene: Scene, view: _View, samples: np.ndarray, spacing_mm: float
     total = np.zeros((height, width, 3), np.float32)
     depth_mm = np.full((height, width), np.inf, np.float32) if want_depth else None
     reach = float(np.hypot(samples[:, 0], samples[:, 1]).max()) if len(samples) else 0.0
-    plans = [None if s.tilted else _fronto_plan(s, view, spacing_mm, reach) for s in scene.surfaces]
+    plans = [
+        _TiltedPlan(s, view, spacing_mm, reach) if s.tilted else _fronto_plan(s, view, spacing_mm, reach)
+        for s in scene.surfaces
+    ]
     for u in samples:
         transmit = np.ones((height, width), np.float32)
         for surface, plan in zip(scene.surfaces, plans, strict=True):
-            if surface.tilted:
-                got = _tilted_rgba(surface, view, u, spacing_mm, want_depth, transmit)
-            else:
-                got = None if plan is None else plan.render(u, transmit)
+            got = None if plan is None else plan.render(u, transmit)
             if got is None:
                 continue
             rgba, depth, (c0, r0, c1, r1) = got

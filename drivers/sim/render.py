@@ -11,8 +11,10 @@ ray from that pixel through lens point ``u`` (``|u| <= A = f/(2N)``) is
 which passes through the pixel's conjugate point on the plane of focus and stays finite at
 infinity focus. It meets the plane ``z = z0 + g.X`` at ``z = (z0 + g.u) / (1 - g.d)``. For a
 fixed ``u`` this is a homography from pixels to the plane, so every (lens sample, surface)
-pair is one ``cv2.warpPerspective`` of the surface's premultiplied RGBA texture, restricted to
-the surface's bounding box in the image. Surfaces are composited front to back (``over``), and
+pair is a warp of the surface's premultiplied RGBA texture restricted to the surface's box in
+the image: for a fronto-parallel plane an affine map that ``u`` only shifts (one
+``cv2.warpAffine`` per sample), for a tilted plane one ``cv2.warpPerspective`` per prefilter
+level on the band of pixels that uses it. Surfaces are composited front to back (``over``), and
 the K lens samples are averaged. This gives defocus blur, partial occlusion at depth edges
 (the halos of naive compositing appear in real photos for the same reason) and focus breathing.
 

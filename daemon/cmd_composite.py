@@ -54,6 +54,8 @@ DEBUG_FILES = (
     "defocus_requested.png",
     "defocus_achieved.png",
 )
+#: Extra --debug-dir files in freeform mode: the markup map D and the requested C* (pixels).
+FREEFORM_DEBUG_FILES = ("markup.png", "defocus_freeform.exr")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -68,9 +70,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--mode",
-        choices=("allfocus", "reduced"),
+        choices=("allfocus", "reduced", "freeform"),
         default="allfocus",
-        help="depth of field to make (default allfocus)",
+        help="depth of field to make (default allfocus); freeform takes --defocus-map or --markup",
     )
     focus = parser.add_mutually_exclusive_group()
     focus.add_argument(
@@ -97,6 +99,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         metavar="K",
         help="reduced mode: depth-flip factor instead (k=1 is about two stops wider)",
+    )
+    freeform_input = parser.add_mutually_exclusive_group()
+    freeform_input.add_argument(
+        "--defocus-map",
+        metavar="FILE",
+        help="freeform mode: requested blur radius C* in pixels, signed (Eq. 1), float32 .exr/.tif "
+        "in the output's geometry",
+    )
+    freeform_input.add_argument(
+        "--markup",
+        metavar="STROKES",
+        help='freeform mode: JSON list of strokes [{"kind": "pilot"|"focus"|"defocus", '
+        '"points": [[x, y], ...], "radius_px": r, "strength": 0..1}] in output pixels',
     )
     parser.add_argument(
         "--halo",
@@ -167,8 +182,9 @@ def _check_outputs(args) -> tuple[Path, str, Path | None, Path | None]:
     if depth is not None and depth.suffix.lower() not in _DEPTH_FORMATS:
         raise UsageError(f"--depth-out {depth}: depth is float32; use .exr or .tif")
     debug = Path(args.debug_dir) if args.debug_dir else None
+    debug_files = DEBUG_FILES + (FREEFORM_DEBUG_FILES if args.mode == "freeform" else ())
     targets = (
-        [out] + ([depth] if depth else []) + ([debug / n for n in DEBUG_FILES] if debug else [])
+        [out] + ([depth] if depth else []) + ([debug / n for n in debug_files] if debug else [])
     )
     if len({t.resolve() for t in targets}) != len(targets):
         raise UsageError("the output, --depth-out and --debug-dir files must be different paths")
@@ -183,6 +199,18 @@ def _check_outputs(args) -> tuple[Path, str, Path | None, Path | None]:
 
 
 def _request(args) -> dict:
+    freeform_input = args.defocus_map or args.markup
+    if args.mode != "freeform" and freeform_input:
+        raise UsageError("--defocus-map/--markup apply to --mode freeform only")
+    if args.mode == "freeform":
+        if any(v is not None for v in (args.focus_dpt, args.focus_m, args.f_number, args.k)):
+            raise UsageError("--focus-dpt/--focus-m/--f-number/--k apply to --mode reduced only")
+        if not freeform_input:
+            raise UsageError("--mode freeform needs --defocus-map FILE or --markup STROKES.json")
+        flag = "--defocus-map" if args.defocus_map else "--markup"
+        if not Path(freeform_input).is_file():
+            raise UsageError(f"{flag} {freeform_input}: no such file")
+        return {"mode": "freeform"}
     if args.mode == "allfocus":
         if any(v is not None for v in (args.focus_dpt, args.focus_m, args.f_number, args.k)):
             raise UsageError("--focus-dpt/--focus-m/--f-number/--k apply to --mode reduced only")
@@ -293,6 +321,9 @@ def run(args: argparse.Namespace) -> int:
         prepared = PreparedStack(
             stack, align=align, calibration=calibration, preset=args.preset, progress=progress
         )
+        edit = None
+        if request["mode"] == "freeform":
+            request, edit = _freeform_request(args, prepared)
         result = prepared.composite(
             **request,
             halo_correction=None if args.halo is None else args.halo == "on",
@@ -312,6 +343,8 @@ def run(args: argparse.Namespace) -> int:
         "settings": _plain(result.settings),
         "timings_s": {k: round(float(v), 4) for k, v in result.timings.items()},
     }
+    if request["mode"] == "freeform":
+        meta["freeform"] = _freeform_meta(args, edit)
     image = encode_for(fmt, result.image, stack.color, value_scale(stack.frames.dtype))
     if fmt == "exr":
         meta["encoding"] = "linear"
@@ -336,6 +369,8 @@ def run(args: argparse.Namespace) -> int:
             args.overwrite,
             meta,
         )
+        if request["mode"] == "freeform":
+            _write_freeform_debug(debug, result, edit, args.overwrite, meta)
     t = result.timings
     total = sum(t.values())
     print(
@@ -346,6 +381,54 @@ def run(args: argparse.Namespace) -> int:
     for note in result.settings.get("notes", []):
         print(f"note: {note}")
     return 0
+
+
+def _freeform_request(args, prepared) -> tuple[dict, object]:
+    """The freeform defocus map in mm from --defocus-map (pixels) or --markup strokes."""
+    from focusd.pipeline import freeform
+
+    if not prepared.physical:
+        prepared._require(
+            "--mode freeform", "focal_length_mm", "f_number", "pixel_pitch_mm", "lens_positions_dpt"
+        )
+    shape = prepared.frames.shape[1:3]
+    request = {"mode": "freeform", "halo_min_confidence": freeform.HALO_MIN_CONFIDENCE}
+    if args.defocus_map:
+        c_px = freeform.read_defocus_map(args.defocus_map, shape=shape)
+        return {**request, "defocus_mm": c_px * prepared.pixel_pitch_mm}, None
+    strokes = freeform.load_strokes(args.markup, shape=shape)
+    edit = freeform.freeform_defocus(prepared, strokes)
+    return {**request, "defocus_mm": edit.defocus_mm}, edit
+
+
+def _freeform_meta(args, edit) -> dict:
+    if edit is None:
+        return {"defocus_map": str(args.defocus_map)}
+    return {
+        "markup": str(args.markup),
+        "pilot_range_dpt": None if edit.pilot_range_dpt is None else list(edit.pilot_range_dpt),
+        "timings_s": {k: round(float(v), 4) for k, v in edit.timings.items()},
+    }
+
+
+def _write_freeform_debug(debug: Path, result, edit, overwrite: bool, meta: dict) -> None:
+    from focusd.pipeline.freeform import markup_to_rgb
+    from focusd.pipeline.io import write_image
+
+    markup = edit.markup if edit is not None else np.zeros(result.requested_defocus.shape)
+    write_image(
+        debug / "markup.png",
+        markup_to_rgb(markup),
+        metadata={**meta, "kind": "debug:markup"},
+        overwrite=overwrite,
+    )
+    c_px = np.ascontiguousarray(np.nan_to_num(result.requested_defocus), dtype=np.float32)
+    write_image(
+        debug / "defocus_freeform.exr",
+        c_px[..., None],
+        metadata={**meta, "kind": "debug:defocus_freeform", "units": "pixels"},
+        overwrite=overwrite,
+    )
 
 
 def _plain(value):

@@ -55,6 +55,7 @@ __all__ = [
     "MAX_POINTS_PER_STROKE",
     "MAX_STROKES",
     "STROKE_KINDS",
+    "HALO_MIN_CONFIDENCE",
     "FreeformEdit",
     "Stroke",
     "StrokeError",
@@ -67,6 +68,7 @@ __all__ = [
     "pilot_defocus_mm",
     "pilot_range",
     "rasterize_strokes",
+    "read_defocus_map",
     "spread_markup",
 ]
 
@@ -76,6 +78,11 @@ MAX_STROKES = 256
 MAX_POINTS_PER_STROKE = 4096
 MAX_POINTS = 65536
 _KEYS = {"kind", "points", "radius_px", "strength"}
+#: ``halo_min_confidence`` for freeform composites. The pipeline's default (0.5) hands pixels
+#: of lower depth confidence the focus of their surroundings, which on a textured but
+#: low-confidence object (small images) silently drops the blur the user asked for; 0.1 keeps
+#: the request there and still frees truly textureless pixels.
+HALO_MIN_CONFIDENCE = 0.1
 
 
 class StrokeError(StackError):
@@ -538,6 +545,7 @@ def composite_freeform(prepared, strokes=(), **kwargs):
     FreeformEdit). ``kwargs`` split: those of :func:`freeform_defocus` go there, the rest
     to ``PreparedStack.composite``. The result's settings record the strokes' summary."""
     own = {"pilot_mask", "pilot_range_dpt", "pilot_image", "max_blur_px", "spread_options"}
+    kwargs.setdefault("halo_min_confidence", HALO_MIN_CONFIDENCE)
     edit = freeform_defocus(prepared, strokes, **{k: v for k, v in kwargs.items() if k in own})
     result = prepared.composite(
         mode="freeform",
@@ -550,6 +558,28 @@ def composite_freeform(prepared, strokes=(), **kwargs):
         "max_blur_px": kwargs.get("max_blur_px"),
     }
     return result, edit
+
+
+def read_defocus_map(path: str | os.PathLike, *, shape: tuple[int, int]) -> np.ndarray:
+    """Read a user defocus map ``C*`` (float32 .exr/.tif, pixels of blur radius, signed as in
+    Eq. 1, first channel) in the output geometry ``shape`` (H, W). Returns float64 (H, W)."""
+    from focusd.pipeline.io import read_image
+
+    img, _ = read_image(path)
+    if img.dtype != np.float32:
+        raise StackError(
+            f"{path}: defocus map is {img.dtype}; write it as float32 (.exr or float .tif) "
+            f"in pixels of blur radius"
+        )
+    if img.shape[:2] != tuple(shape):
+        raise StackError(
+            f"{path}: defocus map is {img.shape[1]}x{img.shape[0]}, the output is "
+            f"{shape[1]}x{shape[0]} (the nearest-focused slice's geometry)"
+        )
+    c = img[..., 0].astype(np.float64)
+    if not np.all(np.isfinite(c)):
+        raise StackError(f"{path}: defocus map has NaN or infinite values")
+    return c
 
 
 _BLUE = np.array([40.0, 110.0, 255.0])

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 
@@ -18,6 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "(repeatable; the value is read as TOML, bare words as strings)")
     parser.add_argument("--socket", metavar="PATH", help="control socket (triggers.socket)")
     parser.add_argument("--output", metavar="DIR", help="job folders go here (outputs.directory)")
+    parser.add_argument("--http", metavar="HOST:PORT",
+                        help="serve the web interface (http.listen); 127.0.0.1:8080 for this "
+                        "machine only, port 0 picks a free one; other addresses need the token")
     parser.add_argument("--check", action="store_true",
                         help="validate the configuration, print it and exit")
 
@@ -35,11 +39,12 @@ def setup_logging(level: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from focusd.daemon.config import as_dict, load_config
 
-    config = load_config(args.config, args.overrides, output_dir=args.output,
+    overrides = list(args.overrides)
+    if getattr(args, "http", None):
+        overrides.append(f"http.listen={json.dumps(args.http)}")
+    config = load_config(args.config, overrides, output_dir=args.output,
                          socket_path=args.socket)
     if args.check:
-        import json
-
         print(json.dumps(as_dict(config), indent=1, default=str))
         return 0
     setup_logging(config.service.log_level)

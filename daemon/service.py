@@ -107,6 +107,8 @@ class Service:
         self.plan = None
         self.worker = ProcessingWorker()
         self.control = None
+        self.http = None  # the web interface (focusd.daemon.http), when [http] listen is set
+        self.on_stack = None  # callable(job_id, stack) after each sweep (the web editor's RAM copy)
         self.button = None
         self._triggers: queue.Queue[Job] = queue.Queue(maxsize=max(1, config.triggers.queue_size))
         # Stacks in RAM (sweeping, awaiting or in processing) are bounded by these slots; the
@@ -148,6 +150,16 @@ class Service:
                                      mode=socket_mode(cfg),
                                      max_request_bytes=cfg.triggers.max_request_bytes)
         self.control.start()
+        if cfg.http.listen:
+            from focusd.daemon.http import HttpServer, ServiceBackend
+
+            backend = ServiceBackend(self)
+            self.on_stack = backend.stacks.put
+            self.http = HttpServer(backend, cfg)
+            url = self.http.start()
+            log.info("http: web interface on %s%s", url,
+                     " (token required: `focusd status` shows the link)"
+                     if self.http.token_required else "")
         if cfg.triggers.button != "none":
             from focusd.daemon.button import ButtonWatcher, open_source
 
@@ -413,6 +425,11 @@ class Service:
                           f"({exc.strerror or exc}); check free space in /dev/shm")
                 log.error("job %s: %s", job.id, job.errors[-1]["message"])
             job.timings["share_s"] = round(time.monotonic() - t1, 4)
+            if self.on_stack is not None and not stack.partial:
+                try:  # the web editor keeps the last stack; never fail the capture for it
+                    self.on_stack(job.id, stack)
+                except Exception:  # noqa: BLE001
+                    log.exception("job %s: on_stack hook failed", job.id)
             # Partial stacks are recorded, not composited (replay them later if wanted).
             job.spec = self.spec if not stack.partial else \
                 dataclasses.replace(self.spec, composite=False)
@@ -612,6 +629,7 @@ class Service:
             "outputs": self.config.outputs.directory,
             "sweep": {"slices": self.plan.slices, "near_dpt": self.plan.near_dpt,
                       "far_dpt": self.plan.far_dpt} if self.plan else None,
+            "http": self.http.info() if self.http is not None else None,
         }
 
     # -- control requests ----------------------------------------------------------------
@@ -675,6 +693,8 @@ class Service:
         log.info("stopping: no new triggers; aborting any running sweep")
         if self.control is not None:
             self.control.stop()
+        if self.http is not None:
+            self.http.stop()
         if self.button is not None:
             self.button.stop()
         deadline = time.monotonic() + self.config.service.shutdown_deadline_s
@@ -696,4 +716,6 @@ class Service:
                     pass
         if self.control is not None:
             self.control.stop()
+        if self.http is not None:
+            self.http.stop()
         self.notifier.close()

@@ -1,0 +1,716 @@
+"""The web interface's HTTP API, served by the daemon itself (aiohttp, in its own thread).
+
+``focusd run --http HOST:PORT`` (or ``[http] listen``) starts :class:`HttpServer`: an asyncio
+event loop in a thread of its own, so requests never block the capture loop or the watchdog.
+Compositing runs in a bounded thread pool (``http.render_threads``); each job being edited keeps
+its stack prepared in RAM (:mod:`focusd.daemon.editor`). Routes (all JSON unless noted)::
+
+    GET  /                                   the page (?token=... stores the token as a cookie)
+    GET  /static/{app.js,style.css}          the page's code
+    POST /api/login                          {"token": "..."} -> cookie
+    GET  /api/status                         the daemon's status
+    POST /api/capture | /api/cancel          trigger a capture (202; 409 busy) | cancel the sweep
+    GET  /api/jobs                           finished and active jobs (editable or not)
+    GET  /api/jobs/{job}                     one job (its job.json when finished)
+    GET  /api/jobs/{job}/files/{name}[?w=N]  a file of the job folder (N: downscaled JPEG)
+    POST /api/jobs/{job}/session             prepare the job for editing -> size, optics
+    GET  /api/jobs/{job}/depth?x=&y=         depth (dpt) under a full-resolution pixel
+    POST /api/jobs/{job}/render              an edit (editor.RenderRequest) -> render summary
+    GET  /api/jobs/{job}/renders/{r}.jpg|png the render's image (?download=1 for a file name)
+    GET  /api/jobs/{job}/renders/{r}/defocus.png | markup.png   |C*| and D in the paper's colours
+    GET  /api/jobs/{job}/maps/depth.png      the depth map (black = near, white = far)
+    GET  /api/events                         server-sent events: status, session, render
+
+Safety: bound to loopback unless configured; on any other address every ``/api`` request needs
+the token (``Authorization: Bearer``, or the ``focusd_token`` cookie the page sets), generated at
+first start with :mod:`secrets` into ``http.token_file`` (mode 0600). POSTs must be JSON and not
+cross-origin; without a token the Host header must name this machine (DNS rebinding). Bodies,
+strokes, pending renders, edit sessions and event streams are bounded; job ids and file names
+are validated (no path traversal). Every error is ``{"ok": false, "error": "..."}``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import ipaddress
+import json
+import logging
+import os
+import re
+import secrets
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlsplit
+
+from focusd.daemon.config import parse_listen
+from focusd.daemon.editor import EditError, EditorPool, RenderRequest, encode_rgb
+from focusd.daemon.outputs import JOB_ID_RE, OutputError
+from focusd.pipeline.errors import FocusdError, StackError
+
+log = logging.getLogger("focusd.http")
+
+WEB_DIR = Path(__file__).resolve().parent / "web"
+STATIC_FILES = {"app.js": "text/javascript", "style.css": "text/css"}
+COOKIE = "focusd_token"
+FILE_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+FILE_TYPES = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png",
+              ".tif": "image/tiff", ".tiff": "image/tiff", ".exr": "image/x-exr",
+              ".json": "application/json"}
+PREVIEWABLE = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
+
+
+class HttpError(FocusdError, OSError):
+    """The web interface could not start (address in use, bad token file)."""
+
+
+class NotEditable(EditError):
+    """The job has no stack to edit (not the last capture, no stack/ in its folder)."""
+
+
+# -- token ------------------------------------------------------------------------------------
+
+def load_or_create_token(path: str | os.PathLike) -> str:
+    """The access token in ``path``; created (random, mode 0600) when missing."""
+    p = Path(path)
+    try:
+        fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        return _read_token(p)
+    except OSError as exc:
+        raise HttpError(f"http.token_file = {str(p)!r}: cannot create it "
+                        f"({exc.strerror or exc}); choose another path") from exc
+    token = secrets.token_urlsafe(24)
+    with os.fdopen(fd, "w") as fh:
+        fh.write(token + "\n")
+        fh.flush()
+        os.fsync(fh.fileno())
+    return token
+
+
+def _read_token(p: Path) -> str:
+    try:
+        if p.stat().st_mode & 0o077:
+            os.chmod(p, 0o600)  # a copied file must not stay readable by others
+        token = p.read_text().strip()
+    except OSError as exc:
+        raise HttpError(f"http.token_file = {str(p)!r}: unreadable ({exc.strerror or exc}); "
+                        "fix its permissions or delete it to make a new token") from exc
+    if len(token) < 16:
+        raise HttpError(f"http.token_file = {str(p)!r}: the token is shorter than 16 "
+                        "characters; delete the file to make a new one")
+    return token
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+# -- the daemon as the web API sees it ---------------------------------------------------------
+
+class RecentStacks:
+    """The last captures' stacks, kept in RAM so they are editable at once (thread-safe)."""
+
+    def __init__(self, max_stacks: int = 1):
+        self.max_stacks = max_stacks
+        self._lock = threading.Lock()
+        self._stacks: OrderedDict[str, Any] = OrderedDict()
+
+    def put(self, job_id: str, stack) -> None:
+        if self.max_stacks <= 0:
+            return
+        with self._lock:
+            self._stacks[job_id] = stack
+            while len(self._stacks) > self.max_stacks:
+                self._stacks.popitem(last=False)
+
+    def get(self, job_id: str):
+        with self._lock:
+            return self._stacks.get(job_id)
+
+    def __contains__(self, job_id: str) -> bool:
+        with self._lock:
+            return job_id in self._stacks
+
+
+class ServiceBackend:
+    """Adapter from the HTTP API to a :class:`~focusd.daemon.service.Service`."""
+
+    def __init__(self, service):
+        self.service = service
+        self.config = service.config
+        self.stacks = RecentStacks(1 if self.config.http.keep_last_stack else 0)
+
+    def status(self) -> dict[str, Any]:
+        doc = self.service.status()
+        http = dict(doc.get("http") or {})
+        http.pop("token", None)  # never over HTTP
+        return {**doc, "http": http}
+
+    def capture(self) -> dict[str, Any]:
+        return self.service.trigger("web").summary()
+
+    def cancel(self) -> dict[str, Any]:
+        return self.service.handle_request({"cmd": "cancel"})
+
+    def list_jobs(self) -> dict[str, Any]:
+        reply = self.service.handle_request({"cmd": "list"})
+        jobs = []
+        for job in reply.get("jobs", []):
+            jobs.append({"job": job["job"], "status": job["status"],
+                         "editable": self.editable(job["job"])})
+        active = [{**a, "editable": self.editable(a["job"])} for a in reply.get("active", [])]
+        return {"jobs": jobs, "active": active}
+
+    def job(self, job_id: str) -> dict[str, Any]:
+        reply = self.service.handle_request({"cmd": "get", "job": job_id})
+        if not reply.get("ok"):
+            raise OutputError(reply.get("error", f"job {job_id}: unknown"))
+        reply = {k: v for k, v in reply.items() if k not in ("final", "path")}
+        reply["editable"] = self.editable(job_id)
+        return reply
+
+    def job_dir(self, job_id: str) -> Path:
+        return self.service.store.job_path(job_id)
+
+    def editable(self, job_id: str) -> bool:
+        return job_id in self.stacks or (self.job_dir(job_id) / "stack" / "stack.json").is_file()
+
+    def load_stack(self, job_id: str):
+        stack = self.stacks.get(job_id)
+        if stack is None:
+            folder = self.job_dir(job_id) / "stack"
+            if not (folder / "stack.json").is_file():
+                raise NotEditable(
+                    f"job {job_id} cannot be edited: its stack is not in RAM (only the last "
+                    "capture is) and its folder has no stack/; set outputs.save_stack = true "
+                    "to keep stacks")
+            from focusd.pipeline.stack import read_stack
+
+            stack = read_stack(folder)
+        p, cam = self.config.processing, stack.camera
+        missing = {k: getattr(p, k) for k in ("focal_length_mm", "f_number", "pixel_pitch_mm")
+                   if getattr(cam, k) is None and getattr(p, k) is not None}
+        return stack.with_optics(**missing) if missing else stack
+
+
+# -- events --------------------------------------------------------------------------------
+
+class EventHub:
+    """Fan-out of progress events to the connected ``/api/events`` streams.
+
+    :meth:`publish` may be called from any thread; each stream has a bounded queue that drops
+    its oldest events when the client reads too slowly.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop, max_clients: int):
+        self.loop = loop
+        self.max_clients = max_clients
+        self._queues: set[asyncio.Queue] = set()
+        self.closed = False
+
+    def publish(self, kind: str, data: dict[str, Any]) -> None:
+        if self.closed:
+            return
+        try:
+            self.loop.call_soon_threadsafe(self._fanout, kind, data)
+        except RuntimeError:  # loop closed during shutdown
+            pass
+
+    def _fanout(self, kind: str, data: Any) -> None:
+        for q in list(self._queues):
+            if q.full():
+                q.get_nowait()
+            q.put_nowait((kind, data))
+
+    def subscribe(self) -> asyncio.Queue:
+        if len(self._queues) >= self.max_clients:
+            raise _Refused(503, f"too many event streams ({self.max_clients}, "
+                                "http.max_event_clients); close another tab")
+        q: asyncio.Queue = asyncio.Queue(maxsize=256)
+        self._queues.add(q)
+        return q
+
+    def unsubscribe(self, q: asyncio.Queue) -> None:
+        self._queues.discard(q)
+
+    def close(self) -> None:
+        self.closed = True
+        self._fanout("close", None)
+
+
+class _Refused(Exception):
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+
+
+# -- the application ---------------------------------------------------------------------------
+
+def create_app(backend, http_config, *, token: str | None, bound_host: str = "127.0.0.1",
+               executor: concurrent.futures.Executor | None = None,
+               session_options: dict[str, Any] | None = None):
+    """The aiohttp application over ``backend`` (a :class:`ServiceBackend` or lookalike).
+
+    ``token`` None serves without authentication (loopback only). Must be called with the
+    event loop that will serve it running or set (the event hub binds to it).
+    """
+    from aiohttp import web
+
+    cfg = http_config
+    loop = asyncio.get_event_loop()
+    hub = EventHub(loop, cfg.max_event_clients)
+    own_executor = executor is None
+    executor = executor or concurrent.futures.ThreadPoolExecutor(
+        max_workers=cfg.render_threads, thread_name_prefix="http-render")
+    pool = EditorPool(backend.load_stack, max_sessions=cfg.max_sessions,
+                      session_options=session_options or {}, progress=hub.publish)
+    pending = {"n": 0}
+    previews: OrderedDict[tuple, bytes] = OrderedDict()
+    allowed_hosts = {"127.0.0.1", "localhost", "::1", bound_host.lower()}
+
+    def fail(status: int, message: str):
+        return web.json_response({"ok": False, "error": message}, status=status)
+
+    async def offload(fn: Callable, *args):
+        """Run blocking work in the pool; refuse when too much is already waiting."""
+        if pending["n"] >= cfg.max_pending_renders:
+            raise _Refused(503, f"{pending['n']} renders are already waiting "
+                                f"(http.max_pending_renders); try again shortly")
+        pending["n"] += 1
+        try:
+            return await loop.run_in_executor(executor, fn, *args)
+        finally:
+            pending["n"] -= 1
+
+    def authorised(request) -> bool:
+        if token is None:
+            return True
+        header = request.headers.get("Authorization", "")
+        given = header[7:].strip() if header.startswith("Bearer ") else \
+            request.cookies.get(COOKIE, "")
+        return bool(given) and secrets.compare_digest(given.encode(), token.encode())
+
+    @web.middleware
+    async def guard(request, handler):
+        try:
+            path = request.path
+            if token is None:
+                host = (request.url.host or "").lower().strip("[]")
+                if host not in allowed_hosts:
+                    return fail(403, f"unexpected Host {host!r}: without a token only this "
+                                     "machine's addresses are served")
+            if request.method not in ("GET", "HEAD"):
+                origin = request.headers.get("Origin")
+                if origin and urlsplit(origin).netloc != request.host:
+                    return fail(403, f"cross-origin request from {origin} refused")
+                if request.content_type != "application/json":
+                    return fail(415, "POST bodies must be JSON (Content-Type: application/json)")
+                if request.content_length is not None and \
+                        request.content_length > cfg.max_body_bytes:
+                    return fail(413, f"request body of {request.content_length} bytes exceeds "
+                                     f"{cfg.max_body_bytes} (http.max_body_bytes)")
+            if path.startswith("/api/") and path != "/api/login" and not authorised(request):
+                return fail(401, "missing or wrong token: open the link `focusd status` shows, "
+                                 "or send Authorization: Bearer <token>")
+            return await handler(request)
+        except web.HTTPException as exc:
+            if exc.status < 400:
+                raise
+            return fail(exc.status, exc.reason if exc.text is None or exc.text.startswith(
+                str(exc.status)) else exc.text)
+        except _Refused as exc:
+            return fail(exc.status, str(exc))
+        except NotEditable as exc:
+            return fail(409, str(exc))
+        except (EditError, StackError) as exc:
+            return fail(400, str(exc))
+        except OutputError as exc:
+            return fail(404 if "no such job" in str(exc) else 400, str(exc))
+        except FocusdError as exc:
+            from focusd.daemon.service import Busy
+
+            if isinstance(exc, Busy):
+                return fail(409, str(exc))
+            log.warning("%s %s: %s", request.method, request.path, exc)
+            return fail(500, f"{type(exc).__name__}: {exc}")
+        except (ConnectionResetError, asyncio.CancelledError):
+            raise
+        except Exception as exc:  # noqa: BLE001 - a bug must not take the server down
+            log.exception("%s %s failed", request.method, request.path)
+            return fail(500, f"internal error ({type(exc).__name__}); see the daemon's log")
+
+    app = web.Application(middlewares=[guard], client_max_size=cfg.max_body_bytes)
+
+    async def body_json(request) -> Any:
+        try:
+            return await request.json()
+        except ValueError as exc:
+            raise EditError(f"the body is not valid JSON ({exc})") from None
+
+    def job_id_of(request) -> str:
+        job = request.match_info["job"]
+        if not JOB_ID_RE.match(job):
+            raise EditError(f"not a job id: {job[:40]!r} (expected YYYYMMDD-HHMMSS-NNNN)")
+        return job
+
+    # -- page ----------------------------------------------------------------------------
+    async def index(request):
+        given = request.query.get("token")
+        if given is not None and token is not None:
+            if not secrets.compare_digest(given.encode(), token.encode()):
+                return fail(401, "wrong token in the link; copy it again from `focusd status`")
+            resp = web.HTTPSeeOther("/")
+            resp.set_cookie(COOKIE, token, httponly=True, samesite="Strict",
+                            max_age=365 * 86400)
+            return resp
+        return web.FileResponse(WEB_DIR / "index.html", headers={"Cache-Control": "no-cache"})
+
+    async def static(request):
+        name = request.match_info["name"]
+        if name not in STATIC_FILES:
+            return fail(404, f"no static file {name[:40]!r}")
+        return web.FileResponse(WEB_DIR / name, headers={"Cache-Control": "no-cache",
+                                                         "Content-Type": STATIC_FILES[name]})
+
+    async def login(request):
+        body = await body_json(request)
+        given = body.get("token") if isinstance(body, dict) else None
+        if token is None:
+            return web.json_response({"ok": True, "token_required": False})
+        if not isinstance(given, str) or not secrets.compare_digest(given.encode(),
+                                                                    token.encode()):
+            return fail(401, "wrong token; `focusd status` shows it")
+        resp = web.json_response({"ok": True, "token_required": True})
+        resp.set_cookie(COOKIE, token, httponly=True, samesite="Strict", max_age=365 * 86400)
+        return resp
+
+    # -- daemon --------------------------------------------------------------------------
+    async def status(request):
+        doc = backend.status()
+        return web.json_response({**doc, "editing": pool.jobs(),
+                                  "token_required": token is not None}, dumps=_dumps)
+
+    async def capture(request):
+        return web.json_response({"ok": True, **backend.capture()}, status=202, dumps=_dumps)
+
+    async def cancel(request):
+        return web.json_response(backend.cancel(), dumps=_dumps)
+
+    async def jobs(request):
+        return web.json_response({"ok": True, **backend.list_jobs()}, dumps=_dumps)
+
+    async def job(request):
+        return web.json_response(backend.job(job_id_of(request)), dumps=_dumps)
+
+    async def job_file(request):
+        job = job_id_of(request)
+        name = request.match_info["name"]
+        ext = os.path.splitext(name)[1].lower()
+        if not FILE_NAME_RE.match(name) or ext not in FILE_TYPES:
+            raise EditError(f"not a servable file name: {name[:40]!r} (images and JSON of the "
+                            "job folder only)")
+        folder = backend.job_dir(job)
+        path = (folder / name).resolve()
+        if path.parent != folder.resolve() or not path.is_file():
+            return fail(404, f"job {job} has no file {name}")
+        width = request.query.get("w")
+        if width is None:
+            return web.FileResponse(path, headers={"Content-Type": FILE_TYPES[ext],
+                                                   "Cache-Control": "max-age=3600"})
+        if ext not in PREVIEWABLE or not width.isdigit() or not 16 <= int(width) <= 4096:
+            raise EditError("w must be a width of 16..4096 pixels, for jpg, png or tif files")
+        key = (job, name, int(width))
+        data = previews.get(key)
+        if data is None:
+            data = await offload(_downscaled_jpeg, path, int(width))
+            previews[key] = data
+            while len(previews) > 64:
+                previews.popitem(last=False)
+        return web.Response(body=data, content_type="image/jpeg",
+                            headers={"Cache-Control": "max-age=3600"})
+
+    # -- editing -------------------------------------------------------------------------
+    async def open_session(request):
+        job = job_id_of(request)
+        if not backend.editable(job) and pool.cached(job) is None:
+            raise NotEditable(f"job {job} cannot be edited: its stack is not in RAM and its "
+                              "folder has no stack/ (outputs.save_stack = true keeps stacks)")
+        session = await offload(pool.get, job)
+        return web.json_response({"ok": True, **session.info()}, dumps=_dumps)
+
+    async def session_of(request):
+        job = job_id_of(request)
+        session = pool.cached(job)
+        if session is None:
+            session = await offload(pool.get, job)
+        return session
+
+    async def depth(request):
+        session = await session_of(request)
+        try:
+            x, y = float(request.query["x"]), float(request.query["y"])
+        except (KeyError, ValueError):
+            raise EditError("give x and y (full-resolution pixels), e.g. ?x=120&y=80") from None
+        value = session.depth_at(x, y)
+        return web.json_response({"ok": True, "x": x, "y": y, "depth": value,
+                                  "units": session.full.units})
+
+    async def render(request):
+        job = job_id_of(request)
+        body = await body_json(request)
+        req = RenderRequest.from_json(body, max_strokes=cfg.max_strokes,
+                                      max_points=cfg.max_points)
+        t0 = time.perf_counter()
+        session = await session_of(request)
+        result = await offload(session.render, req)
+        base = f"/api/jobs/{job}/renders/{result.id}"
+        return web.json_response({
+            "ok": True, **result.summary(), "job": job, "image": f"{base}.jpg",
+            "png": f"{base}.png", "defocus": f"{base}/defocus.png",
+            "markup": f"{base}/markup.png" if result.markup is not None else None,
+            "request_s": round(time.perf_counter() - t0, 4),
+            "full_width": session.width, "full_height": session.height}, dumps=_dumps)
+
+    async def render_image(request):
+        job = job_id_of(request)
+        session = pool.cached(job)
+        result = session.render_by_id(request.match_info["render"]) if session else None
+        if result is None:
+            return fail(404, f"job {job} has no render {request.match_info['render'][:16]!r} "
+                             "in RAM (only the last few are kept)")
+        fmt = request.match_info["fmt"]
+        kind = request.match_info.get("kind")
+        if kind is None:
+            data = await offload(result.encoded, "jpeg" if fmt == "jpg" else "png")
+            ctype = "image/jpeg" if fmt == "jpg" else "image/png"
+            name = f"focusd-{job}-{result.id}-{result.quality}.{fmt}"
+        else:
+            data = await offload(_map_png, result, kind)
+            ctype, name = "image/png", f"focusd-{job}-{result.id}-{kind}.png"
+        headers = {"Cache-Control": "private, max-age=600"}
+        if request.query.get("download"):
+            headers["Content-Disposition"] = f'attachment; filename="{name}"'
+        return web.Response(body=data, content_type=ctype, headers=headers)
+
+    async def depth_map(request):
+        session = await session_of(request)
+        data = await offload(lambda: encode_rgb(session.depth_rgb(), "png"))
+        return web.Response(body=data, content_type="image/png",
+                            headers={"Cache-Control": "private, max-age=600"})
+
+    # -- events --------------------------------------------------------------------------
+    async def events(request):
+        q = hub.subscribe()
+        resp = web.StreamResponse(headers={"Content-Type": "text/event-stream",
+                                           "Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+        try:
+            await resp.prepare(request)
+            await resp.write(_sse("status", _status_doc()))
+            while True:
+                try:
+                    kind, data = await asyncio.wait_for(q.get(), timeout=15.0)
+                except TimeoutError:
+                    await resp.write(b": keep-alive\n\n")
+                    continue
+                if kind == "close":
+                    break
+                await resp.write(_sse(kind, data))
+        except (ConnectionResetError, asyncio.CancelledError):
+            pass
+        finally:
+            hub.unsubscribe(q)
+        return resp
+
+    def _status_doc() -> dict[str, Any]:
+        doc = backend.status()
+        return {k: doc.get(k) for k in ("state", "status_text", "camera", "current", "jobs",
+                                        "recent", "queued", "counts")}
+
+    async def poll_status(app_):
+        last = None
+        while True:
+            try:
+                doc = _status_doc()
+                text = json.dumps(doc, sort_keys=True, default=str)
+                if text != last:
+                    last = text
+                    hub._fanout("status", doc)
+            except Exception:  # noqa: BLE001 - the poller must survive a bad moment
+                log.debug("status poll failed", exc_info=True)
+            await asyncio.sleep(0.25)
+
+    async def start_background(app_):
+        app_["poller"] = asyncio.ensure_future(poll_status(app_))
+
+    async def stop_background(app_):
+        hub.close()
+        app_["poller"].cancel()
+        if own_executor:
+            executor.shutdown(wait=False, cancel_futures=True)
+
+    app.on_startup.append(start_background)
+    app.on_shutdown.append(stop_background)
+    app.router.add_get("/", index)
+    app.router.add_get("/static/{name}", static)
+    app.router.add_post("/api/login", login)
+    app.router.add_get("/api/status", status)
+    app.router.add_post("/api/capture", capture)
+    app.router.add_post("/api/cancel", cancel)
+    app.router.add_get("/api/jobs", jobs)
+    app.router.add_get("/api/events", events)
+    app.router.add_get("/api/jobs/{job}", job)
+    app.router.add_get("/api/jobs/{job}/files/{name}", job_file)
+    app.router.add_post("/api/jobs/{job}/session", open_session)
+    app.router.add_get("/api/jobs/{job}/depth", depth)
+    app.router.add_post("/api/jobs/{job}/render", render)
+    app.router.add_get("/api/jobs/{job}/maps/depth.png", depth_map)
+    app.router.add_get(r"/api/jobs/{job}/renders/{render:r\d+}.{fmt:jpg|png}", render_image)
+    app.router.add_get(r"/api/jobs/{job}/renders/{render:r\d+}/{kind:defocus|markup}.{fmt:png}",
+                       render_image)
+
+    async def not_found(request):
+        return fail(404, f"no such route: {request.method} {request.path[:80]}")
+
+    app.router.add_route("*", "/{tail:.*}", not_found)
+    app["pool"], app["hub"] = pool, hub
+    return app
+
+
+def _dumps(obj: Any) -> str:
+    return json.dumps(obj, default=_json_default)
+
+
+def _json_default(value: Any) -> Any:
+    import numpy as np
+
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
+
+
+def _sse(kind: str, data: Any) -> bytes:
+    return f"event: {kind}\ndata: {_dumps(data)}\n\n".encode()
+
+
+def _downscaled_jpeg(path: Path, width: int) -> bytes:
+    import cv2
+
+    from focusd.daemon.worker import encode_for, value_scale
+    from focusd.pipeline.io import read_image
+
+    pixels, _meta = read_image(path)
+    color = "linear" if pixels.dtype.kind == "f" else "srgb"
+    rgb = encode_for("jpeg", pixels, color, value_scale(pixels.dtype))
+    h, w = rgb.shape[:2]
+    if w > width:
+        rgb = cv2.resize(rgb, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
+    if rgb.ndim == 3 and rgb.shape[2] == 1:
+        rgb = rgb[..., 0]
+    return encode_rgb(rgb[..., :3] if rgb.ndim == 3 else rgb, "jpeg", jpeg_quality=85)
+
+
+def _map_png(result, kind: str) -> bytes:
+    from focusd.pipeline.defocus import defocus_to_rgb
+    from focusd.pipeline.freeform import markup_to_rgb
+
+    if kind == "defocus":
+        return encode_rgb(defocus_to_rgb(result.defocus_px), "png")
+    if result.markup is None:
+        raise EditError(f"render {result.id} has no markup (no focus or defocus strokes)")
+    return encode_rgb(markup_to_rgb(result.markup), "png")
+
+
+# -- the server thread --------------------------------------------------------------------------
+
+class HttpServer:
+    """The web interface in a thread with its own event loop.
+
+    ``HttpServer(backend, config)``; :meth:`start` binds (raising HttpError when it cannot) and
+    returns once serving; :meth:`stop` closes connections and joins the thread.
+    """
+
+    def __init__(self, backend, config, *, listen: str | None = None):
+        self.backend = backend
+        self.config = config
+        self.http = config.http
+        self.host, self.port = parse_listen(listen or self.http.listen)
+        required = self.http.require_token
+        self.token_required = True if required else not is_loopback(self.host)
+        self.token = load_or_create_token(self.http.token_file) if self.token_required else None
+        self.url: str | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._runner = None
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        self._started = threading.Event()
+
+    def start(self, timeout_s: float = 30.0) -> str:
+        self._thread = threading.Thread(target=self._run, name="http", daemon=True)
+        self._thread.start()
+        if not self._started.wait(timeout_s):
+            raise HttpError(f"http: the web interface did not start within {timeout_s:g} s")
+        if self._error is not None:
+            raise HttpError(f"http.listen = {self.http.listen or f'{self.host}:{self.port}'!r}: "
+                            f"cannot serve ({self._error}); choose another port or address"
+                            ) from self._error
+        return self.url
+
+    def _run(self) -> None:
+        from aiohttp import web
+
+        from focusd.daemon.editor import session_options_from
+
+        loop = asyncio.new_event_loop()
+        asyncio.set_event_loop(loop)
+        self._loop = loop
+        try:
+            app = create_app(self.backend, self.http, token=self.token, bound_host=self.host,
+                             session_options=session_options_from(self.config))
+            self._runner = web.AppRunner(app, handle_signals=False, access_log=None)
+            loop.run_until_complete(self._runner.setup())
+            site = web.TCPSite(self._runner, self.host, self.port, shutdown_timeout=2.0)
+            loop.run_until_complete(site.start())
+            host, port = self._runner.addresses[0][:2]
+            self.port = int(port)
+            shown = f"[{host}]" if ":" in str(host) else host
+            self.url = f"http://{shown}:{self.port}/"
+        except BaseException as exc:  # noqa: BLE001 - reported by start()
+            self._error = exc
+            self._started.set()
+            if self._runner is not None:
+                loop.run_until_complete(self._runner.cleanup())
+            loop.close()
+            return
+        self._started.set()
+        try:
+            loop.run_forever()
+        finally:
+            loop.run_until_complete(self._runner.cleanup())
+            loop.close()
+
+    def info(self) -> dict[str, Any]:
+        return {"url": self.url, "token_required": self.token_required,
+                "token_file": self.http.token_file if self.token_required else None,
+                "token": self.token}
+
+    def stop(self) -> None:
+        if self._loop is None or self._thread is None:
+            return
+        try:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+        except RuntimeError:
+            pass  # already closed
+        self._thread.join(timeout=15)
+        self._thread = None

@@ -25,6 +25,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"focusd pid {reply.get('pid')}: {reply.get('status_text')}")
     print(f"  outputs: {reply.get('outputs')}  queue: {reply.get('queued')}/"
           f"{reply.get('queue_size')}  worker pid: {reply.get('worker_pid')}")
+    if (web := reply.get("http")) and web.get("url"):  # the link carries the token when needed
+        print(f"  web: {web['url']}" + (f"?token={web['token']}" if web.get("token") else ""))
     counts = reply.get("counts", {})
     print("  jobs: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     for job in reply.get("recent", []):

@@ -42,7 +42,7 @@ from focusd.pipeline.align import (
     fit_scale_calibration,
     predicted_scales,
 )
-from focusd.pipeline.depth import FOCUS_MEASURES, depth_from_focus
+from focusd.pipeline.depth import FOCUS_MEASURES, default_window, depth_from_focus
 
 SCENES = ("tilted", "layers", "occluder", "textureless")
 
@@ -110,10 +110,10 @@ def save_png(path: Path, depth, result, lo, hi):
 
 def bench_depth(stacks, args):
     print("\n## Depth from focus (aligned by the optics' breathing, measured per slice geometry)")
-    print("scene        measure    win reg      agg    time_s  MPsl/s  peakMiB"
+    print("scene        measure     win reg      agg    time_s  MPsl/s  peakMiB"
           "  rmse_int  off1_int%  rmse_all  off1_all%")
     measures = ("sml", "tenengrad") if args.quick else FOCUS_MEASURES
-    windows = (9,) if args.quick else (5, 9, 15, 25)
+    windows = (None,) if args.quick else (5, 9, 15, 25, None)
     regs = ("none", "fgs") if args.quick else ("none", "fgs", "guided")
     summary: dict = {}
     for name, (frames, depth, aif, positions, optics, transforms) in stacks.items():
@@ -122,38 +122,40 @@ def bench_depth(stacks, args):
         blur = float(np.max(np.abs(optics.blur_radius_px(depth, positions[0]))))
         blur = max(blur, float(np.max(np.abs(optics.blur_radius_px(depth, positions[-1])))))
         configs = [(m, win, reg, "box") for m in measures for win in windows for reg in regs]
-        configs.append(("sml", 9, "bilateral", "box"))
-        configs.append(("sml", 9, "fgs", "guided"))
+        configs.append(("sml", None, "bilateral", "box"))
+        configs.append(("sml", None, "fgs", "guided"))
         for measure, window, reg, agg in configs:
-            interior, textured = evaluation_masks(depth, aif, spacing, blur, window)
+            shown = "auto" if window is None else str(window)
+            interior, textured = evaluation_masks(depth, aif, spacing, blur,
+                                                  window or default_window(h, w))
             result, dt, peak = timed(depth_from_focus, frames, positions, measure=measure,
                                      window=window, regularize=reg, aggregate=agg,
                                      transforms=transforms)
             errs = depth_errors(result, depth, spacing, interior, textured)
             rate = w * h * z / 1e6 / dt
-            summary.setdefault((measure, window, reg, agg), []).append(errs + [rate])
-            print(f"{name:12s} {measure:10s} {window:3d} {reg:8s} {agg:6s} {dt:6.2f} "
+            summary.setdefault((measure, shown, reg, agg), []).append(errs + [rate])
+            print(f"{name:12s} {measure:10s} {shown:>4s} {reg:8s} {agg:6s} {dt:6.2f} "
                   f"{rate:7.1f} {peak:8.0f}  {errs[0]:8.3f}  {errs[1]:9.2f}  {errs[2]:8.3f}"
                   f"  {errs[3]:9.2f}")
-            if args.out and (measure, window, reg, agg) == ("sml", 9, "fgs", "box"):
+            if args.out and (measure, window, reg, agg) == ("sml", None, "fgs", "box"):
                 save_png(Path(args.out) / f"depth-{name}.png", depth, result,
                          float(positions.min()), float(positions.max()))
         # The same on frames warped to the reference first (what interpolation does to it).
-        aligned = np.empty_like(frames)
-        for i in range(z):
-            cv2.warpAffine(frames[i], transforms[i], (w, h), dst=aligned[i],
-                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                           borderMode=cv2.BORDER_REPLICATE)
-        interior, textured = evaluation_masks(depth, aif, spacing, blur, 9)
-        result, dt, peak = timed(depth_from_focus, aligned, positions)
-        errs = depth_errors(result, depth, spacing, interior, textured)
-        print(f"{name:12s} {'sml*warped':10s} {9:3d} {'fgs':8s} {'box':6s} {dt:6.2f} "
-              f"{w * h * z / 1e6 / dt:7.1f} {peak:8.0f}  {errs[0]:8.3f}  {errs[1]:9.2f}  "
-              f"{errs[2]:8.3f}  {errs[3]:9.2f}")
+        interior, textured = evaluation_masks(depth, aif, spacing, blur, default_window(h, w))
+        for interp in ("linear", "cubic"):
+            aligned, _ = align_stack(frames, positions, focal_length_mm=optics.focal_length_mm,
+                                     model="none", interpolation=interp)
+            result, dt, peak = timed(depth_from_focus, aligned, positions)
+            errs = depth_errors(result, depth, spacing, interior, textured)
+            label = f"sml@{interp}"
+            print(f"{name:12s} {label:10s} {'auto':>4s} {'fgs':8s} {'box':6s} {dt:6.2f} "
+                  f"{w * h * z / 1e6 / dt:7.1f} {peak:8.0f}  {errs[0]:8.3f}  {errs[1]:9.2f}  "
+                  f"{errs[2]:8.3f}  {errs[3]:9.2f}")
+            del aligned
     print("\n## Depth summary over scenes (mean): rmse_int off1_int% rmse_all off1_all% MPsl/s")
     for key, rows in sorted(summary.items(), key=lambda kv: np.mean([r[0] for r in kv[1]])):
         m = np.mean(np.array(rows), axis=0)
-        print(f"{key[0]:10s} w{key[1]:<3d} {key[2]:9s} {key[3]:6s} {m[0]:7.3f} {m[1]:7.2f} "
+        print(f"{key[0]:10s} w{key[1]:<4s} {key[2]:9s} {key[3]:6s} {m[0]:7.3f} {m[1]:7.2f} "
               f"{m[2]:7.3f} {m[3]:7.2f} {m[4]:7.1f}")
 
 

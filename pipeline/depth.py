@@ -4,10 +4,11 @@ The method is the contrast-detection step of Jacobs, Baek & Levoy (section 4), m
 sub-slice and robust:
 
 1. A focus measure per slice (:func:`focus_measure`) on luminance, computed slice by slice
-   while keeping only O(pixels) running state: for every pixel the best measure so far, the
-   measures of the slices just before and just after it, the running sum and minimum, and
-   the luminance of the sharpest slice (a free all-in-focus guide). The stack is never copied
-   to floating point.
+   (in each slice's own geometry when alignment ``transforms`` are given, then warped) and
+   smoothed [1, 2, 1] along the sweep, keeping only O(pixels) running state: for every pixel
+   the best measure so far, the measures of the slices just before and just after it, the
+   running sum and minimum, and the luminance of the sharpest slice (a free all-in-focus
+   guide). The stack is never copied to floating point.
 2. Sub-slice interpolation: a Gaussian (parabola in log-measure) through the peak and its two
    neighbours, fitted in dioptres, so unevenly spaced sweeps are handled exactly.
 3. A confidence per pixel from the peak's contrast against the rest of the sweep and its
@@ -16,9 +17,10 @@ sub-slice and robust:
    confident neighbours with an edge-aware filter guided by the all-in-focus luminance,
    normalised by the filtered confidence (``filter(depth * conf) / filter(conf)``).
 
-The defaults (``measure="sml"``, ``window=9``, ``regularize="auto"`` -> fast global smoother)
-were chosen by measurement against the simulator's true depth; see
-``benchmarks/bench_depth_align.py``.
+The defaults (``measure="sml"``, a window growing with the image, ``regularize="auto"`` -> fast
+global smoother) were chosen by measurement against the simulator's true depth (SML, Laplacian
+energy, SML energy, Tenengrad and grey-level variance; box/guided aggregation; none, FGS,
+guided and joint-bilateral fills); see ``benchmarks/bench_depth_align.py``.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ __all__ = [
     "DepthResult",
     "FOCUS_MEASURES",
     "REGULARIZERS",
+    "default_window",
     "depth_from_focus",
     "focus_measure",
     "luminance",
@@ -114,6 +117,11 @@ class DepthResult:
     regularize: str
     noise_floor: float
     extra: dict = field(default_factory=dict)
+
+
+def default_window(height: int, width: int) -> int:
+    """The focus-measure window :func:`depth_from_focus` uses by default, in pixels (odd)."""
+    return max(9, int(round(max(height, width) / 38.0)) | 1)
 
 
 def luminance(frame: np.ndarray) -> np.ndarray:
@@ -353,7 +361,7 @@ def depth_from_focus(
     lens_positions_dpt=None,
     *,
     measure: str = "sml",
-    window: int = 9,
+    window: int | None = None,
     interpolate: str = "gaussian",
     regularize: str = "auto",
     smoothness: float = 300.0,
@@ -371,21 +379,26 @@ def depth_from_focus(
     Parameters
     ----------
     stack : (Z, H, W) or (Z, H, W, C) array, uint8, uint16 or float32, or a ``FocalStack``
-        Aligned slices (see :func:`focusd.pipeline.align.align_stack`), in any order.
+        Slices in any order: aligned (see :func:`focusd.pipeline.align.align_stack`), or
+        unaligned together with ``transforms`` (more accurate).
     lens_positions_dpt : (Z,) array of float, optional
         Focus position of each slice in dioptres, any order and spacing, finite and distinct.
         Without it, depth is returned in slice-index units (``result.units == "slice_index"``).
     measure : str
         Focus measure, one of :data:`FOCUS_MEASURES` (see :func:`focus_measure`).
-    window : int
-        Odd window side in pixels for the focus measure.
+    window : int, optional
+        Odd window side in pixels for the focus measure. Default: about 1/38 of the longer
+        image side, at least 9 (9 at 240 px, 13 at 480, 25 at 960): dense sweeps change the
+        blur by a fraction of a pixel per slice, and a window that grows with the image keeps
+        the measure's statistics steady (benchmark: at 960x640x32 window 25 has a third of
+        the error of window 9).
     interpolate : {"gaussian", "parabolic", "none"}
         Sub-slice peak fit through the peak slice and its two neighbours, in dioptres.
     regularize : str
         One of :data:`REGULARIZERS`: edge-aware filling of low-confidence pixels. ``"auto"``
         uses the measured best (``"fgs"``, fast global smoother).
     smoothness : float
-        Regulariser strength (the FGS / bilateral-solver lambda).
+        Regulariser strength (the fast global smoother's lambda).
     sigma_color : float
         Guide-edge scale of the regulariser, in luminance units ([0, 1]).
     keep_confident : float
@@ -419,6 +432,8 @@ def depth_from_focus(
     frames = _frames_of(stack)
     z = frames.shape[0]
     h, w = frames.shape[1], frames.shape[2]
+    if window is None:
+        window = default_window(h, w)
     if interpolate not in ("gaussian", "parabolic", "none"):
         raise StackError(f"interpolate={interpolate!r} unknown: use 'gaussian', 'parabolic' "
                          "or 'none'")

@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -139,3 +140,27 @@ def test_optics_alignment_is_the_thin_lens_breathing(sim):
     assert _psnr(r.image / 255, truth) > best_slice + 2.0
     with pytest.raises(MissingOpticsError, match="--focal-length-mm"):
         process.PreparedStack(ss.frames, ss.lens_positions_dpt(), align="optics")
+
+
+HCI = (
+    Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "stacks" / "hci-antinous-lf-16"
+)
+
+
+@pytest.mark.skipif(not HCI.is_dir(), reason="shared data stack hci-antinous-lf-16 not present")
+def test_halo_correction_removes_the_halo_on_a_stack_with_true_all_in_focus():
+    # A light-field focal stack with its pinhole centre view: a bright bust against a dark,
+    # textureless wall, the classic halo case. No optics: slice-index units.
+    from focusd.pipeline.stack import read_stack
+
+    stack = read_stack(HCI, glob="slice_*.png")
+    gt, _ = io.read_image(HCI / "allinfocus_gt_center_view.png")
+    gt = gt[..., :3].astype(np.float64) / 255
+    prepared = process.PreparedStack(stack)
+    on = prepared.composite(halo_correction=True)
+    off = prepared.composite(halo_correction=False)
+    assert on.units == "slice_index" and on.blur_per_step.px_per_step > 0.5
+    p_on, p_off = _psnr(on.image / 255, gt), _psnr(off.image / 255, gt)
+    # measured: 44.6 dB with halo correction, 41.0 without
+    assert p_on > p_off + 2.0, (p_on, p_off)
+    assert p_on > 42.0

@@ -159,7 +159,10 @@ def test_halo_correction_removes_the_halo_on_a_stack_with_true_all_in_focus():
     prepared = process.PreparedStack(stack)
     on = prepared.composite(halo_correction=True)
     off = prepared.composite(halo_correction=False)
-    assert on.units == "slice_index" and on.blur_per_step.px_per_step > 0.5
+    assert on.units == "slice_index"
+    # known answer: 0.3733 px/view disparity per slice, views up to 4 steps off centre (a
+    # square aperture of half-width 1.49 px per slice = a disc of 1.72 px by second moment)
+    assert on.blur_per_step.px_per_step == pytest.approx(4 * 0.37333 * (4 / 3) ** 0.5, rel=0.15)
     p_on, p_off = _psnr(on.image / 255, gt), _psnr(off.image / 255, gt)
     # measured: 44.6 dB with halo correction, 41.0 without
     assert p_on > p_off + 2.0, (p_on, p_off)

@@ -38,7 +38,15 @@ from focusd.pipeline import composite as compositing
 from focusd.pipeline import defocus, halo, optics
 from focusd.pipeline.errors import MissingOpticsError, StackError
 
-__all__ = ["PIPELINE_VERSION", "PRESETS", "CompositeResult", "PreparedStack", "composite_stack"]
+__all__ = [
+    "PIPELINE_VERSION",
+    "PRESETS",
+    "CompositeResult",
+    "PreparedStack",
+    "check_working_memory",
+    "composite_stack",
+    "working_memory_bytes",
+]
 
 PIPELINE_VERSION = "focusd-pipeline/1"
 
@@ -130,6 +138,13 @@ def _frames_and_optics(stack, lens_positions_dpt, focal_length_mm, f_number, pix
         raise StackError(f"frames must be (Z, H, W[, C]) with Z >= 1, got shape {frames.shape}")
     if frames.dtype not in (np.uint8, np.uint16, np.float32):
         raise StackError(f"frames dtype {frames.dtype} unsupported: use uint8, uint16 or float32")
+    if frames.dtype == np.float32:
+        for i in range(frames.shape[0]):
+            # one slice at a time: no stack-sized boolean temporary
+            if not np.isfinite(frames[i]).all():
+                raise StackError(
+                    f"frame {i} contains NaN or infinity; re-export it or drop it from the stack"
+                )
     if lens_positions_dpt is not None:
         lens_positions_dpt = np.asarray(lens_positions_dpt, dtype=np.float64).reshape(-1)
         if lens_positions_dpt.size != frames.shape[0]:
@@ -150,6 +165,55 @@ def _frames_and_optics(stack, lens_positions_dpt, focal_length_mm, f_number, pix
     if color is None:
         color = "linear" if frames.dtype == np.float32 else "srgb"
     return frames, lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm, color
+
+
+#: Bytes per output pixel the pipeline allocates besides the stack (depth scan and
+#: regularisation ~20 float32 maps, ~8 float64 sensor/defocus/halo maps, the bracketing plan),
+#: plus 16 bytes per channel (two float32 gathers and the float32 image), rounded up.
+WORKING_BYTES_PER_PIXEL = 256
+WORKING_BYTES_PER_CHANNEL = 16
+
+
+def working_memory_bytes(shape, dtype, *, aligned_copy: bool = True, depth_scale: float = 1.0) -> int:
+    """Memory the pipeline allocates for a stack of ``shape`` (Z, H, W[, C]) and ``dtype``,
+    beyond the stack itself: the aligned copy (when ``aligned_copy``), the downscaled copy for
+    depth (``depth_scale < 1``) and the per-pixel maps. An estimate that errs high."""
+    z, h, w = (int(v) for v in shape[:3])
+    c = int(shape[3]) if len(shape) > 3 else 1
+    stack_bytes = z * h * w * c * np.dtype(dtype).itemsize
+    total = h * w * (WORKING_BYTES_PER_PIXEL + WORKING_BYTES_PER_CHANNEL * c)
+    if aligned_copy and z > 1:
+        total += stack_bytes
+    if depth_scale < 1.0:
+        total += int(stack_bytes * depth_scale * depth_scale)
+    return int(total)
+
+
+def check_working_memory(
+    shape, dtype, *, memory_limit_bytes: int | None = None, aligned_copy: bool = True,
+    depth_scale: float = 1.0,
+) -> int:
+    """Raise StackError before any work when :func:`working_memory_bytes` exceeds
+    ``memory_limit_bytes`` (default: 80 % of the memory the system has available now).
+    Returns the estimate in bytes."""
+    from focusd.pipeline.stack import available_memory_bytes
+
+    need = working_memory_bytes(shape, dtype, aligned_copy=aligned_copy, depth_scale=depth_scale)
+    if memory_limit_bytes is None:
+        avail = available_memory_bytes()
+        if avail is None:
+            return need
+        limit, what = int(avail * 0.8), "80% of the available memory"
+    else:
+        limit, what = int(memory_limit_bytes), "the memory limit (memory_limit_bytes)"
+    if need > limit:
+        dims = "x".join(str(int(v)) for v in shape)
+        raise StackError(
+            f"processing a {dims} {np.dtype(dtype).name} stack needs about {need / 2**30:.2f} GiB "
+            f"of working memory but {what} is {limit / 2**30:.2f} GiB; use fewer slices, "
+            "smaller frames, or align='none' (saves one stack-sized copy)"
+        )
+    return need
 
 
 def _resize_map(m: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -178,6 +242,9 @@ class PreparedStack:
         Extra keyword arguments for ``depth_from_focus``.
     progress : callable(stage: str, fraction: float), optional
         Called as stages start and finish (for a progress display).
+    memory_limit_bytes : int, optional
+        Working-memory budget checked before any work (default: 80 % of available memory);
+        see :func:`check_working_memory`.
     """
 
     def __init__(
@@ -193,11 +260,19 @@ class PreparedStack:
         preset: str = "balanced",
         depth_options: dict | None = None,
         progress=None,
+        memory_limit_bytes: int | None = None,
     ):
         if preset not in PRESETS:
             raise StackError(f"preset must be one of {', '.join(PRESETS)}; got {preset!r}")
         frames, positions, f_mm, n, pitch, color = _frames_and_optics(
             stack, lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm
+        )
+        check_working_memory(
+            frames.shape,
+            frames.dtype,
+            memory_limit_bytes=memory_limit_bytes,
+            aligned_copy=align != "none",
+            depth_scale=float(PRESETS[preset]["depth_scale"]),
         )
         self.preset = preset
         self._preset = PRESETS[preset]
@@ -207,12 +282,19 @@ class PreparedStack:
         self.f_number = None if n is None else float(n)
         self.pixel_pitch_mm = None if pitch is None else float(pitch)
         self.timings: dict[str, float] = {}
+        self.notes: list[str] = []
         self._progress = progress or (lambda stage, fraction: None)
         z = frames.shape[0]
 
         self._report("align", 0.0)
         t0 = time.perf_counter()
         self.alignment = None
+        if min(frames.shape[1:3]) < MIN_REGISTRATION_SIZE and align != "none" and z > 1:
+            # breathing is sub-pixel on so few pixels, and registration needs more
+            self.notes.append(
+                f"alignment skipped: {frames.shape[2]}x{frames.shape[1]} frames are too small"
+            )
+            align = "none"
         if align == "none" or z == 1:
             self.frames = frames
             ref = int(np.argmax(positions)) if positions is not None else 0
@@ -245,7 +327,6 @@ class PreparedStack:
         )
         self.units = "dpt" if self.physical else "slice_index"
         self.blur_per_step: halo.BlurPerStep | None = None
-        self.notes: list[str] = []
         self._object_rank = None  # cached fractional slice rank of every pixel's depth
         if self.physical:
             f = self.focal_length_mm
@@ -286,9 +367,24 @@ class PreparedStack:
             model = "auto"
         else:
             model = align
+        h, w = frames.shape[1:3]
         aligned, result = aligning.align_stack(
             frames, self.lens_positions_dpt, model=model, **kwargs
         )
+        if model != "none" and not _plausible(result, w, h):
+            # registration diverged (a nearly featureless stack): fall back to the optics
+            self.notes.append(
+                f"alignment: registration gave an implausible {result.model} fit "
+                f"(scales {np.min(result.scales):.3g}..{np.max(result.scales):.3g}); "
+                "used optics breathing only"
+            )
+            kwargs.pop("calibration", None)
+            aligned, result = aligning.align_stack(
+                frames, self.lens_positions_dpt, model="none", **kwargs
+            )
+        if aligned.dtype == np.float32:
+            # cubic resampling overshoots; linear light must stay in the frames' own range
+            np.clip(aligned, float(frames.min()), float(frames.max()), out=aligned)
         return aligned, result
 
     def _depth(self, options: dict):
@@ -481,10 +577,11 @@ class PreparedStack:
         if mode == "allfocus":
             c_star = np.zeros_like(depth)
             return s_hat.copy(), c_star
+        a = optics.aperture_radius_mm(f, n)
         if mode == "freeform":
             c_star = self._check_defocus_map(defocus_mm, depth.shape)
-            s0 = defocus.preliminary_sensor_map(depth, c_star, focal_length_mm=f, f_number=n)
-            return s0, c_star / pitch
+            # Eq. 3, S0 = S_hat (1 - C*/A), without raising where C* is beyond reach
+            return self._reachable(s_hat * (1.0 - c_star / a)), c_star / pitch
         focus = self._focus(focus_dpt)
         if (f_number_virtual is None) == (k is None):
             raise StackError(
@@ -494,11 +591,30 @@ class PreparedStack:
             c_star = defocus.reduced_defocus(
                 depth, focus_dpt=focus, f_number_virtual=f_number_virtual, focal_length_mm=f
             )
-            s0 = defocus.preliminary_sensor_map(depth, c_star, focal_length_mm=f, f_number=n)
+            s0 = s_hat * (1.0 - c_star / a)  # Eq. 3
         else:
-            s0 = defocus.flip_sensor_map(depth, focus_dpt=focus, k=k, focal_length_mm=f)
-            c_star = defocus.achieved_defocus_mm(depth, s0, focal_length_mm=f, f_number=n)
-        return s0, c_star / pitch
+            k = float(k)
+            if not math.isfinite(k):
+                raise StackError(f"k must be finite, got {k!r}")
+            s_focus = optics.sensor_distance_mm(focus, f)
+            s0 = s_focus + k * (s_focus - s_hat)  # section 5.1 flip form
+            c_star = a * (1.0 - s0 / s_hat)
+        return self._reachable(s0), c_star / pitch
+
+    def _reachable(self, s0: np.ndarray) -> np.ndarray:
+        """Sensor distances below the farthest slice's are composited from that slice anyway;
+        clamp them there, so a blur request beyond the stack's reach (large k, N* far below
+        N, which Eq. 3 and the flip form turn into S0 <= 0) still gives the most blur the
+        stack has instead of an error. The halo envelope of the clamped map is the same (or
+        closer to the request), since the clamp is a constant and so Lipschitz."""
+        floor = float(self.slice_sensor_mm.min())
+        below = s0 < floor
+        if below.any():
+            note = "requested blur beyond the stack's reach: those pixels use the farthest slice"
+            if np.any(s0 <= 0) and note not in self.notes:
+                self.notes.append(note)
+            s0 = np.maximum(s0, floor)
+        return s0
 
     def _preliminary_index(self, mode, focus_dpt, f_number_virtual, k, defocus_mm):
         obj = self.depth.sorted_index.astype(np.float64)
@@ -593,6 +709,24 @@ class PreparedStack:
             return float("nan")
 
 
+#: Registration needs at least this many pixels on the short side (its pyramid and margins).
+MIN_REGISTRATION_SIZE = 16
+
+
+def _plausible(result, w: int, h: int) -> bool:
+    """Whether an alignment is physically possible: finite transforms, breathing scales
+    within a factor 1.5, shifts under a quarter of the frame."""
+    t = np.asarray(result.transforms, np.float64)
+    scales = np.asarray(result.scales, np.float64)
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(scales))):
+        return False
+    if np.any(scales < 1 / 1.5) or np.any(scales > 1.5):
+        return False
+    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0, 1.0])
+    moved = t @ centre - centre[:2]
+    return bool(np.all(np.abs(moved) <= 0.25 * max(w, h)))
+
+
 def _envelope(u0: np.ndarray, slope: float, order: str, metric: str) -> np.ndarray:
     if metric in ("chessboard", "octagonal"):
         # float32 relative to the minimum (small magnitudes keep the digits; 4x faster than
@@ -641,6 +775,7 @@ def composite_stack(
     out_dtype: str = "float32",
     depth_options: dict | None = None,
     progress=None,
+    memory_limit_bytes: int | None = None,
 ) -> CompositeResult:
     """Align, measure depth and composite in one call; see :class:`PreparedStack` and
     :meth:`PreparedStack.composite` for the parameters. ``halo=None`` follows the preset."""
@@ -655,6 +790,7 @@ def composite_stack(
         preset=preset,
         depth_options=depth_options,
         progress=progress,
+        memory_limit_bytes=memory_limit_bytes,
     )
     return prepared.composite(
         mode=mode,

@@ -281,6 +281,62 @@ def quality(scene: str, opt: SimOptics, z: int, cache: Path, rows: list, *, use_
     return ss
 
 
+HCI = (
+    Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "stacks" / "hci-antinous-lf-16"
+)
+
+
+def real_hci(rows: list, *, use_enfuse: bool) -> None:
+    """The HCI antinous light-field stack (no optics; true centre view and disparity)."""
+    if not HCI.is_dir():
+        print(f"note: {HCI} not present; real-stack rows skipped")
+        return
+    from focusd.pipeline.stack import read_stack
+
+    stack = read_stack(HCI, glob="slice_*.png")
+    gt = io.read_image(HCI / "allinfocus_gt_center_view.png")[0][..., :3].astype(np.float32) / 255
+    disp = io.read_image(HCI / "gt_disparity.pfm")[0][..., 0]
+    # band: within twice the blur radius of a disparity edge; that radius is the aperture
+    # half-width (4 views) times the disparity jump, as a disc of equal second moment
+    kernel = np.ones((3, 3), np.uint8)
+    jump = cv2.dilate(disp, kernel) - cv2.erode(disp, kernel)
+    edge = jump > 0.3
+    dist, labels = cv2.distanceTransformWithLabels(
+        (~edge).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
+    ys, xs = np.nonzero(edge)
+    lut = np.zeros(labels.max() + 1, np.float32)
+    lut[labels[ys, xs]] = 2 * 4 * 1.155 * jump[ys, xs]
+    band = dist <= np.maximum(lut[labels], 1.0)
+    radius = int(np.ceil(lut.max()))
+    near = disp >= cv2.dilate(disp, np.ones((2 * radius + 1,) * 2, np.uint8)) - 0.3
+    prepared = process.PreparedStack(stack)
+
+    def add(method, img):
+        rows.append(
+            {
+                "scene": "hci-antinous",
+                "method": method,
+                "psnr": psnr(img, gt),
+                "psnr_edge": psnr(img, gt, band),
+                "bleed": bleeding(img, gt, near, band, radius),
+                "viol": "",
+            }
+        )
+
+    for on in (False, True):
+        r = prepared.composite(mode="allfocus", halo_correction=on)
+        add(f"focusd {'halo' if on else 'no-halo'} (index units)", r.image / 255)
+    add("argmax Laplacian", argmax_laplacian(stack.frames) / 255)
+    add("best single slice", max((f / 255 for f in stack.frames), key=lambda f: psnr(f, gt)))
+    if use_enfuse and (e := enfuse(stack.frames)) is not None:
+        add("enfuse hard-mask", e / 255)
+    print(
+        f"note: hci-antinous blur growth measured {r.blur_per_step.px_per_step:.2f} px/slice "
+        "(synthetic aperture: 1.72)"
+    )
+
+
 def speed(
     frames, positions, opt: SimOptics, label: str, rows: list, *, repeats: int = 5, align="auto"
 ):
@@ -372,14 +428,17 @@ def main() -> None:
             )
             continue
         last = quality(scene, opt, args.slices, cache, qrows, use_enfuse=not args.no_enfuse)
+    if not args.speed_only:
+        real_hci(qrows, use_enfuse=not args.no_enfuse)
     print(
-        f"\nQuality: {opt.model} f/{opt.f_number:g}, {w}x{h}x{args.slices}, PSNR dB vs the simulator "
+        f"\nQuality: {opt.model} f/{opt.f_number:g}, {w}x{h}x{args.slices}, PSNR dB vs the simulator"
+        " (hci-antinous: vs its pinhole centre view) "
         "(edge = band of 2x blur radius around depth edges; bleed = fraction of foreground colour)"
     )
-    print(f"{'scene':<10} {'method':<32} {'PSNR':>6} {'edge':>6} {'bleed':>6} {'halo viol.':>10}")
+    print(f"{'scene':<13} {'method':<32} {'PSNR':>6} {'edge':>6} {'bleed':>6} {'halo viol.':>10}")
     for r in qrows:
         print(
-            f"{r['scene']:<10} {r['method']:<32} {r['psnr']:6.2f} {r['psnr_edge']:6.2f} {r['bleed']:6.3f} "
+            f"{r['scene']:<13} {r['method']:<32} {r['psnr']:6.2f} {r['psnr_edge']:6.2f} {r['bleed']:6.3f} "
             f"{r['viol']!s:>10}"
         )
 

@@ -114,6 +114,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '"points": [[x, y], ...], "radius_px": r, "strength": 0..1}] in output pixels',
     )
     parser.add_argument(
+        "--beyond",
+        choices=("clamp", "synthetic"),
+        default="clamp",
+        help="where the request needs more blur than any slice holds: clamp to the most "
+        "defocused slice (default) or add depth-aware synthetic disc blur (section 6)",
+    )
+    parser.add_argument(
         "--halo",
         choices=("on", "off"),
         help="halo correction (default: on, off for --preset preview)",
@@ -345,6 +352,8 @@ def run(args: argparse.Namespace) -> int:
     }
     if request["mode"] == "freeform":
         meta["freeform"] = _freeform_meta(args, edit)
+    if request["mode"] != "allfocus":
+        meta["beyond"] = _beyond(args, result, prepared)
     image = encode_for(fmt, result.image, stack.color, value_scale(stack.frames.dtype))
     if fmt == "exr":
         meta["encoding"] = "linear"
@@ -378,9 +387,28 @@ def run(args: argparse.Namespace) -> int:
         f"halo {'on' if result.settings['halo'] else 'off'}, reference slice {result.reference_index}, "
         f"{total:.2f} s"
     )
-    for note in result.settings.get("notes", []):
+    for note in result.settings.get("notes", []) + meta.get("beyond", {}).get("notes", []):
         print(f"note: {note}")
     return 0
+
+
+def _beyond(args, result, prepared) -> dict:
+    """--beyond: report the pixels the stack cannot blur enough; with 'synthetic', blur them
+    (replaces result.image) and record what was done."""
+    from focusd.pipeline import synthetic
+
+    if args.beyond == "clamp":
+        return {
+            "mode": "clamp",
+            "pixels_beyond_stack": synthetic.beyond_stack_pixels(result, prepared),
+        }
+    blurred = synthetic.extend_blur(result, prepared)
+    result.image = blurred.image
+    return {
+        "mode": "synthetic",
+        "pixels_beyond_stack": blurred.pixels_blurred,
+        **blurred.metadata(),
+    }
 
 
 def _freeform_request(args, prepared) -> tuple[dict, object]:

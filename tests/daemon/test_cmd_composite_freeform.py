@@ -118,3 +118,21 @@ def test_freeform_usage_errors(sim, recorded, tmp_path, capsys):
     assert main([*base, "--mode", "freeform", "--defocus-map", str(small)]) == 1
     assert "the output is 144x96" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_beyond_synthetic_reports_and_blurs(sim, recorded, tmp_path):
+    # focused near the near end at f/0.5: the background needs far more blur than any slice has
+    base = ["composite", str(recorded), "--mode", "reduced", "--focus-dpt", "2.3"]
+    clamp, synth = tmp_path / "clamp.png", tmp_path / "synth.png"
+    assert main([*base, "--f-number", "0.5", "-o", str(clamp)]) == 0
+    assert main([*base, "--f-number", "0.5", "-o", str(synth), "--beyond", "synthetic"]) == 0
+    c_img, c_meta = io.read_image(clamp)
+    s_img, s_meta = io.read_image(synth)
+    assert c_meta["beyond"]["mode"] == "clamp" and s_meta["beyond"]["mode"] == "synthetic"
+    far = sim.depth_dpt < 0.5  # the background at 3.5 m
+    beyond = c_meta["beyond"]["pixels_beyond_stack"]
+    assert beyond == s_meta["beyond"]["pixels_blurred"] and beyond > 0.8 * far.sum()
+    assert s_meta["beyond"]["synthetic_blur"] is True
+    g = [cv2.cvtColor(i.astype(np.float32), cv2.COLOR_RGB2GRAY) for i in (c_img, s_img)]
+    detail = [float(np.abs(cv2.Laplacian(x, -1))[_inner(far)].mean()) for x in g]
+    assert detail[1] < 0.7 * detail[0], detail

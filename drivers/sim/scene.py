@@ -359,11 +359,21 @@ def _scene_highlights(seed: int) -> list[Surface]:
     return [*lights, obj, back]
 
 
+def _scene_macro(seed: int) -> list[Surface]:
+    # For close-focusing cameras (picam3: 10 cm): a small flower-like disc at 12 cm over a
+    # textured card at 30 cm; at f/1.8 the background blur spans tens of pixels.
+    back = _background(tx.photo("coffee", tint=(0.9, 0.8, 0.7), seed=seed), 300.0, 600.0)
+    face = tx.photo("astronaut", seed=seed + 1)
+    subject = _card("subject", face, tx.ellipse_mask(face.shape[:2]), 120.0, (-15.0, 5.0), 70.0)
+    return [subject, back]
+
+
 _BUILDERS = {
     "occluder": (_scene_occluder, "horse-shaped textured occluder at 0.45 m over a textured wall at 2 m (the halo case)"),
     "tilted": (_scene_tilted, "textured plane tilted left-to-right from 0.5 m to 1.5 m (a depth ramp)"),
     "layers": (_scene_layers, "three textured cut-outs at 0.6, 1.0 and 1.6 m over a background at 3.5 m"),
     "textureless": (_scene_textureless, "flat textureless wall at 1.2 m between textured cut-outs at 0.8 m and a brick wall at 2.5 m"),
+    "macro": (_scene_macro, "close-up: a textured disc at 12 cm over a card at 30 cm (needs a lens that focuses to 10 cm, e.g. picam3)"),
     "highlights": (_scene_highlights, "emissive point lights (radiance 5-50, they saturate) at 0.7 and 1.5 m, a cut-out at 0.9 m, background at 3 m"),
 }
 

@@ -174,7 +174,9 @@ WORKING_BYTES_PER_PIXEL = 256
 WORKING_BYTES_PER_CHANNEL = 16
 
 
-def working_memory_bytes(shape, dtype, *, aligned_copy: bool = True, depth_scale: float = 1.0) -> int:
+def working_memory_bytes(
+    shape, dtype, *, aligned_copy: bool = True, depth_scale: float = 1.0
+) -> int:
     """Memory the pipeline allocates for a stack of ``shape`` (Z, H, W[, C]) and ``dtype``,
     beyond the stack itself: the aligned copy (when ``aligned_copy``), the downscaled copy for
     depth (``depth_scale < 1``) and the per-pixel maps. An estimate that errs high."""
@@ -190,7 +192,11 @@ def working_memory_bytes(shape, dtype, *, aligned_copy: bool = True, depth_scale
 
 
 def check_working_memory(
-    shape, dtype, *, memory_limit_bytes: int | None = None, aligned_copy: bool = True,
+    shape,
+    dtype,
+    *,
+    memory_limit_bytes: int | None = None,
+    aligned_copy: bool = True,
     depth_scale: float = 1.0,
 ) -> int:
     """Raise StackError before any work when :func:`working_memory_bytes` exceeds
@@ -452,7 +458,7 @@ class PreparedStack:
         halo_order: str = "foreground",
         halo_factor: float = 2.0,
         halo_metric: str | None = None,
-        halo_min_confidence: float = 0.5,
+        halo_min_confidence: float = 0.0,
         interpolation: str = "interpolate",
         out_dtype: str = "float32",
     ) -> CompositeResult:
@@ -471,10 +477,12 @@ class PreparedStack:
             assumed halo (paper: 2).
         halo_min_confidence : float
             Only pixels whose depth confidence reaches this value constrain their
-            neighbours; the others take the constraint from around them (their focus is
-            free to move, since a textureless pixel looks alike in every slice). This keeps
-            a spurious near depth in a textureless region from refocusing a whole disc
-            around it. 0 trusts every pixel (plain Algorithm 1 on the depth map).
+            neighbours; the others are set to the weakest level before the envelope (their
+            focus is free to move). Default 0: Algorithm 1 on the depth map as given, which
+            measured best or near best on every test stack (simulated scenes: -0.2..+0.8 dB
+            against no correction; HCI antinous: +2.9 dB). 0.3 gains another 0.8 dB on
+            HCI's textureless wall but costs up to 0.7 dB where textureless parts of a near
+            object get pushed to far focus.
         interpolation : "interpolate" | "nearest"
             Blend bracketing slices (section 3.3) or take the nearest slice only.
         out_dtype : "float32" | "input"
@@ -767,7 +775,7 @@ def composite_stack(
     halo_order: str = "foreground",
     halo_factor: float = 2.0,
     halo_metric: str | None = None,
-    halo_min_confidence: float = 0.5,
+    halo_min_confidence: float = 0.0,
     align: str = "auto",
     calibration=None,
     preset: str = "balanced",

@@ -56,8 +56,9 @@ def test_allfocus_beats_every_slice_and_is_halo_free(sim, prepared):
         r = prepared.composite(mode="allfocus", halo_correction=halo_on)
         assert r.image.shape == (H, W, 3) and r.image.dtype == np.float32
         p = _psnr(r.image / 255, truth)
-        # measured: best slice 26.7, no-halo 29.0, halo 27.6 dB (depth from focus already
-        # avoids most halos; halo correction then trades some edge sharpness for safety)
+        # measured (depends on the depth estimate): best slice 28.1, no-halo 34.2, halo 32.4 dB
+        # (depth from focus already avoids most halos here; the correction then trades some
+        # edge sharpness for safety at this very wide f/1.4)
         assert p > best_slice + (2.0 if not halo_on else 0.5), (halo_on, p, best_slice)
         assert r.depth is prepared.depth  # cached, not recomputed
     a = optics.aperture_radius_mm(28.0, F_NUMBER)
@@ -164,6 +165,6 @@ def test_halo_correction_removes_the_halo_on_a_stack_with_true_all_in_focus():
     # square aperture of half-width 1.49 px per slice = a disc of 1.72 px by second moment)
     assert on.blur_per_step.px_per_step == pytest.approx(4 * 0.37333 * (4 / 3) ** 0.5, rel=0.15)
     p_on, p_off = _psnr(on.image / 255, gt), _psnr(off.image / 255, gt)
-    # measured: 44.6 dB with halo correction, 41.0 without
+    # measured: 43.9 dB with halo correction (44.7 with halo_min_confidence=0.3), 41.0 without
     assert p_on > p_off + 2.0, (p_on, p_off)
     assert p_on > 42.0

@@ -251,6 +251,9 @@ class PreparedStack:
     memory_limit_bytes : int, optional
         Working-memory budget checked before any work (default: 80 % of available memory);
         see :func:`check_working_memory`.
+    preset_overrides : dict, optional
+        Replace some of the preset's settings (keys of :data:`PRESETS` entries), e.g.
+        ``{"depth_scale": 0.5}``; used by ``focusd bench`` to measure each knob.
     """
 
     def __init__(
@@ -267,9 +270,16 @@ class PreparedStack:
         depth_options: dict | None = None,
         progress=None,
         memory_limit_bytes: int | None = None,
+        preset_overrides: dict | None = None,
     ):
         if preset not in PRESETS:
             raise StackError(f"preset must be one of {', '.join(PRESETS)}; got {preset!r}")
+        unknown = set(preset_overrides or {}) - set(PRESETS[preset])
+        if unknown:
+            raise StackError(
+                f"preset_overrides has unknown keys {sorted(unknown)}; use {sorted(PRESETS[preset])}"
+            )
+        settings = {**PRESETS[preset], **(preset_overrides or {})}
         frames, positions, f_mm, n, pitch, color = _frames_and_optics(
             stack, lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm
         )
@@ -278,10 +288,10 @@ class PreparedStack:
             frames.dtype,
             memory_limit_bytes=memory_limit_bytes,
             aligned_copy=align != "none",
-            depth_scale=float(PRESETS[preset]["depth_scale"]),
+            depth_scale=float(settings["depth_scale"]),
         )
         self.preset = preset
-        self._preset = PRESETS[preset]
+        self._preset = settings
         self.color = color
         self.lens_positions_dpt = positions
         self.focal_length_mm = None if f_mm is None else float(f_mm)

@@ -369,7 +369,7 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
         if given is not None and token is not None:
             if not secrets.compare_digest(given.encode(), token.encode()):
                 return fail(401, "wrong token in the link; copy it again from `focusd status`")
-            resp = web.HTTPSeeOther("/")
+            resp = web.Response(status=303, headers={"Location": "/"})
             resp.set_cookie(COOKIE, token, httponly=True, samesite="Strict",
                             max_age=365 * 86400)
             return resp
@@ -549,12 +549,15 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
                 log.debug("status poll failed", exc_info=True)
             await asyncio.sleep(0.25)
 
+    background: list[asyncio.Future] = []
+
     async def start_background(app_):
-        app_["poller"] = asyncio.ensure_future(poll_status(app_))
+        background.append(asyncio.ensure_future(poll_status(app_)))
 
     async def stop_background(app_):
         hub.close()
-        app_["poller"].cancel()
+        for task in background:
+            task.cancel()
         if own_executor:
             executor.shutdown(wait=False, cancel_futures=True)
 
@@ -582,7 +585,6 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
         return fail(404, f"no such route: {request.method} {request.path[:80]}")
 
     app.router.add_route("*", "/{tail:.*}", not_found)
-    app["pool"], app["hub"] = pool, hub
     return app
 
 
@@ -678,9 +680,10 @@ class HttpServer:
         try:
             app = create_app(self.backend, self.http, token=self.token, bound_host=self.host,
                              session_options=session_options_from(self.config))
-            self._runner = web.AppRunner(app, handle_signals=False, access_log=None)
+            self._runner = web.AppRunner(app, handle_signals=False, access_log=None,
+                                         shutdown_timeout=2.0)
             loop.run_until_complete(self._runner.setup())
-            site = web.TCPSite(self._runner, self.host, self.port, shutdown_timeout=2.0)
+            site = web.TCPSite(self._runner, self.host, self.port)
             loop.run_until_complete(site.start())
             host, port = self._runner.addresses[0][:2]
             self.port = int(port)

@@ -1,0 +1,363 @@
+"""The web API over real HTTP against an in-process daemon (simulated camera, 160x120, 6 slices).
+
+Known answers come from the simulator's "layers" scene: a cup card at 0.6 m (1.67 dpt) in front
+of a cat at 1.0 m, a rocket at 1.6 m and grass at 3.5 m (0.29 dpt).
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import os
+import stat
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("aiohttp", reason="the web interface needs aiohttp (pip install aiohttp)")
+
+from focusd.daemon.config import load_config  # noqa: E402
+from focusd.daemon.http import HttpServer, ServiceBackend  # noqa: E402
+from focusd.daemon.service import Service  # noqa: E402
+
+W, H = 160, 120
+SIM = f'camera.options={{scene="layers", size=[{W}, {H}], optics="dslr", realtime=false}}'
+# The layers scene through the simulated 28 mm f/4.5 camera at this size (measured on the
+# daemon's own renders): the cup card fills the upper left, grass runs along the bottom edge.
+CUP_XY, CUP_DPT = (35, 50), 1000 / 600
+GRASS_XY, GRASS_DPT = (40, 112), 1000 / 3500
+CUP_BOX = (slice(40, 60), slice(20, 50))  # rows, cols inside the cup card
+DEPTH_TOLERANCE_DPT = 0.35  # the slices are 0.5 dpt apart
+
+
+def _config(out: Path, *extra: str):
+    return load_config(None, [SIM, "sweep.slices=6", "sweep.near_dpt=2.5", "sweep.far_dpt=0.0",
+                              'http.listen="127.0.0.1:0"', "http.preview_max_px=96",
+                              "http.max_strokes=8", "http.max_body_bytes=4096", *extra],
+                       output_dir=out, socket_path=out / "c.sock")
+
+
+class Client:
+    """A tiny JSON-over-HTTP client (stdlib only: the real wire, no test shortcuts)."""
+
+    def __init__(self, url: str, *, token: str | None = None):
+        rest = url.split("//", 1)[1].rstrip("/")
+        self.host, port = rest.rsplit(":", 1)
+        self.port = int(port)
+        self.token = token
+
+    def call(self, method: str, path: str, body=None, *, headers=None, raw: bytes | None = None,
+             timeout: float = 60.0):
+        conn = http.client.HTTPConnection(self.host, self.port, timeout=timeout)
+        h = {"Content-Type": "application/json"} if method == "POST" else {}
+        if self.token:
+            h["Authorization"] = f"Bearer {self.token}"
+        h.update(headers or {})
+        data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
+        if method == "POST" and data is None:
+            data = b"{}"
+        conn.request(method, path, body=data, headers=h)
+        resp = conn.getresponse()
+        payload = resp.read()
+        conn.close()
+        ctype = resp.getheader("Content-Type", "")
+        if ctype.startswith("application/json"):
+            return resp.status, json.loads(payload), resp
+        return resp.status, payload, resp
+
+    def ok(self, method: str, path: str, body=None, **kw):
+        status, doc, _ = self.call(method, path, body, **kw)
+        assert status in (200, 202), (status, doc)
+        return doc
+
+    def image(self, path: str) -> np.ndarray:
+        status, data, resp = self.call("GET", path)
+        assert status == 200, (status, data)
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+        assert img is not None, resp.getheader("Content-Type")
+        return img.astype(np.float32)
+
+
+def wait_job(client: Client, job: str, timeout: float = 60.0) -> dict:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        doc = client.ok("GET", f"/api/jobs/{job}")
+        if doc.get("state") == "done":
+            return doc
+        time.sleep(0.1)
+    raise AssertionError(f"job {job} did not finish")
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    out = tmp_path_factory.mktemp("http")
+    service = Service(_config(out))
+    service.start()
+    try:
+        client = Client(service.http.url)
+        job = client.ok("POST", "/api/capture")["job"]
+        assert wait_job(client, job)["status"] == "ok"
+        yield service, client, job
+    finally:
+        service.shutdown()
+
+
+def sharpness(img: np.ndarray, box) -> float:
+    grey = cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_BGR2GRAY).astype(np.float32)
+    return float(cv2.Laplacian(grey, cv2.CV_32F)[box].var())
+
+
+def test_page_status_and_listing(daemon):
+    service, client, job = daemon
+    status, page, _ = client.call("GET", "/")
+    assert status == 200 and b'<script type="module" src="/static/app.js">' in page
+    for name in ("app.js", "style.css"):
+        assert client.call("GET", f"/static/{name}")[0] == 200
+    doc = client.ok("GET", "/api/status")
+    assert doc["ok"] and doc["camera"]["ok"] and doc["token_required"] is False
+    assert "token" not in doc["http"]
+    listing = client.ok("GET", "/api/jobs")
+    assert [j["job"] for j in listing["jobs"]] == [job] and listing["jobs"][0]["editable"]
+    thumb = client.image(f"/api/jobs/{job}/files/allfocus.jpg?w=64")
+    assert thumb.shape[1] == 64
+
+
+def test_tap_to_focus_finds_the_true_depth_and_previews_are_small(daemon):
+    _, client, job = daemon
+    info = client.ok("POST", f"/api/jobs/{job}/session")
+    assert (info["width"], info["height"]) == (W, H)
+    assert max(info["preview_width"], info["preview_height"]) == 96 and info["physical"]
+    for (x, y), truth in ((CUP_XY, CUP_DPT), (GRASS_XY, GRASS_DPT)):
+        depth = client.ok("GET", f"/api/jobs/{job}/depth?x={x}&y={y}")["depth"]
+        assert abs(depth - truth) < DEPTH_TOLERANCE_DPT, (x, y, depth, truth)
+        for quality in ("preview", "final"):
+            r = client.ok("POST", f"/api/jobs/{job}/render",
+                          {"quality": quality, "focus": [x, y], "f_number": 0.45})
+            assert r["mode"] == "reduced" and r["focus_dpt"] == pytest.approx(depth)
+            img = client.image(r["image"])
+            expect = (W, H) if quality == "final" else (info["preview_width"],
+                                                        info["preview_height"])
+            assert (img.shape[1], img.shape[0]) == expect
+    # focused on the grass the near cup is blurred; focused on the cup it is sharp
+    on_cup = client.image(client.ok("POST", f"/api/jobs/{job}/render", {
+        "quality": "final", "focus": list(CUP_XY), "f_number": 0.45})["image"])
+    on_grass = client.image(client.ok("POST", f"/api/jobs/{job}/render", {
+        "quality": "final", "focus": list(GRASS_XY), "f_number": 0.45})["image"])
+    assert sharpness(on_cup, CUP_BOX) > 2.0 * sharpness(on_grass, CUP_BOX)
+
+
+def test_defocus_stroke_blurs_its_object_only(daemon):
+    _, client, job = daemon
+    base = client.ok("POST", f"/api/jobs/{job}/render", {"quality": "final"})
+    stroke = {"kind": "defocus", "points": [[25, 45], [45, 55]], "radius_px": 5, "strength": 1.0}
+    edited = client.ok("POST", f"/api/jobs/{job}/render",
+                       {"quality": "final", "strokes": [stroke]})
+    assert base["mode"] == "allfocus" and edited["mode"] == "freeform"
+    a, b = client.image(base["image"]), client.image(edited["image"])
+    assert sharpness(b, CUP_BOX) < 0.5 * sharpness(a, CUP_BOX)
+    far = np.abs(b - a)[:, 120:]  # the right side: grass and the rocket's far edge
+    assert float(far.mean()) < 2.0
+    for path in (edited["defocus"], edited["markup"]):
+        overlay = client.image(path)
+        assert overlay.shape[:2] == (H, W)
+    markup = client.image(edited["markup"])
+    # the paper's colours: orange (blur) on the stroke, white far away
+    b_, g_, r_ = markup[50, 35]
+    assert r_ > 200 and b_ < 120
+    assert markup[110, 150].min() > 240
+    status, data, resp = client.call("GET", base["image"] + "?download=1")
+    assert status == 200 and "attachment" in resp.getheader("Content-Disposition")
+
+
+def test_bad_requests_get_json_errors(daemon):
+    service, client, job = daemon
+    render = f"/api/jobs/{job}/render"
+    cases = [
+        ("POST", render, None, b"x" * 5000, 413),
+        ("POST", render, {"strokes": [{"kind": "defocus", "points": [[1, 1]], "radius_px": 2}] * 9},
+         None, 400),
+        ("POST", render, {"strokes": [{"kind": "defocus", "points": [[500, 1]], "radius_px": 2}]},
+         None, 400),
+        ("POST", render, {"quality": "poster"}, None, 400),
+        ("POST", render, {"colour": 1}, None, 400),
+        ("POST", render, {"focus": [1, 2], "focus_dpt": 1.0}, None, 400),
+        ("POST", render, None, b"{not json", 400),
+        ("POST", "/api/jobs/not-a-job/render", {}, None, 400),
+        ("GET", "/api/jobs/..%2F..%2Fetc/files/passwd", None, None, 400),
+        ("GET", f"/api/jobs/{job}/files/..%2Fjob.json", None, None, 400),
+        ("GET", f"/api/jobs/{job}/files/.hidden.jpg", None, None, 400),
+        ("GET", f"/api/jobs/{job}/files/missing.jpg", None, None, 404),
+        ("GET", "/api/jobs/20200101-000000-9999", None, None, 404),
+        ("GET", f"/api/jobs/{job}/renders/r999.jpg", None, None, 404),
+        ("GET", f"/api/jobs/{job}/depth?x=1000&y=0", None, None, 400),
+        ("GET", "/static/../http.py", None, None, 404),
+        ("GET", "/api/nothing", None, None, 404),
+    ]
+    for method, path, body, raw, expect in cases:
+        status, doc, _ = client.call(method, path, body, raw=raw)
+        assert status == expect, (path, body, status, doc)
+        assert doc["ok"] is False and doc["error"], (path, doc)
+    # POSTs must be JSON and same-origin (no cross-site form posts)
+    status, doc, _ = client.call("POST", "/api/capture", headers={"Content-Type": "text/plain"})
+    assert status == 415 and not doc["ok"]
+    status, doc, _ = client.call("POST", "/api/capture", headers={"Origin": "http://evil.example"})
+    assert status == 403 and "cross-origin" in doc["error"]
+    # without a token only this machine's names are served (DNS rebinding)
+    status, doc, _ = client.call("GET", "/api/status", headers={"Host": "evil.example"})
+    assert status == 403
+    # a finished job without a stack (not the last capture, no stack/) is not editable
+    store = service.store
+    other = store.next_job_id()
+    store.commit(store.begin(other), other, {"status": "ok"})
+    status, doc, _ = client.call("POST", f"/api/jobs/{other}/session")
+    assert status == 409 and "save_stack" in doc["error"]
+
+
+def test_token_required_off_loopback(daemon, tmp_path):
+    service, _, job = daemon
+    config = _config(Path(service.config.outputs.directory), 'http.listen="0.0.0.0:0"',
+                     f'http.token_file="{tmp_path / "token"}"')
+    server = HttpServer(ServiceBackend(service), config)
+    url = server.start()
+    try:
+        token_file = tmp_path / "token"
+        assert stat.S_IMODE(os.stat(token_file).st_mode) == 0o600
+        token = token_file.read_text().strip()
+        assert len(token) >= 32 and server.info()["token"] == token
+        client = Client(url.replace("0.0.0.0", "127.0.0.1"))
+        assert client.call("GET", "/")[0] == 200  # the page itself asks for the token
+        for headers in ({}, {"Authorization": "Bearer wrong-token-wrong-token"},
+                        {"Cookie": "focusd_token=nope"}):
+            status, doc, _ = client.call("GET", "/api/status", headers=headers)
+            assert status == 401 and not doc["ok"], headers
+        status, doc, _ = client.call("POST", f"/api/jobs/{job}/render", {})
+        assert status == 401
+        status, doc, _ = client.call("GET", "/?token=wrong")
+        assert status == 401
+        status, _, resp = client.call("GET", f"/?token={token}")
+        assert status == 303 and "focusd_token=" in resp.getheader("Set-Cookie")
+        assert "HttpOnly" in resp.getheader("Set-Cookie")
+        assert client.call("GET", "/api/status", headers={"Cookie": f"focusd_token={token}"}
+                           )[0] == 200
+        client.token = token
+        assert client.ok("GET", "/api/status")["token_required"] is True
+        status, doc, _ = client.call("POST", "/api/login", {"token": "bad"})
+        assert status == 401
+    finally:
+        server.stop()
+    # the token survives a restart
+    again = HttpServer(ServiceBackend(service), config)
+    assert again.token == token
+
+
+def test_concurrent_clients_render_while_a_capture_runs(daemon):
+    service, client, job = daemon
+    errors, finals = [], []
+    started = threading.Barrier(5)
+
+    def editor(i: int):
+        try:
+            started.wait(10)
+            for k in range(3):
+                r = client.ok("POST", f"/api/jobs/{job}/render",
+                              {"quality": "preview", "focus": [20 + 30 * i, 30 + 10 * k],
+                               "f_number": 0.5})
+                assert client.image(r["image"]).shape[1] == 96
+            finals.append(client.ok("POST", f"/api/jobs/{job}/render", {"quality": "final"}))
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=editor, args=(i,)) for i in range(4)]
+    for t in threads:
+        t.start()
+    started.wait(10)
+    captured = client.ok("POST", "/api/capture")["job"]
+    for t in threads:
+        t.join(60)
+    assert not errors, errors
+    assert len(finals) == 4 and all(f["width"] == W for f in finals)
+    done = wait_job(client, captured)
+    assert done["status"] == "ok"
+    # the new capture is editable straight from RAM
+    assert client.ok("POST", f"/api/jobs/{captured}/session")["width"] == W
+
+
+class _SlowBackend:
+    """A backend whose stacks take until ``release`` to load (to fill the render queue)."""
+
+    def __init__(self):
+        self.release = threading.Event()
+
+    def status(self):
+        return {"ok": True, "state": "idle"}
+
+    def editable(self, job_id):
+        return True
+
+    def load_stack(self, job_id):
+        from focusd.pipeline.errors import ImageIOError
+
+        self.release.wait(30)
+        raise ImageIOError(f"job {job_id}: stack files gone")
+
+
+def test_pending_renders_are_bounded(tmp_path):
+    config = _config(tmp_path, "http.max_pending_renders=2", "http.render_threads=1")
+    backend = _SlowBackend()
+    server = HttpServer(backend, config)
+    client = Client(server.start())
+    results = []
+    try:
+        threads = [threading.Thread(target=lambda j=j: results.append(client.call(
+            "POST", f"/api/jobs/20261213-000000-000{j}/session")[:2])) for j in (1, 2)]
+        for t in threads:
+            t.start()
+        time.sleep(0.5)
+        status, doc, _ = client.call("POST", "/api/jobs/20261213-000000-0003/session")
+        assert status == 503 and "max_pending_renders" in doc["error"]
+        backend.release.set()
+        for t in threads:
+            t.join(30)
+        # a failing load is a JSON 500 naming the problem, and the server keeps serving
+        assert [s for s, _ in results] == [500, 500]
+        assert "gone" in results[0][1]["error"]
+        assert client.ok("GET", "/api/status")["ok"]
+    finally:
+        backend.release.set()
+        server.stop()
+
+
+def test_events_stream_reports_renders(daemon):
+    _, client, job = daemon
+    conn = http.client.HTTPConnection(client.host, client.port, timeout=30)
+    conn.request("GET", "/api/events")
+    resp = conn.getresponse()
+    assert resp.status == 200 and resp.getheader("Content-Type").startswith("text/event-stream")
+    first = resp.readline()
+    assert first == b"event: status\n"
+    rendered = {}
+
+    def render():
+        rendered.update(client.ok("POST", f"/api/jobs/{job}/render", {"quality": "final"}))
+
+    t = threading.Thread(target=render)
+    t.start()
+    seen = []
+    end = time.monotonic() + 30
+    while time.monotonic() < end:
+        line = resp.readline().decode()
+        if line.startswith("event: "):
+            kind = line[7:].strip()
+            data = json.loads(resp.readline().decode()[6:])
+            seen.append((kind, data))
+            if kind == "render" and data.get("stage") == "done":
+                break
+    t.join(30)
+    conn.close()
+    stages = [d["stage"] for k, d in seen if k == "render"]
+    assert stages[0] == "start" and stages[-1] == "done" and "composite" in stages
+    assert {d["render"] for k, d in seen if k == "render"} == {rendered["render"]}

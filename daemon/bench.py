@@ -1,0 +1,620 @@
+"""The speed-against-accuracy benchmark behind ``focusd bench``.
+
+Simulated scenes with ground truth (:data:`SCENARIOS`) are run through the pipeline with one
+processing knob changed at a time from the ``balanced`` preset (:func:`configurations`): the
+processing resolution, the number of slices, the focus-measure window, the depth regulariser,
+the depth map's resolution, the alignment model, halo correction (off, chessboard, octagonal,
+exact Euclidean) and interpolation against nearest slice. Each run records the time of every
+stage, megapixel-slices per second, the peak of traced memory, all-in-focus PSNR and SSIM
+against the simulator's pinhole truth (overall and in the band around depth edges), the depth
+RMSE in slice spacings, halo-bound violations, and how many slices hold in-focus content.
+Peers (enfuse) run on the same stacks. :func:`pareto_front` picks the configurations no other
+one beats on both time and quality; :func:`plot_pareto` draws them (OpenCV, no matplotlib).
+
+Everything here is for measurement; nothing in the pipeline depends on it.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import pickle
+import shutil
+import subprocess
+import tempfile
+import time
+import tracemalloc
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from focusd.pipeline import halo, io, optics, process, quality
+from focusd.pipeline.errors import FocusdError
+
+__all__ = [
+    "CSV_FIELDS",
+    "SCENARIOS",
+    "BenchConfig",
+    "Scenario",
+    "configurations",
+    "pareto_front",
+    "plot_pareto",
+    "run_bench",
+    "simulate",
+    "ssim",
+    "summarise",
+    "write_csv",
+]
+
+
+class BenchError(FocusdError, ValueError):
+    """A benchmark request that cannot run (unknown scenario, bad size)."""
+
+
+# ---- scenarios ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A simulated stack: scene, camera and sweep range (dioptres), light level."""
+
+    name: str
+    scene: str
+    camera: str
+    far_dpt: float
+    near_dpt: float
+    exposure_scale: float = 1.0
+    description: str = ""
+
+
+SCENARIOS: dict[str, Scenario] = {
+    s.name: s
+    for s in (
+        Scenario("occluder", "occluder", "dslr", 0.0, 2.5, description="layered occluder (halo case)"),
+        Scenario("layers", "layers", "dslr", 0.0, 2.5, description="paper's DSLR, 28 mm f/4.5, 3 cut-outs"),
+        Scenario("tilted", "tilted", "dslr", 0.0, 2.5, description="tilted plane 0.5-1.5 m"),
+        Scenario("textureless", "textureless", "dslr", 0.0, 2.5, description="textureless wall"),
+        Scenario("highlights", "highlights", "dslr", 0.0, 2.5, description="saturated point lights"),
+        Scenario(
+            "lowlight", "layers", "dslr", 0.0, 2.5, exposure_scale=0.08,
+            description="layers at 8% exposure (noisy)",
+        ),
+        Scenario("macro", "macro", "picam3", 2.0, 10.0, description="picam3 f/1.8 close-up 10-50 cm"),
+        Scenario("phone", "layers", "n900", 0.0, 20.0, description="Nokia N900 5.2 mm f/2.8, 5 cm-inf"),
+    )
+}
+
+QUICK_SCENARIOS = ("occluder", "layers", "textureless", "macro")
+
+
+def camera_optics(camera: str, width: int, height: int):
+    """Simulator optics for a camera name: the sim presets plus the paper's phone (N900)."""
+    from focusd.drivers.sim.scene import SimOptics
+
+    if camera == "n900":
+        # 5.2 mm f/2.8, 5.7 mm wide sensor (2592 px at 2.2 um), focus 5 cm to infinity
+        return SimOptics(5.2, 2.8, 5.7 / width, width, height, 0.0, 20.0, "sim-nokia-n900")
+    return SimOptics.preset(camera, width=width, height=height)
+
+
+def simulate(scenario: Scenario, width: int, height: int, slices: int, *, cache: Path | None = None):
+    """The scenario's SimulatedStack (far-to-near sweep), cached as a pickle in ``cache``."""
+    from focusd.drivers.sim.render import simulate_stack
+    from focusd.drivers.sim.scene import make_scene
+
+    key = f"{scenario.name}_{scenario.scene}_{scenario.camera}_{width}x{height}x{slices}_{scenario.exposure_scale:g}"
+    path = None if cache is None else Path(cache) / f"{key}.pkl"
+    if path is not None and path.exists():
+        with path.open("rb") as fh:
+            return pickle.load(fh)
+    opt = camera_optics(scenario.camera, width, height)
+    positions = np.linspace(scenario.far_dpt, scenario.near_dpt, slices)
+    ss = simulate_stack(
+        make_scene(scenario.scene), opt, positions, exposure_scale=scenario.exposure_scale
+    )
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        with tmp.open("wb") as fh:
+            pickle.dump(ss, fh)
+        tmp.replace(path)
+    return ss
+
+
+# ---- configurations ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """One point of the trade-off: a preset plus the knobs changed from it.
+
+    ``scale``: processing resolution (the stack is downscaled before the pipeline and the
+    output upscaled for scoring); ``slice_step``: use every n-th slice (always keeping the
+    nearest); ``depth``: extra ``depth_from_focus`` options; ``overrides``: preset settings
+    (``depth_scale``, ``halo``, ``halo_metric``, ``align_size``); ``align``, ``interpolation``:
+    as for :class:`~focusd.pipeline.process.PreparedStack` / ``composite``.
+    """
+
+    label: str
+    preset: str = "balanced"
+    scale: float = 1.0
+    slice_step: int = 1
+    align: str = "auto"
+    interpolation: str = "interpolate"
+    depth: dict = field(default_factory=dict)
+    overrides: dict = field(default_factory=dict)
+
+    def knobs(self) -> str:
+        parts = [f"preset={self.preset}"]
+        if self.scale != 1.0:
+            parts.append(f"scale={self.scale:g}")
+        if self.slice_step != 1:
+            parts.append(f"slices=1/{self.slice_step}")
+        if self.align != "auto":
+            parts.append(f"align={self.align}")
+        if self.interpolation != "interpolate":
+            parts.append(f"interp={self.interpolation}")
+        parts += [f"{k}={v}" for k, v in self.depth.items()]
+        parts += [f"{k}={v}" for k, v in self.overrides.items()]
+        return " ".join(parts)
+
+
+def configurations(kind: str = "full") -> list[BenchConfig]:
+    """The grid: presets, then one knob at a time from ``balanced``.
+
+    ``kind``: "full" (every knob), "quick" (the main ones), "tiny" (three, for tests).
+    """
+    presets = [BenchConfig(name, preset=name) for name in process.PRESETS]
+    if kind == "tiny":
+        return [presets[0], BenchConfig("halo off", overrides={"halo": False}), presets[1]]
+    quick = [
+        *presets,
+        BenchConfig("half resolution", scale=0.5),
+        BenchConfig("half the slices", slice_step=2),
+        BenchConfig("depth at 1/2", overrides={"depth_scale": 0.5}),
+        BenchConfig("depth at 1/4", overrides={"depth_scale": 0.25}),
+        BenchConfig("align optics", align="optics"),
+        BenchConfig("halo off", overrides={"halo": False}),
+        BenchConfig("halo chessboard", overrides={"halo_metric": "chessboard"}),
+        BenchConfig("halo euclidean", overrides={"halo_metric": "euclidean"}),
+        BenchConfig("nearest slice", interpolation="nearest"),
+        BenchConfig("no regularisation", depth={"regularize": "none"}),
+        BenchConfig(
+            "fast: optics, depth 1/2, chessboard",
+            align="optics",
+            overrides={"depth_scale": 0.5, "halo_metric": "chessboard"},
+        ),
+    ]
+    if kind == "quick":
+        return quick
+    if kind != "full":
+        raise BenchError(f"configuration set {kind!r} unknown: use full, quick or tiny")
+    return [
+        *quick,
+        BenchConfig("quarter of the slices", slice_step=4),
+        BenchConfig("quarter resolution", scale=0.25),
+        BenchConfig("window 5", depth={"window": 5}),
+        BenchConfig("window 15", depth={"window": 15}),
+        BenchConfig("guided regularisation", depth={"regularize": "guided"}),
+        BenchConfig("align none", align="none"),
+        BenchConfig("align translation", align="translation"),
+        BenchConfig("align similarity", align="similarity"),
+        BenchConfig("align 256 px", overrides={"align_size": 256}),
+        BenchConfig("align 1024 px", overrides={"align_size": 1024}),
+    ]
+
+
+# ---- metrics -----------------------------------------------------------------------------------
+
+
+def ssim(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """SSIM map (Wang et al. 2004: Gaussian window sigma 1.5, K1 0.01, K2 0.03) of the
+    luminance of two (H, W, 3) images in 0..1; (H, W) float32."""
+    def lum(x):
+        x = np.ascontiguousarray(np.clip(x, 0, 1), dtype=np.float32)
+        return cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) if x.ndim == 3 and x.shape[2] == 3 else x
+
+    x, y = lum(a), lum(b)
+    c1, c2 = 0.01**2, 0.03**2
+
+    def blur(v):
+        return cv2.GaussianBlur(v, (11, 11), 1.5, borderType=cv2.BORDER_REFLECT)
+
+    mx, my = blur(x), blur(y)
+    sxx = blur(x * x) - mx * mx
+    syy = blur(y * y) - my * my
+    sxy = blur(x * y) - mx * my
+    num = (2 * mx * my + c1) * (2 * sxy + c2)
+    den = (mx * mx + my * my + c1) * (sxx + syy + c2)
+    return (num / den).astype(np.float32)
+
+
+def _masked_mean(m: np.ndarray, mask: np.ndarray) -> float:
+    return float(np.mean(m[mask])) if mask.any() else float("nan")
+
+
+@dataclass
+class _Truth:
+    image: np.ndarray  # (H, W, 3) sRGB 0..1
+    depth_dpt: np.ndarray
+    band: np.ndarray
+    spacing_dpt: float
+
+
+def _truth(ss) -> _Truth:
+    opt = ss.optics
+    positions = ss.lens_positions_dpt()
+    image = io.linear_to_srgb(np.clip(ss.allinfocus, 0, 1)).astype(np.float32)
+    s_mid = optics.sensor_distance_mm(float(np.mean(positions)), opt.focal_length_mm)
+    blur_px_per_dpt = optics.aperture_radius_mm(opt.focal_length_mm, opt.f_number) * s_mid / 1000
+    band, _, _ = quality.edge_band(ss.depth_dpt, blur_px_per_dpt=blur_px_per_dpt / opt.pixel_pitch_mm)
+    spacing = float(np.ptp(positions)) / max(1, positions.size - 1)
+    return _Truth(image, ss.depth_dpt, band, spacing)
+
+
+def _score(image01: np.ndarray, depth_dpt: np.ndarray, truth: _Truth, positions) -> dict[str, float]:
+    s_map = ssim(image01, truth.image)
+    lo, hi = float(np.min(positions)), float(np.max(positions))
+    # a depth beyond the sweep can only be measured as its end
+    true_depth = np.clip(truth.depth_dpt, lo, hi)
+    errs = quality.depth_errors(depth_dpt, true_depth, truth.spacing_dpt)
+    return {
+        "psnr_db": quality.psnr(image01, truth.image),
+        "psnr_edge_db": quality.psnr(image01, truth.image, truth.band),
+        "ssim": float(np.mean(s_map)),
+        "ssim_edge": _masked_mean(s_map, truth.band),
+        "depth_rmse_slices": errs["rmse_slices"],
+        "depth_off_by_1": errs["off_by_more_than_one"],
+    }
+
+
+# ---- one run -----------------------------------------------------------------------------------
+
+CSV_FIELDS = [
+    "stack", "scenario", "config", "knobs", "width", "height", "slices", "t_align_s", "t_depth_s",
+    "t_defocus_s", "t_halo_s", "t_composite_s", "t_total_s", "mps_per_s", "peak_mb", "psnr_db",
+    "psnr_edge_db", "ssim", "ssim_edge", "depth_rmse_slices", "depth_off_by_1", "halo_violations",
+    "slices_in_focus", "align_model", "notes",
+]
+
+
+def _prepare_input(ss, config: BenchConfig):
+    frames = ss.frames
+    positions = ss.lens_positions_dpt()
+    opt = ss.optics
+    pitch = opt.pixel_pitch_mm
+    if config.slice_step > 1:
+        # keep the nearest slice (the reference geometry) and every n-th one from it
+        order = np.argsort(positions)[::-1][:: config.slice_step]
+        keep = np.sort(order)
+        frames, positions = frames[keep], positions[keep]
+    if config.scale != 1.0:
+        h, w = frames.shape[1:3]
+        size = (max(8, round(w * config.scale)), max(8, round(h * config.scale)))
+        frames = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in frames])
+        pitch = pitch * w / size[0]
+    return frames, positions, pitch
+
+
+def run_one(ss, config: BenchConfig, truth: _Truth | None = None, *, check_halo: bool = True) -> dict[str, Any]:
+    """Run one configuration on one simulated stack; a CSV row (see :data:`CSV_FIELDS`)."""
+    truth = truth or _truth(ss)
+    opt = ss.optics
+    frames, positions, pitch = _prepare_input(ss, config)
+    z, h, w = frames.shape[:3]
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    prepared = process.PreparedStack(
+        frames,
+        positions,
+        focal_length_mm=opt.focal_length_mm,
+        f_number=opt.f_number,
+        pixel_pitch_mm=pitch,
+        align=config.align,
+        preset=config.preset,
+        depth_options=dict(config.depth),
+        preset_overrides=dict(config.overrides),
+    )
+    result = prepared.composite(mode="allfocus", interpolation=config.interpolation)
+    total = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    image = result.image / np.float32(255 if frames.dtype == np.uint8 else 65535)
+    depth_map = result.depth_dpt
+    th, tw = truth.image.shape[:2]
+    if (h, w) != (th, tw):
+        image = cv2.resize(image, (tw, th), interpolation=cv2.INTER_LINEAR)
+        depth_map = cv2.resize(depth_map, (tw, th), interpolation=cv2.INTER_LINEAR)
+    row: dict[str, Any] = {
+        "scenario": ss.scene_name,
+        "config": config.label,
+        "knobs": config.knobs(),
+        "width": w,
+        "height": h,
+        "slices": z,
+        "t_align_s": result.timings.get("align", 0.0),
+        "t_depth_s": result.timings.get("depth", 0.0),
+        "t_defocus_s": result.timings.get("defocus", 0.0),
+        "t_halo_s": result.timings.get("halo", 0.0),
+        "t_composite_s": result.timings.get("composite", 0.0),
+        "t_total_s": total,
+        "mps_per_s": z * h * w / 1e6 / total,
+        "peak_mb": peak / 1e6,
+        **_score(image, depth_map, truth, ss.lens_positions_dpt()),
+        "halo_violations": "",
+        "slices_in_focus": int(np.count_nonzero(prepared.depth.slices_used)),
+        "align_model": result.settings.get("alignment_model"),
+        "notes": "; ".join(result.settings.get("notes", [])),
+    }
+    if check_halo and result.settings.get("halo"):
+        a = optics.aperture_radius_mm(opt.focal_length_mm, opt.f_number)
+        v = halo.halo_violations(
+            result.final_map, aperture_radius_mm=a, pixel_pitch_mm=pitch, rtol=1e-6,
+            max_radius_px=24,
+        )
+        row["halo_violations"] = int(v.n_violating_pairs)
+    return row
+
+
+# ---- peers -------------------------------------------------------------------------------------
+
+
+def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None) -> dict[str, Any] | None:
+    """enfuse (contrast-weighted hard mask, the usual focus-stacking recipe) on the stack
+    aligned by focusd's thin-lens optics; None when enfuse is not installed."""
+    exe = shutil.which("enfuse")
+    if exe is None:
+        return None
+    truth = truth or _truth(ss)
+    opt = ss.optics
+    prepared = process.PreparedStack(
+        ss.frames,
+        ss.lens_positions_dpt(),
+        focal_length_mm=opt.focal_length_mm,
+        f_number=opt.f_number,
+        pixel_pitch_mm=opt.pixel_pitch_mm,
+        align="optics",
+        preset="preview",
+    )
+    aligned = prepared.frames
+    z, h, w = aligned.shape[:3]
+    with tempfile.TemporaryDirectory(dir=workdir) as tmp:
+        names = []
+        for i, frame in enumerate(aligned):
+            name = Path(tmp) / f"slice_{i:03d}.tif"
+            io.write_image(name, frame.astype(np.uint16) * 257 if frame.dtype == np.uint8 else frame)
+            names.append(str(name))
+        out = Path(tmp) / "enfuse.tif"
+        cmd = [
+            exe, "--exposure-weight=0", "--saturation-weight=0", "--contrast-weight=1",
+            "--hard-mask", "--gray-projector=luminance", "-o", str(out), *names,
+        ]
+        t0 = time.perf_counter()
+        done = subprocess.run(cmd, capture_output=True, text=True)
+        elapsed = time.perf_counter() - t0
+        if done.returncode != 0:
+            return None
+        img, _ = io.read_image(out)
+    image = quality.to_unit(img[..., :3])
+    score = _score(image, np.full((h, w), np.nan, np.float32), truth, ss.lens_positions_dpt())
+    return {
+        "scenario": ss.scene_name,
+        "config": "peer: enfuse hard-mask",
+        "knobs": "enfuse --contrast-weight=1 --hard-mask (on optics-aligned slices)",
+        "width": w,
+        "height": h,
+        "slices": z,
+        "t_align_s": prepared.timings["align"],
+        "t_depth_s": "",
+        "t_defocus_s": "",
+        "t_halo_s": "",
+        "t_composite_s": elapsed,
+        "t_total_s": elapsed + prepared.timings["align"],
+        "mps_per_s": z * h * w / 1e6 / (elapsed + prepared.timings["align"]),
+        "peak_mb": "",
+        **score,
+        "depth_rmse_slices": "",
+        "depth_off_by_1": "",
+        "halo_violations": "",
+        "slices_in_focus": "",
+        "align_model": "optics",
+        "notes": "external process; peak memory not traced",
+    }
+
+
+# ---- the whole benchmark -----------------------------------------------------------------------
+
+
+def run_bench(
+    scenarios: Sequence[str],
+    *,
+    width: int,
+    height: int,
+    slices: int,
+    configs: Sequence[BenchConfig],
+    cache: Path | None = None,
+    peers: bool = True,
+    check_halo: bool = True,
+    progress: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Every configuration on every scenario (and the peers); a list of CSV rows."""
+    say = progress or (lambda msg: None)
+    unknown = [s for s in scenarios if s not in SCENARIOS]
+    if unknown:
+        raise BenchError(f"unknown scenario(s) {unknown}; choose from {', '.join(SCENARIOS)}")
+    if width < 16 or height < 16 or slices < 2:
+        raise BenchError(f"size {width}x{height}x{slices} too small: need >= 16x16 pixels, 2 slices")
+    rows: list[dict[str, Any]] = []
+    for name in scenarios:
+        t0 = time.perf_counter()
+        ss = simulate(SCENARIOS[name], width, height, slices, cache=cache)
+        ss = dataclasses.replace(ss, scene_name=name)
+        say(f"{name}: stack {width}x{height}x{slices} ready ({time.perf_counter() - t0:.1f} s)")
+        truth = _truth(ss)
+        stack = f"{width}x{height}x{slices}"
+        for config in configs:
+            row = {"stack": stack, **run_one(ss, config, truth, check_halo=check_halo)}
+            rows.append(row)
+            say(f"  {config.label:<38} {row['t_total_s']:6.2f} s  PSNR {row['psnr_db']:5.2f} dB")
+        if peers:
+            row = run_enfuse(ss, truth)
+            if row is None:
+                say("  enfuse not installed (apt-get install enfuse): peer skipped")
+            else:
+                rows.append({"stack": stack, **row})
+                say(f"  {row['config']:<38} {row['t_total_s']:6.2f} s  PSNR {row['psnr_db']:5.2f} dB")
+    return rows
+
+
+def write_csv(rows: Sequence[dict[str, Any]], path: Path) -> Path:
+    """Write the rows atomically (temp file, rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: _fmt(row.get(k, "")) for k in CSV_FIELDS})
+    tmp.replace(path)
+    return path
+
+
+def _fmt(v):
+    if isinstance(v, float):
+        return "nan" if math.isnan(v) else f"{v:.6g}"
+    return v
+
+
+def summarise(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Mean over scenarios per configuration: time, MP-slices/s, peak MB, quality. Only
+    configurations that ran on every scenario are compared."""
+    scen = sorted({r["scenario"] for r in rows})
+    by: dict[str, list] = {}
+    for r in rows:
+        by.setdefault(r["config"], []).append(r)
+    out = []
+    for label, rs in by.items():
+        if len({r["scenario"] for r in rs}) != len(scen):
+            continue
+
+        def mean(key, rs=rs):
+            vals = [float(r[key]) for r in rs if r.get(key) not in ("", None)]
+            vals = [v for v in vals if math.isfinite(v)]
+            return float(np.mean(vals)) if vals else float("nan")
+
+        viol = [r["halo_violations"] for r in rs if r.get("halo_violations") not in ("", None)]
+        out.append(
+            {
+                "config": label,
+                "knobs": rs[0]["knobs"],
+                "t_total_s": mean("t_total_s"),
+                "mps_per_s": mean("mps_per_s"),
+                "peak_mb": mean("peak_mb"),
+                "psnr_db": mean("psnr_db"),
+                "psnr_edge_db": mean("psnr_edge_db"),
+                "ssim": mean("ssim"),
+                "ssim_edge": mean("ssim_edge"),
+                "depth_rmse_slices": mean("depth_rmse_slices"),
+                "halo_violations": int(sum(viol)) if viol else "",
+                "slices_in_focus": mean("slices_in_focus"),
+                "slices": mean("slices"),
+            }
+        )
+    front = set(pareto_front([(s["t_total_s"], s["psnr_db"]) for s in out]))
+    for i, s in enumerate(out):
+        s["pareto"] = i in front
+    return out
+
+
+def pareto_front(points: Sequence[tuple[float, float]]) -> list[int]:
+    """Indices of the points (time, quality) that no other point beats: none is at least as
+    fast and at least as good and strictly better in one. Sorted by time."""
+    idx = [i for i, (t, q) in enumerate(points) if math.isfinite(t) and math.isfinite(q)]
+    front = []
+    for i in idx:
+        ti, qi = points[i]
+        dominated = any(
+            (points[j][0] <= ti and points[j][1] >= qi) and (points[j][0] < ti or points[j][1] > qi)
+            for j in idx
+            if j != i
+        )
+        if not dominated:
+            front.append(i)
+    return sorted(front, key=lambda i: points[i][0])
+
+
+# ---- the plot ----------------------------------------------------------------------------------
+
+
+def plot_pareto(summary: Sequence[dict[str, Any]], path: Path, *, title: str = "", size=(1200, 760)) -> Path:
+    """Quality (mean all-in-focus PSNR, dB) against time (mean seconds per stack, log scale)
+    for every configuration; the Pareto front joined and labelled, presets in blue, peers in
+    orange. Written through :func:`focusd.pipeline.io.write_image` (8-bit PNG)."""
+    w, h = size
+    left, right, top, bottom = 90, 30, 60, 70
+    img = np.full((h, w, 3), 255, np.uint8)
+    pts = [(s["t_total_s"], s["psnr_db"]) for s in summary]
+    good = [(t, q) for t, q in pts if math.isfinite(t) and math.isfinite(q) and t > 0]
+    if not good:
+        raise BenchError("nothing to plot: no finite time/quality pairs")
+    ts, qs = [t for t, _ in good], [q for _, q in good]
+    lt0, lt1 = math.log10(min(ts)) - 0.1, math.log10(max(ts)) + 0.1
+    q0, q1 = math.floor(min(qs) - 0.5), math.ceil(max(qs) + 0.5)
+
+    def xy(t, q):
+        x = left + (math.log10(t) - lt0) / (lt1 - lt0) * (w - left - right)
+        y = h - bottom - (q - q0) / (q1 - q0) * (h - top - bottom)
+        return round(x), round(y)
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    black, grey = (0, 0, 0), (200, 200, 200)
+    # axes, grid, ticks
+    for q in range(int(q0), int(q1) + 1):
+        _, y = xy(10**lt0, q)
+        cv2.line(img, (left, y), (w - right, y), grey, 1)
+        cv2.putText(img, f"{q}", (left - 40, y + 5), font, 0.5, black, 1, cv2.LINE_AA)
+    for e in range(math.floor(lt0), math.ceil(lt1) + 1):
+        for m in (1, 2, 5):
+            t = m * 10.0**e
+            if not (10**lt0 <= t <= 10**lt1):
+                continue
+            x, _ = xy(t, q0)
+            cv2.line(img, (x, top), (x, h - bottom), grey, 1)
+            cv2.putText(img, f"{t:g}", (x - 12, h - bottom + 20), font, 0.5, black, 1, cv2.LINE_AA)
+    cv2.rectangle(img, (left, top), (w - right, h - bottom), black, 1)
+    cv2.putText(img, "time per stack, s (log)", (w // 2 - 100, h - 20), font, 0.6, black, 1, cv2.LINE_AA)
+    cv2.putText(img, "PSNR dB", (10, top - 15), font, 0.6, black, 1, cv2.LINE_AA)
+    if title:
+        cv2.putText(img, title, (left, 30), font, 0.6, black, 1, cv2.LINE_AA)
+    # the front
+    front = [i for i, s in enumerate(summary) if s.get("pareto")]
+    front.sort(key=lambda i: summary[i]["t_total_s"])
+    for a, b in zip(front, front[1:], strict=False):
+        cv2.line(img, xy(*pts[a]), xy(*pts[b]), (40, 160, 40), 2, cv2.LINE_AA)
+    for i, s in enumerate(summary):
+        t, q = pts[i]
+        if not (math.isfinite(t) and math.isfinite(q) and t > 0):
+            continue
+        peer = s["config"].startswith("peer")
+        preset = s["config"] in process.PRESETS
+        colour = (230, 120, 0) if peer else (0, 70, 220) if preset else (90, 90, 90)
+        x, y = xy(t, q)
+        radius = 7 if (preset or s.get("pareto")) else 5
+        cv2.circle(img, (x, y), radius, colour, -1, cv2.LINE_AA)
+        if s.get("pareto"):
+            cv2.circle(img, (x, y), radius + 3, (40, 160, 40), 2, cv2.LINE_AA)
+        if s.get("pareto") or preset or peer:
+            cv2.putText(img, s["config"], (x + 10, y - 8), font, 0.45, colour, 1, cv2.LINE_AA)
+    legend = [((0, 70, 220), "preset"), ((230, 120, 0), "peer"), ((90, 90, 90), "one knob changed"),
+              ((40, 160, 40), "Pareto front")]
+    for k, (colour, text) in enumerate(legend):
+        y = top + 20 + 20 * k
+        cv2.circle(img, (w - right - 170, y - 4), 6, colour, -1, cv2.LINE_AA)
+        cv2.putText(img, text, (w - right - 155, y), font, 0.45, black, 1, cv2.LINE_AA)
+    return io.write_image(Path(path), img, overwrite=True) or Path(path)

@@ -1,0 +1,124 @@
+"""``focusd bench``: speed against accuracy on simulated scenes with ground truth.
+
+Writes ``bench.csv`` (one row per scenario and configuration, see
+:data:`focusd.daemon.bench.CSV_FIELDS`), ``summary.csv`` (means per configuration, Pareto
+flag) and ``pareto.png`` (quality against time, the front marked) to ``-o DIR``, and prints the
+summary table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import tempfile
+import time
+from pathlib import Path
+
+from focusd.daemon import bench
+from focusd.daemon.cli import UsageError
+
+HELP = "measure speed against quality on simulated scenes; CSV and a Pareto plot"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--scenes",
+        help=f"comma-separated scenarios (default: all; --quick: {','.join(bench.QUICK_SCENARIOS)}); "
+        f"known: {', '.join(bench.SCENARIOS)}",
+    )
+    parser.add_argument(
+        "--sizes",
+        help="comma-separated WxHxZ stack sizes (default 320x208x16; --quick 192x128x12)",
+    )
+    parser.add_argument("-o", "--output", default="bench-out", help="output folder (default bench-out)")
+    parser.add_argument("--quick", action="store_true", help="small grid, under 2 minutes")
+    parser.add_argument(
+        "--configs", choices=("full", "quick", "tiny"), help="configuration grid (default full; quick with --quick)"
+    )
+    parser.add_argument("--no-peers", action="store_true", help="skip enfuse")
+    parser.add_argument("--no-halo-check", action="store_true", help="skip the brute-force halo checker")
+    parser.add_argument(
+        "--cache",
+        default=str(Path(tempfile.gettempdir()) / "focusd-bench-stacks"),
+        help="folder caching simulated stacks between runs",
+    )
+
+
+def _sizes(text: str) -> list[tuple[int, int, int]]:
+    out = []
+    for item in text.split(","):
+        try:
+            w, h, z = (int(v) for v in item.lower().split("x"))
+        except ValueError:
+            raise UsageError(f"--sizes: {item!r} is not WxHxZ (e.g. 320x208x16)") from None
+        out.append((w, h, z))
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    scenes = (
+        [s.strip() for s in args.scenes.split(",") if s.strip()]
+        if args.scenes
+        else list(bench.QUICK_SCENARIOS if args.quick else bench.SCENARIOS)
+    )
+    unknown = [s for s in scenes if s not in bench.SCENARIOS]
+    if unknown:
+        raise UsageError(f"--scenes: unknown {unknown}; choose from {', '.join(bench.SCENARIOS)}")
+    sizes = _sizes(args.sizes) if args.sizes else [(192, 128, 12) if args.quick else (320, 208, 16)]
+    configs = bench.configurations(args.configs or ("quick" if args.quick else "full"))
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    rows = []
+    for w, h, z in sizes:
+        rows += bench.run_bench(
+            scenes,
+            width=w,
+            height=h,
+            slices=z,
+            configs=configs,
+            cache=Path(args.cache) if args.cache else None,
+            peers=not args.no_peers,
+            check_halo=not args.no_halo_check,
+            progress=print,
+        )
+    bench.write_csv(rows, out / "bench.csv")
+    size_text = ", ".join(f"{w}x{h}x{z}" for w, h, z in sizes)
+    summaries = []
+    for w, h, z in sizes:
+        summary = bench.summarise([r for r in rows if r["stack"] == f"{w}x{h}x{z}"])
+        summaries.append(((w, h, z), summary))
+    with (out / "summary.csv").open("w", newline="") as fh:
+        fields = ["size", "config", "knobs", "t_total_s", "mps_per_s", "peak_mb", "psnr_db",
+                  "psnr_edge_db", "ssim", "ssim_edge", "depth_rmse_slices", "halo_violations",
+                  "slices_in_focus", "slices", "pareto"]
+        writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+        writer.writeheader()
+        for (w, h, z), summary in summaries:
+            for s in summary:
+                writer.writerow({"size": f"{w}x{h}x{z}", **{k: bench._fmt(v) for k, v in s.items()}})
+    (w, h, z), summary = summaries[-1]
+    bench.plot_pareto(
+        summary,
+        out / "pareto.png",
+        title=f"focusd all-in-focus: mean over {len(scenes)} simulated scenes, {w}x{h}x{z}",
+    )
+    for (w, h, z), summary in summaries:
+        print(f"\n{w}x{h}x{z}, mean over {len(scenes)} scenario(s): {', '.join(scenes)}")
+        print(
+            f"{'configuration':<38} {'time s':>7} {'MPs/s':>6} {'peakMB':>7} {'PSNR':>6} {'edge':>6} "
+            f"{'SSIM':>6} {'depthE':>6} {'viol':>5} {'used':>5}  front"
+        )
+        for s in sorted(summary, key=lambda s: s["t_total_s"]):
+            print(
+                f"{s['config']:<38} {s['t_total_s']:7.3f} {s['mps_per_s']:6.1f} {s['peak_mb']:7.1f} "
+                f"{s['psnr_db']:6.2f} {s['psnr_edge_db']:6.2f} {s['ssim']:6.3f} "
+                f"{s['depth_rmse_slices']:6.2f} {s['halo_violations']!s:>5} "
+                f"{s['slices_in_focus']:4.1f}/{s['slices']:.0f}  {'*' if s['pareto'] else ''}"
+            )
+    print(
+        f"\nwrote {out / 'bench.csv'}, {out / 'summary.csv'}, {out / 'pareto.png'} "
+        f"({size_text}; {time.perf_counter() - started:.0f} s)"
+    )
+    return 0
+

@@ -292,8 +292,10 @@ def _background(texture: np.ndarray, z: float, width: float, name: str = "backgr
 
 
 def _scene_occluder(seed: int) -> list[Surface]:
-    back = _background(tx.photo("coffee", seed=seed), 2000.0, 2000.0)
-    tex = tx.photo("rocket", seed=seed + 1)  # blue sky and steel: unlike the brown table behind
+    # A background with sharp detail everywhere: the coffee photograph has its own bokeh, which
+    # no focus measure can place (depth RMSE 2.6 vs 1.4 slice spacings at 480x320x12).
+    back = _background(tx.photo("chelsea", seed=seed), 2000.0, 2000.0)
+    tex = tx.photo("rocket", seed=seed + 1)  # blue sky and steel: unlike the fur behind
     horse = _fit(tx.silhouette_mask("horse"), (tex.shape[0] * 328 // 400, tex.shape[1]))
     tex = cv2.resize(tex, (horse.shape[1], horse.shape[0]), interpolation=cv2.INTER_AREA)
     front = _card("occluder", tex, horse, 450.0, (-40.0, 10.0), 260.0)
@@ -369,7 +371,7 @@ def _scene_macro(seed: int) -> list[Surface]:
 
 
 _BUILDERS = {
-    "occluder": (_scene_occluder, "horse-shaped textured occluder at 0.45 m over a textured wall at 2 m (the halo case)"),
+    "occluder": (_scene_occluder, "horse-shaped textured occluder at 0.45 m over a textured wall (a cat photograph) at 2 m (the halo case)"),
     "tilted": (_scene_tilted, "textured plane tilted left-to-right from 0.5 m to 1.5 m (a depth ramp)"),
     "layers": (_scene_layers, "three textured cut-outs at 0.6, 1.0 and 1.6 m over a background at 3.5 m"),
     "textureless": (_scene_textureless, "flat textureless wall at 1.2 m between textured cut-outs at 0.8 m and a brick wall at 2.5 m"),

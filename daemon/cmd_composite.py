@@ -323,23 +323,45 @@ def run(args: argparse.Namespace) -> int:
             f"{stack.source or 'stack'}: {len(stack)} slice; compositing needs at least 2"
         )
 
+    from focusd.pipeline import blocks
+
     progress = _Progress()
+    block_note = None
     try:
-        prepared = PreparedStack(
-            stack, align=align, calibration=calibration, preset=args.preset, progress=progress
-        )
         edit = None
-        if request["mode"] == "freeform":
-            request, edit = _freeform_request(args, prepared)
-        result = prepared.composite(
-            **request,
-            halo_correction=None if args.halo is None else args.halo == "on",
-            halo_order=args.halo_order,
-            halo_factor=args.halo_factor,
-            interpolation="nearest" if args.nearest else "interpolate",
-        )
+        if blocks.is_block(stack) and request["mode"] == "allfocus":
+            # focus-aperture block: two-pass aperture + focus halo correction (section 3.5)
+            block = blocks.composite_block(
+                stack,
+                align=align,
+                calibration=calibration,
+                preset=args.preset,
+                factor=args.halo_factor,
+                progress=progress,
+            )
+            prepared, result = block.prepared, block.result
+        else:
+            if blocks.is_block(stack):
+                stack = blocks.widest_focal_stack(stack)
+                block_note = (
+                    f"focus-aperture block: --mode {request['mode']} uses the widest aperture only"
+                )
+            prepared = PreparedStack(
+                stack, align=align, calibration=calibration, preset=args.preset, progress=progress
+            )
+            if request["mode"] == "freeform":
+                request, edit = _freeform_request(args, prepared)
+            result = prepared.composite(
+                **request,
+                halo_correction=None if args.halo is None else args.halo == "on",
+                halo_order=args.halo_order,
+                halo_factor=args.halo_factor,
+                interpolation="nearest" if args.nearest else "interpolate",
+            )
     finally:
         progress.close()
+    if block_note:
+        result.settings["notes"] = [*result.settings.get("notes", []), block_note]
 
     from focusd.daemon import __version__
 

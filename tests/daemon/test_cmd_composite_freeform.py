@@ -136,3 +136,27 @@ def test_beyond_synthetic_reports_and_blurs(sim, recorded, tmp_path):
     g = [cv2.cvtColor(i.astype(np.float32), cv2.COLOR_RGB2GRAY) for i in (c_img, s_img)]
     detail = [float(np.abs(cv2.Laplacian(x, -1))[_inner(far)].mean()) for x in g]
     assert detail[1] < 0.7 * detail[0], detail
+
+
+def test_focus_aperture_block_uses_the_two_pass_algorithm(tmp_path):
+    render = pytest.importorskip("focusd.drivers.sim.render")
+    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    opt = scene.SimOptics(28.0, 1.4, 22.3 / 96, 96, 64, 0.0, 2.5)
+    lens, fnum = render.focus_aperture_grid(np.linspace(0, 2.5, 5), (1.4, 4.0))
+    ss = render.simulate_stack(scene.make_scene("occluder"), opt, lens, f_numbers=fnum, seed=1)
+    rec = write_stack(ss.to_focal_stack(), tmp_path / "block")
+    out = tmp_path / "sharp.png"
+    assert main(["composite", str(rec), "-o", str(out), "--debug-dir", str(tmp_path / "d")]) == 0
+    _, meta = io.read_image(out)
+    s = meta["settings"]
+    assert s["focus_aperture_block"] is True and s["block_f_numbers"] == [1.4, 4.0]
+    assert s["block_narrowed_pixels"] > 0 and s["block_exposure_gains"][1] == pytest.approx(
+        8.163265
+    )
+    # other modes use the widest aperture's focal stack, and say so
+    out2 = tmp_path / "shallow.png"
+    argv = ["composite", str(rec), "-o", str(out2), "--mode", "reduced", "--focus-dpt", "2"]
+    assert main([*argv, "--k", "1"]) == 0
+    _, meta2 = io.read_image(out2)
+    assert "widest aperture only" in " ".join(meta2["settings"]["notes"])
+    assert meta2["settings"]["f_number"] == 1.4

@@ -483,8 +483,10 @@ class PreparedStack:
         halo_correction : bool, optional
             Default from the preset (off for "preview").
         halo_order, halo_factor, halo_metric
-            See :func:`focusd.pipeline.halo.lipschitz_envelope`; ``halo_factor`` widens the
-            assumed halo (paper: 2).
+            ``halo_order="foreground"``: at a depth edge the nearer object keeps its requested
+            focus (for all-in-focus, Algorithm 1 with decreasing S; for flipped reduced-DoF
+            maps the envelope runs the other way). ``halo_factor`` widens the assumed halo
+            (paper: 2). See :func:`focusd.pipeline.halo.lipschitz_envelope`.
         halo_min_confidence : float
             Only pixels whose depth confidence reaches this value constrain their
             neighbours; the others are set to the weakest level before the envelope (their
@@ -519,8 +521,18 @@ class PreparedStack:
         t0 = time.perf_counter()
         final = prelim
         slope = None
+        if halo_order not in ("foreground", "background"):
+            raise StackError(f"halo_order must be 'foreground' or 'background', got {halo_order!r}")
+        # "foreground" means the nearer object keeps its requested focus at a depth edge. In
+        # all-in-focus maps the sensor distance grows with nearness, so that is Algorithm 1's
+        # decreasing-S order (raise the map); a flipped map (reduced depth of field, k > 0)
+        # runs the other way, so the same intent lowers it.
+        flipped = self._is_flipped(mode, f_number_virtual, k, prelim)
+        map_order = halo_order
+        if flipped:
+            map_order = "background" if halo_order == "foreground" else "foreground"
         if do_halo and len(self.rank) > 1:
-            final, slope = self._halo(prelim, halo_order, halo_factor, metric, halo_min_confidence)
+            final, slope = self._halo(prelim, map_order, halo_factor, metric, halo_min_confidence)
         timings["halo"] = time.perf_counter() - t0
 
         self._report("composite", 0.85)
@@ -547,6 +559,7 @@ class PreparedStack:
             "k": k,
             "halo": do_halo,
             "halo_order": halo_order,
+            "halo_map_order": map_order,
             "halo_factor": halo_factor,
             "halo_metric": metric,
             "halo_min_confidence": halo_min_confidence,
@@ -673,6 +686,20 @@ class PreparedStack:
         if c.shape != shape or not np.all(np.isfinite(c)):
             raise StackError(f"defocus_mm must be a finite {shape} map, got shape {c.shape}")
         return c
+
+    def _is_flipped(self, mode, f_number_virtual, k, prelim) -> bool:
+        """Whether the requested map decreases with the object's nearness."""
+        if mode == "allfocus":
+            return False
+        if mode == "reduced":
+            if k is not None:
+                return float(k) > 0
+            return self.f_number is not None and float(f_number_virtual) < self.f_number
+        # freeform: the sign of the map's correlation with the object's own focus
+        obj = self.object_sensor_mm if self.physical else self.depth.sorted_index
+        a = np.asarray(prelim, np.float64).ravel() - float(np.mean(prelim))
+        b = np.asarray(obj, np.float64).ravel() - float(np.mean(obj))
+        return float(a @ b) < 0
 
     def _gate(self, u0: np.ndarray, order: str, min_confidence: float) -> np.ndarray:
         if min_confidence <= 0:

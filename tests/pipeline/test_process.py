@@ -84,6 +84,11 @@ def test_reduced_dof_matches_the_wide_aperture_renderer(sim, prepared):
     p_reduced = _psnr(r.image / 255, truth)
     assert p_reduced > _psnr(sharp.image / 255, truth) + 1.0
     assert p_reduced > _psnr(same_focus_slice / 255, truth) + 0.5
+    # foreground-favoured: in the flipped map the near objects have the small sensor
+    # distances, so the envelope lowers the map (it raises all-in-focus maps)
+    assert r.settings["halo_map_order"] == "background"
+    assert np.all(r.final_map <= r.preliminary_map) and np.any(r.final_map < r.preliminary_map)
+    assert np.all(sharp.final_map >= sharp.preliminary_map)
     # C* is zero on the focus plane and grows with distance from it
     assert np.all(np.sign(r.requested_defocus) == np.sign(r.depth_dpt - focus))
 

@@ -277,7 +277,7 @@ def _score(image01: np.ndarray, depth_dpt: np.ndarray, truth: _Truth, positions)
 
 CSV_FIELDS = [
     "stack", "scenario", "config", "knobs", "width", "height", "slices", "t_align_s", "t_depth_s",
-    "t_defocus_s", "t_halo_s", "t_composite_s", "t_total_s", "mps_per_s", "peak_mb", "psnr_db",
+    "t_defocus_s", "t_halo_s", "t_composite_s", "t_total_s", "t_cpu_s", "mps_per_s", "peak_mb", "psnr_db",
     "psnr_edge_db", "ssim", "ssim_edge", "depth_rmse_slices", "depth_off_by_1", "halo_violations",
     "slices_in_focus", "align_model", "notes",
 ]
@@ -301,14 +301,9 @@ def _prepare_input(ss, config: BenchConfig):
     return frames, positions, pitch
 
 
-def run_one(ss, config: BenchConfig, truth: _Truth | None = None, *, check_halo: bool = True) -> dict[str, Any]:
-    """Run one configuration on one simulated stack; a CSV row (see :data:`CSV_FIELDS`)."""
-    truth = truth or _truth(ss)
-    opt = ss.optics
-    frames, positions, pitch = _prepare_input(ss, config)
-    z, h, w = frames.shape[:3]
+def _timed_run(frames, positions, opt, pitch, config: BenchConfig):
     tracemalloc.start()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     prepared = process.PreparedStack(
         frames,
         positions,
@@ -321,9 +316,28 @@ def run_one(ss, config: BenchConfig, truth: _Truth | None = None, *, check_halo:
         preset_overrides=dict(config.overrides),
     )
     result = prepared.composite(mode="allfocus", interpolation=config.interpolation)
-    total = time.perf_counter() - t0
+    total, cpu = time.perf_counter() - t0, time.process_time() - c0
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
+    return prepared, result, total, cpu, peak
+
+
+def run_one(
+    ss, config: BenchConfig, truth: _Truth | None = None, *, check_halo: bool = True,
+    repeats: int = 1,
+) -> dict[str, Any]:
+    """Run one configuration on one simulated stack; a CSV row (see :data:`CSV_FIELDS`).
+    With ``repeats`` > 1 the fastest run's times are kept (the machine may be shared)."""
+    truth = truth or _truth(ss)
+    opt = ss.optics
+    frames, positions, pitch = _prepare_input(ss, config)
+    z, h, w = frames.shape[:3]
+    best = None
+    for _ in range(max(1, int(repeats))):
+        run = _timed_run(frames, positions, opt, pitch, config)
+        if best is None or run[2] < best[2]:
+            best = run
+    prepared, result, total, cpu, peak = best
     image = result.image / np.float32(255 if frames.dtype == np.uint8 else 65535)
     depth_map = result.depth_dpt
     th, tw = truth.image.shape[:2]
@@ -343,6 +357,7 @@ def run_one(ss, config: BenchConfig, truth: _Truth | None = None, *, check_halo:
         "t_halo_s": result.timings.get("halo", 0.0),
         "t_composite_s": result.timings.get("composite", 0.0),
         "t_total_s": total,
+        "t_cpu_s": cpu,
         "mps_per_s": z * h * w / 1e6 / total,
         "peak_mb": peak / 1e6,
         **_score(image, depth_map, truth, ss.lens_positions_dpt()),
@@ -415,6 +430,7 @@ def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None) 
         "t_halo_s": "",
         "t_composite_s": elapsed,
         "t_total_s": elapsed + prepared.timings["align"],
+        "t_cpu_s": "",
         "mps_per_s": z * h * w / 1e6 / (elapsed + prepared.timings["align"]),
         "peak_mb": "",
         **score,
@@ -440,6 +456,7 @@ def run_bench(
     cache: Path | None = None,
     peers: bool = True,
     check_halo: bool = True,
+    repeats: int = 1,
     progress: Callable[[str], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Every configuration on every scenario (and the peers); a list of CSV rows."""
@@ -458,7 +475,7 @@ def run_bench(
         truth = _truth(ss)
         stack = f"{width}x{height}x{slices}"
         for config in configs:
-            row = {"stack": stack, **run_one(ss, config, truth, check_halo=check_halo)}
+            row = {"stack": stack, **run_one(ss, config, truth, check_halo=check_halo, repeats=repeats)}
             rows.append(row)
             say(f"  {config.label:<38} {row['t_total_s']:6.2f} s  PSNR {row['psnr_db']:5.2f} dB")
         if peers:
@@ -564,12 +581,15 @@ def plot_pareto(summary: Sequence[dict[str, Any]], path: Path, *, title: str = "
     if not good:
         raise BenchError("nothing to plot: no finite time/quality pairs")
     ts, qs = [t for t, _ in good], [q for _, q in good]
-    lt0, lt1 = math.log10(min(ts)) - 0.1, math.log10(max(ts)) + 0.1
-    q0, q1 = math.floor(min(qs) - 0.5), math.ceil(max(qs) + 0.5)
+    lt0, lt1 = math.log10(min(ts)) - 0.1, math.log10(max(ts)) + 0.15
+    # an outlier far below the rest would flatten everything: show at most 8 dB, and draw
+    # lower points on the bottom edge (as triangles)
+    q1 = math.ceil(max(qs) + 0.3)
+    q0 = max(math.floor(min(qs) - 0.3), q1 - 8)
 
     def xy(t, q):
         x = left + (math.log10(t) - lt0) / (lt1 - lt0) * (w - left - right)
-        y = h - bottom - (q - q0) / (q1 - q0) * (h - top - bottom)
+        y = h - bottom - (max(q, q0) - q0) / (q1 - q0) * (h - top - bottom)
         return round(x), round(y)
 
     font = cv2.FONT_HERSHEY_SIMPLEX
@@ -588,6 +608,7 @@ def plot_pareto(summary: Sequence[dict[str, Any]], path: Path, *, title: str = "
             cv2.line(img, (x, top), (x, h - bottom), grey, 1)
             cv2.putText(img, f"{t:g}", (x - 12, h - bottom + 20), font, 0.5, black, 1, cv2.LINE_AA)
     cv2.rectangle(img, (left, top), (w - right, h - bottom), black, 1)
+    placed_legend = (w - right - 180, h - bottom - 110, w - right, h - bottom)
     cv2.putText(img, "time per stack, s (log)", (w // 2 - 100, h - 20), font, 0.6, black, 1, cv2.LINE_AA)
     cv2.putText(img, "PSNR dB", (10, top - 15), font, 0.6, black, 1, cv2.LINE_AA)
     if title:
@@ -597,7 +618,10 @@ def plot_pareto(summary: Sequence[dict[str, Any]], path: Path, *, title: str = "
     front.sort(key=lambda i: summary[i]["t_total_s"])
     for a, b in zip(front, front[1:], strict=False):
         cv2.line(img, xy(*pts[a]), xy(*pts[b]), (40, 160, 40), 2, cv2.LINE_AA)
-    for i, s in enumerate(summary):
+    placed: list[tuple[int, int, int, int]] = [placed_legend]  # boxes taken so far
+    order = sorted(range(len(summary)), key=lambda i: (not summary[i].get("pareto"), pts[i][0]))
+    for i in order:
+        s = summary[i]
         t, q = pts[i]
         if not (math.isfinite(t) and math.isfinite(q) and t > 0):
             continue
@@ -606,15 +630,34 @@ def plot_pareto(summary: Sequence[dict[str, Any]], path: Path, *, title: str = "
         colour = (230, 120, 0) if peer else (0, 70, 220) if preset else (90, 90, 90)
         x, y = xy(t, q)
         radius = 7 if (preset or s.get("pareto")) else 5
-        cv2.circle(img, (x, y), radius, colour, -1, cv2.LINE_AA)
+        if q < q0:
+            tri = np.array([[x - radius, y - 2 * radius], [x + radius, y - 2 * radius], [x, y]])
+            cv2.fillPoly(img, [tri.astype(np.int32)], colour, cv2.LINE_AA)
+            y -= 2 * radius
+        else:
+            cv2.circle(img, (x, y), radius, colour, -1, cv2.LINE_AA)
         if s.get("pareto"):
             cv2.circle(img, (x, y), radius + 3, (40, 160, 40), 2, cv2.LINE_AA)
-        if s.get("pareto") or preset or peer:
-            cv2.putText(img, s["config"], (x + 10, y - 8), font, 0.45, colour, 1, cv2.LINE_AA)
+        text = s["config"] + (f" ({q:.1f} dB)" if q < q0 else "")
+        (tw, th), _ = cv2.getTextSize(text, font, 0.45, 1)
+        # first free spot among right/left, above/below, then further out
+        for dx, dy in ((10, -8), (10, 16), (-tw - 10, -8), (-tw - 10, 16), (10, -24), (10, 32),
+                       (-tw - 10, -24), (-tw - 10, 32)):
+            bx, by = x + dx, y + dy
+            if bx + tw > w - right - 2 or bx < left + 2:
+                continue
+            box = (bx, by - th, bx + tw, by + 3)
+            if not any(b[0] < box[2] and box[0] < b[2] and b[1] < box[3] and box[1] < b[3]
+                       for b in placed):
+                break
+        else:
+            continue  # no room: the point stays unlabelled (its row is in the CSV)
+        placed.append(box)
+        cv2.putText(img, text, (bx, by), font, 0.45, colour, 1, cv2.LINE_AA)
     legend = [((0, 70, 220), "preset"), ((230, 120, 0), "peer"), ((90, 90, 90), "one knob changed"),
               ((40, 160, 40), "Pareto front")]
     for k, (colour, text) in enumerate(legend):
-        y = top + 20 + 20 * k
+        y = h - bottom - 90 + 20 * k
         cv2.circle(img, (w - right - 170, y - 4), 6, colour, -1, cv2.LINE_AA)
         cv2.putText(img, text, (w - right - 155, y), font, 0.45, black, 1, cv2.LINE_AA)
     return io.write_image(Path(path), img, overwrite=True) or Path(path)

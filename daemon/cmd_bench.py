@@ -28,12 +28,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--sizes",
-        help="comma-separated WxHxZ stack sizes (default 320x208x16; --quick 192x128x12)",
+        help="comma-separated WxHxZ stack sizes (default 320x208x16; --quick 256x176x12)",
     )
     parser.add_argument("-o", "--output", default="bench-out", help="output folder (default bench-out)")
     parser.add_argument("--quick", action="store_true", help="small grid, under 2 minutes")
     parser.add_argument(
         "--configs", choices=("full", "quick", "tiny"), help="configuration grid (default full; quick with --quick)"
+    )
+    parser.add_argument(
+        "--repeats", type=int, help="runs per configuration, fastest kept (default 3; --quick 2)"
     )
     parser.add_argument("--no-peers", action="store_true", help="skip enfuse")
     parser.add_argument("--no-halo-check", action="store_true", help="skip the brute-force halo checker")
@@ -64,8 +67,10 @@ def run(args: argparse.Namespace) -> int:
     unknown = [s for s in scenes if s not in bench.SCENARIOS]
     if unknown:
         raise UsageError(f"--scenes: unknown {unknown}; choose from {', '.join(bench.SCENARIOS)}")
-    sizes = _sizes(args.sizes) if args.sizes else [(192, 128, 12) if args.quick else (320, 208, 16)]
+    sizes = _sizes(args.sizes) if args.sizes else [(256, 176, 12) if args.quick else (320, 208, 16)]
     configs = bench.configurations(args.configs or ("quick" if args.quick else "full"))
+    if args.repeats is not None and args.repeats < 1:
+        raise UsageError(f"--repeats must be >= 1, got {args.repeats}")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -80,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
             cache=Path(args.cache) if args.cache else None,
             peers=not args.no_peers,
             check_halo=not args.no_halo_check,
+            repeats=args.repeats or (2 if args.quick else 3),
             progress=print,
         )
     bench.write_csv(rows, out / "bench.csv")

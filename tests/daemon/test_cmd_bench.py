@@ -1,0 +1,95 @@
+"""``focusd bench``: a tiny grid end to end (CSV, summary, Pareto plot), and the library parts
+with known answers (Pareto front, SSIM)."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from focusd.daemon import bench
+from focusd.daemon.cli import main
+from focusd.pipeline import io
+
+
+def test_pareto_front_known_answer():
+    # (time, quality): 0 and 2 and 4 are the front; 1 is slower and worse than 0; 3 loses to 2
+    points = [(1.0, 30.0), (2.0, 29.0), (3.0, 35.0), (4.0, 34.0), (5.0, 36.0), (6.0, float("nan"))]
+    assert bench.pareto_front(points) == [0, 2, 4]
+    # ties: an equal point does not dominate
+    assert bench.pareto_front([(1.0, 1.0), (1.0, 1.0)]) == [0, 1]
+
+
+def test_ssim_known_values():
+    rng = np.random.default_rng(0)
+    a = rng.random((40, 50, 3)).astype(np.float32)
+    np.testing.assert_allclose(bench.ssim(a, a), 1.0, atol=1e-5)
+    noisy = np.clip(a + rng.normal(0, 0.2, a.shape).astype(np.float32), 0, 1)
+    assert 0.0 < float(bench.ssim(a, noisy).mean()) < 0.9
+    # agrees with scikit-image's reference implementation (Gaussian weights, sigma 1.5)
+    metrics = pytest.importorskip("skimage.metrics")
+    import cv2
+
+    ga = cv2.cvtColor(a, cv2.COLOR_RGB2GRAY)
+    gn = cv2.cvtColor(noisy, cv2.COLOR_RGB2GRAY)
+    ref = metrics.structural_similarity(
+        ga, gn, data_range=1.0, gaussian_weights=True, sigma=1.5, use_sample_covariance=False
+    )
+    assert abs(float(bench.ssim(a, noisy)[5:-5, 5:-5].mean()) - ref) < 0.03
+
+
+def test_configurations_change_one_knob_each():
+    full = bench.configurations("full")
+    labels = [c.label for c in full]
+    assert len(labels) == len(set(labels))
+    assert {"preview", "balanced", "best"} <= set(labels)
+    assert len(bench.configurations("tiny")) == 3
+    with pytest.raises(bench.BenchError):
+        bench.configurations("huge")
+
+
+def test_bench_tiny_end_to_end(tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(
+        [
+            "bench",
+            "--scenes", "occluder",
+            "--sizes", "96x64x6",
+            "--configs", "tiny",
+            "--repeats", "1",
+            "-o", str(out),
+            "--cache", str(tmp_path / "cache"),
+        ]
+    )
+    assert rc == 0
+    rows = list(csv.DictReader((out / "bench.csv").open()))
+    ours = [r for r in rows if not r["config"].startswith("peer")]
+    assert [r["config"] for r in ours] == ["preview", "halo off", "balanced"]
+    for r in ours:
+        assert r["stack"] == "96x64x6" and r["scenario"] == "occluder"
+        t = float(r["t_total_s"])
+        assert t > 0 and math.isfinite(t)
+        parts = sum(float(r[k]) for k in ("t_align_s", "t_depth_s", "t_halo_s", "t_composite_s"))
+        assert parts <= t * 1.01
+        # the simulator's occluder scene composites well above a blurred slice's PSNR
+        assert 25.0 < float(r["psnr_db"]) < 60.0
+        assert 0.5 < float(r["ssim"]) <= 1.0
+        assert float(r["depth_rmse_slices"]) < 3.0
+        assert float(r["peak_mb"]) > 0
+    balanced = ours[2]
+    assert balanced["halo_violations"] == "0"  # the halo-free map passes the checker
+    assert ours[1]["halo_violations"] == ""  # not checked without halo correction
+    summary = list(csv.DictReader((out / "summary.csv").open()))
+    assert {s["config"] for s in summary} >= {"preview", "halo off", "balanced"}
+    assert any(s["pareto"] == "True" for s in summary)
+    img, _ = io.read_image(out / "pareto.png")
+    assert img.shape[2] == 3 and img.dtype == np.uint8 and img.min() < 100  # something drawn
+    printed = capsys.readouterr().out
+    assert "pareto.png" in printed and "balanced" in printed
+
+
+def test_bench_rejects_bad_arguments(tmp_path):
+    assert main(["bench", "--scenes", "nowhere", "-o", str(tmp_path)]) == 2
+    assert main(["bench", "--sizes", "96x64", "-o", str(tmp_path)]) == 2

@@ -209,8 +209,8 @@ def quality(scene: str, opt: SimOptics, z: int, cache: Path, rows: list, *, use_
     for on in (False, True):
         r = prepared.composite(mode="allfocus", halo_correction=on)
         add(f"focusd {'halo' if on else 'no-halo'}", r.image / 255, r.final_map if on else None)
-    r = prepared.composite(mode="allfocus", halo_correction=True, halo_min_confidence=0.0)
-    add("focusd halo, all px trusted", r.image / 255, r.final_map)
+    r = prepared.composite(mode="allfocus", halo_correction=True, halo_min_confidence=0.3)
+    add("focusd halo, min confidence 0.3", r.image / 255, r.final_map)
     # compositing alone, with the TRUE depth
     aligned, s_slices = breathing_aligned(
         ss.frames, ss.lens_positions_dpt(), opt.focal_length_mm, ss.reference_index
@@ -327,6 +327,8 @@ def real_hci(rows: list, *, use_enfuse: bool) -> None:
     for on in (False, True):
         r = prepared.composite(mode="allfocus", halo_correction=on)
         add(f"focusd {'halo' if on else 'no-halo'} (index units)", r.image / 255)
+    r3 = prepared.composite(mode="allfocus", halo_correction=True, halo_min_confidence=0.3)
+    add("focusd halo, min confidence 0.3", r3.image / 255)
     add("argmax Laplacian", argmax_laplacian(stack.frames) / 255)
     add("best single slice", max((f / 255 for f in stack.frames), key=lambda f: psnr(f, gt)))
     if use_enfuse and (e := enfuse(stack.frames)) is not None:

@@ -1,0 +1,97 @@
+"""Fixtures for the browser tests: headless Chromium (Debian's, driven by Playwright) and a real
+``focusd run --http`` daemon with the simulated camera, started as a subprocess.
+
+Skipped with a reason when Playwright or /usr/bin/chromium is missing (CI installs both:
+``apt-get install chromium`` and ``pip install playwright``; never ``playwright install``).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+CHROMIUM = os.environ.get("FOCUSD_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "browser"
+
+
+@pytest.fixture(scope="session")
+def browser():
+    sync_api = pytest.importorskip("playwright.sync_api",
+                                   reason="browser tests need Playwright (pip install playwright)")
+    if not (Path(CHROMIUM).is_file() and os.access(CHROMIUM, os.X_OK)):
+        pytest.skip(f"browser tests need Chromium at {CHROMIUM} (apt-get install chromium)")
+    with sync_api.sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield browser
+        finally:
+            browser.close()
+
+
+@pytest.fixture(scope="session")
+def artifacts() -> Path:
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    return ARTIFACTS
+
+
+class WebDaemon:
+    """``focusd run --http 127.0.0.1:0`` with the simulated camera; ``url`` once it serves."""
+
+    def __init__(self, tmp: Path, *overrides: str, timeout_s: float = 60.0):
+        self.log_path = tmp / "daemon.log"
+        args = [sys.executable, "-m", "focusd.daemon.cli", "run", "--output", str(tmp / "out"),
+                "--socket", str(tmp / "c.sock"), "--http", "127.0.0.1:0"]
+        for o in overrides:
+            args += ["--set", o]
+        self._log = open(self.log_path, "wb")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen(args, stdout=self._log, stderr=subprocess.STDOUT, cwd=tmp,
+                                     env=dict(os.environ, PYTHONUNBUFFERED="1"))
+        self.url = self._wait_url(timeout_s)
+
+    def _wait_url(self, timeout_s: float) -> str:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            text = self.log_path.read_text(errors="replace")
+            m = re.search(r"http: web interface on (http://\S+/)", text)
+            if m and "ready:" in text:
+                return m.group(1)
+            if self.proc.poll() is not None:
+                raise AssertionError(f"focusd run exited ({self.proc.returncode}):\n{text}")
+            time.sleep(0.1)
+        raise AssertionError(f"focusd run did not serve within {timeout_s} s:\n"
+                             f"{self.log_path.read_text(errors='replace')}")
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        self._log.close()
+        return self.proc.returncode
+
+
+@pytest.fixture(scope="module")
+def web_daemon(tmp_path_factory, artifacts):
+    tmp = tmp_path_factory.mktemp("web")
+    daemon = WebDaemon(
+        tmp, 'camera.options={scene="layers", size=[320, 213], optics="dslr", realtime=false}',
+        "sweep.slices=6", "sweep.near_dpt=2.5", "sweep.far_dpt=0.0")
+    try:
+        yield daemon
+    finally:
+        code = daemon.stop()
+        shutil.copy(daemon.log_path, artifacts / "daemon.log")
+        assert code == 0, daemon.log_path.read_text(errors="replace")

@@ -1,0 +1,120 @@
+"""The page in headless Chromium on a phone-sized screen against a real daemon.
+
+The simulated "layers" scene at 320x213 through a 28 mm f/4.5 lens: a cup card at 0.6 m fills
+the left, a rocket card at 1.6 m the right, a cat at 1.0 m below them, grass at 3.5 m behind.
+Flow: capture -> tap the cup to focus -> blur brush across the cup -> final render; the final
+must change where the stroke was and nowhere far from it. Screenshots go to test-artifacts/.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+W, H = 320, 213
+CUP_XY = (70, 85)                     # image pixels on the cup (depth 1.67 dpt)
+STROKE = [(45, 70), (70, 85), (100, 100)]
+CUP_BOX = (slice(65, 110), slice(40, 105))   # rows, cols covered by the stroke's object
+FAR_BOX = (slice(20, 200), slice(235, 320))  # the rocket card and grass: far from the cup card
+
+
+def _to_page(box, xy):
+    return box["x"] + (xy[0] + 0.5) / W * box["width"], box["y"] + (xy[1] + 0.5) / H * box["height"]
+
+
+def _image(page, base_url: str, path: str) -> np.ndarray:
+    resp = page.request.get(base_url.rstrip("/") + path)
+    assert resp.ok, (path, resp.status, resp.text()[:200])
+    img = cv2.imdecode(np.frombuffer(resp.body(), np.uint8), cv2.IMREAD_COLOR)
+    assert img is not None and img.shape[:2] == (H, W), path
+    return img.astype(np.float32)
+
+
+def _sharpness(img: np.ndarray, box) -> float:
+    grey = cv2.cvtColor(img.astype(np.uint8), cv2.COLOR_BGR2GRAY).astype(np.float32)
+    return float(cv2.Laplacian(grey, cv2.CV_32F)[box].var())
+
+
+def _wait_final_after(page, previous: str | None, timeout_ms: float = 30_000) -> str:
+    page.wait_for_function(
+        "prev => document.body.dataset.finalRender && document.body.dataset.finalRender !== prev",
+        arg=previous, timeout=timeout_ms)
+    return page.evaluate("document.body.dataset.finalRender")
+
+
+def test_capture_tap_stroke_final(browser, web_daemon, artifacts):
+    context = browser.new_context(viewport={"width": 412, "height": 860}, device_scale_factor=2,
+                                  has_touch=True)
+    page = context.new_page()
+    problems: list[str] = []
+    page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+    page.on("console", lambda msg: problems.append(msg.text) if msg.type == "error" else None)
+    page.on("response", lambda r: problems.append(f"{r.status} {r.url}") if r.status >= 400 else None)
+    try:
+        page.goto(web_daemon.url)
+        page.wait_for_function("!document.querySelector('#status').textContent.includes('connect')")
+        # phone-sized: nothing wider than the screen
+        assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
+
+        page.click("#capture")
+        first = _wait_final_after(page, None, timeout_ms=90_000)  # sweep, prepare, first final
+        job = page.evaluate("document.body.dataset.job")
+        assert page.evaluate("window.focusd.info.width") == W
+        page.screenshot(path=str(artifacts / "01-captured.png"))
+
+        ink = page.locator("#ink")
+        ink.scroll_into_view_if_needed()
+        box = ink.bounding_box()
+        # tap the cup: a reduced depth of field focused at its depth
+        page.mouse.click(*_to_page(box, CUP_XY))
+        page.wait_for_function("document.querySelector('#photo').dataset.quality === 'preview'")
+        page.click("#final")
+        focused_id = _wait_final_after(page, first)
+        focused = page.evaluate("window.focusd.latestFinal")
+        assert focused["mode"] == "reduced" and abs(focused["focus_dpt"] - 1000 / 600) < 0.35
+        page.screenshot(path=str(artifacts / "02-focused-on-cup.png"))
+
+        # blur brush across the cup
+        page.check("input[value=defocus]")
+        ink.scroll_into_view_if_needed()  # the tools are below the photo on a phone
+        box = ink.bounding_box()
+        page.mouse.move(*_to_page(box, STROKE[0]))
+        page.mouse.down()
+        for a, b in zip(STROKE, STROKE[1:], strict=False):
+            for t in np.linspace(0, 1, 8)[1:]:
+                page.mouse.move(*_to_page(box, (a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))))
+        page.mouse.up()
+        assert page.evaluate("window.focusd.strokes.length") == 1
+        assert page.evaluate("window.focusd.strokes[0].kind") == "defocus"
+        page.wait_for_function("document.querySelector('#photo').dataset.quality === 'preview'")
+        page.screenshot(path=str(artifacts / "03-stroke-preview.png"))
+        page.click("#final")
+        stroked_id = _wait_final_after(page, focused_id)
+        stroked = page.evaluate("window.focusd.latestFinal")
+        assert stroked["mode"] == "freeform"
+
+        # the paper's overlay colours: markup orange on the stroke
+        page.select_option("#overlay-kind", "markup")
+        page.wait_for_function("() => { const o = document.querySelector('#overlay'); "
+                               "return !o.hidden && o.complete && o.naturalWidth > 0; }")
+        page.screenshot(path=str(artifacts / "04-final-with-markup.png"))
+        page.select_option("#overlay-kind", "depth")
+        page.wait_for_function("() => document.querySelector('#overlay').src.includes('depth.png')"
+                               " && document.querySelector('#overlay').naturalWidth > 0")
+        page.screenshot(path=str(artifacts / "05-depth-overlay.png"))
+
+        before = _image(page, web_daemon.url, focused["image"])
+        after = _image(page, web_daemon.url, stroked["image"])
+        cv2.imwrite(str(artifacts / "final-before-stroke.png"), before.astype(np.uint8))
+        cv2.imwrite(str(artifacts / "final-after-stroke.png"), after.astype(np.uint8))
+        # changed where the stroke was: the cup lost most of its detail...
+        assert _sharpness(after, CUP_BOX) < 0.5 * _sharpness(before, CUP_BOX)
+        assert float(np.abs(after - before)[CUP_BOX].mean()) > 3.0
+        # ...and not elsewhere
+        assert float(np.abs(after - before)[FAR_BOX].mean()) < 1.0
+        download = page.get_attribute("#download", "href")
+        assert download.endswith(f"{stroked_id}.jpg?download=1") and job in download
+        assert not problems, problems
+    finally:
+        page.screenshot(path=str(artifacts / "99-last.png"))
+        context.close()

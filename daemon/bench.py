@@ -45,6 +45,8 @@ __all__ = [
     "pareto_front",
     "plot_pareto",
     "run_bench",
+    "run_large",
+    "upscaled",
     "simulate",
     "ssim",
     "summarise",
@@ -485,6 +487,53 @@ def run_bench(
             else:
                 rows.append({"stack": stack, **row})
                 say(f"  {row['config']:<38} {row['t_total_s']:6.2f} s  PSNR {row['psnr_db']:5.2f} dB")
+    return rows
+
+
+def upscaled(ss, width: int, height: int):
+    """The simulated stack and its truth resized to ``width`` x ``height`` (frames and
+    all-in-focus bicubic, depth nearest), with the pixel pitch scaled to keep the sensor: a
+    stand-in for a large capture when rendering one would take too long. Its content is
+    smoother than a real capture at that size, so quality figures are optimistic; times are
+    what matter."""
+    from focusd.drivers.sim.render import with_size
+
+    size = (int(width), int(height))
+    frames = np.stack([cv2.resize(f, size, interpolation=cv2.INTER_CUBIC) for f in ss.frames])
+    return dataclasses.replace(
+        ss,
+        frames=frames,
+        depth_dpt=cv2.resize(ss.depth_dpt, size, interpolation=cv2.INTER_NEAREST),
+        allinfocus=cv2.resize(ss.allinfocus, size, interpolation=cv2.INTER_CUBIC),
+        optics=with_size(ss.optics, *size),
+    )
+
+
+def run_large(
+    scenario: str = "layers",
+    *,
+    width: int = 4608,
+    height: int = 2592,
+    slices: int = 32,
+    render_width: int = 768,
+    render_height: int = 432,
+    configs: Sequence[BenchConfig] | None = None,
+    cache: Path | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Time the presets on a 12-megapixel 32-slice stack (rendered smaller, upscaled)."""
+    say = progress or (lambda msg: None)
+    configs = list(configs or [BenchConfig(name, preset=name) for name in process.PRESETS])
+    ss = simulate(SCENARIOS[scenario], render_width, render_height, slices, cache=cache)
+    ss = upscaled(dataclasses.replace(ss, scene_name=scenario), width, height)
+    truth = _truth(ss)
+    rows = []
+    for config in configs:
+        say(f"  {width}x{height}x{slices} {config.label} ...")
+        row = {"stack": f"{width}x{height}x{slices}", **run_one(ss, config, truth, check_halo=False)}
+        rows.append(row)
+        say(f"  {config.label:<38} {row['t_total_s']:6.1f} s  PSNR {row['psnr_db']:5.2f} dB  "
+            f"peak {row['peak_mb']:.0f} MB")
     return rows
 
 

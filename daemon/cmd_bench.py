@@ -41,6 +41,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-peers", action="store_true", help="skip enfuse")
     parser.add_argument("--no-halo-check", action="store_true", help="skip the brute-force halo checker")
     parser.add_argument(
+        "--large",
+        action="store_true",
+        help="only time the presets on a 4608x2592x32 stack (layers, rendered at 768x432 and "
+        "upscaled; takes minutes and ~8 GB RAM); writes large.csv",
+    )
+    parser.add_argument(
         "--cache",
         default=str(Path(tempfile.gettempdir()) / "focusd-bench-stacks"),
         help="folder caching simulated stacks between runs",
@@ -74,6 +80,19 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
+    if args.large:
+        rows = bench.run_large(scenes[0] if args.scenes else "layers", cache=Path(args.cache),
+                               progress=print)
+        bench.write_csv(rows, out / "large.csv")
+        print(f"\n{'preset':<10} {'align':>6} {'depth':>6} {'halo':>6} {'comp':>6} {'total':>7} "
+              f"{'cpu':>7} {'MPs/s':>6} {'peakMB':>7} {'PSNR':>6} {'edge':>6} {'SSIM':>6}")
+        for r in rows:
+            print(f"{r['config']:<10} {r['t_align_s']:6.1f} {r['t_depth_s']:6.1f} {r['t_halo_s']:6.1f} "
+                  f"{r['t_composite_s'] + r['t_defocus_s']:6.1f} {r['t_total_s']:7.1f} "
+                  f"{r['t_cpu_s']:7.1f} {r['mps_per_s']:6.1f} {r['peak_mb']:7.0f} "
+                  f"{r['psnr_db']:6.2f} {r['psnr_edge_db']:6.2f} {r['ssim']:6.3f}")
+        print(f"\nwrote {out / 'large.csv'} ({time.perf_counter() - started:.0f} s)")
+        return 0
     rows = []
     for w, h, z in sizes:
         rows += bench.run_bench(

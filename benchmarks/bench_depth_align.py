@@ -19,7 +19,8 @@ Depth error is in slice spacings against the simulator's true depth, on **textur
   background's sharp texture show through its own rim.
 * ``all``: every textured pixel.
 
-Timing is wall-clock on this machine (2 cores); MP-slices/s = width x height x Z / 1e6 / s;
+Timing is wall-clock on this machine (2 cores; ``--repeat N`` keeps the best of N runs, as
+the machine is shared); MP-slices/s = width x height x Z / 1e6 / s;
 peak memory is the Python/numpy peak allocation during the call (tracemalloc; OpenCV's own
 buffers are not counted).
 """
@@ -76,14 +77,22 @@ def evaluation_masks(depth, allinfocus, spacing, blur_px, window):
     return textured & ~near, textured
 
 
+REPEAT = 1
+
+
 def timed(fn, *args, **kwargs):
+    """(result, best wall time of REPEAT runs in s, peak traced MiB of the first run)."""
     tracemalloc.start()
     t = time.perf_counter()
     out = fn(*args, **kwargs)
-    dt = time.perf_counter() - t
+    best = time.perf_counter() - t
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    return out, dt, peak / 2**20
+    for _ in range(REPEAT - 1):  # a shared machine: the fastest run is the least disturbed
+        t = time.perf_counter()
+        fn(*args, **kwargs)
+        best = min(best, time.perf_counter() - t)
+    return out, best, peak / 2**20
 
 
 def depth_errors(result, depth, spacing, interior, textured):
@@ -193,7 +202,10 @@ def main() -> None:
                                       "confidence|guide|error)")
     parser.add_argument("--quick", action="store_true", help="fewer configurations")
     parser.add_argument("--skip-align", action="store_true")
+    parser.add_argument("--repeat", type=int, default=1, help="time the best of N runs")
     args = parser.parse_args()
+    global REPEAT
+    REPEAT = max(1, args.repeat)
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     if args.out:

@@ -474,6 +474,7 @@ def align_stack(
     Parameters
     ----------
     stack : (Z, H, W) or (Z, H, W, C) array (uint8, uint16 or float32), or a ``FocalStack``
+        (whose lens positions and camera optics are used when not given explicitly).
     lens_positions_dpt : (Z,) float, optional
         Lens position of each slice (dioptres). Orders the registration chain and picks the
         default reference (largest dioptres). Without it, slices are chained in stack order.
@@ -510,6 +511,11 @@ def align_stack(
     z, h, w = frames.shape[:3]
     if lens_positions_dpt is None and hasattr(stack, "lens_positions_dpt"):
         lens_positions_dpt = stack.lens_positions_dpt()
+    camera = getattr(stack, "camera", None)  # a FocalStack carries its optics
+    if focal_length_mm is None and camera is not None:
+        focal_length_mm = getattr(camera, "focal_length_mm", None)
+    if pixel_pitch_mm is None and camera is not None:
+        pixel_pitch_mm = getattr(camera, "pixel_pitch_mm", None)
     positions = _positions(lens_positions_dpt, z)
     if model != "auto" and model not in MODELS:
         raise StackError(f"model={model!r} unknown: choose 'auto' or one of {MODELS}")

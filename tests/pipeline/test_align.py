@@ -276,3 +276,20 @@ def test_real_stacks_align_and_residual_drops(name):
     assert aligned.shape == stack.shape and aligned.dtype == stack.dtype
     if name == "mineral-zstackr-28":
         assert result.scales.min() < 0.995  # it breathes
+
+
+def test_focal_stack_supplies_positions_and_optics(scene):
+    from focusd.pipeline.stack import CameraInfo, FocalStack, FrameInfo
+
+    positions = np.linspace(0.0, 7.0, 5)
+    stack, scales = breathing_stack(scene, positions, blur_per_slice=0.5, focused=2)
+    frames = as_dtype(stack, np.uint8)
+    camera = CameraInfo(model="test", focal_length_mm=FOCAL_MM, f_number=2.0,
+                        pixel_pitch_mm=0.0014, width=W, height=H)
+    info = [FrameInfo(lens_position_dpt=float(p)) for p in positions]
+    focal = FocalStack(frames, info, camera)
+    aligned, result = align_stack(focal)
+    assert result.scale_source.startswith("optics")
+    assert result.reference_index == 4
+    np.testing.assert_allclose(result.scales, scales, rtol=1e-6)
+    assert aligned.shape == frames.shape

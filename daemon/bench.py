@@ -445,6 +445,44 @@ def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None) 
     }
 
 
+def run_focusweave(ss, truth: _Truth | None = None) -> dict[str, Any] | None:
+    """focusweave (pip: Laplacian-pyramid fusion, its default sharpness 4) on the stack
+    aligned by focusd's thin-lens optics; None when the package is not installed."""
+    try:
+        import focusweave
+    except ImportError:
+        return None
+    truth = truth or _truth(ss)
+    opt = ss.optics
+    prepared = process.PreparedStack(
+        ss.frames,
+        ss.lens_positions_dpt(),
+        focal_length_mm=opt.focal_length_mm,
+        f_number=opt.f_number,
+        pixel_pitch_mm=opt.pixel_pitch_mm,
+        align="optics",
+        preset="preview",
+    )
+    aligned = prepared.frames
+    z, h, w = aligned.shape[:3]
+    identity = [np.eye(2, 3, dtype=np.float32) for _ in range(z)]
+    t0 = time.perf_counter()
+    fused = focusweave.stack_images(
+        [np.ascontiguousarray(f) for f in aligned], identity, focusweave.compute_levels((h, w)), 4.0
+    )
+    elapsed = time.perf_counter() - t0
+    score = _score(quality.to_unit(fused[..., :3]), np.full((h, w), np.nan, np.float32), truth,
+                   ss.lens_positions_dpt())
+    total = elapsed + prepared.timings["align"]
+    return {
+        "scenario": ss.scene_name, "config": "peer: focusweave", "width": w, "height": h,
+        "knobs": "focusweave.stack_images, sharpness 4 (on optics-aligned slices)", "slices": z,
+        "t_align_s": prepared.timings["align"], "t_composite_s": elapsed, "t_total_s": total,
+        "mps_per_s": z * h * w / 1e6 / total, **score, "depth_rmse_slices": "",
+        "depth_off_by_1": "", "align_model": "optics", "notes": "in-process native code",
+    }
+
+
 # ---- the whole benchmark -----------------------------------------------------------------------
 
 
@@ -481,10 +519,14 @@ def run_bench(
             rows.append(row)
             say(f"  {config.label:<38} {row['t_total_s']:6.2f} s  PSNR {row['psnr_db']:5.2f} dB")
         if peers:
-            row = run_enfuse(ss, truth)
-            if row is None:
-                say("  enfuse not installed (apt-get install enfuse): peer skipped")
-            else:
+            for peer, missing in (
+                (run_enfuse, "enfuse not installed (apt-get install enfuse): peer skipped"),
+                (run_focusweave, "focusweave not installed (pip install focusweave): peer skipped"),
+            ):
+                row = peer(ss, truth)
+                if row is None:
+                    say(f"  {missing}")
+                    continue
                 rows.append({"stack": stack, **row})
                 say(f"  {row['config']:<38} {row['t_total_s']:6.2f} s  PSNR {row['psnr_db']:5.2f} dB")
     return rows

@@ -33,6 +33,9 @@ Typical interactive use (alignment and depth are cached in the PreparedStack)::
     prepared = PreparedStack(stack)
     edit = freeform_defocus(prepared, strokes)          # ~tens of ms at 1 Mpx
     result = prepared.composite(mode="freeform", defocus_mm=edit.defocus_mm)
+    # later edits on the same pilot: skip phase 1 and the guide composite
+    edit = freeform_defocus(prepared, more_strokes, pilot_range_dpt=edit.pilot_range_dpt,
+                            pilot_image=edit.pilot_image)
 """
 
 from __future__ import annotations

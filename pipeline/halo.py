@@ -58,6 +58,9 @@ _METRICS = ("chessboard", "euclidean", "octagonal")
 _KERNEL3 = np.ones((3, 3), np.uint8)
 _KERNEL_CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
 _KERNEL_DIAG = np.array([[1, 0, 1], [0, 1, 0], [1, 0, 1]], np.uint8)
+#: method="auto" iterates 3x3 dilations when the widest transition needs at most this many
+#: rounds, else it uses the two-pass scan.
+AUTO_DILATE_ROUNDS = 24
 #: The (1, sqrt 2) chamfer distance exceeds the Euclidean one by at most 1/cos(22.5 deg).
 OCTAGONAL_EXCESS = 1.0 / math.cos(math.pi / 8)
 
@@ -239,7 +242,8 @@ def lipschitz_envelope(
         dilation (same metrics and result; O(pixels x transition width), simple, the
         reference for "scan"). "levels": one cv2.distanceTransform per distinct value
         (chessboard, euclidean; exact, for quantised maps). "auto": levels for euclidean,
-        else scan.
+        else "dilate" for transitions up to :data:`AUTO_DILATE_ROUNDS` pixels wide, "scan"
+        beyond.
 
     Returns
     -------
@@ -251,7 +255,14 @@ def lipschitz_envelope(
     _check_choice("metric", metric, _METRICS)
     _check_choice("method", method, ("auto", "dilate", "scan", "levels"))
     if method == "auto":
-        method = "levels" if metric == "euclidean" else "scan"
+        if metric == "euclidean":
+            method = "levels"
+        else:
+            # same result either way; iterated 3x3 dilation is faster for narrow transitions
+            # (measured: 13 vs 32 ms CPU at 960x640 with 11 rounds, 4.8 vs 0.54 s at
+            # 4608x3072 with 51 rounds)
+            span = float(u.max()) - float(u.min())
+            method = "dilate" if span <= AUTO_DILATE_ROUNDS * c else "scan"
     if method in ("dilate", "scan") and metric == "euclidean":
         raise StackError(f"method={method!r} computes chessboard/octagonal metrics; use 'levels'")
     if method == "levels" and metric == "octagonal":

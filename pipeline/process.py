@@ -780,7 +780,7 @@ def _envelope(u0: np.ndarray, slope: float, order: str, metric: str) -> np.ndarr
         base = float(u0.min())
         v = (u0 - base).astype(np.float32)
         e = halo.lipschitz_envelope(
-            v, slope * (1 - 1e-5), order=order, metric=metric, method="scan"
+            v, slope * (1 - 1e-5), order=order, metric=metric, method="auto"
         )
         return np.where(e != v, e.astype(np.float64) + base, u0)
     # Euclidean: one distance transform per level, so quantise to a grid of a quarter of
@@ -790,7 +790,7 @@ def _envelope(u0: np.ndarray, slope: float, order: str, metric: str) -> np.ndarr
     q = np.ceil(u0 / step) if order == "foreground" else np.floor(u0 / step)
     levels = np.unique(q).size
     if levels > 4096:
-        return halo.lipschitz_envelope(u0, slope, order=order, metric="chessboard", method="scan")
+        return halo.lipschitz_envelope(u0, slope, order=order, metric="chessboard", method="auto")
     return halo.lipschitz_envelope(
         q * step, slope, order=order, metric="euclidean", method="levels"
     )

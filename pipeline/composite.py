@@ -124,23 +124,34 @@ def composite_from_plan(frames, plan: BracketPlan, *, out_dtype="float32") -> np
     if out_dtype not in ("float32", "input"):
         raise StackError(f"out_dtype must be 'float32' or 'input', got {out_dtype!r}")
     h, w = plan.lower.shape
-    # Gather from a flat (Z*H*W, C) view: one np.take per bracket side, in the frames' dtype.
-    flat = f.reshape(f.shape[0] * h * w, -1)
-    pixel = np.arange(h * w, dtype=np.int64)
-    out_shape = (h, w) if f.ndim == 3 else (h, w, f.shape[3])
-    lower = np.take(flat, plan.lower.ravel().astype(np.int64) * (h * w) + pixel, axis=0)
-    lower = lower.astype(np.float32).reshape(out_shape)
-    if np.any(plan.weight > 0):
-        upper = np.take(flat, plan.upper.ravel().astype(np.int64) * (h * w) + pixel, axis=0)
-        upper = upper.astype(np.float32).reshape(out_shape)
-        wt = plan.weight if f.ndim == 3 else plan.weight[..., None]
-        upper -= lower
-        upper *= wt
-        lower += upper
-    if out_dtype == "input" and f.dtype != np.float32:
-        info = np.iinfo(f.dtype)
-        return np.clip(np.rint(lower), info.min, info.max).astype(f.dtype)
-    return lower
+    hw = h * w
+    flat = f.reshape(f.shape[0] * hw, -1)  # a view: (Z*H*W, C)
+    chans = flat.shape[1]
+    keep_input = out_dtype == "input" and f.dtype != np.float32
+    out = np.empty((hw, chans), f.dtype if keep_input else np.float32)
+    lower_all, upper_all = plan.lower.ravel(), plan.upper.ravel()
+    weight_all = plan.weight.ravel()
+    # Gather and blend in blocks of about a megapixel: temporaries stay small and warm in
+    # cache, and nothing stack-sized is ever allocated.
+    block = max(1, (1 << 20) // max(w, 1)) * w
+    for a in range(0, hw, block):
+        b = min(a + block, hw)
+        pixel = np.arange(a, b, dtype=np.int64)
+        lower = np.take(flat, lower_all[a:b].astype(np.int64) * hw + pixel, axis=0)
+        lower = lower.astype(np.float32)
+        wt = weight_all[a:b]
+        if np.any(wt > 0):
+            upper = np.take(flat, upper_all[a:b].astype(np.int64) * hw + pixel, axis=0)
+            upper = upper.astype(np.float32)
+            upper -= lower
+            upper *= wt[:, None]
+            lower += upper
+        if keep_input:
+            info = np.iinfo(f.dtype)
+            np.rint(lower, out=lower)
+            np.clip(lower, info.min, info.max, out=lower)
+        out[a:b] = lower
+    return out.reshape((h, w) if f.ndim == 3 else (h, w, chans))
 
 
 def composite(

@@ -80,18 +80,26 @@ def evaluation_masks(depth, allinfocus, spacing, blur_px, window):
 REPEAT = 1
 
 
+CPU_SECONDS: list[float] = []
+
+
 def timed(fn, *args, **kwargs):
-    """(result, best wall time of REPEAT runs in s, peak traced MiB of the first run)."""
+    """(result, best wall time of REPEAT runs in s, peak traced MiB of the first run).
+
+    The CPU time (all threads) of the best run goes to ``CPU_SECONDS[-1]``: on a shared
+    machine it is steadier than wall time."""
     tracemalloc.start()
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     out = fn(*args, **kwargs)
-    best = time.perf_counter() - t
+    best, cpu = time.perf_counter() - t, time.process_time() - c
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     for _ in range(REPEAT - 1):  # a shared machine: the fastest run is the least disturbed
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn(*args, **kwargs)
-        best = min(best, time.perf_counter() - t)
+        if time.perf_counter() - t < best:
+            best, cpu = time.perf_counter() - t, time.process_time() - c
+    CPU_SECONDS.append(cpu)
     return out, best, peak / 2**20
 
 
@@ -119,7 +127,7 @@ def save_png(path: Path, depth, result, lo, hi):
 
 def bench_depth(stacks, args):
     print("\n## Depth from focus (aligned by the optics' breathing, measured per slice geometry)")
-    print("scene        measure     win reg      agg    time_s  MPsl/s  peakMiB"
+    print("scene        measure     win reg      agg    time_s  MPsl/s  cpu_s  peakMiB"
           "  rmse_int  off1_int%  rmse_all  off1_all%")
     measures = ("sml", "tenengrad") if args.quick else FOCUS_MEASURES
     windows = (None,) if args.quick else (5, 9, 15, 25, None)
@@ -144,8 +152,8 @@ def bench_depth(stacks, args):
             rate = w * h * z / 1e6 / dt
             summary.setdefault((measure, shown, reg, agg), []).append(errs + [rate])
             print(f"{name:12s} {measure:10s} {shown:>4s} {reg:8s} {agg:6s} {dt:6.2f} "
-                  f"{rate:7.1f} {peak:8.0f}  {errs[0]:8.3f}  {errs[1]:9.2f}  {errs[2]:8.3f}"
-                  f"  {errs[3]:9.2f}")
+                  f"{rate:7.1f} {CPU_SECONDS[-1]:6.2f} {peak:8.0f}  {errs[0]:8.3f}  "
+                  f"{errs[1]:9.2f}  {errs[2]:8.3f}  {errs[3]:9.2f}")
             if args.out and (measure, window, reg, agg) == ("sml", None, "fgs", "box"):
                 save_png(Path(args.out) / f"depth-{name}.png", depth, result,
                          float(positions.min()), float(positions.max()))
@@ -158,8 +166,8 @@ def bench_depth(stacks, args):
             errs = depth_errors(result, depth, spacing, interior, textured)
             label = f"sml@{interp}"
             print(f"{name:12s} {label:10s} {'auto':>4s} {'fgs':8s} {'box':6s} {dt:6.2f} "
-                  f"{w * h * z / 1e6 / dt:7.1f} {peak:8.0f}  {errs[0]:8.3f}  {errs[1]:9.2f}  "
-                  f"{errs[2]:8.3f}  {errs[3]:9.2f}")
+                  f"{w * h * z / 1e6 / dt:7.1f} {CPU_SECONDS[-1]:6.2f} {peak:8.0f}  "
+                  f"{errs[0]:8.3f}  {errs[1]:9.2f}  {errs[2]:8.3f}  {errs[3]:9.2f}")
             del aligned
     print("\n## Depth summary over scenes (mean): rmse_int off1_int% rmse_all off1_all% MPsl/s")
     for key, rows in sorted(summary.items(), key=lambda kv: np.mean([r[0] for r in kv[1]])):
@@ -170,7 +178,7 @@ def bench_depth(stacks, args):
 
 def bench_align(stacks, args):
     print("\n## Alignment (truth: thin-lens breathing about the image centre, no shift)")
-    print("scene        how                      model               time_s  MPsl/s  "
+    print("scene        how                      model               time_s  MPsl/s  cpu_s  "
           "residual  scale_err  shift_px")
     for name, (frames, _depth, _aif, positions, optics, _tr) in stacks.items():
         z, h, w = frames.shape[:3]
@@ -188,7 +196,8 @@ def bench_align(stacks, args):
             shift = float(np.max(np.abs(result.transforms @ centre - centre[:2])))
             res = result.residual_after
             print(f"{name:12s} {how:24s} {result.model:18s} {dt:6.2f} "
-                  f"{w * h * z / 1e6 / dt:7.1f}  {res:8.4f}  {scale_err:9.2e}  {shift:8.3f}")
+                  f"{w * h * z / 1e6 / dt:7.1f} {CPU_SECONDS[-1]:6.2f}  {res:8.4f}  "
+                  f"{scale_err:9.2e}  {shift:8.3f}")
 
 
 def main() -> None:

@@ -182,6 +182,20 @@ def encode_rgb(rgb: np.ndarray, fmt: str = "jpeg", *, jpeg_quality: int = 90) ->
     return buf.tobytes()
 
 
+def to_srgb8(image: np.ndarray, color: str, scale: float) -> np.ndarray:
+    """A composite (float32 in the frames' value scale ``scale``, encoding ``color``) as 8-bit
+    sRGB for display. sRGB-encoded values only need rescaling (one saturating OpenCV pass, ~10x
+    faster than the general converter); linear ones go through the sRGB transfer function."""
+    import cv2
+
+    if color == "srgb":
+        # composites are convex blends of non-negative frames, so the absolute value is a no-op
+        return cv2.convertScaleAbs(image, alpha=255.0 / float(scale))
+    from focusd.daemon.worker import encode_for
+
+    return encode_for("jpeg", image, color, scale)
+
+
 def depth_to_rgb(depth_dpt: np.ndarray, near_dpt: float, far_dpt: float) -> np.ndarray:
     """Depth as the paper's Figure 2 shows it: intensity, black = near, white = far (uint8 RGB)."""
     span = max(float(near_dpt) - float(far_dpt), 1e-9)
@@ -229,6 +243,7 @@ class EditSession:
         self._lock = threading.Lock()
         self._ids = itertools.count(1)
         self._renders: OrderedDict[str, Render] = OrderedDict()
+        self._markups: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._activity: dict[str, Any] = {"kind": "session", "job": job_id}
         self.color = stack.color
         self.dtype = stack.frames.dtype
@@ -368,8 +383,28 @@ class EditSession:
         return [freeform.Stroke(s.kind, np.clip(s.points * scale, 0.0, limit),
                                 max(0.5, s.radius_px * scale), s.strength) for s in strokes]
 
+    def _markup(self, edits, quality: str, shape: tuple[int, int]) -> np.ndarray:
+        """The spread markup D of these area strokes (cached: it depends on the strokes only,
+        so moving the aperture slider after drawing does not spread again)."""
+        from focusd.pipeline import freeform
+
+        key = (quality, tuple((s.kind, s.points.tobytes(), s.radius_px, s.strength)
+                              for s in edits))
+        markup = self._markups.get(key)
+        if markup is None:
+            prepared = self.small if quality == "preview" else self.full
+            raw, marked = freeform.rasterize_strokes(edits, shape)
+            markup = freeform.spread_markup(raw, marked, self._guide[quality],
+                                            prepared.depth.depth_dpt)
+            self._markups[key] = markup
+            while len(self._markups) > 4:
+                self._markups.popitem(last=False)
+        else:
+            self._markups.move_to_end(key)
+        return markup
+
     def _render(self, request: RenderRequest, render_id: str) -> Render:
-        from focusd.daemon.worker import encode_for, value_scale
+        from focusd.daemon.worker import value_scale
         from focusd.pipeline import defocus, freeform, optics
 
         preview = request.quality == "preview"
@@ -424,9 +459,7 @@ class EditSession:
             else:
                 s0 = defocus.flip_sensor_map(depth, focus_dpt=focus_dpt, k=k, focal_length_mm=f)
                 c0 = defocus.achieved_defocus_mm(depth, s0, focal_length_mm=f, f_number=n)
-            raw, marked = freeform.rasterize_strokes(edits, (h, w))
-            markup = freeform.spread_markup(raw, marked, self._guide[request.quality],
-                                            prepared.depth.depth_dpt)
+            markup = self._markup(edits, request.quality, (h, w))
             a = optics.aperture_radius_mm(f, n)
             s_hat = prepared.object_sensor_mm
             s = prepared.slice_sensor_mm
@@ -445,7 +478,7 @@ class EditSession:
         for stage in ("defocus", "halo", "composite"):
             timings[stage] = float(result.timings.get(stage, 0.0))
         t1 = time.perf_counter()
-        image = encode_for("jpeg", result.image, self.color, value_scale(self.dtype))
+        image = to_srgb8(result.image, self.color, value_scale(self.dtype))
         if image.ndim == 2 or image.shape[2] == 1:
             image = np.repeat(image.reshape(h, w, 1), 3, axis=2)
         timings["encode"] = time.perf_counter() - t1
@@ -539,5 +572,5 @@ def session_options_from(config) -> dict[str, Any]:
 
 
 __all__ = ["EditError", "EditSession", "EditorPool", "Render", "RenderRequest", "depth_to_rgb",
-           "encode_rgb", "session_options_from"]
+           "encode_rgb", "session_options_from", "to_srgb8"]
 

@@ -84,15 +84,8 @@ def bracket(
     if z == 1:
         zeros = np.zeros(t.shape, np.int32)
         return BracketPlan(zeros, zeros, np.zeros(t.shape, np.float32))
-    # fractional rank of the target among the sorted positions (linear between slices)
-    frac = np.interp(t, ps, np.arange(z, dtype=np.float64)).astype(np.float32)
-    j = frac.astype(np.int32)
-    np.minimum(j, z - 2, out=j)
-    w = frac
-    w -= j
-    if mode == "nearest":
-        w = (w >= 0.5).astype(np.float32)
-    elif object_position is not None or object_rank_map is not None:
+    use_object = mode != "nearest" and (object_position is not None or object_rank_map is not None)
+    if use_object:
         if object_rank_map is None:
             if np.shape(object_position) != t.shape:
                 raise StackError(
@@ -101,13 +94,36 @@ def bracket(
             object_rank_map = object_rank(positions, object_position)
         elif np.shape(object_rank_map) != t.shape:
             raise StackError(f"object_rank_map shape does not match target {t.shape}")
-        # the object's own rank inside [j, j+1] means it is focused between the two slices
-        # (interpolation is monotonic, so comparing ranks is comparing positions)
-        o_in = object_rank_map - j
-        inside = (o_in >= 0) & (o_in <= 1) & (w > 0) & (w < 1)
-        w[inside] = o_in[inside] > 0.5
+        o_all = np.asarray(object_rank_map, np.float32).ravel()
+    ranks = np.arange(z, dtype=np.float64)
     order32 = order.astype(np.int32)
-    return BracketPlan(order32[j], order32[j + 1], w)
+    t_all = t.ravel()
+    n = t_all.size
+    lower = np.empty(n, np.int32)
+    upper = np.empty(n, np.int32)
+    weight = np.empty(n, np.float32)
+    block = 1 << 20  # pixels per block: temporaries stay in cache
+    for a in range(0, n, block):
+        b = min(a + block, n)
+        # fractional rank of the target among the sorted positions (linear between slices)
+        frac = np.interp(t_all[a:b], ps, ranks).astype(np.float32)
+        j = frac.astype(np.int32)
+        np.minimum(j, z - 2, out=j)
+        w = frac
+        w -= j
+        if mode == "nearest":
+            w = (w >= 0.5).astype(np.float32)
+        elif use_object:
+            # the object's own rank inside [j, j+1] means it is focused between the two
+            # slices (interpolation is monotonic, so comparing ranks is comparing positions)
+            o_in = o_all[a:b] - j
+            inside = (o_in >= 0) & (o_in <= 1) & (w > 0) & (w < 1)
+            w[inside] = o_in[inside] > 0.5
+        lower[a:b] = order32[j]
+        upper[a:b] = order32[j + 1]
+        weight[a:b] = w
+    shape = t.shape
+    return BracketPlan(lower.reshape(shape), upper.reshape(shape), weight.reshape(shape))
 
 
 def composite_from_plan(frames, plan: BracketPlan, *, out_dtype="float32") -> np.ndarray:

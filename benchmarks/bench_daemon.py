@@ -1,14 +1,15 @@
 """Daemon benchmark: capture-to-result latency of 32-slice simulated sweeps, idle CPU and memory.
 
-Starts ``focusd run`` with the simulated camera in real time (frame clock at the Camera Module 3
-mode's rate, lens slew 1.5 dpt/frame), warms the simulator's render cache with two sweeps (the
-renderer is far slower than a camera; cached frames are delivered on the frame clock), then
-triggers timed sweeps and reads each job's ``job.json``. Prints one table row per size.
+Starts ``focusd run`` with the simulated camera (frame clock at the Camera Module 3 mode's rate,
+lens slew 1.5 dpt/frame, 4 lens samples per rendered frame), triggers sweeps and reads each job's
+``job.json``. Prints one table row per size. The renderer is far slower than a camera, so the
+sweep's wall time (``sweep_wall_s``) is the renderer's; what a camera would take is the span of
+the frames' timestamps on the simulated frame clock (``sweep_frame_clock_s``).
 ``capture_to_result_s`` = the sweep on the camera's frame clock (frame timestamps) + the measured
 transfer into shared memory, processing and job-folder writing. RSS "after" includes the
 simulator's render cache (a benchmark artefact, not the daemon's).
 
-    .venv/bin/python benchmarks/bench_daemon.py [--sizes 960x640,2304x1296] [--runs 2]
+    .venv/bin/python benchmarks/bench_daemon.py [--sizes 960x640,2304x1296] [--runs 1]
 """
 
 from __future__ import annotations
@@ -60,7 +61,7 @@ def idle_figures(pid: int, seconds: float) -> tuple[float, float, float]:
     return cpu, proc_rss_mb(pid), sum(proc_rss_mb(p) for p in pids[1:])
 
 
-def bench(width: int, height: int, runs: int, slices: int, tmp: Path) -> dict:
+def bench(width: int, height: int, runs: int, slices: int, tmp: Path, warmup: int = 0) -> dict:
     fps = FPS.get((width, height), 30.0)
     out, sock = tmp / f"out-{width}", tmp / f"c-{width}.sock"
     args = [sys.executable, "-m", "focusd.daemon.cli", "run", "--output", str(out), "--socket",
@@ -79,7 +80,7 @@ def bench(width: int, height: int, runs: int, slices: int, tmp: Path) -> dict:
             time.sleep(0.1)
         time.sleep(1.0)
         idle_cpu, rss, worker_rss = idle_figures(proc.pid, 10.0)
-        for _ in range(2):  # warm the renderer's cache: far -> near, then near -> far -> near
+        for _ in range(warmup):  # e.g. the worker's first-job costs
             ask(sock, {"cmd": "capture", "wait": True})
         rows = []
         for _ in range(runs):
@@ -120,14 +121,15 @@ def list_final(sock: Path) -> dict:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="960x640,2304x1296")
-    parser.add_argument("--runs", type=int, default=2)
+    parser.add_argument("--runs", type=int, default=1)
     parser.add_argument("--slices", type=int, default=32)
+    parser.add_argument("--warmup", type=int, default=0, help="untimed sweeps first")
     args = parser.parse_args()
     results = []
     with tempfile.TemporaryDirectory(prefix="focusd-bench-") as tmp:
         for size in args.sizes.split(","):
             w, h = (int(v) for v in size.split("x"))
-            results.append(bench(w, h, args.runs, args.slices, Path(tmp)))
+            results.append(bench(w, h, args.runs, args.slices, Path(tmp), args.warmup))
             print(json.dumps(results[-1]), file=sys.stderr, flush=True)
     cols = ["size", "fps", "slices", "frames_read", "sweep_frame_clock_s", "sweep_wall_s",
             "share_s", "process_s", "capture_to_result_s", "mpix_slices_per_s", "idle_cpu_pct",

@@ -199,11 +199,19 @@ def layered_disc_blur(
             out[mask] = lin[mask]
             continue
         k = disc_kernel(rad)
-        alpha = cv2.filter2D(m, -1, k, borderType=cv2.BORDER_REFLECT)
-        colour = cv2.filter2D(lin * m[..., None], -1, k, borderType=cv2.BORDER_REFLECT)
+        # only the layer's bounding box grown by the kernel changes (same result, faster)
+        n = k.shape[0] // 2
+        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+        y0, y1 = max(rows[0] - n, 0), min(rows[-1] + n + 1, mask.shape[0])
+        x0, x1 = max(cols[0] - n, 0), min(cols[-1] + n + 1, mask.shape[1])
+        mr = m[y0:y1, x0:x1]
+        alpha = cv2.filter2D(mr, -1, k, borderType=cv2.BORDER_REFLECT)
+        colour = cv2.filter2D(
+            lin[y0:y1, x0:x1] * mr[..., None], -1, k, borderType=cv2.BORDER_REFLECT
+        )
         if colour.ndim == 2:
             colour = colour[..., None]
-        out = colour + (1.0 - alpha)[..., None] * out
+        out[y0:y1, x0:x1] = colour + (1.0 - alpha)[..., None] * out[y0:y1, x0:x1]
     result = linear_to_srgb(out) if color == "srgb" else out
     notes = []
     if n_sat:

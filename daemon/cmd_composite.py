@@ -139,6 +139,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="assumed halo width relative to thin-lens theory (default 2)",
     )
     parser.add_argument(
+        "--halo-min-confidence",
+        type=float,
+        default=None,
+        metavar="C",
+        help="only depth pixels at least this confident (0..1) constrain their neighbours "
+        "(default 0, all; 0.1 for freeform)",
+    )
+    parser.add_argument(
         "--align",
         nargs="+",
         default=["auto"],
@@ -317,6 +325,8 @@ def run(args: argparse.Namespace) -> int:
     align, calibration = _parse_align(args.align)
     if not (math.isfinite(args.halo_factor) and args.halo_factor > 0):
         raise UsageError(f"--halo-factor must be > 0, got {args.halo_factor}")
+    if args.halo_min_confidence is not None and not 0.0 <= args.halo_min_confidence <= 1.0:
+        raise UsageError(f"--halo-min-confidence must be in 0..1, got {args.halo_min_confidence}")
     stack = load_stack_from_args(args)
     if len(stack) < 2:
         raise FocusdError(
@@ -351,6 +361,8 @@ def run(args: argparse.Namespace) -> int:
             )
             if request["mode"] == "freeform":
                 request, edit = _freeform_request(args, prepared)
+            if args.halo_min_confidence is not None:
+                request = {**request, "halo_min_confidence": args.halo_min_confidence}
             result = prepared.composite(
                 **request,
                 halo_correction=None if args.halo is None else args.halo == "on",

@@ -156,6 +156,7 @@ def test_plain_folder_needs_optics_for_reduced_and_names_the_flag(plain, tmp_pat
         (["-o", "out.png", "--focus-dpt", "1"], "reduced only"),
         (["-o", "out.png", "--align", "calibration"], "exactly one FILE"),
         (["-o", "out.png", "--align", "sideways"], "choose one of"),
+        (["-o", "out.png", "--halo-min-confidence", "2"], "0..1"),
     ],
 )
 def test_usage_errors_exit_2(recorded, tmp_path, capsys, monkeypatch, extra, message):

@@ -225,10 +225,11 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
         depth_meta = {**base_meta, "kind": "depth", "units": units, "settings": settings}
         write_image(out / "depth.exr", depth, metadata=depth_meta)
         files.append("depth.exr")
-        if units == "dpt" and positions is not None:
-            near, far = float(np.max(positions)), float(np.min(positions))
-        else:
-            near, far = float(len(stack) - 1), 0.0
+        # Colours span the depths present (1st..99th percentile), not the whole sweep: a scene
+        # in a small part of the lens range still shows its layers. The span is in the metadata.
+        far, near = (float(v) for v in np.percentile(depth, [1.0, 99.0]))
+        if near - far < 1e-6:
+            far, near = far - 0.5, near + 0.5
         write_image(out / "depth.png", colourise_depth(depth, near, far),
                     metadata={**depth_meta, "kind": "depth-colour", "near": near, "far": far,
                               "colormap": "turbo, red = near"})

@@ -6,6 +6,7 @@ of a cat at 1.0 m, a rocket at 1.6 m and grass at 3.5 m (0.29 dpt).
 
 from __future__ import annotations
 
+import dataclasses
 import http.client
 import json
 import os
@@ -361,3 +362,97 @@ def test_events_stream_reports_renders(daemon):
     stages = [d["stage"] for k, d in seen if k == "render"]
     assert stages[0] == "start" and stages[-1] == "done" and "composite" in stages
     assert {d["render"] for k, d in seen if k == "render"} == {rendered["render"]}
+
+
+# -- the edit session and its request parsing, without HTTP ------------------------------------
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from focusd.daemon.editor import EditError, EditorPool, EditSession, RenderRequest, to_srgb8  # noqa: E402
+from focusd.daemon.worker import encode_for  # noqa: E402
+
+
+@pytest.mark.parametrize("body, fragment", [
+    ([], "JSON object"),
+    ({"quality": "best"}, "quality"),
+    ({"focus": [1]}, "focus must be [x, y]"),
+    ({"focus": [1, float("nan")]}, "focus y"),
+    ({"focus_dpt": -1}, ">= 0"),
+    ({"f_number": 0}, "positive"),
+    ({"f_number": 1, "k": 1}, "not both"),
+    ({"strokes": {}}, "list"),
+    ({"strokes": [{"kind": "focus", "points": [[0, 0]] * 5, "radius_px": 1}] * 2}, "max_points"),
+    ({"halo": "yes"}, "halo"),
+])
+def test_render_request_rejects_with_a_named_field(body, fragment):
+    with pytest.raises(EditError, match=None) as info:
+        RenderRequest.from_json(body, max_strokes=4, max_points=8)
+    assert fragment in str(info.value)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 20), st.integers(1, 20), st.sampled_from([255.0, 65535.0]), st.data())
+def test_display_conversion_matches_the_output_encoder(h, w, scale, data):
+    values = data.draw(st.lists(st.floats(0, scale * 1.2, width=32), min_size=h * w * 3,
+                                max_size=h * w * 3))
+    image = np.array(values, np.float32).reshape(h, w, 3)
+    fast = to_srgb8(image, "srgb", scale).astype(int)
+    reference = encode_for("jpeg", image, "srgb", scale).astype(int)
+    # equal up to rounding exact halves (OpenCV rounds them to even)
+    assert np.abs(fast - reference).max() <= 1
+    scaled = image.astype(np.float64) * (255.0 / scale)
+    not_a_tie = np.abs(scaled - np.floor(scaled) - 0.5) > 1e-3
+    assert np.array_equal(fast[not_a_tie], reference[not_a_tie])
+
+
+@pytest.fixture(scope="module")
+def small_stack():
+    from focusd.drivers.sim.render import simulate_scene
+
+    return simulate_scene("layers", width=96, height=64, slices=5, camera="dslr", near_dpt=2.5,
+                          far_dpt=0.0).to_focal_stack()
+
+
+def test_pool_opens_each_job_once_and_drops_the_least_recent(small_stack):
+    loads = []
+    gate = threading.Event()
+
+    def load(job):
+        loads.append(job)
+        gate.wait(10)
+        if job == "bad":
+            raise EditError("bad job")
+        return small_stack
+
+    pool = EditorPool(load, max_sessions=2)
+    got = []
+    threads = [threading.Thread(target=lambda: got.append(pool.get("a"))) for _ in range(3)]
+    for t in threads:
+        t.start()
+    time.sleep(0.2)
+    gate.set()
+    for t in threads:
+        t.join(30)
+    assert loads == ["a"] and len(got) == 3 and got[0] is got[1] is got[2]
+    pool.get("b")
+    pool.get("a")  # a is now the most recent
+    pool.get("c")
+    assert pool.jobs() == ["a", "c"] and loads == ["a", "b", "c"]
+    with pytest.raises(EditError, match="bad job"):
+        pool.get("bad")
+
+
+def test_without_optics_refocus_uses_the_flip_factor_and_strokes_explain(small_stack):
+    from focusd.pipeline.stack import CameraInfo, FocalStack
+
+    bare = FocalStack(small_stack.frames, [dataclasses.replace(f, f_number=None)
+                                           for f in small_stack.info], CameraInfo(),
+                      color="srgb")
+    session = EditSession("bare", bare, preview_max_px=48)
+    assert session.info()["units"] == "slice_index"
+    r = session.render(RenderRequest(quality="final", focus_xy=(20.0, 20.0)))
+    assert r.mode == "reduced" and r.settings["k"] == 1.0 and r.image.shape == (64, 96, 3)
+    with pytest.raises(EditError, match="optics"):
+        session.render(RenderRequest(strokes=({"kind": "defocus", "points": [[5, 5]],
+                                               "radius_px": 3},)))

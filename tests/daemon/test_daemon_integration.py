@@ -336,10 +336,12 @@ def _wait_frames(d: Daemon, job_id: str, at_least: int) -> None:
 
 def test_cancel_then_sigterm_mid_sweep_keep_partial_stacks(tmp_path):
     d = Daemon(tmp_path, 'camera.options={scene="layers", size=[160, 120], realtime=true, '
-               'frame_rate_fps=8.0}', "sweep.slices=12")
+               'frame_rate_fps=8.0}', "sweep.slices=12", "triggers.queue_size=0")
     try:
         cancelled = d.ask(cmd="capture")["job"]
         _wait_frames(d, cancelled, 2)
+        refused = d.ask(cmd="capture")  # queue_size = 0: refused while a sweep runs
+        assert not refused["ok"] and refused["status"] == "busy" and "queue_size" in refused["error"]
         assert d.ask(cmd="cancel")["cancelled"] == cancelled
         assert d.wait_job(cancelled)["status"] == "partial"
         job_id = d.ask(cmd="capture")["job"]

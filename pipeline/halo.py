@@ -150,30 +150,43 @@ def _upper_envelope_scan(u: np.ndarray, c: float, metric: str = "chessboard") ->
     h, w = u.shape
     c_diag = c * (math.sqrt(2.0) if metric == "octagonal" else 1.0)
     ramp = c * np.arange(w, dtype=np.float64)
+    ramp_rev = ramp[::-1].copy()
     out = u.astype(np.float64)  # a copy
     t = np.empty(w, np.float64)
-    for rows, flip in ((range(h), False), (range(h - 1, -1, -1), True)):
+    tmp = np.empty(w, np.float64)
+    keep = np.empty(w, bool)
+    # adding and removing the ramp rounds by an ulp or two: untouched pixels keep their
+    # exact input value when the result is within this of it
+    tolerance = 8 * np.spacing(float(np.abs(out).max()) + float(ramp[-1]) + 1.0)
+    for backward in (False, True):
+        rows = range(h - 1, -1, -1) if backward else range(h)
         prev = None
         for y in rows:
             row = out[y]
             np.copyto(t, row)
             if prev is not None:
-                np.maximum(t, prev - c, out=t)
+                np.subtract(prev, c, out=tmp)
+                np.maximum(t, tmp, out=t)
                 if w > 1:
-                    np.maximum(t[1:], prev[:-1] - c_diag, out=t[1:])
-                    np.maximum(t[:-1], prev[1:] - c_diag, out=t[:-1])
-            if flip:  # right-to-left: reverse, scan, reverse
-                t = t[::-1]
-            t += ramp
-            np.maximum.accumulate(t, out=t)
-            t -= ramp
-            if flip:
-                t = t[::-1].copy()
+                    np.subtract(prev, c_diag, out=tmp)
+                    np.maximum(t[1:], tmp[:-1], out=t[1:])
+                    np.maximum(t[:-1], tmp[1:], out=t[:-1])
+            if backward:  # right to left: running maximum of t(x) - c (W - 1 - x), reversed
+                rev = t[::-1]
+                rev += ramp
+                np.maximum.accumulate(rev, out=rev)
+                t -= ramp_rev
+            else:
+                t += ramp
+                np.maximum.accumulate(t, out=t)
+                t -= ramp
+            if backward:
+                src = u[y]
+                np.subtract(t, src, out=tmp)
+                np.less_equal(tmp, tolerance, out=keep)
+                np.copyto(t, src, where=keep)
             np.copyto(row, t)
             prev = row
-    # adding and removing the ramp rounds by an ulp or two: keep untouched pixels exact
-    src = u.astype(np.float64, copy=False)
-    out = np.where(out - src > 8 * np.spacing(np.abs(src) + np.abs(ramp[-1])), out, src)
     return out.astype(u.dtype, copy=False)
 
 

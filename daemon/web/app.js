@@ -26,6 +26,7 @@ const state = {
   latestFinal: null,
   previewBusy: false, previewAgain: false, finalSeq: 0,
   awaiting: null,   // job id of a capture started here
+  editable: null,   // job id -> editable (from the last listing)
 };
 window.focusd = state; // for debugging (and the browser tests)
 
@@ -49,7 +50,8 @@ async function api(method, path, body) {
 }
 
 function say(text) { ui.info.textContent = text; }
-function busy(on) { ui.busy.hidden = !on; }
+let working = 0; // operations in flight (previews, finals and session openings overlap)
+function busy(on) { working = Math.max(0, working + (on ? 1 : -1)); ui.busy.hidden = working === 0; }
 
 function showLogin() { ui.login.hidden = false; }
 ui.login.addEventListener("submit", async (ev) => {
@@ -142,7 +144,10 @@ function refreshOverlay() {
   const kind = ui.overlayKind.value;
   const r = state.latest;
   let src = null;
-  if (kind === "depth" && state.job) src = `/api/jobs/${state.job}/maps/depth.png`;
+  if (kind === "depth" && state.job) {
+    // a prepared job: the depth map in the paper's grey levels; view-only: the job's own file
+    src = state.info ? `/api/jobs/${state.job}/maps/depth.png` : `/api/jobs/${state.job}/files/depth.png`;
+  }
   if (kind === "defocus" && r) src = r.defocus;
   if (kind === "markup" && r && r.markup) src = r.markup;
   ui.overlay.hidden = !src;
@@ -233,19 +238,42 @@ async function refreshJobs(select) {
   const list = await api("GET", "/api/jobs");
   const jobs = [...list.active.filter((j) => j.editable), ...list.jobs.slice().reverse()];
   const current = state.job;
+  state.editable = Object.fromEntries(jobs.map((j) => [j.job, j.editable]));
   ui.jobs.replaceChildren(...jobs.map((j) => {
     const o = document.createElement("option");
     o.value = j.job;
-    o.textContent = `${j.job} (${j.status || j.state}${j.editable ? "" : ", no stack"})`;
-    o.disabled = !j.editable;
+    o.textContent = `${j.job} (${j.status || j.state}${j.editable ? "" : ", view only"})`;
     return o;
   }));
   if (!jobs.length) ui.jobs.replaceChildren(new Option("no jobs yet", ""));
-  const target = select || current || (jobs.find((j) => j.editable) || {}).job;
-  if (target && target !== current && jobs.some((j) => j.job === target && j.editable)) {
+  const target = select || current || (jobs.find((j) => j.editable) || jobs[0] || {}).job;
+  if (target && target !== current && jobs.some((j) => j.job === target)) {
     ui.jobs.value = target;
     await openJob(target);
   } else if (current) ui.jobs.value = current;
+}
+
+// Editing controls are off for jobs whose stack was not kept.
+function editing(on) {
+  for (const el of [$("#toolset"), ui.aperture, ui.brush, ui.strength, ui.undo, ui.clear, ui.final]) {
+    el.disabled = !on;
+  }
+}
+
+// A job whose stack was not kept: show its all-in-focus file, nothing to edit.
+async function viewJob(job) {
+  editing(false);
+  const doc = await api("GET", `/api/jobs/${job}`);
+  const files = (doc.doc && doc.doc.files) || [];
+  const name = ["allfocus.jpg", "allfocus.png", "allfocus.tif"].find((f) => files.includes(f));
+  if (!name) { say(`job ${job} (${doc.status}) has no all-in-focus image`); return; }
+  ui.photo.removeAttribute("width"); ui.photo.removeAttribute("height");
+  ui.photo.src = `/api/jobs/${job}/files/${name}` + (name.endsWith(".jpg") ? "" : "?w=1600");
+  ui.photo.dataset.quality = "file";
+  ui.download.href = `/api/jobs/${job}/files/${name}`;
+  ui.download.hidden = false;
+  say(`job ${job}: view only; its stack was not kept (set outputs.save_stack = true to edit ` +
+      "older jobs; the last capture is always editable)");
 }
 
 async function openJob(job) {
@@ -254,12 +282,19 @@ async function openJob(job) {
   ui.download.hidden = true;
   document.body.dataset.job = job;
   delete document.body.dataset.ready;
+  ui.ink.getContext("2d").clearRect(0, 0, ui.ink.width, ui.ink.height);
+  refreshOverlay();
+  if (state.editable && state.editable[job] === false) {
+    try { await viewJob(job); } catch (err) { say(err.message); }
+    return;
+  }
   busy(true);
   say(`preparing ${job} (alignment and depth, once)…`);
   try {
     const info = await api("POST", `/api/jobs/${job}/session`);
     if (state.job !== job) return;
     state.info = info;
+    editing(true);
     ui.ink.width = info.width; ui.ink.height = info.height;
     ui.photo.width = info.width; ui.photo.height = info.height;
     showAperture();

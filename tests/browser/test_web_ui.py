@@ -118,3 +118,29 @@ def test_capture_tap_stroke_final(browser, web_daemon, artifacts):
     finally:
         page.screenshot(path=str(artifacts / "99-last.png"))
         context.close()
+
+
+def test_a_second_capture_opens_and_the_first_becomes_view_only(browser, web_daemon, artifacts):
+    # runs after the test above (same daemon): its job is no longer the last capture, and the
+    # stack was not saved (outputs.save_stack = false), so it can be viewed, not edited
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    problems: list[str] = []
+    page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+    try:
+        page.goto(web_daemon.url)
+        page.wait_for_function("document.body.dataset.finalRender !== undefined", timeout=60_000)
+        old_job = page.evaluate("document.body.dataset.job")
+        page.click("#capture")
+        page.wait_for_function("prev => document.body.dataset.job !== prev && "
+                               "document.body.dataset.finalRender", arg=old_job, timeout=60_000)
+        new_job = page.evaluate("document.body.dataset.job")
+        assert new_job > old_job
+        page.select_option("#jobs", old_job)
+        page.wait_for_function("() => document.querySelector('#photo').dataset.quality === 'file'"
+                               " && document.querySelector('#photo').naturalWidth > 0")
+        assert "view only" in page.text_content("#info")
+        assert page.get_attribute("#download", "href").endswith(f"{old_job}/files/allfocus.jpg")
+        page.screenshot(path=str(artifacts / "10-view-only-job.png"))
+        assert not problems, problems
+    finally:
+        page.close()

@@ -232,6 +232,9 @@ class EventHub:
                 q.get_nowait()
             q.put_nowait((kind, data))
 
+    def has_clients(self) -> bool:
+        return bool(self._queues)
+
     def subscribe(self) -> asyncio.Queue:
         if len(self._queues) >= self.max_clients:
             raise _Refused(503, f"too many event streams ({self.max_clients}, "
@@ -539,6 +542,10 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
     async def poll_status(app_):
         last = None
         while True:
+            if not hub.has_clients():  # nobody listening: do not poll the daemon
+                last = None
+                await asyncio.sleep(0.25)
+                continue
             try:
                 doc = _status_doc()
                 text = json.dumps(doc, sort_keys=True, default=str)

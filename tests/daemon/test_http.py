@@ -456,3 +456,28 @@ def test_without_optics_refocus_uses_the_flip_factor_and_strokes_explain(small_s
     with pytest.raises(EditError, match="optics"):
         session.render(RenderRequest(strokes=({"kind": "defocus", "points": [[5, 5]],
                                                "radius_px": 3},)))
+
+
+def test_listen_address_is_checked_and_a_busy_port_is_a_clear_error(tmp_path):
+    import subprocess
+    import sys
+
+    from focusd.daemon.config import ConfigError
+    from focusd.daemon.http import HttpError
+
+    with pytest.raises(ConfigError, match="http.listen"):
+        load_config(None, ['http.listen="localhost"'], output_dir=tmp_path)
+    shown = subprocess.run([sys.executable, "-m", "focusd.daemon.cli", "run", "--check",
+                            "--output", str(tmp_path), "--http", "0.0.0.0:8123"],
+                           capture_output=True, text=True, timeout=60, check=True)
+    http_cfg = json.loads(shown.stdout)["http"]
+    assert http_cfg["listen"] == "0.0.0.0:8123"
+    assert http_cfg["token_file"] == str(tmp_path / "http-token")
+    first = HttpServer(_SlowBackend(), _config(tmp_path))
+    url = first.start()
+    try:
+        port = url.rstrip("/").rsplit(":", 1)[1]
+        with pytest.raises(HttpError, match="cannot serve"):
+            HttpServer(_SlowBackend(), _config(tmp_path, f'http.listen="127.0.0.1:{port}"')).start()
+    finally:
+        first.stop()

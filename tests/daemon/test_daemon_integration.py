@@ -432,3 +432,38 @@ def test_serial_focus_motor_paired_with_the_camera(tmp_path):
     steps = [f.motor_steps for f in stack.info]
     assert all(s is not None for s in steps) and steps == sorted(steps) and steps[0] < steps[-1]
     np.testing.assert_allclose(stack.lens_positions_dpt(), np.linspace(0, 10, 6), atol=0.05)
+
+
+def test_sigterm_records_stacks_still_waiting_for_the_worker(tmp_path):
+    """The worker finishes the job it has; a stack still waiting is recorded, not lost.
+    A long composite is simulated by stopping the worker process (SIGSTOP) mid-job."""
+    d = Daemon(tmp_path, "service.max_pending_stacks=2")
+    worker = None
+    try:
+        worker = d.ask(cmd="status")["worker_pid"]
+        first = d.ask(cmd="capture")["job"]
+        end = time.monotonic() + 60
+        while d.ask(cmd="get", job=first).get("stage") != "processing":
+            assert time.monotonic() < end, d.log()
+            time.sleep(0.002)
+        os.kill(worker, signal.SIGSTOP)
+        second = d.ask(cmd="capture")["job"]
+        while d.ask(cmd="get", job=second).get("stage") != "waiting for the worker":
+            assert time.monotonic() < end, d.log()
+            time.sleep(0.02)
+        d.proc.send_signal(signal.SIGTERM)
+        d.wait_message("STOPPING=1")
+        os.kill(worker, signal.SIGCONT)  # the long composite goes on and finishes
+    finally:
+        if worker is not None:
+            try:
+                os.kill(worker, signal.SIGCONT)
+            except ProcessLookupError:
+                pass
+        rc = d.stop()
+    assert rc == 0, d.log()
+    assert json.loads((d.out / first / "job.json").read_text())["status"] == "ok"
+    doc = json.loads((d.out / second / "job.json").read_text())
+    assert doc["status"] == "recorded" and "focusd replay" in doc["errors"][-1]["message"]
+    stack = read_stack(d.out / second / "stack")
+    assert len(stack) == 6 and not stack.partial

@@ -445,6 +445,8 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
     # -- editing -------------------------------------------------------------------------
     async def open_session(request):
         job = job_id_of(request)
+        if pool.cached(job) is None:
+            backend.job(job)  # an unknown job is a 404, not "cannot be edited"
         if not backend.editable(job) and pool.cached(job) is None:
             raise NotEditable(f"job {job} cannot be edited: its stack is not in RAM and its "
                               "folder has no stack/ (outputs.save_stack = true keeps stacks)")

@@ -193,6 +193,7 @@ def test_bad_requests_get_json_errors(daemon):
         ("GET", f"/api/jobs/{job}/files/.hidden.jpg", None, None, 400),
         ("GET", f"/api/jobs/{job}/files/missing.jpg", None, None, 404),
         ("GET", "/api/jobs/20200101-000000-9999", None, None, 404),
+        ("POST", "/api/jobs/20200101-000000-9999/session", {}, None, 404),
         ("GET", f"/api/jobs/{job}/renders/r999.jpg", None, None, 404),
         ("GET", f"/api/jobs/{job}/depth?x=1000&y=0", None, None, 400),
         ("GET", "/static/../http.py", None, None, 404),
@@ -295,6 +296,9 @@ class _SlowBackend:
 
     def status(self):
         return {"ok": True, "state": "idle"}
+
+    def job(self, job_id):
+        return {"ok": True, "job": job_id, "state": "done"}
 
     def editable(self, job_id):
         return True

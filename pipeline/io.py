@@ -177,6 +177,22 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+def _umask() -> int:
+    # os.umask can only be read by setting it; restore it at once.
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _publish(tmp: Path, target: Path) -> None:
+    """Give a finished temporary file the permissions a plain open() would have, fsync it and
+    rename it over ``target`` (mkstemp creates files readable by the owner only)."""
+    os.chmod(tmp, 0o666 & ~_umask())
+    with open(tmp, "rb+") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, target)
+
+
 def _jsonable(value: Any) -> Any:
     if isinstance(value, np.generic):
         return value.item()
@@ -263,9 +279,7 @@ def write_image(
         closed = out.close()
         if not (written and closed):
             raise ImageIOError(f"{target}: write failed ({error or out.geterror() or 'disk full?'})")
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, target)
+        _publish(tmp, target)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -283,9 +297,7 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, overwrite: bool 
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp_name, target)
+        _publish(Path(tmp_name), target)
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
         raise

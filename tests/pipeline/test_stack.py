@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -267,3 +268,15 @@ def test_io_metadata_round_trip_in_every_format(tmp_path):
         assert back.dtype == np.dtype(dtype) and back.shape == (3, 4, 3)
         assert m["units"] == "dioptres" and m["lens_positions_dpt"] == [0.0, 1.5]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp files left
+
+
+def test_written_files_get_umask_permissions_not_private_temp_ones(tmp_path):
+    old = os.umask(0o022)
+    try:
+        write_image(tmp_path / "a.png", np.zeros((2, 2, 3), np.uint8))
+        write_stack(make_stack(), tmp_path / "s")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "a.png").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "s" / "stack.json").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "s" / "frame_000.png").stat().st_mode & 0o777 == 0o644

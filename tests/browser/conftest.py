@@ -95,3 +95,20 @@ def web_daemon(tmp_path_factory, artifacts):
         code = daemon.stop()
         shutil.copy(daemon.log_path, artifacts / "daemon.log")
         assert code == 0, daemon.log_path.read_text(errors="replace")
+
+
+@pytest.fixture
+def start_web_daemon(tmp_path_factory, artifacts):
+    """A factory: ``start_web_daemon(*overrides) -> WebDaemon``; stopped (exit 0 checked) after."""
+    started: list[WebDaemon] = []
+
+    def start(*overrides: str) -> WebDaemon:
+        daemon = WebDaemon(tmp_path_factory.mktemp("web"), *overrides)
+        started.append(daemon)
+        return daemon
+
+    yield start
+    for i, daemon in enumerate(started):
+        code = daemon.stop()
+        shutil.copy(daemon.log_path, artifacts / f"daemon-extra-{i}.log")
+        assert code == 0, daemon.log_path.read_text(errors="replace")

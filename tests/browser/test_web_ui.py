@@ -144,3 +144,31 @@ def test_a_second_capture_opens_and_the_first_becomes_view_only(browser, web_dae
         assert not problems, problems
     finally:
         page.close()
+
+
+def test_token_login_in_the_page(browser, start_web_daemon, artifacts):
+    daemon = start_web_daemon("http.require_token=true",
+                              'camera.options={scene="layers", size=[64, 48], realtime=false}')
+    page = browser.new_page(viewport={"width": 412, "height": 860})
+    try:
+        page.goto(daemon.url)
+        page.wait_for_selector("#login:not([hidden])")
+        page.fill("#token", "not-the-token-at-all")
+        page.click("#login button")
+        page.wait_for_function("document.querySelector('#info').textContent.includes('wrong token')")
+        token = (daemon.log_path.parent / "out" / "http-token").read_text().strip()
+        page.fill("#token", token)
+        page.click("#login button")
+        page.wait_for_selector("#login", state="hidden")
+        page.wait_for_function("document.querySelector('#status').textContent.includes('idle')")
+        # the cookie is HttpOnly: the page's scripts never see the token
+        assert token not in page.evaluate("document.cookie")
+        page.screenshot(path=str(artifacts / "20-after-login.png"))
+        # the link `focusd status` prints logs in too
+        other = browser.new_page()
+        other.goto(f"{daemon.url}?token={token}")
+        other.wait_for_function("document.querySelector('#status').textContent.includes('idle')")
+        assert other.url == daemon.url
+        other.close()
+    finally:
+        page.close()

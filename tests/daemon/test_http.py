@@ -485,3 +485,15 @@ def test_listen_address_is_checked_and_a_busy_port_is_a_clear_error(tmp_path):
             HttpServer(_SlowBackend(), _config(tmp_path, f'http.listen="127.0.0.1:{port}"')).start()
     finally:
         first.stop()
+
+
+def test_focusd_status_prints_the_web_link(daemon, capsys):
+    import argparse
+
+    from focusd.daemon import cmd_status
+
+    service, client, _ = daemon
+    args = argparse.Namespace(socket=str(service.config.socket_path), json=False)
+    assert cmd_status.run(args) == 0
+    out = capsys.readouterr().out
+    assert f"web: {service.http.url}\n" in out and "token" not in out  # loopback: no token

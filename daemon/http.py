@@ -653,6 +653,11 @@ class HttpServer:
     """
 
     def __init__(self, backend, config, *, listen: str | None = None):
+        try:
+            import aiohttp  # noqa: F401 - only checked here, used in the server thread
+        except ImportError as exc:
+            raise HttpError("http.listen / --http is set but aiohttp is not installed; install "
+                            "it (pip install aiohttp) or leave http.listen empty") from exc
         self.backend = backend
         self.config = config
         self.http = config.http

@@ -344,6 +344,7 @@ class PreparedStack:
         self.units = "dpt" if self.physical else "slice_index"
         self.blur_per_step: halo.BlurPerStep | None = None
         self._object_rank = None  # cached fractional slice rank of every pixel's depth
+        self._depth64 = None  # cached float64 depth for Eqs. 2-3
         if self.physical:
             f = self.focal_length_mm
             self.slice_sensor_mm = np.asarray(optics.sensor_distance_mm(positions, f), np.float64)
@@ -603,7 +604,9 @@ class PreparedStack:
 
     def _preliminary_physical(self, mode, focus_dpt, f_number_virtual, k, defocus_mm):
         f, n, pitch = self.focal_length_mm, self.f_number, self.pixel_pitch_mm
-        depth = self.depth.depth_dpt.astype(np.float64)
+        if self._depth64 is None:
+            self._depth64 = self.depth.depth_dpt.astype(np.float64)
+        depth = self._depth64
         s_hat = self.object_sensor_mm
         if mode == "allfocus":
             c_star = np.zeros_like(depth)
@@ -619,10 +622,19 @@ class PreparedStack:
                 "reduced mode needs exactly one of f_number_virtual (--f-number) or k (--k)"
             )
         if f_number_virtual is not None:
-            c_star = defocus.reduced_defocus(
-                depth, focus_dpt=focus, f_number_virtual=f_number_virtual, focal_length_mm=f
-            )
-            s0 = s_hat * (1.0 - c_star / a)  # Eq. 3
+            n_star = float(f_number_virtual)
+            if not n_star > 0:
+                raise StackError(
+                    f"f_number_virtual must be > 0 (inf for all-in-focus), got {n_star!r}"
+                )
+            # Eq. 2, C* = A* S* (P_hat - P*) / 1000, then Eq. 3, S0 = S_hat (1 - C*/A), in
+            # place (these maps are image-sized float64; fewer temporaries is most of the cost)
+            c_star = depth - focus
+            a_star = 0.0 if math.isinf(n_star) else f / (2.0 * n_star)
+            c_star *= a_star * optics.sensor_distance_mm(focus, f) / 1000.0
+            s0 = c_star * (-1.0 / a)
+            s0 += 1.0
+            s0 *= s_hat
         else:
             k = float(k)
             if not math.isfinite(k):

@@ -201,3 +201,12 @@ def test_estimate_blur_per_step_recovers_known_growth():
         (shuffled * 255).astype(np.uint8), obj_index.astype(np.float32), order=perm
     )
     assert again.px_per_step == pytest.approx(est.px_per_step, rel=1e-9)
+
+
+def test_paper_linear_clamp_agrees_with_the_exact_log_form_to_first_order():
+    s0 = _blocky_sensor_map(11, shape=(16, 16))
+    log = halo.halo_free_reference(s0, clamp="log", **KW)
+    lin = halo.halo_free_reference(s0, clamp="linear", **KW)
+    # s (1 - c r) vs s exp(-c r): equal to first order in c r (here c r <= ln(S1/S2) ~ 0.015)
+    np.testing.assert_allclose(lin, log, rtol=2e-4)
+    assert np.any(lin != log)

@@ -4,8 +4,8 @@ Threads and processes:
 
 * main thread: blocks SIGTERM/SIGINT/SIGUSR1/SIGHUP and takes them with ``sigtimedwait`` (no
   async handlers racing the other threads); SIGUSR1 is a trigger, SIGTERM/SIGINT shut down.
-* capture thread: owns the camera. Waits for a trigger, sweeps into an in-RAM stack, copies it
-  into shared memory and queues it for processing. It alone sends ``WATCHDOG=1``: while idle,
+* capture thread: owns the camera. Waits for a trigger, sweeps straight into a shared-memory
+  segment (reused across jobs, never copied) and queues it for processing. It alone sends ``WATCHDOG=1``: while idle,
   each wait; while sweeping, each frame; after a camera failure, only once a probe frame
   arrives again (a hung camera stops the pings and systemd restarts us).
 * processing thread: hands stacks to the :class:`~focusd.daemon.worker.ProcessingWorker` child
@@ -46,6 +46,17 @@ log = logging.getLogger("focusd")
 
 SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGUSR1, signal.SIGHUP)
 FINISHED_OK = ("ok",)
+
+
+def _private_copy(stack):
+    """The stack with its own frames (for holders that outlive the job's shared segment)."""
+    import copy
+
+    own = copy.copy(stack)
+    own.frames = stack.frames.copy()
+    own.info = list(stack.info)
+    own.extra = dict(stack.extra)
+    return own
 
 
 class Busy(FocusdError, RuntimeError):
@@ -384,12 +395,18 @@ class Service:
             self._ping()
 
         stack = None
+        shared = None
         try:
+            shared = self._shared_segment(job)
+            if shared is None:
+                self._queue_processing(job)
+                return
             if not self.camera.is_open:
                 self.camera.open()
+            # Straight into the shared segment the worker reads: the stack is never copied.
             stack = run_sweep(self.camera, self.plan, focus=self.focus,
                               timeout_s=self.config.camera.frame_timeout_s, cancel=self._cancel,
-                              on_frame=on_frame)
+                              on_frame=on_frame, out=shared.frames)
         except SweepAborted as exc:
             stack = exc.stack
             if self._cancel.is_set():
@@ -411,25 +428,23 @@ class Service:
             with self._lock:
                 self._current = None
         job.timings["sweep_s"] = round(time.monotonic() - t0, 4)
+        if stack is None and shared is not None:
+            shared.release()
         if stack is not None:
             job.sweep_info = dict(stack.extra.get("sweep", {}))
             job.stack_summary = {"slices": len(stack), "shape": list(stack.shape),
                                  "dtype": stack.frames.dtype.name, "partial": stack.partial,
                                  "lens_positions_dpt": [f.lens_position_dpt for f in stack.info]}
             t1 = time.monotonic()
-            try:
-                job.shared = SharedStack(stack, pool=self._segments)
-            except OSError as exc:  # /dev/shm full or too small: this job fails, not the daemon
-                job.status = "failed"
-                job.error("share", f"cannot hand the stack to the worker through shared memory "
-                          f"({exc.strerror or exc}); check free space in /dev/shm")
-                log.error("job %s: %s", job.id, job.errors[-1]["message"])
-            job.timings["share_s"] = round(time.monotonic() - t1, 4)
             if self.on_stack is not None and not stack.partial:
                 try:  # the web editor keeps the last stack; never fail the capture for it
-                    self.on_stack(job.id, stack)
+                    # Its own copy: the segment goes back to the pool for the next capture.
+                    self.on_stack(job.id, _private_copy(stack))
                 except Exception:  # noqa: BLE001
                     log.exception("job %s: on_stack hook failed", job.id)
+            shared.publish(stack)  # metadata only: the frames are already in the segment
+            job.shared = shared
+            job.timings["share_s"] = round(time.monotonic() - t1, 4)
             # Partial stacks are recorded, not composited (replay them later if wanted).
             job.spec = self.spec if not stack.partial else \
                 dataclasses.replace(self.spec, composite=False)
@@ -437,6 +452,21 @@ class Service:
             if job.status is None:
                 log.info("job %s: sweep done in %.2f s", job.id, job.timings["sweep_s"])
         self._queue_processing(job)
+
+    def _shared_segment(self, job: Job) -> SharedStack | None:
+        """A shared-memory segment for one sweep of the plan (None: this job failed)."""
+        import numpy as np
+
+        shape = (self.plan.slices, *self.camera.frame_shape)
+        try:
+            return SharedStack.empty(shape, np.dtype(self.camera.frame_dtype),
+                                     pool=self._segments)
+        except OSError as exc:  # /dev/shm full or too small: this job fails, not the daemon
+            job.status = "failed"
+            job.error("share", f"cannot allocate the stack in shared memory "
+                      f"({exc.strerror or exc}); check free space in /dev/shm")
+            log.error("job %s: %s", job.id, job.errors[-1]["message"])
+            return None
 
     def _queue_processing(self, job: Job) -> None:
         job.state = "processing"

@@ -481,6 +481,7 @@ def run_sweep(
     frame_retries: int = 1,
     release_on_abort: bool = True,
     mode: str = "settle",
+    out: np.ndarray | None = None,
 ) -> FocalStack:
     """Capture ``plan`` into an in-RAM :class:`FocalStack` (frames ``(Z, H, W, C)`` in the camera dtype).
 
@@ -514,9 +515,16 @@ def run_sweep(
         its lag-corrected position reaches the next planned one, recording where the lens actually was
         (one frame per slice when the spacing is within the lens slew: ~4x fewer frames on a Camera
         Module 3). Needs a camera that reports its lens position per frame; not with ``focus``.
+    out : ndarray, optional
+        Where to store the frames instead of a fresh array (e.g. a shared-memory segment, so the
+        stack is never copied): C-contiguous, writeable, shape ``(plan.slices, *camera.frame_shape)``,
+        dtype ``camera.frame_dtype``. The stack's ``frames`` is then ``out[:n]`` (a view; ``n`` <
+        ``plan.slices`` after a pre-sweep narrowed the plan or for a partial stack).
 
     Raises
     ------
+    SweepPlanError
+        A bad ``mode`` or ``out`` (checked before the camera is touched).
     SweepAborted
         On cancel or any device error; ``.stack`` holds the slices captured so far (``partial=True``),
         or None if none was; ``__cause__`` is the original error.
@@ -529,6 +537,8 @@ def run_sweep(
             f"{camera.name}: ramp mode needs the camera's own lens reporting dioptres per frame; "
             "use mode='settle'"
         )
+    if out is not None:
+        _check_out(out, (plan.slices, *camera.frame_shape), np.dtype(camera.frame_dtype), camera.name)
     runner = _Runner(camera, focus, float(timeout_s), cancel, max_settle_frames, int(settle_frames),
                      frame_retries)
     started = time.monotonic()
@@ -547,7 +557,14 @@ def run_sweep(
             plan = refine_plan(plan, far, near)
             state["plan"] = plan
             state["presweep"] = {"far_dpt": far, "near_dpt": near}
-        frames = np.empty((plan.slices, *camera.frame_shape), dtype=camera.frame_dtype)
+        if out is None:
+            frames = np.empty((plan.slices, *camera.frame_shape), dtype=camera.frame_dtype)
+        else:
+            # A pre-sweep only narrows the range, so the refined plan never has more slices.
+            if plan.slices > out.shape[0]:
+                raise SweepPlanError(f"the refined plan has {plan.slices} slices but out= holds "
+                                     f"{out.shape[0]}")
+            frames = out[: plan.slices]
         state["frames"] = frames
         slices = (runner.ramp(plan.positions_dpt) if mode == "ramp"
                   else (runner.frame_at(p) for p in plan.positions_dpt))
@@ -575,6 +592,20 @@ def run_sweep(
             f"sweep aborted after {n} of {total} slices: {exc}", stack=partial
         ) from exc
     return _make_stack(camera, state, runner, started, partial=False, count=plan.slices)
+
+
+def _check_out(out: Any, shape: tuple[int, ...], dtype: np.dtype, name: str) -> None:
+    if not isinstance(out, np.ndarray):
+        raise SweepPlanError(f"out must be a numpy array, got {type(out).__name__}")
+    if tuple(out.shape) != tuple(shape) or out.dtype != dtype:
+        raise SweepPlanError(
+            f"{name}: out has shape {tuple(out.shape)} {out.dtype}, the plan needs "
+            f"{tuple(shape)} {dtype.name} (plan.slices x camera.frame_shape, camera.frame_dtype); "
+            "allocate it from the plan and the camera"
+        )
+    if not (out.flags.c_contiguous and out.flags.writeable):
+        raise SweepPlanError(f"{name}: out must be C-contiguous and writeable (a partial stack is "
+                             "its first slices)")
 
 
 def _release(camera, focus) -> None:

@@ -6,8 +6,8 @@
   of field) and writes the all-in-focus image, the
   depth map and the reduced depth-of-field presets, each with its metadata, into a job folder.
 * :class:`ProcessingWorker` runs it in a child process so a long composite never stalls the next
-  capture or the watchdog. The stack travels through :mod:`multiprocessing.shared_memory` (one
-  copy into the segment, none through pickling); a crash or a hang of the child fails that job
+  capture or the watchdog. The stack travels through :mod:`multiprocessing.shared_memory` (the
+  daemon sweeps straight into the segment, nothing goes through pickling); a crash or a hang of the child fails that job
   only, and the next job gets a fresh child.
 """
 
@@ -310,7 +310,19 @@ class SegmentPool:
 
 def _unlink(shm: shared_memory.SharedMemory) -> None:
     try:
-        shm.close()
+        try:
+            shm.close()
+        except BufferError:
+            # A view of the segment is still alive (e.g. in a reference cycle through a
+            # traceback): collect it; failing that, the mapping goes when the last view does.
+            import gc
+
+            gc.collect()
+            try:
+                shm.close()
+            except BufferError:
+                log.warning("shared memory %s: a view is still alive; unlinked, not unmapped",
+                            shm.name)
     finally:
         try:
             shm.unlink()
@@ -319,21 +331,69 @@ def _unlink(shm: shared_memory.SharedMemory) -> None:
 
 
 class SharedStack:
-    """A stack's frames copied once into a shared-memory segment, plus its metadata.
+    """A stack's frames in a shared-memory segment, plus its metadata.
+
+    Two ways in:
+
+    * ``SharedStack(stack, pool=...)`` copies an existing stack's frames into a segment;
+    * ``SharedStack.empty(shape, dtype, pool=...)`` takes a segment first and exposes
+      :attr:`frames`, a writeable ``(Z, H, W, C)`` view of it to capture into
+      (``run_sweep(..., out=shared.frames)``); :meth:`publish` then records the stack's metadata,
+      without copying when the stack's frames are the first slices of that view (a partial or
+      pre-sweep-narrowed stack is).
 
     The daemon owns the segment: it creates it (or takes one from ``pool``), hands
     :attr:`descriptor` (small, picklable) to the worker, and gives it back or unlinks it when
     the job is over (:meth:`release`).
     """
 
-    def __init__(self, stack: FocalStack, *, pool: SegmentPool | None = None):
-        frames = stack.frames
+    def __init__(self, stack: FocalStack | None = None, *,
+                 pool: SegmentPool | None = None) -> None:
         self.pool = pool
-        self.shm = pool.take(frames.nbytes) if pool is not None else \
-            shared_memory.SharedMemory(create=True, size=max(1, frames.nbytes))
-        view = np.ndarray(frames.shape, dtype=frames.dtype, buffer=self.shm.buf)
-        view[...] = frames
-        del view  # no exported buffers may outlive close()
+        self.shm: shared_memory.SharedMemory | None = None
+        self.frames: np.ndarray | None = None
+        self.descriptor: dict[str, Any] | None = None
+        self.nbytes = 0
+        self.copied = False
+        if stack is not None:
+            self._take(stack.frames.shape, stack.frames.dtype)
+            self.publish(stack)
+
+    @classmethod
+    def empty(cls, shape: tuple[int, ...], dtype: Any, *,
+              pool: SegmentPool | None = None) -> SharedStack:
+        """A segment for a ``shape`` stack of ``dtype``, its view in :attr:`frames` (not zeroed:
+        a reused segment holds the previous job's pixels)."""
+        shared = cls(pool=pool)
+        shared._take(tuple(int(v) for v in shape), np.dtype(dtype))
+        return shared
+
+    def _take(self, shape: tuple[int, ...], dtype: np.dtype) -> None:
+        nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+        self.shm = self.pool.take(nbytes) if self.pool is not None else \
+            shared_memory.SharedMemory(create=True, size=max(1, nbytes))
+        self.frames = np.ndarray(shape, dtype=dtype, buffer=self.shm.buf)
+
+    def holds(self, frames: np.ndarray) -> bool:
+        """Whether ``frames`` are the first slices of this segment (what the worker will see)."""
+        return (self.frames is not None and frames.dtype == self.frames.dtype
+                and frames.flags.c_contiguous and frames.shape[1:] == self.frames.shape[1:]
+                and frames.shape[0] <= self.frames.shape[0]
+                and frames.__array_interface__["data"][0]
+                == self.frames.__array_interface__["data"][0])
+
+    def publish(self, stack: FocalStack) -> None:
+        """Record ``stack`` for the worker: its metadata, and its frames unless already here
+        (copied in only when the stack was captured elsewhere)."""
+        frames = stack.frames
+        if not self.holds(frames):
+            if self.shm is None or frames.nbytes > self.shm.size:
+                raise ValueError(f"a {frames.shape} {frames.dtype} stack does not fit the "
+                                 f"{0 if self.shm is None else self.shm.size}-byte segment")
+            view = np.ndarray(frames.shape, dtype=frames.dtype, buffer=self.shm.buf)
+            view[...] = frames
+            del view
+            self.copied = True
         self.descriptor = {
             "shm": self.shm.name,
             "shape": list(frames.shape),
@@ -346,8 +406,11 @@ class SharedStack:
             "source": stack.source,
         }
         self.nbytes = frames.nbytes
+        # Our own view goes now: no exported buffer may outlive the segment's close().
+        self.frames = None
 
     def release(self) -> None:
+        self.frames = None
         if self.shm is None:
             return
         shm, self.shm = self.shm, None

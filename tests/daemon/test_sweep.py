@@ -224,3 +224,61 @@ def test_ramp_needs_a_reporting_camera_lens():
         run_sweep(cam, plan_sweep(cam.focus_range, slices=3), mode="ramp", focus=object())
     with pytest.raises(SweepPlanError, match="settle' or 'ramp"):
         run_sweep(cam, plan_sweep(cam.focus_range, slices=3), mode="fast")
+
+
+# ------------------------------------------------------------------------------ out=
+def test_sweep_into_a_preallocated_array_stores_there_without_a_copy():
+    cam = sim(lens_slew_dpt_per_frame=1.5, control_delay_frames=1, lens_lag_frames=1)
+    plan = plan_sweep(cam.focus_range, near_dpt=6.0, far_dpt=1.0, slices=6)
+    out = np.zeros((6, 8, 8, 3), np.uint8)
+    stack = run_sweep(cam, plan, out=out)
+    assert stack.frames.base is out or np.shares_memory(stack.frames, out)
+    assert stack.frames.__array_interface__["data"][0] == out.__array_interface__["data"][0]
+    # the same pixels a fresh array gets
+    reference = run_sweep(sim(lens_slew_dpt_per_frame=1.5, control_delay_frames=1,
+                              lens_lag_frames=1), plan)
+    np.testing.assert_array_equal(out, reference.frames)
+    assert [round(truth * 20) for truth in stack.lens_positions_dpt()] == list(out[:, 0, 0, 0])
+
+
+def test_partial_sweep_into_out_is_its_first_slices():
+    cam = sim(stop_after_frames=7)
+    plan = plan_sweep(cam.focus_range, near_dpt=4.0, far_dpt=0.0, slices=5)
+    out = np.full((5, 8, 8, 3), 255, np.uint8)
+    with pytest.raises(SweepAborted) as info:
+        run_sweep(cam, plan, timeout_s=0.1, out=out)
+    partial = info.value.stack
+    assert len(partial) == 3 and np.shares_memory(partial.frames, out)
+    assert list(out[:3, 0, 0, 0]) == [0, 20, 40] and (out[3:] == 255).all()  # rest untouched
+
+
+def test_presweep_narrowed_plan_fills_the_first_slices_of_out():
+    depths = [1.6, 2.4, 3.0]
+    cam = sim(render=banded_depth_render(depths, (96, 48), blur_px_per_dpt=2.0), size=(96, 48),
+              lens_slew_dpt_per_frame=None)
+    plan = plan_sweep(cam.focus_range, max_blur_px=2.0,
+                      optics=SimOptics.preset("picam3", width=4608, height=2592),
+                      presweep=True, presweep_slices=11)
+    out = np.zeros((plan.slices, 48, 96, 3), np.uint8)
+    stack = run_sweep(cam, plan, out=out)
+    assert len(stack) < plan.slices  # the scene occupies part of the range
+    assert stack.frames.__array_interface__["data"][0] == out.__array_interface__["data"][0]
+
+
+@pytest.mark.parametrize(
+    ("out", "message"),
+    [
+        (np.zeros((5, 8, 8, 3), np.uint8), r"out has shape \(5, 8, 8, 3\) uint8, the plan needs "
+                                           r"\(4, 8, 8, 3\) uint8"),
+        (np.zeros((4, 8, 8, 3), np.uint16), "uint16"),
+        (np.zeros((4, 8, 8), np.uint8), "plan needs"),
+        (np.zeros((4, 8, 16, 3), np.uint8)[:, :, ::2], "C-contiguous"),
+        ([[0]], "numpy array"),
+    ],
+)
+def test_out_is_checked_before_the_camera_moves(out, message):
+    cam = sim()
+    plan = plan_sweep(cam.focus_range, slices=4)
+    with pytest.raises(SweepPlanError, match=message):
+        run_sweep(cam, plan, out=out)
+    assert cam.requests == [] and cam.frames_delivered == 0

@@ -165,3 +165,142 @@ def test_segment_pool_reuses_segments():
     pool.close()
     with pytest.raises(FileNotFoundError):
         shared_memory.SharedMemory(name=name)
+
+
+# -- the daemon sweeps straight into shared memory --------------------------------------------
+
+@pytest.fixture
+def service(tmp_path, monkeypatch):
+    """A Service with its camera and plan but no threads: ``_sweep`` is driven directly, and
+    every stack ``run_sweep`` returns (or leaves in SweepAborted) is kept for inspection."""
+    from focusd.daemon import sweep as sweep_module
+    from focusd.daemon.config import load_config
+    from focusd.daemon.service import Service
+    from focusd.drivers.errors import SweepAborted
+
+    config = load_config(None, ['camera.options={scene="layers", size=[64, 48], realtime=false}',
+                                "sweep.slices=5", "service.max_pending_stacks=1"],
+                         output_dir=tmp_path / "out")
+    svc = Service(config)
+    svc._open_camera()
+    svc._plan()
+    svc.swept = []
+    real = sweep_module.run_sweep
+
+    def recording(*args, **kwargs):
+        try:
+            svc.swept.append(real(*args, **kwargs))
+        except SweepAborted as exc:
+            svc.swept.append(exc.stack)
+            raise
+        return svc.swept[-1]
+
+    monkeypatch.setattr(sweep_module, "run_sweep", recording)
+    yield svc
+    svc._teardown()
+
+
+def _segment_view(shared: SharedStack) -> np.ndarray:
+    return np.ndarray((shared.shm.size,), dtype=np.uint8, buffer=shared.shm.buf)
+
+
+def test_service_sweeps_into_the_shared_segment_without_a_copy(service):
+    from focusd.daemon.service import Job
+
+    kept = []
+    service.on_stack = lambda job_id, stack: kept.append(stack)
+    job = Job("j1", "test")
+    service._sweep(job)
+    assert job.status is None, job.errors
+    (stack,) = service.swept
+    segment = _segment_view(job.shared)
+    assert np.shares_memory(stack.frames, segment)  # the FocalStack IS the segment
+    assert not job.shared.copied and job.shared.descriptor["shape"] == [5, 48, 64, 3]
+    # the worker's view shows the captured frames
+    view, shm = attach_stack(job.shared.descriptor)
+    np.testing.assert_array_equal(view.frames, stack.frames)
+    assert [f.lens_position_dpt for f in view.info] == [f.lens_position_dpt for f in stack.info]
+    del view
+    shm.close()
+    # the web editor's stack outlives the segment: it must be its own copy
+    (editor_stack,) = kept
+    assert not np.shares_memory(editor_stack.frames, segment)
+    np.testing.assert_array_equal(editor_stack.frames, stack.frames)
+    name = job.shared.descriptor["shm"]
+    del segment, stack, editor_stack
+    service.swept.clear()
+    job.shared.release()
+
+    # the next job reuses the segment (no new one, no copy)
+    job2 = Job("j2", "test")
+    service._sweep(job2)
+    assert job2.shared.descriptor["shm"] == name and service._segments.created == 1
+    assert np.shares_memory(service.swept[-1].frames, _segment_view(job2.shared))
+    assert not job2.shared.copied
+    service.swept.clear()
+    job2.shared.release()
+
+
+def test_cancelled_sweep_hands_over_its_partial_stack_in_place(service):
+    from focusd.daemon.service import Job
+
+    service.on_stack = lambda *_: pytest.fail("partial stacks are not editable")
+    job = Job("j1", "test")
+    real_ping = service._ping
+    pings = []
+
+    def ping():  # on_frame pings once per stored slice: cancel after the second
+        pings.append(1)
+        if len(pings) == 2:
+            service._cancel.set()
+        real_ping()
+
+    service._ping = ping
+    service._sweep(job)
+    assert job.status == "partial", job.errors
+    (stack,) = service.swept
+    assert stack.partial and len(stack) == 2
+    assert np.shares_memory(stack.frames, _segment_view(job.shared)) and not job.shared.copied
+    assert job.shared.descriptor["shape"][0] == 2 and job.shared.descriptor["partial"]
+    view, shm = attach_stack(job.shared.descriptor)
+    np.testing.assert_array_equal(view.frames, stack.frames)
+    del view
+    shm.close()
+    service.swept.clear()
+    job.shared.release()
+
+
+def test_no_shared_memory_fails_the_job_before_the_lens_moves(service, monkeypatch):
+    from focusd.daemon.service import Job
+
+    def full(nbytes):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(service._segments, "take", full)
+    job = Job("j1", "test")
+    service._sweep(job)
+    assert job.status == "failed" and job.errors[-1]["stage"] == "share"
+    assert "/dev/shm" in job.errors[-1]["message"]
+    assert service.swept == [] and service.camera.requests == []
+    assert job.shared is None and job.state == "processing"
+
+
+def test_shared_stack_publish_copies_a_stack_captured_elsewhere():
+    stack = _stack(z=3, h=8, w=8, dtype=np.uint8)
+    shared = SharedStack.empty((3, 8, 8, 3), np.uint8)
+    try:
+        assert shared.holds(shared.frames[:2]) and not shared.holds(stack.frames)
+        shared.publish(stack)
+        assert shared.copied and shared.frames is None
+        view, shm = attach_stack(shared.descriptor)
+        np.testing.assert_array_equal(view.frames, stack.frames)
+        del view
+        shm.close()
+    finally:
+        shared.release()
+    too_big = SharedStack.empty((1, 8, 8, 3), np.uint8)
+    try:
+        with pytest.raises(ValueError, match="does not fit"):
+            too_big.publish(stack)
+    finally:
+        too_big.release()

@@ -98,7 +98,9 @@ class SimCamera(Camera):
         Whether :attr:`Frame.lens_position_dpt` is corrected for ``lens_lag_frames`` (True, as a driver
         that measured its lag does) or is simply the reported value (False, the naive driver).
     realtime : bool
-        Sleep to keep the frame clock in real time (for demos); tests leave it False.
+        Sleep to keep the frame clock in real time (for demos); tests leave it False. After an
+        idle gap (no frame read for more than a frame period) the pacing restarts from the next
+        read, as a streaming sensor's next frame is due within a period.
     stop_after_frames, stuck_after_frames : int, optional
         Fault injection (see the module docstring).
     lens_follows : FocusActuator or callable, optional
@@ -206,6 +208,8 @@ class SimCamera(Camera):
         self.requests: list[tuple[int, float]] = []
         #: One :class:`SimFrameRecord` per delivered frame.
         self.history: list[SimFrameRecord] = []
+        #: Times ``realtime`` pacing restarted its clock after frames went unread (idle gaps).
+        self.realtime_reanchors = 0
         self._reset_state()
 
     # ----------------------------------------------------------------- device
@@ -382,9 +386,16 @@ class SimCamera(Camera):
 
     def _wait_real_time(self, k: int) -> None:
         now = self._clock_ns()
-        if self._realtime_origin_ns is None:
+        due = None if self._realtime_origin_ns is None else \
+            self._realtime_origin_ns + k * self._frame_period_ns
+        if due is None or now - due > self._frame_period_ns:
+            # First frame, or nobody read frames for more than a period (idle between sweeps, or
+            # a consumer slower than the sensor): a streaming sensor has a fresh frame ready now,
+            # and the following ones come a period apart. Without re-anchoring the clock the
+            # frames owed for the idle gap would arrive as an unpaced burst.
             self._realtime_origin_ns = now - k * self._frame_period_ns
-        due = self._realtime_origin_ns + k * self._frame_period_ns
+            self.realtime_reanchors += due is not None
+            return
         if due > now:
             self._sleep((due - now) / 1e9)
 

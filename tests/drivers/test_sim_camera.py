@@ -141,6 +141,47 @@ def test_realtime_paces_on_the_injected_clock():
     assert slept == pytest.approx([0.02, 0.02, 0.02])
 
 
+def test_realtime_pacing_restarts_after_an_idle_gap():
+    """Frames not read during an idle gap are not owed: the next sweep is paced, not a burst."""
+    now = [1_000_000_000]
+    slept = []
+
+    def sleep(s):
+        slept.append(s)
+        now[0] += int(s * 1e9)
+
+    cam = make(realtime=True, frame_rate_fps=50.0, clock_ns=lambda: now[0], sleep=sleep)
+    for _ in range(3):
+        cam.capture_frame()
+    assert slept == pytest.approx([0.02, 0.02]) and cam.realtime_reanchors == 0
+    now[0] += 10_000_000_000  # 10 s idle: 500 frame periods
+    slept.clear()
+    start = now[0]
+    for _ in range(5):
+        cam.capture_frame()
+        now[0] += 5_000_000  # the consumer spends 5 ms on each frame
+    # the first frame at once, then one every 20 ms (15 ms sleep + 5 ms work), as before the gap
+    assert slept == pytest.approx([0.015] * 4)
+    assert cam.realtime_reanchors == 1
+    assert (now[0] - start) / 1e9 == pytest.approx(4 * 0.02 + 0.005)
+    # a gap shorter than a frame period keeps the clock: the next frame waits for its tick
+    slept.clear()
+    now[0] += 10_000_000
+    cam.capture_frame()
+    assert slept == pytest.approx([0.005]) and cam.realtime_reanchors == 1
+
+
+def test_realtime_consumer_slower_than_the_sensor_is_never_paced():
+    now = [0]
+    slept = []
+    cam = make(realtime=True, frame_rate_fps=50.0, clock_ns=lambda: now[0],
+               sleep=lambda s: slept.append(s))
+    for _ in range(6):
+        cam.capture_frame()
+        now[0] += 50_000_000  # 50 ms per frame, the sensor gives one every 20 ms
+    assert slept == []
+
+
 def test_lens_follows_an_actuator_and_records_motor_steps():
     class Rail(FocusActuator):
         driver_name = "test rail"

@@ -105,8 +105,10 @@ class Loopback:
 
 
 def edits(w: int, h: int, i: int) -> dict[str, dict]:
-    """The page's kinds of edit, varied by ``i`` so nothing can be cached (except "slider +
-    stroke": the aperture moves under a fixed stroke, whose spread markup the session caches)."""
+    """The page's kinds of edit, varied by ``i`` so nothing can be cached, except: "slider +
+    stroke" moves the aperture under a fixed stroke (its spread markup is cached) and "stroke,
+    previewed" renders the final after the stroke's preview, as the page does (the server
+    spreads the stroke at full size meanwhile)."""
     x, y = w * (0.15 + 0.05 * (i % 5)), h * (0.35 + 0.04 * (i % 4))
     stroke = [[w * 0.1 + i, h * 0.35], [w * 0.3, h * 0.5 - i]]
     return {
@@ -114,6 +116,9 @@ def edits(w: int, h: int, i: int) -> dict[str, dict]:
         "aperture slider": {"focus": [w * 0.2, h * 0.45], "f_number": 0.5 + 0.1 * i},
         "defocus stroke": {"focus": [w * 0.6, h * 0.5], "f_number": 1.0, "strokes": [
             {"kind": "defocus", "points": stroke, "radius_px": w / 40, "strength": 1.0}]},
+        "stroke, previewed": {"focus": [w * 0.6, h * 0.5], "f_number": 1.0, "strokes": [
+            {"kind": "defocus", "points": [[w * 0.5 - i, h * 0.2], [w * 0.7, h * 0.3 + i]],
+             "radius_px": w / 40, "strength": 1.0}]},
         "slider + stroke": {"focus": [w * 0.6, h * 0.5], "f_number": 0.5 + 0.1 * i, "strokes": [
             {"kind": "defocus", "points": [[w * 0.1, h * 0.35], [w * 0.3, h * 0.5]],
              "radius_px": w / 40, "strength": 1.0}]},
@@ -128,6 +133,9 @@ def main(argv=None) -> int:
     ap.add_argument("--size", default="960x640", help="WIDTHxHEIGHT of the simulated stack")
     ap.add_argument("--slices", type=int, default=32)
     ap.add_argument("--repeat", type=int, default=10, help="edits of each kind and quality")
+    ap.add_argument("--think-s", type=float, default=0.5,
+                    help="pause between a stroke's preview and its final (the user's reach "
+                    "for the button) in the 'stroke, previewed' row")
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "focusd-bench")
     args = ap.parse_args(argv)
     width, height = (int(v) for v in args.size.lower().split("x"))
@@ -153,6 +161,12 @@ def main(argv=None) -> int:
                 server_s, trip_s, sizes = [], [], []
                 for i in range(args.repeat):
                     body = {"quality": quality, **edits(width, height, i)[kind]}
+                    if kind == "stroke, previewed" and quality == "final":
+                        # the page's flow: the stroke's preview, then "Render final" a moment
+                        # later (while the server spreads the stroke at full size)
+                        client.json("POST", f"/api/jobs/{JOB}/render",
+                                    {**body, "quality": "preview"})
+                        time.sleep(args.think_s)
                     t0 = time.perf_counter()
                     doc = client.json("POST", f"/api/jobs/{JOB}/render", body)
                     status, image = client.call("GET", doc["image"])

@@ -25,6 +25,7 @@ same moment. Nothing here touches HTTP: :mod:`focusd.daemon.http` maps errors to
 
 from __future__ import annotations
 
+import concurrent.futures
 import itertools
 import math
 import threading
@@ -244,6 +245,8 @@ class EditSession:
         self._ids = itertools.count(1)
         self._renders: OrderedDict[str, Render] = OrderedDict()
         self._markups: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._spreading: dict[tuple, concurrent.futures.Future] = {}
+        self._markup_lock = threading.Lock()
         self._activity: dict[str, Any] = {"kind": "session", "job": job_id}
         self.color = stack.color
         self.dtype = stack.frames.dtype
@@ -385,23 +388,59 @@ class EditSession:
 
     def _markup(self, edits, quality: str, shape: tuple[int, int]) -> np.ndarray:
         """The spread markup D of these area strokes (cached: it depends on the strokes only,
-        so moving the aperture slider after drawing does not spread again)."""
+        so moving the aperture slider after drawing does not spread again). A spread already
+        running for the same strokes (a prefetch) is waited for, not repeated."""
         from focusd.pipeline import freeform
 
         key = (quality, tuple((s.kind, s.points.tobytes(), s.radius_px, s.strength)
                               for s in edits))
-        markup = self._markups.get(key)
-        if markup is None:
+        with self._markup_lock:
+            markup = self._markups.get(key)
+            if markup is not None:
+                self._markups.move_to_end(key)
+                return markup
+            running = self._spreading.get(key)
+            if running is None:
+                running = self._spreading[key] = concurrent.futures.Future()
+                owner = True
+            else:
+                owner = False
+        if not owner:
+            return running.result()
+        try:
             prepared = self.small if quality == "preview" else self.full
             raw, marked = freeform.rasterize_strokes(edits, shape)
             markup = freeform.spread_markup(raw, marked, self._guide[quality],
                                             prepared.depth.depth_dpt)
+        except BaseException as exc:
+            with self._markup_lock:
+                self._spreading.pop(key, None)
+            running.set_exception(exc)
+            raise
+        with self._markup_lock:
             self._markups[key] = markup
             while len(self._markups) > 4:
                 self._markups.popitem(last=False)
-        else:
-            self._markups.move_to_end(key)
+            self._spreading.pop(key, None)
+        running.set_result(markup)
         return markup
+
+    def prefetch_final_markup(self, request: RenderRequest) -> bool:
+        """Spread the request's area strokes at full resolution ahead of the final render (call
+        in a worker thread after a preview: the user reaches "Render final" later). Returns
+        whether there was anything to spread; errors are left for the final render to report."""
+        try:
+            strokes = self._strokes(request, 1.0, (self.height, self.width))
+        except StackError:
+            return False
+        edits = [s for s in strokes if s.kind != "pilot"]
+        if not edits or len(edits) != len(strokes) or not self.full.physical:
+            return False  # pilot strokes go through freeform_defocus, which spreads itself
+        try:
+            self._markup(edits, "final", (self.height, self.width))
+        except StackError:
+            return False
+        return True
 
     def _render(self, request: RenderRequest, render_id: str) -> Render:
         from focusd.daemon.worker import value_scale

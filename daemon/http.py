@@ -62,6 +62,7 @@ FILE_TYPES = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png",
               ".tif": "image/tiff", ".tiff": "image/tiff", ".exr": "image/x-exr",
               ".json": "application/json"}
 PREVIEWABLE = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
+PREFETCH_DELAY_S = 0.2  # after a preview with strokes, before spreading them at full size
 
 
 class HttpError(FocusdError, OSError):
@@ -477,7 +478,10 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
                                       max_points=cfg.max_points)
         t0 = time.perf_counter()
         session = await session_of(request)
+        seq = latest_preview[job] = latest_preview.get(job, 0) + 1
         result = await offload(session.render, req)
+        if req.quality == "preview" and req.strokes:
+            loop.call_later(PREFETCH_DELAY_S, prefetch, session, job, seq, req)
         base = f"/api/jobs/{job}/renders/{result.id}"
         return web.json_response({
             "ok": True, **result.summary(), "job": job, "image": f"{base}.jpg",
@@ -485,6 +489,15 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
             "markup": f"{base}/markup.png" if result.markup is not None else None,
             "request_s": round(time.perf_counter() - t0, 4),
             "full_width": session.width, "full_height": session.height}, dumps=_dumps)
+
+    latest_preview: dict[str, int] = {}
+
+    def prefetch(session, job: str, seq: int, req: RenderRequest) -> None:
+        # Spread the strokes at full size while the user looks at the preview, so "Render
+        # final" only composites. Only for the newest edit of the job and when no render waits:
+        # a burst of edits (dragging the slider, quick strokes) never queues behind it.
+        if latest_preview.get(job) == seq and pending["n"] == 0 and not hub.closed:
+            loop.run_in_executor(executor, session.prefetch_final_markup, req)
 
     async def render_image(request):
         job = job_id_of(request)

@@ -497,3 +497,20 @@ def test_focusd_status_prints_the_web_link(daemon, capsys):
     assert cmd_status.run(args) == 0
     out = capsys.readouterr().out
     assert f"web: {service.http.url}\n" in out and "token" not in out  # loopback: no token
+
+
+def test_prefetched_markup_gives_the_same_final(small_stack):
+    stroke = {"kind": "defocus", "points": [[20, 20], [40, 30]], "radius_px": 4, "strength": 0.8}
+    request = RenderRequest(quality="final", focus_xy=(60.0, 30.0), f_number=1.0,
+                            strokes=(stroke,))
+    warm, cold = EditSession("warm", small_stack), EditSession("cold", small_stack)
+    assert warm.prefetch_final_markup(dataclasses.replace(request, quality="preview"))
+    assert [k[0] for k in warm._markups] == ["final"]
+    a, b = warm.render(request), cold.render(request)
+    assert a.mode == b.mode == "freeform"
+    assert np.array_equal(a.image, b.image) and np.array_equal(a.markup, b.markup)
+    assert len(warm._markups) == 1  # the final used the prefetched spread
+    # nothing to prefetch: no area strokes, or pilot strokes (freeform_defocus spreads those)
+    assert not warm.prefetch_final_markup(RenderRequest(quality="preview"))
+    assert not warm.prefetch_final_markup(RenderRequest(strokes=(
+        {"kind": "pilot", "points": [[5, 5]], "radius_px": 3}, stroke)))

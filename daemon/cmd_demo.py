@@ -173,9 +173,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"  reduced depth of field: focus {focus_dpt:.2f} dpt ({1 / focus_dpt:.2f} m), flip factor k=1")
 
     if args.figure is not None:
-        srgb_ref = encode_for("png", stack.frames[int(np.argmin(positions))], stack.color, scale)
+        # The slice focused on the farthest surface: sharp background, blurred foreground.
+        far_slice = int(np.argmin(np.abs(positions - float(np.percentile(true_depth, 5)))))
+        srgb_ref = encode_for("png", stack.frames[far_slice], stack.color, scale)
         figure = _labelled([
-            ("one slice (focused far)", srgb_ref),
+            (f"slice {far_slice} (focused at {1 / max(positions[far_slice], 1e-9):.1f} m)", srgb_ref),
             ("halo-free all-in-focus", encode_for("png", results["allfocus"].image, stack.color, scale)),
             ("reduced depth of field", encode_for("png", results["reduced"].image, stack.color, scale)),
             ("depth (near = warm)", depth_png),

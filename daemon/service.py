@@ -165,7 +165,7 @@ class Service:
             from focusd.daemon.http import HttpServer, ServiceBackend
 
             backend = ServiceBackend(self)
-            self.on_stack = backend.stacks.put
+            self.on_stack = backend.stacks.put if cfg.http.keep_last_stack else None
             self.http = HttpServer(backend, cfg)
             url = self.http.start()
             log.info("http: web interface on %s%s", url,

@@ -397,12 +397,12 @@ class Service:
         stack = None
         shared = None
         try:
+            if not self.camera.is_open:
+                self.camera.open()
             shared = self._shared_segment(job)
             if shared is None:
                 self._queue_processing(job)
                 return
-            if not self.camera.is_open:
-                self.camera.open()
             # Straight into the shared segment the worker reads: the stack is never copied.
             stack = run_sweep(self.camera, self.plan, focus=self.focus,
                               timeout_s=self.config.camera.frame_timeout_s, cancel=self._cancel,

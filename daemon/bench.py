@@ -251,7 +251,9 @@ class _Truth:
 def _truth(ss) -> _Truth:
     opt = ss.optics
     positions = ss.lens_positions_dpt()
-    image = io.linear_to_srgb(np.clip(ss.allinfocus, 0, 1)).astype(np.float32)
+    # the truth exposed like the frames (the simulator's nominal exposure is 10 ms)
+    exposure = float(ss.info[0].get("exposure_us") or 10_000.0) / 10_000.0
+    image = io.linear_to_srgb(np.clip(ss.allinfocus * exposure, 0, 1)).astype(np.float32)
     s_mid = optics.sensor_distance_mm(float(np.mean(positions)), opt.focal_length_mm)
     blur_px_per_dpt = optics.aperture_radius_mm(opt.focal_length_mm, opt.f_number) * s_mid / 1000
     band, _, _ = quality.edge_band(ss.depth_dpt, blur_px_per_dpt=blur_px_per_dpt / opt.pixel_pitch_mm)

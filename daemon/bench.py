@@ -187,7 +187,7 @@ def configurations(kind: str = "full") -> list[BenchConfig]:
         BenchConfig("nearest slice", interpolation="nearest"),
         BenchConfig("no regularisation", depth={"regularize": "none"}),
         BenchConfig(
-            "fast: optics, depth 1/2, chessboard",
+            "fast: optics + depth 1/2 + chessboard",
             align="optics",
             overrides={"depth_scale": 0.5, "halo_metric": "chessboard"},
         ),

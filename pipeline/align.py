@@ -41,6 +41,7 @@ __all__ = [
     "AlignmentResult",
     "ScaleCalibration",
     "align_stack",
+    "apply_alignment",
     "fit_scale_calibration",
     "load_calibration",
     "predicted_scales",
@@ -468,6 +469,7 @@ def align_stack(
     out: np.ndarray | None = None,
     margin: float = 0.015,
     interpolation: str = "cubic",
+    apply: bool = True,
 ) -> tuple[np.ndarray, AlignmentResult]:
     """Warp every slice into the reference slice's geometry.
 
@@ -502,6 +504,9 @@ def align_stack(
         Resampling of the output slices (see :func:`warp_slice`). For depth from focus the
         most accurate path is not to warp at all: pass the unaligned frames and
         ``result.transforms`` to ``depth_from_focus(..., transforms=...)``.
+    apply : bool
+        False: only estimate; ``aligned`` is the input frames, untouched (check the result,
+        then warp with :func:`apply_alignment`, e.g. in place).
 
     Returns
     -------
@@ -601,11 +606,30 @@ def align_stack(
 
     transforms = mats[:, :2, :].copy()
     scales = np.sqrt(np.abs(np.linalg.det(mats[:, :2, :2])))
-    aligned = _apply(frames, transforms, out, interpolation)
+    aligned = _apply(frames, transforms, out, interpolation) if apply else frames
     return aligned, AlignmentResult(
         model=chosen, transforms=transforms, reference_index=int(reference), scales=scales,
         residuals=residuals, residual_before=float(before), residual_after=float(after),
         candidates=candidates, scale_source=source, chain=np.asarray(chain), extra=extra)
+
+
+def apply_alignment(frames, transforms, *, out: np.ndarray | None = None,
+                    interpolation: str = "cubic") -> np.ndarray:
+    """Warp ``frames`` (Z, H, W[, C]) by ``transforms`` (Z, 2, 3, ``AlignmentResult.transforms``)
+    into ``out`` (default: a new array; ``out=frames`` warps in place with one slice of
+    extra memory). Returns ``out``."""
+    frames = _frames_of(frames)
+    transforms = np.asarray(transforms, dtype=np.float64)
+    if transforms.shape != (frames.shape[0], 2, 3) or not np.all(np.isfinite(transforms)):
+        raise StackError(f"transforms must be a finite ({frames.shape[0]}, 2, 3) array, got "
+                         f"shape {transforms.shape}")
+    if out is not None and (out.shape != frames.shape or out.dtype != frames.dtype):
+        raise StackError(f"out has shape {out.shape} {out.dtype}; it must match the stack "
+                         f"{frames.shape} {frames.dtype}")
+    if interpolation not in _INTERPOLATIONS:
+        raise StackError(f"interpolation={interpolation!r} unknown: use one of "
+                         f"{tuple(_INTERPOLATIONS)}")
+    return _apply(frames, transforms, out, interpolation)
 
 
 def _apply(frames: np.ndarray, transforms: np.ndarray, out: np.ndarray | None,

@@ -254,6 +254,12 @@ class PreparedStack:
     preset_overrides : dict, optional
         Replace some of the preset's settings (keys of :data:`PRESETS` entries), e.g.
         ``{"depth_scale": 0.5}``; used by ``focusd bench`` to measure each knob.
+    copy : bool
+        True (default): the caller's frames are left as they are and alignment writes a
+        new stack-sized array. False: alignment warps the caller's array in place (its
+        frames become the aligned ones; peak memory ~1x the stack instead of 2x) - for
+        callers that do not reuse the frames (the CLI, the daemon). Read-only or
+        non-contiguous input is copied anyway.
     """
 
     def __init__(
@@ -271,6 +277,7 @@ class PreparedStack:
         progress=None,
         memory_limit_bytes: int | None = None,
         preset_overrides: dict | None = None,
+        copy: bool = True,
     ):
         if preset not in PRESETS:
             raise StackError(f"preset must be one of {', '.join(PRESETS)}; got {preset!r}")
@@ -287,7 +294,7 @@ class PreparedStack:
             frames.shape,
             frames.dtype,
             memory_limit_bytes=memory_limit_bytes,
-            aligned_copy=align != "none",
+            aligned_copy=align != "none" and copy,
             depth_scale=float(settings["depth_scale"]),
         )
         self.preset = preset
@@ -315,7 +322,8 @@ class PreparedStack:
             self.frames = frames
             ref = int(np.argmax(positions)) if positions is not None else 0
         else:
-            self.frames, self.alignment = self._align(frames, align, calibration)
+            in_place = not copy and frames.flags.writeable and frames.flags.c_contiguous
+            self.frames, self.alignment = self._align(frames, align, calibration, copy=not in_place)
             ref = int(self.alignment.reference_index)
         self.reference_index = ref
         self.align = align
@@ -358,50 +366,58 @@ class PreparedStack:
     def _report(self, stage: str, fraction: float) -> None:
         self._progress(stage, fraction)
 
-    def _align(self, frames, align, calibration):
+    def _align(self, frames, align, calibration, copy=True):
         from focusd.pipeline import align as aligning
 
         kwargs: dict[str, Any] = {
             "focal_length_mm": self.focal_length_mm,
             "pixel_pitch_mm": self.pixel_pitch_mm,
             "max_size": int(self._preset["align_size"]),
+            # estimate first, warp once the fit is known to be plausible (so an in-place
+            # warp never has to be undone)
+            "apply": False,
         }
         if align == "optics":
             # thin-lens breathing predicted from the optics, no registration (fast)
             self._require("align='optics'", "focal_length_mm", "lens_positions_dpt")
-            aligned, result = aligning.align_stack(
+            _, result = aligning.align_stack(
                 frames, self.lens_positions_dpt, model="none", **kwargs
             )
-            return aligned, result
-        if align == "calibration":
-            if calibration is None:
-                raise StackError(
-                    "align='calibration' needs a calibration file (--align calibration FILE)"
-                )
-            if not isinstance(calibration, aligning.ScaleCalibration):
-                calibration = aligning.load_calibration(calibration)
-            kwargs["calibration"] = calibration
-            model = "auto"
         else:
-            model = align
-        h, w = frames.shape[1:3]
-        aligned, result = aligning.align_stack(
-            frames, self.lens_positions_dpt, model=model, **kwargs
+            if align == "calibration":
+                if calibration is None:
+                    raise StackError(
+                        "align='calibration' needs a calibration file (--align calibration FILE)"
+                    )
+                if not isinstance(calibration, aligning.ScaleCalibration):
+                    calibration = aligning.load_calibration(calibration)
+                kwargs["calibration"] = calibration
+                model = "auto"
+            else:
+                model = align
+            h, w = frames.shape[1:3]
+            _, result = aligning.align_stack(
+                frames, self.lens_positions_dpt, model=model, **kwargs
+            )
+            if model != "none" and not _plausible(result, w, h):
+                # registration diverged (a nearly featureless stack): fall back to the optics
+                self.notes.append(
+                    f"alignment: registration gave an implausible {result.model} fit "
+                    f"(scales {np.min(result.scales):.3g}..{np.max(result.scales):.3g}); "
+                    "used optics breathing only"
+                )
+                kwargs.pop("calibration", None)
+                _, result = aligning.align_stack(
+                    frames, self.lens_positions_dpt, model="none", **kwargs
+                )
+        if frames.dtype == np.float32:
+            lo, hi = float(frames.min()), float(frames.max())
+        aligned = aligning.apply_alignment(
+            frames, result.transforms, out=None if copy else frames
         )
-        if model != "none" and not _plausible(result, w, h):
-            # registration diverged (a nearly featureless stack): fall back to the optics
-            self.notes.append(
-                f"alignment: registration gave an implausible {result.model} fit "
-                f"(scales {np.min(result.scales):.3g}..{np.max(result.scales):.3g}); "
-                "used optics breathing only"
-            )
-            kwargs.pop("calibration", None)
-            aligned, result = aligning.align_stack(
-                frames, self.lens_positions_dpt, model="none", **kwargs
-            )
         if aligned.dtype == np.float32:
             # cubic resampling overshoots; linear light must stay in the frames' own range
-            np.clip(aligned, float(frames.min()), float(frames.max()), out=aligned)
+            np.clip(aligned, lo, hi, out=aligned)
         return aligned, result
 
     def _depth(self, options: dict):
@@ -833,6 +849,7 @@ def composite_stack(
     depth_options: dict | None = None,
     progress=None,
     memory_limit_bytes: int | None = None,
+    copy: bool = True,
 ) -> CompositeResult:
     """Align, measure depth and composite in one call; see :class:`PreparedStack` and
     :meth:`PreparedStack.composite` for the parameters. ``halo=None`` follows the preset."""
@@ -848,6 +865,7 @@ def composite_stack(
         depth_options=depth_options,
         progress=progress,
         memory_limit_bytes=memory_limit_bytes,
+        copy=copy,
     )
     return prepared.composite(
         mode=mode,

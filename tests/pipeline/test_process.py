@@ -173,3 +173,23 @@ def test_halo_correction_removes_the_halo_on_a_stack_with_true_all_in_focus():
     # measured: 43.9 dB with halo correction (44.7 with halo_min_confidence=0.3), 41.0 without
     assert p_on > p_off + 2.0, (p_on, p_off)
     assert p_on > 42.0
+
+
+def test_copy_false_aligns_the_callers_frames_in_place_with_the_same_result(sim, prepared):
+    _, _, ss = sim
+    st = ss.to_focal_stack()
+    frames = st.frames.copy()
+    before = frames.copy()
+    in_place = process.PreparedStack(
+        frames, st.lens_positions_dpt(), focal_length_mm=st.camera.focal_length_mm,
+        f_number=st.camera.f_number, pixel_pitch_mm=st.camera.pixel_pitch_mm, copy=False,
+    )
+    # the stack's own memory holds the aligned slices: no second stack-sized array
+    assert np.shares_memory(in_place.frames, frames)
+    np.testing.assert_array_equal(in_place.frames, prepared.frames)
+    assert not np.array_equal(frames, before)  # breathing moved the far slices
+    a = in_place.composite(mode="allfocus").image
+    np.testing.assert_array_equal(a, prepared.composite(mode="allfocus").image)
+    # the default leaves the caller's frames alone
+    process.PreparedStack(st.frames, copy=True)
+    np.testing.assert_array_equal(st.frames, ss.to_focal_stack().frames)

@@ -27,7 +27,8 @@ from focusd.pipeline.stack import read_stack
 
 REPO = Path(__file__).resolve().parents[1]
 STACKS = REPO.parent / "shared" / "data" / "stacks"
-DEFAULT = ("room-ricci-6", "bug-multifocus-13", "beetle-chimpstackr-10")
+# MIT-licensed stacks only: their composites may live in this repository with attribution.
+DEFAULT = ("pcb-aimonen-7", "mineral-zstackr-28", "lytro-illum-2067-lf-12")
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:

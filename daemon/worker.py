@@ -292,7 +292,7 @@ class SegmentPool:
                 self._idle.remove(shm)
                 return shm
         self.created += 1
-        return shared_memory.SharedMemory(create=True, size=max(1, nbytes))
+        return new_segment(nbytes)
 
     def give(self, shm: shared_memory.SharedMemory) -> None:
         with self._lock:
@@ -306,6 +306,20 @@ class SegmentPool:
             idle, self._idle = self._idle, []
         for shm in idle:
             _unlink(shm)
+
+
+def new_segment(nbytes: int) -> shared_memory.SharedMemory:
+    """A fresh shared-memory segment with its pages reserved now: on a full /dev/shm this raises
+    OSError (ENOSPC) here, instead of SIGBUS-killing the daemon when a frame is stored."""
+    shm = shared_memory.SharedMemory(create=True, size=max(1, nbytes))
+    fd = getattr(shm, "_fd", -1)
+    if fd >= 0 and hasattr(os, "posix_fallocate"):
+        try:
+            os.posix_fallocate(fd, 0, shm.size)
+        except OSError:
+            _unlink(shm)
+            raise
+    return shm
 
 
 def _unlink(shm: shared_memory.SharedMemory) -> None:
@@ -370,8 +384,7 @@ class SharedStack:
 
     def _take(self, shape: tuple[int, ...], dtype: np.dtype) -> None:
         nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
-        self.shm = self.pool.take(nbytes) if self.pool is not None else \
-            shared_memory.SharedMemory(create=True, size=max(1, nbytes))
+        self.shm = self.pool.take(nbytes) if self.pool is not None else new_segment(nbytes)
         self.frames = np.ndarray(shape, dtype=dtype, buffer=self.shm.buf)
 
     def holds(self, frames: np.ndarray) -> bool:

@@ -304,3 +304,31 @@ def test_shared_stack_publish_copies_a_stack_captured_elsewhere():
             too_big.publish(stack)
     finally:
         too_big.release()
+
+
+def test_a_full_dev_shm_is_an_oserror_at_allocation_not_a_sigbus_later(monkeypatch):
+    """tmpfs grows segments lazily: without reserving the pages a full /dev/shm kills the
+    process (SIGBUS) at the first store; reserved up front it is an OSError the job reports."""
+    from multiprocessing import shared_memory
+
+    from focusd.daemon.worker import SegmentPool
+
+    created = []
+    real = shared_memory.SharedMemory
+
+    def recording(*args, **kwargs):
+        created.append(real(*args, **kwargs))
+        return created[-1]
+
+    def no_space(fd, offset, length):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(shared_memory, "SharedMemory", recording)
+    monkeypatch.setattr(os, "posix_fallocate", no_space)
+    pool = SegmentPool()
+    with pytest.raises(OSError, match="No space"):
+        SharedStack.empty((2, 8, 8, 3), np.uint8, pool=pool)
+    (segment,) = created
+    monkeypatch.undo()
+    with pytest.raises(FileNotFoundError):  # not left behind in /dev/shm
+        shared_memory.SharedMemory(name=segment.name)

@@ -2,7 +2,8 @@
 
 ``plan_sweep`` is pure (focus range, optics and limits in, a :class:`SweepPlan` out); ``run_sweep``
 executes a plan on any :class:`~focusd.drivers.base.Camera` (optionally paired with a
-:class:`~focusd.drivers.base.FocusActuator`) into one preallocated ``(Z, H, W, C)`` array and returns a
+:class:`~focusd.drivers.base.FocusActuator`) into one preallocated ``(Z, H, W, C)`` array (its own, or
+the caller's ``out=``, e.g. the daemon's shared-memory segment) and returns a
 :class:`~focusd.pipeline.stack.FocalStack`. Positions are in dioptres and visited far -> near, always
 approaching from the same side (no backlash, and the lens travels once across its range).
 

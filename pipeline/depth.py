@@ -269,14 +269,20 @@ def _scan(measures, h: int, w: int) -> dict:
             "best_idx": best_idx, "total": total, "lowest": lowest, "guide": guide}
 
 
-def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guided=None):
+def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guided=None,
+                     size=None):
     """Yield (k, focus measure, luminance) for slices in sorted order, in the reference
     geometry; with ``z_smooth`` the measure is smoothed [1, 2, 1] / 4 along the sweep (one
-    slice of delay, three maps of state) to steady the broad focus curves of dense sweeps."""
+    slice of delay, three maps of state) to steady the broad focus curves of dense sweeps.
+    With ``size`` (width, height) each slice is first area-downscaled to it (one slice at a
+    time: no downscaled copy of the stack)."""
 
     def raw():
         for src in order:
-            gray = luminance(frames[src])
+            frame = frames[src]
+            if size is not None:
+                frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+            gray = luminance(frame)
             fm = focus_measure(gray, measure=measure, window=3 if guided else window)
             if transforms is not None:
                 fm = _to_reference(fm, transforms[src])
@@ -294,10 +300,13 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
     for fm, gray in raw():
         if cur is not None:
             left = prev if prev is not None else cur
-            yield k, (left + 2.0 * cur + fm) * np.float32(0.25), cur_gray
+            # (left + 2 cur + next) / 4 in two OpenCV passes (multithreaded, one temporary)
+            smoothed = cv2.addWeighted(left, 0.25, fm, 0.25, 0.0)
+            cv2.scaleAdd(cur, 0.5, smoothed, dst=smoothed)
+            yield k, smoothed, cur_gray
             k += 1
         prev, cur, cur_gray = cur, fm, gray
-    yield k, (prev + 3.0 * cur) * np.float32(0.25), cur_gray
+    yield k, cv2.addWeighted(prev, 0.25, cur, 0.75, 0.0), cur_gray
 
 
 def _to_reference(image: np.ndarray, transform: np.ndarray) -> np.ndarray:
@@ -373,6 +382,7 @@ def depth_from_focus(
     z_smooth: bool = True,
     aggregate: str = "box",
     guide_eps: float = 1e-3,
+    scale: float = 1.0,
 ) -> DepthResult:
     """Depth of every pixel from the slice where it is sharpest.
 
@@ -424,6 +434,12 @@ def depth_from_focus(
         more accurate than measuring on warped frames: interpolating an image smooths it by
         an amount that varies across the frame (and between slices with different scales),
         which modulates any sharpness measure; the measure itself is smooth and warps safely.
+    scale : float
+        Resolution factor in (0, 1]: each slice is area-downscaled by it as it is read (the
+        stack is never copied), and every map of the result is
+        ``(round(H * scale), round(W * scale))``. The default ``window`` follows the
+        downscaled size, so the window covers the same part of the scene. Large frames
+        lose little (the window is tens of pixels wide anyway) and the cost falls ~1/scale^2.
 
     Returns
     -------
@@ -432,6 +448,14 @@ def depth_from_focus(
     frames = _frames_of(stack)
     z = frames.shape[0]
     h, w = frames.shape[1], frames.shape[2]
+    scale = float(scale)
+    if not (0.0 < scale <= 1.0):
+        raise StackError(f"scale={scale!r} must be in (0, 1] (depth resolution factor)")
+    size = None
+    if scale < 1.0:
+        size = (max(1, round(w * scale)), max(1, round(h * scale)))
+        sx, sy = size[0] / w, size[1] / h
+        h, w = size[1], size[0]
     if window is None:
         window = default_window(h, w)
     if interpolate not in ("gaussian", "parabolic", "none"):
@@ -453,8 +477,15 @@ def depth_from_focus(
         if transforms.shape != (z, 2, 3) or not np.all(np.isfinite(transforms)):
             raise StackError(f"transforms must be a finite (Z, 2, 3) array for Z={z} slices "
                              f"(AlignmentResult.transforms), got shape {transforms.shape}")
+        if size is not None:
+            # the same maps between downscaled pixel grids (pixel centres at (i + 0.5) / s)
+            d = np.diag([sx, sy, 1.0])
+            d[:2, 2] = 0.5 * np.array([sx, sy]) - 0.5
+            full = np.concatenate([transforms, np.tile([[[0.0, 0.0, 1.0]]], (z, 1, 1))], 1)
+            transforms = (d @ full @ np.linalg.inv(d))[:, :2, :]
     smooth_z = bool(z_smooth and z >= 3)
-    scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z), h, w)
+    scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
+                                  size=size), h, w)
     if aggregate == "guided" and z > 1:
         # Second pass: aggregate the pointwise measure with a guided filter steered by the
         # first pass's all-in-focus luminance, so a sharp foreground edge does not lend its
@@ -463,7 +494,7 @@ def depth_from_focus(
         radius = max(1, window // 2)
         gf = cv2.ximgproc.createGuidedFilter(scan["guide"], radius, float(guide_eps))
         scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
-                                      guided=gf), h, w)
+                                      guided=gf, size=size), h, w)
     best, best_prev, best_next = scan["best"], scan["best_prev"], scan["best_next"]
     best_idx = scan["best_idx"].astype(np.intp)
     total, lowest, guide = scan["total"], scan["lowest"], scan["guide"]

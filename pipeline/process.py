@@ -51,11 +51,22 @@ __all__ = [
 PIPELINE_VERSION = "focusd-pipeline/1"
 
 #: Processing presets. ``depth_scale``: resolution factor for depth from focus;
+#: ``depth_max_mp``: when set, depth runs at a lower resolution still so that its maps have at
+#: most this many megapixels (see :func:`depth_scale_for`);
 #: ``halo``: whether halo correction runs by default; ``halo_metric``: pixel metric of Eq. 4.
 PRESETS: dict[str, dict[str, Any]] = {
-    "preview": {"depth_scale": 0.5, "halo": False, "halo_metric": "chessboard", "align_size": 256},
-    "balanced": {"depth_scale": 1.0, "halo": True, "halo_metric": "octagonal", "align_size": 512},
-    "best": {"depth_scale": 1.0, "halo": True, "halo_metric": "euclidean", "align_size": 1024},
+    "preview": {
+        "depth_scale": 0.5, "depth_max_mp": None, "halo": False, "halo_metric": "chessboard",
+        "align_size": 256,
+    },
+    "balanced": {
+        "depth_scale": 1.0, "depth_max_mp": None, "halo": True, "halo_metric": "octagonal",
+        "align_size": 512,
+    },
+    "best": {
+        "depth_scale": 1.0, "depth_max_mp": None, "halo": True, "halo_metric": "euclidean",
+        "align_size": 1024,
+    },
 }
 MODES = ("allfocus", "reduced", "freeform")
 OPTICS_FLAGS = {
@@ -220,6 +231,19 @@ def check_working_memory(
             "smaller frames, or align='none' (saves one stack-sized copy)"
         )
     return need
+
+
+def depth_scale_for(settings: dict, height: int, width: int) -> float:
+    """The resolution factor depth from focus runs at for a ``height`` x ``width`` stack under
+    preset ``settings``: ``depth_scale``, lowered so that the depth map has at most
+    ``depth_max_mp`` megapixels (when set), and 1 when the result would be under 32 pixels."""
+    scale = float(settings.get("depth_scale", 1.0))
+    max_mp = settings.get("depth_max_mp")
+    if max_mp is not None:
+        scale = min(scale, math.sqrt(float(max_mp) * 1e6 / (height * width)))
+    if scale >= 1.0 or min(height, width) * scale < 32:
+        return 1.0
+    return scale
 
 
 def _resize_map(m: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -423,19 +447,17 @@ class PreparedStack:
     def _depth(self, options: dict):
         from focusd.pipeline import depth as depthing
 
-        scale = float(self._preset["depth_scale"])
         z, h, w = self.frames.shape[:3]
-        if scale >= 1.0 or min(h, w) * scale < 32:
+        scale = depth_scale_for(self._preset, h, w)
+        if scale >= 1.0:
             return depthing.depth_from_focus(self.frames, self.lens_positions_dpt, **options)
-        small_size = (max(1, round(w * scale)), max(1, round(h * scale)))
-        small = np.stack(
-            [cv2.resize(f, small_size, interpolation=cv2.INTER_AREA) for f in self.frames]
+        # each slice is downscaled as it is read (no downscaled copy of the stack)
+        d = depthing.depth_from_focus(
+            self.frames, self.lens_positions_dpt, scale=scale, **options
         )
-        if small.ndim == 3:
-            small = small[..., None]
-        d = depthing.depth_from_focus(small, self.lens_positions_dpt, **options)
         import dataclasses
 
+        self.notes.append(f"depth measured at {scale:.3g}x resolution")
         return dataclasses.replace(
             d,
             depth_dpt=_resize_map(d.depth_dpt, (h, w)),
@@ -445,6 +467,7 @@ class PreparedStack:
             raw_depth=_resize_map(d.raw_depth, (h, w)),
             guide=_resize_map(d.guide, (h, w)),
             peak_measure=_resize_map(d.peak_measure, (h, w)),
+            extra={**d.extra, "scale": scale},
         )
 
     def measure_blur_per_step(self) -> halo.BlurPerStep:

@@ -344,3 +344,28 @@ def test_transforms_measure_in_slice_geometry(scene):
     assert np.sqrt(np.mean(err**2)) <= 0.25
     with pytest.raises(StackError, match="transforms"):
         depth_from_focus(breathing, positions, transforms=transforms[:3])
+
+
+def test_half_resolution_depth_streams_slices_and_finds_the_same_depth():
+    from focusd.pipeline.align import align_stack
+
+    sim, optics, positions = _simulated("tilted", 360, 240, 12)
+    spacing = positions[1] - positions[0]
+    _, alignment = align_stack(sim.frames, positions, focal_length_mm=optics.focal_length_mm,
+                               model="none")
+    full = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
+    half = depth_from_focus(sim.frames, positions, transforms=alignment.transforms, scale=0.5)
+    assert half.depth_dpt.shape == (120, 180) and half.window == 9
+    textured, _ = _evaluation_masks(sim, optics, positions, 9)
+    truth = cv2.resize(sim.depth_dpt, (180, 120), interpolation=cv2.INTER_AREA)
+    mask = cv2.resize(textured.astype(np.uint8), (180, 120), interpolation=cv2.INTER_NEAREST) > 0
+    err = ((half.depth_dpt - truth) / spacing)[mask]
+    full_err = ((full.depth_dpt - sim.depth_dpt) / spacing)[textured]
+    # measured: RMSE 0.42 slices (2.8 % off by > 1) at 180x120, where the minimum window
+    # (9 px) covers twice the scene it does at full size (RMSE 0.18, 0.1 %); from ~4 MP up
+    # the window scales with the image and the two agree closely (benchmark)
+    assert np.sqrt(np.mean(full_err**2)) <= 0.25
+    assert np.sqrt(np.mean(err**2)) <= 0.5
+    assert np.mean(np.abs(err) > 1) < 0.04
+    with pytest.raises(StackError, match="scale"):
+        depth_from_focus(sim.frames, positions, scale=0.0)

@@ -246,6 +246,10 @@ def test_malformed_and_oversized_requests(daemon):
 
 def test_burst_of_100_triggers_is_bounded(daemon):
     daemon.wait_idle()
+    # Steady state first: the first capture fills the renderer's cache and the shared-memory
+    # pool, which are one-off costs, not growth under load (this test may run first).
+    assert daemon.wait_job(daemon.ask(cmd="capture")["job"])["status"] == "ok"
+    daemon.wait_idle()
     rss_before = daemon.rss_kb()
     replies = []
     for i in range(100):

@@ -218,7 +218,9 @@ class EditSession:
     preview_max_px : int
         Longest side of preview renders (the stack's own size when smaller).
     max_renders : int
-        Finished renders kept for download and overlays (oldest dropped).
+        Finished renders kept for download and overlays (oldest dropped). Several clients
+        editing one job share them, so keep enough that a render is not dropped before its
+        client fetches it (12: about 80 MB at 960x640).
     progress : callable(kind, data), optional
         ``kind`` "session" while preparing, "render" while rendering; called from the thread
         doing the work.
@@ -228,7 +230,7 @@ class EditSession:
     """
 
     def __init__(self, job_id: str, stack, *, preset: str = "balanced", halo: bool | None = None,
-                 preview_max_px: int = 480, max_renders: int = 4,
+                 preview_max_px: int = 480, max_renders: int = 12,
                  progress: ProgressFn | None = None):
         import cv2
 

@@ -643,13 +643,16 @@ class PreparedStack:
 
     def _preliminary_physical(self, mode, focus_dpt, f_number_virtual, k, defocus_mm):
         f, n, pitch = self.focal_length_mm, self.f_number, self.pixel_pitch_mm
+        s_hat = self.object_sensor_mm
+        if mode == "allfocus":
+            # S0 = S_hat: a read-only view, not a copy (an image-sized float64 map saved);
+            # np.zeros maps untouched zero pages, so C* = 0 costs no memory until written
+            prelim = s_hat.view()
+            prelim.flags.writeable = False
+            return prelim, np.zeros(s_hat.shape)
         if self._depth64 is None:
             self._depth64 = self.depth.depth_dpt.astype(np.float64)
         depth = self._depth64
-        s_hat = self.object_sensor_mm
-        if mode == "allfocus":
-            c_star = np.zeros_like(depth)
-            return s_hat.copy(), c_star
         a = optics.aperture_radius_mm(f, n)
         if mode == "freeform":
             c_star = self._check_defocus_map(defocus_mm, depth.shape)
@@ -752,11 +755,16 @@ class PreparedStack:
         b = np.asarray(obj, np.float64).ravel() - float(np.mean(obj))
         return float(a @ b) < 0
 
-    def _gate(self, u0: np.ndarray, order: str, min_confidence: float) -> np.ndarray:
+    def _trusted(self, min_confidence: float) -> np.ndarray | None:
+        """Pixels whose depth may constrain their neighbours; None when all may."""
         if min_confidence <= 0:
-            return u0
+            return None
         trusted = self.depth.confidence >= min_confidence
-        if not trusted.any():
+        return trusted if trusted.any() else None
+
+    def _gate(self, u0: np.ndarray, order: str, min_confidence: float) -> np.ndarray:
+        trusted = self._trusted(min_confidence)
+        if trusted is None:
             return u0
         # untrusted pixels become the weakest possible source for this order
         weakest = u0.min() if order == "foreground" else u0.max()
@@ -768,6 +776,10 @@ class PreparedStack:
             slope = halo.halo_slope_limit(
                 aperture_radius_mm=a, pixel_pitch_mm=self.pixel_pitch_mm, factor=factor
             )
+            if metric in ("chessboard", "octagonal"):
+                return _log_envelope(
+                    prelim, slope, order, metric, self._trusted(min_confidence)
+                ), slope
             u0 = np.log(prelim)
             u = _envelope(self._gate(u0, order, min_confidence), slope, order, metric)
             return np.where(u != u0, np.exp(u), prelim), slope
@@ -821,6 +833,36 @@ def _plausible(result, w: int, h: int) -> bool:
     centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0, 1.0])
     moved = t @ centre - centre[:2]
     return bool(np.all(np.abs(moved) <= 0.25 * max(w, h)))
+
+
+def _log_envelope(
+    prelim: np.ndarray, slope: float, order: str, metric: str, trusted: np.ndarray | None
+) -> np.ndarray:
+    """Halo-free sensor map ``exp(envelope(log S0))`` for the chessboard and octagonal
+    metrics, with float32 working maps: ``log S0`` relative to its minimum (small magnitudes
+    keep the digits), the slope shaved by 1e-5 so float32 rounding cannot break the bound,
+    and only the pixels the envelope moved recomputed in float64 (the others keep S0 exactly).
+    Peak memory: two float32 maps, a mask and the float64 result."""
+    base = math.log(float(prelim.min()))
+    h, w = prelim.shape
+    v = np.empty((h, w), np.float32)
+    rows = max(1, (1 << 20) // max(w, 1))  # ~1 MP blocks: float64 temporaries stay small
+    for y in range(0, h, rows):
+        block = np.log(prelim[y : y + rows])
+        block -= base
+        v[y : y + rows] = block
+    if trusted is not None:
+        # untrusted pixels become the weakest possible source for this order
+        v[~trusted] = v.min() if order == "foreground" else v.max()
+    e = halo.lipschitz_envelope(v, slope * (1 - 1e-5), order=order, metric=metric, method="auto")
+    # pixels the envelope moved; untrusted pixels always take the envelope's value
+    moved = e != v
+    if trusted is not None:
+        moved |= ~trusted
+    del v
+    final = np.array(prelim, dtype=np.float64, copy=True)
+    final[moved] = np.exp(e[moved].astype(np.float64) + base)
+    return final
 
 
 def _envelope(u0: np.ndarray, slope: float, order: str, metric: str) -> np.ndarray:

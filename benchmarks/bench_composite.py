@@ -14,13 +14,17 @@ Quality (per scene, simulated with the thin-lens renderer):
 
 Speed: per-stage seconds for the whole pipeline, megapixel-slices per second, the time to
 re-composite a prepared stack, peak memory (tracemalloc peak of Python/numpy allocations and
-the process's ru_maxrss).
+the process's ru_maxrss). With ``--large``, 4608x2592x32 (12 MP, upscaled frames) runs in a
+fresh subprocess per alignment mode, as the CLI and daemon run it (``copy=False``: aligned in
+place), and reports wall and CPU seconds per stage, MP-slices/s with and without alignment,
+and the subprocess's peak RSS relative to the raw stack.
 
 Run::
 
     .venv/bin/python benchmarks/bench_composite.py                 # 960x640x32, two scenes
     .venv/bin/python benchmarks/bench_composite.py --large         # + 4608x2592x32 speed
     .venv/bin/python benchmarks/bench_composite.py --size 480x320 --slices 16 --scenes occluder
+    .venv/bin/python benchmarks/bench_composite.py --depth-scale 0.5   # quality cost of 1/2 depth
 
 Simulated stacks are cached in ``--cache`` (default: a folder in the system temp directory).
 """
@@ -28,11 +32,13 @@ Simulated stacks are cached in ``--cache`` (default: a folder in the system temp
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import pickle
 import resource
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 import tracemalloc
@@ -182,7 +188,16 @@ def breathing_aligned(frames, positions, f_mm, ref):
 # ---- runs ------------------------------------------------------------------------------------
 
 
-def quality(scene: str, opt: SimOptics, z: int, cache: Path, rows: list, *, use_enfuse: bool):
+def quality(
+    scene: str,
+    opt: SimOptics,
+    z: int,
+    cache: Path,
+    rows: list,
+    *,
+    use_enfuse: bool,
+    overrides: dict | None = None,
+):
     key = f"{scene}_{opt.width}x{opt.height}_{z}_{opt.f_number:g}"
     ss = cached(cache, key, lambda: simulate_stack(make_scene(scene), opt, np.linspace(0, 2.5, z)))
     truth = io.linear_to_srgb(np.clip(ss.allinfocus, 0, 1))
@@ -195,6 +210,7 @@ def quality(scene: str, opt: SimOptics, z: int, cache: Path, rows: list, *, use_
             "method": method,
             "psnr": psnr(img, truth),
             "psnr_edge": psnr(img, truth, band),
+            "psnr_off": psnr(img, truth, ~band),
             "bleed": bleeding(img, truth, near, band, radius),
             "viol": "",
         }
@@ -205,7 +221,7 @@ def quality(scene: str, opt: SimOptics, z: int, cache: Path, rows: list, *, use_
             row["viol"] = v.n_violating_pairs
         rows.append(row)
 
-    prepared = process.PreparedStack(ss.to_focal_stack())
+    prepared = process.PreparedStack(ss.to_focal_stack(), preset_overrides=overrides)
     for on in (False, True):
         r = prepared.composite(mode="allfocus", halo_correction=on)
         add(f"focusd {'halo' if on else 'no-halo'}", r.image / 255, r.final_map if on else None)
@@ -263,6 +279,7 @@ def quality(scene: str, opt: SimOptics, z: int, cache: Path, rows: list, *, use_
                 "method": f"reduced f/{n_star:g} {'halo' if on else 'no-halo'}",
                 "psnr": psnr(r.image / 255, wide_truth),
                 "psnr_edge": float("nan"),
+                "psnr_off": float("nan"),
                 "bleed": float("nan"),
                 "viol": "",
             }
@@ -274,6 +291,7 @@ def quality(scene: str, opt: SimOptics, z: int, cache: Path, rows: list, *, use_
             "method": f"reduced: stack slice at {FOCUS_DPT} dpt",
             "psnr": psnr(prepared.frames[nearest] / 255, wide_truth),
             "psnr_edge": float("nan"),
+            "psnr_off": float("nan"),
             "bleed": float("nan"),
             "viol": "",
         }
@@ -319,6 +337,7 @@ def real_hci(rows: list, *, use_enfuse: bool) -> None:
                 "method": method,
                 "psnr": psnr(img, gt),
                 "psnr_edge": psnr(img, gt, band),
+                "psnr_off": psnr(img, gt, ~band),
                 "bleed": bleeding(img, gt, near, band, radius),
                 "viol": "",
             }
@@ -386,6 +405,138 @@ def speed(
         }
     )
 
+LARGE = (4608, 2592)
+
+
+def large_child(args) -> None:
+    """In a fresh process: build the 12 MP stack slice by slice (the only stack-sized array),
+    run PreparedStack(copy=False) + all-in-focus, print one JSON line (wall and CPU seconds
+    per stage from the progress callback, peak RSS)."""
+    rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # noqa: E731
+    w, h = (int(v) for v in args.size.lower().split("x"))
+    opt = SimOptics.preset(args.camera, width=w, height=h)
+    with (Path(args.cache) / f"{args.child_large}.pkl").open("rb") as fh:
+        small = pickle.load(fh)
+    positions = small.lens_positions_dpt()
+    rss_start = rss()
+    big = np.empty((len(small.frames), LARGE[1], LARGE[0], small.frames.shape[3]), np.uint8)
+    for i, f in enumerate(small.frames):
+        cv2.resize(f, LARGE, dst=big[i], interpolation=cv2.INTER_LINEAR)
+    del small
+    marks: list = []
+
+    def progress(stage, fraction):
+        marks.append((stage, fraction, time.perf_counter(), time.process_time()))
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    prepared = process.PreparedStack(
+        big,
+        positions,
+        focal_length_mm=opt.focal_length_mm,
+        f_number=opt.f_number,
+        pixel_pitch_mm=opt.pixel_pitch_mm * w / LARGE[0],
+        align=args.align,
+        copy=False,
+        progress=progress,
+        preset_overrides=json.loads(args.overrides) if args.overrides else None,
+    )
+    r = prepared.composite(mode="allfocus")
+    t1, c1 = time.perf_counter(), time.process_time()
+    # stage boundaries: align -> depth (0.2) -> depth done (0.7) -> halo -> composite -> done
+    at = {(m[0], m[1]): m[2:] for m in marks}
+    d0, d1 = at[("depth", 0.2)], at[("depth", 0.7)]
+    print(
+        json.dumps(
+            {
+                "stack": f"{LARGE[0]}x{LARGE[1]}x{big.shape[0]}",
+                "raw_bytes": big.nbytes,
+                "rss_start": rss_start,
+                "rss_peak": rss(),
+                "wall": {**r.timings, "total": t1 - t0},
+                "cpu": {
+                    "align": d0[1] - c0,
+                    "depth": d1[1] - d0[1],
+                    "after_depth": c1 - d1[1],
+                    "total": c1 - c0,
+                },
+                "wall_align": d0[0] - t0,
+                "model": f"{args.align}: {r.settings['alignment_model']}",
+                "notes": r.settings["notes"],
+                "load": os.getloadavg()[0],
+            }
+        )
+    )
+
+
+def large_speed(args, key: str, align: str, rows: list) -> None:
+    cmd = [
+        sys.executable,
+        str(Path(__file__).resolve()),
+        "--child-large",
+        key,
+        "--align",
+        align,
+        "--size",
+        args.size,
+        "--camera",
+        args.camera,
+        "--cache",
+        args.cache,
+    ]
+    if args.overrides:
+        cmd += ["--overrides", args.overrides]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    rows.append(json.loads(out.strip().splitlines()[-1]))
+
+
+def print_large(rows: list) -> None:
+    print(
+        "\n12 MP in a fresh process, copy=False (aligned in place) as the CLI/daemon run it; "
+        "wall and CPU s; MPs/s = MP-slices per wall second (proc = depth+confidence+halo+"
+        "composite, i.e. w/o alignment); per CPU-s = the same per CPU second; "
+        "RSS/raw = the process's peak RSS over the raw stack (start = interpreter+libraries)"
+    )
+    print(
+        f"{'stack':<16} {'align':>6} {'a.cpu':>6} {'depth':>6} {'d.cpu':>6} {'halo':>6} "
+        f"{'comp':>6} {'rest.cpu':>8} {'total':>7} {'cpu':>7} {'al MPs/s':>8} "
+        f"{'proc MPs/s':>10} {'per CPU-s':>9} {'rawMB':>6} {'peakMB':>6} {'RSS/raw':>7} "
+        f"{'w/o start':>9} {'load':>5} model"
+    )
+    for r in rows:
+        w, c = r["wall"], r["cpu"]
+        z, hh, ww = (int(v) for v in r["stack"].split("x")[::-1])
+        mps = z * hh * ww / 1e6
+        proc_wall = w["total"] - w["align"]
+        proc_cpu = c["total"] - c["align"]
+        raw = r["raw_bytes"]
+        print(
+            f"{r['stack']:<16} {w['align']:6.2f} {c['align']:6.2f} {w['depth']:6.2f} "
+            f"{c['depth']:6.2f} {w['halo']:6.2f} {w['composite'] + w['defocus']:6.2f} "
+            f"{c['after_depth']:8.2f} {w['total']:7.2f} {c['total']:7.2f} "
+            f"{mps / max(w['align'], 1e-9):8.1f} {mps / proc_wall:10.1f} "
+            f"{mps / proc_cpu:9.1f} {raw / 2**20:6.0f} {r['rss_peak'] / 2**20:6.0f} "
+            f"{r['rss_peak'] / raw:7.2f} {(r['rss_peak'] - r['rss_start']) / raw:9.2f} "
+            f"{r['load']:5.1f} {r['model']}; {'; '.join(r['notes'])}"
+        )
+
+
+def vs_baselines(rows: list) -> None:
+    """focusd halo minus argmax Laplacian and minus enfuse, per scene (dB)."""
+    print("\nfocusd halo vs the baselines (dB; + = focusd better): overall / edge band / off band")
+    for scene in dict.fromkeys(r["scene"] for r in rows):
+        mine = [r for r in rows if r["scene"] == scene and r["method"].startswith("focusd halo")]
+        if not mine:
+            continue
+        m = mine[0]
+        for base in ("argmax Laplacian", "enfuse hard-mask"):
+            b = [r for r in rows if r["scene"] == scene and r["method"] == base]
+            if b:
+                b = b[0]
+                print(
+                    f"{scene:<13} vs {base:<17} {m['psnr'] - b['psnr']:+6.2f} "
+                    f"{m['psnr_edge'] - b['psnr_edge']:+6.2f} {m['psnr_off'] - b['psnr_off']:+6.2f}"
+                )
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(
@@ -397,10 +548,26 @@ def main() -> None:
     ap.add_argument("--camera", default="dslr", choices=SimOptics.PRESETS)
     ap.add_argument("--f-number", type=float, help="override the camera's f-number")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "focusd-bench-cache"))
-    ap.add_argument("--large", action="store_true", help="also time 4608x2592x32 (upscaled frames)")
+    ap.add_argument(
+        "--large", action="store_true", help="also time 4608x2592x32 (upscaled frames, subprocess)"
+    )
     ap.add_argument("--no-enfuse", action="store_true")
     ap.add_argument("--speed-only", action="store_true", help="skip the quality table")
+    ap.add_argument("--no-hci", action="store_true", help="skip the real HCI stack")
+    ap.add_argument(
+        "--depth-scale", type=float, help="preset override: depth from focus at this resolution"
+    )
+    ap.add_argument("--overrides", help="preset overrides as JSON, e.g. '{\"depth_max_mp\": 3}'")
+    ap.add_argument("--child-large", help=argparse.SUPPRESS)
+    ap.add_argument("--align", default="auto", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    overrides = json.loads(args.overrides) if args.overrides else {}
+    if args.depth_scale:
+        overrides["depth_scale"] = args.depth_scale
+    args.overrides = json.dumps(overrides) if overrides else None
+    if args.child_large:
+        large_child(args)
+        return
     w, h = (int(v) for v in args.size.lower().split("x"))
     opt = SimOptics.preset(args.camera, width=w, height=h)
     if args.f_number:
@@ -418,9 +585,11 @@ def main() -> None:
 
     qrows: list = []
     last = None
+    last_key = None
     for scene in args.scenes.split(","):
+        key = f"{scene}_{opt.width}x{opt.height}_{args.slices}_{opt.f_number:g}"
+        last_key = key
         if args.speed_only:
-            key = f"{scene}_{opt.width}x{opt.height}_{args.slices}_{opt.f_number:g}"
             last = cached(
                 cache,
                 key,
@@ -429,20 +598,34 @@ def main() -> None:
                 ),
             )
             continue
-        last = quality(scene, opt, args.slices, cache, qrows, use_enfuse=not args.no_enfuse)
-    if not args.speed_only:
-        real_hci(qrows, use_enfuse=not args.no_enfuse)
-    print(
-        f"\nQuality: {opt.model} f/{opt.f_number:g}, {w}x{h}x{args.slices}, PSNR dB vs the simulator"
-        " (hci-antinous: vs its pinhole centre view) "
-        "(edge = band of 2x blur radius around depth edges; bleed = fraction of foreground colour)"
-    )
-    print(f"{'scene':<13} {'method':<32} {'PSNR':>6} {'edge':>6} {'bleed':>6} {'halo viol.':>10}")
-    for r in qrows:
-        print(
-            f"{r['scene']:<13} {r['method']:<32} {r['psnr']:6.2f} {r['psnr_edge']:6.2f} {r['bleed']:6.3f} "
-            f"{r['viol']!s:>10}"
+        last = quality(
+            scene,
+            opt,
+            args.slices,
+            cache,
+            qrows,
+            use_enfuse=not args.no_enfuse,
+            overrides=overrides or None,
         )
+    if not args.speed_only and not args.no_hci:
+        real_hci(qrows, use_enfuse=not args.no_enfuse)
+    if qrows:
+        print(
+            f"\nQuality: {opt.model} f/{opt.f_number:g}, {w}x{h}x{args.slices}, PSNR dB vs the "
+            "simulator (hci-antinous: vs its pinhole centre view) (edge = band of 2x blur radius "
+            "around depth edges, off = the rest; bleed = fraction of foreground colour)"
+            + (f"; preset overrides {overrides}" if overrides else "")
+        )
+        print(
+            f"{'scene':<13} {'method':<32} {'PSNR':>6} {'edge':>6} {'off':>6} {'bleed':>6} "
+            f"{'halo viol.':>10}"
+        )
+        for r in qrows:
+            print(
+                f"{r['scene']:<13} {r['method']:<32} {r['psnr']:6.2f} {r['psnr_edge']:6.2f} "
+                f"{r['psnr_off']:6.2f} {r['bleed']:6.3f} {r['viol']!s:>10}"
+            )
+        vs_baselines(qrows)
 
     srows: list = []
     for align in ("auto", "optics"):
@@ -454,30 +637,6 @@ def main() -> None:
             srows,
             align=align,
         )
-    if args.large:
-        big = np.stack(
-            [cv2.resize(f, (4608, 2592), interpolation=cv2.INTER_LINEAR) for f in last.frames]
-        )
-        big_opt = SimOptics(
-            opt.focal_length_mm,
-            opt.f_number,
-            opt.pixel_pitch_mm * w / 4608,
-            4608,
-            2592,
-            opt.lens_min_dpt,
-            opt.lens_max_dpt,
-            opt.model,
-        )
-        for align in ("auto", "optics"):
-            speed(
-                big,
-                last.lens_positions_dpt(),
-                big_opt,
-                f"4608x2592x{args.slices}",
-                srows,
-                repeats=2,
-                align=align,
-            )
     print(
         "\nSpeed (wall s unless noted; MP-slices/s = width*height*slices/1e6 / total; recomp = a new"
         " C* on a PreparedStack, wall and CPU s; load = 1-min load average of the machine)"
@@ -495,6 +654,11 @@ def main() -> None:
             f"{100 * r['halo_share']:5.1f} {r['peak_mb']:7.0f} {r['maxrss_mb']:6.0f} "
             f"{r['load']:5.1f} {r['model']}"
         )
+    if args.large:
+        lrows: list = []
+        for align in ("auto", "optics", "none"):
+            large_speed(args, last_key, align, lrows)
+        print_large(lrows)
 
 
 if __name__ == "__main__":

@@ -712,7 +712,12 @@ def plot_pareto(summary: Sequence[dict[str, Any]], path: Path, *, title: str = "
     for a, b in zip(front, front[1:], strict=False):
         cv2.line(img, xy(*pts[a]), xy(*pts[b]), (40, 160, 40), 2, cv2.LINE_AA)
     placed: list[tuple[int, int, int, int]] = [placed_legend]  # boxes taken so far
-    order = sorted(range(len(summary)), key=lambda i: (not summary[i].get("pareto"), pts[i][0]))
+    # labels in order of importance: presets, the front, peers, the rest
+    def rank(i):
+        c = summary[i]["config"]
+        return (c not in process.PRESETS, not summary[i].get("pareto"), not c.startswith("peer"), pts[i][0])
+
+    order = sorted(range(len(summary)), key=rank)
     for i in order:
         s = summary[i]
         t, q = pts[i]

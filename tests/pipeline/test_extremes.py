@@ -457,3 +457,24 @@ def test_whole_pipeline_float32_matches_float64_reference():
     b = process.composite_stack(f32, POSITIONS, align="none", **DSLR)
     np.testing.assert_allclose(b.image * 65535, a.image, atol=0.5)
     np.testing.assert_allclose(b.final_map, a.final_map, rtol=1e-6)
+
+
+def test_freeform_blur_beyond_the_aperture_composites(dslr_prepared):
+    # C* larger than the stack's aperture radius (Eq. 3 gives S0 <= 0): most blur it has
+    prepared, frames = dslr_prepared
+    a = DSLR["focal_length_mm"] / (2 * DSLR["f_number"])
+    huge = np.full((H, W), 3.0 * a)
+    r = prepared.composite(mode="freeform", defocus_mm=huge, halo_correction=False)
+    check_result(r, frames, POSITIONS)
+    np.testing.assert_allclose(r.final_map, prepared.slice_sensor_mm.min())
+
+
+def test_reading_a_stack_too_large_for_the_limit_names_it(tmp_path):
+    from focusd.pipeline import io
+    from focusd.pipeline.stack import read_stack
+
+    for i in range(3):
+        io.write_image(tmp_path / f"slice_{i:03d}.png", np.zeros((16, 16, 3), np.uint8))
+    with pytest.raises(StackError, match="memory limit"):
+        read_stack(tmp_path, memory_limit_bytes=1000)
+    assert read_stack(tmp_path, memory_limit_bytes=10_000).frames.shape == (3, 16, 16, 3)

@@ -237,45 +237,72 @@ def _frames_of(stack) -> np.ndarray:
     return frames
 
 
+class _PeakState:
+    """O(pixels) running state of one focus measure along the sweep: the best measure and
+    its sorted index, the measures of the slices just before and after the peak, the sum and
+    the minimum."""
+
+    def __init__(self, h: int, w: int):
+        self.best = np.full((h, w), -np.inf, dtype=np.float32)
+        self.best_prev = np.zeros((h, w), dtype=np.float32)
+        self.best_next = np.zeros((h, w), dtype=np.float32)
+        self.best_idx = np.zeros((h, w), dtype=np.uint16)
+        self.total = np.zeros((h, w), dtype=np.float32)
+        self.lowest = np.full((h, w), np.inf, dtype=np.float32)
+        self._index_k = np.empty((h, w), dtype=np.uint16)
+        self._prev = None
+        self._peak_was_prev = None
+
+    def update(self, k: int, fm: np.ndarray) -> np.ndarray:
+        """Take slice ``k``'s measure; returns the mask of pixels whose peak it became."""
+        # OpenCV's masked copies are ~20x faster than np.copyto(where=) on scattered masks.
+        if self._peak_was_prev is not None:
+            cv2.copyTo(fm, self._peak_was_prev, self.best_next)
+        better = cv2.compare(fm, self.best, cv2.CMP_GT)
+        cv2.copyTo(self._prev if self._prev is not None else fm, better, self.best_prev)
+        cv2.copyTo(fm, better, self.best)
+        self._index_k.fill(k)
+        cv2.copyTo(self._index_k, better, self.best_idx)
+        cv2.add(self.total, fm, dst=self.total)
+        cv2.min(self.lowest, fm, dst=self.lowest)
+        self._prev = fm
+        self._peak_was_prev = better
+        return better
+
+    def result(self) -> dict:
+        return {"best": self.best, "best_prev": self.best_prev, "best_next": self.best_next,
+                "best_idx": self.best_idx, "total": self.total, "lowest": self.lowest}
+
+
 def _scan(measures, h: int, w: int) -> dict:
-    """Stream the focus measures, keeping O(pixels) state: the best measure and its sorted
-    index, the measures of the slices just before and after the peak, the sum and minimum
-    over the sweep, and the luminance of the sharpest slice."""
-    best = np.full((h, w), -np.inf, dtype=np.float32)
-    best_prev = np.zeros((h, w), dtype=np.float32)
-    best_next = np.zeros((h, w), dtype=np.float32)
-    best_idx = np.zeros((h, w), dtype=np.uint16)
-    total = np.zeros((h, w), dtype=np.float32)
-    lowest = np.full((h, w), np.inf, dtype=np.float32)
+    """Stream the focus measures (items ``(k, fm, gray[, fm_fine])``), keeping O(pixels)
+    state per measure (:class:`_PeakState`) and the luminance of the sharpest slice."""
+    main = _PeakState(h, w)
+    fine = None
     guide = np.zeros((h, w), dtype=np.float32)
-    index_k = np.empty((h, w), dtype=np.uint16)
-    prev = None
-    peak_was_prev = None
-    # OpenCV's masked copies are ~20x faster than np.copyto(where=) on scattered masks.
-    for k, fm, gray in measures:
-        if peak_was_prev is not None:
-            cv2.copyTo(fm, peak_was_prev, best_next)
-        better = cv2.compare(fm, best, cv2.CMP_GT)
-        cv2.copyTo(prev if prev is not None else fm, better, best_prev)
-        cv2.copyTo(fm, better, best)
-        index_k.fill(k)
-        cv2.copyTo(index_k, better, best_idx)
+    for item in measures:
+        k, fm, gray = item[:3]
+        better = main.update(k, fm)
         cv2.copyTo(gray, better, guide)
-        cv2.add(total, fm, dst=total)
-        cv2.min(lowest, fm, dst=lowest)
-        prev = fm
-        peak_was_prev = better
-    return {"best": best, "best_prev": best_prev, "best_next": best_next,
-            "best_idx": best_idx, "total": total, "lowest": lowest, "guide": guide}
+        if len(item) > 3:
+            if fine is None:
+                fine = _PeakState(h, w)
+            fine.update(k, item[3])
+    out = {**main.result(), "guide": guide}
+    if fine is not None:
+        out["fine"] = fine.result()
+    return out
 
 
 def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guided=None,
-                     size=None):
-    """Yield (k, focus measure, luminance) for slices in sorted order, in the reference
-    geometry; with ``z_smooth`` the measure is smoothed [1, 2, 1] / 4 along the sweep (one
-    slice of delay, three maps of state) to steady the broad focus curves of dense sweeps.
-    With ``size`` (width, height) each slice is first area-downscaled to it (one slice at a
-    time: no downscaled copy of the stack)."""
+                     size=None, fine_window=None):
+    """Yield (k, focus measure, luminance[, fine measure]) for slices in sorted order, in the
+    reference geometry; with ``z_smooth`` the measures are smoothed [1, 2, 1] / 4 along the
+    sweep (one slice of delay, three maps of state each) to steady the broad focus curves of
+    dense sweeps. With ``size`` (width, height) each slice is first area-downscaled to it (one
+    slice at a time: no downscaled copy of the stack). With ``fine_window`` the same pointwise
+    measure is also summed over that smaller window."""
+    border = cv2.BORDER_REFLECT_101
 
     def raw():
         for src in order:
@@ -283,30 +310,42 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
             if size is not None:
                 frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
             gray = luminance(frame)
-            fm = focus_measure(gray, measure=measure, window=3 if guided else window)
+            if fine_window and measure != "gvar":
+                # one pointwise measure, two box sums
+                pointwise = focus_measure(gray, measure=measure, window=1)
+                fms = [cv2.boxFilter(pointwise, cv2.CV_32F, (win, win), borderType=border)
+                       for win in (window, fine_window)]
+            else:
+                fms = [focus_measure(gray, measure=measure, window=3 if guided else window)]
+                if fine_window:
+                    fms.append(focus_measure(gray, measure=measure, window=fine_window))
             if transforms is not None:
-                fm = _to_reference(fm, transforms[src])
+                fms = [_to_reference(fm, transforms[src]) for fm in fms]
                 gray = _to_reference(gray, transforms[src])
             if guided is not None:
-                fm = np.maximum(guided.filter(fm), 0.0)
-            yield fm, gray
+                fms[0] = np.maximum(guided.filter(fms[0]), 0.0)
+            yield fms, gray
 
     if not z_smooth:
-        for k, (fm, gray) in enumerate(raw()):
-            yield k, fm, gray
+        for k, (fms, gray) in enumerate(raw()):
+            yield (k, fms[0], gray, *fms[1:])
         return
     prev = cur = cur_gray = None
     k = 0
-    for fm, gray in raw():
+    for fms, gray in raw():
         if cur is not None:
-            left = prev if prev is not None else cur
-            # (left + 2 cur + next) / 4 in two OpenCV passes (multithreaded, one temporary)
-            smoothed = cv2.addWeighted(left, 0.25, fm, 0.25, 0.0)
-            cv2.scaleAdd(cur, 0.5, smoothed, dst=smoothed)
-            yield k, smoothed, cur_gray
+            lefts = prev if prev is not None else cur
+            smoothed = []
+            for left, c, nxt in zip(lefts, cur, fms, strict=True):
+                # (left + 2 cur + next) / 4 in two OpenCV passes (multithreaded, one temporary)
+                sm = cv2.addWeighted(left, 0.25, nxt, 0.25, 0.0)
+                cv2.scaleAdd(c, 0.5, sm, dst=sm)
+                smoothed.append(sm)
+            yield (k, smoothed[0], cur_gray, *smoothed[1:])
             k += 1
-        prev, cur, cur_gray = cur, fm, gray
-    yield k, cv2.addWeighted(prev, 0.25, cur, 0.75, 0.0), cur_gray
+        prev, cur, cur_gray = cur, fms, gray
+    last = [cv2.addWeighted(p, 0.25, c, 0.75, 0.0) for p, c in zip(prev, cur, strict=True)]
+    yield (k, last[0], cur_gray, *last[1:])
 
 
 def _to_reference(image: np.ndarray, transform: np.ndarray) -> np.ndarray:
@@ -326,6 +365,49 @@ def _fit_peak(x0, x1, x2, y0, y1, y2):
         vertex = x1 - 0.5 * num / den
     vertex = np.where(np.abs(den) > 1e-12, vertex, x1)
     return np.clip(vertex, x0, x2)
+
+
+def _peak_depth(scan: dict, x_sorted: np.ndarray, interpolate: str, measure: str):
+    """Sub-slice peak position (in the units of ``x_sorted``) and confidence from one
+    :class:`_PeakState` result: (raw depth, confidence, noise floor)."""
+    z = x_sorted.size
+    best, best_prev, best_next = scan["best"], scan["best_prev"], scan["best_next"]
+    best_idx = scan["best_idx"].astype(np.intp)
+    total, lowest = scan["total"], scan["lowest"]
+
+    # Sub-slice peak in dioptres.
+    x1 = x_sorted[best_idx].astype(np.float32)
+    if z >= 3 and interpolate != "none":
+        inner = (best_idx > 0) & (best_idx < z - 1)
+        x0 = x_sorted[np.maximum(best_idx - 1, 0)].astype(np.float32)
+        x2 = x_sorted[np.minimum(best_idx + 1, z - 1)].astype(np.float32)
+        if interpolate == "gaussian":
+            eps = np.float32(max(float(best.max()), 1e-30) * 1e-7)
+            y0, y1, y2 = (np.log(v + eps) for v in (best_prev, best, best_next))
+        else:
+            y0, y1, y2 = best_prev, best, best_next
+        raw = np.where(inner, _fit_peak(x0, x1, x2, y0, y1, y2), x1).astype(np.float32)
+    else:
+        raw = x1
+
+    # Confidence: contrast of the peak against the sweep's mean, times its strength against
+    # the noise floor (the level of the measure where nothing is sharp in any slice).
+    mean = total / np.float32(z)
+    noise_floor = float(np.percentile(lowest, 50)) if z > 1 else float(np.median(best))
+    # Energy measures grow with the square of contrast, SML linearly: compare in energy units
+    # so the confidence scale does not depend on the measure.
+    power = 2.0 if measure == "sml" else 1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(best > 0, mean / best, 1.0)
+        contrast = 1.0 - ratio**power
+        # float32 sums of equal measures differ from the peak by rounding only
+        contrast[contrast < 1e-4] = 0.0
+        strength = 1.0 / (1.0 + 4.0 * (np.float32(noise_floor) / best) ** power)
+    confidence = np.clip(contrast * strength, 0.0, 1.0).astype(np.float32)
+    confidence = np.nan_to_num(confidence, nan=0.0)
+    if z == 1:
+        confidence[...] = 0.0
+    return raw, confidence, noise_floor
 
 
 def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
@@ -495,42 +577,10 @@ def depth_from_focus(
         gf = cv2.ximgproc.createGuidedFilter(scan["guide"], radius, float(guide_eps))
         scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
                                       guided=gf, size=size), h, w)
-    best, best_prev, best_next = scan["best"], scan["best_prev"], scan["best_next"]
+    best = scan["best"]
     best_idx = scan["best_idx"].astype(np.intp)
-    total, lowest, guide = scan["total"], scan["lowest"], scan["guide"]
-
-    # Sub-slice peak in dioptres.
-    x1 = x_sorted[best_idx].astype(np.float32)
-    if z >= 3 and interpolate != "none":
-        inner = (best_idx > 0) & (best_idx < z - 1)
-        x0 = x_sorted[np.maximum(best_idx - 1, 0)].astype(np.float32)
-        x2 = x_sorted[np.minimum(best_idx + 1, z - 1)].astype(np.float32)
-        if interpolate == "gaussian":
-            eps = np.float32(max(float(best.max()), 1e-30) * 1e-7)
-            y0, y1, y2 = (np.log(v + eps) for v in (best_prev, best, best_next))
-        else:
-            y0, y1, y2 = best_prev, best, best_next
-        raw = np.where(inner, _fit_peak(x0, x1, x2, y0, y1, y2), x1).astype(np.float32)
-    else:
-        raw = x1
-
-    # Confidence: contrast of the peak against the sweep's mean, times its strength against
-    # the noise floor (the level of the measure where nothing is sharp in any slice).
-    mean = total / np.float32(z)
-    noise_floor = float(np.percentile(lowest, 50)) if z > 1 else float(np.median(best))
-    # Energy measures grow with the square of contrast, SML linearly: compare in energy units
-    # so the confidence scale does not depend on the measure.
-    power = 2.0 if measure == "sml" else 1.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(best > 0, mean / best, 1.0)
-        contrast = 1.0 - ratio**power
-        # float32 sums of equal measures differ from the peak by rounding only
-        contrast[contrast < 1e-4] = 0.0
-        strength = 1.0 / (1.0 + 4.0 * (np.float32(noise_floor) / best) ** power)
-    confidence = np.clip(contrast * strength, 0.0, 1.0).astype(np.float32)
-    confidence = np.nan_to_num(confidence, nan=0.0)
-    if z == 1:
-        confidence[...] = 0.0
+    guide = scan["guide"]
+    raw, confidence, noise_floor = _peak_depth(scan, x_sorted, interpolate, measure)
 
     if z == 1 or not np.any(confidence > 0):
         depth = raw.copy()

@@ -465,6 +465,8 @@ def depth_from_focus(
     aggregate: str = "box",
     guide_eps: float = 1e-3,
     scale: float = 1.0,
+    fine_window: int | None = None,
+    fine_confidence: float = 0.2,
 ) -> DepthResult:
     """Depth of every pixel from the slice where it is sharpest.
 
@@ -522,6 +524,21 @@ def depth_from_focus(
         ``(round(H * scale), round(W * scale))``. The default ``window`` follows the
         downscaled size, so the window covers the same part of the scene. Large frames
         lose little (the window is tens of pixels wide anyway) and the cost falls ~1/scale^2.
+    fine_window : int, optional
+        Odd window of a second, fine focus measure summed from the same pointwise measure in
+        the same pass (default ``max(5, window // 5)``, made odd; 0 turns it off). A large
+        window "fattens" a sharp near object: its edge contrast wins the window of the
+        background pixels beside it, whose depth then comes out too near by many slices
+        (measured: half of the far side of the depth-edge band on the simulated layers
+        scene). Where the fine measure's own peak is confident (``fine_confidence``) and more
+        than one slice FARTHER than the regularised depth, its depth is taken instead (the
+        fine window sees the pixel's own texture; farther-only, because noise in a small
+        window would otherwise also pull textureless pixels around). Needs lens positions
+        (which way is far) and a main ``window`` at least 3x wider (the fine window can
+        itself thin a near object by half its width where it straddles the edge); only with
+        ``aggregate="box"``.
+    fine_confidence : float
+        Confidence the fine measure's peak needs to override the regularised depth.
 
     Returns
     -------
@@ -566,8 +583,19 @@ def depth_from_focus(
             full = np.concatenate([transforms, np.tile([[[0.0, 0.0, 1.0]]], (z, 1, 1))], 1)
             transforms = (d @ full @ np.linalg.inv(d))[:, :2, :]
     smooth_z = bool(z_smooth and z >= 3)
+    if fine_window is None:
+        fine_window = max(5, (window // 5) | 1)
+    if not isinstance(fine_window, int | np.integer) or fine_window < 0 or (
+            fine_window and fine_window % 2 == 0):
+        raise StackError(f"fine_window={fine_window!r} must be 0 (off) or a positive odd "
+                         "integer (pixels)")
+    # the fine window may thin a near object by half its width where it straddles the edge;
+    # that is a net gain only against a main window at least three times wider
+    use_fine = bool(fine_window and 3 * fine_window <= window and units == "dpt" and z >= 3
+                    and aggregate == "box")
     scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
-                                  size=size), h, w)
+                                  size=size, fine_window=fine_window if use_fine else None),
+                 h, w)
     if aggregate == "guided" and z > 1:
         # Second pass: aggregate the pointwise measure with a guided filter steered by the
         # first pass's all-in-focus luminance, so a sharp foreground edge does not lend its
@@ -580,6 +608,7 @@ def depth_from_focus(
     best = scan["best"]
     best_idx = scan["best_idx"].astype(np.intp)
     guide = scan["guide"]
+    extra: dict = {}
     raw, confidence, noise_floor = _peak_depth(scan, x_sorted, interpolate, measure)
 
     if z == 1 or not np.any(confidence > 0):
@@ -594,6 +623,16 @@ def depth_from_focus(
         depth = (keep * raw + (1.0 - keep) * filled).astype(np.float32)
         lo, hi = float(x_sorted[0]), float(x_sorted[-1])
         np.clip(depth, lo, hi, out=depth)
+        if use_fine:
+            fine_raw, fine_conf, _ = _peak_depth(scan["fine"], x_sorted, interpolate, measure)
+            ramp = np.arange(z, dtype=np.float64)
+            # "more than one slice farther" in sorted-slice units (uneven sweeps too)
+            farther = np.interp(fine_raw, x_sorted, ramp) < np.interp(depth, x_sorted, ramp) - 1
+            take = farther & (fine_conf >= np.float32(fine_confidence))
+            depth[take] = fine_raw[take]
+            np.maximum(confidence, np.where(take, fine_conf, 0), out=confidence)
+            extra["fine_window"] = int(fine_window)
+            extra["fine_fraction"] = float(take.mean())
 
     # Indices: fractional in sorted order, then in the stack's own numbering.
     ramp = np.arange(z, dtype=np.float64)
@@ -629,6 +668,7 @@ def depth_from_focus(
         window=int(window),
         regularize=method if z > 1 else "none",
         noise_floor=noise_floor,
+        extra=extra,
     )
 
 

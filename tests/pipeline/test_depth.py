@@ -369,3 +369,33 @@ def test_half_resolution_depth_streams_slices_and_finds_the_same_depth():
     assert np.mean(np.abs(err) > 1) < 0.04
     with pytest.raises(StackError, match="scale"):
         depth_from_focus(sim.frames, positions, scale=0.0)
+
+
+def test_fine_window_undoes_the_fattening_of_a_sharp_near_edge():
+    # near half strongly textured, far half weakly: a 25 px box lends the near edge's
+    # contrast to the far pixels beside it, whose depth then comes out near
+    h, w = 96, 160
+    positions = np.linspace(0, 2.0, 9)
+    depth = (np.where(np.arange(w)[None, :] < w // 2, 2.0, 0.0) * np.ones((h, 1))).astype(
+        np.float32)
+    tex = texture(h, w, seed=3)
+    tex[:, w // 2:] = 0.5 + 0.3 * (tex[:, w // 2:] - 0.5)
+    stack = to_uint8(render(tex, depth, positions), 0.002)
+    spacing = positions[1] - positions[0]
+    far_band = (np.arange(w) >= w // 2) & (np.arange(w) < w // 2 + 12)
+    near_band = (np.arange(w) < w // 2) & (np.arange(w) >= w // 2 - 12)
+    wrong = {}
+    for fine in (0, 5):
+        d = depth_from_focus(stack, positions, window=25, fine_window=fine)
+        off = np.abs(d.depth_dpt - depth) / spacing > 1
+        wrong[fine] = (off[:, far_band].mean(), off[:, near_band].mean(),
+                       off[:, ~(far_band | near_band)].mean())
+    # measured: far band 62 % wrong with the box alone, 14 % with the fine window; the near
+    # side and the rest stay right
+    assert wrong[0][0] > 0.4
+    assert wrong[5][0] < 0.25
+    assert wrong[5][1] <= wrong[0][1] + 0.01 and wrong[5][2] <= wrong[0][2] + 0.01
+    # off when the main window is not at least 3x the fine one (small images)
+    assert "fine_window" not in depth_from_focus(stack, positions, window=13).extra
+    with pytest.raises(StackError, match="fine_window"):
+        depth_from_focus(stack, positions, fine_window=4)

@@ -52,19 +52,24 @@ PIPELINE_VERSION = "focusd-pipeline/1"
 
 #: Processing presets. ``depth_scale``: resolution factor for depth from focus;
 #: ``depth_max_mp``: when set, depth runs at a lower resolution still so that its maps have at
-#: most this many megapixels (see :func:`depth_scale_for`);
+#: most this many megapixels (see :func:`depth_scale_for`). Measured on the simulator
+#: (all-in-focus PSNR overall / edge band, 1920x1280x32 occluder): full-resolution depth
+#: 37.7 / 33.6 dB, at 0.64x 42.5 / 35.8, at 0.51x 42.6 / 36.0, at 0.33x 42.3 / 35.5 - the
+#: per-pixel noise swamps the focus measure at full resolution and area-downscaling averages
+#: it away, while the window (tens of pixels) limits the depth's resolution anyway; at
+#: 960x640 half resolution is within +-0.4 dB. Cost falls with the square of the scale.
 #: ``halo``: whether halo correction runs by default; ``halo_metric``: pixel metric of Eq. 4.
 PRESETS: dict[str, dict[str, Any]] = {
     "preview": {
-        "depth_scale": 0.5, "depth_max_mp": None, "halo": False, "halo_metric": "chessboard",
+        "depth_scale": 0.5, "depth_max_mp": 0.3, "halo": False, "halo_metric": "chessboard",
         "align_size": 256,
     },
     "balanced": {
-        "depth_scale": 1.0, "depth_max_mp": None, "halo": True, "halo_metric": "octagonal",
+        "depth_scale": 1.0, "depth_max_mp": 0.7, "halo": True, "halo_metric": "octagonal",
         "align_size": 512,
     },
     "best": {
-        "depth_scale": 1.0, "depth_max_mp": None, "halo": True, "halo_metric": "euclidean",
+        "depth_scale": 1.0, "depth_max_mp": 1.0, "halo": True, "halo_metric": "euclidean",
         "align_size": 1024,
     },
 }

@@ -357,7 +357,8 @@ def run(args: argparse.Namespace) -> int:
                     f"focus-aperture block: --mode {request['mode']} uses the widest aperture only"
                 )
             prepared = PreparedStack(
-                stack, align=align, calibration=calibration, preset=args.preset, progress=progress
+                stack, align=align, calibration=calibration, preset=args.preset, progress=progress,
+                copy=False,  # the loaded frames are not reused: align them in place
             )
             if request["mode"] == "freeform":
                 request, edit = _freeform_request(args, prepared)

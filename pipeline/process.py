@@ -241,14 +241,16 @@ def check_working_memory(
 def depth_scale_for(settings: dict, height: int, width: int) -> float:
     """The resolution factor depth from focus runs at for a ``height`` x ``width`` stack under
     preset ``settings``: ``depth_scale``, lowered so that the depth map has at most
-    ``depth_max_mp`` megapixels (when set), and 1 when the result would be under 32 pixels."""
+    ``depth_max_mp`` megapixels (when set), rounded to the nearest 1/n (so 4608x2592 at
+    ``depth_max_mp=0.7`` runs at 1/4), and 1 when the result would be under 32 pixels."""
     scale = float(settings.get("depth_scale", 1.0))
     max_mp = settings.get("depth_max_mp")
     if max_mp is not None:
         scale = min(scale, math.sqrt(float(max_mp) * 1e6 / (height * width)))
     if scale >= 1.0 or min(height, width) * scale < 32:
         return 1.0
-    return scale
+    # a whole downscaling factor: OpenCV's area resize is 3x faster at 1/n than at, say, 0.24
+    return 1.0 / max(1, round(1.0 / scale))
 
 
 def _resize_map(m: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

@@ -253,6 +253,19 @@ def depth_scale_for(settings: dict, height: int, width: int) -> float:
     return 1.0 / max(1, round(1.0 / scale))
 
 
+def _sensor_map_mm(depth_dpt: np.ndarray, focal_length_mm: float) -> np.ndarray:
+    """Thin-lens sensor distance (float64 mm) of every pixel's depth, a megapixel block at a
+    time (whole-image float64 temporaries would triple the map's memory at the peak)."""
+    h, w = depth_dpt.shape
+    out = np.empty((h, w), np.float64)
+    rows = max(1, (1 << 20) // max(w, 1))
+    for y in range(0, h, rows):
+        out[y : y + rows] = optics.sensor_distance_mm(
+            depth_dpt[y : y + rows].astype(np.float64), focal_length_mm
+        )
+    return out
+
+
 def _resize_map(m: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return cv2.resize(
         np.ascontiguousarray(m, dtype=np.float32),
@@ -387,9 +400,7 @@ class PreparedStack:
         if self.physical:
             f = self.focal_length_mm
             self.slice_sensor_mm = np.asarray(optics.sensor_distance_mm(positions, f), np.float64)
-            self.object_sensor_mm = np.asarray(
-                optics.sensor_distance_mm(self.depth.depth_dpt.astype(np.float64), f)
-            )
+            self.object_sensor_mm = _sensor_map_mm(self.depth.depth_dpt, f)
         if not self.nearest_is_high:
             self.notes.append("no lens positions: slice 0 taken as the nearest focus (alignment)")
 
@@ -465,12 +476,14 @@ class PreparedStack:
         import dataclasses
 
         self.notes.append(f"depth measured at {scale:.3g}x resolution")
+        sorted_index = _resize_map(d.sorted_index, (h, w))
         return dataclasses.replace(
             d,
             depth_dpt=_resize_map(d.depth_dpt, (h, w)),
             confidence=_resize_map(d.confidence, (h, w)),
-            index=_resize_map(d.index, (h, w)),
-            sorted_index=_resize_map(d.sorted_index, (h, w)),
+            # an ascending sweep's index is its sorted index: one upsampled map, not two
+            index=sorted_index if d.index is d.sorted_index else _resize_map(d.index, (h, w)),
+            sorted_index=sorted_index,
             raw_depth=_resize_map(d.raw_depth, (h, w)),
             guide=_resize_map(d.guide, (h, w)),
             peak_measure=_resize_map(d.peak_measure, (h, w)),

@@ -408,21 +408,31 @@ def speed(
 LARGE = (4608, 2592)
 
 
+def current_rss() -> int:
+    """Resident set size now (bytes), from /proc (Linux); 0 where unavailable."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:
+        return 0
+
+
 def large_child(args) -> None:
     """In a fresh process: build the 12 MP stack slice by slice (the only stack-sized array),
     run PreparedStack(copy=False) + all-in-focus, print one JSON line (wall and CPU seconds
     per stage from the progress callback, peak RSS)."""
     rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # noqa: E731
+    rss_start = rss()  # the interpreter and libraries, before any data
     w, h = (int(v) for v in args.size.lower().split("x"))
     opt = SimOptics.preset(args.camera, width=w, height=h)
     with (Path(args.cache) / f"{args.child_large}.pkl").open("rb") as fh:
         small = pickle.load(fh)
     positions = small.lens_positions_dpt()
-    rss_start = rss()
     big = np.empty((len(small.frames), LARGE[1], LARGE[0], small.frames.shape[3]), np.uint8)
     for i, f in enumerate(small.frames):
         cv2.resize(f, LARGE, dst=big[i], interpolation=cv2.INTER_LINEAR)
     del small
+    rss_ready = current_rss()  # interpreter, libraries and the stack, nothing else
     marks: list = []
 
     def progress(stage, fraction):
@@ -451,6 +461,7 @@ def large_child(args) -> None:
                 "stack": f"{LARGE[0]}x{LARGE[1]}x{big.shape[0]}",
                 "raw_bytes": big.nbytes,
                 "rss_start": rss_start,
+                "rss_ready": rss_ready,
                 "rss_peak": rss(),
                 "wall": {**r.timings, "total": t1 - t0},
                 "cpu": {
@@ -494,13 +505,14 @@ def print_large(rows: list) -> None:
         "\n12 MP in a fresh process, copy=False (aligned in place) as the CLI/daemon run it; "
         "wall and CPU s; MPs/s = MP-slices per wall second (proc = depth+confidence+halo+"
         "composite, i.e. w/o alignment); per CPU-s = the same per CPU second; "
-        "RSS/raw = the process's peak RSS over the raw stack (start = interpreter+libraries)"
+        "RSS/raw = the process's peak RSS over the raw stack; pipe/raw = (raw stack + what the "
+        "pipeline added to the RSS it started from) over the raw stack"
     )
     print(
         f"{'stack':<16} {'align':>6} {'a.cpu':>6} {'depth':>6} {'d.cpu':>6} {'halo':>6} "
         f"{'comp':>6} {'rest.cpu':>8} {'total':>7} {'cpu':>7} {'al MPs/s':>8} "
         f"{'proc MPs/s':>10} {'per CPU-s':>9} {'rawMB':>6} {'peakMB':>6} {'RSS/raw':>7} "
-        f"{'w/o start':>9} {'load':>5} model"
+        f"{'pipe/raw':>8} {'load':>5} model"
     )
     for r in rows:
         w, c = r["wall"], r["cpu"]
@@ -515,7 +527,7 @@ def print_large(rows: list) -> None:
             f"{c['after_depth']:8.2f} {w['total']:7.2f} {c['total']:7.2f} "
             f"{mps / max(w['align'], 1e-9):8.1f} {mps / proc_wall:10.1f} "
             f"{mps / proc_cpu:9.1f} {raw / 2**20:6.0f} {r['rss_peak'] / 2**20:6.0f} "
-            f"{r['rss_peak'] / raw:7.2f} {(r['rss_peak'] - r['rss_start']) / raw:9.2f} "
+            f"{r['rss_peak'] / raw:7.2f} {(raw + r['rss_peak'] - r['rss_ready']) / raw:8.2f} "
             f"{r['load']:5.1f} {r['model']}; {'; '.join(r['notes'])}"
         )
 

@@ -193,3 +193,23 @@ def test_copy_false_aligns_the_callers_frames_in_place_with_the_same_result(sim,
     # the default leaves the caller's frames alone
     process.PreparedStack(st.frames, copy=True)
     np.testing.assert_array_equal(st.frames, ss.to_focal_stack().frames)
+
+
+def test_depth_scale_for_caps_the_depth_megapixels_at_a_whole_factor():
+    balanced, preview = process.PRESETS["balanced"], process.PRESETS["preview"]
+    assert process.depth_scale_for(balanced, 640, 960) == 1.0  # 0.61 MP: full resolution
+    assert process.depth_scale_for(balanced, 1280, 1920) == 0.5
+    assert process.depth_scale_for(balanced, 2592, 4608) == 0.25  # 12 MP -> 0.75 MP
+    assert process.depth_scale_for(preview, 640, 960) == 0.5
+    assert process.depth_scale_for({"depth_scale": 0.5}, 40, 60) == 1.0  # under 32 px
+    assert process.depth_scale_for({"depth_scale": 1.0, "depth_max_mp": None}, 4000, 6000) == 1.0
+
+
+def test_reduced_resolution_depth_is_upsampled_to_the_frames(sim):
+    _, _, ss = sim
+    p = process.PreparedStack(ss.to_focal_stack(), preset_overrides={"depth_scale": 0.5})
+    assert p.depth.extra["scale"] == 0.5
+    assert p.depth.depth_dpt.shape == (H, W) and p.depth.index is p.depth.sorted_index
+    truth = io.linear_to_srgb(np.clip(ss.allinfocus, 0, 1))
+    # measured 36.3 dB (full-resolution depth: 37.5) at this tiny 192x128 size
+    assert _psnr(p.composite(mode="allfocus", halo_correction=False).image / 255, truth) > 35.0

@@ -8,7 +8,9 @@ sub-slice and robust:
    smoothed [1, 2, 1] along the sweep, keeping only O(pixels) running state: for every pixel
    the best measure so far, the measures of the slices just before and just after it, the
    running sum and minimum, and the luminance of the sharpest slice (a free all-in-focus
-   guide). The stack is never copied to floating point.
+   guide). The stack is never copied to floating point. Optionally each slice is
+   area-downscaled as it is read (``scale``), and a second, fine window is summed from the
+   same pointwise measure to undo the box window's fattening of sharp near edges.
 2. Sub-slice interpolation: a Gaussian (parabola in log-measure) through the peak and its two
    neighbours, fitted in dioptres, so unevenly spaced sweeps are handled exactly.
 3. A confidence per pixel from the peak's contrast against the rest of the sweep and its

@@ -27,6 +27,7 @@ all-in-focus and the flip form (``k``) work, Eq. 2 with ``f_number_virtual`` nee
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -74,6 +75,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 MODES = ("allfocus", "reduced", "freeform")
+#: PreparedStack ``warp``: every slice up front, or only the slices composites select
+WARP_MODES = ("all", "selected")
 OPTICS_FLAGS = {
     "focal_length_mm": "--focal-length-mm",
     "f_number": "--f-number-stack",
@@ -304,6 +307,16 @@ class PreparedStack:
         frames become the aligned ones; peak memory ~1x the stack instead of 2x) - for
         callers that do not reuse the frames (the CLI, the daemon). Read-only or
         non-contiguous input is copied anyway.
+    warp : "all" | "selected"
+        "all" (default): every slice is warped into the reference geometry up front and
+        depth is measured on the warped stack. "selected": the transforms are estimated,
+        depth is measured on the raw slices in each slice's own geometry
+        (``depth_from_focus(..., transforms=...)``), and a slice is warped (once, cached)
+        only when a composite's plan selects it or :attr:`frames` is read - slices without
+        in-focus content are never warped for all-in-focus (960x640x32 "layers" scene: 24 of
+        32 slices warped, prepare + all-in-focus 1.66 -> 1.23 s). Its depth differs from
+        "all"'s (measured on unwarped slices: 84 -> 90 % of the replay golden's pixels within
+        0.15 dpt), so it is opt-in until the goldens are regenerated for it.
     """
 
     def __init__(
@@ -322,7 +335,10 @@ class PreparedStack:
         memory_limit_bytes: int | None = None,
         preset_overrides: dict | None = None,
         copy: bool = True,
+        warp: str = "all",
     ):
+        if warp not in WARP_MODES:
+            raise StackError(f"warp must be one of {', '.join(WARP_MODES)}; got {warp!r}")
         if preset not in PRESETS:
             raise StackError(f"preset must be one of {', '.join(PRESETS)}; got {preset!r}")
         unknown = set(preset_overrides or {}) - set(PRESETS[preset])
@@ -362,13 +378,25 @@ class PreparedStack:
                 f"alignment skipped: {frames.shape[2]}x{frames.shape[1]} frames are too small"
             )
             align = "none"
+        # Alignment estimates the transforms here; with warp="selected" a slice is warped
+        # only when a composite selects it (or ``frames`` is read) and depth is measured on
+        # the raw frames in each slice's own geometry, so slices without in-focus content
+        # are never warped for an all-in-focus composite.
+        self._raw = frames
+        self._stack = frames
+        self._pending: np.ndarray | None = None  # (Z,) bool: slices not warped yet
+        self._warp_lock = threading.Lock()
         if align == "none" or z == 1:
-            self.frames = frames
             ref = int(np.argmax(positions)) if positions is not None else 0
         else:
             in_place = not copy and frames.flags.writeable and frames.flags.c_contiguous
-            self.frames, self.alignment = self._align(frames, align, calibration, copy=not in_place)
+            self.alignment = self._align(frames, align, calibration)
+            self._stack = frames if in_place else np.empty_like(frames)
+            self._pending = np.ones(z, bool)
             ref = int(self.alignment.reference_index)
+            if warp == "all":
+                self.warp_slices(np.arange(z))
+        self.warp = warp
         self.reference_index = ref
         self.align = align
         self.timings["align"] = time.perf_counter() - t0
@@ -408,7 +436,8 @@ class PreparedStack:
     def _report(self, stage: str, fraction: float) -> None:
         self._progress(stage, fraction)
 
-    def _align(self, frames, align, calibration, copy=True):
+    def _align(self, frames, align, calibration):
+        """Estimate the alignment (no warping: see :meth:`warp_slices`)."""
         from focusd.pipeline import align as aligning
 
         kwargs: dict[str, Any] = {
@@ -452,26 +481,77 @@ class PreparedStack:
                 _, result = aligning.align_stack(
                     frames, self.lens_positions_dpt, model="none", **kwargs
                 )
-        if frames.dtype == np.float32:
-            lo, hi = float(frames.min()), float(frames.max())
-        aligned = aligning.apply_alignment(
-            frames, result.transforms, out=None if copy else frames
-        )
-        if aligned.dtype == np.float32:
-            # cubic resampling overshoots; linear light must stay in the frames' own range
-            np.clip(aligned, lo, hi, out=aligned)
-        return aligned, result
+        # cubic resampling overshoots; linear light must stay in the frames' own range
+        self._clip = (float(frames.min()), float(frames.max())) if frames.dtype == np.float32 \
+            else None
+        return result
+
+    @property
+    def frames(self) -> np.ndarray:
+        """(Z, H, W, C) stack in the reference geometry: every slice not warped yet is
+        warped now (composites warp only the slices they select)."""
+        self.warp_slices(np.arange(self._stack.shape[0]))
+        return self._stack
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        """(Z, H, W, C) of the stack (without warping anything)."""
+        return self._stack.shape
+
+    @property
+    def slices_warped(self) -> np.ndarray:
+        """(Z,) bool: slices already in the reference geometry (all when not aligned)."""
+        z = self._stack.shape[0]
+        return np.ones(z, bool) if self._pending is None else ~self._pending
+
+    def warp_slices(self, indices) -> int:
+        """Warp slices ``indices`` (stack order) into the reference geometry unless done
+        already (cached; in place when ``copy=False``). Returns how many were warped now."""
+        from focusd.pipeline import align as aligning
+
+        if self._pending is None:
+            return 0
+        with self._warp_lock:
+            todo = [int(i) for i in np.unique(np.asarray(indices, np.int64)) if self._pending[i]]
+            in_place = self._stack is self._raw
+            identity = np.array([[1.0, 0, 0], [0, 1.0, 0]])
+            buffer = None
+            for i in todo:
+                transform = self.alignment.transforms[i]
+                if np.allclose(transform, identity, atol=1e-9):
+                    if not in_place:
+                        self._stack[i] = self._raw[i]
+                elif in_place:
+                    if buffer is None:
+                        buffer = np.empty_like(self._raw[0])
+                    aligning.warp_slice(self._raw[i], transform, out=buffer)
+                    self._stack[i] = buffer
+                else:
+                    dst = self._stack[i]
+                    warped = aligning.warp_slice(self._raw[i], transform, out=dst)
+                    if not np.shares_memory(warped, dst):  # OpenCV could not write in place
+                        dst[...] = warped
+                if self._clip is not None:
+                    np.clip(self._stack[i], *self._clip, out=self._stack[i])
+                self._pending[i] = False
+        return len(todo)
 
     def _depth(self, options: dict):
         from focusd.pipeline import depth as depthing
 
-        z, h, w = self.frames.shape[:3]
+        z, h, w = self._raw.shape[:3]
         scale = depth_scale_for(self._preset, h, w)
+        frames = self._stack
+        if self.warp == "selected" and self.alignment is not None:
+            frames = self._raw
+            # measured on the raw slices, each in its own geometry, then warped (more
+            # accurate, and slices no composite selects need never be warped)
+            options = {"transforms": self.alignment.transforms, **options}
         if scale >= 1.0:
-            return depthing.depth_from_focus(self.frames, self.lens_positions_dpt, **options)
+            return depthing.depth_from_focus(frames, self.lens_positions_dpt, **options)
         # each slice is downscaled as it is read (no downscaled copy of the stack)
         d = depthing.depth_from_focus(
-            self.frames, self.lens_positions_dpt, scale=scale, **options
+            frames, self.lens_positions_dpt, scale=scale, **options
         )
         import dataclasses
 
@@ -564,7 +644,7 @@ class PreparedStack:
         do_halo = self._preset["halo"] if halo_correction is None else bool(halo_correction)
         metric = halo_metric or self._preset["halo_metric"]
         timings = dict(self.timings)
-        h, w = self.frames.shape[1:3]
+        h, w = self._stack.shape[1:3]
 
         t0 = time.perf_counter()
         if self.physical:
@@ -606,8 +686,13 @@ class PreparedStack:
         plan = compositing.bracket(
             positions, final, object_rank_map=self._object_rank, mode=interpolation
         )
-        image = compositing.composite_from_plan(self.frames, plan, out_dtype=out_dtype)
-        timings["composite"] = time.perf_counter() - t0
+        t_warp = time.perf_counter()
+        if self._pending is not None and self._pending.any():
+            # warp only the slices this plan reads (the gather touches no other slice)
+            self.warp_slices(np.flatnonzero(_plan_slices(plan, len(self.rank))))
+        timings["warp"] = time.perf_counter() - t_warp
+        image = compositing.composite_from_plan(self._stack, plan, out_dtype=out_dtype)
+        timings["composite"] = time.perf_counter() - t0 - timings["warp"]
         achieved = lambda: self._achieved_px(plan.effective_index(positions))  # noqa: E731
         self._report("done", 1.0)
 
@@ -837,6 +922,14 @@ class PreparedStack:
             return float("nan")
 
 
+def _plan_slices(plan: compositing.BracketPlan, z: int) -> np.ndarray:
+    """(Z,) bool: the slices a plan's gather reads (an upper slice only where its weight
+    is positive)."""
+    needed = np.bincount(plan.lower.ravel(), minlength=z) > 0
+    needed |= np.bincount(plan.upper[plan.weight > 0], minlength=z) > 0
+    return needed
+
+
 #: Registration needs at least this many pixels on the short side (its pyramid and margins).
 MIN_REGISTRATION_SIZE = 16
 
@@ -935,6 +1028,7 @@ def composite_stack(
     progress=None,
     memory_limit_bytes: int | None = None,
     copy: bool = True,
+    warp: str = "all",
 ) -> CompositeResult:
     """Align, measure depth and composite in one call; see :class:`PreparedStack` and
     :meth:`PreparedStack.composite` for the parameters. ``halo=None`` follows the preset."""
@@ -951,6 +1045,7 @@ def composite_stack(
         progress=progress,
         memory_limit_bytes=memory_limit_bytes,
         copy=copy,
+        warp=warp,
     )
     return prepared.composite(
         mode=mode,

@@ -1,0 +1,136 @@
+"""PreparedStack(warp="selected"): only the slices a composite selects are warped (issue 7)."""
+
+import numpy as np
+import pytest
+
+from focusd.pipeline import align, depth, process
+from focusd.pipeline.errors import StackError
+
+W, H, Z = 240, 160, 16
+
+
+@pytest.fixture(scope="module")
+def sim():
+    render = pytest.importorskip("focusd.drivers.sim.render")
+    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    opt = scene.SimOptics.preset("dslr", width=W, height=H)
+    # a few depth layers: most of the sweep's slices hold no in-focus content
+    return render.simulate_stack(scene.make_scene("layers"), opt, np.linspace(0, 2.5, Z), seed=3)
+
+
+def _optics(ss):
+    return {
+        "focal_length_mm": ss.optics.focal_length_mm,
+        "f_number": ss.optics.f_number,
+        "pixel_pitch_mm": ss.optics.pixel_pitch_mm,
+    }
+
+
+def _prepared(ss, frames=None, **kwargs):
+    frames = ss.frames if frames is None else frames
+    return process.PreparedStack(frames, ss.lens_positions_dpt(), **_optics(ss), **kwargs)
+
+
+def _psnr(a, b):
+    return float(10 * np.log10(1 / np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2)))
+
+
+def test_allfocus_warps_only_the_selected_slices_and_matches_warping_all(sim):
+    ss = sim
+    lazy = _prepared(ss, warp="selected")
+    assert not lazy.slices_warped.any()  # nothing warped before a composite asks
+    # depth is measured on the raw slices, each in its own geometry
+    direct = depth.depth_from_focus(
+        ss.frames, ss.lens_positions_dpt(), transforms=lazy.alignment.transforms
+    )
+    np.testing.assert_array_equal(lazy.depth.depth_dpt, direct.depth_dpt)
+
+    image = lazy.composite(mode="allfocus").image
+    warped = lazy.slices_warped.copy()
+    # the slices holding in-focus content are warped, and not every slice is
+    assert warped[lazy.depth.slices_used].all()
+    assert 0 < warped.sum() < Z - 2, warped
+
+    # against warping every slice first (the same depth, every slice in the reference geometry)
+    eager = _prepared(ss, warp="selected")
+    every = eager.frames
+    assert eager.slices_warped.all()
+    np.testing.assert_array_equal(
+        every, align.apply_alignment(ss.frames, eager.alignment.transforms)
+    )
+    reference = eager.composite(mode="allfocus").image
+    rel = np.abs(image - reference).max() / np.abs(reference).max()
+    assert rel <= 1e-3, rel
+
+    # close to the default (depth on the warped stack) against the simulator's truth:
+    # measured 40.7 vs 41.4 dB here (at 960x640x32: 40.26 vs 40.28 dB)
+    from focusd.pipeline.io import to_srgb8
+
+    truth = to_srgb8(ss.allinfocus) / 255.0
+    default = _prepared(ss).composite(mode="allfocus").image
+    assert _psnr(image / 255, truth) > _psnr(default / 255, truth) - 1.0
+
+
+def test_reduced_composite_warps_a_slice_allfocus_left_alone(sim):
+    ss = sim
+    lazy = _prepared(ss, warp="selected")
+    lazy.composite(mode="allfocus")
+    unused = np.flatnonzero(~lazy.slices_warped)
+    assert unused.size, "the scene should leave some slice unselected by all-in-focus"
+    target = int(unused[len(unused) // 2])
+    request = {
+        "mode": "reduced",
+        "focus_dpt": float(ss.lens_positions_dpt()[target]),
+        "f_number_virtual": 1.0,
+    }
+    shallow = lazy.composite(**request).image
+    assert lazy.slices_warped[target]  # selected by the shallow plan, so warped now
+
+    eager = _prepared(ss, warp="selected")
+    assert eager.warp_slices(range(Z)) == Z  # every slice warped up front
+    np.testing.assert_array_equal(shallow, eager.composite(**request).image)
+    # the default pipeline (also an all-warped stack) agrees closely; only its depth differs
+    default = _prepared(ss).composite(**request).image
+    assert np.mean(np.abs(shallow - default)) / np.mean(default) < 0.02
+
+
+def test_copy_false_warps_the_callers_frames_in_place_slice_by_slice(sim):
+    ss = sim
+    frames = ss.frames.copy()
+    lazy = _prepared(ss, frames, warp="selected", copy=False)
+    image = lazy.composite(mode="allfocus").image
+    aligned = align.apply_alignment(ss.frames, lazy.alignment.transforms)
+    warped = lazy.slices_warped
+    # the caller's array: selected slices aligned in place, the others untouched
+    np.testing.assert_array_equal(frames[warped], aligned[warped])
+    np.testing.assert_array_equal(frames[~warped], ss.frames[~warped])
+    assert not np.array_equal(frames[warped], ss.frames[warped])  # breathing moved them
+    np.testing.assert_array_equal(image, _prepared(ss, warp="selected").composite().image)
+    # reading .frames finishes the job, in the same memory
+    assert np.shares_memory(lazy.frames, frames)
+    np.testing.assert_array_equal(frames, aligned)
+
+
+def test_float32_slices_warped_on_demand_stay_in_the_stack_range(sim):
+    ss = sim
+    linear = (ss.frames.astype(np.float32) / 255.0) ** 2.2
+    lazy = _prepared(ss, linear, warp="selected")
+    lazy.composite(mode="allfocus")
+    assert 0 < lazy.slices_warped.sum() < Z
+    # slices warped for the composite and the rest warped now: all clipped to the range
+    np.testing.assert_array_equal(
+        lazy.frames,
+        np.clip(align.apply_alignment(linear, lazy.alignment.transforms),
+                linear.min(), linear.max()),
+    )
+
+
+def test_default_warps_everything_up_front_and_bad_warp_is_named(sim):
+    ss = sim
+    default = _prepared(ss)
+    assert default.warp == "all" and default.slices_warped.all()
+    assert default.shape == ss.frames.shape
+    unaligned = _prepared(ss, align="none", warp="selected")
+    assert unaligned.slices_warped.all() and unaligned.frames is ss.frames
+    with pytest.raises(StackError, match="warp"):
+        _prepared(ss, warp="some")

@@ -2,7 +2,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from focusd.pipeline import blocks, halo, io, optics, quality
@@ -112,6 +112,7 @@ def test_aperture_map_on_a_step_recovers_the_bound():
     seed=st.integers(0, 10_000),
     span=st.floats(0.001, 0.1),
 )
+@example(seed=1, span=0.007601455483573873)
 def test_two_passes_give_a_halo_free_upper_bound(seed, span):
     rng = np.random.default_rng(seed)
     u0 = rng.uniform(0, span, (12, 14))
@@ -122,7 +123,9 @@ def test_two_passes_give_a_halo_free_upper_bound(seed, span):
     ladder = 4.0 * 2.0 ** (-np.arange(17) / 8)
     assert np.all(np.min(np.abs(a[..., None] - ladder), axis=-1) < 1e-9)
     u = blocks.variable_envelope(u0, pitch / (factor * a))
-    np.testing.assert_array_equal(u[a > 1.0], u0[a > 1.0])  # only the narrowest are moved
+    # only the narrowest are moved; the envelope runs in float32, so a pixel that pass 1 found
+    # within its 1e-7 tolerance of the bound may move by rounding (seen: 4e-8 in ln S)
+    np.testing.assert_allclose(u[a > 1.0], u0[a > 1.0], rtol=0, atol=1e-6)
     assert np.all(u >= u0)
     assert blocks.block_halo_violations(np.exp(u), a, pixel_pitch_mm=pitch, factor=factor).ok
     # with one aperture everywhere it satisfies the plain Eq. 4 checker

@@ -19,6 +19,7 @@ import numpy as np
 from focusd.daemon.cli import UsageError
 from focusd.daemon.stack_args import add_stack_arguments, load_stack_from_args
 from focusd.pipeline.errors import FocusdError
+from focusd.pipeline.io import to_jsonable
 
 HELP = (
     "composite a focal stack: halo-free all-in-focus or reduced depth of field, optional depth map"
@@ -382,7 +383,7 @@ def run(args: argparse.Namespace) -> int:
         "software": f"focusd {__version__}",
         "kind": request["mode"],
         "source": str(stack.source or ""),
-        "settings": _plain(result.settings),
+        "settings": to_jsonable(result.settings),
         "timings_s": {k: round(float(v), 4) for k, v in result.timings.items()},
     }
     if request["mode"] == "freeform":
@@ -494,13 +495,3 @@ def _write_freeform_debug(debug: Path, result, edit, overwrite: bool, meta: dict
     )
 
 
-def _plain(value):
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    return value

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from focusd.pipeline.errors import FocusdError
-from focusd.pipeline.io import write_bytes_atomic
+from focusd.pipeline.io import fsync_path, write_bytes_atomic
 
 log = logging.getLogger("focusd.outputs")
 
@@ -54,21 +54,8 @@ def fsync_tree(path: Path) -> None:
     """fsync every file and folder below ``path`` (files first, then their folders)."""
     for dirpath, _dirnames, filenames in os.walk(path, topdown=False):
         for name in filenames:
-            _fsync(Path(dirpath) / name, os.O_RDONLY)
-        _fsync(Path(dirpath), os.O_RDONLY)
-
-
-def _fsync(path: Path, flags: int) -> None:
-    try:
-        fd = os.open(path, flags)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
+            fsync_path(Path(dirpath) / name)
+        fsync_path(Path(dirpath))
 
 
 def folder_bytes(path: Path) -> int:
@@ -141,7 +128,7 @@ class JobStore:
             os.chmod(building, 0o777 & ~_UMASK)  # mkdtemp made it private
             fsync_tree(building)
             os.rename(building, target)
-            _fsync(self.root, os.O_RDONLY)
+            fsync_path(self.root)
         except OSError as exc:
             shutil.rmtree(building, ignore_errors=True)
             raise OutputError(

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from focusd.pipeline.errors import FocusdError
+from focusd.pipeline.io import to_jsonable
 from focusd.pipeline.stack import CameraInfo, FocalStack, FrameInfo
 
 log = logging.getLogger("focusd.worker")
@@ -205,10 +206,10 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
     t0 = time.perf_counter()
     allfocus = prepared.composite(mode="allfocus", halo_correction=spec.halo)
     timings["composite_allfocus"] = round(time.perf_counter() - t0, 4)
-    settings = _plain(allfocus.settings)
+    settings = to_jsonable(allfocus.settings)
     result["settings"] = settings
     result["reference_index"] = int(allfocus.reference_index)
-    result["pipeline_timings_s"] = _plain(allfocus.timings)
+    result["pipeline_timings_s"] = to_jsonable(allfocus.timings)
     result["units"] = allfocus.units
 
     t0 = time.perf_counter()
@@ -242,7 +243,7 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
                                      f_number_virtual=preset.get("f_number"), k=preset.get("k"),
                                      halo_correction=spec.halo)
         meta = {**base_meta, "kind": "reduced", "preset": dict(preset),
-                "settings": _plain(reduced.settings)}
+                "settings": to_jsonable(reduced.settings)}
         for fmt in spec.reduced_formats:
             name = f"reduced-{preset['name']}{_EXTENSIONS[fmt]}"
             write_image(out / name, encode_for(fmt, reduced.image, stack.color, scale),
@@ -250,23 +251,6 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
             files.append(name)
         timings[f"reduced_{preset['name']}"] = round(time.perf_counter() - t0, 4)
     return result
-
-
-def _plain(value: Any) -> Any:
-    """Make pipeline settings JSON-friendly (numpy scalars/arrays, tuples, dataclasses)."""
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist() if value.size <= 64 else f"<array {value.shape} {value.dtype}>"
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return _plain(dataclasses.asdict(value))
-    if isinstance(value, (str, int, float, bool)) or value is None:
-        return value
-    return str(value)
 
 
 # -- shared memory transfer -------------------------------------------------------------------
@@ -618,7 +602,7 @@ def replay_one(source: str, out_root: str, job_id: str, spec: ProcessingSpec,
     try:
         stack = read_stack(source, **(read_options or {}))
         timings["read_s"] = round(time.perf_counter() - t0, 4)
-        doc["stack"] = _plain(describe_stack(stack))
+        doc["stack"] = to_jsonable(describe_stack(stack))
         doc["camera"] = stack.camera.to_json()
         t1 = time.perf_counter()
         result = process_stack(stack, building, spec, job_id=job_id)

@@ -13,6 +13,7 @@ arbitrary attributes (EXR, PNG text chunks).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tempfile
@@ -164,9 +165,11 @@ def read_image(
     return pixels, meta
 
 
-def _fsync_dir(directory: Path) -> None:
+def fsync_path(path: str | os.PathLike) -> None:
+    """fsync a file or a folder (a folder's entry list: makes renames inside it durable).
+    Best effort: file systems that cannot fsync a folder are ignored."""
     try:
-        fd = os.open(directory, os.O_RDONLY)
+        fd = os.open(path, os.O_RDONLY)
     except OSError:
         return
     try:
@@ -193,14 +196,23 @@ def _publish(tmp: Path, target: Path) -> None:
     os.replace(tmp, target)
 
 
-def _jsonable(value: Any) -> Any:
+def to_jsonable(value: Any) -> Any:
+    """Make metadata JSON-friendly: numpy scalars and small arrays to Python values (large
+    arrays to a short description), tuples to lists, dataclasses to dicts, paths and other
+    objects to strings."""
+    if isinstance(value, dict):
+        return {str(k): to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_jsonable(v) for v in value]
     if isinstance(value, np.generic):
         return value.item()
     if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"metadata value of type {type(value).__name__} is not JSON-serialisable")
+        return value.tolist() if value.size <= 64 else f"<array {value.shape} {value.dtype}>"
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return to_jsonable(dataclasses.asdict(value))
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        return value
+    return str(value)
 
 
 def write_image(
@@ -257,7 +269,7 @@ def write_image(
     spec = oiio.ImageSpec(arr.shape[1], arr.shape[0], arr.shape[2], typedesc)
     meta = dict(metadata or {})
     if meta:
-        spec.attribute("ImageDescription", json.dumps(meta, default=_jsonable, sort_keys=True))
+        spec.attribute("ImageDescription", json.dumps(to_jsonable(meta), sort_keys=True))
         for key, value in meta.items():
             if isinstance(value, (str, int, float)) and not isinstance(value, bool):
                 spec.attribute(f"focusd:{key}", value)
@@ -283,7 +295,7 @@ def write_image(
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    _fsync_dir(directory)
+    fsync_path(directory)
     return target
 
 
@@ -301,7 +313,7 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, overwrite: bool 
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
         raise
-    _fsync_dir(directory)
+    fsync_path(directory)
     return target
 
 

@@ -41,6 +41,7 @@ import numpy as np
 from focusd.pipeline.errors import ImageIOError, MissingOpticsError, StackError
 from focusd.pipeline.io import (
     IMAGE_EXTENSIONS,
+    fsync_path,
     read_image,
     read_image_header,
     write_bytes_atomic,
@@ -677,7 +678,7 @@ def write_stack(stack: FocalStack, directory: str | os.PathLike, *, overwrite: b
         doc = FocalStack.to_json(stack)
         doc["frames"] = [f.to_json() for f in info]
         write_bytes_atomic(tmp / STACK_JSON, (json.dumps(doc, indent=1) + "\n").encode())
-        _fsync_path(tmp)
+        fsync_path(tmp)
         if target.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".old", dir=parent))
             old.rmdir()
@@ -686,24 +687,11 @@ def write_stack(stack: FocalStack, directory: str | os.PathLike, *, overwrite: b
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(tmp, target)
-        _fsync_path(parent)
+        fsync_path(parent)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return target
-
-
-def _fsync_path(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 # ---------------------------------------------------------------------------------------

@@ -313,8 +313,10 @@ class PreparedStack:
         depth is measured on the raw slices in each slice's own geometry
         (``depth_from_focus(..., transforms=...)``), and a slice is warped (once, cached)
         only when a composite's plan selects it or :attr:`frames` is read - slices without
-        in-focus content are never warped for all-in-focus (960x640x32 "layers" scene: 24 of
-        32 slices warped, prepare + all-in-focus 1.66 -> 1.23 s). Its depth differs from
+        in-focus content are never warped for all-in-focus (simulated "layers" scene, 32
+        slices: 24 warped - the regularised depth between the layers selects most slices in
+        between, a few pixels each; prepare + all-in-focus 1.05 -> 1.03 s at 960x640, 8.9 ->
+        8.0 s at 3840x2560, ``benchmarks/bench_slice_selection.py``). Its depth differs from
         "all"'s (measured on unwarped slices: 84 -> 90 % of the replay golden's pixels within
         0.15 dpt), so it is opt-in until the goldens are regenerated for it.
     """

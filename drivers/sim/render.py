@@ -485,7 +485,7 @@ def capture(
         electrons += rng.normal(0.0, read_noise, size=electrons.shape).astype(np.float32)
     linear = electrons / np.float32(full_well)
     code_max = (1 << bit_depth) - 1
-    encoded = linear_to_srgb(linear) * code_max + 0.5
+    encoded = linear_to_srgb(np.clip(linear, 0.0, 1.0)) * code_max + 0.5  # the sensor clips
     return encoded.astype(np.uint8 if bit_depth == 8 else np.uint16)
 
 

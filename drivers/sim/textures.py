@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from focusd.pipeline.io import linear_to_srgb, srgb_to_linear  # noqa: F401 - re-exported
+
 # Bundled (never downloaded) scikit-image samples usable as colour textures. Grey ones are tinted.
 PHOTOS: dict[str, str] = {
     "astronaut": "portrait of astronaut Eileen Collins, 512x512 colour",
@@ -27,20 +29,6 @@ PHOTOS: dict[str, str] = {
 }
 
 _SKIMAGE_NAMES = {"hubble": "hubble_deep_field"}
-
-
-def srgb_to_linear(values: np.ndarray) -> np.ndarray:
-    """Decode sRGB-encoded values in 0..1 (any shape) to linear light, float32 (IEC 61966-2-1)."""
-    v = np.asarray(values, dtype=np.float32)
-    return np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
-def linear_to_srgb(values: np.ndarray) -> np.ndarray:
-    """Encode linear values (any shape) to sRGB in 0..1, float32. Values are clipped to 0..1 first."""
-    v = np.clip(np.asarray(values, dtype=np.float32), 0.0, 1.0)
-    return np.where(v <= 0.0031308, v * 12.92, 1.055 * np.power(v, 1 / 2.4) - 0.055).astype(
-        np.float32
-    )
 
 
 def _load_skimage(name: str) -> np.ndarray | None:

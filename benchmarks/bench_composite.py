@@ -50,6 +50,7 @@ import numpy as np
 from focusd.drivers.sim.render import simulate_stack
 from focusd.drivers.sim.scene import SimOptics, make_scene
 from focusd.pipeline import composite, halo, io, optics, process
+from focusd.pipeline import quality as metrics
 
 FOCUS_DPT = 1.25
 
@@ -57,52 +58,15 @@ FOCUS_DPT = 1.25
 # ---- metrics ---------------------------------------------------------------------------------
 
 
-def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
-    d2 = (np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2
-    if mask is not None:
-        d2 = d2[mask]
-    return float(10 * np.log10(1.0 / max(float(np.mean(d2)), 1e-12)))
+psnr = metrics.psnr
+bleeding = metrics.bleeding
 
 
 def edge_band(depth_dpt: np.ndarray, opt: SimOptics, *, jump_dpt: float = 0.2):
-    """(band mask, near-side mask, radius): pixels within twice the local blur radius of a
-    depth discontinuity; the local blur radius is that of the depth jump across the edge."""
-    kernel = np.ones((3, 3), np.uint8)
-    d = depth_dpt.astype(np.float32)
-    hi, lo = cv2.dilate(d, kernel), cv2.erode(d, kernel)
-    edge = (hi - lo) > jump_dpt
-    jump = np.where(edge, hi - lo, 0).astype(np.float32)
+    """(band, near side, radius) of :func:`focusd.pipeline.quality.edge_band` for this camera,
+    with the blur rate of a sensor focused at FOCUS_DPT."""
     a_px = opt.aperture_radius_mm() * opt.sensor_distance_mm(FOCUS_DPT) / 1000 / opt.pixel_pitch_mm
-    radius = float(2 * a_px * (jump.max() if edge.any() else 0.0))
-    dist, labels = cv2.distanceTransformWithLabels(
-        (~edge).astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
-    )
-    # local radius: twice the blur of the nearest edge pixel's jump
-    ys, xs = np.nonzero(edge)
-    lut = np.zeros(labels.max() + 1, np.float32)
-    if ys.size:
-        edge_labels = labels[ys, xs]
-        lut[edge_labels] = 2 * a_px * jump[ys, xs]
-    band = edge.copy() if not ys.size else dist <= np.maximum(lut[labels], 1.0)
-    near = d >= cv2.dilate(d, np.ones((2 * int(radius) + 1,) * 2, np.uint8)) - jump_dpt
-    return band, near, int(np.ceil(radius))
-
-
-def bleeding(
-    img: np.ndarray, truth: np.ndarray, near: np.ndarray, band: np.ndarray, radius: int
-) -> float:
-    """Mean fraction of the local foreground colour in far-side band pixels."""
-    k = (2 * radius + 1, 2 * radius + 1)
-    m = near.astype(np.float32)
-    fg = cv2.boxFilter(truth * m[..., None], -1, k, normalize=False)
-    cnt = cv2.boxFilter(m, -1, k, normalize=False)[..., None]
-    fg = fg / np.maximum(cnt, 1e-6)
-    diff = fg - truth
-    norm2 = np.sum(diff * diff, axis=2)
-    use = band & ~near & (cnt[..., 0] > 0) & (norm2 > 0.02)
-    if not use.any():
-        return float("nan")
-    return float(np.mean(np.sum((img - truth) * diff, axis=2)[use] / norm2[use]))
+    return metrics.edge_band(depth_dpt, blur_px_per_dpt=a_px, jump_dpt=jump_dpt)
 
 
 # ---- baselines -------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["psnr", "edge_band", "bleeding", "depth_errors", "to_unit"]
+__all__ = ["psnr", "ssim", "edge_band", "bleeding", "depth_errors", "to_unit"]
 
 
 def to_unit(image: np.ndarray) -> np.ndarray:
@@ -107,3 +107,25 @@ def depth_errors(
         "rmse_slices": float(np.sqrt(np.mean(err**2))),
         "off_by_more_than_one": float(np.mean(np.abs(err) > 1.0)),
     }
+
+
+def ssim(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """SSIM map (Wang et al. 2004: Gaussian window sigma 1.5, K1 0.01, K2 0.03) of the
+    luminance of two (H, W, 3) images in 0..1; (H, W) float32."""
+    def lum(x):
+        x = np.ascontiguousarray(np.clip(x, 0, 1), dtype=np.float32)
+        return cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) if x.ndim == 3 and x.shape[2] == 3 else x
+
+    x, y = lum(a), lum(b)
+    c1, c2 = 0.01**2, 0.03**2
+
+    def blur(v):
+        return cv2.GaussianBlur(v, (11, 11), 1.5, borderType=cv2.BORDER_REFLECT)
+
+    mx, my = blur(x), blur(y)
+    sxx = blur(x * x) - mx * mx
+    syy = blur(y * y) - my * my
+    sxy = blur(x * y) - mx * my
+    num = (2 * mx * my + c1) * (2 * sxy + c2)
+    den = (mx * mx + my * my + c1) * (sxx + syy + c2)
+    return (num / den).astype(np.float32)

@@ -455,7 +455,7 @@ def _freeform_request(args, prepared) -> tuple[dict, object]:
         prepared._require(
             "--mode freeform", "focal_length_mm", "f_number", "pixel_pitch_mm", "lens_positions_dpt"
         )
-    shape = prepared.frames.shape[1:3]
+    shape = prepared.shape[1:3]
     request = {"mode": "freeform", "halo_min_confidence": freeform.HALO_MIN_CONFIDENCE}
     if args.defocus_map:
         c_px = freeform.read_defocus_map(args.defocus_map, shape=shape)

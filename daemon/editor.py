@@ -451,7 +451,7 @@ class EditSession:
         preview = request.quality == "preview"
         prepared = self.small if preview else self.full
         scale = self.preview_scale if preview else 1.0
-        h, w = prepared.frames.shape[1:3]
+        h, w = prepared.shape[1:3]
         halo = False if preview else self.halo
         timings: dict[str, float] = {}
         strokes = self._strokes(request, scale, (h, w))

@@ -470,7 +470,7 @@ def freeform_defocus(
     _require_physical(prepared, "freeform depth of field")
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
-    h, w = prepared.frames.shape[1:3]
+    h, w = prepared.shape[1:3]
     strokes = list(strokes)
     if strokes and not all(isinstance(s, Stroke) for s in strokes):
         strokes = parse_strokes(

@@ -501,6 +501,11 @@ class PreparedStack:
         return self._stack.shape
 
     @property
+    def dtype(self) -> np.dtype:
+        """dtype of the frames (without warping anything)."""
+        return self._stack.dtype
+
+    @property
     def slices_warped(self) -> np.ndarray:
         """(Z,) bool: slices already in the reference geometry (all when not aligned)."""
         z = self._stack.shape[0]

@@ -246,7 +246,7 @@ def extend_blur(result, prepared, *, min_px: float = 0.5, layers: int = 24) -> S
         )
     residual = residual_blur_px(requested, clamped_defocus_px(result, prepared), min_px=min_px)
     scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(
-        prepared.frames.dtype, 1.0
+        prepared.dtype, 1.0
     )
     return layered_disc_blur(
         result.image,

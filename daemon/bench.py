@@ -364,13 +364,9 @@ def run_one(
 # ---- peers -------------------------------------------------------------------------------------
 
 
-def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None) -> dict[str, Any] | None:
-    """enfuse (contrast-weighted hard mask, the usual focus-stacking recipe) on the stack
-    aligned by focusd's thin-lens optics; None when enfuse is not installed."""
-    exe = shutil.which("enfuse")
-    if exe is None:
-        return None
-    truth = truth or _truth(ss)
+def _optics_aligned(ss) -> tuple[np.ndarray, float]:
+    """The simulated stack warped by focusd's thin-lens breathing prediction (what the peers
+    get), and the seconds that alignment took."""
     opt = ss.optics
     prepared = process.PreparedStack(
         ss.frames,
@@ -381,7 +377,17 @@ def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None) 
         align="optics",
         preset="preview",
     )
-    aligned = prepared.frames
+    return prepared.frames, prepared.timings["align"]
+
+
+def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None) -> dict[str, Any] | None:
+    """enfuse (contrast-weighted hard mask, the usual focus-stacking recipe) on the stack
+    aligned by focusd's thin-lens optics; None when enfuse is not installed."""
+    exe = shutil.which("enfuse")
+    if exe is None:
+        return None
+    truth = truth or _truth(ss)
+    aligned, align_s = _optics_aligned(ss)
     z, h, w = aligned.shape[:3]
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
         names = []
@@ -409,14 +415,14 @@ def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None) 
         "width": w,
         "height": h,
         "slices": z,
-        "t_align_s": prepared.timings["align"],
+        "t_align_s": align_s,
         "t_depth_s": "",
         "t_defocus_s": "",
         "t_halo_s": "",
         "t_composite_s": elapsed,
-        "t_total_s": elapsed + prepared.timings["align"],
+        "t_total_s": elapsed + align_s,
         "t_cpu_s": "",
-        "mps_per_s": z * h * w / 1e6 / (elapsed + prepared.timings["align"]),
+        "mps_per_s": z * h * w / 1e6 / (elapsed + align_s),
         "peak_mb": "",
         **score,
         "depth_rmse_slices": "",
@@ -436,17 +442,7 @@ def run_focusweave(ss, truth: _Truth | None = None) -> dict[str, Any] | None:
     except ImportError:
         return None
     truth = truth or _truth(ss)
-    opt = ss.optics
-    prepared = process.PreparedStack(
-        ss.frames,
-        ss.lens_positions_dpt(),
-        focal_length_mm=opt.focal_length_mm,
-        f_number=opt.f_number,
-        pixel_pitch_mm=opt.pixel_pitch_mm,
-        align="optics",
-        preset="preview",
-    )
-    aligned = prepared.frames
+    aligned, align_s = _optics_aligned(ss)
     z, h, w = aligned.shape[:3]
     identity = [np.eye(2, 3, dtype=np.float32) for _ in range(z)]
     t0 = time.perf_counter()
@@ -456,11 +452,11 @@ def run_focusweave(ss, truth: _Truth | None = None) -> dict[str, Any] | None:
     elapsed = time.perf_counter() - t0
     score = _score(quality.to_unit(fused[..., :3]), np.full((h, w), np.nan, np.float32), truth,
                    ss.lens_positions_dpt())
-    total = elapsed + prepared.timings["align"]
+    total = elapsed + align_s
     return {
         "scenario": ss.scene_name, "config": "peer: focusweave", "width": w, "height": h,
         "knobs": "focusweave.stack_images, sharpness 4 (on optics-aligned slices)", "slices": z,
-        "t_align_s": prepared.timings["align"], "t_composite_s": elapsed, "t_total_s": total,
+        "t_align_s": align_s, "t_composite_s": elapsed, "t_total_s": total,
         "mps_per_s": z * h * w / 1e6 / total, **score, "depth_rmse_slices": "",
         "depth_off_by_1": "", "align_model": "optics", "notes": "in-process native code",
     }

@@ -125,16 +125,22 @@ def run(args: argparse.Namespace) -> int:
     args.driver = args.driver or "sim"
     args.timeout_s = 5.0 if args.timeout_s is None else args.timeout_s
     focus = open_focus_from_args(args) if args.focus_port else None
+    stack = _open_and_capture(args.driver, lambda: camera_options(args, focus), focus, args)
+    return _write_outputs(stack, args, out, stack_dir)
+
+
+def _open_and_capture(driver: str, options, focus, args: argparse.Namespace):
+    """Open the camera (``options()`` builds its keyword arguments), sweep, and close the camera
+    and the focus actuator whatever happens."""
     try:
-        camera = open_camera(args.driver, **camera_options(args, focus))
+        camera = open_camera(driver, **options())
         try:
-            stack = _capture(camera, focus, args)
+            return _capture(camera, focus, args)
         finally:
             camera.close()
     finally:
         if focus is not None:
             focus.close()
-    return _write_outputs(stack, args, out, stack_dir)
 
 
 CAMERA_FLAGS = ("driver", "replay_stack", "device", "v4l2_calibration", "focus_port",
@@ -165,17 +171,9 @@ def _run_with_config(args: argparse.Namespace, out: Path, stack_dir: Path) -> in
     if isinstance(options.get("size"), list):
         options["size"] = tuple(options["size"])
     focus = open_focus(cam.focus_driver, **cam.focus_options) if cam.focus_driver else None
-    try:
-        if focus is not None and cam.driver == "sim":
-            options["lens_follows"] = focus
-        camera = open_camera(cam.driver, **options)
-        try:
-            stack = _capture(camera, focus, args)
-        finally:
-            camera.close()
-    finally:
-        if focus is not None:
-            focus.close()
+    if focus is not None and cam.driver == "sim":
+        options["lens_follows"] = focus
+    stack = _open_and_capture(cam.driver, lambda: options, focus, args)
     return _write_outputs(stack, args, out, stack_dir)
 
 

@@ -412,6 +412,57 @@ def _peak_depth(scan: dict, x_sorted: np.ndarray, interpolate: str, measure: str
     return raw, confidence, noise_floor
 
 
+#: How much farther or nearer (sorted slices) the fine window's peak must be than the
+#: regularised depth before it replaces it: the fine window's own scatter is about half a
+#: slice (1.5-slice differences are mostly its noise), fattening errors are several slices.
+_FINE_MARGIN_SLICES = 2.0
+#: How far (slices) the fine depth may go beyond the farthest / nearest regularised depth
+#: within reach (2 x window + 1 px): the surface it reveals must exist beside the pixel.
+_FINE_REACH_TOLERANCE_SLICES = 1.0
+#: How far (slices) the fine depth may lie above the farthest fine depth (median-filtered)
+#: within half the fine window, for a nearer override.
+_FINE_FLAT_SLICES = 2.0
+
+
+def _fine_overrides(depth, fine_raw, fine_confident, x_sorted, window: int, fine_window: int):
+    """Where the fine window's depth replaces the regularised ``depth``: (farther, nearer)
+    boolean masks.
+
+    *Farther*: the box window fattens a sharp near object over the background beside it
+    (its edge contrast wins their window). The fine window sees the pixel's own texture, so
+    where its confident peak is more than ``_FINE_MARGIN_SLICES`` farther it is taken, but
+    only if a surface that far exists within reach in the regularised map (not farther than
+    its farthest depth within ``2 window + 1`` px, by more than a slice): alone, the fine
+    window's scatter moves a few percent of interior pixels by 1-2 slices.
+
+    *Nearer*: at the rim of a near object the box window (and the regulariser, whose guide is
+    the sharpest slice: there the background seen through the defocused rim) puts the rim
+    at the background's depth, and the fine window, which sees the rim's own texture, peaks
+    nearer. The fine window, in turn, fattens the near object by half its width over the
+    background beside it; those pixels have the background's fine depth within half a fine
+    window, which the flatness test (fine depth minus the farthest median-filtered fine depth
+    within ``fine_window // 2`` px, below ``_FINE_FLAT_SLICES``) rejects. Within reach, a
+    surface that near must exist in the regularised map too."""
+    z = x_sorted.size
+    ramp = np.arange(z, dtype=np.float64)
+    # in sorted-slice units (uneven sweeps too); ascending dioptres: larger is nearer
+    s_main = np.interp(depth, x_sorted, ramp).astype(np.float32)
+    s_fine = np.interp(fine_raw, x_sorted, ramp).astype(np.float32)
+    reach = np.ones((2 * window + 1, 2 * window + 1), np.uint8)
+    tol = np.float32(_FINE_REACH_TOLERANCE_SLICES)
+    margin = np.float32(_FINE_MARGIN_SLICES)
+    farther = (s_fine < s_main - margin) & (s_fine >= cv2.erode(s_main, reach) - tol)
+    farther &= fine_confident
+    nearer = (s_fine > s_main + margin) & (s_fine <= cv2.dilate(s_main, reach) + tol)
+    nearer &= fine_confident
+    if nearer.any():
+        radius = max(1, fine_window // 2)
+        median = cv2.medianBlur(s_fine, 5 if fine_window >= 5 else 3)
+        farthest = cv2.erode(median, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
+        nearer &= (s_fine - farthest) < np.float32(_FINE_FLAT_SLICES)
+    return farther, nearer
+
+
 def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
                 sigma_color: float, min_weight_confidence: float) -> np.ndarray:
     """Fill low-confidence pixels from confident neighbours, respecting guide edges."""
@@ -627,14 +678,15 @@ def depth_from_focus(
         np.clip(depth, lo, hi, out=depth)
         if use_fine:
             fine_raw, fine_conf, _ = _peak_depth(scan["fine"], x_sorted, interpolate, measure)
-            ramp = np.arange(z, dtype=np.float64)
-            # "more than one slice farther" in sorted-slice units (uneven sweeps too)
-            farther = np.interp(fine_raw, x_sorted, ramp) < np.interp(depth, x_sorted, ramp) - 1
-            take = farther & (fine_conf >= np.float32(fine_confidence))
+            farther, nearer = _fine_overrides(depth, fine_raw, fine_conf >= fine_confidence,
+                                              x_sorted, window, fine_window)
+            take = farther | nearer
             depth[take] = fine_raw[take]
             np.maximum(confidence, np.where(take, fine_conf, 0), out=confidence)
             extra["fine_window"] = int(fine_window)
             extra["fine_fraction"] = float(take.mean())
+            extra["fine_farther_fraction"] = float(farther.mean())
+            extra["fine_nearer_fraction"] = float(nearer.mean())
 
     # Indices: fractional in sorted order, then in the stack's own numbering.
     ramp = np.arange(z, dtype=np.float64)

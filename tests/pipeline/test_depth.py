@@ -399,3 +399,51 @@ def test_fine_window_undoes_the_fattening_of_a_sharp_near_edge():
     assert "fine_window" not in depth_from_focus(stack, positions, window=13).extra
     with pytest.raises(StackError, match="fine_window"):
         depth_from_focus(stack, positions, fine_window=4)
+
+
+def test_fine_window_finds_the_rim_of_a_weakly_textured_near_object():
+    # the mirror of the fattening case: near half weakly textured, far half strongly. The
+    # 25 px box straddling the edge sees the far half's sharp texture at far focus, so the
+    # near rim comes out far; the fine window sees the rim's own texture, peaking nearer
+    h, w = 96, 160
+    positions = np.linspace(0, 2.0, 9)
+    depth = (np.where(np.arange(w)[None, :] < w // 2, 2.0, 0.0) * np.ones((h, 1))).astype(
+        np.float32)
+    tex = texture(h, w, seed=3)
+    tex[:, :w // 2] = 0.5 + 0.3 * (tex[:, :w // 2] - 0.5)
+    stack = to_uint8(render(tex, depth, positions), 0.002)
+    spacing = positions[1] - positions[0]
+    near_band = (np.arange(w) < w // 2) & (np.arange(w) >= w // 2 - 12)
+    far_band = (np.arange(w) >= w // 2) & (np.arange(w) < w // 2 + 12)
+    wrong = {}
+    for fine in (0, 5):
+        d = depth_from_focus(stack, positions, window=25, fine_window=fine)
+        off = np.abs(d.depth_dpt - depth) / spacing > 1
+        wrong[fine] = (off[:, near_band].mean(), off[:, far_band].mean(),
+                       off[:, ~(far_band | near_band)].mean())
+    # measured: near band 62 % wrong with the box alone, 31 % with the fine window (which
+    # only moved pixels farther before, 62 %); the far side and the rest stay right
+    assert wrong[0][0] > 0.5
+    assert wrong[5][0] < 0.4
+    assert wrong[5][1] <= wrong[0][1] + 0.01 and wrong[5][2] <= wrong[0][2] + 0.01
+    assert d.extra["fine_nearer_fraction"] > 0 and d.extra["fine_farther_fraction"] == 0
+
+
+def test_fine_window_scatter_leaves_the_interior_alone():
+    """The fine window's own scatter (about half a slice) must not move interior pixels."""
+    from focusd.pipeline.align import align_stack
+
+    # large enough for the default window (17 px) to use the fine one (5 px)
+    sim, optics, positions = _simulated("occluder", 640, 400, 16)
+    spacing = positions[1] - positions[0]
+    _, alignment = align_stack(sim.frames, positions, focal_length_mm=optics.focal_length_mm,
+                               model="none")
+    result = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
+    assert result.extra["fine_window"] == 5
+    textured, interior = _evaluation_masks(sim, optics, positions, result.window)
+    err = (result.depth_dpt - sim.depth_dpt) / spacing
+    # measured: interior RMSE 0.062 slices, 0.01 % off by > 1 (0.089 and 0.12 % when any
+    # confident fine peak more than a slice farther won); every textured pixel 2.6 % (2.9 %)
+    assert np.sqrt(np.mean(err[interior] ** 2)) < 0.075
+    assert np.mean(np.abs(err[interior]) > 1) < 0.0005
+    assert np.mean(np.abs(err[textured]) > 1) < 0.0285

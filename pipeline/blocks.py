@@ -489,7 +489,7 @@ def composite_block(
         reference_index=int(wide[prepared.reference_index]),
         units="dpt",
         depth=prepared.depth,
-        _achieved=a_ach,
+        achieved_defocus=a_ach,
     )
     return BlockComposite(
         result, a_map, f_map, layout, gains, focal, prepared, apertures, frames_by_aperture

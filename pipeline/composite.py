@@ -18,7 +18,15 @@ import numpy as np
 from focusd.pipeline.errors import StackError
 from focusd.pipeline.optics import sorted_lens_positions
 
-__all__ = ["BracketPlan", "bracket", "composite", "composite_from_plan", "object_rank"]
+__all__ = [
+    "BracketPlan",
+    "bracket",
+    "composite",
+    "composite_from_plan",
+    "composite_target",
+    "object_rank",
+    "target_slices",
+]
 
 _MODES = ("interpolate", "nearest")
 
@@ -95,7 +103,6 @@ def bracket(
         elif np.shape(object_rank_map) != t.shape:
             raise StackError(f"object_rank_map shape does not match target {t.shape}")
         o_all = np.asarray(object_rank_map, np.float32).ravel()
-    ranks = np.arange(z, dtype=np.float64)
     order32 = order.astype(np.int32)
     t_all = t.ravel()
     n = t_all.size
@@ -105,25 +112,154 @@ def bracket(
     block = 1 << 20  # pixels per block: temporaries stay in cache
     for a in range(0, n, block):
         b = min(a + block, n)
-        # fractional rank of the target among the sorted positions (linear between slices)
-        frac = np.interp(t_all[a:b], ps, ranks).astype(np.float32)
-        j = frac.astype(np.int32)
-        np.minimum(j, z - 2, out=j)
-        w = frac
-        w -= j
-        if mode == "nearest":
-            w = (w >= 0.5).astype(np.float32)
-        elif use_object:
-            # the object's own rank inside [j, j+1] means it is focused between the two
-            # slices (interpolation is monotonic, so comparing ranks is comparing positions)
-            o_in = o_all[a:b] - j
-            inside = (o_in >= 0) & (o_in <= 1) & (w > 0) & (w < 1)
-            w[inside] = o_in[inside] > 0.5
-        lower[a:b] = order32[j]
-        upper[a:b] = order32[j + 1]
-        weight[a:b] = w
+        lower[a:b], upper[a:b], weight[a:b] = _bracket_block(
+            ps, order32, t_all[a:b], o_all[a:b] if use_object else None, mode
+        )
     shape = t.shape
     return BracketPlan(lower.reshape(shape), upper.reshape(shape), weight.reshape(shape))
+
+
+def _bracket_block(ps, order32, t, o, mode):
+    """Bracket one block: ``t`` (n,) float64 targets, ``o`` (n,) float32 object ranks or None.
+    Returns (lower, upper) int32 stack indices and the upper slice's float32 weight."""
+    z = ps.size
+    if z == 1:
+        zeros = np.zeros(t.shape, np.int32)
+        return zeros, zeros, np.zeros(t.shape, np.float32)
+    # fractional rank of the target among the sorted positions (linear between slices)
+    frac = np.interp(t, ps, np.arange(z, dtype=np.float64)).astype(np.float32)
+    j = frac.astype(np.int32)
+    np.minimum(j, z - 2, out=j)
+    w = frac
+    w -= j
+    if mode == "nearest":
+        w = (w >= 0.5).astype(np.float32)
+    elif o is not None:
+        # the object's own rank inside [j, j+1] means it is focused between the two
+        # slices (interpolation is monotonic, so comparing ranks is comparing positions)
+        o_in = o - j
+        inside = (o_in >= 0) & (o_in <= 1) & (w > 0) & (w < 1)
+        w[inside] = o_in[inside] > 0.5
+    return order32[j], order32[j + 1], w
+
+
+def _row_block(width: int) -> int:
+    """Rows per block of about a megapixel (temporaries stay small and warm in cache)."""
+    return max(1, (1 << 20) // max(width, 1))
+
+
+def _target_rows(target, shape):
+    if callable(target):
+        return target
+    t = np.asarray(target)
+    if t.shape != shape:
+        raise StackError(f"target shape {t.shape} does not match the frames' {shape}")
+    return lambda y0, y1: t[y0:y1]
+
+
+def composite_target(
+    frames,
+    positions,
+    target,
+    *,
+    object_rank_map=None,
+    mode: str = "interpolate",
+    out_dtype="float32",
+) -> np.ndarray:
+    """Bracket and gather a block of rows at a time: the same image as
+    ``composite_from_plan(frames, bracket(positions, target, ...))`` without the image-sized
+    plan (two int32 and one float32 map) or a float64 copy of the target.
+
+    Parameters
+    ----------
+    frames : (Z, H, W[, C]) uint8/uint16/float32
+    positions : (Z,) float, focus position of each slice (any order, distinct).
+    target : (H, W) float map, or a callable ``target(y0, y1) -> (y1 - y0, W)`` float rows
+        (lets a caller produce the requested focus block by block, e.g. by upsampling).
+    object_rank_map : (H, W) float32 :func:`object_rank` map, optional (section 3.3's rule).
+    mode, out_dtype : as for :func:`bracket` and :func:`composite_from_plan`.
+    """
+    if mode not in _MODES:
+        raise StackError(f"mode must be one of {', '.join(_MODES)}; got {mode!r}")
+    f = _check_frames(frames, out_dtype)
+    z, h, w = f.shape[:3]
+    ps, order = sorted_lens_positions(positions)
+    if ps.size != z:
+        raise StackError(f"frames have {z} slices but {ps.size} positions were given")
+    rows_of = _target_rows(target, (h, w))
+    use_object = mode != "nearest" and object_rank_map is not None
+    if use_object and np.shape(object_rank_map) != (h, w):
+        raise StackError(f"object_rank_map shape does not match the frames' {(h, w)}")
+    order32 = order.astype(np.int32)
+    hw = h * w
+    flat = f.reshape(z * hw, -1)  # a view: (Z*H*W, C)
+    keep_input = out_dtype == "input" and f.dtype != np.float32
+    out = np.empty((hw, flat.shape[1]), f.dtype if keep_input else np.float32)
+    rows = _row_block(w)
+    for y0 in range(0, h, rows):
+        y1 = min(y0 + rows, h)
+        t = _finite_rows(rows_of(y0, y1), y1 - y0, w)
+        o = object_rank_map[y0:y1].ravel() if use_object else None
+        lower, upper, weight = _bracket_block(ps, order32, t, o, mode)
+        _gather(flat, hw, y0 * w, lower, upper, weight, out, keep_input, f.dtype)
+    return out.reshape((h, w) if f.ndim == 3 else (h, w, flat.shape[1]))
+
+
+def target_slices(positions, target, shape, *, object_rank_map=None, mode="interpolate"):
+    """(Z,) bool in the stack's order: the slices :func:`composite_target` would read for
+    ``target`` (an upper slice only where its weight is positive)."""
+    ps, order = sorted_lens_positions(positions)
+    h, w = shape
+    rows_of = _target_rows(target, (h, w))
+    use_object = mode != "nearest" and object_rank_map is not None
+    order32 = order.astype(np.int32)
+    needed = np.zeros(ps.size, bool)
+    rows = _row_block(w)
+    for y0 in range(0, h, rows):
+        y1 = min(y0 + rows, h)
+        t = _finite_rows(rows_of(y0, y1), y1 - y0, w)
+        o = object_rank_map[y0:y1].ravel() if use_object else None
+        lower, upper, weight = _bracket_block(ps, order32, t, o, mode)
+        needed |= np.bincount(lower, minlength=ps.size) > 0
+        needed |= np.bincount(upper[weight > 0], minlength=ps.size) > 0
+    return needed
+
+
+def _finite_rows(rows, n_rows: int, width: int) -> np.ndarray:
+    t = np.asarray(rows, dtype=np.float64).ravel()
+    if t.size != n_rows * width:
+        raise StackError(f"target rows have {t.size} values, expected {n_rows * width}")
+    if not np.all(np.isfinite(t)):
+        raise StackError("target must be finite everywhere")
+    return t
+
+
+def _check_frames(frames, out_dtype) -> np.ndarray:
+    f = np.asarray(frames)
+    if f.ndim not in (3, 4):
+        raise StackError(f"frames must be (Z, H, W) or (Z, H, W, C), got shape {f.shape}")
+    if out_dtype not in ("float32", "input"):
+        raise StackError(f"out_dtype must be 'float32' or 'input', got {out_dtype!r}")
+    return f
+
+
+def _gather(flat, hw, a, lower_idx, upper_idx, wt, out, keep_input, dtype) -> None:
+    """Blend pixels ``a .. a + n`` of the output from their two slices into ``out``."""
+    b = a + lower_idx.size
+    pixel = np.arange(a, b, dtype=np.int64)
+    lower = np.take(flat, lower_idx.astype(np.int64) * hw + pixel, axis=0)
+    lower = lower.astype(np.float32)
+    if np.any(wt > 0):
+        upper = np.take(flat, upper_idx.astype(np.int64) * hw + pixel, axis=0)
+        upper = upper.astype(np.float32)
+        upper -= lower
+        upper *= wt[:, None]
+        lower += upper
+    if keep_input:
+        info = np.iinfo(dtype)
+        np.rint(lower, out=lower)
+        np.clip(lower, info.min, info.max, out=lower)
+    out[a:b] = lower
 
 
 def composite_from_plan(frames, plan: BracketPlan, *, out_dtype="float32") -> np.ndarray:
@@ -132,42 +268,24 @@ def composite_from_plan(frames, plan: BracketPlan, *, out_dtype="float32") -> np
     Returns (H, W, C) (or (H, W)) float32 in the frames' value scale (0..255 for uint8), or
     the frames' dtype (rounded and clipped) with ``out_dtype="input"``.
     """
-    f = np.asarray(frames)
-    if f.ndim not in (3, 4):
-        raise StackError(f"frames must be (Z, H, W) or (Z, H, W, C), got shape {f.shape}")
+    f = _check_frames(frames, out_dtype)
     if plan.lower.shape != f.shape[1:3]:
         raise StackError(f"plan shape {plan.lower.shape} does not match frames {f.shape[1:3]}")
-    if out_dtype not in ("float32", "input"):
-        raise StackError(f"out_dtype must be 'float32' or 'input', got {out_dtype!r}")
     h, w = plan.lower.shape
     hw = h * w
     flat = f.reshape(f.shape[0] * hw, -1)  # a view: (Z*H*W, C)
-    chans = flat.shape[1]
     keep_input = out_dtype == "input" and f.dtype != np.float32
-    out = np.empty((hw, chans), f.dtype if keep_input else np.float32)
+    out = np.empty((hw, flat.shape[1]), f.dtype if keep_input else np.float32)
     lower_all, upper_all = plan.lower.ravel(), plan.upper.ravel()
     weight_all = plan.weight.ravel()
-    # Gather and blend in blocks of about a megapixel: temporaries stay small and warm in
-    # cache, and nothing stack-sized is ever allocated.
-    block = max(1, (1 << 20) // max(w, 1)) * w
+    # nothing stack-sized is ever allocated
+    block = _row_block(w) * w
     for a in range(0, hw, block):
         b = min(a + block, hw)
-        pixel = np.arange(a, b, dtype=np.int64)
-        lower = np.take(flat, lower_all[a:b].astype(np.int64) * hw + pixel, axis=0)
-        lower = lower.astype(np.float32)
-        wt = weight_all[a:b]
-        if np.any(wt > 0):
-            upper = np.take(flat, upper_all[a:b].astype(np.int64) * hw + pixel, axis=0)
-            upper = upper.astype(np.float32)
-            upper -= lower
-            upper *= wt[:, None]
-            lower += upper
-        if keep_input:
-            info = np.iinfo(f.dtype)
-            np.rint(lower, out=lower)
-            np.clip(lower, info.min, info.max, out=lower)
-        out[a:b] = lower
-    return out.reshape((h, w) if f.ndim == 3 else (h, w, chans))
+        _gather(
+            flat, hw, a, lower_all[a:b], upper_all[a:b], weight_all[a:b], out, keep_input, f.dtype
+        )
+    return out.reshape((h, w) if f.ndim == 3 else (h, w, flat.shape[1]))
 
 
 def composite(

@@ -29,7 +29,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
@@ -85,9 +84,27 @@ OPTICS_FLAGS = {
 }
 
 
-@dataclass
+class _Lazy:
+    """A CompositeResult map given as an array or computed on first access (then kept)."""
+
+    def __set_name__(self, owner, name):
+        self.name = "_" + name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        value = getattr(obj, self.name)
+        if callable(value):
+            value = value()
+            setattr(obj, self.name, value)
+        return value
+
+
 class CompositeResult:
     """Everything one composite produced.
+
+    The maps may be computed on first access (when depth ran at a lower resolution, they are
+    upsampled only when read, so compositing itself never holds them at full size).
 
     Attributes
     ----------
@@ -98,10 +115,10 @@ class CompositeResult:
     confidence : (H, W) float32 in [0, 1].
     preliminary_map, final_map : (H, W) float64 sensor distances in mm
         (``units == "dpt"``) or fractional sorted slice indices; ``final_map`` is halo-free
-        when halo correction ran, else equal to ``preliminary_map``.
+        when halo correction ran, else equal to ``preliminary_map``. ``final_map`` is the
+        map the image was composited from.
     requested_defocus : (H, W) float64 ``C*`` in pixels of blur radius (signed).
-    achieved_defocus : (H, W) float64 blur radius (pixels, signed) the final map gives
-        (computed on first access).
+    achieved_defocus : (H, W) float64 blur radius (pixels, signed) the final map gives.
     alignment : the AlignmentResult, or None when alignment was skipped.
     timings : seconds per stage ("align", "depth", "blur_estimate", "defocus", "halo",
         "composite").
@@ -109,29 +126,53 @@ class CompositeResult:
     reference_index : stack index of the slice whose geometry the outputs are in.
     units : "dpt" (physical optics) or "slice_index".
     blur_per_step : halo.BlurPerStep when measured on the stack, else None.
+    depth : the stack's DepthResult (full-resolution maps).
     """
 
-    image: np.ndarray
-    depth_dpt: np.ndarray
-    confidence: np.ndarray
-    preliminary_map: np.ndarray
-    final_map: np.ndarray
-    requested_defocus: np.ndarray
-    alignment: Any
-    timings: dict[str, float]
-    settings: dict[str, Any]
-    reference_index: int
-    units: str
-    blur_per_step: halo.BlurPerStep | None = None
-    depth: Any = field(default=None, repr=False)
-    _achieved_fn: Any = field(default=None, repr=False)
-    _achieved: Any = field(default=None, repr=False)
+    depth_dpt = _Lazy()
+    confidence = _Lazy()
+    preliminary_map = _Lazy()
+    final_map = _Lazy()
+    requested_defocus = _Lazy()
+    achieved_defocus = _Lazy()
 
-    @property
-    def achieved_defocus(self) -> np.ndarray:
-        if self._achieved is None and self._achieved_fn is not None:
-            self._achieved = self._achieved_fn()
-        return self._achieved
+    def __init__(
+        self,
+        *,
+        image: np.ndarray,
+        depth_dpt,
+        confidence,
+        preliminary_map,
+        final_map,
+        requested_defocus,
+        achieved_defocus,
+        alignment: Any,
+        timings: dict[str, float],
+        settings: dict[str, Any],
+        reference_index: int,
+        units: str,
+        blur_per_step: halo.BlurPerStep | None = None,
+        depth: Any = None,
+    ):
+        """Map arguments are arrays or zero-argument callables that return them."""
+        self.image = image
+        self._depth_dpt = depth_dpt
+        self._confidence = confidence
+        self._preliminary_map = preliminary_map
+        self._final_map = final_map
+        self._requested_defocus = requested_defocus
+        self._achieved_defocus = achieved_defocus
+        self.alignment = alignment
+        self.timings = timings
+        self.settings = settings
+        self.reference_index = reference_index
+        self.units = units
+        self.blur_per_step = blur_per_step
+        self.depth = depth
+
+    def __repr__(self) -> str:
+        h, w = self.image.shape[:2]
+        return f"CompositeResult({w}x{h}, units={self.units!r}, mode={self.settings.get('mode')!r})"
 
 
 def _frames_and_optics(stack, lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm):
@@ -270,11 +311,86 @@ def _sensor_map_mm(depth_dpt: np.ndarray, focal_length_mm: float) -> np.ndarray:
 
 
 def _resize_map(m: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Bilinear resize of a map to ``shape`` (float32; float64 stays float64)."""
+    dtype = np.float64 if m.dtype == np.float64 else np.float32
+    if m.shape == tuple(shape):
+        return np.asarray(m, dtype)
     return cv2.resize(
-        np.ascontiguousarray(m, dtype=np.float32),
+        np.ascontiguousarray(m, dtype=dtype),
         (shape[1], shape[0]),
         interpolation=cv2.INTER_LINEAR,
     )
+
+
+class _FullSize:
+    """A map-resolution map (sensor distances in mm, or slice indices) at the frames'
+    resolution: ``rows(y0, y1)`` gives float64 rows (what the gather asks for, a block at a
+    time) and ``full()`` the whole (H, W) float64 map, both from one bilinear upsampling -
+    of ``ln S`` (float32, relative to the map's minimum) for sensor distances, so the
+    upsampled map keeps the halo bound, which is a slope bound on ``ln S``. At the frames'
+    resolution both are the map itself."""
+
+    def __init__(self, m: np.ndarray, shape: tuple[int, int], *, log: bool):
+        self.m, self.shape, self.log = m, tuple(shape), log
+        self._up: np.ndarray | None = None
+        self._base = 0.0
+
+    def _upsampled(self) -> np.ndarray:
+        if self._up is None:
+            if self.log:
+                self._base = math.log(float(self.m.min()))
+                small = (np.log(self.m) - self._base).astype(np.float32)
+            else:
+                small = self.m.astype(np.float32)
+            self._up = _resize_map(small, self.shape)
+        return self._up
+
+    def rows(self, y0: int, y1: int) -> np.ndarray:
+        if self.m.shape == self.shape:
+            return self.m[y0:y1]
+        r = self._upsampled()[y0:y1].astype(np.float64)
+        if self.log:
+            r += self._base
+            np.exp(r, out=r)
+        return r
+
+    def full(self) -> np.ndarray:
+        if self.m.shape == self.shape:
+            return self.m
+        h, w = self.shape
+        out = np.empty((h, w), np.float64)
+        step = max(1, (1 << 20) // max(w, 1))
+        for y in range(0, h, step):
+            out[y : y + step] = self.rows(y, min(y + step, h))
+        return out
+
+
+class UpsampledDepth:
+    """A DepthResult measured at a lower resolution, seen at the frames' resolution: the same
+    attributes, each (H, W) map upsampled (bilinear, float32) on first access and kept, so
+    maps nobody reads are never allocated at full size. ``low`` is the measured result."""
+
+    _MAPS = ("depth_dpt", "confidence", "index", "sorted_index", "peak_measure", "raw_depth",
+             "guide")
+
+    def __init__(self, low, shape: tuple[int, int], scale: float):
+        self.low = low
+        self.shape = tuple(shape)
+        self.extra = {**low.extra, "scale": scale}
+        self._maps: dict[str, np.ndarray] = {}
+        self._lock = threading.RLock()  # "index" may resolve "sorted_index" inside
+
+    def __getattr__(self, name):
+        if name not in UpsampledDepth._MAPS:
+            return getattr(self.low, name)
+        with self._lock:
+            if name not in self._maps:
+                if name == "index" and self.low.index is self.low.sorted_index:
+                    # an ascending sweep's index is its sorted index: one map, not two
+                    self._maps[name] = self.sorted_index
+                else:
+                    self._maps[name] = _resize_map(getattr(self.low, name), self.shape)
+            return self._maps[name]
 
 
 class PreparedStack:
@@ -405,7 +521,19 @@ class PreparedStack:
 
         self._report("depth", 0.2)
         t0 = time.perf_counter()
-        self.depth = self._depth(depth_options or {})
+        # Depth and every map derived from it (preliminary and halo-free sensor maps) live at
+        # the resolution depth was measured at ("map resolution"): the maps hold no more
+        # detail than the depth, and the halo envelope costs 1/scale^2 less there. Only the
+        # final map is upsampled, a block of rows at a time as the gather needs it.
+        self.map_depth = self._depth(depth_options or {})
+        self.map_shape = tuple(self.map_depth.depth_dpt.shape)
+        h, w = frames.shape[1:3]
+        if self.map_shape == (h, w):
+            self.depth = self.map_depth
+        else:
+            self.depth = UpsampledDepth(
+                self.map_depth, (h, w), depth_scale_for(self._preset, h, w)
+            )
         self.timings["depth"] = time.perf_counter() - t0
         self._report("depth", 0.7)
 
@@ -426,13 +554,32 @@ class PreparedStack:
         self.units = "dpt" if self.physical else "slice_index"
         self.blur_per_step: halo.BlurPerStep | None = None
         self._object_rank = None  # cached fractional slice rank of every pixel's depth
-        self._depth64 = None  # cached float64 depth for Eqs. 2-3
+        self._depth64 = None  # cached float64 map-resolution depth for Eqs. 2-3
+        self._object_sensor_full = None
         if self.physical:
             f = self.focal_length_mm
             self.slice_sensor_mm = np.asarray(optics.sensor_distance_mm(positions, f), np.float64)
-            self.object_sensor_mm = _sensor_map_mm(self.depth.depth_dpt, f)
+            # S_hat at map resolution (Eq. 3's input); object_sensor_mm is the full-size view
+            self.map_object_sensor_mm = _sensor_map_mm(self.map_depth.depth_dpt, f)
         if not self.nearest_is_high:
             self.notes.append("no lens positions: slice 0 taken as the nearest focus (alignment)")
+
+    @property
+    def object_sensor_mm(self) -> np.ndarray:
+        """(H, W) float64 thin-lens sensor distance (mm) of every pixel's depth (S_hat), at the
+        frames' resolution (computed on first access when depth ran at a lower one)."""
+        if not self.physical:
+            raise AttributeError("object_sensor_mm needs the stack's optics")
+        if self.map_shape == self.shape[1:3]:
+            return self.map_object_sensor_mm
+        if self._object_sensor_full is None:
+            self._object_sensor_full = _sensor_map_mm(self.depth.depth_dpt, self.focal_length_mm)
+        return self._object_sensor_full
+
+    @property
+    def upsampled(self) -> bool:
+        """Whether the maps are at a lower resolution than the frames."""
+        return self.map_shape != self.shape[1:3]
 
     # ---- stages -----------------------------------------------------------------------
     def _report(self, stage: str, fraction: float) -> None:
@@ -557,25 +704,9 @@ class PreparedStack:
         if scale >= 1.0:
             return depthing.depth_from_focus(frames, self.lens_positions_dpt, **options)
         # each slice is downscaled as it is read (no downscaled copy of the stack)
-        d = depthing.depth_from_focus(
-            frames, self.lens_positions_dpt, scale=scale, **options
-        )
-        import dataclasses
-
+        d = depthing.depth_from_focus(frames, self.lens_positions_dpt, scale=scale, **options)
         self.notes.append(f"depth measured at {scale:.3g}x resolution")
-        sorted_index = _resize_map(d.sorted_index, (h, w))
-        return dataclasses.replace(
-            d,
-            depth_dpt=_resize_map(d.depth_dpt, (h, w)),
-            confidence=_resize_map(d.confidence, (h, w)),
-            # an ascending sweep's index is its sorted index: one upsampled map, not two
-            index=sorted_index if d.index is d.sorted_index else _resize_map(d.index, (h, w)),
-            sorted_index=sorted_index,
-            raw_depth=_resize_map(d.raw_depth, (h, w)),
-            guide=_resize_map(d.guide, (h, w)),
-            peak_measure=_resize_map(d.peak_measure, (h, w)),
-            extra={**d.extra, "scale": scale},
-        )
+        return d
 
     def measure_blur_per_step(self) -> halo.BlurPerStep:
         """Blur growth per slice step measured on the stack (cached)."""
@@ -653,6 +784,7 @@ class PreparedStack:
         timings = dict(self.timings)
         h, w = self._stack.shape[1:3]
 
+        # Eqs. 2-3 and the halo envelope run at map resolution (see __init__)
         t0 = time.perf_counter()
         if self.physical:
             prelim, requested_px = self._preliminary_physical(
@@ -684,24 +816,33 @@ class PreparedStack:
 
         self._report("composite", 0.85)
         t0 = time.perf_counter()
-        if self.physical:
-            positions, obj = self.slice_sensor_mm, self.object_sensor_mm
-        else:
-            positions, obj = self.rank, self.depth.sorted_index
-        if self._object_rank is None:
-            self._object_rank = compositing.object_rank(positions, obj)
-        plan = compositing.bracket(
-            positions, final, object_rank_map=self._object_rank, mode=interpolation
-        )
+        positions = self.slice_sensor_mm if self.physical else self.rank
+        object_rank = self._full_object_rank(positions)
+        target = _FullSize(final, (h, w), log=self.physical)
         t_warp = time.perf_counter()
         if self._pending is not None and self._pending.any():
-            # warp only the slices this plan reads (the gather touches no other slice)
-            self.warp_slices(np.flatnonzero(_plan_slices(plan, len(self.rank))))
+            # warp only the slices this composite reads (the gather touches no other slice)
+            needed = compositing.target_slices(
+                positions, target.rows, (h, w), object_rank_map=object_rank, mode=interpolation
+            )
+            self.warp_slices(np.flatnonzero(needed))
         timings["warp"] = time.perf_counter() - t_warp
-        image = compositing.composite_from_plan(self._stack, plan, out_dtype=out_dtype)
+        image = compositing.composite_target(
+            self._stack,
+            positions,
+            target.rows,
+            object_rank_map=object_rank,
+            mode=interpolation,
+            out_dtype=out_dtype,
+        )
         timings["composite"] = time.perf_counter() - t0 - timings["warp"]
-        achieved = lambda: self._achieved_px(plan.effective_index(positions))  # noqa: E731
         self._report("done", 1.0)
+
+        def achieved():
+            plan = compositing.bracket(
+                positions, target.full(), object_rank_map=object_rank, mode=interpolation
+            )
+            return self._achieved_px(plan.effective_index(positions))
 
         settings = {
             "pipeline_version": PIPELINE_VERSION,
@@ -716,6 +857,7 @@ class PreparedStack:
             "halo_metric": metric,
             "halo_min_confidence": halo_min_confidence,
             "halo_slope_per_px": slope,
+            "map_size": [int(self.map_shape[1]), int(self.map_shape[0])],
             "interpolation": interpolation,
             "preset": self.preset,
             "units": self.units,
@@ -736,14 +878,15 @@ class PreparedStack:
             "slices": int(len(self.rank)),
             "notes": list(self.notes),
         }
+        preliminary = _FullSize(prelim, (h, w), log=self.physical)
         return CompositeResult(
             image=image,
-            depth_dpt=self.depth.depth_dpt,
-            confidence=self.depth.confidence,
-            preliminary_map=prelim,
-            final_map=final,
-            requested_defocus=requested_px,
-            _achieved_fn=achieved,
+            depth_dpt=lambda: self.depth.depth_dpt,
+            confidence=lambda: self.depth.confidence,
+            preliminary_map=preliminary.full,
+            final_map=target.full,
+            requested_defocus=lambda: _resize_map(np.asarray(requested_px, np.float64), (h, w)),
+            achieved_defocus=achieved,
             alignment=self.alignment,
             timings=timings,
             settings=settings,
@@ -753,9 +896,18 @@ class PreparedStack:
             depth=self.depth,
         )
 
+    def _full_object_rank(self, positions) -> np.ndarray:
+        """(H, W) float32 fractional slice rank of every pixel's depth (section 3.3's rule),
+        computed at map resolution and upsampled; cached for later composites."""
+        if self._object_rank is None:
+            obj = self.map_object_sensor_mm if self.physical else self.map_depth.sorted_index
+            rank = compositing.object_rank(positions, obj)
+            self._object_rank = _resize_map(rank, self.shape[1:3])
+        return self._object_rank
+
     def _preliminary_physical(self, mode, focus_dpt, f_number_virtual, k, defocus_mm):
         f, n, pitch = self.focal_length_mm, self.f_number, self.pixel_pitch_mm
-        s_hat = self.object_sensor_mm
+        s_hat = self.map_object_sensor_mm
         if mode == "allfocus":
             # S0 = S_hat: a read-only view, not a copy (an image-sized float64 map saved);
             # np.zeros maps untouched zero pages, so C* = 0 costs no memory until written
@@ -763,11 +915,11 @@ class PreparedStack:
             prelim.flags.writeable = False
             return prelim, np.zeros(s_hat.shape)
         if self._depth64 is None:
-            self._depth64 = self.depth.depth_dpt.astype(np.float64)
+            self._depth64 = self.map_depth.depth_dpt.astype(np.float64)
         depth = self._depth64
         a = optics.aperture_radius_mm(f, n)
         if mode == "freeform":
-            c_star = self._check_defocus_map(defocus_mm, depth.shape)
+            c_star = self._check_defocus_map(defocus_mm)
             # Eq. 3, S0 = S_hat (1 - C*/A), without raising where C* is beyond reach
             return self._reachable(s_hat * (1.0 - c_star / a)), c_star / pitch
         focus = self._focus(focus_dpt)
@@ -814,7 +966,7 @@ class PreparedStack:
         return s0
 
     def _preliminary_index(self, mode, focus_dpt, f_number_virtual, k, defocus_mm):
-        obj = self.depth.sorted_index.astype(np.float64)
+        obj = self.map_depth.sorted_index.astype(np.float64)
         if mode == "allfocus":
             return obj.copy(), np.zeros_like(obj)
         if mode == "freeform" or f_number_virtual is not None:
@@ -844,13 +996,17 @@ class PreparedStack:
             raise StackError(f"focus_dpt must be finite, got {focus_dpt!r}")
         return focus
 
-    @staticmethod
-    def _check_defocus_map(defocus_mm, shape) -> np.ndarray:
+    def _check_defocus_map(self, defocus_mm) -> np.ndarray:
+        """The requested defocus (H, W) at the frames' resolution, as a map-resolution
+        float64 map (area-averaged when depth ran at a lower resolution)."""
+        shape = self.shape[1:3]
         if defocus_mm is None:
             raise StackError("freeform mode needs a defocus map defocus_mm (H, W) in mm")
         c = np.asarray(defocus_mm, dtype=np.float64)
         if c.shape != shape or not np.all(np.isfinite(c)):
             raise StackError(f"defocus_mm must be a finite {shape} map, got shape {c.shape}")
+        if self.upsampled:
+            c = cv2.resize(c, self.map_shape[::-1], interpolation=cv2.INTER_AREA)
         return c
 
     def _is_flipped(self, mode, f_number_virtual, k, prelim) -> bool:
@@ -862,7 +1018,7 @@ class PreparedStack:
                 return float(k) > 0
             return self.f_number is not None and float(f_number_virtual) < self.f_number
         # freeform: the sign of the map's correlation with the object's own focus
-        obj = self.object_sensor_mm if self.physical else self.depth.sorted_index
+        obj = self.map_object_sensor_mm if self.physical else self.map_depth.sorted_index
         a = np.asarray(prelim, np.float64).ravel() - float(np.mean(prelim))
         b = np.asarray(obj, np.float64).ravel() - float(np.mean(obj))
         return float(a @ b) < 0
@@ -871,7 +1027,7 @@ class PreparedStack:
         """Pixels whose depth may constrain their neighbours; None when all may."""
         if min_confidence <= 0:
             return None
-        trusted = self.depth.confidence >= min_confidence
+        trusted = self.map_depth.confidence >= min_confidence
         return trusted if trusted.any() else None
 
     def _gate(self, u0: np.ndarray, order: str, min_confidence: float) -> np.ndarray:
@@ -888,12 +1044,11 @@ class PreparedStack:
             slope = halo.halo_slope_limit(
                 aperture_radius_mm=a, pixel_pitch_mm=self.pixel_pitch_mm, factor=factor
             )
+            c = self._map_slope(slope)
             if metric in ("chessboard", "octagonal"):
-                return _log_envelope(
-                    prelim, slope, order, metric, self._trusted(min_confidence)
-                ), slope
+                return _log_envelope(prelim, c, order, metric, self._trusted(min_confidence)), slope
             u0 = np.log(prelim)
-            u = _envelope(self._gate(u0, order, min_confidence), slope, order, metric)
+            u = _envelope(self._gate(u0, order, min_confidence), c, order, metric)
             return np.where(u != u0, np.exp(u), prelim), slope
         if len(self.rank) < 3:
             self.notes.append("halo correction skipped: too few slices to measure blur growth")
@@ -906,7 +1061,26 @@ class PreparedStack:
         slope = halo.index_slope_limit(blur_per_step_px=max(b, 1e-3), factor=factor)
         if not self.nearest_is_high:
             order = "background" if order == "foreground" else "foreground"
-        return _envelope(self._gate(prelim, order, min_confidence), slope, order, metric), slope
+        c = self._map_slope(slope)
+        return _envelope(self._gate(prelim, order, min_confidence), c, order, metric), slope
+
+    def _map_slope(self, slope: float) -> float:
+        """The envelope's slope per map pixel for ``slope`` per frame pixel.
+
+        At the frames' resolution it is ``slope``. At a lower map resolution the final map
+        is upsampled bilinearly, and a bilinear patch's gradient is (a blend of its x
+        differences, a blend of its y differences): with every axis difference at most K per
+        map pixel it is at most ``K * sqrt(1/fx^2 + 1/fy^2)`` per frame pixel (fx, fy = frame
+        pixels per map pixel), whichever metric the envelope used. So K = slope /
+        sqrt(1/fx^2 + 1/fy^2) keeps the upsampled map within the bound everywhere (for a 4x
+        upsampling, 2.83 x slope: cones 1.41x wider along the axes than a full-resolution
+        envelope's, exact along diagonals at worst), less 1e-3 for float32 rounding of the
+        upsampled map."""
+        if not self.upsampled:
+            return slope
+        (h, w), (hm, wm) = self.shape[1:3], self.map_shape
+        fx, fy = w / wm, h / hm
+        return slope / math.sqrt(1.0 / fx**2 + 1.0 / fy**2) * (1.0 - 1e-3)
 
     def _achieved_px(self, effective):
         if self.physical:
@@ -927,14 +1101,6 @@ class PreparedStack:
             return self.measure_blur_per_step().px_per_step
         except StackError:
             return float("nan")
-
-
-def _plan_slices(plan: compositing.BracketPlan, z: int) -> np.ndarray:
-    """(Z,) bool: the slices a plan's gather reads (an upper slice only where its weight
-    is positive)."""
-    needed = np.bincount(plan.lower.ravel(), minlength=z) > 0
-    needed |= np.bincount(plan.upper[plan.weight > 0], minlength=z) > 0
-    return needed
 
 
 #: Registration needs at least this many pixels on the short side (its pyramid and margins).

@@ -163,6 +163,8 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
     recorded stack) when ``spec.save_stack`` or the stack is partial. Every image carries
     metadata: job, focusd version, optics, lens positions, pipeline settings.
 
+    The frames of ``stack`` are aligned in place (they are not reused after this call).
+
     Returns a JSON-friendly dict: ``files`` (names), ``timings_s`` (per stage), ``settings``
     (the pipeline's), ``reference_index``. Errors propagate (the caller records them).
     """
@@ -200,8 +202,11 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
 
     scale = value_scale(stack.frames.dtype)
     t0 = time.perf_counter()
-    # Align and measure depth once; every requested depth of field reuses them.
-    prepared = PreparedStack(stack, preset=spec.preset)
+    # Align and measure depth once; every requested depth of field reuses them. The frames
+    # are aligned in place (copy=False: one stack in memory, not two): they were recorded
+    # above if asked, the web editor keeps its own copy, and the shared segment is this
+    # job's alone, so nothing reads the unaligned frames after this.
+    prepared = PreparedStack(stack, preset=spec.preset, copy=False)
     timings["prepare"] = round(time.perf_counter() - t0, 4)
     t0 = time.perf_counter()
     allfocus = prepared.composite(mode="allfocus", halo_correction=spec.halo)

@@ -213,3 +213,47 @@ def test_reduced_resolution_depth_is_upsampled_to_the_frames(sim):
     truth = io.linear_to_srgb(np.clip(ss.allinfocus, 0, 1))
     # measured 36.3 dB (full-resolution depth: 37.5) at this tiny 192x128 size
     assert _psnr(p.composite(mode="allfocus", halo_correction=False).image / 255, truth) > 35.0
+
+
+def test_maps_at_depth_resolution_are_halo_free_at_the_frames_resolution(sim, prepared):
+    # depth (and so the preliminary and halo-free maps) at half resolution; the final map is
+    # upsampled for the gather and must still satisfy Eq. 4 pixel by pixel at full size
+    _, _, ss = sim
+    half = process.PreparedStack(ss.to_focal_stack(), preset_overrides={"depth_scale": 0.5})
+    assert half.upsampled and half.map_shape == (H // 2, W // 2)
+    a = optics.aperture_radius_mm(28.0, F_NUMBER)
+    truth = io.linear_to_srgb(np.clip(ss.allinfocus, 0, 1))
+    for kwargs in ({"mode": "allfocus"}, {"mode": "reduced", "focus_dpt": 1.0, "k": 1.0}):
+        r = half.composite(halo_correction=True, **kwargs)
+        assert r.final_map.shape == (H, W) and r.final_map.dtype == np.float64
+        check = halo.halo_violations(r.final_map, aperture_radius_mm=a, pixel_pitch_mm=22.3 / W)
+        assert check.ok, (kwargs, check)
+        assert np.any(r.final_map != r.preliminary_map)
+        if kwargs["mode"] == "allfocus":
+            # foreground-favoured: the map is only ever raised
+            assert np.all(r.final_map >= r.preliminary_map)
+            full = prepared.composite(mode="allfocus", halo_correction=True)
+            # measured 36.9 dB with half-resolution maps vs 36.2 dB at full resolution
+            assert _psnr(r.image / 255, truth) > _psnr(full.image / 255, truth) - 1.0
+        # the image is the gather of exactly the map the result reports
+        plan = process.compositing.bracket(
+            half.slice_sensor_mm, r.final_map, object_rank_map=half._object_rank
+        )
+        rebuilt = process.compositing.composite_from_plan(half.frames, plan)
+        np.testing.assert_array_equal(rebuilt, r.image)
+
+
+def test_upsampling_slope_keeps_a_bilinear_map_within_the_bound():
+    # The worst case of bilinear upsampling: a ridge max(Kx, Ky) with the full allowed change
+    # K along both axes of one map cell has a gradient of sqrt(2) K inside the cell.
+    slope, factor = 0.01, 4
+    p = object.__new__(process.PreparedStack)
+    p._stack = np.zeros((1, 16 * factor, 16 * factor, 1), np.uint8)
+    p.map_shape = (16, 16)
+    k = p._map_slope(slope)
+    y, x = np.mgrid[0:16, 0:16].astype(np.float64)
+    for per_map_px, expect_ok in ((k, True), (slope * factor, False)):
+        low = np.maximum(per_map_px * (x - 8), per_map_px * (y - 8)).clip(0)
+        up = process._FullSize(low, (16 * factor, 16 * factor), log=False).full()
+        check = halo.lipschitz_violations(up, slope, max_radius_px=6)
+        assert check.ok is expect_ok, (per_map_px, check)

@@ -416,56 +416,76 @@ def _peak_depth(scan: dict, x_sorted: np.ndarray, interpolate: str, measure: str
 #: regularised depth before it replaces it: the fine window's own scatter is about half a
 #: slice (1.5-slice differences are mostly its noise), fattening errors are several slices.
 _FINE_MARGIN_SLICES = 2.0
-#: How far (slices) the fine depth may go beyond the farthest / nearest regularised depth
-#: within reach (2 x window + 1 px): the surface it reveals must exist beside the pixel.
-_FINE_REACH_TOLERANCE_SLICES = 1.0
+#: How far (slices) the fine depth may go beyond the farthest regularised depth within reach
+#: (2 x window + 1 px) for a farther override (it is then clamped to that farthest depth), and
+#: beyond the nearest one for a nearer override: the surface it reveals must exist nearby.
+_FINE_FAR_REACH_SLICES = 3.0
+_FINE_NEAR_REACH_SLICES = 1.0
 #: How far (slices) the fine depth may lie above the farthest fine depth (median-filtered)
-#: within half the fine window, for a nearer override.
+#: within the fine window's fattening radius, for a nearer override.
 _FINE_FLAT_SLICES = 2.0
 
 
 def _fine_overrides(depth, fine_raw, fine_confident, x_sorted, window: int, fine_window: int):
-    """Where the fine window's depth replaces the regularised ``depth``: (farther, nearer)
-    boolean masks.
+    """Where and to what the fine window's depth replaces the regularised ``depth``:
+    (farther mask, nearer mask, replacement depth in the units of ``x_sorted``).
 
     *Farther*: the box window fattens a sharp near object over the background beside it
     (its edge contrast wins their window). The fine window sees the pixel's own texture, so
     where its confident peak is more than ``_FINE_MARGIN_SLICES`` farther it is taken, but
-    only if a surface that far exists within reach in the regularised map (not farther than
-    its farthest depth within ``2 window + 1`` px, by more than a slice): alone, the fine
-    window's scatter moves a few percent of interior pixels by 1-2 slices.
+    only towards a surface that exists within reach in the regularised map (``2 window + 1``
+    px): never farther than the farthest depth there, to which it is clamped (rejected when
+    more than ``_FINE_FAR_REACH_SLICES`` beyond it). Alone, the fine window's scatter moved a
+    few percent of interior pixels by 1-2 slices.
 
     *Nearer*: at the rim of a near object the box window (and the regulariser, whose guide is
     the sharpest slice: there the background seen through the defocused rim) puts the rim
     at the background's depth, and the fine window, which sees the rim's own texture, peaks
-    nearer. The fine window, in turn, fattens the near object by half its width over the
-    background beside it; those pixels have the background's fine depth within half a fine
-    window, which the flatness test (fine depth minus the farthest median-filtered fine depth
-    within ``fine_window // 2`` px, below ``_FINE_FLAT_SLICES``) rejects. Within reach, a
-    surface that near must exist in the regularised map too."""
+    nearer. The fine window, in turn, fattens the near object over the background beside it
+    by half its width plus the pointwise measure's one pixel; those pixels have the
+    background's fine depth within that radius, which the flatness test (fine depth minus
+    the farthest median-filtered fine depth within ``fine_window // 2 + 1`` px, below
+    ``_FINE_FLAT_SLICES``) rejects. A wrongly near pixel costs more than a wrongly far one
+    (halo correction spreads near depths outwards), hence the stricter tests."""
     z = x_sorted.size
     ramp = np.arange(z, dtype=np.float64)
     # in sorted-slice units (uneven sweeps too); ascending dioptres: larger is nearer
     s_main = np.interp(depth, x_sorted, ramp).astype(np.float32)
     s_fine = np.interp(fine_raw, x_sorted, ramp).astype(np.float32)
     reach = np.ones((2 * window + 1, 2 * window + 1), np.uint8)
-    tol = np.float32(_FINE_REACH_TOLERANCE_SLICES)
     margin = np.float32(_FINE_MARGIN_SLICES)
-    farther = (s_fine < s_main - margin) & (s_fine >= cv2.erode(s_main, reach) - tol)
+    farthest_main = cv2.erode(s_main, reach)
+    farther = (s_fine < s_main - margin) & (
+        s_fine >= farthest_main - np.float32(_FINE_FAR_REACH_SLICES))
     farther &= fine_confident
-    nearer = (s_fine > s_main + margin) & (s_fine <= cv2.dilate(s_main, reach) + tol)
+    nearer = (s_fine > s_main + margin) & (
+        s_fine <= cv2.dilate(s_main, reach) + np.float32(_FINE_NEAR_REACH_SLICES))
     nearer &= fine_confident
     if nearer.any():
-        radius = max(1, fine_window // 2)
+        radius = max(1, fine_window // 2) + 1
         median = cv2.medianBlur(s_fine, 5 if fine_window >= 5 else 3)
         farthest = cv2.erode(median, np.ones((2 * radius + 1, 2 * radius + 1), np.uint8))
         nearer &= (s_fine - farthest) < np.float32(_FINE_FLAT_SLICES)
-    return farther, nearer
+    value = fine_raw
+    if farther.any():
+        clamped = np.interp(np.maximum(s_fine, farthest_main), ramp, x_sorted)
+        value = np.where(farther, clamped, fine_raw).astype(np.float32)
+    return farther, nearer, value
+
+
+#: Guide levels (of 255) per sorted slice of the depth channel in the fast global smoother's
+#: second pass (at most 255 / (Z - 1)); the colour scale is ``sigma_color * 255`` (5 levels
+#: by default), so a depth step of a slice or more stops the fill as a luminance edge would.
+_DEPTH_GUIDE_LEVELS_PER_SLICE = 8.0
 
 
 def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
-                sigma_color: float, min_weight_confidence: float) -> np.ndarray:
-    """Fill low-confidence pixels from confident neighbours, respecting guide edges."""
+                sigma_color: float, min_weight_confidence: float,
+                depth_guide=None) -> np.ndarray:
+    """Fill low-confidence pixels from confident neighbours, respecting guide edges.
+
+    With ``depth_guide`` (``(H, W)`` uint8, ``"fgs"`` only) the smoother is steered by the
+    luminance and that depth channel together, so it does not cross depth edges either."""
     if method == "none":
         return raw
     # Weak peaks in textureless areas are mostly noise; they must not outvote the confident
@@ -474,6 +494,8 @@ def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
     weights = np.maximum(weights, np.float32(1e-4))
     weighted = (raw * weights).astype(np.float32)
     guide8 = np.clip(guide * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    if method == "fgs" and depth_guide is not None:
+        guide8 = cv2.merge([guide8, depth_guide, depth_guide])
     if method == "fgs":
         fgs = cv2.ximgproc.createFastGlobalSmootherFilter(
             guide8, float(smoothness), float(sigma_color * 255.0))
@@ -672,16 +694,35 @@ def depth_from_focus(
     else:
         filled = _regularize(raw, confidence, guide, method, smoothness=smoothness,
                              sigma_color=sigma_color, min_weight_confidence=min_weight_confidence)
+        if method == "fgs" and use_fine:
+            # Second pass, steered by depth too: at the rim of a near object the guide (the
+            # sharpest slice) shows the background seen through the defocused rim, so the
+            # first pass fills the rim's weak-confidence pixels with the background's depth.
+            # The depth channel (confident raw depth, the first fill elsewhere) has its step
+            # at the object's edge, and the fill stops there. Measured (bench_depth_align,
+            # bench_composite): at 960x640x32 the occluder's textured pixels off by > 1
+            # slice 2.7 -> 2.0 %, its all-in-focus +0.11 dB; but -0.02 to -0.15 dB at
+            # 240x160 and 480x320, where the window is too small for the fine one, so it
+            # runs only with the fine window.
+            ramp = np.arange(z, dtype=np.float64)
+            levels = min(_DEPTH_GUIDE_LEVELS_PER_SLICE, 255.0 / (z - 1))
+            steer = np.where(confidence >= min_weight_confidence, raw, filled)
+            steer8 = np.clip(np.interp(steer, x_sorted, ramp) * levels + 0.5, 0,
+                             255).astype(np.uint8)
+            filled = _regularize(raw, confidence, guide, method, smoothness=smoothness,
+                                 sigma_color=sigma_color,
+                                 min_weight_confidence=min_weight_confidence,
+                                 depth_guide=steer8)
         keep = np.clip(confidence / max(keep_confident, 1e-6), 0.0, 1.0)
         depth = (keep * raw + (1.0 - keep) * filled).astype(np.float32)
         lo, hi = float(x_sorted[0]), float(x_sorted[-1])
         np.clip(depth, lo, hi, out=depth)
         if use_fine:
             fine_raw, fine_conf, _ = _peak_depth(scan["fine"], x_sorted, interpolate, measure)
-            farther, nearer = _fine_overrides(depth, fine_raw, fine_conf >= fine_confidence,
-                                              x_sorted, window, fine_window)
+            farther, nearer, value = _fine_overrides(
+                depth, fine_raw, fine_conf >= fine_confidence, x_sorted, window, fine_window)
             take = farther | nearer
-            depth[take] = fine_raw[take]
+            depth[take] = value[take]
             np.maximum(confidence, np.where(take, fine_conf, 0), out=confidence)
             extra["fine_window"] = int(fine_window)
             extra["fine_fraction"] = float(take.mean())

@@ -421,16 +421,19 @@ def test_fine_window_finds_the_rim_of_a_weakly_textured_near_object():
         off = np.abs(d.depth_dpt - depth) / spacing > 1
         wrong[fine] = (off[:, near_band].mean(), off[:, far_band].mean(),
                        off[:, ~(far_band | near_band)].mean())
-    # measured: near band 62 % wrong with the box alone, 31 % with the fine window (which
-    # only moved pixels farther before, 62 %); the far side and the rest stay right
+    # measured: near band 62 % wrong with the box alone, 40 % with the fine window (which
+    # only moved pixels farther before, 62 %; the 3 px next to the edge stay out of reach,
+    # as the fine window's own fattening there cannot be told apart); the far side and the
+    # rest stay right
     assert wrong[0][0] > 0.5
-    assert wrong[5][0] < 0.4
+    assert wrong[5][0] < 0.45
     assert wrong[5][1] <= wrong[0][1] + 0.01 and wrong[5][2] <= wrong[0][2] + 0.01
     assert d.extra["fine_nearer_fraction"] > 0 and d.extra["fine_farther_fraction"] == 0
 
 
-def test_fine_window_scatter_leaves_the_interior_alone():
-    """The fine window's own scatter (about half a slice) must not move interior pixels."""
+def test_simulated_occluder_interior_untouched_and_edges_not_crossed():
+    """The fine window's own scatter (about half a slice) must not move interior pixels, and
+    the regulariser must not carry the background's depth into the occluder."""
     from focusd.pipeline.align import align_stack
 
     # large enough for the default window (17 px) to use the fine one (5 px)
@@ -441,9 +444,14 @@ def test_fine_window_scatter_leaves_the_interior_alone():
     result = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
     assert result.extra["fine_window"] == 5
     textured, interior = _evaluation_masks(sim, optics, positions, result.window)
+    off = np.abs((result.depth_dpt - sim.depth_dpt) / spacing) > 1
     err = (result.depth_dpt - sim.depth_dpt) / spacing
-    # measured: interior RMSE 0.062 slices, 0.01 % off by > 1 (0.089 and 0.12 % when any
-    # confident fine peak more than a slice farther won); every textured pixel 2.6 % (2.9 %)
+    # measured: interior RMSE 0.062 slices, 0.02 % off by > 1 (0.089 and 0.12 % when any
+    # confident fine peak more than a slice farther won)
     assert np.sqrt(np.mean(err[interior] ** 2)) < 0.075
-    assert np.mean(np.abs(err[interior]) > 1) < 0.0005
-    assert np.mean(np.abs(err[textured]) > 1) < 0.0285
+    assert np.mean(off[interior]) < 0.0006
+    # measured: 2.6 % of textured pixels and 8.9 % of all pixels off by > 1 slice; 2.8 % and
+    # 10.7 % with a single fill pass steered by luminance alone (it fills the occluder's
+    # weakly textured rim and body from the background seen through the rim)
+    assert np.mean(off[textured]) < 0.027
+    assert np.mean(off) < 0.097

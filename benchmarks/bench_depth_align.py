@@ -5,6 +5,7 @@ Usage::
     python benchmarks/bench_depth_align.py                # 960x640x32, all scenes
     python benchmarks/bench_depth_align.py --width 480 --height 320 --slices 16 --quick
     python benchmarks/bench_depth_align.py --out bench-out  # also writes depth-map PNGs
+    python benchmarks/bench_depth_align.py --quick --skip-align --edges  # errors by edge distance
 
 Simulated stacks (``focusd.drivers.sim``, the paper's Canon 7D + 28 mm f/4.5 preset, lens
 positions evenly over 0..2.5 dpt) are rendered once and cached in ``--cache`` (default: the
@@ -18,6 +19,25 @@ Depth error is in slice spacings against the simulator's true depth, on **textur
   by physics: a defocused occluder's blur spreads over the background and lets the
   background's sharp texture show through its own rim.
 * ``all``: every textured pixel.
+
+Measured (default configuration ``sml auto fgs box``, 960x640x32, ``--quick --skip-align``;
+RMSE in slice spacings / % of textured pixels off by more than one slice; issue 3's target is
+0.25 / 2 %)::
+
+    scene        int              all
+    tilted       0.221 / 0.18 %   0.221 / 0.18 %
+    layers       0.184 / 0.09 %   1.357 / 2.64 %
+    occluder     0.106 / 0.01 %   2.457 / 1.97 %
+    textureless  0.140 / 0.08 %   1.452 / 8.04 %
+
+(Before issue 3's fine-window overrides and depth-steered second fill, same order: int
+0.43 / 3.3 %, 0.64 / 1.9 %, 0.26 / 1.9 %, 0.60 / 1.8 %; all 0.43 / 3.3 %, 1.52 / 4.5 %,
+2.51 / 4.6 %, 1.63 / 10.2 %.) What is left of ``all`` sits within 6 px of the depth edges
+(``--edges``): background pixels 0-3 px from an occluder come out near (45, 49 and 84 % of
+them on occluder, layers, textureless: the occluder's sharp edge is inside any window there,
+and its blur covers them at their own focus), and the occluder's own rim 0-6 px in comes
+out far (12-33 %: its box window and the background seen through the defocused rim). Those
+bands hold 1.9, 2.4 and 7.8 of the 2.0, 2.6 and 8.0 % off, and nearly all of the RMSE.
 
 Timing is wall-clock on this machine (2 cores; ``--repeat N`` keeps the best of N runs, as
 the machine is shared); MP-slices/s = width x height x Z / 1e6 / s;
@@ -112,6 +132,48 @@ def depth_errors(result, depth, spacing, interior, textured):
     return rows
 
 
+#: Rings (px from the nearest depth-jump pixel) of the ``--edges`` breakdown.
+RINGS = ((0, 3), (3, 6), (6, 10), (10, 20), (20, 10**6))
+
+
+def edge_breakdown(result, depth, spacing, textured) -> list[str]:
+    """Textured pixels off by > 1 slice, by side of the depth edge and distance from it.
+
+    "fg" pixels are nearer than the middle of the depth range within 15 px (the occluding
+    side), "bg" the others; the distance is to the nearest pixel of a > 2-slice jump."""
+    err = (result.depth_dpt - depth) / spacing
+    jump = cv2.morphologyEx(depth, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 2 * spacing
+    dist = cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 5)
+    k = np.ones((31, 31), np.uint8)
+    fg = depth > 0.5 * (cv2.dilate(depth, k) + cv2.erode(depth, k))
+    n = max(1, int(textured.sum()))
+    rows = []
+    for side, mask in (("fg", fg), ("bg", ~fg)):
+        cells = []
+        for lo, hi in RINGS:
+            m = textured & mask & (dist >= lo) & (dist < hi)
+            if m.any():
+                e = err[m]
+                cells.append(f"{lo}-{hi if hi < 10**6 else ''}px {100 * np.mean(np.abs(e) > 1):4.1f}%"
+                             f" ({100 * np.mean(np.abs(e) > 1) * m.sum() / n:.2f} of all;"
+                             f" near {100 * np.mean(e > 1):.0f} far {100 * np.mean(e < -1):.0f})")
+        if jump.any():
+            rows.append(f"{side}: " + " | ".join(cells))
+    return rows
+
+
+def save_error_png(path: Path, result, depth, spacing, textured):
+    """Signed error map: red too near, blue too far (full at 4 slices), green textured, white
+    depth jumps."""
+    from focusd.pipeline.io import write_image
+
+    e = np.clip((result.depth_dpt - depth) / spacing / 4, -1, 1)
+    rgb = np.stack([np.clip(e, 0, 1), 0.25 * textured, np.clip(-e, 0, 1)], axis=-1)
+    jump = cv2.morphologyEx(depth, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 2 * spacing
+    rgb[jump] = 1.0
+    write_image(path, (rgb * 255 + 0.5).astype(np.uint8), overwrite=True)
+
+
 def save_png(path: Path, depth, result, lo, hi):
     from focusd.pipeline.io import write_image
 
@@ -154,9 +216,15 @@ def bench_depth(stacks, args):
             print(f"{name:12s} {measure:10s} {shown:>4s} {reg:8s} {agg:6s} {dt:6.2f} "
                   f"{rate:7.1f} {CPU_SECONDS[-1]:6.2f} {peak:8.0f}  {errs[0]:8.3f}  "
                   f"{errs[1]:9.2f}  {errs[2]:8.3f}  {errs[3]:9.2f}")
-            if args.out and (measure, window, reg, agg) == ("sml", None, "fgs", "box"):
-                save_png(Path(args.out) / f"depth-{name}.png", depth, result,
-                         float(positions.min()), float(positions.max()))
+            if (measure, window, reg, agg) == ("sml", None, "fgs", "box"):
+                if args.out:
+                    save_png(Path(args.out) / f"depth-{name}.png", depth, result,
+                             float(positions.min()), float(positions.max()))
+                    save_error_png(Path(args.out) / f"error-{name}.png", result, depth,
+                                   spacing, textured)
+                if args.edges:
+                    for row in edge_breakdown(result, depth, spacing, textured):
+                        print(f"#   {name} off by > 1 slice near depth edges, {row}")
         # The same on frames warped to the reference first (what interpolation does to it).
         interior, textured = evaluation_masks(depth, aif, spacing, blur, default_window(h, w))
         for interp in ("linear", "cubic"):
@@ -210,6 +278,9 @@ def main() -> None:
     parser.add_argument("--out", help="folder for depth-map PNGs (truth|raw|regularised over "
                                       "confidence|guide|error)")
     parser.add_argument("--quick", action="store_true", help="fewer configurations")
+    parser.add_argument("--edges", action="store_true",
+                        help="default configuration: textured pixels off by > 1 slice by side "
+                             "of the depth edge and distance from it")
     parser.add_argument("--skip-align", action="store_true")
     parser.add_argument("--repeat", type=int, default=1, help="time the best of N runs")
     args = parser.parse_args()

@@ -17,7 +17,11 @@ sub-slice and robust:
    strength against the stack's noise floor.
 4. Edge-aware regularisation: low-confidence (textureless) pixels take their depth from
    confident neighbours with an edge-aware filter guided by the all-in-focus luminance,
-   normalised by the filtered confidence (``filter(depth * conf) / filter(conf)``).
+   normalised by the filtered confidence (``filter(depth * conf) / filter(conf)``); with the
+   fine window, a second pass steered by the first one's depth too, so that the fill does
+   not cross depth edges; then the fine window's depth wherever it is confident and differs
+   from the result by more than two slices towards a surface found nearby (the box window's
+   fattening of sharp near edges, and near rims seen through).
 
 The defaults (``measure="sml"``, a window growing with the image, ``regularize="auto"`` -> fast
 global smoother) were chosen by measurement against the simulator's true depth (SML, Laplacian
@@ -606,9 +610,13 @@ def depth_from_focus(
         background pixels beside it, whose depth then comes out too near by many slices
         (measured: half of the far side of the depth-edge band on the simulated layers
         scene). Where the fine measure's own peak is confident (``fine_confidence``) and more
-        than one slice FARTHER than the regularised depth, its depth is taken instead (the
-        fine window sees the pixel's own texture; farther-only, because noise in a small
-        window would otherwise also pull textureless pixels around). Needs lens positions
+        than two slices FARTHER than the regularised depth, towards a surface that exists
+        within ``2 window + 1`` px in the regularised map, its depth is taken instead (the
+        fine window sees the pixel's own texture); likewise NEARER, at the rim of a near
+        object whose box window sees the background through it, where the fine depth is
+        flat over the fine window's own fattening radius (see :func:`_fine_overrides`).
+        With the fine window, the fast global smoother also runs a second pass steered by
+        depth as well as luminance, so the fill stops at depth edges. Needs lens positions
         (which way is far) and a main ``window`` at least 3x wider (the fine window can
         itself thin a near object by half its width where it straddles the edge); only with
         ``aggregate="box"``.

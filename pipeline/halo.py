@@ -50,6 +50,7 @@ __all__ = [
     "halo_violations",
     "index_slope_limit",
     "lipschitz_envelope",
+    "lipschitz_upsample",
     "lipschitz_violations",
 ]
 
@@ -292,6 +293,121 @@ def lipschitz_envelope(
     else:
         out = _upper_envelope_levels(work, c, metric, max_levels)
     return out if sign > 0 else -out
+
+
+def _cell_coordinates(n_out: int, n_in: int) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's INTER_LINEAR sample positions: for each output index, the input cell (0 ..
+    n_in - 2) and the fraction (0..1) inside it, clamped at the borders."""
+    x = (np.arange(n_out, dtype=np.float64) + 0.5) * (n_in / n_out) - 0.5
+    np.clip(x, 0.0, n_in - 1.0, out=x)
+    cell = np.minimum(np.floor(x).astype(np.int64), max(n_in - 2, 0))
+    return cell, x - cell
+
+
+def lipschitz_upsample(values, shape: tuple[int, int], slope: float) -> tuple[np.ndarray, float]:
+    """Upsample a map so that the result changes by at most ``slope`` per output pixel
+    (Euclidean), given a map whose neighbours differ by at most ``slope`` per output pixel
+    under the octagonal metric (:func:`lipschitz_envelope` with ``metric="octagonal"`` and the
+    slope per input pixel scaled by the upsampling factor).
+
+    Bilinear interpolation does not keep a Lipschitz bound: in a cell whose value rises by
+    the full allowed step along both axes from one corner (a concave corner of a foreground,
+    where two cones meet), its gradient is sqrt(2) times the bound. Such cells are
+    interpolated instead on four triangles around the cell centre, with the centre value
+    chosen among the two diagonals' midpoints and the corners' mean for the smallest
+    steepest gradient. For octagonal-Lipschitz corner values the steepest triangle is at most
+    1/cos(22.5 deg) = 1.0824 times the octagonal step, exactly the margin the octagonal
+    metric keeps (checked over all corner configurations), so every cell ends within the
+    bound; all other cells are bilinear (OpenCV's INTER_LINEAR, the same on shared edges, so
+    the interpolant is continuous and its slope bound holds between any two pixels).
+
+    Parameters
+    ----------
+    values : (h, w) float array, the map (float32 is interpolated in float32).
+    shape : (H, W) output size, each at least the input's.
+    slope : float, the bound per output pixel.
+
+    Returns
+    -------
+    (H, W) float32 map and the worst ratio of a cell's steepest gradient to ``slope``
+    (<= 1 means the bound holds everywhere; the caller shrinks the envelope's slope by this
+    ratio and tries again when it does not, which only anisotropic scaling can cause).
+    """
+    low = _map2d("values", values)
+    c = _positive("slope", slope)
+    (h, w), (big_h, big_w) = low.shape, (int(shape[0]), int(shape[1]))
+    if big_h < h or big_w < w:
+        raise StackError(f"shape {shape} is smaller than the map's {low.shape}")
+    small = np.ascontiguousarray(low, dtype=np.float32)
+    up = cv2.resize(small, (big_w, big_h), interpolation=cv2.INTER_LINEAR)
+    if h < 2 or w < 2:
+        return up, 0.0
+    fx, fy = big_w / w, big_h / h  # output pixels per input pixel
+    v = small.astype(np.float64)
+    a, b, cc, d = v[:-1, :-1], v[:-1, 1:], v[1:, :-1], v[1:, 1:]  # b: +x, cc: +y
+    gx0, gx1 = (b - a) / fx, (d - cc) / fx
+    gy0, gy1 = (cc - a) / fy, (d - b) / fy
+    # a bilinear patch's gradient is (a blend of gx0, gx1; a blend of gy0, gy1): steepest at
+    # a corner
+    steep = np.maximum(
+        np.maximum(np.hypot(gx0, gy0), np.hypot(gx0, gy1)),
+        np.maximum(np.hypot(gx1, gy0), np.hypot(gx1, gy1)),
+    )
+    risky = steep > c
+    if not risky.any():
+        return up, float(steep.max() / c)
+    ci, cj = np.nonzero(risky)
+    a, b, cc, d = a[ci, cj], b[ci, cj], cc[ci, cj], d[ci, cj]
+    best_m, best = None, None
+    for m in ((a + d) / 2, (b + cc) / 2, (a + b + cc + d) / 4):
+        t = _four_triangle_steepest(a, b, cc, d, m, fx, fy)
+        if best is None:
+            best_m, best = m, t
+        else:
+            better = t < best
+            best_m = np.where(better, m, best_m)
+            best = np.where(better, t, best)
+    worst = max(float(steep[~risky].max(initial=0.0)), float(best.max())) / c
+    centre = np.zeros(low.shape, np.float64)
+    centre[ci, cj] = best_m
+    # every output pixel that falls in a risky cell, re-evaluated on the triangles
+    row_cell, row_frac = _cell_coordinates(big_h, h)
+    col_cell, col_frac = _cell_coordinates(big_w, w)
+    rows = np.flatnonzero(risky.any(axis=1)[row_cell])
+    for y0 in range(0, rows.size, 256):
+        ys = rows[y0 : y0 + 256]
+        sub = risky[row_cell[ys]][:, col_cell]
+        yy, xx = np.nonzero(sub)
+        y, x = ys[yy], xx
+        i, j = row_cell[y], col_cell[x]
+        up[y, x] = _four_triangle_value(
+            v[i, j], v[i, j + 1], v[i + 1, j], v[i + 1, j + 1], centre[i, j],
+            col_frac[x], row_frac[y],
+        )
+    return up, worst
+
+
+def _four_triangle_steepest(a, b, c, d, m, fx, fy):
+    """Steepest gradient (per output pixel) of the four triangles (a, b, M), (b, d, M),
+    (d, c, M), (c, a, M) of a cell with corners a (0,0), b (1,0), c (0,1), d (1,1) and centre
+    value m at (1/2, 1/2)."""
+    t = np.hypot((b - a) / fx, (2 * (m - a) - (b - a)) / fy)  # bottom
+    t = np.maximum(t, np.hypot((d - b - 2 * (m - b)) / fx, (d - b) / fy))  # right
+    t = np.maximum(t, np.hypot((d - c) / fx, (d - c - 2 * (m - c)) / fy))  # top
+    return np.maximum(t, np.hypot((2 * (m - a) - (c - a)) / fx, (c - a) / fy))  # left
+
+
+def _four_triangle_value(a, b, c, d, m, u, v):
+    """The four-triangle interpolant at (u, v) in [0, 1]^2 (see _four_triangle_steepest)."""
+    below_main = v <= u  # under the diagonal a-d
+    below_anti = u + v <= 1  # under the diagonal b-c
+    bottom = a + u * (b - a) + v * (2 * (m - a) - (b - a))
+    right = b + (u - 1) * (d - b - 2 * (m - b)) + v * (d - b)
+    top = c + u * (d - c) + (v - 1) * (d - c - 2 * (m - c))
+    left = a + v * (c - a) + u * (2 * (m - a) - (c - a))
+    return np.where(
+        below_main, np.where(below_anti, bottom, right), np.where(below_anti, left, top)
+    )
 
 
 def halo_free_sensor_map(

@@ -325,15 +325,20 @@ def _resize_map(m: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 class _FullSize:
     """A map-resolution map (sensor distances in mm, or slice indices) at the frames'
     resolution: ``rows(y0, y1)`` gives float64 rows (what the gather asks for, a block at a
-    time) and ``full()`` the whole (H, W) float64 map, both from one bilinear upsampling -
-    of ``ln S`` (float32, relative to the map's minimum) for sensor distances, so the
-    upsampled map keeps the halo bound, which is a slope bound on ``ln S``. At the frames'
-    resolution both are the map itself."""
+    time) and ``full()`` the whole (H, W) float64 map, both from one upsampling of ``ln S``
+    (float32, relative to the map's minimum) for sensor distances - the halo bound is a
+    slope bound on ``ln S`` - or of the slice index. With ``slope`` (per frame pixel, in
+    those units) the upsampling keeps that bound (:func:`halo.lipschitz_upsample`;
+    ``worst_ratio`` > 1 says it could not), else it is bilinear. At the frames' resolution
+    both are the map itself."""
 
-    def __init__(self, m: np.ndarray, shape: tuple[int, int], *, log: bool):
-        self.m, self.shape, self.log = m, tuple(shape), log
+    def __init__(
+        self, m: np.ndarray, shape: tuple[int, int], *, log: bool, slope: float | None = None
+    ):
+        self.m, self.shape, self.log, self.slope = m, tuple(shape), log, slope
         self._up: np.ndarray | None = None
         self._base = 0.0
+        self.worst_ratio = 0.0
 
     def _upsampled(self) -> np.ndarray:
         if self._up is None:
@@ -342,8 +347,17 @@ class _FullSize:
                 small = (np.log(self.m) - self._base).astype(np.float32)
             else:
                 small = self.m.astype(np.float32)
-            self._up = _resize_map(small, self.shape)
+            if self.slope is None:
+                self._up = _resize_map(small, self.shape)
+            else:
+                self._up, self.worst_ratio = halo.lipschitz_upsample(small, self.shape, self.slope)
         return self._up
+
+    def prepare(self) -> float:
+        """Upsample now (if the map needs it); returns ``worst_ratio``."""
+        if self.m.shape != self.shape:
+            self._upsampled()
+        return self.worst_ratio
 
     def rows(self, y0: int, y1: int) -> np.ndarray:
         if self.m.shape == self.shape:
@@ -810,15 +824,32 @@ class PreparedStack:
         map_order = halo_order
         if flipped:
             map_order = "background" if halo_order == "foreground" else "foreground"
+        target = _FullSize(final, (h, w), log=self.physical)
         if do_halo and len(self.rank) > 1:
             final, slope = self._halo(prelim, map_order, halo_factor, metric, halo_min_confidence)
+            target = _FullSize(final, (h, w), log=self.physical, slope=slope)
+            for _ in range(3):
+                # the upsampled map must keep the bound; the map-resolution slope guarantees
+                # it for isotropic scaling, anisotropic scaling may need a smaller one
+                ratio = target.prepare() if slope is not None else 0.0
+                if ratio <= 1.0:
+                    break
+                final, _ = self._halo(
+                    prelim, map_order, halo_factor, metric, halo_min_confidence,
+                    shrink=0.999 / ratio,
+                )
+                target = _FullSize(final, (h, w), log=self.physical, slope=slope)
+            else:
+                raise StackError(
+                    f"halo correction could not keep its bound at full size (ratio {ratio:.4f}); "
+                    "report this stack, or use halo_correction=False"
+                )
         timings["halo"] = time.perf_counter() - t0
 
         self._report("composite", 0.85)
         t0 = time.perf_counter()
         positions = self.slice_sensor_mm if self.physical else self.rank
         object_rank = self._full_object_rank(positions)
-        target = _FullSize(final, (h, w), log=self.physical)
         t_warp = time.perf_counter()
         if self._pending is not None and self._pending.any():
             # warp only the slices this composite reads (the gather touches no other slice)
@@ -1038,13 +1069,13 @@ class PreparedStack:
         weakest = u0.min() if order == "foreground" else u0.max()
         return np.where(trusted, u0, weakest)
 
-    def _halo(self, prelim, order, factor, metric, min_confidence):
+    def _halo(self, prelim, order, factor, metric, min_confidence, shrink: float = 1.0):
         if self.physical:
             a = optics.aperture_radius_mm(self.focal_length_mm, self.f_number)
             slope = halo.halo_slope_limit(
                 aperture_radius_mm=a, pixel_pitch_mm=self.pixel_pitch_mm, factor=factor
             )
-            c = self._map_slope(slope)
+            c = self._map_slope(slope, metric) * shrink
             if metric in ("chessboard", "octagonal"):
                 return _log_envelope(prelim, c, order, metric, self._trusted(min_confidence)), slope
             u0 = np.log(prelim)
@@ -1061,26 +1092,24 @@ class PreparedStack:
         slope = halo.index_slope_limit(blur_per_step_px=max(b, 1e-3), factor=factor)
         if not self.nearest_is_high:
             order = "background" if order == "foreground" else "foreground"
-        c = self._map_slope(slope)
+        c = self._map_slope(slope, metric) * shrink
         return _envelope(self._gate(prelim, order, min_confidence), c, order, metric), slope
 
-    def _map_slope(self, slope: float) -> float:
+    def _map_slope(self, slope: float, metric: str) -> float:
         """The envelope's slope per map pixel for ``slope`` per frame pixel.
 
-        At the frames' resolution it is ``slope``. At a lower map resolution the final map
-        is upsampled bilinearly, and a bilinear patch's gradient is (a blend of its x
-        differences, a blend of its y differences): with every axis difference at most K per
-        map pixel it is at most ``K * sqrt(1/fx^2 + 1/fy^2)`` per frame pixel (fx, fy = frame
-        pixels per map pixel), whichever metric the envelope used. So K = slope /
-        sqrt(1/fx^2 + 1/fy^2) keeps the upsampled map within the bound everywhere (for a 4x
-        upsampling, 2.83 x slope: cones 1.41x wider along the axes than a full-resolution
-        envelope's, exact along diagonals at worst), less 1e-3 for float32 rounding of the
-        upsampled map."""
+        At the frames' resolution it is ``slope``. At a lower map resolution the final map is
+        upsampled by :func:`halo.lipschitz_upsample`, whose steepest gradient is at most
+        1.0824 times the map's largest axis step (per frame pixel): the octagonal envelope
+        keeps exactly that margin, so it runs at ``slope`` times the upsampling factor; the
+        chessboard and Euclidean ones allow full axis steps, so theirs is divided by 1.0824.
+        Less 1e-3 for float32 rounding of the upsampled map."""
         if not self.upsampled:
             return slope
         (h, w), (hm, wm) = self.shape[1:3], self.map_shape
-        fx, fy = w / wm, h / hm
-        return slope / math.sqrt(1.0 / fx**2 + 1.0 / fy**2) * (1.0 - 1e-3)
+        factor = min(w / wm, h / hm)
+        margin = 1.0 if metric == "octagonal" else 1.0 / halo.OCTAGONAL_EXCESS
+        return slope * factor * margin * (1.0 - 1e-3)
 
     def _achieved_px(self, effective):
         if self.physical:

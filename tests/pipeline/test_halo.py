@@ -210,3 +210,24 @@ def test_paper_linear_clamp_agrees_with_the_exact_log_form_to_first_order():
     # s (1 - c r) vs s exp(-c r): equal to first order in c r (here c r <= ln(S1/S2) ~ 0.015)
     np.testing.assert_allclose(lin, log, rtol=2e-4)
     assert np.any(lin != log)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    factor=st.sampled_from([2, 3, 4]),
+    order=st.sampled_from(["foreground", "background"]),
+)
+def test_octagonal_envelope_upsampled_keeps_the_bound(seed, factor, order):
+    # the map-resolution halo path: envelope at slope * factor per map pixel, then
+    # lipschitz_upsample to the frames' resolution; the checker must find no pair above slope
+    rng = np.random.default_rng(seed)
+    slope = 0.05
+    low = np.where(rng.random((12, 10)) < 0.3, rng.uniform(0, 1, (12, 10)), 0.0)
+    env = halo.lipschitz_envelope(
+        low, slope * factor * (1 - 1e-3), order=order, metric="octagonal", method="dilate"
+    )
+    up, ratio = halo.lipschitz_upsample(env, (12 * factor, 10 * factor), slope)
+    assert ratio <= 1.0
+    check = halo.lipschitz_violations(up, slope, rtol=1e-6)
+    assert check.ok, check

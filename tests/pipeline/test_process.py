@@ -230,8 +230,11 @@ def test_maps_at_depth_resolution_are_halo_free_at_the_frames_resolution(sim, pr
         assert check.ok, (kwargs, check)
         assert np.any(r.final_map != r.preliminary_map)
         if kwargs["mode"] == "allfocus":
-            # foreground-favoured: the map is only ever raised
-            assert np.all(r.final_map >= r.preliminary_map)
+            # foreground-favoured: the map is only raised, up to the difference of the two
+            # interpolations inside one map cell (the final map's cells at concave corners
+            # are split into triangles, the preliminary map's are bilinear)
+            c = halo.halo_slope_limit(aperture_radius_mm=a, pixel_pitch_mm=22.3 / W)
+            assert np.all(np.log(r.final_map) >= np.log(r.preliminary_map) - 2 * c * 2)
             full = prepared.composite(mode="allfocus", halo_correction=True)
             # measured 36.9 dB with half-resolution maps vs 36.2 dB at full resolution
             assert _psnr(r.image / 255, truth) > _psnr(full.image / 255, truth) - 1.0
@@ -243,17 +246,18 @@ def test_maps_at_depth_resolution_are_halo_free_at_the_frames_resolution(sim, pr
         np.testing.assert_array_equal(rebuilt, r.image)
 
 
-def test_upsampling_slope_keeps_a_bilinear_map_within_the_bound():
-    # The worst case of bilinear upsampling: a ridge max(Kx, Ky) with the full allowed change
-    # K along both axes of one map cell has a gradient of sqrt(2) K inside the cell.
+def test_lipschitz_upsampling_keeps_the_bound_where_bilinear_breaks_it():
+    # A concave corner: two cones meet with the full allowed step along both axes of a map
+    # cell, where a bilinear patch's gradient is sqrt(2) times the bound.
     slope, factor = 0.01, 4
-    p = object.__new__(process.PreparedStack)
-    p._stack = np.zeros((1, 16 * factor, 16 * factor, 1), np.uint8)
-    p.map_shape = (16, 16)
-    k = p._map_slope(slope)
     y, x = np.mgrid[0:16, 0:16].astype(np.float64)
-    for per_map_px, expect_ok in ((k, True), (slope * factor, False)):
-        low = np.maximum(per_map_px * (x - 8), per_map_px * (y - 8)).clip(0)
-        up = process._FullSize(low, (16 * factor, 16 * factor), log=False).full()
-        check = halo.lipschitz_violations(up, slope, max_radius_px=6)
-        assert check.ok is expect_ok, (per_map_px, check)
+    low = np.maximum(slope * factor * (x - 8), slope * factor * (y - 8)).clip(0)
+    shape = (16 * factor, 16 * factor)
+    bilinear = cv2.resize(low.astype(np.float32), shape[::-1], interpolation=cv2.INTER_LINEAR)
+    assert not halo.lipschitz_violations(bilinear, slope, max_radius_px=6).ok
+    up, ratio = halo.lipschitz_upsample(low, shape, slope)
+    assert ratio <= 1.0 + 1e-6
+    check = halo.lipschitz_violations(up, slope * (1 + 1e-5), max_radius_px=6)
+    assert check.ok, check
+    # away from the corner the result is the bilinear one
+    np.testing.assert_allclose(up[:24, :24], bilinear[:24, :24], atol=1e-7)

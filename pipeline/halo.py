@@ -323,7 +323,7 @@ def lipschitz_upsample(values, shape: tuple[int, int], slope: float) -> tuple[np
 
     Parameters
     ----------
-    values : (h, w) float array, the map (float32 is interpolated in float32).
+    values : (h, w) float array, the map (interpolated in float32).
     shape : (H, W) output size, each at least the input's.
     slope : float, the bound per output pixel.
 
@@ -333,58 +333,99 @@ def lipschitz_upsample(values, shape: tuple[int, int], slope: float) -> tuple[np
     (<= 1 means the bound holds everywhere; the caller shrinks the envelope's slope by this
     ratio and tries again when it does not, which only anisotropic scaling can cause).
     """
-    low = _map2d("values", values)
-    c = _positive("slope", slope)
-    (h, w), (big_h, big_w) = low.shape, (int(shape[0]), int(shape[1]))
-    if big_h < h or big_w < w:
-        raise StackError(f"shape {shape} is smaller than the map's {low.shape}")
-    small = np.ascontiguousarray(low, dtype=np.float32)
-    up = cv2.resize(small, (big_w, big_h), interpolation=cv2.INTER_LINEAR)
-    if h < 2 or w < 2:
-        return up, 0.0
-    fx, fy = big_w / w, big_h / h  # output pixels per input pixel
-    v = small.astype(np.float64)
-    a, b, cc, d = v[:-1, :-1], v[:-1, 1:], v[1:, :-1], v[1:, 1:]  # b: +x, cc: +y
-    gx0, gx1 = (b - a) / fx, (d - cc) / fx
-    gy0, gy1 = (cc - a) / fy, (d - b) / fy
-    # a bilinear patch's gradient is (a blend of gx0, gx1; a blend of gy0, gy1): steepest at
-    # a corner
-    steep = np.maximum(
-        np.maximum(np.hypot(gx0, gy0), np.hypot(gx0, gy1)),
-        np.maximum(np.hypot(gx1, gy0), np.hypot(gx1, gy1)),
-    )
-    risky = steep > c
-    if not risky.any():
-        return up, float(steep.max() / c)
-    ci, cj = np.nonzero(risky)
-    a, b, cc, d = a[ci, cj], b[ci, cj], cc[ci, cj], d[ci, cj]
-    best_m, best = None, None
-    for m in ((a + d) / 2, (b + cc) / 2, (a + b + cc + d) / 4):
-        t = _four_triangle_steepest(a, b, cc, d, m, fx, fy)
-        if best is None:
-            best_m, best = m, t
-        else:
-            better = t < best
-            best_m = np.where(better, m, best_m)
-            best = np.where(better, t, best)
-    worst = max(float(steep[~risky].max(initial=0.0)), float(best.max())) / c
-    centre = np.zeros(low.shape, np.float64)
-    centre[ci, cj] = best_m
-    # every output pixel that falls in a risky cell, re-evaluated on the triangles
-    row_cell, row_frac = _cell_coordinates(big_h, h)
-    col_cell, col_frac = _cell_coordinates(big_w, w)
-    rows = np.flatnonzero(risky.any(axis=1)[row_cell])
-    for y0 in range(0, rows.size, 256):
-        ys = rows[y0 : y0 + 256]
-        sub = risky[row_cell[ys]][:, col_cell]
-        yy, xx = np.nonzero(sub)
-        y, x = ys[yy], xx
-        i, j = row_cell[y], col_cell[x]
-        up[y, x] = _four_triangle_value(
-            v[i, j], v[i, j + 1], v[i + 1, j], v[i + 1, j + 1], centre[i, j],
-            col_frac[x], row_frac[y],
-        )
-    return up, worst
+    plan = LipschitzUpsampling(values, shape, slope)
+    return plan.apply(), plan.worst_ratio
+
+
+class LipschitzUpsampling:
+    """:func:`lipschitz_upsample` in two steps: the constructor finds the cells bilinear
+    interpolation would make too steep and their four-triangle values (work at the map's
+    resolution and on those cells' pixels only); :meth:`apply` is the bilinear upsampling
+    with those pixels replaced. ``worst_ratio``: see :func:`lipschitz_upsample`."""
+
+    def __init__(self, values, shape: tuple[int, int], slope: float):
+        low = _map2d("values", values)
+        c = _positive("slope", slope)
+        (h, w), (big_h, big_w) = low.shape, (int(shape[0]), int(shape[1]))
+        if big_h < h or big_w < w:
+            raise StackError(f"shape {shape} is smaller than the map's {low.shape}")
+        self.small = np.ascontiguousarray(low, dtype=np.float32)
+        self.shape = (big_h, big_w)
+        self.pixels: tuple[np.ndarray, np.ndarray] | None = None
+        self.fixed: np.ndarray | None = None
+        self.worst_ratio = 0.0
+        if h < 2 or w < 2:
+            return
+        fx, fy = big_w / w, big_h / h  # output pixels per input pixel
+        v = self.small
+        # a bilinear patch's gradient is (a blend of its two x steps, a blend of its two y
+        # steps): steepest at a corner, where it is (one x step, one y step). Steps in
+        # float32: the values are small (relative to their minimum), so their differences
+        # keep ~1e-6 of the bound's precision
+        dx = np.diff(v, axis=1)
+        dy = np.diff(v, axis=0)
+        np.square(dx, out=dx)
+        np.square(dy, out=dy)
+        steep2 = np.maximum(dx[:-1], dx[1:])
+        steep2 *= np.float32(1 / fx**2)
+        steep_y = np.maximum(dy[:, :-1], dy[:, 1:])
+        steep_y *= np.float32(1 / fy**2)
+        steep2 += steep_y
+        del dx, dy, steep_y
+        risky = steep2 > np.float32(c * c * (1 - 1e-6))
+        ci, cj = np.nonzero(risky)
+        if ci.size == 0:
+            self.worst_ratio = math.sqrt(float(steep2.max())) / c
+            return
+        f64 = np.float64
+        a, b = v[ci, cj].astype(f64), v[ci, cj + 1].astype(f64)  # b: +x
+        cc, d = v[ci + 1, cj].astype(f64), v[ci + 1, cj + 1].astype(f64)  # cc: +y
+        best_m, best = None, None
+        for m in ((a + d) / 2, (b + cc) / 2, (a + b + cc + d) / 4):
+            t = _four_triangle_steepest(a, b, cc, d, m, fx, fy)
+            if best is None:
+                best_m, best = m, t
+            else:
+                better = t < best
+                best_m = np.where(better, m, best_m)
+                best = np.where(better, t, best)
+        steep2[risky] = 0.0
+        # the bilinear cells' float32 steps are below c * (1 - 1e-6); the triangles in float64
+        self.worst_ratio = max(math.sqrt(float(steep2.max())), float(best.max())) / c
+        # the output pixels inside each risky cell (a small rectangle per cell)
+        row_cell, row_frac = _cell_coordinates(big_h, h)
+        col_cell, col_frac = _cell_coordinates(big_w, w)
+        r0 = np.searchsorted(row_cell, ci, side="left")
+        r1 = np.searchsorted(row_cell, ci, side="right")
+        c0 = np.searchsorted(col_cell, cj, side="left")
+        c1 = np.searchsorted(col_cell, cj, side="right")
+        ys_all, xs_all, vals = [], [], []
+        for ny in np.unique(r1 - r0):
+            for nx in np.unique(c1 - c0):
+                k = np.flatnonzero((r1 - r0 == ny) & (c1 - c0 == nx))
+                if k.size == 0 or ny == 0 or nx == 0:
+                    continue
+                ys = r0[k][:, None, None] + np.arange(ny)[None, :, None]
+                xs = c0[k][:, None, None] + np.arange(nx)[None, None, :]
+                ys, xs = np.broadcast_arrays(ys, xs)
+                val = _four_triangle_value(
+                    a[k][:, None, None], b[k][:, None, None], cc[k][:, None, None],
+                    d[k][:, None, None], best_m[k][:, None, None],
+                    col_frac[xs], row_frac[ys],
+                )
+                ys_all.append(ys.ravel())
+                xs_all.append(xs.ravel())
+                vals.append(val.ravel())
+        if ys_all:
+            self.pixels = (np.concatenate(ys_all), np.concatenate(xs_all))
+            self.fixed = np.concatenate(vals).astype(np.float32)
+
+    def apply(self) -> np.ndarray:
+        """The (H, W) float32 upsampled map."""
+        up = cv2.resize(self.small, self.shape[::-1], interpolation=cv2.INTER_LINEAR)
+        if self.pixels is not None:
+            up[self.pixels] = self.fixed
+        return up
 
 
 def _four_triangle_steepest(a, b, c, d, m, fx, fy):

@@ -337,27 +337,33 @@ class _FullSize:
     ):
         self.m, self.shape, self.log, self.slope = m, tuple(shape), log, slope
         self._up: np.ndarray | None = None
+        self._plan: halo.LipschitzUpsampling | None = None
         self._base = 0.0
         self.worst_ratio = 0.0
 
-    def _upsampled(self) -> np.ndarray:
-        if self._up is None:
-            if self.log:
-                self._base = math.log(float(self.m.min()))
-                small = (np.log(self.m) - self._base).astype(np.float32)
-            else:
-                small = self.m.astype(np.float32)
-            if self.slope is None:
-                self._up = _resize_map(small, self.shape)
-            else:
-                self._up, self.worst_ratio = halo.lipschitz_upsample(small, self.shape, self.slope)
-        return self._up
+    def _small(self) -> np.ndarray:
+        if self.log:
+            self._base = math.log(float(self.m.min()))
+            return (np.log(self.m) - self._base).astype(np.float32)
+        return self.m.astype(np.float32)
 
     def prepare(self) -> float:
-        """Upsample now (if the map needs it); returns ``worst_ratio``."""
-        if self.m.shape != self.shape:
-            self._upsampled()
+        """Plan a bound-keeping upsampling now (map-resolution work and the few cells
+        bilinear interpolation would make too steep); returns ``worst_ratio``. The
+        upsampling itself happens on the first ``rows``/``full`` call."""
+        if self.m.shape != self.shape and self.slope is not None and self._plan is None:
+            self._plan = halo.LipschitzUpsampling(self._small(), self.shape, self.slope)
+            self.worst_ratio = self._plan.worst_ratio
         return self.worst_ratio
+
+    def _upsampled(self) -> np.ndarray:
+        if self._up is None:
+            if self.slope is None:
+                self._up = _resize_map(self._small(), self.shape)
+            else:
+                self.prepare()
+                self._up = self._plan.apply()
+        return self._up
 
     def rows(self, y0: int, y1: int) -> np.ndarray:
         if self.m.shape == self.shape:

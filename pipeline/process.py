@@ -22,6 +22,17 @@ distances in mm and the halo bound is physical. Without them the pipeline works 
 fractional slice-index units (slices sorted by focus): the halo bound comes from the blur
 growth per slice measured on the stack (:func:`focusd.pipeline.halo.estimate_blur_per_step`);
 all-in-focus and the flip form (``k``) work, Eq. 2 with ``f_number_virtual`` needs the optics.
+
+Resolution. Depth runs at most at ``depth_max_mp`` megapixels (the preset's cap), and so do
+every map derived from it - ``C*``, the preliminary and the halo-free sensor maps - because they
+hold no more detail than the depth. The halo envelope is computed there with its slope scaled
+by the upsampling factor, and only the final map is upsampled to the frames' size, by
+:class:`focusd.pipeline.halo.LipschitzUpsampling` so that Eq. 4 still holds pixel by pixel, a
+block of rows at a time as the gather reads it. Measured (1920x1280x32, maps at 1/2; current
+depth): 0.1-0.2 dB below the full-resolution envelope of the upsampled map; at 4608x2592x32
+(maps at 1/4) halo correction 1.0 -> 0.07-0.09 s and the pipeline's peak memory 1.85x -> 1.42x
+the raw stack (``benchmarks/bench_composite.py --large``). Full-size depth, confidence and
+sensor maps are made only when read (``PreparedStack.depth``, ``CompositeResult`` maps).
 """
 
 from __future__ import annotations

@@ -17,7 +17,9 @@ re-composite a prepared stack, peak memory (tracemalloc peak of Python/numpy all
 the process's ru_maxrss). With ``--large``, 4608x2592x32 (12 MP, upscaled frames) runs in a
 fresh subprocess per alignment mode, as the CLI and daemon run it (``copy=False``: aligned in
 place), and reports wall and CPU seconds per stage, MP-slices/s with and without alignment,
-and the subprocess's peak RSS relative to the raw stack.
+and the subprocess's peak RSS relative to the raw stack. enfuse runs on the same stacks
+(960x640 and 12 MP) for the side-by-side speed: TIFF writes + enfuse wall seconds, MP-slices/s and
+its own peak RSS (skip it with ``--no-enfuse``).
 
 Run::
 
@@ -89,15 +91,26 @@ def argmax_laplacian(frames: np.ndarray, window: int = 9) -> np.ndarray:
 
 
 def enfuse(frames: np.ndarray) -> np.ndarray | None:
+    out = enfuse_timed(frames)
+    return None if out is None else out[0]
+
+
+def enfuse_timed(frames: np.ndarray):
+    """enfuse (contrast weight, hard mask) on ``frames`` (Z, H, W, 3) uint8 RGB: (image, seconds
+    to write the TIFFs, seconds enfuse ran, enfuse's peak RSS in MB or None), or None when enfuse
+    is not installed. The TIFF round trip is part of enfuse's cost: it reads files."""
     exe = shutil.which("enfuse")
     if exe is None:
         return None
+    timer = shutil.which("time") if Path("/usr/bin/time").exists() else None
     with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
         names = []
         for i, f in enumerate(frames):
             name = str(Path(tmp) / f"s{i:03d}.tif")
             cv2.imwrite(name, cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
             names.append(name)
+        t_write = time.perf_counter() - t0
         out = str(Path(tmp) / "out.tif")
         cmd = [
             exe,
@@ -109,10 +122,17 @@ def enfuse(frames: np.ndarray) -> np.ndarray | None:
             out,
             *names,
         ]
+        rss_file = Path(tmp) / "rss"
+        if timer:  # GNU time reports the child's own peak RSS (KB)
+            cmd = ["/usr/bin/time", "-f", "%M", "-o", str(rss_file), *cmd]
+        t0 = time.perf_counter()
         subprocess.run(cmd, check=True, capture_output=True)
+        t_run = time.perf_counter() - t0
+        rss_mb = float(rss_file.read_text().split()[-1]) / 1024 if timer else None
         img = cv2.imread(out, cv2.IMREAD_UNCHANGED)
         img = cv2.cvtColor(img[..., :3], cv2.COLOR_BGR2RGB)
-        return img.astype(np.uint8) if img.dtype == np.uint8 else (img / 257).astype(np.uint8)
+        img = img.astype(np.uint8) if img.dtype == np.uint8 else (img / 257).astype(np.uint8)
+        return img, t_write, t_run, rss_mb
 
 
 # ---- data ------------------------------------------------------------------------------------
@@ -397,6 +417,23 @@ def large_child(args) -> None:
         cv2.resize(f, LARGE, dst=big[i], interpolation=cv2.INTER_LINEAR)
     del small
     rss_ready = current_rss()  # interpreter, libraries and the stack, nothing else
+    if args.align == "enfuse":
+        done = enfuse_timed(big)
+        if done is None:
+            print(json.dumps({"enfuse": None}))
+            return
+        _, t_write, t_run, rss_mb = done
+        print(
+            json.dumps(
+                {
+                    "stack": f"{LARGE[0]}x{LARGE[1]}x{big.shape[0]}",
+                    "enfuse": {"write": t_write, "run": t_run, "rss_mb": rss_mb},
+                    "raw_bytes": big.nbytes,
+                    "load": os.getloadavg()[0],
+                }
+            )
+        )
+        return
     marks: list = []
 
     def progress(stage, fraction):
@@ -479,6 +516,22 @@ def print_large(rows: list) -> None:
         f"{'pipe/raw':>8} {'load':>5} model"
     )
     for r in rows:
+        if "enfuse" in r:
+            e = r["enfuse"]
+            if e is None:
+                print("enfuse: not installed (apt-get install enfuse); skipped")
+                continue
+            z, hh, ww = (int(v) for v in r["stack"].split("x")[::-1])
+            total = e["write"] + e["run"]
+            rss = "n/a" if e["rss_mb"] is None else f"{e['rss_mb']:.0f}"
+            ratio = "n/a" if e["rss_mb"] is None else f"{e['rss_mb'] * 2**20 / r['raw_bytes']:.2f}"
+            print(
+                f"{r['stack']:<16} enfuse (hard mask, same stack): TIFF writes {e['write']:.2f} s + "
+                f"enfuse {e['run']:.2f} s = {total:.2f} s wall, "
+                f"{z * hh * ww / 1e6 / total:.1f} MP-slices/s, enfuse peak RSS {rss} MB "
+                f"({ratio}x the raw stack), load {r['load']:.1f}"
+            )
+            continue
         w, c = r["wall"], r["cpu"]
         z, hh, ww = (int(v) for v in r["stack"].split("x")[::-1])
         mps = z * hh * ww / 1e6
@@ -630,9 +683,18 @@ def main() -> None:
             f"{100 * r['halo_share']:5.1f} {r['peak_mb']:7.0f} {r['maxrss_mb']:6.0f} "
             f"{r['load']:5.1f} {r['model']}"
         )
+    if not args.no_enfuse and (done := enfuse_timed(last.frames)) is not None:
+        _, t_write, t_run, rss_mb = done
+        z, hh, ww = last.frames.shape[:3]
+        print(
+            f"{w}x{h}x{args.slices:<8} enfuse (hard mask, same frames): TIFF writes {t_write:.2f} s"
+            f" + enfuse {t_run:.2f} s = {t_write + t_run:.2f} s wall, "
+            f"{z * hh * ww / 1e6 / (t_write + t_run):.1f} MP-slices/s, enfuse peak RSS "
+            f"{'n/a' if rss_mb is None else f'{rss_mb:.0f}'} MB"
+        )
     if args.large:
         lrows: list = []
-        for align in ("auto", "optics", "none"):
+        for align in ("auto", "optics", "none") + (() if args.no_enfuse else ("enfuse",)):
             large_speed(args, last_key, align, lrows)
         print_large(lrows)
 

@@ -261,3 +261,26 @@ def test_lipschitz_upsampling_keeps_the_bound_where_bilinear_breaks_it():
     assert check.ok, check
     # away from the corner the result is the bilinear one
     np.testing.assert_allclose(up[:24, :24], bilinear[:24, :24], atol=1e-7)
+
+
+def test_maps_at_depth_resolution_keep_the_bound_in_every_mode(sim):
+    _, _, ss = sim
+    fs = ss.to_focal_stack()
+    half = {"depth_scale": 0.5}
+    a = optics.aperture_radius_mm(28.0, F_NUMBER)
+    p = process.PreparedStack(fs, preset_overrides=half)
+    step = np.where(np.arange(W)[None, :] < W // 2, 0.0, 0.3) * np.ones((H, 1))
+    for kwargs in (
+        {"mode": "reduced", "focus_dpt": 1.0, "f_number_virtual": 0.7},
+        {"mode": "freeform", "defocus_mm": step},
+    ):
+        r = p.composite(halo_correction=True, **kwargs)
+        check = halo.halo_violations(r.final_map, aperture_radius_mm=a, pixel_pitch_mm=22.3 / W)
+        assert check.ok, (kwargs["mode"], check)
+        assert r.requested_defocus.shape == r.achieved_defocus.shape == (H, W)
+    # without optics: slice-index units, the bound measured from the stack
+    bare = process.PreparedStack(fs.frames, preset_overrides=half)
+    r = bare.composite(mode="allfocus", halo_correction=True)
+    assert bare.upsampled and r.units == "slice_index"
+    slope = r.settings["halo_slope_per_px"]
+    assert halo.lipschitz_violations(r.final_map, slope, rtol=1e-6).ok

@@ -22,6 +22,11 @@ sub-slice and robust:
    not cross depth edges; then the fine window's depth wherever it is confident and differs
    from the result by more than two slices towards a surface found nearby (the box window's
    fattening of sharp near edges, and near rims seen through).
+5. Colour-guided edge snapping (:func:`_edge_snap`): in the band around depth jumps each
+   pixel is put on the side of the edge (near or far) whose nearby pixels look like it in
+   the sharpest slice's colour (kept while streaming, like the luminance guide), where two
+   colour votes agree and that side is within a few pixels: background pixels beside a
+   sharp near edge, whose every focus window holds the edge, come out near otherwise.
 
 The defaults (``measure="sml"``, a window growing with the image, ``regularize="auto"`` -> fast
 global smoother) were chosen by measurement against the simulator's true depth (SML, Laplacian
@@ -281,33 +286,60 @@ class _PeakState:
 
 
 def _scan(measures, h: int, w: int) -> dict:
-    """Stream the focus measures (items ``(k, fm, gray[, fm_fine])``), keeping O(pixels)
-    state per measure (:class:`_PeakState`) and the luminance of the sharpest slice."""
+    """Stream the focus measures (items ``(k, fm, gray, fm_fine or None, colour or None)``),
+    keeping O(pixels) state per measure (:class:`_PeakState`), the luminance of the sharpest
+    slice and, when colour is given, its colour (a colour all-in-focus guide)."""
     main = _PeakState(h, w)
     fine = None
     guide = np.zeros((h, w), dtype=np.float32)
-    for item in measures:
-        k, fm, gray = item[:3]
+    colour_guide = None
+    for k, fm, gray, fm_fine, colour in measures:
         better = main.update(k, fm)
         cv2.copyTo(gray, better, guide)
-        if len(item) > 3:
+        if colour is not None:
+            if colour_guide is None:
+                colour_guide = np.zeros((h, w, 3), dtype=colour.dtype)
+            cv2.copyTo(colour, better, colour_guide)
+        if fm_fine is not None:
             if fine is None:
                 fine = _PeakState(h, w)
-            fine.update(k, item[3])
-    out = {**main.result(), "guide": guide}
+            fine.update(k, fm_fine)
+    out = {**main.result(), "guide": guide, "colour_guide": colour_guide}
     if fine is not None:
         out["fine"] = fine.result()
     return out
 
 
+def _colour_of(frame: np.ndarray):
+    """The first three channels of a frame (uint8, uint16 as uint8, float32 as is), or None
+    for grey frames."""
+    if frame.ndim != 3 or frame.shape[2] < 3:
+        return None
+    rgb = np.ascontiguousarray(frame[..., :3])
+    if rgb.dtype == np.uint16:
+        return cv2.convertScaleAbs(rgb, alpha=1.0 / 257.0)
+    return rgb
+
+
+def _joint8(image: np.ndarray, integer_stack: bool) -> np.ndarray:
+    """A guide image as uint8: [0, 1] luminance or uint8 colour of integer stacks on the
+    fixed scale, float stacks (any range, e.g. linear HDR) relative to their maximum."""
+    if image.dtype == np.uint8:
+        return image
+    top = 1.0 if integer_stack else max(float(image.max()), 1e-12)
+    return cv2.convertScaleAbs(image, alpha=255.0 / top)
+
+
 def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guided=None,
-                     size=None, fine_window=None):
-    """Yield (k, focus measure, luminance[, fine measure]) for slices in sorted order, in the
-    reference geometry; with ``z_smooth`` the measures are smoothed [1, 2, 1] / 4 along the
-    sweep (one slice of delay, three maps of state each) to steady the broad focus curves of
-    dense sweeps. With ``size`` (width, height) each slice is first area-downscaled to it (one
-    slice at a time: no downscaled copy of the stack). With ``fine_window`` the same pointwise
-    measure is also summed over that smaller window."""
+                     size=None, fine_window=None, colour=False):
+    """Yield (k, focus measure, luminance, fine measure or None, colour or None) for slices
+    in sorted order, in the reference geometry; with ``z_smooth`` the measures are smoothed
+    [1, 2, 1] / 4 along the sweep (one slice of delay, three maps of state each) to steady the
+    broad focus curves of dense sweeps. With ``size`` (width, height) each slice is first
+    area-downscaled to it (one slice at a time: no downscaled copy of the stack). With
+    ``fine_window`` the same pointwise measure is also summed over that smaller window. With
+    ``colour`` the slice's RGB (uint8, or float32 for float stacks; None for grey stacks)
+    comes along too."""
     border = cv2.BORDER_REFLECT_101
 
     def raw():
@@ -316,6 +348,7 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
             if size is not None:
                 frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
             gray = luminance(frame)
+            rgb = _colour_of(frame) if colour else None
             if fine_window and measure != "gvar":
                 # one pointwise measure, two box sums
                 pointwise = focus_measure(gray, measure=measure, window=1)
@@ -328,34 +361,43 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
             if transforms is not None:
                 fms = [_to_reference(fm, transforms[src]) for fm in fms]
                 gray = _to_reference(gray, transforms[src])
+                if rgb is not None:
+                    rgb = _to_reference(rgb, transforms[src])
             if guided is not None:
                 fms[0] = np.maximum(guided.filter(fms[0]), 0.0)
-            yield fms, gray
+            if len(fms) == 1:
+                fms.append(None)
+            yield fms, gray, rgb
 
     if not z_smooth:
-        for k, (fms, gray) in enumerate(raw()):
-            yield (k, fms[0], gray, *fms[1:])
+        for k, (fms, gray, rgb) in enumerate(raw()):
+            yield (k, fms[0], gray, fms[1], rgb)
         return
-    prev = cur = cur_gray = None
+    prev = cur = cur_gray = cur_rgb = None
     k = 0
-    for fms, gray in raw():
+
+    def smooth(left, c, nxt):
+        if c is None:
+            return None
+        # (left + 2 cur + next) / 4 in two OpenCV passes (multithreaded, one temporary)
+        sm = cv2.addWeighted(left, 0.25, nxt, 0.25, 0.0)
+        cv2.scaleAdd(c, 0.5, sm, dst=sm)
+        return sm
+
+    for fms, gray, rgb in raw():
         if cur is not None:
             lefts = prev if prev is not None else cur
-            smoothed = []
-            for left, c, nxt in zip(lefts, cur, fms, strict=True):
-                # (left + 2 cur + next) / 4 in two OpenCV passes (multithreaded, one temporary)
-                sm = cv2.addWeighted(left, 0.25, nxt, 0.25, 0.0)
-                cv2.scaleAdd(c, 0.5, sm, dst=sm)
-                smoothed.append(sm)
-            yield (k, smoothed[0], cur_gray, *smoothed[1:])
+            smoothed = [smooth(*t) for t in zip(lefts, cur, fms, strict=True)]
+            yield (k, smoothed[0], cur_gray, smoothed[1], cur_rgb)
             k += 1
-        prev, cur, cur_gray = cur, fms, gray
-    last = [cv2.addWeighted(p, 0.25, c, 0.75, 0.0) for p, c in zip(prev, cur, strict=True)]
-    yield (k, last[0], cur_gray, *last[1:])
+        prev, cur, cur_gray, cur_rgb = cur, fms, gray, rgb
+    last = [None if c is None else cv2.addWeighted(p, 0.25, c, 0.75, 0.0)
+            for p, c in zip(prev, cur, strict=True)]
+    yield (k, last[0], cur_gray, last[1], cur_rgb)
 
 
 def _to_reference(image: np.ndarray, transform: np.ndarray) -> np.ndarray:
-    h, w = image.shape
+    h, w = image.shape[:2]
     return cv2.warpAffine(image, transform, (w, h),
                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                           borderMode=cv2.BORDER_REPLICATE)
@@ -477,6 +519,100 @@ def _fine_overrides(depth, fine_raw, fine_confident, x_sorted, window: int, fine
     return farther, nearer, value
 
 
+#: Depth range (sorted slices, local max - min within the snapping radius) above which a
+#: pixel is in the edge band that :func:`_edge_snap` re-decides.
+_SNAP_JUMP_SLICES = 2.0
+#: Smallest focus-measure window (px) with which :func:`depth_from_focus` snaps edges.
+_SNAP_MIN_WINDOW = 13
+#: Guided-filter regularisation of :func:`_edge_snap`'s first side vote, in (colour / 255)^2.
+_SNAP_EPS = 1e-3
+#: Variance floor (colour in [0, 1], per channel) of the second vote's per-side Gaussians.
+_SNAP_VAR_FLOOR = (4.0 / 255.0) ** 2
+
+
+def _edge_snap(s, joint, radius: int, reach: int):
+    """Colour-guided edge snapping in the band around depth jumps: ``(new s, band mask)``.
+
+    ``s`` is the depth in sorted-slice units, ``joint`` the uint8 colour (or luminance) of
+    each pixel's sharpest slice. The band is where the depth's local max - min over
+    ``2 radius + 1`` px exceeds ``_SNAP_JUMP_SLICES``; there every pixel is on the near or
+    the far side of the local mid-depth. Two colour votes over ``radius`` decide which side
+    it looks like: a guided filter of the side indicator steered by ``joint`` (two-label
+    cost filtering), and the likelihood of its colour under each side's local Gaussian
+    (mean and variance per channel, box sums over the side's pixels, times the side's
+    share). A pixel moves only when both votes go to the other side and that side has a
+    pixel within ``reach`` px; it takes the mean depth of that side's pixels within
+    ``radius``. The others keep their depth. So background pixels beside a sharp near edge,
+    whose every focus window holds the edge and which come out near, go back to the
+    background they look like.
+
+    Measured (960x640x32, ``bench_depth_align --quick --skip-align``; textured pixels off by
+    > 1 slice, all mask, occluder / layers / textureless): 1.97 / 2.64 / 8.04 % without,
+    1.46 / 1.86 / 6.42 % with (radius 12, reach 3), +0.1 s. Alone, the guided-filter vote
+    did as well on the simulator (1.44 / 1.86 / 6.37 %) but moved up to 10 px of a near
+    object's rim to the far side where the far surface's colours are a subset of the near
+    one's (weak texture behind strong, same palette: 39 % of the near 12 px wrong); the
+    Gaussian vote alone moved interior pixels (layers interior RMSE 0.18 -> 0.28). Both
+    votes and the reach: 4 % there. OpenCV's weighted median of the depth guided by the same
+    colour (radius 8: 1.31 / 1.66 / 5.91 %) cost 0.23-0.32 s at 960x640 even on band tiles
+    only, over the ~30 % time budget; the luminance guide instead of colour kept about half
+    of the weighted median's gain."""
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    near, far = cv2.dilate(s, k), cv2.erode(s, k)
+    band = cv2.compare(cv2.subtract(near, far), _SNAP_JUMP_SLICES, cv2.CMP_GT) > 0
+    if not band.any():
+        return s, band
+    mid = cv2.addWeighted(near, 0.5, far, 0.5, 0.0)
+    side = (s > mid).astype(np.float32)  # 1 on the near side
+    box = (2 * radius + 1, 2 * radius + 1)
+    # vote 1 (all pixels): guided filter of the side indicator
+    vote = cv2.ximgproc.createGuidedFilter(joint, radius, _SNAP_EPS * 255.0 * 255.0)
+    near_gf = vote.filter(side) > 0.5
+    kr = np.ones((2 * reach + 1, 2 * reach + 1), np.uint8)
+    on_near = side > 0
+    to_near = band & near_gf & ~on_near & (cv2.dilate(s, kr) > mid)
+    to_far = band & ~near_gf & on_near & (cv2.erode(s, kr) <= mid)
+    cand = np.flatnonzero(to_near | to_far)
+    if cand.size == 0:
+        return s, band
+    # vote 2 (the candidates only): the colour's likelihood under each side's local
+    # per-channel Gaussian, colour in 0..255
+    c = joint.astype(np.float32)
+    if c.ndim == 2:
+        c = c[..., None]
+    nch = c.shape[2]
+    side3 = side[..., None] if nch > 1 else side
+    cs = c * side3 if nch > 1 else c[..., 0] * side
+    c2 = cv2.multiply(c, c)
+    cs2 = cv2.multiply(cs, c if nch > 1 else c[..., 0])
+
+    def at(x):
+        return cv2.boxFilter(x, -1, box).reshape(-1, nch)[cand]
+
+    sum_near, sq_near, sum_all, sq_all = (at(x) for x in (cs, cs2, c, c2))
+    frac = cv2.boxFilter(side, -1, box).reshape(-1)[cand]  # near side's share
+    col = c.reshape(-1, nch)[cand]
+    floor = np.float32(_SNAP_VAR_FLOOR * 255.0 * 255.0)
+    scores = []
+    for share, m1, m2 in ((frac, sum_near, sq_near),
+                          (1.0 - frac, sum_all - sum_near, sq_all - sq_near)):
+        n = np.maximum(share, np.float32(1e-6))[:, None]
+        mean = m1 / n
+        var = np.maximum(m2 / n - mean * mean, 0.0) + floor
+        scores.append(np.log(n[:, 0])
+                      - 0.5 * np.sum((col - mean) ** 2 / var + np.log(var), axis=1))
+    agree = (scores[0] > scores[1]) == to_near.reshape(-1)[cand]
+    cand, frac = cand[agree], frac[agree]
+    goes_near = to_near.reshape(-1)[cand]
+    near_depth = cv2.boxFilter(s * side, -1, box).reshape(-1)[cand]
+    all_depth = cv2.boxFilter(s, -1, box).reshape(-1)[cand]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        value = np.where(goes_near, near_depth / frac, (all_depth - near_depth) / (1.0 - frac))
+    out = s.copy()
+    out.reshape(-1)[cand] = value
+    return out, band
+
+
 #: Guide levels (of 255) per sorted slice of the depth channel in the fast global smoother's
 #: second pass (at most 255 / (Z - 1)); the colour scale is ``sigma_color * 255`` (5 levels
 #: by default), so a depth step of a slice or more stops the fill as a luminance edge would.
@@ -546,6 +682,7 @@ def depth_from_focus(
     scale: float = 1.0,
     fine_window: int | None = None,
     fine_confidence: float = 0.2,
+    edge_snap: int | None = None,
 ) -> DepthResult:
     """Depth of every pixel from the slice where it is sharpest.
 
@@ -622,6 +759,13 @@ def depth_from_focus(
         ``aggregate="box"``.
     fine_confidence : float
         Confidence the fine measure's peak needs to override the regularised depth.
+    edge_snap : int, optional
+        Radius in pixels of the colour-guided edge snapping, the last step (see
+        :func:`_edge_snap`): in the band around depth jumps each pixel goes to the side of
+        the edge (near or far) that the neighbours of its colour are on; the colour is the
+        sharpest slice's (kept while streaming, O(pixels); its luminance for grey stacks).
+        Default ``max(2, window // 2)`` (12 at 960 px); 0 turns it off. Needs Z >= 3 and a
+        ``window`` of at least 13 px (smaller images: the band would be much of the object).
 
     Returns
     -------
@@ -676,8 +820,15 @@ def depth_from_focus(
     # that is a net gain only against a main window at least three times wider
     use_fine = bool(fine_window and 3 * fine_window <= window and units == "dpt" and z >= 3
                     and aggregate == "box")
+    if edge_snap is None:
+        edge_snap = max(2, window // 2)
+    if not isinstance(edge_snap, int | np.integer) or edge_snap < 0:
+        raise StackError(f"edge_snap={edge_snap!r} must be 0 (off) or a positive integer (px)")
+    # on small images (window below 13 px, under ~480 px) the band is much of the object
+    use_snap = bool(edge_snap and z >= 3 and window >= _SNAP_MIN_WINDOW)
     scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
-                                  size=size, fine_window=fine_window if use_fine else None),
+                                  size=size, fine_window=fine_window if use_fine else None,
+                                  colour=use_snap),
                  h, w)
     if aggregate == "guided" and z > 1:
         # Second pass: aggregate the pointwise measure with a guided filter steered by the
@@ -687,7 +838,7 @@ def depth_from_focus(
         radius = max(1, window // 2)
         gf = cv2.ximgproc.createGuidedFilter(scan["guide"], radius, float(guide_eps))
         scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
-                                      guided=gf, size=size), h, w)
+                                      guided=gf, size=size, colour=use_snap), h, w)
     best = scan["best"]
     best_idx = scan["best_idx"].astype(np.intp)
     guide = scan["guide"]
@@ -736,6 +887,16 @@ def depth_from_focus(
             extra["fine_fraction"] = float(take.mean())
             extra["fine_farther_fraction"] = float(farther.mean())
             extra["fine_nearer_fraction"] = float(nearer.mean())
+        if use_snap:
+            integer_stack = frames.dtype != np.float32
+            joint = scan["colour_guide"]
+            joint = _joint8(guide if joint is None else joint, integer_stack)
+            ramp = np.arange(z, dtype=np.float64)
+            s = np.interp(depth, x_sorted, ramp).astype(np.float32)
+            snapped, band = _edge_snap(s, joint, int(edge_snap), max(1, int(edge_snap) // 4))
+            depth = np.interp(snapped, ramp, x_sorted).astype(np.float32)
+            extra["edge_snap"] = int(edge_snap)
+            extra["edge_band_fraction"] = float(band.mean())
 
     # Indices: fractional in sorted order, then in the stack's own numbering.
     ramp = np.arange(z, dtype=np.float64)

@@ -386,7 +386,7 @@ def test_fine_window_undoes_the_fattening_of_a_sharp_near_edge():
     near_band = (np.arange(w) < w // 2) & (np.arange(w) >= w // 2 - 12)
     wrong = {}
     for fine in (0, 5):
-        d = depth_from_focus(stack, positions, window=25, fine_window=fine)
+        d = depth_from_focus(stack, positions, window=25, fine_window=fine, edge_snap=0)
         off = np.abs(d.depth_dpt - depth) / spacing > 1
         wrong[fine] = (off[:, far_band].mean(), off[:, near_band].mean(),
                        off[:, ~(far_band | near_band)].mean())
@@ -417,7 +417,7 @@ def test_fine_window_finds_the_rim_of_a_weakly_textured_near_object():
     far_band = (np.arange(w) >= w // 2) & (np.arange(w) < w // 2 + 12)
     wrong = {}
     for fine in (0, 5):
-        d = depth_from_focus(stack, positions, window=25, fine_window=fine)
+        d = depth_from_focus(stack, positions, window=25, fine_window=fine, edge_snap=0)
         off = np.abs(d.depth_dpt - depth) / spacing > 1
         wrong[fine] = (off[:, near_band].mean(), off[:, far_band].mean(),
                        off[:, ~(far_band | near_band)].mean())
@@ -431,27 +431,101 @@ def test_fine_window_finds_the_rim_of_a_weakly_textured_near_object():
     assert d.extra["fine_nearer_fraction"] > 0 and d.extra["fine_farther_fraction"] == 0
 
 
-def test_simulated_occluder_interior_untouched_and_edges_not_crossed():
-    """The fine window's own scatter (about half a slice) must not move interior pixels, and
-    the regulariser must not carry the background's depth into the occluder."""
+@pytest.fixture(scope="module")
+def occluder_640():
+    """The simulator's occluder at 640x400x16 (large enough for the default window, 17 px,
+    to use the fine one, 5 px) and its depth from focus in each slice's own geometry."""
     from focusd.pipeline.align import align_stack
 
-    # large enough for the default window (17 px) to use the fine one (5 px)
     sim, optics, positions = _simulated("occluder", 640, 400, 16)
-    spacing = positions[1] - positions[0]
     _, alignment = align_stack(sim.frames, positions, focal_length_mm=optics.focal_length_mm,
                                model="none")
-    result = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
+    return sim, optics, positions, alignment.transforms
+
+
+def test_simulated_occluder_interior_untouched_and_edges_not_crossed(occluder_640):
+    """The fine window's own scatter (about half a slice) must not move interior pixels, and
+    the regulariser must not carry the background's depth into the occluder."""
+    sim, optics, positions, transforms = occluder_640
+    spacing = positions[1] - positions[0]
+    result = depth_from_focus(sim.frames, positions, transforms=transforms)
     assert result.extra["fine_window"] == 5
     textured, interior = _evaluation_masks(sim, optics, positions, result.window)
     off = np.abs((result.depth_dpt - sim.depth_dpt) / spacing) > 1
     err = (result.depth_dpt - sim.depth_dpt) / spacing
-    # measured: interior RMSE 0.062 slices, 0.02 % off by > 1 (0.089 and 0.12 % when any
+    # measured: interior RMSE 0.061 slices, 0.02 % off by > 1 (0.089 and 0.12 % when any
     # confident fine peak more than a slice farther won)
     assert np.sqrt(np.mean(err[interior] ** 2)) < 0.075
     assert np.mean(off[interior]) < 0.0006
-    # measured: 2.6 % of textured pixels and 8.9 % of all pixels off by > 1 slice; 2.8 % and
-    # 10.7 % with a single fill pass steered by luminance alone (it fills the occluder's
-    # weakly textured rim and body from the background seen through the rim)
-    assert np.mean(off[textured]) < 0.027
-    assert np.mean(off) < 0.097
+    # measured: 2.1 % of textured pixels and 8.4 % of all pixels off by > 1 slice (2.6 and
+    # 8.9 % without edge snapping; 2.8 % and 10.7 % with a single fill pass steered by
+    # luminance alone, which fills the occluder's weakly textured rim and body from the
+    # background seen through the rim)
+    assert np.mean(off[textured]) < 0.023
+    assert np.mean(off) < 0.09
+
+
+def test_edge_snapping_puts_the_background_beside_an_occluder_back(occluder_640):
+    """The background 0-3 px from the occluder has the occluder's sharp edge in every focus
+    window and comes out near; the colour-guided edge snapping gives it the depth of the
+    background pixels that look like it."""
+    sim, optics, positions, transforms = occluder_640
+    spacing = positions[1] - positions[0]
+    depth = sim.depth_dpt
+    jump = cv2.morphologyEx(depth, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 2 * spacing
+    dist = cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 5)
+    k = np.ones((31, 31), np.uint8)
+    near_side = depth > 0.5 * (cv2.dilate(depth, k) + cv2.erode(depth, k))
+    textured, interior = _evaluation_masks(sim, optics, positions, 17)
+    beside = textured & ~near_side & (dist < 3)
+    off, interior_off = {}, {}
+    for snap in (0, None):
+        result = depth_from_focus(sim.frames, positions, transforms=transforms, edge_snap=snap)
+        wrong = np.abs((result.depth_dpt - depth) / spacing) > 1
+        off[snap], interior_off[snap] = wrong[beside].mean(), wrong[interior].mean()
+    # measured: 22 % of them off by > 1 slice (all too near) without, 9 % with
+    assert off[0] > 0.18
+    assert off[None] < 0.12
+    assert interior_off[None] <= interior_off[0] + 1e-4
+    assert result.extra["edge_snap"] == 8 and 0 < result.extra["edge_band_fraction"] < 0.3
+
+
+def test_edge_snapping_beside_a_sharp_near_edge_with_and_without_positions():
+    # the fattening case (near half strongly textured, far half weakly, same palette): the
+    # far pixels beside the edge come out near; the snapping moves them back by colour,
+    # with lens positions or without (slice units), on colour and on grey stacks
+    h, w = 96, 160
+    positions = np.linspace(0, 2.0, 9)
+    depth = (np.where(np.arange(w)[None, :] < w // 2, 2.0, 0.0) * np.ones((h, 1))).astype(
+        np.float32)
+    tex = texture(h, w, seed=3)
+    tex[:, w // 2:] = 0.5 + 0.3 * (tex[:, w // 2:] - 0.5)
+    colour = to_uint8(render(tex, depth, positions), 0.002)
+    grey = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in colour])
+    truth = np.interp(depth, positions, np.arange(9))
+    far_band = (np.arange(w) >= w // 2) & (np.arange(w) < w // 2 + 12)
+    near_band = (np.arange(w) < w // 2) & (np.arange(w) >= w // 2 - 12)
+    rest = ~(far_band | near_band)
+    for stack in (colour, grey):
+        for pos in (positions, None):
+            wrong = {}
+            for snap in (0, None):
+                d = depth_from_focus(stack, pos, window=25, edge_snap=snap)
+                off = np.abs(d.sorted_index - truth) > 1
+                wrong[snap] = (off[:, far_band].mean(), off[:, near_band].mean(),
+                               off[:, rest].mean())
+            assert d.extra["edge_snap"] == 12 and 0 < d.extra["edge_band_fraction"] < 0.3
+            assert d.units == ("dpt" if pos is not None else "slice_index")
+            if pos is not None:
+                # measured: far band 14 % wrong -> 0 %; the colours of the weak far texture
+                # are a subset of the near one's, so 4 % (colour) and 8 % (grey) of the near
+                # band go far: the price, and the reason for the two votes and the reach
+                assert wrong[0][0] > 0.1 and wrong[None][0] < 0.02
+                assert wrong[None][1] < (0.06 if stack is colour else 0.1)
+            else:
+                # no fine window without positions: far band 62 % -> 51 %, near band intact
+                assert wrong[None][0] < wrong[0][0] - 0.07
+                assert wrong[None][1] <= wrong[0][1] + 0.005
+            assert wrong[None][2] <= wrong[0][2] + 0.001
+    with pytest.raises(StackError, match="edge_snap"):
+        depth_from_focus(colour, positions, edge_snap=-1)

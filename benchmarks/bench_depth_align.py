@@ -25,19 +25,22 @@ RMSE in slice spacings / % of textured pixels off by more than one slice; issue 
 0.25 / 2 %)::
 
     scene        int              all
-    tilted       0.221 / 0.18 %   0.221 / 0.18 %
-    layers       0.184 / 0.09 %   1.357 / 2.64 %
-    occluder     0.106 / 0.01 %   2.457 / 1.97 %
-    textureless  0.140 / 0.08 %   1.452 / 8.04 %
+    tilted       0.220 / 0.17 %   0.220 / 0.17 %
+    layers       0.181 / 0.06 %   0.976 / 1.86 %
+    occluder     0.105 / 0.00 %   1.907 / 1.46 %
+    textureless  0.138 / 0.06 %   1.067 / 6.42 %
 
-(Before issue 3's fine-window overrides and depth-steered second fill, same order: int
-0.43 / 3.3 %, 0.64 / 1.9 %, 0.26 / 1.9 %, 0.60 / 1.8 %; all 0.43 / 3.3 %, 1.52 / 4.5 %,
-2.51 / 4.6 %, 1.63 / 10.2 %.) What is left of ``all`` sits within 6 px of the depth edges
-(``--edges``): background pixels 0-3 px from an occluder come out near (45, 49 and 84 % of
-them on occluder, layers, textureless: the occluder's sharp edge is inside any window there,
-and its blur covers them at their own focus), and the occluder's own rim 0-6 px in comes
-out far (12-33 %: its box window and the background seen through the defocused rim). Those
-bands hold 1.9, 2.4 and 7.8 of the 2.0, 2.6 and 8.0 % off, and nearly all of the RMSE.
+With the colour-guided edge snapping (``depth_from_focus(edge_snap=...)``; before it, same
+order: int 0.221 / 0.18 %, 0.184 / 0.09 %, 0.106 / 0.01 %, 0.140 / 0.08 %; all 0.221 /
+0.18 %, 1.357 / 2.64 %, 2.457 / 1.97 %, 1.452 / 8.04 %). Before issue 3's fine-window
+overrides and depth-steered second fill: int 0.43 / 3.3 %, 0.64 / 1.9 %, 0.26 / 1.9 %,
+0.60 / 1.8 %; all 0.43 / 3.3 %, 1.52 / 4.5 %, 2.51 / 4.6 %, 1.63 / 10.2 %. What is left of
+``all`` sits within 6 px of the depth edges (``--edges``): background pixels 0-3 px from an
+occluder still come out near in 22, 30 and 58 % of them on occluder, layers, textureless (45,
+49 and 84 % before the snapping: the occluder's sharp edge is inside any window there, and
+its blur covers them at their own focus), and the occluder's own rim 0-6 px in comes out far
+(11-32 %, unchanged: its box window and the sharpest slice's colour both see the background
+through the defocused rim, so colour cannot tell it from the background).
 
 Timing is wall-clock on this machine (2 cores; ``--repeat N`` keeps the best of N runs, as
 the machine is shared); MP-slices/s = width x height x Z / 1e6 / s;

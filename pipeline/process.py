@@ -70,18 +70,23 @@ PIPELINE_VERSION = "focusd-pipeline/1"
 #: it away, while the window (tens of pixels) limits the depth's resolution anyway; at
 #: 960x640 half resolution is within +-0.4 dB. Cost falls with the square of the scale.
 #: ``halo``: whether halo correction runs by default; ``halo_metric``: pixel metric of Eq. 4.
+#: ``edge_snap``: ``depth_from_focus``'s colour-guided edge snapping radius (None: its default,
+#: 0: off). Off for ``preview``, whose composites skip halo correction: snapping moves the
+#: background beside an occluder to its true (far) depth, and a far slice there shows the
+#: occluder's blurred rim - the halo that only the correction removes (measured without halo
+#: correction, 960x640x32: occluder 40.30 -> 39.36 dB, layers 39.98 -> 38.96 dB with snapping).
 PRESETS: dict[str, dict[str, Any]] = {
     "preview": {
         "depth_scale": 0.5, "depth_max_mp": 0.3, "halo": False, "halo_metric": "chessboard",
-        "align_size": 256,
+        "align_size": 256, "edge_snap": 0,
     },
     "balanced": {
         "depth_scale": 1.0, "depth_max_mp": 0.7, "halo": True, "halo_metric": "octagonal",
-        "align_size": 512,
+        "align_size": 512, "edge_snap": None,
     },
     "best": {
         "depth_scale": 1.0, "depth_max_mp": 1.0, "halo": True, "halo_metric": "euclidean",
-        "align_size": 1024,
+        "align_size": 1024, "edge_snap": None,
     },
 }
 MODES = ("allfocus", "reduced", "freeform")
@@ -723,6 +728,9 @@ class PreparedStack:
 
     def _depth(self, options: dict):
         from focusd.pipeline import depth as depthing
+
+        if self._preset.get("edge_snap") is not None:
+            options = {"edge_snap": self._preset["edge_snap"], **options}
 
         z, h, w = self._raw.shape[:3]
         scale = depth_scale_for(self._preset, h, w)

@@ -417,6 +417,8 @@ class UpsampledDepth:
         self._lock = threading.RLock()  # "index" may resolve "sorted_index" inside
 
     def __getattr__(self, name):
+        if name.startswith("__") or name in ("low", "shape", "_maps", "_lock"):
+            raise AttributeError(name)  # not set yet (copy, pickle): never recurse
         if name not in UpsampledDepth._MAPS:
             return getattr(self.low, name)
         with self._lock:

@@ -42,6 +42,21 @@ its blur covers them at their own focus), and the occluder's own rim 0-6 px in c
 (11-32 %, unchanged: its box window and the sharpest slice's colour both see the background
 through the defocused rim, so colour cannot tell it from the background).
 
+A second read of the band pixels was measured and not kept: each far-side band pixel's colour
+in the slice of the near side's depth, scored under each side's in-focus colour Gaussians,
+moving it near (to the mean of the local max and the near side's mean depth) when the near
+side wins by 3 nats. It fixes part of the rim (occluder rim 0-3 px off 31.8 -> 22.6 %, all
+1.907 / 1.46 -> 1.570 / 1.26; layers 25.2 -> 17.6 %, all 0.976 / 1.86 -> 0.850 / 1.61;
+textureless all 1.067 / 6.42 -> 1.050 / 6.24; interior unchanged, the background beside the
+edges within 0.3 points; depth +11 % time) but the composite prefers the rim far
+(``bench_composite``: focusd halo occluder 42.50 -> 42.40 dB, edge 36.88 -> 36.72, layers
+40.57 -> 40.55, reduced f/2.25 42.87 -> 42.74 and 43.08 -> 42.96; its "true depth halo" row
+is below focusd's too). At a 10-nat margin (the near side's mean depth; rim still 27-28 %
+off) the reduced f/2.25 occluder still lost 0.02-0.03 dB. Scoring the far-focus colour, or
+moving near-side band pixels far by the same test, separated worse (the background beside an
+occluder at far focus holds the occluder's blur) and cost layers' interior RMSE (0.18 ->
+0.24).
+
 Timing is wall-clock on this machine (2 cores; ``--repeat N`` keeps the best of N runs, as
 the machine is shared); MP-slices/s = width x height x Z / 1e6 / s;
 peak memory is the Python/numpy peak allocation during the call (tracemalloc; OpenCV's own

@@ -171,3 +171,29 @@ def test_allfocus_with_true_depth_beats_every_slice_and_halo_free_stops_bleeding
     assert bleed_prelim > 0.05
     # measured 0.16 -> 0.10 (what remains: the blurred background itself and edge aliasing)
     assert bleed_free < 0.7 * bleed_prelim, (bleed_free, bleed_prelim)
+
+
+@pytest.mark.parametrize("mode", ["interpolate", "nearest"])
+@pytest.mark.parametrize("out_dtype", ["float32", "input"])
+def test_blockwise_gather_equals_the_planned_one(mode, out_dtype):
+    # composite_target brackets a block of rows at a time (no image-sized plan); it must give
+    # the same image as bracket + composite_from_plan, and target_slices exactly the slices read
+    rng = np.random.default_rng(3)
+    z, h, w = 7, 1100, 1000  # more than one 1 MP block of rows
+    frames = rng.integers(0, 65535, (z, h, w, 3), dtype=np.uint16)
+    positions = rng.permutation(np.linspace(0.0, 3.0, z))
+    target = rng.uniform(-0.5, 1.2, (h, w))  # beyond the range at both ends; slices 5, 6 unused
+    obj = composite.object_rank(positions, rng.uniform(0.0, 3.0, (h, w)))
+    plan = composite.bracket(positions, target, object_rank_map=obj, mode=mode)
+    expected = composite.composite_from_plan(frames, plan, out_dtype=out_dtype)
+    got = composite.composite_target(
+        frames, positions, lambda y0, y1: target[y0:y1], object_rank_map=obj, mode=mode,
+        out_dtype=out_dtype,
+    )
+    np.testing.assert_array_equal(got, expected)
+    used = composite.target_slices(positions, target, (h, w), object_rank_map=obj, mode=mode)
+    read = np.zeros(z, bool)
+    read[np.unique(plan.lower)] = True
+    read[np.unique(plan.upper[plan.weight > 0])] = True
+    np.testing.assert_array_equal(used, read)
+    assert not used.all()

@@ -102,7 +102,7 @@ def enfuse_timed(frames: np.ndarray):
     exe = shutil.which("enfuse")
     if exe is None:
         return None
-    timer = shutil.which("time") if Path("/usr/bin/time").exists() else None
+    timer = Path("/usr/bin/time").exists()  # GNU time: the child's own peak RSS
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         names = []

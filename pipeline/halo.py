@@ -21,8 +21,11 @@ metric of its 3x3 dilations: a grayscale dilation by a cone. Later (farther) lev
 never bind, because every pixel a nearer level raised already satisfies their bounds by the
 triangle inequality. :func:`lipschitz_envelope` computes it directly, either by iterated 3x3
 max-plus dilation (exact for any values, chessboard metric) or with one distance transform
-per level present (chessboard, or true Euclidean). Background-favoured order is the mirror
-image: the largest c-Lipschitz map below.
+per level present (chessboard, or true Euclidean). The pipeline uses a third form, the same
+cone dilation on a uint16 lattice of the values, split into four 1-D cones and each of those
+into log2(width) three-tap dilations ("lattice": about 5x faster, within 1/277 of a step plus
+0.5 % of the span of the exact map, and checked to keep the bound). Background-favoured order
+is the mirror image: the largest c-Lipschitz map below.
 
 :func:`halo_violations` is an independent brute-force checker of Eq. 4 over pixel pairs with
 Euclidean distances, for tests and debugging.
@@ -223,6 +226,84 @@ def _upper_envelope_levels(u: np.ndarray, c: float, metric: str, max_levels: int
     return out
 
 
+#: Integer step costs of the "lattice" envelope: 256 quanta per axis step, 362 per diagonal
+#: step (octagonal; 256 for chessboard). Quanta are ``slope' / hypot(256, 362 - 256)``, the
+#: largest such chamfer distance per unit of Euclidean length, so the lattice bound implies
+#: the Euclidean one.
+LATTICE_AXIS_COST = 256
+LATTICE_DIAGONAL_COST = 362
+#: uint16 headroom: wider transitions (in quanta) fall back to the exact "scan".
+_LATTICE_MAX_LEVEL = 65000
+#: Rounding margin (in quanta) when the values are put on the lattice.
+_LATTICE_MARGIN = 0.05
+_lattice_kernels: dict[tuple[int, bool], np.ndarray] = {}
+
+
+def _taps_kernel(d: int, diagonal: bool) -> np.ndarray:
+    # a flat structuring element of four taps d pixels from the centre: on the axes, or on
+    # the diagonals
+    kernel = _lattice_kernels.get((d, diagonal))
+    if kernel is None:
+        kernel = np.zeros((2 * d + 1, 2 * d + 1), np.uint8)
+        if diagonal:
+            kernel[0, 0] = kernel[0, -1] = kernel[-1, 0] = kernel[-1, -1] = 1
+        else:
+            kernel[0, d] = kernel[-1, d] = kernel[d, 0] = kernel[d, -1] = 1
+        _lattice_kernels[(d, diagonal)] = kernel
+    return kernel
+
+
+def _lattice_norm(metric: str) -> tuple[int, int, float]:
+    a = LATTICE_AXIS_COST
+    b = LATTICE_DIAGONAL_COST if metric == "octagonal" else a
+    return a, b, math.hypot(a, b - a)
+
+
+def _upper_envelope_lattice(u: np.ndarray, c: float, metric: str) -> np.ndarray | None:
+    # The smallest Lipschitz map above u, on a uint16 lattice of the values, where OpenCV's
+    # morphology runs 5-10x faster than in float. A chamfer-optimal path (axis cost a,
+    # diagonal cost b) is steps along one diagonal plus steps along one axis, and a run of
+    # n steps splits into the binary digits of n: so the cone dilation is exactly the
+    # composition of max(u, taps - a d) over four axis taps at d = 1, 2, 4, ... and of
+    # max(u, taps - b d) over four diagonal taps likewise (every tap costs its chamfer
+    # length, so nothing is cheaper than the chamfer distance). 2 log2(R) passes instead of
+    # R rounds of 3x3 dilation.
+    # Pixels the lattice does not raise keep their exact value; mixing them with raised
+    # (lattice) values can exceed the lattice bound by one quantum plus the margin, so the
+    # lattice slope leaves that much room below ``c``. Returns None when the transitions
+    # are too wide for uint16.
+    a, b, norm = _lattice_norm(metric)
+    room = 1.25 * (1.0 + 2.0 * _LATTICE_MARGIN)
+    c_lattice = c / (1.0 + room / norm)
+    quantum = c_lattice / norm
+    base, high = float(u.min()), float(u.max())
+    if (high - base) / quantum > _LATTICE_MAX_LEVEL:
+        return None
+    # level = floor(u / quantum - base / quantum + margin + 1): at least u's own level plus
+    # the margin, less than one quantum (plus the margin) above it. float32 keeps the
+    # margin when the values are small against their spread, as the pipeline passes them.
+    small = max(abs(base), abs(high)) / quantum < 1e5
+    work = np.float32 if (u.dtype == np.float32 and small) else np.float64
+    t = np.multiply(u, work(1.0 / quantum), dtype=work)
+    t += work(_LATTICE_MARGIN + 1.0 - base / quantum)
+    level = t.astype(np.uint16)  # truncation: t >= 1 > 0
+    del t
+    top = int(level.max())
+    out_level = level.copy()
+    shifted = np.empty_like(level)
+    for diagonal, cost in ((False, a), (True, b)):
+        d = 1
+        while cost * d <= top:
+            cv2.dilate(out_level, _taps_kernel(d, diagonal), dst=shifted)
+            cv2.subtract(shifted, cost * d, dst=shifted)
+            cv2.max(out_level, shifted, dst=out_level)
+            d *= 2
+    raised = np.flatnonzero(out_level != level)
+    out = u.copy()
+    out.flat[raised] = out_level.flat[raised].astype(np.float64) * quantum + base
+    return out
+
+
 def lipschitz_envelope(
     values,
     slope: float,
@@ -250,14 +331,21 @@ def lipschitz_envelope(
         Octagonal: the (1, sqrt 2) chamfer metric with the slope divided by
         :data:`OCTAGONAL_EXCESS` (1.082), so it also satisfies the Euclidean bound, with
         transitions at most 8 % wider than Euclidean ones (round-looking cones).
-    method : "auto" | "scan" | "dilate" | "levels"
+    method : "auto" | "scan" | "dilate" | "levels" | "lattice"
         "scan": two raster passes of the 3x3 chamfer mask (chessboard, octagonal), exact for
         any values, O(pixels) whatever the transition width. "dilate": iterated 3x3 max-plus
         dilation (same metrics and result; O(pixels x transition width), simple, the
         reference for "scan"). "levels": one cv2.distanceTransform per distinct value
         (chessboard, euclidean; exact, for quantised maps). "auto": levels for euclidean,
         else "dilate" for transitions up to :data:`AUTO_DILATE_ROUNDS` pixels wide, "scan"
-        beyond.
+        beyond. "lattice" (chessboard, octagonal; the pipeline's choice, 5x faster than
+        "dilate" at 960x640): the same envelope on a uint16 grid of the values
+        (``slope / 277`` apart) with O(pixels x log(transition width)) cost. Not bit-exact:
+        raised pixels come out at most one grid step plus ``0.5 % x span`` from the exact
+        envelope, but the result still bounds ``values``, keeps every pixel it does not
+        raise exactly, and satisfies ``slope`` for every pixel pair (and the octagonal
+        metric's bound, as the upsampling needs). Falls back to "scan" for transitions
+        wider than ~230 pixels.
 
     Returns
     -------
@@ -267,7 +355,7 @@ def lipschitz_envelope(
     c = _positive("slope", slope)
     _check_choice("order", order, _ORDERS)
     _check_choice("metric", metric, _METRICS)
-    _check_choice("method", method, ("auto", "dilate", "scan", "levels"))
+    _check_choice("method", method, ("auto", "dilate", "scan", "levels", "lattice"))
     if method == "auto":
         if metric == "euclidean":
             method = "levels"
@@ -277,12 +365,17 @@ def lipschitz_envelope(
             # 4608x3072 with 51 rounds)
             span = float(u.max()) - float(u.min())
             method = "dilate" if span <= AUTO_DILATE_ROUNDS * c else "scan"
-    if method in ("dilate", "scan") and metric == "euclidean":
+    if method in ("dilate", "scan", "lattice") and metric == "euclidean":
         raise StackError(f"method={method!r} computes chessboard/octagonal metrics; use 'levels'")
     if method == "levels" and metric == "octagonal":
         raise StackError("the octagonal metric is computed by method='scan' or 'dilate'")
     sign = 1.0 if order == "foreground" else -1.0
     work = u if sign > 0 else -u
+    if method == "lattice":
+        out = _upper_envelope_lattice(work, c, metric)
+        if out is not None:
+            return out if sign > 0 else -out
+        method = "scan"
     if method in ("dilate", "scan"):
         if metric == "octagonal":
             c = c / OCTAGONAL_EXCESS

@@ -1196,14 +1196,15 @@ def _log_envelope(
     if trusted is not None:
         # untrusted pixels become the weakest possible source for this order
         v[~trusted] = v.min() if order == "foreground" else v.max()
-    e = halo.lipschitz_envelope(v, slope * (1 - 1e-5), order=order, metric=metric, method="auto")
+    e = halo.lipschitz_envelope(v, slope * (1 - 1e-5), order=order, metric=metric, method="lattice")
     # pixels the envelope moved; untrusted pixels always take the envelope's value
     moved = e != v
     if trusted is not None:
         moved |= ~trusted
     del v
+    moved = np.flatnonzero(moved)
     final = np.array(prelim, dtype=np.float64, copy=True)
-    final[moved] = np.exp(e[moved].astype(np.float64) + base)
+    final.flat[moved] = np.exp(e.flat[moved].astype(np.float64) + base)
     return final
 
 
@@ -1215,7 +1216,7 @@ def _envelope(u0: np.ndarray, slope: float, order: str, metric: str) -> np.ndarr
         base = float(u0.min())
         v = (u0 - base).astype(np.float32)
         e = halo.lipschitz_envelope(
-            v, slope * (1 - 1e-5), order=order, metric=metric, method="auto"
+            v, slope * (1 - 1e-5), order=order, metric=metric, method="lattice"
         )
         return np.where(e != v, e.astype(np.float64) + base, u0)
     # Euclidean: one distance transform per level, so quantise to a grid of a quarter of

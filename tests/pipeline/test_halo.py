@@ -224,10 +224,77 @@ def test_octagonal_envelope_upsampled_keeps_the_bound(seed, factor, order):
     rng = np.random.default_rng(seed)
     slope = 0.05
     low = np.where(rng.random((12, 10)) < 0.3, rng.uniform(0, 1, (12, 10)), 0.0)
-    env = halo.lipschitz_envelope(
-        low, slope * factor * (1 - 1e-3), order=order, metric="octagonal", method="dilate"
-    )
-    up, ratio = halo.lipschitz_upsample(env, (12 * factor, 10 * factor), slope)
-    assert ratio <= 1.0
-    check = halo.lipschitz_violations(up, slope, rtol=1e-6)
+    for method in ("dilate", "lattice"):
+        env = halo.lipschitz_envelope(
+            low, slope * factor * (1 - 1e-3), order=order, metric="octagonal", method=method
+        )
+        up, ratio = halo.lipschitz_upsample(env, (12 * factor, 10 * factor), slope)
+        assert ratio <= 1.0, method
+        check = halo.lipschitz_violations(up, slope, rtol=1e-6)
+        assert check.ok, (method, check)
+
+
+def _chamfer_violations(u: np.ndarray, c: float) -> int:
+    """Pixel pairs whose difference exceeds c times the (1, sqrt 2) chamfer distance."""
+    h, w = u.shape
+    radius = int(math.ceil(float(u.max() - u.min()) / c)) + 1
+    count = 0
+    for dy in range(0, min(radius, h - 1) + 1):
+        for dx in range(-min(radius, w - 1), min(radius, w - 1) + 1):
+            if dy == 0 and dx <= 0:
+                continue
+            d = max(dy, abs(dx)) + (math.sqrt(2) - 1) * min(dy, abs(dx))
+            a = u[dy:, max(dx, 0) : w + min(dx, 0)]
+            b = u[: h - dy, max(-dx, 0) : w - max(dx, 0)]
+            count += int(np.count_nonzero(np.abs(a - b) > c * d * (1 + 1e-9)))
+    return count
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    order=st.sampled_from(["foreground", "background"]),
+    metric=st.sampled_from(["chessboard", "octagonal"]),
+    dtype=st.sampled_from([np.float32, np.float64]),
+    noise=st.sampled_from([0.0, 0.3]),
+)
+def test_lattice_envelope_bounds_keeps_and_is_close_to_the_exact_one(
+    seed, order, metric, dtype, noise
+):
+    # blocky levels (real edges) plus optional sub-step noise: the lattice envelope must
+    # bound the map, leave every pixel it does not raise bit for bit, satisfy the slope for
+    # every pair (the independent checker) and, for the octagonal metric, the chamfer bound
+    # the upsampling relies on; and be within ~0.5 % of the span of the exact envelope
+    rng = np.random.default_rng(seed)
+    slope = 0.01
+    small = rng.uniform(0, 0.3, (5, 6))
+    u0 = cv2.resize(small, (29, 23), interpolation=cv2.INTER_NEAREST)
+    u0 = (u0 + noise * slope * rng.random(u0.shape)).astype(dtype)
+    lat = halo.lipschitz_envelope(u0, slope, order=order, metric=metric, method="lattice")
+    exact = halo.lipschitz_envelope(u0, slope, order=order, metric=metric, method="scan")
+    assert lat.dtype == u0.dtype
+    sign = 1 if order == "foreground" else -1
+    assert np.all(sign * (lat - u0) >= 0)
+    raised = lat != u0
+    assert raised.any()
+    check = halo.lipschitz_violations(lat, slope, rtol=1e-6)
     assert check.ok, check
+    if metric == "octagonal":
+        assert _chamfer_violations(lat.astype(np.float64), slope / halo.OCTAGONAL_EXCESS) == 0
+    span = float(u0.max() - u0.min())
+    # the lattice runs ~0.5 % below the slope (wider transitions, so further from u0) and
+    # rounds raised pixels up by at most ~1/277 of a pixel's step
+    assert np.all(sign * (lat.astype(np.float64) - exact) >= -1e-6 * slope)
+    assert np.all(sign * (lat.astype(np.float64) - exact) <= 0.006 * span + slope / 200)
+
+
+def test_lattice_envelope_falls_back_to_the_exact_scan_for_wide_transitions():
+    # a jump 300 pixel steps high does not fit uint16 at 277 levels per step
+    u0 = np.zeros((4, 400))
+    u0[:, :10] = 300 * 0.01
+    lat = halo.lipschitz_envelope(u0, 0.01, metric="octagonal", method="lattice")
+    np.testing.assert_array_equal(
+        lat, halo.lipschitz_envelope(u0, 0.01, metric="octagonal", method="scan")
+    )
+    with pytest.raises(StackError, match="method='lattice'"):
+        halo.lipschitz_envelope(u0, 0.01, metric="euclidean", method="lattice")

@@ -36,7 +36,10 @@ guided and joint-bilateral fills); see ``benchmarks/bench_depth_align.py``.
 
 from __future__ import annotations
 
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from itertools import islice
 
 import cv2
 import numpy as np
@@ -330,6 +333,10 @@ def _joint8(image: np.ndarray, integer_stack: bool) -> np.ndarray:
     return cv2.convertScaleAbs(image, alpha=255.0 / top)
 
 
+#: Slices whose focus measures are computed ahead of the one being scanned.
+_PREFETCH = 2
+
+
 def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guided=None,
                      size=None, fine_window=None, colour=False):
     """Yield (k, focus measure, luminance, fine measure or None, colour or None) for slices
@@ -342,32 +349,47 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
     comes along too."""
     border = cv2.BORDER_REFLECT_101
 
+    def one(src):
+        frame = frames[src]
+        if size is not None:
+            frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+        gray = luminance(frame)
+        rgb = _colour_of(frame) if colour else None
+        if fine_window and measure != "gvar":
+            # one pointwise measure, two box sums
+            pointwise = focus_measure(gray, measure=measure, window=1)
+            fms = [cv2.boxFilter(pointwise, cv2.CV_32F, (win, win), borderType=border)
+                   for win in (window, fine_window)]
+        else:
+            fms = [focus_measure(gray, measure=measure, window=3 if guided else window)]
+            if fine_window:
+                fms.append(focus_measure(gray, measure=measure, window=fine_window))
+        if transforms is not None:
+            fms = [_to_reference(fm, transforms[src]) for fm in fms]
+            gray = _to_reference(gray, transforms[src])
+            if rgb is not None:
+                rgb = _to_reference(rgb, transforms[src])
+        if guided is not None:
+            fms[0] = np.maximum(guided.filter(fms[0]), 0.0)
+        if len(fms) == 1:
+            fms.append(None)
+        return fms, gray, rgb
+
     def raw():
-        for src in order:
-            frame = frames[src]
-            if size is not None:
-                frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
-            gray = luminance(frame)
-            rgb = _colour_of(frame) if colour else None
-            if fine_window and measure != "gvar":
-                # one pointwise measure, two box sums
-                pointwise = focus_measure(gray, measure=measure, window=1)
-                fms = [cv2.boxFilter(pointwise, cv2.CV_32F, (win, win), borderType=border)
-                       for win in (window, fine_window)]
-            else:
-                fms = [focus_measure(gray, measure=measure, window=3 if guided else window)]
-                if fine_window:
-                    fms.append(focus_measure(gray, measure=measure, window=fine_window))
-            if transforms is not None:
-                fms = [_to_reference(fm, transforms[src]) for fm in fms]
-                gray = _to_reference(gray, transforms[src])
-                if rgb is not None:
-                    rgb = _to_reference(rgb, transforms[src])
-            if guided is not None:
-                fms[0] = np.maximum(guided.filter(fms[0]), 0.0)
-            if len(fms) == 1:
-                fms.append(None)
-            yield fms, gray, rgb
+        # The next slices' measures are computed in a worker thread while this one updates
+        # the running peak state: OpenCV and numpy release the GIL, so the two cores overlap
+        # (measured 960x640x32: depth 0.52 -> 0.40 s, median of 6; the same maps). At most
+        # _PREFETCH slices are in flight, so the extra state stays O(pixels); results come
+        # in the slices' order.
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="focus-measure") as pool:
+            sources = iter(order)
+            pending = deque(pool.submit(one, src) for src in islice(sources, _PREFETCH))
+            while pending:
+                result = pending.popleft().result()
+                following = next(sources, None)
+                if following is not None:
+                    pending.append(pool.submit(one, following))
+                yield result
 
     if not z_smooth:
         for k, (fms, gray, rgb) in enumerate(raw()):

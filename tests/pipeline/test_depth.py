@@ -529,3 +529,52 @@ def test_edge_snapping_beside_a_sharp_near_edge_with_and_without_positions():
             assert wrong[None][2] <= wrong[0][2] + 0.001
     with pytest.raises(StackError, match="edge_snap"):
         depth_from_focus(colour, positions, edge_snap=-1)
+
+
+class _SerialExecutor:
+    """Stands in for the prefetching thread pool: runs each task when submitted."""
+
+    def __init__(self, *args, **kwargs):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        future = Future()
+        future.set_result(fn(*args))
+        return future
+
+
+def test_prefetching_thread_gives_the_serial_result_and_passes_errors_on(scene, monkeypatch):
+    import focusd.pipeline.depth as depth_module
+
+    stack8 = to_uint8(scene["stack"], noise=0.01)
+    shuffled = np.random.default_rng(1).permutation(len(stack8))  # unsorted sweep order
+    threaded = depth_from_focus(stack8[shuffled], scene["positions"][shuffled])
+    with monkeypatch.context() as m:
+        m.setattr(depth_module, "ThreadPoolExecutor", _SerialExecutor)
+        serial = depth_from_focus(stack8[shuffled], scene["positions"][shuffled])
+    for name in ("depth_dpt", "confidence", "raw_depth", "peak_measure", "guide"):
+        np.testing.assert_array_equal(getattr(threaded, name), getattr(serial, name), name)
+
+    # an error in one slice's measure reaches the caller from the worker thread, and
+    # nothing hangs
+    calls = []
+
+    def failing_luminance(frame):
+        calls.append(1)
+        if len(calls) == 4:
+            raise StackError("slice 4 could not be read")
+        return luminance(frame)
+
+    with monkeypatch.context() as m:
+        m.setattr(depth_module, "luminance", failing_luminance)
+        with pytest.raises(StackError, match="slice 4"):
+            depth_from_focus(stack8, scene["positions"])
+    assert len(calls) >= 4

@@ -347,26 +347,40 @@ def speed(
 ):
     z, h, w = frames.shape[:3]
     mps = z * h * w / 1e6
+
+    def run():
+        prepared = process.PreparedStack(
+            frames,
+            positions,
+            focal_length_mm=opt.focal_length_mm,
+            f_number=opt.f_number,
+            pixel_pitch_mm=opt.pixel_pitch_mm,
+            align=align,
+        )
+        return prepared, prepared.composite(mode="allfocus")
+
+    # Times: the fastest of 3 untraced runs (a shared machine: the least disturbed one);
+    # tracemalloc slows numpy's many allocations by 10-20 %, so memory is a separate run.
+    total = cpu = float("inf")
+    for _ in range(3):
+        t0, c0 = time.perf_counter(), time.process_time()
+        prepared, r_run = run()
+        if time.perf_counter() - t0 < total:
+            total, cpu, r = time.perf_counter() - t0, time.process_time() - c0, r_run
+    del prepared
     tracemalloc.start()
-    t0, c0 = time.perf_counter(), time.process_time()
-    prepared = process.PreparedStack(
-        frames,
-        positions,
-        focal_length_mm=opt.focal_length_mm,
-        f_number=opt.f_number,
-        pixel_pitch_mm=opt.pixel_pitch_mm,
-        align=align,
-    )
-    r = prepared.composite(mode="allfocus")
-    total, cpu = time.perf_counter() - t0, time.process_time() - c0
+    prepared, _ = run()
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    wall, cpus = [], []
+    wall, cpus, halo_shares = [], [], []
     for _ in range(repeats):
         t1, c1 = time.perf_counter(), time.process_time()
-        prepared.composite(mode="reduced", focus_dpt=FOCUS_DPT, f_number_virtual=opt.f_number / 2)
+        rr = prepared.composite(
+            mode="reduced", focus_dpt=FOCUS_DPT, f_number_virtual=opt.f_number / 2
+        )
         wall.append(time.perf_counter() - t1)
         cpus.append(time.process_time() - c1)
+        halo_shares.append(rr.timings["halo"] / wall[-1])
     t = r.timings
     rows.append(
         {
@@ -382,6 +396,7 @@ def speed(
             "recomposite": float(np.median(wall)),
             "recomposite_cpu": float(np.median(cpus)),
             "halo_share": t["halo"] / (t["composite"] + t["defocus"] + t["halo"]),
+            "recomposite_halo_share": float(np.median(halo_shares)),
             "peak_mb": peak / 1e6,
             "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
             "load": os.getloadavg()[0],
@@ -538,11 +553,13 @@ def print_large(rows: list) -> None:
         proc_wall = w["total"] - w["align"]
         proc_cpu = c["total"] - c["align"]
         raw = r["raw_bytes"]
+        # no alignment ran (align="none"): no rate to report
+        align_rate = f"{mps / w['align']:.1f}" if w["align"] > 0.05 else "-"
         print(
             f"{r['stack']:<16} {w['align']:6.2f} {c['align']:6.2f} {w['depth']:6.2f} "
             f"{c['depth']:6.2f} {w['halo']:6.2f} {w['composite'] + w['defocus']:6.2f} "
             f"{c['after_depth']:8.2f} {w['total']:7.2f} {c['total']:7.2f} "
-            f"{mps / max(w['align'], 1e-9):8.1f} {mps / proc_wall:10.1f} "
+            f"{align_rate:>8} {mps / proc_wall:10.1f} "
             f"{mps / proc_cpu:9.1f} {raw / 2**20:6.0f} {r['rss_peak'] / 2**20:6.0f} "
             f"{r['rss_peak'] / raw:7.2f} {(raw + r['rss_peak'] - r['rss_ready']) / raw:8.2f} "
             f"{r['load']:5.1f} {r['model']}; {'; '.join(r['notes'])}"
@@ -668,11 +685,14 @@ def main() -> None:
         )
     print(
         "\nSpeed (wall s unless noted; MP-slices/s = width*height*slices/1e6 / total; recomp = a new"
-        " C* on a PreparedStack, wall and CPU s; load = 1-min load average of the machine)"
+        " C* on a PreparedStack, wall and CPU s; halo% = halo / (defocus + halo + gather) of the"
+        " all-in-focus run, r.halo% = halo / the whole recomposite; times are the fastest of 3"
+        " untraced runs, peakMB a separate traced run; load = 1-min load average)"
     )
     print(
         f"{'stack':<16} {'align':>6} {'depth':>6} {'halo':>6} {'comp':>6} {'total':>7} {'cpu':>7} "
-        f"{'MPs/s':>6} {'w/o al':>6} {'recomp':>6} {'r.cpu':>6} {'halo%':>5} {'peakMB':>7} "
+        f"{'MPs/s':>6} {'w/o al':>6} {'recomp':>6} {'r.cpu':>6} {'halo%':>5} {'r.halo%':>7} "
+        f"{'peakMB':>7} "
         f"{'rssMB':>6} {'load':>5} model"
     )
     for r in srows:
@@ -680,7 +700,8 @@ def main() -> None:
             f"{r['stack']:<16} {r['align']:6.2f} {r['depth']:6.2f} {r['halo']:6.3f} "
             f"{r['composite']:6.3f} {r['total']:7.2f} {r['cpu']:7.2f} {r['mps_per_s']:6.1f} "
             f"{r['mps_per_s_no_align']:6.1f} {r['recomposite']:6.3f} {r['recomposite_cpu']:6.3f} "
-            f"{100 * r['halo_share']:5.1f} {r['peak_mb']:7.0f} {r['maxrss_mb']:6.0f} "
+            f"{100 * r['halo_share']:5.1f} {100 * r['recomposite_halo_share']:7.1f} "
+            f"{r['peak_mb']:7.0f} {r['maxrss_mb']:6.0f} "
             f"{r['load']:5.1f} {r['model']}"
         )
     if not args.no_enfuse and (done := enfuse_timed(last.frames)) is not None:

@@ -30,6 +30,15 @@ RMSE in slice spacings / % of textured pixels off by more than one slice; issue 
     occluder     0.105 / 0.00 %   1.907 / 1.46 %
     textureless  0.138 / 0.06 %   1.067 / 6.42 %
 
+The ``all`` RMSE target is out of reach of any depth map that misplaces the depth edges by a
+single pixel: the true depth with every edge moved by one pixel (rows ``truth+1px``, the near
+side grown by 3x3; ``truth+1px4`` by the 4 neighbours) scores, same order, 0.016 / 0.00 %,
+0.904 / 0.75 %, 1.846 / 0.75 %, 0.970 / 1.77 % (``truth+1px4``: 0.016, 0.850, 1.627, 0.901 RMSE).
+A depth edge is a jump of many slices, so a one-pixel ring along each edge alone gives an RMSE
+of 1-2 slices. The estimate above is within 8 % of that ring on layers and occluder. The
+``int`` mask leaves out the band where focus cannot place an edge to the pixel; that is where
+the 0.25 target is meaningful.
+
 With the colour-guided edge snapping (``depth_from_focus(edge_snap=...)``; before it, same
 order: int 0.221 / 0.18 %, 0.184 / 0.09 %, 0.106 / 0.01 %, 0.140 / 0.08 %; all 0.221 /
 0.18 %, 1.357 / 2.64 %, 2.457 / 1.97 %, 1.452 / 8.04 %). Before issue 3's fine-window
@@ -141,6 +150,13 @@ def timed(fn, *args, **kwargs):
     return out, best, peak / 2**20
 
 
+class DepthStandIn:
+    """A depth map in the shape of a DepthResult, for :func:`depth_errors`."""
+
+    def __init__(self, depth_dpt):
+        self.depth_dpt = depth_dpt
+
+
 def depth_errors(result, depth, spacing, interior, textured):
     err = (result.depth_dpt - depth) / spacing
     rows = []
@@ -243,6 +259,17 @@ def bench_depth(stacks, args):
                 if args.edges:
                     for row in edge_breakdown(result, depth, spacing, textured):
                         print(f"#   {name} off by > 1 slice near depth edges, {row}")
+        # What the targets ask at depth edges: the true depth itself, with every depth edge
+        # moved by one pixel (the near side grown by a 3x3 or a 4-neighbour dilation).
+        interior, textured = evaluation_masks(depth, aif, spacing, blur, default_window(h, w))
+        for label, kernel in (("truth+1px", np.ones((3, 3), np.uint8)),
+                              ("truth+1px4", np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]],
+                                                      np.uint8))):
+            moved = DepthStandIn(cv2.dilate(depth.astype(np.float32), kernel))
+            errs = depth_errors(moved, depth, spacing, interior, textured)
+            print(f"{name:12s} {label:10s} {'-':>4s} {'-':8s} {'-':6s} {'-':>6s} {'-':>7s} "
+                  f"{'-':>6s} {'-':>8s}  {errs[0]:8.3f}  {errs[1]:9.2f}  {errs[2]:8.3f}  "
+                  f"{errs[3]:9.2f}")
         # The same on frames warped to the reference first (what interpolation does to it).
         interior, textured = evaluation_masks(depth, aif, spacing, blur, default_window(h, w))
         for interp in ("linear", "cubic"):

@@ -44,6 +44,7 @@ from focusd.pipeline.errors import StackError
 __all__ = [
     "BlurPerStep",
     "HaloViolations",
+    "envelope_raises",
     "estimate_blur_per_step",
     "halo_free_dpt",
     "halo_free_index",
@@ -259,7 +260,7 @@ def _lattice_norm(metric: str) -> tuple[int, int, float]:
     return a, b, math.hypot(a, b - a)
 
 
-def _upper_envelope_lattice(u: np.ndarray, c: float, metric: str) -> np.ndarray | None:
+def _upper_envelope_lattice(u: np.ndarray, c: float, metric: str):
     # The smallest Lipschitz map above u, on a uint16 lattice of the values, where OpenCV's
     # morphology runs 5-10x faster than in float. A chamfer-optimal path (axis cost a,
     # diagonal cost b) is steps along one diagonal plus steps along one axis, and a run of
@@ -270,8 +271,8 @@ def _upper_envelope_lattice(u: np.ndarray, c: float, metric: str) -> np.ndarray 
     # R rounds of 3x3 dilation.
     # Pixels the lattice does not raise keep their exact value; mixing them with raised
     # (lattice) values can exceed the lattice bound by one quantum plus the margin, so the
-    # lattice slope leaves that much room below ``c``. Returns None when the transitions
-    # are too wide for uint16.
+    # lattice slope leaves that much room below ``c``. Returns (flat indices of the raised
+    # pixels, their float64 values), or None when the transitions are too wide for uint16.
     a, b, norm = _lattice_norm(metric)
     room = 1.25 * (1.0 + 2.0 * _LATTICE_MARGIN)
     c_lattice = c / (1.0 + room / norm)
@@ -299,9 +300,46 @@ def _upper_envelope_lattice(u: np.ndarray, c: float, metric: str) -> np.ndarray 
             cv2.max(out_level, shifted, dst=out_level)
             d *= 2
     raised = np.flatnonzero(out_level != level)
-    out = u.copy()
-    out.flat[raised] = out_level.flat[raised].astype(np.float64) * quantum + base
-    return out
+    return raised, out_level.flat[raised].astype(np.float64) * quantum + base
+
+
+def _lattice_raises(u: np.ndarray, c: float, order: str, metric: str):
+    sign = 1.0 if order == "foreground" else -1.0
+    work = u if sign > 0 else -u
+    found = _upper_envelope_lattice(work, c, metric)
+    if found is None:  # transitions too wide for the lattice: the exact scan
+        exact = _upper_envelope_scan(work, c / OCTAGONAL_EXCESS if metric == "octagonal" else c,
+                                     metric)
+        raised = np.flatnonzero(exact != work)
+        found = raised, exact.flat[raised].astype(np.float64)
+    raised, values = found
+    return raised, values if sign > 0 else -values
+
+
+def envelope_raises(
+    values, slope: float, *, order: str = "foreground", metric: str = "octagonal"
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels :func:`lipschitz_envelope` with ``method="lattice"`` changes, and their new
+    values, without its full-size copy: for callers that convert the map anyway (the
+    pipeline's ``exp`` of ``ln S`` on the changed pixels only).
+
+    Parameters
+    ----------
+    values : (H, W) float array
+        Preliminary map; float64 keeps every digit of the values (``ln S`` itself).
+    slope, order : see :func:`lipschitz_envelope`
+    metric : "chessboard" | "octagonal"
+
+    Returns
+    -------
+    (K,) int64 flat indices into ``values`` and (K,) float64 new values: the envelope is
+    ``values`` with ``values.flat[indices] = new``.
+    """
+    u = _map2d("values", values)
+    c = _positive("slope", slope)
+    _check_choice("order", order, _ORDERS)
+    _check_choice("metric", metric, ("chessboard", "octagonal"))
+    return _lattice_raises(u, c, order, metric)
 
 
 def lipschitz_envelope(
@@ -369,13 +407,13 @@ def lipschitz_envelope(
         raise StackError(f"method={method!r} computes chessboard/octagonal metrics; use 'levels'")
     if method == "levels" and metric == "octagonal":
         raise StackError("the octagonal metric is computed by method='scan' or 'dilate'")
+    if method == "lattice":
+        raised, new = _lattice_raises(u, c, order, metric)
+        out = u.copy()
+        out.flat[raised] = new
+        return out
     sign = 1.0 if order == "foreground" else -1.0
     work = u if sign > 0 else -u
-    if method == "lattice":
-        out = _upper_envelope_lattice(work, c, metric)
-        if out is not None:
-            return out if sign > 0 else -out
-        method = "scan"
     if method in ("dilate", "scan"):
         if metric == "octagonal":
             c = c / OCTAGONAL_EXCESS

@@ -1180,45 +1180,31 @@ def _plausible(result, w: int, h: int) -> bool:
 def _log_envelope(
     prelim: np.ndarray, slope: float, order: str, metric: str, trusted: np.ndarray | None
 ) -> np.ndarray:
-    """Halo-free sensor map ``exp(envelope(log S0))`` for the chessboard and octagonal
-    metrics, with float32 working maps: ``log S0`` relative to its minimum (small magnitudes
-    keep the digits), the slope shaved by 1e-5 so float32 rounding cannot break the bound,
-    and only the pixels the envelope moved recomputed in float64 (the others keep S0 exactly).
-    Peak memory: two float32 maps, a mask and the float64 result."""
-    base = math.log(float(prelim.min()))
-    h, w = prelim.shape
-    v = np.empty((h, w), np.float32)
-    rows = max(1, (1 << 20) // max(w, 1))  # ~1 MP blocks: float64 temporaries stay small
-    for y in range(0, h, rows):
-        block = np.log(prelim[y : y + rows])
-        block -= base
-        v[y : y + rows] = block
-    if trusted is not None:
-        # untrusted pixels become the weakest possible source for this order
-        v[~trusted] = v.min() if order == "foreground" else v.max()
-    e = halo.lipschitz_envelope(v, slope * (1 - 1e-5), order=order, metric=metric, method="lattice")
-    # pixels the envelope moved; untrusted pixels always take the envelope's value
-    moved = e != v
-    if trusted is not None:
-        moved |= ~trusted
-    del v
-    moved = np.flatnonzero(moved)
+    """Halo-free sensor map ``exp(envelope(ln S0))`` for the chessboard and octagonal
+    metrics (:func:`halo.envelope_raises`, the lattice envelope): ``ln S0`` in float64, and
+    ``exp`` only on the pixels the envelope moved (the others keep S0 exactly). Untrusted
+    pixels (``trusted`` False) become the weakest source for this order and always take the
+    envelope's value. Peak memory: the float64 log map, three uint16 maps and the result."""
+    u = np.log(prelim)
     final = np.array(prelim, dtype=np.float64, copy=True)
-    final.flat[moved] = np.exp(e.flat[moved].astype(np.float64) + base)
+    if trusted is not None:
+        untrusted = ~trusted
+        weakest = u.min() if order == "foreground" else u.max()
+        u[untrusted] = weakest
+        final[untrusted] = math.exp(float(weakest))
+    raised, new = halo.envelope_raises(u, slope * (1 - 1e-5), order=order, metric=metric)
+    del u
+    final.flat[raised] = np.exp(new)
     return final
 
 
 def _envelope(u0: np.ndarray, slope: float, order: str, metric: str) -> np.ndarray:
     if metric in ("chessboard", "octagonal"):
-        # float32 relative to the minimum (small magnitudes keep the digits; 4x faster than
-        # float64), with the slope shaved by 1e-5 so float32 rounding cannot break the bound;
-        # untouched pixels keep their exact float64 value
-        base = float(u0.min())
-        v = (u0 - base).astype(np.float32)
-        e = halo.lipschitz_envelope(
-            v, slope * (1 - 1e-5), order=order, metric=metric, method="lattice"
-        )
-        return np.where(e != v, e.astype(np.float64) + base, u0)
+        # the lattice envelope (untouched pixels keep their exact value)
+        raised, new = halo.envelope_raises(u0, slope * (1 - 1e-5), order=order, metric=metric)
+        out = np.array(u0, dtype=np.float64, copy=True)
+        out.flat[raised] = new
+        return out
     # Euclidean: one distance transform per level, so quantise to a grid of a quarter of
     # one pixel's allowed change, rounding outward (up for foreground) so the result still
     # bounds the preliminary map.

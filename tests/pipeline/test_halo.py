@@ -286,6 +286,10 @@ def test_lattice_envelope_bounds_keeps_and_is_close_to_the_exact_one(
     # rounds raised pixels up by at most ~1/277 of a pixel's step
     assert np.all(sign * (lat.astype(np.float64) - exact) >= -1e-6 * slope)
     assert np.all(sign * (lat.astype(np.float64) - exact) <= 0.006 * span + slope / 200)
+    # the same pixels and values without the full-size copy
+    raised, new = halo.envelope_raises(u0, slope, order=order, metric=metric)
+    np.testing.assert_array_equal(raised, np.flatnonzero(raised_mask := lat != u0))
+    np.testing.assert_array_equal(new.astype(u0.dtype), lat[raised_mask])
 
 
 def test_lattice_envelope_falls_back_to_the_exact_scan_for_wide_transitions():
@@ -296,5 +300,10 @@ def test_lattice_envelope_falls_back_to_the_exact_scan_for_wide_transitions():
     np.testing.assert_array_equal(
         lat, halo.lipschitz_envelope(u0, 0.01, metric="octagonal", method="scan")
     )
+    raised, new = halo.envelope_raises(u0, 0.01, metric="octagonal")
+    np.testing.assert_array_equal(new, lat.flat[raised])
+    assert raised.size == np.count_nonzero(lat != u0)
+    with pytest.raises(StackError, match="metric"):
+        halo.envelope_raises(u0, 0.01, metric="euclidean")
     with pytest.raises(StackError, match="method='lattice'"):
         halo.lipschitz_envelope(u0, 0.01, metric="euclidean", method="lattice")

@@ -167,6 +167,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="take each pixel from one slice (no blending between slices)",
     )
     parser.add_argument(
+        "--sweep",
+        choices=("near-to-far", "far-to-near"),
+        help="for a stack without lens positions (a plain folder): the first frame is focused "
+        "nearest (near-to-far) or farthest (default: guessed from focus breathing)",
+    )
+    parser.add_argument(
         "--debug-dir", metavar="DIR", help="write every stage's intermediate as PNG here"
     )
     parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
@@ -360,6 +366,7 @@ def run(args: argparse.Namespace) -> int:
             prepared = PreparedStack(
                 stack, align=align, calibration=calibration, preset=args.preset, progress=progress,
                 copy=False,  # the loaded frames are not reused: align them in place
+                sweep=args.sweep,
             )
             if request["mode"] == "freeform":
                 request, edit = _freeform_request(args, prepared)

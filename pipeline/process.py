@@ -91,6 +91,12 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 MODES = ("allfocus", "reduced", "freeform")
 #: PreparedStack ``warp``: every slice up front, or only the slices composites select
+#: Directions of a sweep without lens positions (``PreparedStack(sweep=...)``).
+SWEEPS = ("near-to-far", "far-to-near")
+#: Without ``sweep``: the registered scales must spread this much (max / min - 1) and follow
+#: the slice order this steadily (|correlation|) to tell the sweep's direction.
+BREATHING_MIN = 0.002
+BREATHING_TREND = 0.8
 WARP_MODES = ("all", "selected")
 OPTICS_FLAGS = {
     "focal_length_mm": "--focal-length-mm",
@@ -461,6 +467,14 @@ class PreparedStack:
         frames become the aligned ones; peak memory ~1x the stack instead of 2x) - for
         callers that do not reuse the frames (the CLI, the daemon). Read-only or
         non-contiguous input is copied anyway.
+    sweep : "near-to-far" | "far-to-near", optional
+        For a stack without lens positions (a plain folder of images): which way the frames
+        run, i.e. whether the first frame is focused nearest ("near-to-far") or farthest.
+        Halo correction's foreground side and the depth map's direction follow it. Default:
+        guessed from focus breathing (the most magnified frame, registration's reference, is
+        taken as the nearest), which can be wrong (e.g. when the lens barely breathes). With
+        lens positions it is not needed (they say which way is near) and is ignored, with a
+        note.
     warp : "all" | "selected"
         "all" (default): every slice is warped into the reference geometry up front and
         depth is measured on the warped stack. "selected": the transforms are estimated,
@@ -491,8 +505,13 @@ class PreparedStack:
         memory_limit_bytes: int | None = None,
         preset_overrides: dict | None = None,
         copy: bool = True,
+        sweep: str | None = None,
         warp: str = "all",
     ):
+        if sweep not in (None, *SWEEPS):
+            raise StackError(
+                f"sweep must be one of {', '.join(SWEEPS)} (or None to guess); got {sweep!r}"
+            )
         if warp not in WARP_MODES:
             raise StackError(f"warp must be one of {', '.join(WARP_MODES)}; got {warp!r}")
         if preset not in PRESETS:
@@ -579,10 +598,18 @@ class PreparedStack:
         if positions is not None:
             self.order = np.argsort(positions, kind="stable")
             self.nearest_is_high = True
+            if sweep is not None:
+                self.notes.append(f"sweep={sweep!r} ignored: the lens positions say which way is near")
         else:
             self.order = np.arange(z)
-            # the reference (most magnified, registration's choice) is the nearest focus
-            self.nearest_is_high = not (z > 1 and self.reference_index == 0)
+            if sweep is not None:
+                self.nearest_is_high, how = sweep == "far-to-near", f"sweep={sweep!r}"
+            else:
+                self.nearest_is_high, how = self._guess_sweep()
+                how += "; set sweep if it is wrong"
+            nearest = z - 1 if self.nearest_is_high else 0
+            self.notes.append(f"no lens positions: slice {nearest} taken as the nearest ({how})")
+        self.sweep = sweep
         self.rank = np.empty(z, np.float64)
         self.rank[self.order] = np.arange(z, dtype=np.float64)
         self.physical = all(
@@ -599,8 +626,31 @@ class PreparedStack:
             self.slice_sensor_mm = np.asarray(optics.sensor_distance_mm(positions, f), np.float64)
             # S_hat at map resolution (Eq. 3's input); object_sensor_mm is the full-size view
             self.map_object_sensor_mm = _sensor_map_mm(self.map_depth.depth_dpt, f)
-        if not self.nearest_is_high:
-            self.notes.append("no lens positions: slice 0 taken as the nearest focus (alignment)")
+
+    def _guess_sweep(self) -> tuple[bool, str]:
+        """(nearest_is_high, why) for a stack without lens positions. Magnification grows as
+        the focus comes nearer (the lens moves away from the sensor), so a clear, steady trend
+        of the registered scales along the sweep tells its direction. Without one (no
+        alignment, light-field refocus, internal-focus lenses) near-to-far is assumed: the
+        order of in-camera focus bracketing, and of every documented stack in the shared
+        data (checked: 5 of 5; breathing alone got room-ricci-6 wrong, its scales peak mid
+        sweep with a 0.13 % spread)."""
+        scales = None if self.alignment is None else np.asarray(self.alignment.scales, float)
+        if scales is not None and scales.size >= 2 and np.all(np.isfinite(scales)):
+            spread = float(scales.max() / scales.min() - 1.0)
+            if scales.size == 2:
+                trend = float(np.sign(scales[1] - scales[0]))
+            elif spread > 0:
+                trend = float(np.corrcoef(np.arange(scales.size), scales)[0, 1])
+            else:
+                trend = 0.0
+            if spread >= BREATHING_MIN and abs(trend) >= BREATHING_TREND:
+                grows = trend > 0
+                return grows, (
+                    f"guessed from focus breathing: magnification {'grows' if grows else 'falls'}"
+                    f" {100 * spread:.1f} % along the sweep"
+                )
+        return False, "assumed near-to-far: no clear focus breathing to tell"
 
     @property
     def object_sensor_mm(self) -> np.ndarray:

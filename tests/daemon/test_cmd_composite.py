@@ -118,6 +118,13 @@ def test_plain_folder_needs_optics_for_reduced_and_names_the_flag(plain, tmp_pat
     _, meta = io.read_image(out)
     assert meta["settings"]["units"] == "slice_index"
     assert meta["settings"]["blur_per_step_px"] > 0
+    assert any("guessed from focus breathing" in n for n in meta["settings"]["notes"])
+    # the sweep's direction, when the user knows it, goes into the metadata's notes
+    swept = tmp_path / "swept.png"
+    assert main(["composite", str(plain), "-o", str(swept), "--sweep", "far-to-near"]) == 0
+    _, meta = io.read_image(swept)
+    assert any(f"slice {Z - 1} taken as the nearest (sweep='far-to-near')" in n
+               for n in meta["settings"]["notes"])
     # and with the optics flags it is physical
     positions = ",".join(f"{p:g}" for p in np.linspace(0, 2.5, Z))
     argv = [

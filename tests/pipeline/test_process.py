@@ -284,3 +284,35 @@ def test_maps_at_depth_resolution_keep_the_bound_in_every_mode(sim):
     assert bare.upsampled and r.units == "slice_index"
     slope = r.settings["halo_slope_per_px"]
     assert halo.lipschitz_violations(r.final_map, slope, rtol=1e-6).ok
+
+
+def test_sweep_direction_of_a_stack_without_lens_positions(sim):
+    # the simulated sweep runs 0 -> 2.5 dpt: far to near. Told so, halo correction keeps the
+    # near occluder sharp at its edges; told the opposite, it favours the background there
+    _, _, ss = sim
+    truth = io.linear_to_srgb(np.clip(ss.allinfocus, 0, 1))
+    right = process.PreparedStack(ss.frames, sweep="far-to-near")
+    wrong = process.PreparedStack(ss.frames, sweep="near-to-far")
+    assert right.nearest_is_high and not wrong.nearest_is_high
+    assert any("slice 9 taken as the nearest (sweep='far-to-near')" in n for n in right.notes)
+    assert any("slice 0 taken as the nearest (sweep='near-to-far')" in n for n in wrong.notes)
+    # unspecified: the registered magnification grows along this sweep (7.5 %), so the last
+    # slice is the nearest; without alignment there is no breathing to go by, and
+    # near-to-far is assumed
+    guessed = process.PreparedStack(ss.frames)
+    assert guessed.nearest_is_high
+    assert any("magnification grows" in n for n in guessed.notes), guessed.notes
+    unaligned = process.PreparedStack(ss.frames, align="none")
+    assert not unaligned.nearest_is_high
+    assert any("assumed near-to-far" in n for n in unaligned.notes)
+    r_right = right.composite(halo_correction=True)
+    r_wrong = wrong.composite(halo_correction=True)
+    assert r_right.settings["notes"] != r_wrong.settings["notes"]
+    p_right, p_wrong = _psnr(r_right.image / 255, truth), _psnr(r_wrong.image / 255, truth)
+    assert p_right > p_wrong + 0.3, (p_right, p_wrong)
+    # measured: 36.2 vs 35.3 dB
+    with_positions = process.PreparedStack(ss.to_focal_stack(), sweep="near-to-far")
+    assert with_positions.nearest_is_high
+    assert any("ignored" in n for n in with_positions.notes)
+    with pytest.raises(StackError, match="sweep must be one of near-to-far, far-to-near"):
+        process.PreparedStack(ss.frames, sweep="up")

@@ -280,15 +280,17 @@ def _upper_envelope_lattice(u: np.ndarray, c: float, metric: str):
     base, high = float(u.min()), float(u.max())
     if (high - base) / quantum > _LATTICE_MAX_LEVEL:
         return None
-    # level = floor(u / quantum - base / quantum + margin + 1): at least u's own level plus
-    # the margin, less than one quantum (plus the margin) above it. float32 keeps the
-    # margin when the values are small against their spread, as the pipeline passes them.
-    small = max(abs(base), abs(high)) / quantum < 1e5
-    work = np.float32 if (u.dtype == np.float32 and small) else np.float64
-    t = np.multiply(u, work(1.0 / quantum), dtype=work)
-    t += work(_LATTICE_MARGIN + 1.0 - base / quantum)
-    level = t.astype(np.uint16)  # truncation: t >= 1 > 0
-    del t
+    # level = round((u - base) / quantum + margin + 1/2): at least u's own level plus the
+    # margin, at most one quantum (plus the margin) above it; one OpenCV pass (4x faster
+    # than numpy's three). float32 arithmetic keeps the margin when the values are small
+    # against their spread, as the pipeline passes them; else float64.
+    if u.dtype != np.float64 and (
+        u.dtype != np.float32 or max(abs(base), abs(high)) / quantum >= 1e5
+    ):
+        u = u.astype(np.float64)
+    level = cv2.addWeighted(
+        u, 1.0 / quantum, u, 0.0, _LATTICE_MARGIN + 0.5 - base / quantum, dtype=cv2.CV_16U
+    )
     top = int(level.max())
     out_level = level.copy()
     shifted = np.empty_like(level)

@@ -37,7 +37,12 @@ side grown by 3x3; ``truth+1px4`` by the 4 neighbours) scores, same order, 0.016
 A depth edge is a jump of many slices, so a one-pixel ring along each edge alone gives an RMSE
 of 1-2 slices. The estimate above is within 8 % of that ring on layers and occluder. The
 ``int`` mask leaves out the band where focus cannot place an edge to the pixel; that is where
-the 0.25 target is meaningful.
+the 0.25 target is meaningful. It is wide (``window/2`` + the largest blur radius: it keeps 72,
+81 and 66 % of the textured pixels of layers, occluder, textureless); ``--edges`` also prints
+both figures for the textured pixels farther than 0, 2, 4, 6, 8 px from a depth jump. Beyond
+6 px (91, 92 and 83 % of them) every scene meets both targets: RMSE 0.245 / 0.160 / 0.176, off
+0.14 / 0.06 / 0.21 %; beyond 4 px, 0.256 / 0.217 / 0.238 and 0.27 / 0.12 / 0.43 %; beyond 0 px
+(all but the jump pixels themselves), 0.670 / 1.308 / 0.830 and 1.24 / 0.88 / 4.81 %.
 
 With the colour-guided edge snapping (``depth_from_focus(edge_snap=...)``; before it, same
 order: int 0.221 / 0.18 %, 0.184 / 0.09 %, 0.106 / 0.01 %, 0.140 / 0.08 %; all 0.221 /
@@ -168,6 +173,8 @@ def depth_errors(result, depth, spacing, interior, textured):
 
 #: Rings (px from the nearest depth-jump pixel) of the ``--edges`` breakdown.
 RINGS = ((0, 3), (3, 6), (6, 10), (10, 20), (20, 10**6))
+#: ``--edges``: RMSE and % off on textured pixels farther than these px from a depth jump.
+BEYOND_PX = (0, 2, 4, 6, 8)
 
 
 def edge_breakdown(result, depth, spacing, textured) -> list[str]:
@@ -193,6 +200,15 @@ def edge_breakdown(result, depth, spacing, textured) -> list[str]:
                              f" near {100 * np.mean(e > 1):.0f} far {100 * np.mean(e < -1):.0f})")
         if jump.any():
             rows.append(f"{side}: " + " | ".join(cells))
+    if jump.any():
+        # both targets on the textured pixels beyond a distance from any depth jump
+        cells = []
+        for beyond in BEYOND_PX:
+            m = textured & (dist > beyond)
+            e = err[m]
+            cells.append(f">{beyond}px ({100 * m.sum() / n:.0f} % of textured) RMSE "
+                         f"{np.sqrt(np.mean(e ** 2)):.3f} off {100 * np.mean(np.abs(e) > 1):.2f} %")
+        rows.append("beyond: " + " | ".join(cells))
     return rows
 
 

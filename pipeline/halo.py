@@ -22,10 +22,11 @@ never bind, because every pixel a nearer level raised already satisfies their bo
 triangle inequality. :func:`lipschitz_envelope` computes it directly, either by iterated 3x3
 max-plus dilation (exact for any values, chessboard metric) or with one distance transform
 per level present (chessboard, or true Euclidean). The pipeline uses a third form, the same
-cone dilation on a uint16 lattice of the values, split into four 1-D cones and each of those
-into log2(width) three-tap dilations ("lattice": about 5x faster, within 1/277 of a step plus
-0.5 % of the span of the exact map, and checked to keep the bound). Background-favoured order
-is the mirror image: the largest c-Lipschitz map below.
+cone dilation on a uint16 lattice of the values as 2 log2(width) four-tap dilations (axis
+taps, then diagonal taps, d = 1, 2, 4, ... pixels apart): "lattice", 6x faster than "dilate"
+at 960x640, within 1/277 of a step plus 0.5 % of the span of the exact map, and checked to
+keep the bound. Background-favoured order is the mirror image: the largest c-Lipschitz map
+below.
 
 :func:`halo_violations` is an independent brute-force checker of Eq. 4 over pixel pairs with
 Euclidean distances, for tests and debugging.

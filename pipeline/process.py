@@ -90,13 +90,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 MODES = ("allfocus", "reduced", "freeform")
-#: PreparedStack ``warp``: every slice up front, or only the slices composites select
 #: Directions of a sweep without lens positions (``PreparedStack(sweep=...)``).
 SWEEPS = ("near-to-far", "far-to-near")
 #: Without ``sweep``: the registered scales must spread this much (max / min - 1) and follow
 #: the slice order this steadily (|correlation|) to tell the sweep's direction.
 BREATHING_MIN = 0.002
 BREATHING_TREND = 0.8
+#: PreparedStack ``warp``: every slice up front, or only the slices composites select
 WARP_MODES = ("all", "selected")
 OPTICS_FLAGS = {
     "focal_length_mm": "--focal-length-mm",
@@ -471,10 +471,10 @@ class PreparedStack:
         For a stack without lens positions (a plain folder of images): which way the frames
         run, i.e. whether the first frame is focused nearest ("near-to-far") or farthest.
         Halo correction's foreground side and the depth map's direction follow it. Default:
-        guessed from focus breathing (the most magnified frame, registration's reference, is
-        taken as the nearest), which can be wrong (e.g. when the lens barely breathes). With
-        lens positions it is not needed (they say which way is near) and is ignored, with a
-        note.
+        read from focus breathing when the registered magnification changes clearly and
+        steadily along the sweep (it grows towards near focus), else near-to-far (see
+        ``_guess_sweep``); ``notes`` says which. With lens positions it is not needed (they
+        say which way is near) and is ignored, with a note.
     warp : "all" | "selected"
         "all" (default): every slice is warped into the reference geometry up front and
         depth is measured on the warped stack. "selected": the transforms are estimated,

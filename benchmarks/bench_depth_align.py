@@ -89,6 +89,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from focusd.pipeline import quality
 from focusd.pipeline.align import (
     MODELS,
     align_stack,
@@ -119,10 +120,7 @@ def simulated(name: str, width: int, height: int, slices: int, cache: Path, seed
 
 
 def evaluation_masks(depth, allinfocus, spacing, blur_px, window):
-    gray = cv2.cvtColor(np.clip(allinfocus, 0, 1).astype(np.float32), cv2.COLOR_RGB2GRAY)
-    gray = gray ** (1 / 2.2)
-    var = cv2.boxFilter(gray * gray, -1, (9, 9)) - cv2.boxFilter(gray, -1, (9, 9)) ** 2
-    textured = var > 2e-4
+    textured = quality.textured_mask(allinfocus)
     jump = cv2.morphologyEx(depth, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 2 * spacing
     band = 2 * int(np.ceil(window / 2 + blur_px)) + 1
     near = cv2.dilate(jump.astype(np.uint8), np.ones((band, band), np.uint8)) > 0

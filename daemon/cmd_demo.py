@@ -158,6 +158,8 @@ def run(args: argparse.Namespace) -> int:
         rows.append((title, quality.psnr(img, truth), quality.psnr(img, truth, band),
                      quality.psnr(img, truth, ~band), quality.bleeding(img, truth, near, band, radius)))
     derr = quality.depth_errors(depth, true_depth, spacing)
+    textured = quality.textured_mask(truth_linear)
+    derr_textured = quality.depth_errors(depth, true_depth, spacing, textured)
 
     print()
     print(f"focusd demo: scene {args.scene!r}, {len(stack)} slices {cam.width}x{cam.height}, "
@@ -168,8 +170,10 @@ def run(args: argparse.Namespace) -> int:
     for title, p_all, p_band, p_off, bleed in rows:
         print(f"  {title:<32}{p_all:>9.2f}{p_band:>11.2f}{p_off:>10.2f}{bleed:>10.3f}")
     print(f"  edge band: {int(band.sum())} px ({100 * band.mean():.1f}%), radius up to {radius} px")
-    print(f"  depth: RMSE {derr['rmse_slices']:.3f} slice spacings ({spacing:.3f} dpt), "
-          f"{100 * derr['off_by_more_than_one']:.2f}% of pixels off by > 1 slice")
+    print(f"  depth (slice spacing {spacing:.3f} dpt): textured pixels ({100 * textured.mean():.0f}%) "
+          f"RMSE {derr_textured['rmse_slices']:.3f} spacings, "
+          f"{100 * derr_textured['off_by_more_than_one']:.2f}% off by > 1 slice; all pixels "
+          f"RMSE {derr['rmse_slices']:.3f}, {100 * derr['off_by_more_than_one']:.2f}%")
     print(f"  reduced depth of field: focus {focus_dpt:.2f} dpt ({1 / focus_dpt:.2f} m), flip factor k=1")
 
     if args.figure is not None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["psnr", "ssim", "edge_band", "bleeding", "depth_errors", "to_unit"]
+__all__ = ["psnr", "ssim", "edge_band", "bleeding", "depth_errors", "textured_mask", "to_unit"]
 
 
 def to_unit(image: np.ndarray) -> np.ndarray:
@@ -94,6 +94,23 @@ def bleeding(
     if not use.any():
         return float("nan")
     return float(np.mean(np.sum((image - truth) * diff, axis=2)[use] / norm2[use]))
+
+
+#: Variance of the gamma-encoded luminance over 9x9 px above which a pixel is "textured".
+TEXTURE_VARIANCE = 2e-4
+
+
+def textured_mask(allinfocus_linear: np.ndarray, *, window: int = 9) -> np.ndarray:
+    """Pixels with texture to focus on: local variance (``window`` px box) of the
+    gamma-encoded luminance of the true all-in-focus image (linear RGB or grey, 0..1) above
+    :data:`TEXTURE_VARIANCE`. (row, col) bool. It counts a flat pixel within ``window / 2``
+    of an edge as textured (the edge is in its window)."""
+    img = np.clip(np.asarray(allinfocus_linear, np.float32), 0, 1)
+    gray = cv2.cvtColor(img[..., :3], cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+    gray = gray ** (1 / 2.2)
+    mean = cv2.boxFilter(gray, -1, (window, window))
+    var = cv2.boxFilter(gray * gray, -1, (window, window)) - mean**2
+    return var > TEXTURE_VARIANCE
 
 
 def depth_errors(

@@ -170,7 +170,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--sweep",
         choices=("near-to-far", "far-to-near"),
         help="for a stack without lens positions (a plain folder): the first frame is focused "
-        "nearest (near-to-far) or farthest (default: guessed from focus breathing)",
+        "nearest (near-to-far) or farthest (default: read from focus breathing when that is "
+        "clear, else near-to-far)",
     )
     parser.add_argument(
         "--debug-dir", metavar="DIR", help="write every stage's intermediate as PNG here"

@@ -13,6 +13,10 @@ never converted to float as a whole.
 
 from __future__ import annotations
 
+import os
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
 from focusd.pipeline.errors import StackError
@@ -195,14 +199,35 @@ def composite_target(
     flat = f.reshape(z * hw, -1)  # a view: (Z*H*W, C)
     keep_input = out_dtype == "input" and f.dtype != np.float32
     out = np.empty((hw, flat.shape[1]), f.dtype if keep_input else np.float32)
-    rows = _row_block(w)
-    for y0 in range(0, h, rows):
-        y1 = min(y0 + rows, h)
-        t = _finite_rows(rows_of(y0, y1), y1 - y0, w)
-        o = object_rank_map[y0:y1].ravel() if use_object else None
+
+    def bracket_and_gather(y0, t, o):
         lower, upper, weight = _bracket_block(ps, order32, t, o, mode)
         _gather(flat, hw, y0 * w, lower, upper, weight, out, keep_input, f.dtype)
+
+    # Blocks of rows go to GATHER_THREADS workers (numpy's gathers and arithmetic release the
+    # GIL; each block writes its own rows of ``out``); the target rows are read here, in
+    # order, so a callable target needs no locking. At most 2 blocks per worker are in
+    # flight: the temporaries stay O(block).
+    rows = max(1, _GATHER_BLOCK_PX // max(w, 1))
+    with ThreadPoolExecutor(max_workers=GATHER_THREADS) as pool:
+        pending: deque = deque()
+        for y0 in range(0, h, rows):
+            y1 = min(y0 + rows, h)
+            t = _finite_rows(rows_of(y0, y1), y1 - y0, w)
+            o = object_rank_map[y0:y1].ravel() if use_object else None
+            pending.append(pool.submit(bracket_and_gather, y0, t, o))
+            while len(pending) > 2 * GATHER_THREADS:
+                pending.popleft().result()
+        while pending:
+            pending.popleft().result()
     return out.reshape((h, w) if f.ndim == 3 else (h, w, flat.shape[1]))
+
+
+#: Worker threads of :func:`composite_target` (the Raspberry Pi 4 and 5 have four cores).
+GATHER_THREADS = max(1, min(4, os.cpu_count() or 1))
+#: Pixels per block of :func:`composite_target`: small enough that a 960x640 frame splits
+#: over the workers.
+_GATHER_BLOCK_PX = 1 << 17
 
 
 def target_slices(positions, target, shape, *, object_rank_map=None, mode="interpolate"):

@@ -179,7 +179,7 @@ def test_blockwise_gather_equals_the_planned_one(mode, out_dtype):
     # composite_target brackets a block of rows at a time (no image-sized plan); it must give
     # the same image as bracket + composite_from_plan, and target_slices exactly the slices read
     rng = np.random.default_rng(3)
-    z, h, w = 7, 1100, 1000  # more than one 1 MP block of rows
+    z, h, w = 7, 1100, 1000  # blocks of rows over several worker threads
     frames = rng.integers(0, 65535, (z, h, w, 3), dtype=np.uint16)
     positions = rng.permutation(np.linspace(0.0, 3.0, z))
     target = rng.uniform(-0.5, 1.2, (h, w))  # beyond the range at both ends; slices 5, 6 unused
@@ -197,3 +197,21 @@ def test_blockwise_gather_equals_the_planned_one(mode, out_dtype):
     read[np.unique(plan.upper[plan.weight > 0])] = True
     np.testing.assert_array_equal(used, read)
     assert not used.all()
+
+
+def test_blockwise_gather_passes_a_failing_target_on():
+    # the target's rows are read block by block while earlier blocks are gathered in worker
+    # threads: an error part-way through reaches the caller (and nothing hangs)
+    frames = np.zeros((3, 900, 400, 3), np.uint8)
+
+    def rows(y0, y1):
+        if y0 > 500:
+            raise StackError(f"the requested focus ran out at row {y0}")
+        return np.zeros((y1 - y0, 400))
+
+    with pytest.raises(StackError, match="ran out"):
+        composite.composite_target(frames, [0.0, 1.0, 2.0], rows)
+    bad = np.zeros((900, 400))
+    bad[700, 3] = np.nan
+    with pytest.raises(StackError, match="finite"):
+        composite.composite_target(frames, [0.0, 1.0, 2.0], bad)

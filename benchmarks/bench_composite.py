@@ -12,9 +12,10 @@ Quality (per scene, simulated with the thin-lens renderer):
 * baselines: per-pixel argmax of Laplacian energy, and enfuse (hard mask, contrast only) if
   installed.
 
-Speed: per-stage seconds for the whole pipeline, megapixel-slices per second, the time to
-re-composite a prepared stack, peak memory (tracemalloc peak of Python/numpy allocations and
-the process's ru_maxrss). With ``--large``, 4608x2592x32 (12 MP, upscaled frames) runs in a
+Speed: per-stage seconds for the whole pipeline (the fastest of 3 runs), megapixel-slices per
+second, the time to re-composite a prepared stack and halo correction's share of it, peak
+memory (tracemalloc peak of Python/numpy allocations, in a separate run because tracing slows
+numpy's allocations, and the process's ru_maxrss). With ``--large``, 4608x2592x32 (12 MP, upscaled frames) runs in a
 fresh subprocess per alignment mode, as the CLI and daemon run it (``copy=False``: aligned in
 place), and reports wall and CPU seconds per stage, MP-slices/s with and without alignment,
 and the subprocess's peak RSS relative to the raw stack. enfuse runs on the same stacks

@@ -371,25 +371,37 @@ def test_half_resolution_depth_streams_slices_and_finds_the_same_depth():
         depth_from_focus(sim.frames, positions, scale=0.0)
 
 
-def test_fine_window_undoes_the_fattening_of_a_sharp_near_edge():
-    # near half strongly textured, far half weakly: a 25 px box lends the near edge's
-    # contrast to the far pixels beside it, whose depth then comes out near
+def _two_halves(weak: str):
+    """A depth edge down the middle (near 2 dpt on the left, far 0 dpt on the right) with the
+    ``weak`` ("near" or "far") half's texture at 30 % contrast, swept 0..2 dpt in 9 slices:
+    (stack, positions, depth, the 12 px bands beside the edge on its near and far sides)."""
     h, w = 96, 160
     positions = np.linspace(0, 2.0, 9)
     depth = (np.where(np.arange(w)[None, :] < w // 2, 2.0, 0.0) * np.ones((h, 1))).astype(
         np.float32)
     tex = texture(h, w, seed=3)
-    tex[:, w // 2:] = 0.5 + 0.3 * (tex[:, w // 2:] - 0.5)
+    half = slice(None, w // 2) if weak == "near" else slice(w // 2, None)
+    tex[:, half] = 0.5 + 0.3 * (tex[:, half] - 0.5)
     stack = to_uint8(render(tex, depth, positions), 0.002)
-    spacing = positions[1] - positions[0]
-    far_band = (np.arange(w) >= w // 2) & (np.arange(w) < w // 2 + 12)
     near_band = (np.arange(w) < w // 2) & (np.arange(w) >= w // 2 - 12)
-    wrong = {}
-    for fine in (0, 5):
-        d = depth_from_focus(stack, positions, window=25, fine_window=fine, edge_snap=0)
-        off = np.abs(d.depth_dpt - depth) / spacing > 1
-        wrong[fine] = (off[:, far_band].mean(), off[:, near_band].mean(),
-                       off[:, ~(far_band | near_band)].mean())
+    far_band = (np.arange(w) >= w // 2) & (np.arange(w) < w // 2 + 12)
+    return stack, positions, depth, near_band, far_band
+
+
+def _wrong_by_band(stack, positions, depth, bands, fine):
+    """Fractions of pixels off by > 1 slice in each band and in the rest, and the result."""
+    d = depth_from_focus(stack, positions, window=25, fine_window=fine, edge_snap=0)
+    off = np.abs(d.depth_dpt - depth) / (positions[1] - positions[0]) > 1
+    rest = ~np.logical_or.reduce(bands)
+    return (*(off[:, band].mean() for band in bands), off[:, rest].mean()), d
+
+
+def test_fine_window_undoes_the_fattening_of_a_sharp_near_edge():
+    # near half strongly textured, far half weakly: a 25 px box lends the near edge's
+    # contrast to the far pixels beside it, whose depth then comes out near
+    stack, positions, depth, near_band, far_band = _two_halves(weak="far")
+    wrong = {fine: _wrong_by_band(stack, positions, depth, (far_band, near_band), fine)[0]
+             for fine in (0, 5)}
     # measured: far band 62 % wrong with the box alone, 14 % with the fine window; the near
     # side and the rest stay right
     assert wrong[0][0] > 0.4
@@ -405,22 +417,11 @@ def test_fine_window_finds_the_rim_of_a_weakly_textured_near_object():
     # the mirror of the fattening case: near half weakly textured, far half strongly. The
     # 25 px box straddling the edge sees the far half's sharp texture at far focus, so the
     # near rim comes out far; the fine window sees the rim's own texture, peaking nearer
-    h, w = 96, 160
-    positions = np.linspace(0, 2.0, 9)
-    depth = (np.where(np.arange(w)[None, :] < w // 2, 2.0, 0.0) * np.ones((h, 1))).astype(
-        np.float32)
-    tex = texture(h, w, seed=3)
-    tex[:, :w // 2] = 0.5 + 0.3 * (tex[:, :w // 2] - 0.5)
-    stack = to_uint8(render(tex, depth, positions), 0.002)
-    spacing = positions[1] - positions[0]
-    near_band = (np.arange(w) < w // 2) & (np.arange(w) >= w // 2 - 12)
-    far_band = (np.arange(w) >= w // 2) & (np.arange(w) < w // 2 + 12)
-    wrong = {}
+    stack, positions, depth, near_band, far_band = _two_halves(weak="near")
+    wrong, results = {}, {}
     for fine in (0, 5):
-        d = depth_from_focus(stack, positions, window=25, fine_window=fine, edge_snap=0)
-        off = np.abs(d.depth_dpt - depth) / spacing > 1
-        wrong[fine] = (off[:, near_band].mean(), off[:, far_band].mean(),
-                       off[:, ~(far_band | near_band)].mean())
+        wrong[fine], results[fine] = _wrong_by_band(
+            stack, positions, depth, (near_band, far_band), fine)
     # measured: near band 62 % wrong with the box alone, 40 % with the fine window (which
     # only moved pixels farther before, 62 %; the 3 px next to the edge stay out of reach,
     # as the fine window's own fattening there cannot be told apart); the far side and the
@@ -428,6 +429,7 @@ def test_fine_window_finds_the_rim_of_a_weakly_textured_near_object():
     assert wrong[0][0] > 0.5
     assert wrong[5][0] < 0.45
     assert wrong[5][1] <= wrong[0][1] + 0.01 and wrong[5][2] <= wrong[0][2] + 0.01
+    d = results[5]
     assert d.extra["fine_nearer_fraction"] > 0 and d.extra["fine_farther_fraction"] == 0
 
 

@@ -261,7 +261,7 @@ def _lattice_norm(metric: str) -> tuple[int, int, float]:
     return a, b, math.hypot(a, b - a)
 
 
-def _upper_envelope_lattice(u: np.ndarray, c: float, metric: str):
+def _upper_envelope_lattice(u: np.ndarray, c: float, metric: str, sign: float = 1.0):
     # The smallest Lipschitz map above u, on a uint16 lattice of the values, where OpenCV's
     # morphology runs 5-10x faster than in float. A chamfer-optimal path (axis cost a,
     # diagonal cost b) is steps along one diagonal plus steps along one axis, and a run of
@@ -272,25 +272,28 @@ def _upper_envelope_lattice(u: np.ndarray, c: float, metric: str):
     # R rounds of 3x3 dilation.
     # Pixels the lattice does not raise keep their exact value; mixing them with raised
     # (lattice) values can exceed the lattice bound by one quantum plus the margin, so the
-    # lattice slope leaves that much room below ``c``. Returns (flat indices of the raised
-    # pixels, their float64 values), or None when the transitions are too wide for uint16.
+    # lattice slope leaves that much room below ``c``. ``sign`` -1 works on -u (the
+    # background order's mirror image) without a negated copy. Returns (flat indices of the
+    # raised pixels, their float64 values of sign * u), or None when the transitions are too
+    # wide for uint16.
     a, b, norm = _lattice_norm(metric)
     room = 1.25 * (1.0 + 2.0 * _LATTICE_MARGIN)
     c_lattice = c / (1.0 + room / norm)
     quantum = c_lattice / norm
-    base, high = float(u.min()), float(u.max())
-    if (high - base) / quantum > _LATTICE_MAX_LEVEL:
+    low, high = float(u.min()), float(u.max())
+    if (high - low) / quantum > _LATTICE_MAX_LEVEL:
         return None
-    # level = round((u - base) / quantum + margin + 1/2): at least u's own level plus the
-    # margin, at most one quantum (plus the margin) above it; one OpenCV pass (4x faster
-    # than numpy's three). float32 arithmetic keeps the margin when the values are small
-    # against their spread, as the pipeline passes them; else float64.
+    base = low if sign > 0 else -high  # the smallest of sign * u
+    # level = round((sign u - base) / quantum + margin + 1/2): at least the value's own
+    # level plus the margin, at most one quantum (plus the margin) above it; one OpenCV pass
+    # (4x faster than numpy's three). float32 arithmetic keeps the margin when the values
+    # are small against their spread, as the pipeline passes them; else float64.
     if u.dtype != np.float64 and (
-        u.dtype != np.float32 or max(abs(base), abs(high)) / quantum >= 1e5
+        u.dtype != np.float32 or max(abs(low), abs(high)) / quantum >= 1e5
     ):
         u = u.astype(np.float64)
     level = cv2.addWeighted(
-        u, 1.0 / quantum, u, 0.0, _LATTICE_MARGIN + 0.5 - base / quantum, dtype=cv2.CV_16U
+        u, sign / quantum, u, 0.0, _LATTICE_MARGIN + 0.5 - base / quantum, dtype=cv2.CV_16U
     )
     top = int(level.max())
     out_level = level.copy()
@@ -308,9 +311,9 @@ def _upper_envelope_lattice(u: np.ndarray, c: float, metric: str):
 
 def _lattice_raises(u: np.ndarray, c: float, order: str, metric: str):
     sign = 1.0 if order == "foreground" else -1.0
-    work = u if sign > 0 else -u
-    found = _upper_envelope_lattice(work, c, metric)
+    found = _upper_envelope_lattice(u, c, metric, sign)
     if found is None:  # transitions too wide for the lattice: the exact scan
+        work = u if sign > 0 else -u
         exact = _upper_envelope_scan(work, c / OCTAGONAL_EXCESS if metric == "octagonal" else c,
                                      metric)
         raised = np.flatnonzero(exact != work)

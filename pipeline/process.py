@@ -1235,7 +1235,9 @@ def _log_envelope(
     ``exp`` only on the pixels the envelope moved (the others keep S0 exactly). Untrusted
     pixels (``trusted`` False) become the weakest source for this order and always take the
     envelope's value. Peak memory: the float64 log map, three uint16 maps and the result."""
-    u = np.log(prelim)
+    # OpenCV's log: twice as fast as numpy's, and within a few ulp of it, far inside the
+    # lattice's rounding margin (0.05 of a quantum, 1/277 of one pixel step's change)
+    u = cv2.log(np.ascontiguousarray(prelim, dtype=np.float64))
     final = np.array(prelim, dtype=np.float64, copy=True)
     if trusted is not None:
         untrusted = ~trusted

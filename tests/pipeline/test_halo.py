@@ -290,6 +290,11 @@ def test_lattice_envelope_bounds_keeps_and_is_close_to_the_exact_one(
     raised, new = halo.envelope_raises(u0, slope, order=order, metric=metric)
     np.testing.assert_array_equal(raised, np.flatnonzero(raised_mask := lat != u0))
     np.testing.assert_array_equal(new.astype(u0.dtype), lat[raised_mask])
+    # background order is the exact mirror image of foreground order on -u0
+    other = "background" if order == "foreground" else "foreground"
+    mirror_raised, mirror_new = halo.envelope_raises(-u0, slope, order=other, metric=metric)
+    np.testing.assert_array_equal(mirror_raised, raised)
+    np.testing.assert_array_equal(-mirror_new, new)
 
 
 def test_lattice_envelope_falls_back_to_the_exact_scan_for_wide_transitions():

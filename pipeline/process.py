@@ -830,6 +830,7 @@ class PreparedStack:
         *,
         mode: str = "allfocus",
         focus_dpt: float | None = None,
+        focus_index: float | None = None,
         f_number_virtual: float | None = None,
         k: float | None = None,
         defocus_mm=None,
@@ -849,6 +850,12 @@ class PreparedStack:
             all-in-focus (``C* = 0``); a virtual camera focused at ``focus_dpt`` with
             ``f_number_virtual`` (Eq. 2) or the flip factor ``k`` (section 5.1); or a given
             defocus map ``defocus_mm`` (H, W, mm, signed).
+        focus_dpt, focus_index : float, optional
+            Reduced mode's focus, one of the two: a distance in dioptres (needs lens
+            positions), or the (fractional) number of the slice in which the focused object is
+            sharpest, in the stack's own order (0 = first frame): any stack, also a plain folder
+            of images, with ``k`` (``f_number_virtual`` needs the optics). :meth:`index_at`
+            gives the slice of a pixel.
         halo_correction : bool, optional
             Default from the preset (off for "preview").
         halo_order, halo_factor, halo_metric
@@ -875,6 +882,13 @@ class PreparedStack:
         timings = dict(self.timings)
         h, w = self._stack.shape[1:3]
 
+        focus_rank = None
+        if mode == "reduced":
+            if f_number_virtual is not None and not self.physical:
+                # Eq. 2 needs all of the optics: say so before anything about the focus
+                self._require("mode='reduced' with f_number_virtual", *OPTICS_FLAGS)
+            focus_dpt, focus_rank = self._resolve_focus(focus_dpt, focus_index)
+
         # Eqs. 2-3 and the halo envelope run at map resolution (see __init__)
         t0 = time.perf_counter()
         if self.physical:
@@ -883,7 +897,7 @@ class PreparedStack:
             )
         else:
             prelim, requested_px = self._preliminary_index(
-                mode, focus_dpt, f_number_virtual, k, defocus_mm
+                mode, focus_rank, f_number_virtual, k, defocus_mm
             )
         timings["defocus"] = time.perf_counter() - t0
 
@@ -956,6 +970,7 @@ class PreparedStack:
             "pipeline_version": PIPELINE_VERSION,
             "mode": mode,
             "focus_dpt": focus_dpt,
+            "focus_index": None if focus_rank is None else self._stack_index(focus_rank),
             "f_number_virtual": f_number_virtual,
             "k": k,
             "halo": do_halo,
@@ -1030,7 +1045,7 @@ class PreparedStack:
             c_star = self._check_defocus_map(defocus_mm)
             # Eq. 3, S0 = S_hat (1 - C*/A), without raising where C* is beyond reach
             return self._reachable(s_hat * (1.0 - c_star / a)), c_star / pitch
-        focus = self._focus(focus_dpt)
+        focus = float(focus_dpt)  # resolved by _resolve_focus
         if (f_number_virtual is None) == (k is None):
             raise StackError(
                 "reduced mode needs exactly one of f_number_virtual (--f-number) or k (--k)"
@@ -1073,7 +1088,7 @@ class PreparedStack:
             s0 = np.maximum(s0, floor)
         return s0
 
-    def _preliminary_index(self, mode, focus_dpt, f_number_virtual, k, defocus_mm):
+    def _preliminary_index(self, mode, focus_rank, f_number_virtual, k, defocus_mm):
         obj = self.map_depth.sorted_index.astype(np.float64)
         if mode == "allfocus":
             return obj.copy(), np.zeros_like(obj)
@@ -1087,22 +1102,103 @@ class PreparedStack:
             )
         if k is None:
             raise StackError("reduced mode needs f_number_virtual (--f-number) or k (--k)")
-        self._require("reduced mode (focus_dpt)", "lens_positions_dpt")
-        focus = self._focus(focus_dpt)
-        ps = self.lens_positions_dpt[self.order]
-        focus_index = float(np.interp(focus, ps, np.arange(ps.size)))
-        t = defocus.flip_index_map(obj, focus_index=focus_index, k=k)
+        t = defocus.flip_index_map(obj, focus_index=focus_rank, k=k)
         return t, (t - obj) * self._blur_or_nan()
 
-    def _focus(self, focus_dpt) -> float:
+    def _resolve_focus(self, focus_dpt, focus_index) -> tuple[float | None, float]:
+        """Reduced mode's focus as (dioptres, or None without lens positions; fractional
+        rank in sorted focus order)."""
+        if focus_dpt is not None and focus_index is not None:
+            raise StackError("give the focus as focus_dpt or as focus_index, not both")
+        z = len(self.rank)
+        sorted_dpt = None if self.lens_positions_dpt is None else self.lens_positions_dpt[self.order]
+        if focus_index is not None:
+            rank = self._focus_rank(focus_index)
+            if sorted_dpt is None:
+                return None, rank
+            return float(np.interp(rank, np.arange(z), sorted_dpt)), rank
         if focus_dpt is None:
             raise StackError(
-                "reduced mode needs a focus distance (focus_dpt, --focus-dpt or --focus-m)"
+                "reduced mode needs a focus: a distance (focus_dpt; --focus-dpt or --focus-m) "
+                "or a slice (focus_index; --focus-slice or --focus-at)"
             )
         focus = float(focus_dpt)
         if not math.isfinite(focus):
             raise StackError(f"focus_dpt must be finite, got {focus_dpt!r}")
-        return focus
+        if sorted_dpt is None:
+            raise MissingOpticsError(
+                "a focus distance (focus_dpt) needs the stack's lens positions; supply "
+                f"{OPTICS_FLAGS['lens_positions_dpt']} (lens_positions_dpt), or give the focus "
+                "as a slice (focus_index; --focus-slice or --focus-at)"
+            )
+        return focus, float(np.interp(focus, sorted_dpt, np.arange(z)))
+
+    def _focus_rank(self, focus_index) -> float:
+        """A slice number of the stack's own order (fractional between neighbours of a
+        monotonic sweep) as a fractional rank in sorted focus order."""
+        z = len(self.rank)
+        try:
+            i = float(focus_index)
+        except (TypeError, ValueError):
+            raise StackError(f"focus_index must be a number, got {focus_index!r}") from None
+        if not (math.isfinite(i) and 0.0 <= i <= z - 1):
+            raise StackError(
+                f"focus_index must be a slice number in 0..{z - 1} (the stack's own order, "
+                f"0 = first frame), got {focus_index!r}"
+            )
+        steps = np.diff(self.rank)
+        monotonic = bool(np.all(steps > 0) or np.all(steps < 0))
+        if not monotonic and i != round(i):
+            raise StackError(
+                f"focus_index {i:g}: this stack's slices are not in focus order, so only whole "
+                "slice numbers name a focus"
+            )
+        return float(np.interp(i, np.arange(z), self.rank)) if monotonic else float(
+            self.rank[int(round(i))])
+
+    def _stack_index(self, rank: float) -> float:
+        """The inverse of :meth:`_focus_rank`: a sorted rank as a slice number."""
+        steps = np.diff(self.order)
+        if np.all(steps > 0):  # the stack is in focus order (or has one slice)
+            return float(rank)
+        if np.all(steps < 0):
+            return float(len(self.order) - 1 - rank)
+        return float(self.order[int(round(rank))])
+
+    def index_at(self, x: float, y: float, *, radius_px: int = 3) -> float:
+        """The slice in which pixel (x, y) is sharpest, as ``focus_index`` takes it: the
+        median of the confident depths in the ``(2 radius_px + 1)^2`` window around the pixel
+        (a tap is never pixel-exact), as a fractional slice number of the stack's own order.
+        (x, y) are pixels of the output (the reference slice's geometry, full resolution)."""
+        return self._stack_index(self._median_at(self.depth.sorted_index, x, y, radius_px))
+
+    def depth_at(self, x: float, y: float, *, radius_px: int = 3) -> float:
+        """Depth under pixel (x, y) like :meth:`index_at`, in :attr:`units`: dioptres, or the
+        fractional rank in sorted focus order without optics."""
+        values = self.depth.depth_dpt if self.physical else self.depth.sorted_index
+        return self._median_at(values, x, y, radius_px)
+
+    def _median_at(self, values, x: float, y: float, radius_px: int) -> float:
+        h, w = self.shape[1:3]
+        x, y = float(x), float(y)
+        if not (0 <= x <= w - 1 and 0 <= y <= h - 1):
+            raise StackError(
+                f"point ({x:g}, {y:g}) is outside the {w}x{h} image (0 <= x <= {w - 1}, "
+                f"0 <= y <= {h - 1})"
+            )
+        r = int(radius_px)
+        if r < 0:
+            raise StackError(f"radius_px must be >= 0, got {radius_px!r}")
+        cx, cy = int(round(x)), int(round(y))
+        rows = slice(max(0, cy - r), cy + r + 1)
+        cols = slice(max(0, cx - r), cx + r + 1)
+        window = np.asarray(values[rows, cols], np.float64)
+        confident = np.isfinite(window) & (self.depth.confidence[rows, cols] >= 0.5)
+        if not confident.any():
+            confident = np.isfinite(window)
+        if not confident.any():
+            raise StackError(f"no depth is known around ({x:g}, {y:g}); pick a textured area")
+        return float(np.median(window[confident]))
 
     def _check_defocus_map(self, defocus_mm) -> np.ndarray:
         """The requested defocus (H, W) at the frames' resolution, as a map-resolution

@@ -28,6 +28,13 @@ def prepared(sim):
     return process.PreparedStack(ss.to_focal_stack())
 
 
+@pytest.fixture(scope="module")
+def plain(sim):
+    # the same frames as a plain folder of images gives them: no lens positions, no optics
+    _, _, ss = sim
+    return process.PreparedStack(ss.frames)
+
+
 def _psnr(a, b):
     return float(10 * np.log10(1 / np.mean((np.clip(a, 0, 1) - np.clip(b, 0, 1)) ** 2)))
 
@@ -70,12 +77,18 @@ def test_allfocus_beats_every_slice_and_is_halo_free(sim, prepared):
     assert set(r.timings) >= {"align", "depth", "defocus", "halo", "composite"}
 
 
-def test_reduced_dof_matches_the_wide_aperture_renderer(sim, prepared):
+def _wide_truth(sim, focus_dpt, f_number):
+    # the renderer at a wider aperture, in the reference slice's (2.5 dpt) geometry
     render, sc, ss = sim
-    focus, n_star = 1.25, F_NUMBER / 2  # k = 1: two stops wider than the stack
-    wide = render.simulate_stack(sc, ss.optics, [focus], f_numbers=[n_star], noise=False)
+    wide = render.simulate_stack(sc, ss.optics, [focus_dpt], f_numbers=[f_number], noise=False)
     s = lambda p: optics.sensor_distance_mm(p, 28.0)  # noqa: E731
-    truth = _to_reference(wide.frames[0], s(focus), s(2.5)).astype(np.float32) / 255
+    return _to_reference(wide.frames[0], s(focus_dpt), s(2.5)).astype(np.float32) / 255
+
+
+def test_reduced_dof_matches_the_wide_aperture_renderer(sim, prepared):
+    _, _, ss = sim
+    focus, n_star = 1.25, F_NUMBER / 2  # k = 1: two stops wider than the stack
+    truth = _wide_truth(sim, focus, n_star)
     r = prepared.composite(mode="reduced", focus_dpt=focus, f_number_virtual=n_star)
     k = prepared.composite(mode="reduced", focus_dpt=focus, k=1.0)
     np.testing.assert_allclose(k.preliminary_map, r.preliminary_map, rtol=1e-12)
@@ -109,6 +122,69 @@ def test_without_optics_works_in_slice_index_units(sim):
         process.PreparedStack(ss.frames).composite(
             mode="reduced", focus_dpt=1.0, f_number_virtual=1.0
         )
+
+
+def test_reduced_dof_of_a_plain_folder_is_focused_by_slice_number(sim, prepared, plain):
+    _, _, ss = sim
+    assert plain.units == "slice_index" and plain.nearest_is_high  # read from focus breathing
+    focus = 1.25
+    focus_index = (Z - 1) * focus / 2.5  # 4.5: the sweep runs evenly over 0..2.5 dpt
+    truth = _wide_truth(sim, focus, F_NUMBER / 2)  # k = 1 is two stops wider
+    r = plain.composite(mode="reduced", focus_index=focus_index, k=1.0)
+    physical = prepared.composite(mode="reduced", focus_dpt=focus, k=1.0)
+    # measured: 36.4 dB against the renderer (the physical path: 36.1), all-in-focus 26.0,
+    # the nearest slice 25.7; the two paths agree to 50 dB
+    sharp = plain.composite(mode="allfocus")
+    assert _psnr(r.image / 255, truth) > _psnr(sharp.image / 255, truth) + 6
+    assert _psnr(r.image / 255, physical.image / 255) > 42
+    assert r.settings["focus_index"] == focus_index and r.settings["focus_dpt"] is None
+    # with lens positions a slice number names the same focus as its distance
+    by_index = prepared.composite(mode="reduced", focus_index=focus_index, k=1.0)
+    np.testing.assert_array_equal(by_index.image, physical.image)
+    assert by_index.settings["focus_dpt"] == pytest.approx(focus)
+    assert physical.settings["focus_index"] == pytest.approx(focus_index)
+    with pytest.raises(MissingOpticsError, match="--focus-slice"):
+        plain.composite(mode="reduced", focus_dpt=focus, k=1.0)
+    with pytest.raises(MissingOpticsError, match="--focal-length-mm"):
+        plain.composite(mode="reduced", focus_index=focus_index, f_number_virtual=1.0)
+    with pytest.raises(StackError, match="not both"):
+        prepared.composite(mode="reduced", focus_dpt=focus, focus_index=focus_index, k=1.0)
+    for bad in (-0.5, Z - 0.5, float("nan"), "near"):
+        with pytest.raises(StackError, match=f"0..{Z - 1}|a number"):
+            plain.composite(mode="reduced", focus_index=bad, k=1.0)
+
+
+def test_index_at_reads_the_slice_a_pixel_is_sharpest_in(sim, prepared, plain):
+    _, _, ss = sim
+    true_index = (Z - 1) * ss.depth_dpt / 2.5
+    for depth_range in ((2.0, 3.0), (0.0, 1.0)):  # inside the cut-out, on the wall
+        inside = (ss.depth_dpt > depth_range[0]) & (ss.depth_dpt < depth_range[1])
+        core = cv2.erode(inside.astype(np.uint8), np.ones((15, 15), np.uint8))
+        ys, xs = np.nonzero(core)
+        y, x = int(ys[len(ys) // 2]), int(xs[len(xs) // 2])
+        for p in (prepared, plain):
+            # measured: 8.6 / 8.9 in the cut-out (truth 8.0), 1.9 on the wall (truth 1.8)
+            assert p.index_at(x, y) == pytest.approx(true_index[y, x], abs=1.25)
+        # the same median as depth_at, in slices instead of dioptres
+        assert prepared.depth_at(x, y) == pytest.approx(prepared.index_at(x, y) * 2.5 / (Z - 1))
+    with pytest.raises(StackError, match="outside"):
+        plain.index_at(W, 0)
+
+
+def test_a_focus_slice_of_a_stack_out_of_focus_order_is_a_whole_slice(sim):
+    _, _, ss = sim
+    order = np.array([3, 0, 7, 1, 9, 4, 2, 8, 5, 6])
+    positions = ss.lens_positions_dpt()[order]
+    o = ss.optics
+    shuffled = process.PreparedStack(
+        ss.frames[order], positions, focal_length_mm=o.focal_length_mm, f_number=o.f_number,
+        pixel_pitch_mm=o.pixel_pitch_mm, align="none",
+    )
+    r = shuffled.composite(mode="reduced", focus_index=2, k=1.0)
+    assert r.settings["focus_dpt"] == pytest.approx(positions[2])
+    assert r.settings["focus_index"] == 2
+    with pytest.raises(StackError, match="whole slice"):
+        shuffled.composite(mode="reduced", focus_index=2.5, k=1.0)
 
 
 def test_preview_preset_and_bad_requests(sim, prepared):

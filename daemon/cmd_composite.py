@@ -88,6 +88,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="Z",
         help="reduced mode: focus distance in metres (inf allowed)",
     )
+    focus.add_argument(
+        "--focus-slice",
+        type=float,
+        metavar="I",
+        help="reduced mode: focus where slice I is sharp (0 = first frame; fractions between "
+        "neighbours); needs no lens positions, so it refocuses a plain folder (with --k)",
+    )
+    focus.add_argument(
+        "--focus-at",
+        metavar="X,Y",
+        help="reduced mode: focus on the object at output pixel (X, Y), at the depth the stack "
+        "measures there; needs no lens positions",
+    )
     aperture = parser.add_mutually_exclusive_group()
     aperture.add_argument(
         "--f-number",
@@ -110,9 +123,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     freeform_input.add_argument(
         "--markup",
-        metavar="STROKES",
-        help='freeform mode: JSON list of strokes [{"kind": "pilot"|"focus"|"defocus", '
-        '"points": [[x, y], ...], "radius_px": r, "strength": 0..1}] in output pixels',
+        metavar="FILE",
+        help='freeform mode: a JSON file holding a list of strokes [{"kind": "pilot"|"focus"|'
+        '"defocus", "points": [[x, y], ...], "radius_px": r, "strength": 0..1}] in output pixels',
     )
     parser.add_argument(
         "--beyond",
@@ -221,13 +234,22 @@ def _check_outputs(args) -> tuple[Path, str, Path | None, Path | None]:
     return out, fmt, depth, debug
 
 
+REDUCED_ONLY = (
+    "--focus-dpt/--focus-m/--focus-slice/--focus-at/--f-number/--k apply to --mode reduced only"
+)
+
+
 def _request(args) -> dict:
+    """The composite request from the flags; a reduced mode's ``--focus-at`` stays a pixel
+    (``focus_at``) until the stack's depth is known."""
     freeform_input = args.defocus_map or args.markup
     if args.mode != "freeform" and freeform_input:
         raise UsageError("--defocus-map/--markup apply to --mode freeform only")
+    reduced_flags = (args.focus_dpt, args.focus_m, args.focus_slice, args.focus_at, args.f_number,
+                     args.k)
     if args.mode == "freeform":
-        if any(v is not None for v in (args.focus_dpt, args.focus_m, args.f_number, args.k)):
-            raise UsageError("--focus-dpt/--focus-m/--f-number/--k apply to --mode reduced only")
+        if any(v is not None for v in reduced_flags):
+            raise UsageError(REDUCED_ONLY)
         if not freeform_input:
             raise UsageError("--mode freeform needs --defocus-map FILE or --markup STROKES.json")
         flag = "--defocus-map" if args.defocus_map else "--markup"
@@ -235,24 +257,43 @@ def _request(args) -> dict:
             raise UsageError(f"{flag} {freeform_input}: no such file")
         return {"mode": "freeform"}
     if args.mode == "allfocus":
-        if any(v is not None for v in (args.focus_dpt, args.focus_m, args.f_number, args.k)):
-            raise UsageError("--focus-dpt/--focus-m/--f-number/--k apply to --mode reduced only")
+        if any(v is not None for v in reduced_flags):
+            raise UsageError(REDUCED_ONLY)
         return {"mode": "allfocus"}
     if args.focus_m is not None:
         if not args.focus_m > 0:
             raise UsageError(f"--focus-m must be > 0 metres (or inf), got {args.focus_m}")
-        focus = 0.0 if math.isinf(args.focus_m) else 1.0 / args.focus_m
+        focus = {"focus_dpt": 0.0 if math.isinf(args.focus_m) else 1.0 / args.focus_m}
     elif args.focus_dpt is not None:
-        focus = args.focus_dpt
+        focus = {"focus_dpt": args.focus_dpt}
+    elif args.focus_slice is not None:
+        focus = {"focus_index": args.focus_slice}  # its range is checked against the stack
+    elif args.focus_at is not None:
+        focus = {"focus_at": _pixel(args.focus_at)}
     else:
-        raise UsageError("--mode reduced needs a focus distance: --focus-dpt D or --focus-m Z")
+        raise UsageError(
+            "--mode reduced needs a focus: --focus-dpt D, --focus-m Z, --focus-slice I or "
+            "--focus-at X,Y"
+        )
     if args.f_number is None and args.k is None:
         raise UsageError(
             "--mode reduced needs --f-number N (virtual camera) or --k K (flip factor)"
         )
     if args.f_number is not None and not args.f_number > 0:
         raise UsageError(f"--f-number must be > 0, got {args.f_number}")
-    return {"mode": "reduced", "focus_dpt": focus, "f_number_virtual": args.f_number, "k": args.k}
+    return {"mode": "reduced", **focus, "f_number_virtual": args.f_number, "k": args.k}
+
+
+def _pixel(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(
+            f"--focus-at must be X,Y in output pixels, e.g. 320,200; got {text!r}"
+        ) from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise UsageError(f"--focus-at must be finite pixel coordinates, got {text!r}")
+    return x, y
 
 
 class _Progress:
@@ -344,7 +385,7 @@ def run(args: argparse.Namespace) -> int:
     from focusd.pipeline import blocks
 
     progress = _Progress()
-    block_note = None
+    block_note = focus_note = None
     try:
         edit = None
         if blocks.is_block(stack) and request["mode"] == "allfocus":
@@ -371,6 +412,10 @@ def run(args: argparse.Namespace) -> int:
             )
             if request["mode"] == "freeform":
                 request, edit = _freeform_request(args, prepared)
+            if "focus_at" in request:
+                x, y = request.pop("focus_at")
+                request["focus_index"] = prepared.index_at(x, y)
+                focus_note = f"--focus-at {x:g},{y:g}: sharpest in slice {request['focus_index']:.2f}"
             if args.halo_min_confidence is not None:
                 request = {**request, "halo_min_confidence": args.halo_min_confidence}
             result = prepared.composite(
@@ -382,8 +427,11 @@ def run(args: argparse.Namespace) -> int:
             )
     finally:
         progress.close()
-    if block_note:
-        result.settings["notes"] = [*result.settings.get("notes", []), block_note]
+    if focus_note and result.settings["focus_dpt"] is not None:
+        focus_note += f" ({result.settings['focus_dpt']:.3f} dpt)"
+    for note in (block_note, focus_note):
+        if note:
+            result.settings["notes"] = [*result.settings.get("notes", []), note]
 
     from focusd.daemon import __version__
 

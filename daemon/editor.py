@@ -143,6 +143,7 @@ class Render:
     server_s: float
     timings: dict[str, float]
     settings: dict[str, Any]
+    focus_index: float | None = None  # the focus as a slice number (stacks without optics)
     _encoded: dict[str, bytes] = field(default_factory=dict, repr=False)
 
     @property
@@ -163,6 +164,7 @@ class Render:
     def summary(self) -> dict[str, Any]:
         return {"render": self.id, "quality": self.quality, "mode": self.mode,
                 "width": self.width, "height": self.height, "focus_dpt": self.focus_dpt,
+                "focus_index": self.focus_index,
                 "server_s": round(self.server_s, 4),
                 "timings_s": {k: round(v, 4) for k, v in self.timings.items()}}
 
@@ -312,23 +314,12 @@ class EditSession:
 
     def depth_at(self, x: float, y: float, *, radius_px: int = 3) -> float:
         """Depth (dpt, or slice index without optics) under full-resolution pixel (x, y): the
-        median of the confident depths in a small window (a tap is never pixel-exact)."""
-        if not (0 <= x <= self.width - 1 and 0 <= y <= self.height - 1):
-            raise EditError(f"focus point ({x:g}, {y:g}) is outside the {self.width}x"
-                            f"{self.height} image (0 <= x <= {self.width - 1}, 0 <= y <= "
-                            f"{self.height - 1})")
-        d = self.full.depth
-        values = d.depth_dpt if self.full.physical else d.sorted_index
-        cx, cy = int(round(x)), int(round(y))
-        ys = slice(max(0, cy - radius_px), cy + radius_px + 1)
-        xs = slice(max(0, cx - radius_px), cx + radius_px + 1)
-        window, conf = values[ys, xs], d.confidence[ys, xs]
-        good = np.isfinite(window) & (conf >= 0.5)
-        if not good.any():
-            good = np.isfinite(window)
-        if not good.any():
-            raise EditError(f"no depth is known around ({x:g}, {y:g}); tap a textured area")
-        return float(np.median(window[good]))
+        median of the confident depths in a small window (a tap is never pixel-exact; see
+        :meth:`~focusd.pipeline.process.PreparedStack.depth_at`)."""
+        try:
+            return self.full.depth_at(x, y, radius_px=radius_px)
+        except StackError as exc:
+            raise EditError(str(exc)) from None
 
     def render_by_id(self, render_id: str) -> Render | None:
         with self._lock:
@@ -458,24 +449,19 @@ class EditSession:
         pilot = [s for s in strokes if s.kind == "pilot"]
         edits = [s for s in strokes if s.kind != "pilot"]
 
-        focus_dpt = request.focus_dpt
-        if request.focus_xy is not None:
-            focus_dpt = self.depth_at(*request.focus_xy)  # full-res depth: preview == final
-        reduced = focus_dpt is not None and not pilot
+        focus_dpt, focus_index = request.focus_dpt, None
+        if request.focus_xy is not None:  # full-res depth: preview == final
+            if self.full.physical:
+                focus_dpt = self.depth_at(*request.focus_xy)
+            else:  # a slice number: refocuses stacks without lens positions too
+                focus_index = self.full.index_at(*request.focus_xy)
+        reduced = (focus_dpt is not None or focus_index is not None) and not pilot
         f_number, k = request.f_number, request.k
         if reduced and f_number is None and k is None:
             if prepared.physical:
                 f_number = prepared.f_number / 4.0
             else:
                 k = 1.0
-        if not prepared.physical and request.focus_xy is not None and reduced:
-            # without optics the depth map is a slice index; the pipeline wants dioptres
-            ps = np.sort(prepared.lens_positions_dpt) if prepared.lens_positions_dpt is not None \
-                else None
-            if ps is None:
-                raise EditError("this stack has no lens positions: refocusing needs them "
-                                "(record the stack with its lens positions)")
-            focus_dpt = float(np.interp(focus_dpt, np.arange(ps.size), ps))
 
         markup = None
         t0 = time.perf_counter()
@@ -510,9 +496,11 @@ class EditSession:
             result = prepared.composite(mode="freeform", defocus_mm=c_mm, halo_correction=halo)
             mode, requested = "freeform", c_mm / prepared.pixel_pitch_mm
         elif reduced:
-            result = prepared.composite(mode="reduced", focus_dpt=focus_dpt, f_number_virtual=f_number,
+            result = prepared.composite(mode="reduced", focus_dpt=focus_dpt,
+                                        focus_index=focus_index, f_number_virtual=f_number,
                                         k=k, halo_correction=halo)
             mode, requested = "reduced", result.requested_defocus
+            focus_dpt, focus_index = result.settings["focus_dpt"], result.settings["focus_index"]
         else:
             result = prepared.composite(mode="allfocus", halo_correction=halo)
             mode, requested = "allfocus", result.requested_defocus
@@ -525,11 +513,11 @@ class EditSession:
         timings["encode"] = time.perf_counter() - t1
         settings = dict(result.settings)
         settings.update(f_number_virtual=f_number, k=k, focus_dpt=focus_dpt,
-                        strokes=len(strokes))
+                        focus_index=focus_index, strokes=len(strokes))
         return Render(id=render_id, quality=request.quality, image=image[..., :3],
                       defocus_px=np.nan_to_num(np.asarray(requested, np.float32)),
                       markup=markup, mode=mode, focus_dpt=focus_dpt, server_s=0.0,
-                      timings=timings, settings=settings)
+                      timings=timings, settings=settings, focus_index=focus_index)
 
 
 class EditorPool:

@@ -1143,7 +1143,7 @@ class PreparedStack:
             raise StackError(f"focus_index must be a number, got {focus_index!r}") from None
         if not (math.isfinite(i) and 0.0 <= i <= z - 1):
             raise StackError(
-                f"focus_index must be a slice number in 0..{z - 1} (the stack's own order, "
+                f"focus_index (--focus-slice) must be a slice number in 0..{z - 1} (the stack's own order, "
                 f"0 = first frame), got {focus_index!r}"
             )
         steps = np.diff(self.rank)

@@ -91,8 +91,9 @@ function show(result) {
   ui.photo.src = result.image;
   ui.photo.dataset.render = result.render;
   ui.photo.dataset.quality = result.quality;
-  const focus = result.focus_dpt == null ? "all in focus" :
-    `focus ${result.focus_dpt.toFixed(2)} dpt (${result.focus_dpt > 0 ? (1 / result.focus_dpt).toFixed(2) + " m" : "∞"})`;
+  const focus = result.focus_dpt != null ?
+    `focus ${result.focus_dpt.toFixed(2)} dpt (${result.focus_dpt > 0 ? (1 / result.focus_dpt).toFixed(2) + " m" : "∞"})` :
+    result.focus_index != null ? `focus at slice ${result.focus_index.toFixed(1)}` : "all in focus";
   say(`${result.quality} ${result.mode}, ${focus}; ${result.width}×${result.height}; ` +
       `server ${(result.server_s * 1000).toFixed(0)} ms`);
   if (result.quality === "final") {

@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -153,12 +154,49 @@ def test_plain_folder_needs_optics_for_reduced_and_names_the_flag(plain, tmp_pat
     assert meta["settings"]["units"] == "dpt" and meta["settings"]["k"] == 1.0
 
 
+def test_plain_folder_refocuses_at_a_pixel_or_a_slice(sim, plain, tmp_path, capsys):
+    near = sim.depth_dpt > 1.5  # the occluder (2.2 dpt) against the background (0.5 dpt)
+    ys, xs = np.nonzero(cv2.erode(near.astype(np.uint8), np.ones((11, 11), np.uint8)))
+    x, y = int(xs[len(xs) // 2]), int(ys[len(ys) // 2])
+    sharp, at, by_slice = (tmp_path / f"{n}.png" for n in ("sharp", "at", "slice"))
+    reduced = ["--mode", "reduced", "--k", "1"]
+    assert main(["composite", str(plain), "-o", str(sharp)]) == 0
+    assert main(["composite", str(plain), "-o", str(at), *reduced, "--focus-at", f"{x},{y}"]) == 0
+    assert f"--focus-at {x},{y}: sharpest in slice" in capsys.readouterr().out
+    image, meta = io.read_image(at)
+    settings = meta["settings"]
+    assert settings["units"] == "slice_index" and settings["focus_dpt"] is None
+    true_index = (Z - 1) * float(np.median(sim.depth_dpt[near])) / 2.5
+    assert settings["focus_index"] == pytest.approx(true_index, abs=1.25)
+    # the occluder stays as sharp as in the all-in-focus composite, the background blurs
+    # (measured: mean change 0.9 vs 7.9 levels; the focus read at the pixel is slice 6.0, truth 5.3)
+    base, _ = io.read_image(sharp)
+    change = np.abs(image.astype(np.float64) - base).mean(axis=2)
+    inner = cv2.erode(near.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    outer = cv2.erode((~near).astype(np.uint8), np.ones((9, 9), np.uint8)).astype(bool)
+    assert change[outer].mean() > 3 * change[inner].mean(), (change[outer].mean(),
+                                                              change[inner].mean())
+    # the same focus as a slice number gives the same image
+    focus = repr(settings["focus_index"])
+    assert main(["composite", str(plain), "-o", str(by_slice), *reduced, "--focus-slice", focus]) == 0
+    np.testing.assert_array_equal(io.read_image(by_slice)[0], image)
+    # a pixel outside the image, a slice outside the stack: errors naming the range
+    for flag, value, message in (("--focus-at", f"{W},0", "outside"),
+                                 ("--focus-slice", str(Z), f"0..{Z - 1}")):
+        argv = ["composite", str(plain), "-o", str(tmp_path / "x.png"), *reduced, flag, value]
+        assert main(argv) == 1
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
+
+
 @pytest.mark.parametrize(
     "extra, message",
     [
         (["-o", "out.bmp"], "unknown image format"),
         (["-o", "out.png", "--depth-out", "d.png"], ".exr or .tif"),
-        (["-o", "out.png", "--mode", "reduced", "--f-number", "1"], "focus distance"),
+        (["-o", "out.png", "--mode", "reduced", "--f-number", "1"], "needs a focus"),
+        (["-o", "out.png", "--mode", "reduced", "--k", "1", "--focus-at", "3;4"], "X,Y"),
+        (["-o", "out.png", "--focus-slice", "1"], "reduced only"),
         (["-o", "out.png", "--mode", "reduced", "--focus-dpt", "1"], "--f-number N"),
         (["-o", "out.png", "--focus-dpt", "1"], "reduced only"),
         (["-o", "out.png", "--align", "calibration"], "exactly one FILE"),

@@ -462,6 +462,26 @@ def test_without_optics_refocus_uses_the_flip_factor_and_strokes_explain(small_s
                                                "radius_px": 3},)))
 
 
+def test_a_plain_folder_refocuses_by_the_slice_under_the_tap(small_stack):
+    # no lens positions at all (a folder of images): a tap picks the slice in which the
+    # tapped object is sharpest, and k = 1 flips the defocus about it
+    from focusd.pipeline.stack import CameraInfo, FocalStack, FrameInfo
+
+    bare = FocalStack(small_stack.frames, [FrameInfo() for _ in small_stack.info], CameraInfo(),
+                      color="srgb")
+    session = EditSession("plain", bare, preview_max_px=48)
+    tap = (20.0, 20.0)
+    r = session.render(RenderRequest(quality="final", focus_xy=tap))
+    assert r.mode == "reduced" and r.settings["k"] == 1.0 and r.focus_dpt is None
+    assert r.focus_index == pytest.approx(session.full.index_at(*tap))
+    assert r.summary()["focus_index"] == r.focus_index
+    sharp = session.render(RenderRequest(quality="final"))
+    assert sharp.mode == "allfocus" and not np.array_equal(sharp.image, r.image)
+    # the preview focuses at the same slice (read from the full-resolution depth)
+    preview = session.render(RenderRequest(quality="preview", focus_xy=tap))
+    assert preview.focus_index == r.focus_index
+
+
 def test_listen_address_is_checked_and_a_busy_port_is_a_clear_error(tmp_path):
     import subprocess
     import sys

@@ -1,7 +1,9 @@
 """Composite real focal stacks (plain folders, no optics) and write README figures.
 
-For each stack: one slice, the halo-free all-in-focus composite and the depth map (the
-sharpest slice per pixel, in slice-index units), side by side, plus a table of timings and the alignment model chosen.
+For each stack: one slice, the halo-free all-in-focus composite, a reduced depth of field
+(flip factor k = 1, focused by ``--focus-at`` at the marked point: no lens positions needed) and
+the depth map (the sharpest slice per pixel, in slice-index units), side by side, plus a table
+of timings and the alignment model chosen.
 
 Run from the repository root::
 
@@ -29,6 +31,9 @@ REPO = Path(__file__).resolve().parents[1]
 STACKS = REPO.parent / "shared" / "data" / "stacks"
 # MIT-licensed stacks only: their composites may live in this repository with attribution.
 DEFAULT = ("pcb-aimonen-7", "mineral-zstackr-28", "lytro-illum-2067-lf-12")
+#: Where the reduced depth of field is focused, as fractions of the width and height.
+FOCUS_AT = {"pcb-aimonen-7": (0.2, 0.55), "mineral-zstackr-28": (0.5, 0.5),
+            "lytro-illum-2067-lf-12": (0.5, 0.5)}
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:
@@ -44,6 +49,11 @@ def figure(name: str, out_dir: Path, width: int) -> dict:
     prepared = PreparedStack(stack)
     result = prepared.composite(mode="allfocus")
     seconds = time.perf_counter() - t0
+    h, w = stack.frames.shape[1:3]
+    fx, fy = FOCUS_AT.get(name, (0.5, 0.5))
+    at = (round(fx * (w - 1)), round(fy * (h - 1)))
+    focus_index = prepared.index_at(*at)
+    reduced = prepared.composite(mode="reduced", focus_index=focus_index, k=1.0)
     scale = value_scale(stack.frames.dtype)
     depth = result.depth_dpt
     # Slice-index units: without lens positions nothing says which end is near (magnification
@@ -53,16 +63,18 @@ def figure(name: str, out_dir: Path, width: int) -> dict:
     tiles = [
         (f"slice {ref} of {len(stack)}", encode_for("png", stack.frames[ref], stack.color, scale)),
         ("focusd halo-free all-in-focus", encode_for("png", result.image, stack.color, scale)),
+        (f"reduced DoF, k = 1, focus at + (slice {focus_index:.1f})",
+         encode_for("png", reduced.image, stack.color, scale)),
         (f"sharpest slice (blue 0 .. red {len(stack) - 1})", depth_rgb),
     ]
-    h, w = tiles[0][1].shape[:2]
-    tw = width // 3
+    tw = width // len(tiles)
     th = round(h * tw / w)
-    row = np.concatenate(
-        [_label(cv2.resize(np.ascontiguousarray(img[..., :3]), (tw, th), interpolation=cv2.INTER_AREA), t)
-         for t, img in tiles],
-        axis=1,
-    )
+    shrunk = [np.ascontiguousarray(cv2.resize(np.ascontiguousarray(img[..., :3]), (tw, th),
+                                              interpolation=cv2.INTER_AREA)) for _, img in tiles]
+    mark = (round(at[0] * tw / w), round(at[1] * th / h))
+    cv2.drawMarker(shrunk[2], mark, (255, 0, 0), cv2.MARKER_CROSS, 16, 2, cv2.LINE_AA)
+    row = np.concatenate([_label(img, t) for (t, _), img in zip(tiles, shrunk, strict=True)],
+                         axis=1)
     path = out_dir / f"real_{name}.jpg"
     write_image(path, row, overwrite=True, quality=90)
     model = result.alignment.model if result.alignment is not None else "none"
@@ -74,7 +86,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--stacks", nargs="+", default=list(DEFAULT))
     parser.add_argument("-o", "--out", type=Path, default=REPO / "docs" / "img")
-    parser.add_argument("--width", type=int, default=1500, help="figure width in pixels")
+    parser.add_argument("--width", type=int, default=1600, help="figure width in pixels")
     args = parser.parse_args()
     if not STACKS.is_dir():
         raise SystemExit(f"no shared stacks at {STACKS}")

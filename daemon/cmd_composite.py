@@ -504,21 +504,18 @@ def _beyond(args, result, prepared) -> dict:
 
 
 def _freeform_request(args, prepared) -> tuple[dict, object]:
-    """The freeform defocus map in mm from --defocus-map (pixels) or --markup strokes."""
+    """The freeform defocus map in pixels from --defocus-map or --markup strokes (with or
+    without the stack's optics: see focusd.pipeline.freeform)."""
     from focusd.pipeline import freeform
 
-    if not prepared.physical:
-        prepared._require(
-            "--mode freeform", "focal_length_mm", "f_number", "pixel_pitch_mm", "lens_positions_dpt"
-        )
     shape = prepared.shape[1:3]
     request = {"mode": "freeform", "halo_min_confidence": freeform.HALO_MIN_CONFIDENCE}
     if args.defocus_map:
         c_px = freeform.read_defocus_map(args.defocus_map, shape=shape)
-        return {**request, "defocus_mm": c_px * prepared.pixel_pitch_mm}, None
+        return {**request, "defocus_px": c_px}, None
     strokes = freeform.load_strokes(args.markup, shape=shape)
     edit = freeform.freeform_defocus(prepared, strokes)
-    return {**request, "defocus_mm": edit.defocus_mm}, edit
+    return {**request, "defocus_px": edit.defocus_px}, edit
 
 
 def _freeform_meta(args, edit) -> dict:

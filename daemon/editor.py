@@ -437,7 +437,7 @@ class EditSession:
 
     def _render(self, request: RenderRequest, render_id: str) -> Render:
         from focusd.daemon.worker import value_scale
-        from focusd.pipeline import defocus, freeform, optics
+        from focusd.pipeline import freeform
 
         preview = request.quality == "preview"
         prepared = self.small if preview else self.full
@@ -469,32 +469,24 @@ class EditSession:
             edit = freeform.freeform_defocus(prepared, strokes, pilot_image=self._guide[
                 request.quality])
             timings["markup"] = time.perf_counter() - t0
-            result = prepared.composite(mode="freeform", defocus_mm=edit.defocus_mm,
+            result = prepared.composite(mode="freeform", defocus_px=edit.defocus_px,
                                         halo_correction=halo)
             mode, requested, markup = "freeform", edit.defocus_px, edit.markup
         elif edits:
-            if not prepared.physical:
-                raise EditError("focus and defocus strokes need the stack's optics (focal "
-                                "length, f-number, pixel pitch, lens positions)")
-            depth = prepared.depth.depth_dpt.astype(np.float64)
-            f, n = prepared.focal_length_mm, prepared.f_number
-            if not reduced:
-                c0 = np.zeros_like(depth)
-            elif f_number is not None:
-                c0 = defocus.reduced_defocus(depth, focus_dpt=focus_dpt, f_number_virtual=f_number,
-                                             focal_length_mm=f)
+            # the base (all-in-focus, or the reduced depth of field of the last tap), then the
+            # markup pushes its C* towards sharp or towards the most blur the stack holds
+            if reduced:
+                c0 = prepared.requested_defocus(mode="reduced", focus_dpt=focus_dpt,
+                                                focus_index=focus_index,
+                                                f_number_virtual=f_number, k=k)
             else:
-                s0 = defocus.flip_sensor_map(depth, focus_dpt=focus_dpt, k=k, focal_length_mm=f)
-                c0 = defocus.achieved_defocus_mm(depth, s0, focal_length_mm=f, f_number=n)
+                c0 = np.zeros((h, w))
             markup = self._markup(edits, request.quality, (h, w))
-            a = optics.aperture_radius_mm(f, n)
-            s_hat = prepared.object_sensor_mm
-            s = prepared.slice_sensor_mm
-            c_mm = freeform.apply_markup(c0, markup, c_far_end=a * (1.0 - float(s.min()) / s_hat),
-                                         c_near_end=a * (1.0 - float(s.max()) / s_hat))
+            far_end, near_end = freeform.stack_extremes_px(prepared)
+            c_px = freeform.apply_markup(c0, markup, c_far_end=far_end, c_near_end=near_end)
             timings["markup"] = time.perf_counter() - t0
-            result = prepared.composite(mode="freeform", defocus_mm=c_mm, halo_correction=halo)
-            mode, requested = "freeform", c_mm / prepared.pixel_pitch_mm
+            result = prepared.composite(mode="freeform", defocus_px=c_px, halo_correction=halo)
+            mode, requested = "freeform", c_px
         elif reduced:
             result = prepared.composite(mode="reduced", focus_dpt=focus_dpt,
                                         focus_index=focus_index, f_number_virtual=f_number,

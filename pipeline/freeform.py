@@ -23,16 +23,18 @@ geometry)::
     [{"kind": "focus" | "defocus" | "pilot", "points": [[x, y], ...], "radius_px": r,
       "strength": s}, ...]
 
-Units: defocus maps in pixels of blur radius (signed, paper Eq. 1) at the API surface
-(:class:`FreeformEdit`), in mm on the sensor for ``PreparedStack.composite(defocus_mm=...)``
-(``FreeformEdit.defocus_mm``). Needs the stack's full optics (focal length, f-number, pixel
-pitch, lens positions).
+Units: defocus maps in pixels of blur radius (signed, paper Eq. 1: positive is focused beyond
+the object), for ``PreparedStack.composite(defocus_px=...)`` (``FreeformEdit.defocus_px``).
+With the stack's full optics (focal length, f-number, pixel pitch, lens positions) depths are
+dioptres and blur follows the thin lens; without them (a plain folder of images) depths are
+slice ranks (sorted focus order) and the blur of each slice step is measured from the stack
+(``PreparedStack.measure_blur_per_step``), so the same strokes work on any stack.
 
 Typical interactive use (alignment and depth are cached in the PreparedStack)::
 
     prepared = PreparedStack(stack)
     edit = freeform_defocus(prepared, strokes)          # ~tens of ms at 1 Mpx
-    result = prepared.composite(mode="freeform", defocus_mm=edit.defocus_mm)
+    result = prepared.composite(mode="freeform", defocus_px=edit.defocus_px)
     # later edits on the same pilot: skip phase 1 and the guide composite
     edit = freeform_defocus(prepared, more_strokes, pilot_range_dpt=edit.pilot_range_dpt,
                             pilot_image=edit.pilot_image)
@@ -51,7 +53,7 @@ import cv2
 import numpy as np
 
 from focusd.pipeline import optics
-from focusd.pipeline.errors import MissingOpticsError, StackError
+from focusd.pipeline.errors import StackError
 
 __all__ = [
     "MAX_POINTS",
@@ -68,7 +70,8 @@ __all__ = [
     "load_strokes",
     "markup_to_rgb",
     "parse_strokes",
-    "pilot_defocus_mm",
+    "pilot_defocus_px",
+    "stack_extremes_px",
     "pilot_range",
     "rasterize_strokes",
     "read_defocus_map",
@@ -276,26 +279,52 @@ def pilot_range(
     return lo, hi
 
 
-def _require_physical(prepared, what: str) -> None:
-    if not getattr(prepared, "physical", False):
-        prepared._require(
-            what, "focal_length_mm", "f_number", "pixel_pitch_mm", "lens_positions_dpt"
-        )
-        raise MissingOpticsError(f"{what} needs the stack's full optics")
+@dataclass(frozen=True)
+class _DepthUnits:
+    """How a PreparedStack's depth reads for freeform editing."""
+
+    depth: np.ndarray  # (H, W): dioptres with optics, else fractional slice rank (sorted)
+    lo: float  # the stack's depth range in those units
+    hi: float
+    spread_sigma: float  # depth edge scale of spread_markup in those units
 
 
-def pilot_defocus_mm(prepared, range_dpt: tuple[float, float] | None) -> np.ndarray:
-    """The pilot composite's defocus map ``C0*`` (H, W) float64 mm: every pixel focused at its
-    own depth clamped to ``range_dpt = (far, near)`` (None: all-in-focus, zeros)."""
-    _require_physical(prepared, "freeform pilot")
+#: Without optics, depth edges for the markup spread are this many slice steps (the 0.1 dpt of
+#: the optical case is 1.2 steps of the simulated 32-slice sweep).
+RANK_DEPTH_SIGMA = 1.0
+
+
+def _units(prepared) -> _DepthUnits:
+    if prepared.physical:
+        ps = np.asarray(prepared.lens_positions_dpt, np.float64)
+        return _DepthUnits(prepared.depth.depth_dpt, float(ps.min()), float(ps.max()), 0.1)
+    z = len(prepared.rank)
+    return _DepthUnits(prepared.depth.sorted_index, 0.0, float(z - 1), RANK_DEPTH_SIGMA)
+
+
+def _check_blur(prepared) -> None:
+    # without optics every blur below comes from the measured growth per slice
+    if not prepared.physical:
+        prepared._blur_for("freeform depth of field without optics")
+
+
+def pilot_defocus_px(prepared, pilot_range: tuple[float, float] | None) -> np.ndarray:
+    """The pilot composite's defocus map ``C0*`` (H, W) float64, pixels of blur radius: every
+    pixel focused at its own depth clamped to ``pilot_range`` (in the depth map's units, see
+    :class:`FreeformEdit`; None: all-in-focus, zeros)."""
+    h, w = prepared.shape[1:3]
+    if pilot_range is None:
+        return np.zeros((h, w))
+    lo, hi = sorted(float(v) for v in pilot_range)
+    if not prepared.physical:
+        _check_blur(prepared)
+        rank = np.asarray(prepared.depth.sorted_index, np.float64)
+        return prepared._index_defocus_px(np.clip(rank, lo, hi), rank)
     s_hat = prepared.object_sensor_mm
-    if range_dpt is None:
-        return np.zeros_like(s_hat)
     f = prepared.focal_length_mm
-    far, near = sorted(float(v) for v in range_dpt)
-    s_lo, s_hi = optics.sensor_distance_mm(far, f), optics.sensor_distance_mm(near, f)
+    s_lo, s_hi = optics.sensor_distance_mm(lo, f), optics.sensor_distance_mm(hi, f)
     a = optics.aperture_radius_mm(f, prepared.f_number)
-    return a * (1.0 - np.clip(s_hat, s_lo, s_hi) / s_hat)
+    return a * (1.0 - np.clip(s_hat, s_lo, s_hi) / s_hat) / prepared.pixel_pitch_mm
 
 
 # ---- phase 2: area edits ---------------------------------------------------------------
@@ -407,11 +436,15 @@ class FreeformEdit:
 
     Attributes
     ----------
-    defocus_px : (H, W) float64 requested ``C*``, pixels of blur radius (signed, Eq. 1).
+    defocus_px : (H, W) float64 requested ``C*``, pixels of blur radius (signed, Eq. 1), for
+        ``PreparedStack.composite(mode="freeform", defocus_px=...)``.
     markup : (H, W) float32 filtered markup ``D`` in [-1, 1].
-    pilot_range_dpt : (far, near) dioptres of the pilot's sharp range, or None (all in focus).
+    pilot_range_dpt : (low, high) of the pilot's sharp range in the depth map's units
+        (dioptres; fractional slice ranks in sorted focus order without optics), or None (all
+        in focus).
     pilot_defocus_px : (H, W) float64 ``C0*`` of the pilot, pixels.
-    defocus_mm : (H, W) float64 ``C*`` in mm on the sensor (for ``PreparedStack.composite``).
+    defocus_mm : (H, W) float64 ``C*`` in mm on the sensor, or None when the pixel pitch is
+        unknown.
     markup_raw : (H, W) float32 the rasterised strokes before spreading.
     pilot_image : (H, W, C) float32 the guide image used (the pilot composite, unless given).
     timings : seconds per step.
@@ -421,7 +454,7 @@ class FreeformEdit:
     markup: np.ndarray
     pilot_range_dpt: tuple[float, float] | None
     pilot_defocus_px: np.ndarray
-    defocus_mm: np.ndarray
+    defocus_mm: np.ndarray | None
     markup_raw: np.ndarray
     pilot_image: np.ndarray | None = field(default=None, repr=False)
     timings: dict[str, float] = field(default_factory=dict)
@@ -431,11 +464,22 @@ class FreeformEdit:
         return iter((self.defocus_px, self.markup, self.pilot_range_dpt))
 
 
-def _stack_extremes_mm(prepared) -> tuple[np.ndarray, np.ndarray]:
+def stack_extremes_px(prepared) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float64 blur radii in pixels (Eq. 1 signs) of every pixel focused at the
+    farthest slice (>= 0) and at the nearest (<= 0): the most blur the stack holds."""
+    if not prepared.physical:
+        _check_blur(prepared)
+        rank = np.asarray(prepared.depth.sorted_index, np.float64)
+        far, near = (0.0, len(prepared.rank) - 1.0) if prepared.nearest_is_high else (
+            len(prepared.rank) - 1.0, 0.0)
+        return (prepared._index_defocus_px(np.full_like(rank, far), rank),
+                prepared._index_defocus_px(np.full_like(rank, near), rank))
     a = optics.aperture_radius_mm(prepared.focal_length_mm, prepared.f_number)
     s_hat = prepared.object_sensor_mm
     s = prepared.slice_sensor_mm
-    return a * (1.0 - float(s.min()) / s_hat), a * (1.0 - float(s.max()) / s_hat)
+    pitch = prepared.pixel_pitch_mm
+    return (a * (1.0 - float(s.min()) / s_hat) / pitch,
+            a * (1.0 - float(s.max()) / s_hat) / pitch)
 
 
 def freeform_defocus(
@@ -452,13 +496,14 @@ def freeform_defocus(
 
     Parameters
     ----------
-    prepared : PreparedStack with full optics (``prepared.physical``).
+    prepared : PreparedStack, with optics (depths in dioptres) or without (slice ranks and
+        the measured blur per slice step; needs 3 or more slices).
     strokes : list of :class:`Stroke` (or JSON-like dicts, validated with :func:`parse_strokes`).
     pilot_mask : (H, W) bool, optional
         Pixels whose depths must be sharp (instead of, or besides, pilot strokes).
-    pilot_range_dpt : (far, near), optional
-        The pilot range itself (skips phase 1's measurement; e.g. from an earlier call).
-        Without pilot strokes, mask or range the pilot is all-in-focus.
+    pilot_range_dpt : (low, high), optional
+        The pilot range itself, in the depth map's units (skips phase 1's measurement; e.g.
+        from an earlier call). Without pilot strokes, mask or range the pilot is all-in-focus.
     pilot_image : (H, W, C), optional
         The pilot composite the user looks at (guide for the spread). Default: composited
         here without halo correction (fast).
@@ -467,7 +512,7 @@ def freeform_defocus(
     spread_options : dict, optional
         Keyword arguments for :func:`spread_markup`.
     """
-    _require_physical(prepared, "freeform depth of field")
+    _check_blur(prepared)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     h, w = prepared.shape[1:3]
@@ -481,8 +526,8 @@ def freeform_defocus(
             raise StrokeError(f"a {s.kind} stroke has points outside the {w}x{h} output")
     if max_blur_px is not None and not (math.isfinite(max_blur_px) and max_blur_px > 0):
         raise StackError(f"max_blur_px must be > 0 pixels, got {max_blur_px!r}")
-    depth = prepared.depth.depth_dpt
-    positions = prepared.lens_positions_dpt
+    units = _units(prepared)
+    depth = units.depth
 
     # phase 1: the pilot range, the union of each pilot stroke's (and the mask's) depth range
     pilot_masks = [
@@ -496,7 +541,8 @@ def freeform_defocus(
     if pilot_range_dpt is None and pilot_masks:
         ranges = [
             pilot_range(
-                depth, m, confidence=prepared.depth.confidence, lens_positions_dpt=positions
+                depth, m, confidence=prepared.depth.confidence,
+                lens_positions_dpt=(units.lo, units.hi),
             )
             for m in pilot_masks
         ]
@@ -506,7 +552,7 @@ def freeform_defocus(
         if not (math.isfinite(lo) and math.isfinite(hi)):
             raise StackError(f"pilot_range_dpt must be finite, got {pilot_range_dpt!r}")
         pilot_range_dpt = (lo, hi)
-    c0_mm = pilot_defocus_mm(prepared, pilot_range_dpt)
+    c0_px = pilot_defocus_px(prepared, pilot_range_dpt)
     timings["pilot"] = time.perf_counter() - t0
 
     # phase 2: markup, spread, C*
@@ -515,28 +561,24 @@ def freeform_defocus(
     if marked.any():
         if pilot_image is None:
             pilot_image = prepared.composite(
-                mode="freeform", defocus_mm=c0_mm, halo_correction=False
+                mode="freeform", defocus_px=c0_px, halo_correction=False
             ).image
-        markup = spread_markup(raw, marked, pilot_image, depth, **(spread_options or {}))
+        spread = {"depth_sigma_dpt": units.spread_sigma, **(spread_options or {})}
+        markup = spread_markup(raw, marked, pilot_image, depth, **spread)
     else:
         markup = np.zeros((h, w), np.float32)
     timings["spread"] = time.perf_counter() - t1
-    pitch = prepared.pixel_pitch_mm
-    far_end, near_end = _stack_extremes_mm(prepared)
-    c_mm = apply_markup(
-        c0_mm,
-        markup,
-        c_far_end=far_end,
-        c_near_end=near_end,
-        max_blur=None if max_blur_px is None else max_blur_px * pitch,
-    )
+    far_end, near_end = stack_extremes_px(prepared)
+    c_px = apply_markup(c0_px, markup, c_far_end=far_end, c_near_end=near_end,
+                        max_blur=max_blur_px)
     timings["total"] = time.perf_counter() - t0
+    pitch = prepared.pixel_pitch_mm
     return FreeformEdit(
-        defocus_px=c_mm / pitch,
+        defocus_px=c_px,
         markup=markup,
         pilot_range_dpt=pilot_range_dpt,
-        pilot_defocus_px=c0_mm / pitch,
-        defocus_mm=c_mm,
+        pilot_defocus_px=c0_px,
+        defocus_mm=None if pitch is None else c_px * pitch,
         markup_raw=raw,
         pilot_image=pilot_image,
         timings=timings,
@@ -552,7 +594,7 @@ def composite_freeform(prepared, strokes=(), **kwargs):
     edit = freeform_defocus(prepared, strokes, **{k: v for k, v in kwargs.items() if k in own})
     result = prepared.composite(
         mode="freeform",
-        defocus_mm=edit.defocus_mm,
+        defocus_px=edit.defocus_px,
         **{k: v for k, v in kwargs.items() if k not in own},
     )
     result.settings["freeform"] = {

@@ -834,6 +834,7 @@ class PreparedStack:
         f_number_virtual: float | None = None,
         k: float | None = None,
         defocus_mm=None,
+        defocus_px=None,
         halo_correction: bool | None = None,
         halo_order: str = "foreground",
         halo_factor: float = 2.0,
@@ -849,7 +850,10 @@ class PreparedStack:
         mode : "allfocus" | "reduced" | "freeform"
             all-in-focus (``C* = 0``); a virtual camera focused at ``focus_dpt`` with
             ``f_number_virtual`` (Eq. 2) or the flip factor ``k`` (section 5.1); or a given
-            defocus map ``defocus_mm`` (H, W, mm, signed).
+            defocus map ``defocus_px`` (H, W, pixels of blur radius) or ``defocus_mm`` (H, W,
+            mm on the sensor), signed as Eq. 1 (positive: focused beyond the object). Without
+            optics ``defocus_px`` becomes slice steps through the measured blur growth per
+            slice (:meth:`measure_blur_per_step`), so a plain folder takes freeform maps too.
         focus_dpt, focus_index : float, optional
             Reduced mode's focus, one of the two: a distance in dioptres (needs lens
             positions), or the (fractional) number of the slice in which the focused object is
@@ -893,11 +897,11 @@ class PreparedStack:
         t0 = time.perf_counter()
         if self.physical:
             prelim, requested_px = self._preliminary_physical(
-                mode, focus_dpt, f_number_virtual, k, defocus_mm
+                mode, focus_dpt, f_number_virtual, k, (defocus_mm, defocus_px)
             )
         else:
             prelim, requested_px = self._preliminary_index(
-                mode, focus_rank, f_number_virtual, k, defocus_mm
+                mode, focus_rank, f_number_virtual, k, (defocus_mm, defocus_px)
             )
         timings["defocus"] = time.perf_counter() - t0
 
@@ -1028,7 +1032,7 @@ class PreparedStack:
             self._object_rank = _resize_map(rank, self.shape[1:3])
         return self._object_rank
 
-    def _preliminary_physical(self, mode, focus_dpt, f_number_virtual, k, defocus_mm):
+    def _preliminary_physical(self, mode, focus_dpt, f_number_virtual, k, defocus_maps):
         f, n, pitch = self.focal_length_mm, self.f_number, self.pixel_pitch_mm
         s_hat = self.map_object_sensor_mm
         if mode == "allfocus":
@@ -1042,7 +1046,7 @@ class PreparedStack:
         depth = self._depth64
         a = optics.aperture_radius_mm(f, n)
         if mode == "freeform":
-            c_star = self._check_defocus_map(defocus_mm)
+            c_star = self._freeform_map(*defocus_maps, unit="mm")
             # Eq. 3, S0 = S_hat (1 - C*/A), without raising where C* is beyond reach
             return self._reachable(s_hat * (1.0 - c_star / a)), c_star / pitch
         focus = float(focus_dpt)  # resolved by _resolve_focus
@@ -1088,13 +1092,19 @@ class PreparedStack:
             s0 = np.maximum(s0, floor)
         return s0
 
-    def _preliminary_index(self, mode, focus_rank, f_number_virtual, k, defocus_mm):
+    def _preliminary_index(self, mode, focus_rank, f_number_virtual, k, defocus_maps):
         obj = self.map_depth.sorted_index.astype(np.float64)
         if mode == "allfocus":
             return obj.copy(), np.zeros_like(obj)
-        if mode == "freeform" or f_number_virtual is not None:
+        farther = self._farther_step()
+        if mode == "freeform":
+            c_px = self._freeform_map(*defocus_maps, unit="px")
+            b = self._blur_for("freeform depth of field without optics")
+            # Eq. 1 in slice steps: a positive C* is a focus beyond the object, C* / b slices
+            return obj + farther * (c_px / b), c_px
+        if f_number_virtual is not None:
             self._require(
-                f"mode={mode!r}" + (" with f_number_virtual" if mode == "reduced" else ""),
+                "mode='reduced' with f_number_virtual",
                 "focal_length_mm",
                 "f_number",
                 "pixel_pitch_mm",
@@ -1103,7 +1113,83 @@ class PreparedStack:
         if k is None:
             raise StackError("reduced mode needs f_number_virtual (--f-number) or k (--k)")
         t = defocus.flip_index_map(obj, focus_index=focus_rank, k=k)
-        return t, (t - obj) * self._blur_or_nan()
+        return t, self._index_defocus_px(t, obj)
+
+    def requested_defocus(
+        self,
+        *,
+        mode: str = "reduced",
+        focus_dpt: float | None = None,
+        focus_index: float | None = None,
+        f_number_virtual: float | None = None,
+        k: float | None = None,
+    ) -> np.ndarray:
+        """The defocus ``C*`` that :meth:`composite` with these arguments requests, without
+        compositing: (H, W) float64, pixels of blur radius, signed as Eq. 1 (positive: focused
+        beyond the object); NaN without optics when the blur growth per slice is not
+        measurable. For editors that adjust a reduced depth of field (freeform markup)."""
+        if mode not in ("allfocus", "reduced"):
+            raise StackError(f"mode must be 'allfocus' or 'reduced', got {mode!r}")
+        focus_rank = None
+        if mode == "reduced":
+            if f_number_virtual is not None and not self.physical:
+                self._require("mode='reduced' with f_number_virtual", *OPTICS_FLAGS)
+            focus_dpt, focus_rank = self._resolve_focus(focus_dpt, focus_index)
+        if self.physical:
+            _, requested = self._preliminary_physical(
+                mode, focus_dpt, f_number_virtual, k, (None, None))
+        else:
+            _, requested = self._preliminary_index(
+                mode, focus_rank, f_number_virtual, k, (None, None))
+        return _resize_map(np.asarray(requested, np.float64), self.shape[1:3])
+
+    def _farther_step(self) -> float:
+        """The sign of a step towards farther focus in sorted slice rank."""
+        return -1.0 if self.nearest_is_high else 1.0
+
+    def _index_defocus_px(self, target_rank, object_rank) -> np.ndarray:
+        """Eq. 1's signed blur radius in pixels (positive: focused beyond the object) of a
+        composite focused at ``target_rank``, from the measured blur growth per slice (NaN
+        when it is not measurable)."""
+        steps = np.asarray(target_rank, np.float64) - np.asarray(object_rank, np.float64)
+        return (self._farther_step() * self._blur_or_nan()) * steps
+
+    def _blur_for(self, what: str) -> float:
+        """The measured blur growth (px per slice step) ``what`` needs, or a clear error."""
+        if len(self.rank) < 3:
+            raise MissingOpticsError(
+                f"{what} needs the blur growth per slice, which {len(self.rank)} slices cannot "
+                f"show (3 or more); or supply the optics: {', '.join(OPTICS_FLAGS.values())}"
+            )
+        b = self.measure_blur_per_step().px_per_step
+        if not (math.isfinite(b) and b > 0):
+            raise MissingOpticsError(
+                f"{what} needs the blur growth per slice, and these slices differ too little in "
+                f"blur to measure it ({b:.2g} px per step); supply the optics: "
+                f"{', '.join(OPTICS_FLAGS.values())}"
+            )
+        return b
+
+    def _freeform_map(self, defocus_mm, defocus_px, *, unit: str) -> np.ndarray:
+        """The freeform request at map resolution, float64, in ``unit`` ("mm" or "px")."""
+        if (defocus_mm is None) == (defocus_px is None):
+            raise StackError(
+                "freeform mode needs one defocus map: defocus_px (H, W, pixels of blur radius, "
+                "signed as Eq. 1) or defocus_mm (H, W, mm on the sensor)"
+            )
+        pitch = self.pixel_pitch_mm
+        if defocus_px is not None:
+            c = self._check_defocus_map(defocus_px, "defocus_px")
+            return c * pitch if unit == "mm" else c
+        c = self._check_defocus_map(defocus_mm, "defocus_mm")
+        if unit == "mm":
+            return c
+        if pitch is None:
+            raise MissingOpticsError(
+                "defocus_mm needs the pixel pitch (--pixel-pitch-mm, pixel_pitch_mm); or give "
+                "the map in pixels (defocus_px)"
+            )
+        return c / pitch
 
     def _resolve_focus(self, focus_dpt, focus_index) -> tuple[float | None, float]:
         """Reduced mode's focus as (dioptres, or None without lens positions; fractional
@@ -1200,15 +1286,13 @@ class PreparedStack:
             raise StackError(f"no depth is known around ({x:g}, {y:g}); pick a textured area")
         return float(np.median(window[confident]))
 
-    def _check_defocus_map(self, defocus_mm) -> np.ndarray:
+    def _check_defocus_map(self, values, name: str) -> np.ndarray:
         """The requested defocus (H, W) at the frames' resolution, as a map-resolution
         float64 map (area-averaged when depth ran at a lower resolution)."""
         shape = self.shape[1:3]
-        if defocus_mm is None:
-            raise StackError("freeform mode needs a defocus map defocus_mm (H, W) in mm")
-        c = np.asarray(defocus_mm, dtype=np.float64)
+        c = np.asarray(values, dtype=np.float64)
         if c.shape != shape or not np.all(np.isfinite(c)):
-            raise StackError(f"defocus_mm must be a finite {shape} map, got shape {c.shape}")
+            raise StackError(f"{name} must be a finite {shape} map, got shape {c.shape}")
         if self.upsampled:
             c = cv2.resize(c, self.map_shape[::-1], interpolation=cv2.INTER_AREA)
         return c
@@ -1293,7 +1377,7 @@ class PreparedStack:
                 f_number=self.f_number,
             )
             return c / self.pixel_pitch_mm
-        return (effective.astype(np.float64) - self.depth.sorted_index) * self._blur_or_nan()
+        return self._index_defocus_px(effective, self.depth.sorted_index)
 
     def _blur_or_nan(self) -> float:
         # blur growth per slice for reporting defocus in pixels; NaN when not measurable
@@ -1378,6 +1462,7 @@ def composite_stack(
     f_number_virtual: float | None = None,
     k: float | None = None,
     defocus_mm=None,
+    defocus_px=None,
     halo: bool | None = None,
     halo_order: str = "foreground",
     halo_factor: float = 2.0,
@@ -1417,6 +1502,7 @@ def composite_stack(
         f_number_virtual=f_number_virtual,
         k=k,
         defocus_mm=defocus_mm,
+        defocus_px=defocus_px,
         halo_correction=halo,
         halo_order=halo_order,
         halo_factor=halo_factor,

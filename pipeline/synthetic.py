@@ -112,7 +112,7 @@ def clamped_defocus_px(result, prepared) -> np.ndarray:
         return a * (1.0 - s_clip / prepared.object_sensor_mm) / prepared.pixel_pitch_mm
     z = len(prepared.rank)
     t = np.clip(result.preliminary_map, 0.0, z - 1.0)
-    return (t - prepared.depth.sorted_index) * prepared._blur_or_nan()
+    return prepared._index_defocus_px(t, prepared.depth.sorted_index)
 
 
 def beyond_stack_pixels(result, prepared, *, min_px: float = 0.5) -> int:

@@ -97,6 +97,43 @@ def test_defocus_map_file_is_used_as_given(sim, recorded, tmp_path):
     np.testing.assert_allclose(requested[..., 0], c_px[..., 0], atol=1e-5)
 
 
+@pytest.fixture(scope="module")
+def plain(sim, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("plain")
+    for i, frame in enumerate(sim.frames):
+        io.write_image(folder / f"slice_{i:02d}.png", frame)
+    return folder
+
+
+def test_a_plain_folder_takes_markup_and_defocus_maps_without_optics(sim, plain, tmp_path):
+    strokes = tmp_path / "strokes.json"
+    strokes.write_text(json.dumps([_scribble(_cat(sim), "defocus")]))
+    out, sharp = tmp_path / "freeform.png", tmp_path / "sharp.png"
+    argv = ["composite", str(plain), "-o", str(out), "--mode", "freeform"]
+    assert main([*argv, "--markup", str(strokes)]) == 0
+    assert main(["composite", str(plain), "-o", str(sharp)]) == 0
+    img, meta = io.read_image(out)
+    assert meta["settings"]["units"] == "slice_index" and meta["settings"]["mode"] == "freeform"
+    ref, _ = io.read_image(sharp)
+    cat, rest = _inner(_cat(sim)), _inner(~_cat(sim))
+
+    def detail(image, mask):
+        g = cv2.cvtColor(image.astype(np.float32), cv2.COLOR_RGB2GRAY)
+        return float(np.mean(np.abs(cv2.Laplacian(cv2.GaussianBlur(g, (0, 0), 0.8), -1))[mask]))
+
+    # the cat blurs, the rest keeps its detail (measured with optics: the same strokes)
+    assert detail(img, cat) < 0.75 * detail(ref, cat)
+    assert detail(img, rest) == pytest.approx(detail(ref, rest), rel=0.1)
+    # a defocus map in pixels is requested as given, through the measured blur per slice
+    c_px = np.zeros((H, W, 1), np.float32)
+    c_px[:, W // 2 :] = 2.0
+    cmap, dbg = tmp_path / "c.exr", tmp_path / "dbg"
+    io.write_image(cmap, c_px)
+    assert main([*argv, "--overwrite", "--defocus-map", str(cmap), "--debug-dir", str(dbg)]) == 0
+    requested, _ = io.read_image(dbg / "defocus_freeform.exr")
+    np.testing.assert_allclose(requested[..., 0], c_px[..., 0], atol=1e-5)
+
+
 def test_freeform_usage_errors(sim, recorded, tmp_path, capsys):
     out = tmp_path / "x.png"
     base = ["composite", str(recorded), "-o", str(out)]

@@ -482,6 +482,38 @@ def test_a_plain_folder_refocuses_by_the_slice_under_the_tap(small_stack):
     assert preview.focus_index == r.focus_index
 
 
+def test_a_plain_folder_takes_blur_and_pilot_strokes(tmp_path):
+    # frames only, but enough blur growth per slice to measure (f/1.4): the brushes work in
+    # measured slice steps
+    from focusd.drivers.sim.render import simulate_stack
+    from focusd.drivers.sim.scene import SimOptics, make_scene
+    from focusd.pipeline.stack import CameraInfo, FocalStack, FrameInfo
+
+    w, h = 144, 96
+    sim = simulate_stack(make_scene("layers"), SimOptics(28.0, 1.4, 22.3 / w, w, h, 0.0, 2.5),
+                         np.linspace(0, 2.5, 6), seed=3)
+    frames = FocalStack(sim.frames, [FrameInfo() for _ in sim.frames], CameraInfo(),
+                        color="srgb")
+    session = EditSession("plain", frames, preview_max_px=72)
+    cat = cv2.erode((np.abs(sim.depth_dpt - 1.0) < 0.05).astype(np.uint8),
+                    np.ones((13, 13), np.uint8)).astype(bool)
+    ys, xs = np.nonzero(cat)
+    point = [float(np.median(xs)), float(np.median(ys))]
+    stroke = {"kind": "defocus", "points": [point], "radius_px": 4}
+    sharp = session.render(RenderRequest(quality="final"))
+    blurred = session.render(RenderRequest(quality="final", strokes=(stroke,)))
+    assert blurred.mode == "freeform"
+
+    def detail(img, mask):
+        g = cv2.cvtColor(img.astype(np.float32), cv2.COLOR_RGB2GRAY)
+        return float(np.mean(np.abs(cv2.Laplacian(cv2.GaussianBlur(g, (0, 0), 0.8), -1))[mask]))
+
+    assert detail(blurred.image, cat) < 0.75 * detail(sharp.image, cat)
+    pilot = session.render(RenderRequest(quality="final", strokes=(
+        {"kind": "pilot", "points": [point], "radius_px": 4},)))
+    assert pilot.mode == "freeform" and pilot.settings["units"] == "slice_index"
+
+
 def test_listen_address_is_checked_and_a_busy_port_is_a_clear_error(tmp_path):
     import subprocess
     import sys

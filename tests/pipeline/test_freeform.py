@@ -138,11 +138,62 @@ def test_max_blur_px_sets_the_blur_at_full_strength(sim):
         freeform.freeform_defocus(prepared, [], max_blur_px=-1)
 
 
-def test_freeform_needs_optics(sim):
+@pytest.fixture(scope="module")
+def bare(sim):
+    # the same frames as a plain folder gives them: no optics, no lens positions
     ss, _, _ = sim
-    bare = process.PreparedStack(ss.frames, align="none", preset="preview")
-    with pytest.raises(MissingOpticsError, match="--focal-length-mm"):
-        freeform.freeform_defocus(bare, [])
+    return process.PreparedStack(ss.frames)
+
+
+def test_freeform_without_optics_works_in_measured_slice_steps(sim, bare):
+    ss, prepared, masks = sim
+    assert bare.units == "slice_index" and bare.nearest_is_high  # read from focus breathing
+    # a zero request is the all-in-focus composite, bit for bit
+    zero = bare.composite(mode="freeform", defocus_px=np.zeros((H, W)))
+    np.testing.assert_array_equal(zero.image, bare.composite(mode="allfocus").image)
+    # the same strokes as with optics: the pilot range is in slice ranks, the defocus stroke
+    # blurs the cat only
+    pilot_strokes = [_stroke("pilot", masks["cup"]), _stroke("pilot", masks["cat"])]
+    pilot_edit = freeform.freeform_defocus(bare, pilot_strokes)
+    rank = lambda dpt: (Z - 1) * dpt / 2.5  # noqa: E731  (the sweep is 0..2.5 dpt)
+    lo, hi = pilot_edit.pilot_range_dpt
+    assert lo == pytest.approx(rank(OBJECTS["cat"]), abs=0.5)
+    assert hi == pytest.approx(rank(OBJECTS["cup"]), abs=0.5)
+    assert pilot_edit.defocus_mm is None  # no pixel pitch
+    pilot = bare.composite(mode="freeform", defocus_px=pilot_edit.defocus_px)
+    edit = freeform.freeform_defocus(bare, [*pilot_strokes, _stroke("defocus", masks["cat"])])
+    result = bare.composite(mode="freeform", defocus_px=edit.defocus_px)
+    before = {n: _sharpness(pilot.image, m) for n, m in masks.items()}
+    after = {n: _sharpness(result.image, m) for n, m in masks.items()}
+    # measured: cat 7.0 -> 2.2, cup, rocket and background within 5 % (pilot range 2.84..4.74
+    # slices, truth 2.80..4.67); the paths with and without optics agree to 44.5 dB
+    assert after["cat"] < 0.6 * before["cat"], (before, after)
+    for other in ("cup", "rocket", "background"):
+        assert after[other] == pytest.approx(before[other], rel=0.1), (other, before, after)
+    # a defocus map in pixels asks for the same blur with or without optics (the blur per
+    # slice step is measured instead of computed): the two composites agree closely
+    physical = prepared.composite(mode="freeform", defocus_px=edit.defocus_px)
+    diff = np.abs(result.image.astype(np.float64) - physical.image)
+    assert 10 * np.log10(255**2 / np.mean(diff**2)) > 35
+    # Eq. 1's sign: the requested and achieved maps agree in sign where the blur is large
+    big = np.abs(result.requested_defocus) > 2
+    assert np.mean(np.sign(result.achieved_defocus[big]) ==
+                   np.sign(result.requested_defocus[big])) > 0.95
+
+
+def test_freeform_without_optics_errors_name_the_fix(sim, bare):
+    ss, _, _ = sim
+    with pytest.raises(StackError, match="one defocus map"):
+        bare.composite(mode="freeform")
+    with pytest.raises(StackError, match="one defocus map"):
+        bare.composite(mode="freeform", defocus_px=np.zeros((H, W)), defocus_mm=np.zeros((H, W)))
+    with pytest.raises(MissingOpticsError, match="defocus_px"):
+        bare.composite(mode="freeform", defocus_mm=np.zeros((H, W)))
+    with pytest.raises(StackError, match="finite"):
+        bare.composite(mode="freeform", defocus_px=np.zeros((H, W + 1)))
+    two = process.PreparedStack(ss.frames[:2], align="none")
+    with pytest.raises(MissingOpticsError, match="blur growth per slice"):
+        freeform.freeform_defocus(two, [])
 
 
 # ---- strokes: parsing, bounds, rasterisation ----------------------------------------------

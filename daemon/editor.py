@@ -403,8 +403,7 @@ class EditSession:
         try:
             prepared = self.small if quality == "preview" else self.full
             raw, marked = freeform.rasterize_strokes(edits, shape)
-            markup = freeform.spread_markup(raw, marked, self._guide[quality],
-                                            prepared.depth.depth_dpt)
+            markup = freeform.spread_on(prepared, raw, marked, self._guide[quality])
         except BaseException as exc:
             with self._markup_lock:
                 self._spreading.pop(key, None)
@@ -427,7 +426,7 @@ class EditSession:
         except StackError:
             return False
         edits = [s for s in strokes if s.kind != "pilot"]
-        if not edits or len(edits) != len(strokes) or not self.full.physical:
+        if not edits or len(edits) != len(strokes):
             return False  # pilot strokes go through freeform_defocus, which spreads itself
         try:
             self._markup(edits, "final", (self.height, self.width))

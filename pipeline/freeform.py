@@ -71,6 +71,7 @@ __all__ = [
     "markup_to_rgb",
     "parse_strokes",
     "pilot_defocus_px",
+    "spread_on",
     "stack_extremes_px",
     "pilot_range",
     "rasterize_strokes",
@@ -406,6 +407,14 @@ def spread_markup(
     return np.clip(out, -1.0, 1.0).astype(np.float32)
 
 
+def spread_on(prepared, values, marked, guide, **options) -> np.ndarray:
+    """:func:`spread_markup` with a PreparedStack's depth in its own units (dioptres, or slice
+    ranks without optics) and the matching depth edge scale; ``options`` as there."""
+    units = _units(prepared)
+    return spread_markup(values, marked, guide, units.depth,
+                         **{"depth_sigma_dpt": units.spread_sigma, **options})
+
+
 def apply_markup(c0, markup, *, c_far_end, c_near_end, max_blur=None) -> np.ndarray:
     """``C*`` from the pilot's ``C0*`` and markup ``D`` (all (H, W), one length unit).
 
@@ -563,8 +572,7 @@ def freeform_defocus(
             pilot_image = prepared.composite(
                 mode="freeform", defocus_px=c0_px, halo_correction=False
             ).image
-        spread = {"depth_sigma_dpt": units.spread_sigma, **(spread_options or {})}
-        markup = spread_markup(raw, marked, pilot_image, depth, **spread)
+        markup = spread_on(prepared, raw, marked, pilot_image, **(spread_options or {}))
     else:
         markup = np.zeros((h, w), np.float32)
     timings["spread"] = time.perf_counter() - t1

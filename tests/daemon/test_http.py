@@ -509,6 +509,12 @@ def test_a_plain_folder_takes_blur_and_pilot_strokes(tmp_path):
         return float(np.mean(np.abs(cv2.Laplacian(cv2.GaussianBlur(g, (0, 0), 0.8), -1))[mask]))
 
     assert detail(blurred.image, cat) < 0.75 * detail(sharp.image, cat)
+    # the spread stops at the cat's edges (depth edges in slice steps without optics)
+    rest = cv2.erode((np.abs(sim.depth_dpt - 1.0) > 0.3).astype(np.uint8),
+                     np.ones((9, 9), np.uint8)).astype(bool)
+    assert detail(blurred.image, rest) == pytest.approx(detail(sharp.image, rest), rel=0.1)
+    # the prefetch spreads the strokes ahead of the final render here too
+    assert session.prefetch_final_markup(RenderRequest(quality="preview", strokes=(stroke,)))
     pilot = session.render(RenderRequest(quality="final", strokes=(
         {"kind": "pilot", "points": [point], "radius_px": 4},)))
     assert pilot.mode == "freeform" and pilot.settings["units"] == "slice_index"

@@ -194,6 +194,11 @@ def test_freeform_without_optics_errors_name_the_fix(sim, bare):
     two = process.PreparedStack(ss.frames[:2], align="none")
     with pytest.raises(MissingOpticsError, match="blur growth per slice"):
         freeform.freeform_defocus(two, [])
+    # identical flat slices show no blur growth at all: the same error, naming the flags
+    flat = process.PreparedStack(np.full((4, H, W, 3), 128, np.uint8), align="none")
+    with pytest.raises(MissingOpticsError, match="too little in blur.*--focal-length-mm"):
+        freeform.freeform_defocus(flat, [])
+    assert np.all(flat.composite(mode="reduced", focus_index=1.5, k=1.0).image == 128)
 
 
 # ---- strokes: parsing, bounds, rasterisation ----------------------------------------------

@@ -208,6 +208,7 @@ def configurations(kind: str = "full") -> list[BenchConfig]:
         BenchConfig("align similarity", align="similarity"),
         BenchConfig("align 256 px", overrides={"align_size": 256}),
         BenchConfig("align 1024 px", overrides={"align_size": 1024}),
+        BenchConfig("bilinear warp", overrides={"warp_interpolation": "linear"}),
     ]
 
 

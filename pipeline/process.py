@@ -75,18 +75,22 @@ PIPELINE_VERSION = "focusd-pipeline/1"
 #: background beside an occluder to its true (far) depth, and a far slice there shows the
 #: occluder's blurred rim - the halo that only the correction removes (measured without halo
 #: correction, 960x640x32: occluder 40.30 -> 39.36 dB, layers 39.98 -> 38.96 dB with snapping).
+#: ``warp_interpolation``: how slices are warped into the reference geometry. Cubic keeps detail
+#: that bilinear smooths by an amount varying with the sub-pixel phase, but costs 0.11 s per
+#: 12 MP slice against 0.01-0.03 s, most of the alignment stage there; ``preview`` trades it
+#: for speed (see docs/presets.md).
 PRESETS: dict[str, dict[str, Any]] = {
     "preview": {
         "depth_scale": 0.5, "depth_max_mp": 0.3, "halo": False, "halo_metric": "chessboard",
-        "align_size": 256, "edge_snap": 0,
+        "align_size": 256, "edge_snap": 0, "warp_interpolation": "linear",
     },
     "balanced": {
         "depth_scale": 1.0, "depth_max_mp": 0.7, "halo": True, "halo_metric": "octagonal",
-        "align_size": 512, "edge_snap": None,
+        "align_size": 512, "edge_snap": None, "warp_interpolation": "cubic",
     },
     "best": {
         "depth_scale": 1.0, "depth_max_mp": 1.0, "halo": True, "halo_metric": "euclidean",
-        "align_size": 1024, "edge_snap": None,
+        "align_size": 1024, "edge_snap": None, "warp_interpolation": "cubic",
     },
 }
 MODES = ("allfocus", "reduced", "freeform")
@@ -98,6 +102,8 @@ BREATHING_MIN = 0.002
 BREATHING_TREND = 0.8
 #: PreparedStack ``warp``: every slice up front, or only the slices composites select
 WARP_MODES = ("all", "selected")
+#: Preset ``warp_interpolation`` values (:func:`focusd.pipeline.align.warp_slice`).
+WARP_INTERPOLATIONS = ("linear", "cubic", "lanczos")
 OPTICS_FLAGS = {
     "focal_length_mm": "--focal-length-mm",
     "f_number": "--f-number-stack",
@@ -522,6 +528,11 @@ class PreparedStack:
                 f"preset_overrides has unknown keys {sorted(unknown)}; use {sorted(PRESETS[preset])}"
             )
         settings = {**PRESETS[preset], **(preset_overrides or {})}
+        if settings["warp_interpolation"] not in WARP_INTERPOLATIONS:
+            raise StackError(
+                f"warp_interpolation must be one of {', '.join(WARP_INTERPOLATIONS)}; got "
+                f"{settings['warp_interpolation']!r}"
+            )
         frames, positions, f_mm, n, pitch, color = _frames_and_optics(
             stack, lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm
         )
@@ -756,6 +767,7 @@ class PreparedStack:
         with self._warp_lock:
             todo = [int(i) for i in np.unique(np.asarray(indices, np.int64)) if self._pending[i]]
             in_place = self._stack is self._raw
+            interpolation = self._preset["warp_interpolation"]
             identity = np.array([[1.0, 0, 0], [0, 1.0, 0]])
             buffer = None
             for i in todo:
@@ -766,11 +778,13 @@ class PreparedStack:
                 elif in_place:
                     if buffer is None:
                         buffer = np.empty_like(self._raw[0])
-                    aligning.warp_slice(self._raw[i], transform, out=buffer)
+                    aligning.warp_slice(self._raw[i], transform, out=buffer,
+                                        interpolation=interpolation)
                     self._stack[i] = buffer
                 else:
                     dst = self._stack[i]
-                    warped = aligning.warp_slice(self._raw[i], transform, out=dst)
+                    warped = aligning.warp_slice(self._raw[i], transform, out=dst,
+                                                 interpolation=interpolation)
                     if not np.shares_memory(warped, dst):  # OpenCV could not write in place
                         dst[...] = warped
                 if self._clip is not None:
@@ -987,6 +1001,8 @@ class PreparedStack:
             "map_size": [int(self.map_shape[1]), int(self.map_shape[0])],
             "interpolation": interpolation,
             "preset": self.preset,
+            "warp_interpolation": None if self.alignment is None
+            else self._preset["warp_interpolation"],
             "units": self.units,
             "focal_length_mm": self.focal_length_mm,
             "f_number": self.f_number,

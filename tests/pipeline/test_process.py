@@ -271,6 +271,23 @@ def test_copy_false_aligns_the_callers_frames_in_place_with_the_same_result(sim,
     np.testing.assert_array_equal(st.frames, ss.to_focal_stack().frames)
 
 
+def test_preview_warps_bilinear_and_records_it(sim):
+    # preview trades the cubic warp (0.11 s per 12 MP slice) for bilinear (0.01-0.03 s)
+    from focusd.pipeline import align
+
+    _, _, ss = sim
+    p = process.PreparedStack(ss.to_focal_stack(), preset="preview")
+    assert p.composite(mode="allfocus").settings["warp_interpolation"] == "linear"
+    moved = [i for i, t in enumerate(p.alignment.transforms)
+             if not np.allclose(t, np.eye(3)[:2], atol=1e-6)]
+    assert moved
+    i = moved[0]
+    expected = align.warp_slice(ss.frames[i], p.alignment.transforms[i], interpolation="linear")
+    np.testing.assert_array_equal(p.frames[i], expected)
+    with pytest.raises(StackError, match="warp_interpolation"):
+        process.PreparedStack(ss.frames, preset_overrides={"warp_interpolation": "nearest"})
+
+
 def test_depth_scale_for_caps_the_depth_megapixels_at_a_whole_factor():
     balanced, preview = process.PRESETS["balanced"], process.PRESETS["preview"]
     assert process.depth_scale_for(balanced, 640, 960) == 1.0  # 0.61 MP: full resolution

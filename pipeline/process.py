@@ -902,10 +902,7 @@ class PreparedStack:
 
         focus_rank = None
         if mode == "reduced":
-            if f_number_virtual is not None and not self.physical:
-                # Eq. 2 needs all of the optics: say so before anything about the focus
-                self._require("mode='reduced' with f_number_virtual", *OPTICS_FLAGS)
-            focus_dpt, focus_rank = self._resolve_focus(focus_dpt, focus_index)
+            focus_dpt, focus_rank = self._resolve_focus(focus_dpt, focus_index, f_number_virtual)
 
         # Eqs. 2-3 and the halo envelope run at map resolution (see __init__)
         t0 = time.perf_counter()
@@ -1118,14 +1115,6 @@ class PreparedStack:
             b = self._blur_for("freeform depth of field without optics")
             # Eq. 1 in slice steps: a positive C* is a focus beyond the object, C* / b slices
             return obj + farther * (c_px / b), c_px
-        if f_number_virtual is not None:
-            self._require(
-                "mode='reduced' with f_number_virtual",
-                "focal_length_mm",
-                "f_number",
-                "pixel_pitch_mm",
-                "lens_positions_dpt",
-            )
         if k is None:
             raise StackError("reduced mode needs f_number_virtual (--f-number) or k (--k)")
         t = defocus.flip_index_map(obj, focus_index=focus_rank, k=k)
@@ -1148,9 +1137,7 @@ class PreparedStack:
             raise StackError(f"mode must be 'allfocus' or 'reduced', got {mode!r}")
         focus_rank = None
         if mode == "reduced":
-            if f_number_virtual is not None and not self.physical:
-                self._require("mode='reduced' with f_number_virtual", *OPTICS_FLAGS)
-            focus_dpt, focus_rank = self._resolve_focus(focus_dpt, focus_index)
+            focus_dpt, focus_rank = self._resolve_focus(focus_dpt, focus_index, f_number_virtual)
         if self.physical:
             _, requested = self._preliminary_physical(
                 mode, focus_dpt, f_number_virtual, k, (None, None))
@@ -1207,9 +1194,12 @@ class PreparedStack:
             )
         return c / pitch
 
-    def _resolve_focus(self, focus_dpt, focus_index) -> tuple[float | None, float]:
+    def _resolve_focus(self, focus_dpt, focus_index, f_number_virtual) -> tuple[float | None, float]:
         """Reduced mode's focus as (dioptres, or None without lens positions; fractional
         rank in sorted focus order)."""
+        if f_number_virtual is not None and not self.physical:
+            # Eq. 2 needs all of the optics: say so before anything about the focus
+            self._require("mode='reduced' with f_number_virtual", *OPTICS_FLAGS)
         if focus_dpt is not None and focus_index is not None:
             raise StackError("give the focus as focus_dpt or as focus_index, not both")
         z = len(self.rank)

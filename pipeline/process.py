@@ -1194,7 +1194,9 @@ class PreparedStack:
             )
         return c / pitch
 
-    def _resolve_focus(self, focus_dpt, focus_index, f_number_virtual) -> tuple[float | None, float]:
+    def _resolve_focus(
+        self, focus_dpt, focus_index, f_number_virtual
+    ) -> tuple[float | None, float]:
         """Reduced mode's focus as (dioptres, or None without lens positions; fractional
         rank in sorted focus order)."""
         if f_number_virtual is not None and not self.physical:
@@ -1235,8 +1237,8 @@ class PreparedStack:
             raise StackError(f"focus_index must be a number, got {focus_index!r}") from None
         if not (math.isfinite(i) and 0.0 <= i <= z - 1):
             raise StackError(
-                f"focus_index (--focus-slice) must be a slice number in 0..{z - 1} (the stack's own order, "
-                f"0 = first frame), got {focus_index!r}"
+                f"focus_index (--focus-slice) must be a slice number in 0..{z - 1} (the "
+                f"stack's own order, 0 = first frame), got {focus_index!r}"
             )
         steps = np.diff(self.rank)
         monotonic = bool(np.all(steps > 0) or np.all(steps < 0))
@@ -1465,6 +1467,7 @@ def composite_stack(
     pixel_pitch_mm: float | None = None,
     mode: str = "allfocus",
     focus_dpt: float | None = None,
+    focus_index: float | None = None,
     f_number_virtual: float | None = None,
     k: float | None = None,
     defocus_mm=None,
@@ -1505,6 +1508,7 @@ def composite_stack(
     return prepared.composite(
         mode=mode,
         focus_dpt=focus_dpt,
+        focus_index=focus_index,
         f_number_virtual=f_number_virtual,
         k=k,
         defocus_mm=defocus_mm,

@@ -56,27 +56,27 @@ from focusd.pipeline import optics
 from focusd.pipeline.errors import StackError
 
 __all__ = [
+    "HALO_MIN_CONFIDENCE",
     "MAX_POINTS",
     "MAX_POINTS_PER_STROKE",
     "MAX_STROKES",
     "STROKE_KINDS",
-    "HALO_MIN_CONFIDENCE",
-    "FreeformEdit",
-    "Stroke",
-    "StrokeError",
     "apply_markup",
     "composite_freeform",
     "freeform_defocus",
+    "FreeformEdit",
     "load_strokes",
     "markup_to_rgb",
     "parse_strokes",
     "pilot_defocus_px",
-    "spread_on",
-    "stack_extremes_px",
     "pilot_range",
     "rasterize_strokes",
     "read_defocus_map",
     "spread_markup",
+    "spread_on",
+    "stack_extremes_px",
+    "Stroke",
+    "StrokeError",
 ]
 
 STROKE_KINDS = ("focus", "defocus", "pilot")

@@ -10,8 +10,9 @@ A render request (:class:`RenderRequest`, parsed from the client's JSON) is buil
 like the paper's interface (section 5.3):
 
 * a *base* depth of field: all-in-focus (nothing given); a reduced depth of field focused at a
-  point ``focus_xy`` (the depth at that pixel gives ``focus_dpt``) or at ``focus_dpt``, with a
-  virtual f-number ``f_number`` or the flip factor ``k``; or a *pilot* picked with pilot strokes
+  point ``focus_xy`` (the depth at that pixel gives ``focus_dpt``, or, for a stack without
+  optics, the slice ``focus_index`` it is sharpest in) or at ``focus_dpt``, with a virtual
+  f-number ``f_number`` or the flip factor ``k``; or a *pilot* picked with pilot strokes
   (the range of depths they cover is kept sharp, :func:`focusd.pipeline.freeform.freeform_defocus`);
 * *area edits*: focus strokes pull ``C*`` toward 0, defocus strokes push it toward the most blur
   the stack holds, spread over the objects they touch by the edge-aware markup filter of

@@ -24,11 +24,8 @@ def recorded(sim, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def plain(sim, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("plain")
-    for i, frame in enumerate(sim.frames):
-        io.write_image(folder / f"slice_{i:02d}.png", frame)
-    return folder
+def plain(sim, as_plain_folder):
+    return as_plain_folder(sim.frames)
 
 
 def test_allfocus_png_with_depth_and_metadata(sim, recorded, tmp_path, capsys):

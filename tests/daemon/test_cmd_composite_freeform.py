@@ -98,11 +98,8 @@ def test_defocus_map_file_is_used_as_given(sim, recorded, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def plain(sim, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("plain")
-    for i, frame in enumerate(sim.frames):
-        io.write_image(folder / f"slice_{i:02d}.png", frame)
-    return folder
+def plain(sim, as_plain_folder):
+    return as_plain_folder(sim.frames)
 
 
 def test_a_plain_folder_takes_markup_and_defocus_maps_without_optics(sim, plain, tmp_path):

@@ -54,24 +54,29 @@ def _halo_check(sim_optics, final_map):
     )
 
 
-def test_defocus_stroke_blurs_its_object_only_and_stays_halo_free(sim):
-    ss, prepared, masks = sim
+def _blur_the_cat(prepared, masks):
+    """Pilot strokes on the cup and the cat, then a defocus stroke on the cat: (the pilot's
+    range, the edit, the composite) after checking that only the cat lost its detail."""
     pilot_strokes = [_stroke("pilot", masks["cup"]), _stroke("pilot", masks["cat"])]
     pilot_edit = freeform.freeform_defocus(prepared, pilot_strokes)
-    far, near = pilot_edit.pilot_range_dpt
-    # the pilot range spans the two stroked objects' depths
-    assert far == pytest.approx(OBJECTS["cat"], abs=0.1)
-    assert near == pytest.approx(OBJECTS["cup"], abs=0.1)
-    pilot = prepared.composite(mode="freeform", defocus_mm=pilot_edit.defocus_mm)
-
+    pilot = prepared.composite(mode="freeform", defocus_px=pilot_edit.defocus_px)
     edit = freeform.freeform_defocus(prepared, [*pilot_strokes, _stroke("defocus", masks["cat"])])
-    result = prepared.composite(mode="freeform", defocus_mm=edit.defocus_mm)
+    result = prepared.composite(mode="freeform", defocus_px=edit.defocus_px)
     before = {n: _sharpness(pilot.image, m) for n, m in masks.items()}
     after = {n: _sharpness(result.image, m) for n, m in masks.items()}
-    # measured: cat 13.0 -> 5.6 (57 % drop); cup, rocket and background within 1 %
     assert after["cat"] < 0.6 * before["cat"], (before, after)
     for other in ("cup", "rocket", "background"):
         assert after[other] == pytest.approx(before[other], rel=0.1), (other, before, after)
+    return pilot_edit.pilot_range_dpt, edit, result
+
+
+def test_defocus_stroke_blurs_its_object_only_and_stays_halo_free(sim):
+    ss, prepared, masks = sim
+    # measured: cat 13.0 -> 5.6 (57 % drop); cup, rocket and background within 1 %
+    (far, near), edit, result = _blur_the_cat(prepared, masks)
+    # the pilot range spans the two stroked objects' depths
+    assert far == pytest.approx(OBJECTS["cat"], abs=0.1)
+    assert near == pytest.approx(OBJECTS["cup"], abs=0.1)
     # the spread markup fills the cat and stops at its depth edges (measured median 0.97 inside,
     # 95th percentile < 0.006 on the other objects from 2 px off their edges)
     cat_d = edit.markup[_inner(masks["cat"])]
@@ -152,24 +157,13 @@ def test_freeform_without_optics_works_in_measured_slice_steps(sim, bare):
     zero = bare.composite(mode="freeform", defocus_px=np.zeros((H, W)))
     np.testing.assert_array_equal(zero.image, bare.composite(mode="allfocus").image)
     # the same strokes as with optics: the pilot range is in slice ranks, the defocus stroke
-    # blurs the cat only
-    pilot_strokes = [_stroke("pilot", masks["cup"]), _stroke("pilot", masks["cat"])]
-    pilot_edit = freeform.freeform_defocus(bare, pilot_strokes)
+    # blurs the cat only (measured: cat 7.0 -> 2.2, cup, rocket and background within 5 %;
+    # pilot range 2.84..4.74 slices, truth 2.80..4.67; with and without optics 44.5 dB apart)
+    (lo, hi), edit, result = _blur_the_cat(bare, masks)
     rank = lambda dpt: (Z - 1) * dpt / 2.5  # noqa: E731  (the sweep is 0..2.5 dpt)
-    lo, hi = pilot_edit.pilot_range_dpt
     assert lo == pytest.approx(rank(OBJECTS["cat"]), abs=0.5)
     assert hi == pytest.approx(rank(OBJECTS["cup"]), abs=0.5)
-    assert pilot_edit.defocus_mm is None  # no pixel pitch
-    pilot = bare.composite(mode="freeform", defocus_px=pilot_edit.defocus_px)
-    edit = freeform.freeform_defocus(bare, [*pilot_strokes, _stroke("defocus", masks["cat"])])
-    result = bare.composite(mode="freeform", defocus_px=edit.defocus_px)
-    before = {n: _sharpness(pilot.image, m) for n, m in masks.items()}
-    after = {n: _sharpness(result.image, m) for n, m in masks.items()}
-    # measured: cat 7.0 -> 2.2, cup, rocket and background within 5 % (pilot range 2.84..4.74
-    # slices, truth 2.80..4.67); the paths with and without optics agree to 44.5 dB
-    assert after["cat"] < 0.6 * before["cat"], (before, after)
-    for other in ("cup", "rocket", "background"):
-        assert after[other] == pytest.approx(before[other], rel=0.1), (other, before, after)
+    assert edit.defocus_mm is None  # no pixel pitch
     # a defocus map in pixels asks for the same blur with or without optics (the blur per
     # slice step is measured instead of computed): the two composites agree closely
     physical = prepared.composite(mode="freeform", defocus_px=edit.defocus_px)

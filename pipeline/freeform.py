@@ -242,16 +242,17 @@ def pilot_range(
     *,
     confidence=None,
     keep_fraction: float = 0.25,
-    lens_positions_dpt=None,
+    clip_to=None,
     percentiles=(10.0, 90.0),
 ) -> tuple[float, float]:
-    """Depth range ``(far_dpt, near_dpt)`` of the pixels under ``mask`` (H, W bool).
+    """Depth range ``(low, high)`` of the pixels under ``mask`` (H, W bool), in the units of
+    ``depth_dpt`` (dioptres, or slice ranks for a stack without optics).
 
     Robust percentiles of the depth inside the mask (a brush always catches a little of the
     neighbouring objects), over the ``keep_fraction`` most confident masked pixels when a
     depth ``confidence`` map (H, W) is given (textureless patches have unreliable depth),
-    clipped to the stack's lens range when ``lens_positions_dpt`` is given. Raises StackError
-    for an empty mask.
+    clipped to the stack's depth range when ``clip_to`` (its values, e.g. the lens positions)
+    is given. Raises StackError for an empty mask.
     """
     d = np.asarray(depth_dpt, np.float64)
     m = np.asarray(mask, bool)
@@ -274,8 +275,8 @@ def pilot_range(
     if vals.size == 0:
         raise StackError("the pilot strokes cover no pixel with a finite depth")
     lo, hi = (float(v) for v in np.percentile(vals, percentiles))
-    if lens_positions_dpt is not None:
-        ps = np.asarray(lens_positions_dpt, np.float64)
+    if clip_to is not None:
+        ps = np.asarray(clip_to, np.float64)
         lo, hi = float(np.clip(lo, ps.min(), ps.max())), float(np.clip(hi, ps.min(), ps.max()))
     return lo, hi
 
@@ -550,8 +551,7 @@ def freeform_defocus(
     if pilot_range_dpt is None and pilot_masks:
         ranges = [
             pilot_range(
-                depth, m, confidence=prepared.depth.confidence,
-                lens_positions_dpt=(units.lo, units.hi),
+                depth, m, confidence=prepared.depth.confidence, clip_to=(units.lo, units.hi),
             )
             for m in pilot_masks
         ]

@@ -77,20 +77,26 @@ PIPELINE_VERSION = "focusd-pipeline/1"
 #: correction, 960x640x32: occluder 40.30 -> 39.36 dB, layers 39.98 -> 38.96 dB with snapping).
 #: ``warp_interpolation``: how slices are warped into the reference geometry. Cubic keeps detail
 #: that bilinear smooths by an amount varying with the sub-pixel phase, but costs 0.11 s per
-#: 12 MP slice against 0.01-0.03 s, most of the alignment stage there; ``preview`` trades it
-#: for speed (see docs/presets.md).
+#: 12 MP slice against 0.01-0.03 s, most of the alignment stage there.
+#: ``warp_linear_above_mp``: frames of at least this many megapixels are warped bilinearly
+#: instead (None: never). ``preview`` does so from 4 MP, where the cubic warp of 32 slices is
+#: about half its time: at 12 MP 8.0 -> 3.9 s; below, the bilinear warp would save 10 % of the
+#: time for 1.1 dB (640x416x16, 8 scenes; see docs/presets.md).
 PRESETS: dict[str, dict[str, Any]] = {
     "preview": {
         "depth_scale": 0.5, "depth_max_mp": 0.3, "halo": False, "halo_metric": "chessboard",
-        "align_size": 256, "edge_snap": 0, "warp_interpolation": "linear",
+        "align_size": 256, "edge_snap": 0, "warp_interpolation": "cubic",
+        "warp_linear_above_mp": 4.0,
     },
     "balanced": {
         "depth_scale": 1.0, "depth_max_mp": 0.7, "halo": True, "halo_metric": "octagonal",
         "align_size": 512, "edge_snap": None, "warp_interpolation": "cubic",
+        "warp_linear_above_mp": None,
     },
     "best": {
         "depth_scale": 1.0, "depth_max_mp": 1.0, "halo": True, "halo_metric": "euclidean",
         "align_size": 1024, "edge_snap": None, "warp_interpolation": "cubic",
+        "warp_linear_above_mp": None,
     },
 }
 MODES = ("allfocus", "reduced", "freeform")
@@ -325,6 +331,15 @@ def depth_scale_for(settings: dict, height: int, width: int) -> float:
     return 1.0 / max(1, round(1.0 / scale))
 
 
+def warp_interpolation_for(settings: dict, height: int, width: int) -> str:
+    """How slices of a ``height`` x ``width`` stack are warped under preset ``settings``:
+    ``warp_interpolation``, or "linear" from ``warp_linear_above_mp`` megapixels on."""
+    above = settings.get("warp_linear_above_mp")
+    if above is not None and height * width >= float(above) * 1e6:
+        return "linear"
+    return str(settings.get("warp_interpolation", "cubic"))
+
+
 def _sensor_map_mm(depth_dpt: np.ndarray, focal_length_mm: float) -> np.ndarray:
     """Thin-lens sensor distance (float64 mm) of every pixel's depth, a megapixel block at a
     time (whole-image float64 temporaries would triple the map's memory at the peak)."""
@@ -533,6 +548,12 @@ class PreparedStack:
                 f"warp_interpolation must be one of {', '.join(WARP_INTERPOLATIONS)}; got "
                 f"{settings['warp_interpolation']!r}"
             )
+        above = settings["warp_linear_above_mp"]
+        if above is not None and not (isinstance(above, int | float) and math.isfinite(above)
+                                      and above > 0):
+            raise StackError(
+                f"warp_linear_above_mp must be a number of megapixels > 0, or None; got {above!r}"
+            )
         frames, positions, f_mm, n, pitch, color = _frames_and_optics(
             stack, lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm
         )
@@ -545,6 +566,8 @@ class PreparedStack:
         )
         self.preset = preset
         self._preset = settings
+        #: how the slices are warped into the reference geometry (see PRESETS)
+        self.warp_interpolation = warp_interpolation_for(settings, *frames.shape[1:3])
         self.color = color
         self.lens_positions_dpt = positions
         self.focal_length_mm = None if f_mm is None else float(f_mm)
@@ -767,7 +790,7 @@ class PreparedStack:
         with self._warp_lock:
             todo = [int(i) for i in np.unique(np.asarray(indices, np.int64)) if self._pending[i]]
             in_place = self._stack is self._raw
-            interpolation = self._preset["warp_interpolation"]
+            interpolation = self.warp_interpolation
             identity = np.array([[1.0, 0, 0], [0, 1.0, 0]])
             buffer = None
             for i in todo:
@@ -998,8 +1021,7 @@ class PreparedStack:
             "map_size": [int(self.map_shape[1]), int(self.map_shape[0])],
             "interpolation": interpolation,
             "preset": self.preset,
-            "warp_interpolation": None if self.alignment is None
-            else self._preset["warp_interpolation"],
+            "warp_interpolation": None if self.alignment is None else self.warp_interpolation,
             "units": self.units,
             "focal_length_mm": self.focal_length_mm,
             "f_number": self.f_number,

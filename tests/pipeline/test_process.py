@@ -271,12 +271,20 @@ def test_copy_false_aligns_the_callers_frames_in_place_with_the_same_result(sim,
     np.testing.assert_array_equal(st.frames, ss.to_focal_stack().frames)
 
 
-def test_preview_warps_bilinear_and_records_it(sim):
-    # preview trades the cubic warp (0.11 s per 12 MP slice) for bilinear (0.01-0.03 s)
+def test_preview_warps_large_frames_bilinear_and_records_it(sim):
+    # preview trades the cubic warp (0.11 s per 12 MP slice) for bilinear (0.01-0.03 s) from
+    # 4 MP on, where the warp is about half of its time
     from focusd.pipeline import align
 
+    preview, balanced = process.PRESETS["preview"], process.PRESETS["balanced"]
+    assert process.warp_interpolation_for(preview, 2592, 4608) == "linear"  # 12 MP
+    assert process.warp_interpolation_for(preview, 1296, 2304) == "cubic"  # 3 MP
+    assert process.warp_interpolation_for(balanced, 2592, 4608) == "cubic"
     _, _, ss = sim
-    p = process.PreparedStack(ss.to_focal_stack(), preset="preview")
+    assert process.PreparedStack(ss.to_focal_stack(), preset="preview").composite(
+        mode="allfocus").settings["warp_interpolation"] == "cubic"
+    p = process.PreparedStack(ss.to_focal_stack(), preset="preview",
+                              preset_overrides={"warp_linear_above_mp": 0.01})
     assert p.composite(mode="allfocus").settings["warp_interpolation"] == "linear"
     moved = [i for i, t in enumerate(p.alignment.transforms)
              if not np.allclose(t, np.eye(3)[:2], atol=1e-6)]
@@ -286,6 +294,8 @@ def test_preview_warps_bilinear_and_records_it(sim):
     np.testing.assert_array_equal(p.frames[i], expected)
     with pytest.raises(StackError, match="warp_interpolation"):
         process.PreparedStack(ss.frames, preset_overrides={"warp_interpolation": "nearest"})
+    with pytest.raises(StackError, match="warp_linear_above_mp"):
+        process.PreparedStack(ss.frames, preset_overrides={"warp_linear_above_mp": -1})
 
 
 def test_depth_scale_for_caps_the_depth_megapixels_at_a_whole_factor():

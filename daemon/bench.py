@@ -366,19 +366,16 @@ def run_one(
 
 
 def _optics_aligned(ss) -> tuple[np.ndarray, float]:
-    """The simulated stack warped by focusd's thin-lens breathing prediction (what the peers
-    get), and the seconds that alignment took."""
+    """The simulated stack warped by focusd's thin-lens breathing prediction with cubic
+    interpolation (what the peers get, whatever the presets do), and the seconds that
+    alignment took."""
+    from focusd.pipeline.align import align_stack
+
     opt = ss.optics
-    prepared = process.PreparedStack(
-        ss.frames,
-        ss.lens_positions_dpt(),
-        focal_length_mm=opt.focal_length_mm,
-        f_number=opt.f_number,
-        pixel_pitch_mm=opt.pixel_pitch_mm,
-        align="optics",
-        preset="preview",
-    )
-    return prepared.frames, prepared.timings["align"]
+    t0 = time.perf_counter()
+    aligned, _ = align_stack(ss.frames, ss.lens_positions_dpt(), focal_length_mm=opt.focal_length_mm,
+                             model="none", interpolation="cubic")
+    return aligned, time.perf_counter() - t0
 
 
 def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None) -> dict[str, Any] | None:

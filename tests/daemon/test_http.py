@@ -482,7 +482,7 @@ def test_a_plain_folder_refocuses_by_the_slice_under_the_tap(small_stack):
     assert preview.focus_index == r.focus_index
 
 
-def test_a_plain_folder_takes_blur_and_pilot_strokes(tmp_path):
+def test_a_plain_folder_takes_blur_and_pilot_strokes():
     # frames only, but enough blur growth per slice to measure (f/1.4): the brushes work in
     # measured slice steps
     from focusd.drivers.sim.render import simulate_stack

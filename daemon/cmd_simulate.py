@@ -6,7 +6,7 @@ command) and the ground truth to ``DIR/truth/``, outside the stack:
 * ``depth_dpt.exr``: float32 true depth in dioptres (first opaque surface along each chief ray),
 * ``allinfocus.exr``: float32 linear all-in-focus (pinhole) image, and ``allinfocus.png``
   (8-bit sRGB, to look at),
-* ``truth.json``: scene, reference slice (the one focused nearest; truth is in its geometry),
+* ``truth.json``: scene, reference slice (the middle of the sweep, as the pipeline's; truth is in its geometry),
   optics, lens positions and seed.
 """
 

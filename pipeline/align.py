@@ -3,8 +3,11 @@
 As a lens refocuses its magnification changes (the image scales with the sensor distance S,
 so slice ``i`` is scaled by ``S_i / S_j`` against slice ``j``), and a hand-held or rail-mounted
 camera also shifts a little between frames. :func:`align_stack` warps every slice into the
-geometry of a reference slice, by default the one focused nearest (largest dioptres, largest
-magnification: every other slice covers its view).
+geometry of a reference slice, by default the middle one of the sweep (:func:`reference_slice`):
+no slice is resampled by more than half the sweep's breathing, and the slices focused near
+the middle of the sweep, whose depth of field reaches either way, are used as captured.
+Nearer slices than the reference see a little less than its view (they are magnified more):
+:func:`coverage_rank` tells, per pixel, the nearest slice that still sees it.
 
 How the transforms are found:
 
@@ -44,7 +47,9 @@ __all__ = [
     "apply_alignment",
     "fit_scale_calibration",
     "load_calibration",
+    "coverage_rank",
     "predicted_scales",
+    "reference_slice",
     "save_calibration",
     "warp_slice",
 ]
@@ -184,6 +189,91 @@ def _positions(lens_positions_dpt, z: int) -> np.ndarray | None:
         raise StackError("lens_positions_dpt has non-finite values: every slice needs a "
                          "finite lens position in dioptres")
     return pos
+
+
+def reference_slice(lens_positions_dpt=None, *, z: int | None = None, scales=None) -> int:
+    """Stack index of the default reference slice: the middle of the sweep.
+
+    With lens positions, index ``Z // 2`` of a monotonic sweep (either direction), else the
+    slice at the middle rank of the sorted positions. Without them, the slice of median
+    magnification among ``scales`` (e.g. registered determinants), or ``Z // 2`` of the
+    capture order when the scales are all equal or not given. The middle keeps every warp
+    within half the sweep's breathing: resampling softens a slice by an amount that depends
+    on its sub-pixel phase, so the fewer and smaller the warps, the sharper the slices used
+    near the middle of the sweep (in the small-blur regime many of them are in focus).
+    """
+    if lens_positions_dpt is not None:
+        pos = np.asarray(lens_positions_dpt, dtype=np.float64).reshape(-1)
+        n = pos.size
+        if n == 0:
+            raise StackError("reference_slice needs at least one slice")
+        steps = np.diff(pos)
+        if n < 3 or np.all(steps > 0) or np.all(steps < 0):
+            return n // 2
+        return int(np.argsort(pos, kind="stable")[n // 2])
+    if scales is not None:
+        sc = np.asarray(scales, dtype=np.float64).reshape(-1)
+        if sc.size == 0:
+            raise StackError("reference_slice needs at least one slice")
+        if np.ptp(sc) < 1e-9:
+            return sc.size // 2
+        return int(np.argsort(sc, kind="stable")[sc.size // 2])
+    if z is None or z < 1:
+        raise StackError("reference_slice needs lens positions, scales or the slice count z")
+    return int(z) // 2
+
+
+def coverage_rank(transforms, shape: tuple[int, int], ranks) -> tuple[np.ndarray, np.ndarray]:
+    """For every reference pixel, the lowest and the highest rank among the slices that see it.
+
+    ``transforms`` (Z, 2, 3) map reference pixels to slice pixels (``AlignmentResult``),
+    ``shape`` is the reference (H, W), ``ranks`` (Z,) one number per slice (the sorted focus
+    rank). A slice sees a pixel when the pixel maps inside its frame (up to half a pixel beyond
+    the outer pixel centres). Slices magnified more than the reference (focused nearer) miss a
+    thin border of its view, where a warp only replicates their edge, so a composite must take
+    those border pixels from a slice that saw them. Breathing nests the views, so the slices
+    that see a pixel are a run of ranks. Returns two (H, W) float32 maps; a pixel no slice sees
+    (only a wild registration makes one) gets the whole range.
+    """
+    t = np.asarray(transforms, dtype=np.float64)
+    r = np.asarray(ranks, dtype=np.float64).reshape(-1)
+    h, w = int(shape[0]), int(shape[1])
+    if t.ndim != 3 or t.shape[1:] != (2, 3) or t.shape[0] != r.size:
+        raise StackError(f"transforms must be (Z, 2, 3) with one rank per slice; got "
+                         f"{t.shape} and {r.size} ranks")
+    ys = np.arange(h, dtype=np.float64)
+    spans = []
+    for j in range(r.size):
+        (a, b, c), (d, e, f) = t[j]
+        # per row, the x interval where both slice coordinates fall inside the frame
+        lo, hi = np.full(h, -np.inf), np.full(h, np.inf)
+        for p, q, k, limit in ((a, b, c, w), (d, e, f, h)):
+            base = q * ys + k  # slice coordinate at x = 0, per row
+            if abs(p) < 1e-12:
+                inside = (base >= -0.5) & (base <= limit - 0.5)
+                lo = np.where(inside, lo, np.inf)
+                continue
+            x0, x1 = (-0.5 - base) / p, (limit - 0.5 - base) / p
+            lo = np.maximum(lo, np.minimum(x0, x1))
+            hi = np.minimum(hi, np.maximum(x0, x1))
+        first = np.clip(np.ceil(lo - 1e-9), 0, w).astype(np.int64)
+        last = np.clip(np.floor(hi + 1e-9) + 1, 0, w).astype(np.int64)
+        spans.append((first, np.maximum(last, first)))
+    maps = []
+    for descending in (True, False):  # paint so that the extreme rank is painted last
+        out = np.full((h, w), np.nan, np.float32)
+        for j in np.argsort(r, kind="stable")[:: -1 if descending else 1]:
+            first, last = spans[j]
+            full = (first == 0) & (last == w)
+            out[full] = np.float32(r[j])
+            for y in np.flatnonzero(~full & (last > first)):
+                out[y, first[y]:last[y]] = np.float32(r[j])
+        maps.append(out)
+    lowest, highest = maps
+    unseen = np.isnan(lowest)
+    if unseen.any():
+        lowest[unseen], highest[unseen] = np.float32(r.min()), np.float32(r.max())
+    return lowest, highest
 
 
 def predicted_scales(lens_positions_dpt, focal_length_mm: float, reference_index: int
@@ -479,7 +569,8 @@ def align_stack(
         (whose lens positions and camera optics are used when not given explicitly).
     lens_positions_dpt : (Z,) float, optional
         Lens position of each slice (dioptres). Orders the registration chain and picks the
-        default reference (largest dioptres). Without it, slices are chained in stack order.
+        default reference (:func:`reference_slice`). Without it, slices are chained in stack
+        order.
     focal_length_mm : float, optional
         With lens positions, predicts each slice's breathing scale (thin lens) to seed the
         registration (and is the whole answer for ``model="none"``).
@@ -488,8 +579,9 @@ def align_stack(
         depend on it, it is only checked to be positive.
     model : {"auto", "none", "translation", "scale+translation", "similarity", "affine"}
     reference : int, optional
-        Stack index of the reference slice. Default: the nearest-focused slice; without lens
-        positions, the slice registration finds most magnified.
+        Stack index of the reference slice. Default: the middle of the sweep
+        (:func:`reference_slice`); without lens positions, the slice of median registered
+        magnification.
     calibration : ScaleCalibration, optional
         Apply calibrated per-position scales (needs ``lens_positions_dpt``); no registration.
     max_size : int
@@ -539,7 +631,7 @@ def align_stack(
 
     chain = np.argsort(positions, kind="stable") if positions is not None else np.arange(z)
     if positions is not None and reference is None:
-        reference = int(np.argmax(positions))
+        reference = reference_slice(positions)
 
     candidates: dict[str, float] = {}
     residuals = np.zeros(z)
@@ -598,9 +690,7 @@ def align_stack(
         else:
             source = "optics+registration" if use_optics else "registration"
         if reference is None:
-            dets = np.linalg.det(mats[:, :2, :2])
-            # Most magnified slice; ties (no scale in the model) go to the chain start.
-            reference = int(chain[0]) if np.ptp(dets) < 1e-9 else int(np.argmax(dets))
+            reference = reference_slice(scales=np.linalg.det(mats[:, :2, :2]))
         mats = mats @ np.linalg.inv(mats[int(reference)])
         extra["pairs"] = [(int(chain[k - 1]), int(chain[k])) for k in range(1, z)]
 

@@ -24,11 +24,15 @@ from focusd.pipeline.optics import sorted_lens_positions
 
 __all__ = [
     "BracketPlan",
+    "SELECTION_WINDOW",
     "bracket",
     "composite",
     "composite_from_plan",
+    "composite_sharpest",
     "composite_target",
     "object_rank",
+    "selection_temperature",
+    "sharpest_candidates",
     "target_slices",
 ]
 
@@ -331,3 +335,166 @@ def composite(
         )
     plan = bracket(positions, target, object_position=object_position, mode=mode)
     return composite_from_plan(f, plan, out_dtype=out_dtype)
+
+
+#: Window (px) of the Laplacian energy :func:`composite_sharpest` weighs candidates by: the
+#: phase pattern of a warp changes over hundreds of pixels, so a small window is enough, and
+#: 5 x 5 steadies the measure against noise.
+SELECTION_WINDOW = 5
+#: Percentile over the image of each pixel's smallest candidate measure: the measure's noise
+#: floor, the level of a pixel where nothing in the window has detail.
+SELECTION_FLOOR_PERCENTILE = 20.0
+
+
+def sharpest_candidates(positions, target, lower, upper):
+    """(Z,) bool: the slices :func:`composite_sharpest` may read: those within
+    ``[lower, upper]`` somewhere, and the slice nearest to ``target`` anywhere."""
+    ps, order = sorted_lens_positions(positions)
+    lo, hi = float(np.min(lower)), float(np.max(upper))
+    needed = np.zeros(ps.size, bool)
+    needed[order[(ps >= lo) & (ps <= hi)]] = True
+    ranks = np.arange(ps.size, dtype=np.float64)
+    nearest = np.rint(np.interp(np.asarray(target, np.float64), ps, ranks)).astype(np.int64)
+    needed[order[np.unique(nearest)]] = True
+    return needed
+
+
+def selection_temperature(best, floor, window: int = SELECTION_WINDOW) -> np.ndarray:
+    """How much a candidate's measure may fall short of the best before its weight drops by
+    1/e: the standard deviation of the difference of two windowed Laplacian energies that
+    differ by noise only.
+
+    A box of ``window**2`` squared Laplacians of noise (3x3 Laplacian: neighbouring values
+    share pixels, about a quarter of them independent) has mean ``floor`` (the noise floor)
+    and variance ``2 floor**2 / n``; on detail of energy ``E`` the noise adds the cross term
+    ``4 floor E / n`` (n = window**2 / 4). The difference of two is ``sqrt(2)`` times wider.
+    ``best`` (H, W) is each pixel's largest candidate measure; returns (H, W) float32."""
+    n = max(1.0, window * window / 4.0)
+    f = np.float32(max(float(floor), 1e-30))
+    var = (2.0 / n) * f * f + (4.0 / n) * f * np.maximum(best, 0.0)
+    return np.sqrt(2.0 * var).astype(np.float32)
+
+
+def composite_sharpest(
+    frames,
+    positions,
+    target,
+    *,
+    lower,
+    upper,
+    window: int = SELECTION_WINDOW,
+    out_dtype: str = "float32",
+    slices=None,
+) -> np.ndarray:
+    """Each pixel from the slices focused within ``[lower, upper]`` (the focus the optics
+    allow it), weighted by how sharp each is there after warping, relative to the noise of
+    that judgement.
+
+    Where the blur changes by a fraction of a pixel from one slice to the next, every slice
+    within a few steps of a pixel's focus is as sharp as the optics make it there. What still
+    tells them apart is how much the warp into the reference geometry softened each (an
+    interpolated pixel is a weighted mean of its neighbours: least where the sub-pixel phase
+    is whole, on the reference slice not at all, most at half a pixel) and their noise, which
+    is independent from slice to slice. So each candidate ``j`` gets the weight
+    ``exp((E_j - E_max) / tau)``: ``E`` is the 5x5 Laplacian energy of its warped luminance,
+    ``tau`` the spread that noise alone gives two such measures
+    (:func:`selection_temperature`). A clearly sharper slice is taken alone (its detail is
+    kept); slices whose sharpness differs by no more than noise are averaged (their noise
+    falls with their number), as a blend of two resampled slices or an argmax of noisy
+    measures cannot.
+
+    Parameters
+    ----------
+    frames : (Z, H, W[, C]) uint8/uint16/float32, in the reference geometry (warped).
+    positions : (Z,) float, focus position of each slice (any order, distinct), in the units
+        of ``target``.
+    target : (H, W) float, the requested focus per pixel (e.g. the halo-free map); the slice
+        nearest to it is always a candidate.
+    lower, upper : (H, W) float
+        A slice is a candidate for a pixel where ``lower <= position <= upper``.
+    window : int
+        Odd side (px) of the box summing the squared 3x3 Laplacian of the frames' luminance
+        as encoded (every candidate is in focus, so no defocused highlight can out-contrast
+        an in-focus one here, and encoded values weigh the window's pixels more evenly than
+        linear light, whose brightest pixels and their shot noise dominate it). Clipped
+        pixels do not count (:func:`focusd.pipeline.depth.clipped_mask`).
+    out_dtype : "float32" | "input"
+    slices : (Z,) bool, optional
+        The slices to consider (default :func:`sharpest_candidates`); frames of the others
+        are never read (they need not be warped).
+
+    Returns
+    -------
+    (H, W[, C]) like :func:`composite_target`.
+    """
+    from focusd.pipeline.depth import clipped_mask, focus_measure, luminance
+
+    f = _check_frames(frames, out_dtype)
+    z, h, w = f.shape[:3]
+    ps, order = sorted_lens_positions(positions)
+    if ps.size != z:
+        raise StackError(f"frames have {z} slices but {ps.size} positions were given")
+    maps = []
+    for name, m in (("target", target), ("lower", lower), ("upper", upper)):
+        m = np.asarray(m, dtype=np.float64 if name == "target" else np.float32)
+        if m.shape != (h, w):
+            raise StackError(f"{name} shape {m.shape} does not match the frames' {(h, w)}")
+        if not np.all(np.isfinite(m)):
+            raise StackError(f"{name} must be finite everywhere")
+        maps.append(m)
+    t, lo, hi = maps
+    if not isinstance(window, int | np.integer) or window < 1 or window % 2 == 0:
+        raise StackError(f"window={window!r} must be a positive odd integer (pixels)")
+    use = sharpest_candidates(positions, t, lo, hi) if slices is None \
+        else np.asarray(slices, bool)
+    ranks = np.arange(ps.size, dtype=np.float64)
+    nearest = order[np.rint(np.interp(t, ps, ranks)).astype(np.int64)].astype(np.int32)
+    del t
+    p = np.asarray(positions, dtype=np.float64).reshape(-1)
+    todo = [int(j) for j in np.flatnonzero(use)]
+
+    def measured(j):
+        frame = f[j]
+        e = focus_measure(luminance(frame), measure="lape", window=int(window),
+                          clipped=clipped_mask(frame))
+        pj = np.float32(p[j])
+        candidate = (lo <= pj) & (pj <= hi)
+        candidate |= nearest == j
+        return j, e, candidate
+
+    def each():
+        # the measures are computed a slice ahead in a worker (OpenCV releases the GIL)
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sharpest") as pool:
+            pending = deque(pool.submit(measured, j) for j in todo[:2])
+            for k in range(len(todo)):
+                item = pending.popleft().result()
+                if k + 2 < len(todo):
+                    pending.append(pool.submit(measured, todo[k + 2]))
+                yield item
+
+    # pass 1: each pixel's best and least candidate measure (the temperature needs both)
+    best = np.full((h, w), -np.inf, np.float32)
+    least = np.full((h, w), np.inf, np.float32)
+    for _, e, candidate in each():
+        np.maximum(best, np.where(candidate, e, -np.inf), out=best)
+        np.minimum(least, np.where(candidate, e, np.inf), out=least)
+    floor = float(np.percentile(least, SELECTION_FLOOR_PERCENTILE))
+    tau = selection_temperature(best, floor, int(window))
+    del least
+    # pass 2: the weighted sum
+    channels = f.shape[3] if f.ndim == 4 else 1
+    total = np.zeros((h, w), np.float32)
+    acc = np.zeros((h, w, channels), np.float32)
+    for j, e, candidate in each():
+        # (e - best) <= 0 on candidates; the others weigh nothing
+        weight = np.exp(np.where(candidate, (e - best) / tau, -np.inf)).astype(np.float32)
+        total += weight
+        frame = f[j].reshape(h, w, channels)
+        acc += weight[..., None] * frame.astype(np.float32)
+    acc /= total[..., None]
+    if out_dtype == "input" and f.dtype != np.float32:
+        info = np.iinfo(f.dtype)
+        np.rint(acc, out=acc)
+        np.clip(acc, info.min, info.max, out=acc)
+        acc = acc.astype(f.dtype)
+    return acc.reshape((h, w) if f.ndim == 3 else (h, w, channels))

@@ -36,6 +36,7 @@ guided and joint-bilateral fills); see ``benchmarks/bench_depth_align.py``.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -50,9 +51,11 @@ __all__ = [
     "DepthResult",
     "FOCUS_MEASURES",
     "REGULARIZERS",
+    "clipped_mask",
     "default_window",
     "depth_from_focus",
     "focus_measure",
+    "linear_luminance",
     "luminance",
     "sharpest_slice_composite",
 ]
@@ -113,6 +116,13 @@ class DepthResult:
         The settings used (``regularize`` is resolved, never ``"auto"``).
     noise_floor:
         Estimated focus-measure level of a textureless pixel (same units as ``peak_measure``).
+    supported:
+        ``(H, W)`` bool: pixels whose own ``SUPPORT_WINDOW`` neighbourhood shows detail above
+        noise (``SUPPORT_RATIO`` times the floor at its brightness) in the slice of their
+        focus peak, away from clipped highlights. Elsewhere the depth was won by detail
+        farther off (a flat surface beside a strong edge peaks where the edge's defocus
+        reaches it) or filled in: it is no evidence of a surface there, and halo correction
+        does not let such pixels constrain their neighbours.
     """
 
     depth_dpt: np.ndarray
@@ -131,11 +141,24 @@ class DepthResult:
     regularize: str
     noise_floor: float
     extra: dict = field(default_factory=dict)
+    supported: np.ndarray | None = None
 
 
-def default_window(height: int, width: int) -> int:
-    """The focus-measure window :func:`depth_from_focus` uses by default, in pixels (odd)."""
-    return max(9, int(round(max(height, width) / 38.0)) | 1)
+def default_window(height: int, width: int, max_blur_px: float | None = None) -> int:
+    """The focus-measure window :func:`depth_from_focus` uses by default, in pixels (odd).
+
+    About 1/38 of the longer side, at least 9; with ``max_blur_px`` (the largest blur radius
+    the sweep produces, in pixels of this image), at least ``2 ceil(max_blur_px) + 1``. A
+    defocused edge is a ramp with kinks at the blur radius R on either side, and a contrast
+    measure responds to the kinks: a flat pixel at distance d < R from a strong edge would
+    otherwise peak in the slice where R = d, the most defocused one, not where its surface
+    is in focus. A window reaching R holds the edge itself, whose in-focus measure exceeds
+    its kinks' (they fall as 1/R), so the in-focus slice wins.
+    """
+    window = max(9, int(round(max(height, width) / 38.0)) | 1)
+    if max_blur_px is not None and math.isfinite(max_blur_px) and max_blur_px > 0:
+        window = max(window, 2 * int(math.ceil(max_blur_px)) + 1)
+    return window
 
 
 def luminance(frame: np.ndarray) -> np.ndarray:
@@ -162,7 +185,71 @@ def luminance(frame: np.ndarray) -> np.ndarray:
     return out
 
 
-def focus_measure(gray: np.ndarray, *, measure: str = "sml", window: int = 9) -> np.ndarray:
+def clipped_mask(frame: np.ndarray) -> np.ndarray | None:
+    """(H, W) bool: pixels with a channel at the top of the integer range (within 0.5 %, as
+    sensors and encoders leave clipped highlights), or None when there are none. Float frames
+    are linear light and clip at 1.0 only when nothing exceeds it (an HDR frame is not
+    clipped). A clipped pixel's value says only "at least this bright": it carries no focus
+    information, and the rim of a clipped defocused highlight is a high-contrast edge that
+    no in-focus detail has."""
+    frame = np.asarray(frame)
+    if frame.dtype == np.float32:
+        top = float(frame.max(initial=0.0))
+        if top != 1.0:
+            return None
+        level = 1.0
+    else:
+        level = _MAX_FOR_DTYPE.get(frame.dtype)
+        if level is None:
+            return None
+        level = math.floor(level * 0.995)
+    channels = frame if frame.ndim == 2 else frame[..., : min(3, frame.shape[2])]
+    if channels.ndim == 3:
+        mask = (channels >= level).any(axis=2)
+    else:
+        mask = channels >= level
+    return mask if mask.any() else None
+
+
+_SRGB_DECODE: dict = {}
+
+
+def _decode_table(dtype) -> np.ndarray:
+    """sRGB decoding lookup table for every code of an integer dtype, float32 linear 0..1."""
+    table = _SRGB_DECODE.get(np.dtype(dtype))
+    if table is None:
+        from focusd.pipeline.io import srgb_to_linear
+
+        top = _MAX_FOR_DTYPE[np.dtype(dtype)]
+        table = srgb_to_linear(np.arange(int(top) + 1, dtype=np.float64) / top)
+        _SRGB_DECODE[np.dtype(dtype)] = table
+    return table
+
+
+def linear_luminance(frame: np.ndarray) -> np.ndarray:
+    """Luminance in linear light, float32 0..1, of an sRGB-encoded frame (uint8 or uint16;
+    float32 frames are taken as sRGB-encoded 0..1 here, use :func:`luminance` for linear
+    ones): each channel decoded, then BT.601-weighted.
+
+    Defocus is a linear blur of linear light, so there it can only lower a local contrast
+    energy summed over the blur's reach. Encoding compresses bright values and stretches dark
+    ones: the dim disc a defocused bright point spreads over a dark surface gains contrast
+    from it, and can out-measure the small in-focus point.
+    """
+    frame = np.asarray(frame)
+    if frame.dtype in (np.uint8, np.uint16):
+        decoded = _decode_table(frame.dtype)[frame]
+    elif frame.dtype == np.float32:
+        from focusd.pipeline.io import srgb_to_linear
+
+        decoded = srgb_to_linear(frame)
+    else:
+        raise StackError(f"frame dtype {frame.dtype} unsupported: use uint8, uint16 or float32")
+    return luminance(decoded)
+
+
+def focus_measure(gray: np.ndarray, *, measure: str = "sml", window: int = 9,
+                  clipped: np.ndarray | None = None) -> np.ndarray:
     """Local focus measure of a luminance image: large where the image is sharp.
 
     Parameters
@@ -174,6 +261,10 @@ def focus_measure(gray: np.ndarray, *, measure: str = "sml", window: int = 9) ->
         One of :data:`FOCUS_MEASURES`.
     window : int
         Odd side length in pixels of the box over which the pointwise measure is averaged.
+    clipped : (H, W) bool array, optional
+        Clipped pixels (:func:`clipped_mask`): the pointwise measure is zero wherever its 3x3
+        stencil touches one (for ``gvar``, wherever the window does), so clipping never
+        counts as sharpness.
 
     Returns
     -------
@@ -211,10 +302,22 @@ def focus_measure(gray: np.ndarray, *, measure: str = "sml", window: int = 9) ->
         mean_sq = cv2.boxFilter(cv2.multiply(gray, gray), cv2.CV_32F, (window, window),
                                 borderType=border)
         var = cv2.subtract(mean_sq, cv2.multiply(mean, mean))
-        return np.maximum(var, 0.0, out=var)
+        np.maximum(var, 0.0, out=var)
+        if clipped is not None:
+            var[_touches(clipped, window)] = 0.0
+        return var
+    if clipped is not None:
+        pointwise[_touches(clipped, 3)] = 0.0
     if window == 1:
         return pointwise
     return cv2.boxFilter(pointwise, cv2.CV_32F, (window, window), borderType=border)
+
+
+def _touches(mask: np.ndarray, size: int) -> np.ndarray:
+    """Pixels whose ``size`` x ``size`` neighbourhood holds a pixel of ``mask``."""
+    kernel = np.ones((size, size), np.uint8)
+    return cv2.dilate(mask.view(np.uint8) if mask.dtype == bool else mask.astype(np.uint8),
+                      kernel) > 0
 
 
 def _check_positions(lens_positions_dpt, z: int) -> tuple[np.ndarray, str]:
@@ -289,16 +392,21 @@ class _PeakState:
 
 
 def _scan(measures, h: int, w: int) -> dict:
-    """Stream the focus measures (items ``(k, fm, gray, fm_fine or None, colour or None)``),
-    keeping O(pixels) state per measure (:class:`_PeakState`), the luminance of the sharpest
-    slice and, when colour is given, its colour (a colour all-in-focus guide)."""
+    """Stream the focus measures (items ``(k, fm, gray, fm_fine or None, colour or None,
+    support measure)``), keeping O(pixels) state per measure (:class:`_PeakState`), the
+    luminance of the sharpest slice, when colour is given its colour (a colour all-in-focus
+    guide), and the support measure at the peak slice and its least value over the sweep."""
     main = _PeakState(h, w)
     fine = None
     guide = np.zeros((h, w), dtype=np.float32)
+    support = np.zeros((h, w), dtype=np.float32)
+    support_lowest = np.full((h, w), np.inf, dtype=np.float32)
     colour_guide = None
-    for k, fm, gray, fm_fine, colour in measures:
+    for k, fm, gray, fm_fine, colour, fm_support in measures:
         better = main.update(k, fm)
         cv2.copyTo(gray, better, guide)
+        cv2.copyTo(fm_support, better, support)
+        cv2.min(support_lowest, fm_support, dst=support_lowest)
         if colour is not None:
             if colour_guide is None:
                 colour_guide = np.zeros((h, w, 3), dtype=colour.dtype)
@@ -307,7 +415,8 @@ def _scan(measures, h: int, w: int) -> dict:
             if fine is None:
                 fine = _PeakState(h, w)
             fine.update(k, fm_fine)
-    out = {**main.result(), "guide": guide, "colour_guide": colour_guide}
+    out = {**main.result(), "guide": guide, "colour_guide": colour_guide,
+           "support": support, "support_lowest": support_lowest}
     if fine is not None:
         out["fine"] = fine.result()
     return out
@@ -338,7 +447,8 @@ _PREFETCH = 2
 
 
 def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guided=None,
-                     size=None, fine_window=None, colour=False):
+                     size=None, fine_window=None, colour=False, clipped_union=None,
+                     linear=False):
     """Yield (k, focus measure, luminance, fine measure or None, colour or None) for slices
     in sorted order, in the reference geometry; with ``z_smooth`` the measures are smoothed
     [1, 2, 1] / 4 along the sweep (one slice of delay, three maps of state each) to steady the
@@ -346,33 +456,56 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
     area-downscaled to it (one slice at a time: no downscaled copy of the stack). With
     ``fine_window`` the same pointwise measure is also summed over that smaller window. With
     ``colour`` the slice's RGB (uint8, or float32 for float stacks; None for grey stacks)
-    comes along too."""
+    comes along too. The measures are taken on linear-light luminance
+    (:func:`linear_luminance`; ``linear`` says the frames are linear already), the yielded
+    luminance is the frames' own (a perceptual guide). ``clipped_union`` (a dict) collects under "mask" the union over slices
+    of the clipped pixels (:func:`clipped_mask`), in the reference geometry at the measures'
+    resolution, and under "slices" each slice's clipped pixels, bit-packed (slices are
+    measured one at a time on one worker thread, so both are updated in order)."""
     border = cv2.BORDER_REFLECT_101
 
     def one(src):
         frame = frames[src]
+        clipped = clipped_mask(frame)
         if size is not None:
             frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+            if clipped is not None:
+                # a downscaled pixel that holds any clipped pixel is clipped
+                clipped = cv2.resize(clipped.view(np.uint8), size,
+                                     interpolation=cv2.INTER_AREA) > 0
         gray = luminance(frame)
+        light = gray if linear else linear_luminance(frame)
         rgb = _colour_of(frame) if colour else None
-        if fine_window and measure != "gvar":
-            # one pointwise measure, two box sums
-            pointwise = focus_measure(gray, measure=measure, window=1)
+        if measure != "gvar":
+            # one pointwise measure, up to three box sums: the window, the fine window, and
+            # the support window (the pixel's own neighbourhood)
+            pointwise = focus_measure(light, measure=measure, window=1, clipped=clipped)
             fms = [cv2.boxFilter(pointwise, cv2.CV_32F, (win, win), borderType=border)
-                   for win in (window, fine_window)]
+                   if win else None
+                   for win in (3 if guided else window, fine_window, SUPPORT_WINDOW)]
         else:
-            fms = [focus_measure(gray, measure=measure, window=3 if guided else window)]
-            if fine_window:
-                fms.append(focus_measure(gray, measure=measure, window=fine_window))
+            fms = [focus_measure(light, measure=measure, window=win, clipped=clipped)
+                   if win else None
+                   for win in (3 if guided else window, fine_window, SUPPORT_WINDOW)]
         if transforms is not None:
-            fms = [_to_reference(fm, transforms[src]) for fm in fms]
+            # a nearer slice misses a thin border of the reference's view: there its measure
+            # is its edge's, replicated (a peak in such a slice is no measurement: see
+            # _unseen_peaks)
+            fms = [None if fm is None else _to_reference(fm, transforms[src]) for fm in fms]
             gray = _to_reference(gray, transforms[src])
             if rgb is not None:
                 rgb = _to_reference(rgb, transforms[src])
+        if clipped is not None and clipped_union is not None:
+            seen = clipped.view(np.uint8)
+            if transforms is not None:
+                seen = _to_reference(seen, transforms[src])
+            seen = seen > 0
+            union = clipped_union.get("mask")
+            clipped_union["mask"] = seen if union is None else union | seen
+            # each slice's own clipped pixels, packed (8 per byte), for the bloom test
+            clipped_union.setdefault("slices", []).append(np.packbits(seen.reshape(-1)))
         if guided is not None:
             fms[0] = np.maximum(guided.filter(fms[0]), 0.0)
-        if len(fms) == 1:
-            fms.append(None)
         return fms, gray, rgb
 
     def raw():
@@ -393,7 +526,7 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
 
     if not z_smooth:
         for k, (fms, gray, rgb) in enumerate(raw()):
-            yield (k, fms[0], gray, fms[1], rgb)
+            yield (k, fms[0], gray, fms[1], rgb, fms[2])
         return
     prev = cur = cur_gray = cur_rgb = None
     k = 0
@@ -410,19 +543,26 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
         if cur is not None:
             lefts = prev if prev is not None else cur
             smoothed = [smooth(*t) for t in zip(lefts, cur, fms, strict=True)]
-            yield (k, smoothed[0], cur_gray, smoothed[1], cur_rgb)
+            yield (k, smoothed[0], cur_gray, smoothed[1], cur_rgb, smoothed[2])
             k += 1
         prev, cur, cur_gray, cur_rgb = cur, fms, gray, rgb
     last = [None if c is None else cv2.addWeighted(p, 0.25, c, 0.75, 0.0)
             for p, c in zip(prev, cur, strict=True)]
-    yield (k, last[0], cur_gray, last[1], cur_rgb)
+    yield (k, last[0], cur_gray, last[1], cur_rgb, last[2])
 
 
-def _to_reference(image: np.ndarray, transform: np.ndarray) -> np.ndarray:
+def _to_reference(image: np.ndarray, transform: np.ndarray,
+                  unseen: float | None = None) -> np.ndarray:
+    """Warp a slice-geometry map into the reference geometry (bilinear); pixels outside the
+    slice's frame replicate its edge, or take the value ``unseen``."""
     h, w = image.shape[:2]
+    if unseen is None:
+        return cv2.warpAffine(image, transform, (w, h),
+                              flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
     return cv2.warpAffine(image, transform, (w, h),
                           flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_REPLICATE)
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=float(unseen))
 
 
 def _fit_peak(x0, x1, x2, y0, y1, y2):
@@ -437,9 +577,12 @@ def _fit_peak(x0, x1, x2, y0, y1, y2):
     return np.clip(vertex, x0, x2)
 
 
-def _peak_depth(scan: dict, x_sorted: np.ndarray, interpolate: str, measure: str):
+def _peak_depth(scan: dict, x_sorted: np.ndarray, interpolate: str, measure: str,
+                window: int = 1, guide=None):
     """Sub-slice peak position (in the units of ``x_sorted``) and confidence from one
-    :class:`_PeakState` result: (raw depth, confidence, noise floor)."""
+    :class:`_PeakState` result: (raw depth, confidence, noise floor). With ``guide`` (the
+    peak slice's luminance) the noise floor is the one at the brightness the peak was
+    measured in: the mean of ``guide`` over the ``window``."""
     z = x_sorted.size
     best, best_prev, best_next = scan["best"], scan["best_prev"], scan["best_next"]
     best_idx = scan["best_idx"].astype(np.intp)
@@ -464,6 +607,13 @@ def _peak_depth(scan: dict, x_sorted: np.ndarray, interpolate: str, measure: str
     # the noise floor (the level of the measure where nothing is sharp in any slice).
     mean = total / np.float32(z)
     noise_floor = float(np.percentile(lowest, 50)) if z > 1 else float(np.median(best))
+    floor = np.float32(noise_floor)
+    if z > 1 and guide is not None:
+        # a dark pixel beside a bright one measures, in a defocused slice, the shot noise of
+        # the light the defocus spread over it: its peak is judged by the noise at the
+        # brightness its window had in the peak slice, not by its own in-focus darkness
+        seen = cv2.boxFilter(guide, cv2.CV_32F, (window, window), borderType=cv2.BORDER_REFLECT)
+        floor = _noise_floor_map(lowest, seen)
     # Energy measures grow with the square of contrast, SML linearly: compare in energy units
     # so the confidence scale does not depend on the measure.
     power = 2.0 if measure == "sml" else 1.0
@@ -472,12 +622,106 @@ def _peak_depth(scan: dict, x_sorted: np.ndarray, interpolate: str, measure: str
         contrast = 1.0 - ratio**power
         # float32 sums of equal measures differ from the peak by rounding only
         contrast[contrast < 1e-4] = 0.0
-        strength = 1.0 / (1.0 + 4.0 * (np.float32(noise_floor) / best) ** power)
+        strength = 1.0 / (1.0 + 4.0 * (floor / best) ** power)
     confidence = np.clip(contrast * strength, 0.0, 1.0).astype(np.float32)
     confidence = np.nan_to_num(confidence, nan=0.0)
     if z == 1:
         confidence[...] = 0.0
     return raw, confidence, noise_floor
+
+
+def _unseen_peaks(best_idx, transforms, order, shape):
+    """Pixels whose focus peak lies in a slice that did not see them, or None.
+
+    A slice magnified more than the reference (focused nearer) misses a thin border of its
+    view; its measure there is its own edge's, replicated, so a peak in it is no
+    measurement of that pixel: the fill takes the depth from the measured interior."""
+    if transforms is None:
+        return None
+    from focusd.pipeline.align import coverage_rank
+
+    ranks = np.empty(len(order), np.float64)
+    ranks[order] = np.arange(len(order))
+    lo, hi = coverage_rank(transforms, shape, ranks)
+    peak = best_idx.astype(np.float32)
+    unseen = (peak < lo) | (peak > hi)
+    return unseen if unseen.any() else None
+
+
+def _highlight_reach(clipped: dict, shape, window: int, max_blur_px: float | None):
+    """Pixels whose focus measure a clipped highlight confounds, or None.
+
+    A spot of radius r whose radiance is X times the clipping level stays clipped, under a
+    blur of radius R, while ``X (r / R)**2 >= 1``: its clipped area grows with defocus, to
+    about X/2 times its in-focus area, when X exceeds 2. Such a highlight records less than
+    its light where it is sharp, while its defocused images, spread over the blur disc, may
+    not clip, and their rims then out-contrast the clipped in-focus spot: every slice's
+    measure within the largest blur radius of it (plus the window's half-width, over which
+    the measure sums) is not comparable with the others'. A feature that only touches the
+    clipping level (X near 1) is largest in focus and shrinks when defocused, and confounds
+    nothing. So a connected component of the union of the slices' clipped pixels counts as a
+    highlight when its largest clipped area in one slice is at least ``_BLOOM_GROWTH`` times
+    its smallest non-zero one. ``clipped`` holds the union ("mask") and each slice's pixels
+    ("slices", bit-packed); without ``max_blur_px`` the reach is the window's only."""
+    union = clipped.get("mask")
+    if union is None or not union.any():
+        return None
+    n, labels = cv2.connectedComponents(union.view(np.uint8), connectivity=8)
+    areas = np.stack([np.bincount(labels.reshape(-1)[np.unpackbits(bits)[: labels.size] > 0],
+                                  minlength=n) for bits in clipped["slices"]])[:, 1:]
+    largest = areas.max(axis=0)
+    smallest = np.where(areas > 0, areas, np.iinfo(areas.dtype).max).min(axis=0)
+    blooms = np.flatnonzero(largest >= _BLOOM_GROWTH * smallest) + 1
+    if blooms.size == 0:
+        return None
+    lut = np.zeros(n, np.uint8)
+    lut[blooms] = 1
+    radius = window // 2 + (int(math.ceil(max_blur_px)) if max_blur_px else 0)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    return cv2.dilate(lut[labels], kernel) > 0
+
+
+#: Growth of a clipped area under defocus (largest over smallest non-zero, per component) that
+#: marks a highlight holding more light than the sensor records (see :func:`_highlight_reach`).
+_BLOOM_GROWTH = 2.0
+
+
+#: Window (px) of the support measure: a pixel's own neighbourhood, in which its depth must
+#: show detail above noise for it to count as a surface (see ``DepthResult.supported``).
+SUPPORT_WINDOW = 5
+#: The support measure at the peak slice must reach this multiple of its noise floor (about
+#: three standard deviations of a 5 x 5 sum of noise above its mean).
+SUPPORT_RATIO = 2.0
+
+#: Brightness classes over which :func:`_noise_floor_map` takes its medians.
+_FLOOR_BINS = 16
+
+
+def _noise_floor_map(lowest: np.ndarray, brightness: np.ndarray) -> np.ndarray:
+    """The focus measure's noise floor at each pixel's brightness, measured from the stack.
+
+    In linear light shot noise grows with the signal, so a dark and a bright textureless
+    pixel have different measure floors. ``lowest`` is each pixel's smallest measure over the
+    sweep (where nothing is sharp), ``brightness`` its luminance; the floor is the median of
+    ``lowest`` over pixels of similar brightness (``_FLOOR_BINS`` classes of equal count),
+    interpolated between the classes' median brightnesses, never below a hundredth of the
+    overall median (a black region's floor is not zero)."""
+    b = brightness.reshape(-1)
+    low = lowest.reshape(-1)
+    step = max(1, b.size // 200_000)  # a sample is enough for medians
+    bs, ls = b[::step], low[::step]
+    order = np.argsort(bs, kind="stable")
+    groups = np.array_split(order, min(_FLOOR_BINS, max(1, order.size // 64)))
+    centres = np.array([np.median(bs[g]) for g in groups if g.size])
+    floors = np.array([np.median(ls[g]) for g in groups if g.size])
+    overall = float(np.median(ls))
+    floors = np.maximum(floors, 0.01 * overall)
+    if centres.size < 2 or np.ptp(centres) <= 0:
+        return np.full(lowest.shape, np.float32(max(overall, 0.0)), np.float32)
+    # bins can share a brightness (large flat areas): keep the first of equal centres
+    centres, first = np.unique(centres, return_index=True)
+    floors = floors[first]
+    return np.interp(brightness, centres, floors).astype(np.float32)
 
 
 #: How much farther or nearer (sorted slices) the fine window's peak must be than the
@@ -705,6 +949,8 @@ def depth_from_focus(
     fine_window: int | None = None,
     fine_confidence: float = 0.2,
     edge_snap: int | None = None,
+    max_blur_px: float | None = None,
+    color: str | None = None,
 ) -> DepthResult:
     """Depth of every pixel from the slice where it is sharpest.
 
@@ -723,7 +969,7 @@ def depth_from_focus(
         image side, at least 9 (9 at 240 px, 13 at 480, 25 at 960): dense sweeps change the
         blur by a fraction of a pixel per slice, and a window that grows with the image keeps
         the measure's statistics steady (benchmark: at 960x640x32 window 25 has a third of
-        the error of window 9).
+        the error of window 9); and at least ``2 ceil(max_blur_px) + 1`` when that is given.
     interpolate : {"gaussian", "parabolic", "none"}
         Sub-slice peak fit through the peak slice and its two neighbours, in dioptres.
     regularize : str
@@ -781,6 +1027,16 @@ def depth_from_focus(
         ``aggregate="box"``.
     fine_confidence : float
         Confidence the fine measure's peak needs to override the regularised depth.
+    color : {"srgb", "linear"}, optional
+        How the frames encode light (a ``FocalStack``'s ``color``; default: "srgb" for integer
+        frames, "linear" for float32). The focus measure is taken in linear light
+        (:func:`linear_luminance`), where defocus is a linear blur; the regulariser's guide is
+        the frames' own luminance.
+    max_blur_px : float, optional
+        The largest blur radius the sweep produces, in pixels of ``stack`` (for a thin lens,
+        ``A (S_near / S_far - 1) / pitch``): the default ``window`` is at least
+        ``2 ceil(max_blur_px) + 1`` so that a defocused edge cannot fake a focus peak on a flat
+        surface beside it (see :func:`default_window`).
     edge_snap : int, optional
         Radius in pixels of the colour-guided edge snapping, the last step (see
         :func:`_edge_snap`): in the band around depth jumps each pixel goes to the side of
@@ -804,8 +1060,14 @@ def depth_from_focus(
         size = (max(1, round(w * scale)), max(1, round(h * scale)))
         sx, sy = size[0] / w, size[1] / h
         h, w = size[1], size[0]
+    if max_blur_px is not None:
+        max_blur_px = float(max_blur_px)
+        if not (math.isfinite(max_blur_px) and max_blur_px >= 0):
+            raise StackError(f"max_blur_px={max_blur_px!r} must be a finite number of pixels >= 0")
+        if size is not None:
+            max_blur_px *= min(sx, sy)
     if window is None:
-        window = default_window(h, w)
+        window = default_window(h, w, max_blur_px)
     if interpolate not in ("gaussian", "parabolic", "none"):
         raise StackError(f"interpolate={interpolate!r} unknown: use 'gaussian', 'parabolic' "
                          "or 'none'")
@@ -816,6 +1078,11 @@ def depth_from_focus(
     method = "fgs" if regularize == "auto" else regularize
     if lens_positions_dpt is None and hasattr(stack, "lens_positions_dpt"):
         lens_positions_dpt = stack.lens_positions_dpt()
+    if color is None:
+        color = getattr(stack, "color", None) or (
+            "linear" if frames.dtype == np.float32 else "srgb")
+    if color not in ("srgb", "linear"):
+        raise StackError(f"color={color!r} unknown: use 'srgb' or 'linear'")
     positions, units = _check_positions(lens_positions_dpt, z)
     order = np.argsort(positions, kind="stable")
     x_sorted = positions[order]
@@ -848,9 +1115,11 @@ def depth_from_focus(
         raise StackError(f"edge_snap={edge_snap!r} must be 0 (off) or a positive integer (px)")
     # on small images (window below 13 px, under ~480 px) the band is much of the object
     use_snap = bool(edge_snap and z >= 3 and window >= _SNAP_MIN_WINDOW)
+    clipped_union: dict = {}
     scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
                                   size=size, fine_window=fine_window if use_fine else None,
-                                  colour=use_snap),
+                                  colour=use_snap, clipped_union=clipped_union,
+                                  linear=color == "linear"),
                  h, w)
     if aggregate == "guided" and z > 1:
         # Second pass: aggregate the pointwise measure with a guided filter steered by the
@@ -860,12 +1129,22 @@ def depth_from_focus(
         radius = max(1, window // 2)
         gf = cv2.ximgproc.createGuidedFilter(scan["guide"], radius, float(guide_eps))
         scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
-                                      guided=gf, size=size, colour=use_snap), h, w)
+                                      guided=gf, size=size, colour=use_snap,
+                                      linear=color == "linear"), h, w)
     best = scan["best"]
     best_idx = scan["best_idx"].astype(np.intp)
     guide = scan["guide"]
     extra: dict = {}
-    raw, confidence, noise_floor = _peak_depth(scan, x_sorted, interpolate, measure)
+    raw, confidence, noise_floor = _peak_depth(scan, x_sorted, interpolate, measure,
+                                               window=window, guide=scan["guide"])
+    unseen = _unseen_peaks(scan["best_idx"], transforms, order, (h, w))
+    if unseen is not None:
+        confidence[unseen] = 0.0
+        extra["unseen_peak_fraction"] = float(unseen.mean())
+    glare = _highlight_reach(clipped_union, (h, w), window, max_blur_px)
+    if glare is not None:
+        confidence[glare] = 0.0
+        extra["highlight_fraction"] = float(glare.mean())
 
     if z == 1 or not np.any(confidence > 0):
         depth = raw.copy()
@@ -873,7 +1152,13 @@ def depth_from_focus(
             # Nothing measurable: a constant depth (the middle of the sweep) is the honest answer.
             depth[...] = np.float32(np.median(x_sorted))
     else:
-        filled = _regularize(raw, confidence, guide, method, smoothness=smoothness,
+        fill_guide = guide
+        if glare is not None:
+            # the guide shows each highlight as an island of strong edges, which would keep
+            # its own (meaningless) depth through the edge-aware fill: smooth it there
+            sigma = max(1.0, window / 2.0)
+            fill_guide = np.where(glare, cv2.GaussianBlur(guide, (0, 0), sigma), guide)
+        filled = _regularize(raw, confidence, fill_guide, method, smoothness=smoothness,
                              sigma_color=sigma_color, min_weight_confidence=min_weight_confidence)
         if method == "fgs" and use_fine:
             # Second pass, steered by depth too: at the rim of a near object the guide (the
@@ -890,7 +1175,7 @@ def depth_from_focus(
             steer = np.where(confidence >= min_weight_confidence, raw, filled)
             steer8 = np.clip(np.interp(steer, x_sorted, ramp) * levels + 0.5, 0,
                              255).astype(np.uint8)
-            filled = _regularize(raw, confidence, guide, method, smoothness=smoothness,
+            filled = _regularize(raw, confidence, fill_guide, method, smoothness=smoothness,
                                  sigma_color=sigma_color,
                                  min_weight_confidence=min_weight_confidence,
                                  depth_guide=steer8)
@@ -900,6 +1185,8 @@ def depth_from_focus(
         np.clip(depth, lo, hi, out=depth)
         if use_fine:
             fine_raw, fine_conf, _ = _peak_depth(scan["fine"], x_sorted, interpolate, measure)
+            if glare is not None:
+                fine_conf[glare] = 0.0
             farther, nearer, value = _fine_overrides(
                 depth, fine_raw, fine_conf >= fine_confidence, x_sorted, window, fine_window)
             take = farther | nearer
@@ -932,6 +1219,16 @@ def depth_from_focus(
     else:
         index = order[np.rint(sorted_index).astype(np.int64)].astype(np.float32)
 
+    supported = np.zeros((h, w), bool)
+    if z > 1:
+        seen = cv2.boxFilter(guide, cv2.CV_32F, (SUPPORT_WINDOW, SUPPORT_WINDOW),
+                             borderType=cv2.BORDER_REFLECT)
+        support_floor = _noise_floor_map(scan["support_lowest"], seen)
+        supported = scan["support"] >= np.float32(SUPPORT_RATIO) * support_floor
+        if glare is not None:
+            supported &= ~glare
+        extra["supported_fraction"] = float(supported.mean())
+
     confident_peak = confidence > 0.1
     counts = np.bincount(best_idx[confident_peak], minlength=z)
     used_sorted = counts >= max(1, min_used_fraction * h * w)
@@ -955,6 +1252,7 @@ def depth_from_focus(
         regularize=method if z > 1 else "none",
         noise_floor=noise_floor,
         extra=extra,
+        supported=supported,
     )
 
 

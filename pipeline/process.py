@@ -108,6 +108,11 @@ BREATHING_MIN = 0.002
 BREATHING_TREND = 0.8
 #: PreparedStack ``warp``: every slice up front, or only the slices composites select
 WARP_MODES = ("all", "selected")
+#: ``PreparedStack.composite(interpolation=...)`` values.
+INTERPOLATIONS = ("auto", "interpolate", "nearest", "sharpest")
+#: Blur radius (pixels) within which slices count as equally in focus for the "sharpest"
+#: all-in-focus selection: a blur disc of half a pixel's radius stays inside the pixel.
+SELECTION_BLUR_PX = 0.5
 #: Preset ``warp_interpolation`` values (:func:`focusd.pipeline.align.warp_slice`).
 WARP_INTERPOLATIONS = ("linear", "cubic", "lanczos")
 OPTICS_FLAGS = {
@@ -596,15 +601,15 @@ class PreparedStack:
         self._pending: np.ndarray | None = None  # (Z,) bool: slices not warped yet
         self._warp_lock = threading.Lock()
         if align == "none" or z == 1:
-            ref = int(np.argmax(positions)) if positions is not None else 0
+            from focusd.pipeline.align import reference_slice
+
+            ref = reference_slice(positions, z=z)
         else:
             in_place = not copy and frames.flags.writeable and frames.flags.c_contiguous
             self.alignment = self._align(frames, align, calibration)
             self._stack = frames if in_place else np.empty_like(frames)
             self._pending = np.ones(z, bool)
             ref = int(self.alignment.reference_index)
-            if warp == "all":
-                self.warp_slices(np.arange(z))
         self.warp = warp
         self.reference_index = ref
         self.align = align
@@ -617,6 +622,14 @@ class PreparedStack:
         # detail than the depth, and the halo envelope costs 1/scale^2 less there. Only the
         # final map is upsampled, a block of rows at a time as the gather needs it.
         self.map_depth = self._depth(depth_options or {})
+        self.timings["depth"] = time.perf_counter() - t0
+        if warp == "all" and self._pending is not None:
+            # after depth, which measures each slice in its own geometry (so an in-place warp
+            # must wait for it)
+            t_warp = time.perf_counter()
+            self.warp_slices(np.arange(z))
+            self.timings["align"] += time.perf_counter() - t_warp
+        t0 = time.perf_counter()
         self.map_shape = tuple(self.map_depth.depth_dpt.shape)
         h, w = frames.shape[1:3]
         if self.map_shape == (h, w):
@@ -625,7 +638,7 @@ class PreparedStack:
             self.depth = UpsampledDepth(
                 self.map_depth, (h, w), depth_scale_for(self._preset, h, w)
             )
-        self.timings["depth"] = time.perf_counter() - t0
+        self.timings["depth"] += time.perf_counter() - t0
         self._report("depth", 0.7)
 
         # Sorted focus order; in slice-index units, which way is "near"?
@@ -823,18 +836,36 @@ class PreparedStack:
 
         z, h, w = self._raw.shape[:3]
         scale = depth_scale_for(self._preset, h, w)
-        frames = self._stack
-        if self.warp == "selected" and self.alignment is not None:
-            frames = self._raw
-            # measured on the raw slices, each in its own geometry, then warped (more
-            # accurate, and slices no composite selects need never be warped)
+        frames = self._raw
+        if self.alignment is not None:
+            # Each slice's focus measure is computed in its own geometry and then warped (the
+            # measure is smooth and warps safely). Measuring on warped slices instead reads the
+            # warp: resampling softens a slice by an amount that depends on its sub-pixel
+            # phase, most where the phase is half a pixel and not at all on the reference,
+            # and on flat, noisy surfaces that alone decides the peak (the least-resampled
+            # slice wins).
             options = {"transforms": self.alignment.transforms, **options}
+        blur = self._max_blur_px()
+        if blur is not None:
+            options = {"max_blur_px": blur, **options}
+        options = {"color": self.color, **options}
         if scale >= 1.0:
             return depthing.depth_from_focus(frames, self.lens_positions_dpt, **options)
         # each slice is downscaled as it is read (no downscaled copy of the stack)
         d = depthing.depth_from_focus(frames, self.lens_positions_dpt, scale=scale, **options)
         self.notes.append(f"depth measured at {scale:.3g}x resolution")
         return d
+
+    def _max_blur_px(self) -> float | None:
+        """The largest blur radius (pixels) the sweep produces, from the optics: an object at
+        the far end seen in the nearest slice, ``A (S_near / S_far - 1) / pitch``; None
+        without the optics."""
+        f, n, pitch = self.focal_length_mm, self.f_number, self.pixel_pitch_mm
+        positions = self.lens_positions_dpt
+        if positions is None or f is None or n is None or pitch is None or len(positions) < 2:
+            return None
+        s = np.asarray(optics.sensor_distance_mm(positions, f), np.float64)
+        return float(optics.aperture_radius_mm(f, n) * (s.max() / s.min() - 1.0) / pitch)
 
     def measure_blur_per_step(self) -> halo.BlurPerStep:
         """Blur growth per slice step measured on the stack (cached)."""
@@ -877,7 +908,7 @@ class PreparedStack:
         halo_factor: float = 2.0,
         halo_metric: str | None = None,
         halo_min_confidence: float = 0.0,
-        interpolation: str = "interpolate",
+        interpolation: str = "auto",
         out_dtype: str = "float32",
     ) -> CompositeResult:
         """Composite with a depth-of-field request.
@@ -912,12 +943,29 @@ class PreparedStack:
             against no correction; HCI antinous: +2.9 dB). 0.3 gains another 0.8 dB on
             HCI's textureless wall but costs up to 0.7 dB where textureless parts of a near
             object get pushed to far focus.
-        interpolation : "interpolate" | "nearest"
-            Blend bracketing slices (section 3.3) or take the nearest slice only.
+        interpolation : "auto" | "interpolate" | "nearest" | "sharpest"
+            Blend bracketing slices (section 3.3), take the nearest slice only, or take per
+            pixel the sharpest slice (after warping) among those focused within
+            :data:`SELECTION_BLUR_PX` of its target (:func:`composite.composite_sharpest`;
+            all-in-focus only). "auto": "sharpest" for all-in-focus where the blur grows by
+            less than :data:`SELECTION_BLUR_PX` per slice step (several slices are then in
+            focus at every depth, and the resampling of each decides which is sharpest),
+            else "interpolate".
         out_dtype : "float32" | "input"
         """
         if mode not in MODES:
             raise StackError(f"mode must be one of {', '.join(MODES)}; got {mode!r}")
+        if interpolation not in INTERPOLATIONS:
+            raise StackError(
+                f"interpolation must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}"
+            )
+        if interpolation == "sharpest" and mode != "allfocus":
+            raise StackError(
+                "interpolation='sharpest' makes all-in-focus images only; use 'interpolate' "
+                f"for mode={mode!r}"
+            )
+        requested_interpolation = interpolation
+        interpolation = self._interpolation_for(mode, interpolation)
         do_halo = self._preset["halo"] if halo_correction is None else bool(halo_correction)
         metric = halo_metric or self._preset["halo_metric"]
         timings = dict(self.timings)
@@ -978,29 +1026,49 @@ class PreparedStack:
         self._report("composite", 0.85)
         t0 = time.perf_counter()
         positions = self.slice_sensor_mm if self.physical else self.rank
+        target_rows = self._seen_rows(target.rows, positions)
         object_rank = self._full_object_rank(positions)
         t_warp = time.perf_counter()
-        if self._pending is not None and self._pending.any():
+        selection = None
+        if interpolation == "sharpest":
+            selection = self._selection(positions, target_rows, (h, w))
+            if self._pending is not None and self._pending.any():
+                self.warp_slices(np.flatnonzero(selection["slices"]))
+        elif self._pending is not None and self._pending.any():
             # warp only the slices this composite reads (the gather touches no other slice)
             needed = compositing.target_slices(
-                positions, target.rows, (h, w), object_rank_map=object_rank, mode=interpolation
+                positions, target_rows, (h, w), object_rank_map=object_rank, mode=interpolation
             )
             self.warp_slices(np.flatnonzero(needed))
         timings["warp"] = time.perf_counter() - t_warp
-        image = compositing.composite_target(
-            self._stack,
-            positions,
-            target.rows,
-            object_rank_map=object_rank,
-            mode=interpolation,
-            out_dtype=out_dtype,
-        )
+        if selection is not None:
+            image = compositing.composite_sharpest(
+                self._stack,
+                positions,
+                selection["target"],
+                lower=selection["lower"],
+                upper=selection["upper"],
+                out_dtype=out_dtype,
+                slices=selection["slices"],
+            )
+        else:
+            image = compositing.composite_target(
+                self._stack,
+                positions,
+                target_rows,
+                object_rank_map=object_rank,
+                mode=interpolation,
+                out_dtype=out_dtype,
+            )
         timings["composite"] = time.perf_counter() - t0 - timings["warp"]
         self._report("done", 1.0)
 
         def achieved():
+            # the selection's blur differs from the target's by at most SELECTION_BLUR_PX;
+            # the map reports the target's (the bracketing the selection starts from)
             plan = compositing.bracket(
-                positions, target.full(), object_rank_map=object_rank, mode=interpolation
+                positions, target.full(), object_rank_map=object_rank,
+                mode="interpolate" if interpolation == "sharpest" else interpolation,
             )
             return self._achieved_px(plan.effective_index(positions))
 
@@ -1020,6 +1088,9 @@ class PreparedStack:
             "halo_slope_per_px": slope,
             "map_size": [int(self.map_shape[1]), int(self.map_shape[0])],
             "interpolation": interpolation,
+            "interpolation_requested": requested_interpolation,
+            "blur_per_step_px_optics": self._blur_step_px(),
+            "selection_blur_px": SELECTION_BLUR_PX if interpolation == "sharpest" else None,
             "preset": self.preset,
             "warp_interpolation": None if self.alignment is None else self.warp_interpolation,
             "units": self.units,
@@ -1057,6 +1128,107 @@ class PreparedStack:
             blur_per_step=self.blur_per_step,
             depth=self.depth,
         )
+
+    def _coverage(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lowest, highest) sorted rank of the slices that see each pixel, (H, W) uint16, or
+        None when every slice sees every pixel (cached)."""
+        if not hasattr(self, "_coverage_maps"):
+            maps = None
+            if self.alignment is not None:
+                from focusd.pipeline import align as aligning
+
+                lo, hi = aligning.coverage_rank(
+                    self.alignment.transforms, self.shape[1:3], self.rank
+                )
+                z = len(self.rank)
+                if float(lo.max()) > 0 or float(hi.min()) < z - 1:
+                    maps = (lo.astype(np.uint16), hi.astype(np.uint16))
+            self._coverage_maps = maps
+        return self._coverage_maps
+
+    def _seen_rows(self, rows, positions):
+        """``rows`` (the target, a block of rows at a time) clamped per pixel to the focus
+        range of the slices that see the pixel: a slice magnified more than the reference
+        misses a thin border of its view, where its warp only replicates its edge."""
+        coverage = self._coverage()
+        if coverage is None:
+            return rows
+        lo, hi = coverage
+        sorted_positions = np.sort(np.asarray(positions, np.float64))
+
+        def clamped(y0, y1):
+            t = np.asarray(rows(y0, y1), np.float64)
+            return np.clip(t, sorted_positions[lo[y0:y1]], sorted_positions[hi[y0:y1]])
+
+        return clamped
+
+    def _blur_step_px(self) -> float | None:
+        """How much the blur radius (pixels) changes from one slice to the next: the median
+        over neighbouring slices, from the optics (``A |S_j+1 - S_j| / S / pitch``), else
+        measured on the stack; None when neither is known."""
+        if len(self.rank) < 2:
+            return None
+        if self.physical:
+            s = np.sort(self.slice_sensor_mm)
+            a = optics.aperture_radius_mm(self.focal_length_mm, self.f_number)
+            steps = a * np.diff(s) / (0.5 * (s[1:] + s[:-1])) / self.pixel_pitch_mm
+            return float(np.median(steps))
+        b = self._blur_or_nan()
+        return b if math.isfinite(b) and b > 0 else None
+
+    def _interpolation_for(self, mode: str, interpolation: str) -> str:
+        if interpolation != "auto":
+            return interpolation
+        if mode != "allfocus":
+            return "interpolate"
+        step = self._blur_step_px()
+        return "sharpest" if step is not None and step < SELECTION_BLUR_PX else "interpolate"
+
+    def _selection(self, positions, rows, shape) -> dict:
+        """The inputs of :func:`composite.composite_sharpest`: the full target map and the
+        per-pixel range of focus its candidates may come from, in the composite's position
+        units, and the slices that range reads.
+
+        The range is the target's depth of field, :data:`SELECTION_BLUR_PX` of blur either
+        way, widened towards near focus as far as the nearest object depth within the depth
+        window's half-width: within that reach of a depth edge the window held both surfaces,
+        so the depth there only says the pixel is one of them (a near object's rim beside a
+        strongly textured background reads far). Nearer focus at a pixel never lets a near
+        object's light into it (the halo-free map already raised the pixels beside near
+        objects), and the candidates' measured sharpness, on a far finer window, decides."""
+        h, w = shape
+        target = np.empty((h, w), np.float64)
+        step = max(1, (1 << 20) // max(w, 1))
+        for y in range(0, h, step):
+            target[y : y + step] = rows(y, min(y + step, h))
+        radius = max(1, int(self.map_depth.window) // 2)
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        if self.physical:
+            # blur of an object focused at S~ seen in slice j: A |S_j - S~| / S~ (Eq. 1)
+            a = optics.aperture_radius_mm(self.focal_length_mm, self.f_number)
+            reach = SELECTION_BLUR_PX * self.pixel_pitch_mm / a
+            near = cv2.dilate(self.map_object_sensor_mm.astype(np.float32), kernel)
+            near = np.maximum(_resize_map(near, (h, w)), target)
+            lower = (target * (1.0 - reach)).astype(np.float32)
+            upper = (near * (1.0 + reach)).astype(np.float32)
+        else:
+            reach = SELECTION_BLUR_PX / self._blur_step_px()
+            obj = self.map_depth.sorted_index.astype(np.float32)
+            if self.nearest_is_high:
+                near = np.maximum(_resize_map(cv2.dilate(obj, kernel), (h, w)), target)
+                lower, upper = target - reach, near + reach
+            else:
+                near = np.minimum(_resize_map(cv2.erode(obj, kernel), (h, w)), target)
+                lower, upper = near - reach, target + reach
+            lower, upper = lower.astype(np.float32), upper.astype(np.float32)
+        # the slices that see each pixel (the coverage clamp of the target)
+        seen = self._coverage()
+        if seen is not None:
+            ps = np.sort(np.asarray(positions, np.float64)).astype(np.float32)
+            np.minimum(upper, ps[seen[1]], out=upper)
+            np.maximum(lower, ps[seen[0]], out=lower)
+        slices = compositing.sharpest_candidates(positions, target, lower, upper)
+        return {"target": target, "lower": lower, "upper": upper, "slices": slices}
 
     def _full_object_rank(self, positions) -> np.ndarray:
         """(H, W) float32 fractional slice rank of every pixel's depth (section 3.3's rule),
@@ -1342,19 +1514,22 @@ class PreparedStack:
         return float(a @ b) < 0
 
     def _trusted(self, min_confidence: float) -> np.ndarray | None:
-        """Pixels whose depth may constrain their neighbours; None when all may."""
-        if min_confidence <= 0:
+        """Pixels whose depth may constrain their neighbours (map resolution); None when all
+        may. A pixel constrains its neighbours when its depth rests on detail of its own
+        (``DepthResult.supported``) and, with ``min_confidence``, is that confident."""
+        supported = getattr(self.map_depth, "supported", None)
+        trusted = None if supported is None else supported.copy()
+        if min_confidence > 0:
+            confident = self.map_depth.confidence >= min_confidence
+            trusted = confident if trusted is None else trusted & confident
+        if trusted is None or trusted.all() or not trusted.any():
             return None
-        trusted = self.map_depth.confidence >= min_confidence
-        return trusted if trusted.any() else None
+        return trusted
 
-    def _gate(self, u0: np.ndarray, order: str, min_confidence: float) -> np.ndarray:
-        trusted = self._trusted(min_confidence)
-        if trusted is None:
-            return u0
-        # untrusted pixels become the weakest possible source for this order
-        weakest = u0.min() if order == "foreground" else u0.max()
-        return np.where(trusted, u0, weakest)
+    def _gated_envelope(self, u0, order: str, min_confidence: float, envelope) -> np.ndarray:
+        """The halo-free map with only trusted pixels as sources; ``envelope(values, order)``
+        computes one envelope. See :func:`_trusted_envelope`."""
+        return _trusted_envelope(u0, self._trusted(min_confidence), order, envelope)
 
     def _halo(self, prelim, order, factor, metric, min_confidence, shrink: float = 1.0):
         if self.physical:
@@ -1366,7 +1541,8 @@ class PreparedStack:
             if metric in ("chessboard", "octagonal"):
                 return _log_envelope(prelim, c, order, metric, self._trusted(min_confidence)), slope
             u0 = np.log(prelim)
-            u = _envelope(self._gate(u0, order, min_confidence), c, order, metric)
+            u = self._gated_envelope(u0, order, min_confidence,
+                                     lambda v, o: _envelope(v, c, o, metric))
             return np.where(u != u0, np.exp(u), prelim), slope
         if len(self.rank) < 3:
             self.notes.append("halo correction skipped: too few slices to measure blur growth")
@@ -1380,7 +1556,8 @@ class PreparedStack:
         if not self.nearest_is_high:
             order = "background" if order == "foreground" else "foreground"
         c = self._map_slope(slope, metric) * shrink
-        return _envelope(self._gate(prelim, order, min_confidence), c, order, metric), slope
+        return self._gated_envelope(prelim, order, min_confidence,
+                                    lambda v, o: _envelope(v, c, o, metric)), slope
 
     def _map_slope(self, slope: float, metric: str) -> float:
         """The envelope's slope per map pixel for ``slope`` per frame pixel.
@@ -1437,26 +1614,46 @@ def _plausible(result, w: int, h: int) -> bool:
     return bool(np.all(np.abs(moved) <= 0.25 * max(w, h)))
 
 
+def _trusted_envelope(u0, trusted, order: str, envelope):
+    """Algorithm 1 with only ``trusted`` pixels as halo sources.
+
+    ``F = max(E_fg(sources), E_bg(u0))`` for the foreground order (min and mirrored for the
+    background order), where the sources are ``u0`` on trusted pixels and the weakest value
+    elsewhere: the first term raises the map around trusted near pixels as Algorithm 1 does,
+    the second is the largest halo-free map below ``u0``, so an untrusted pixel keeps as much
+    of its own focus as the bound allows from below, but raises nobody. Both are Lipschitz
+    with the slope, so ``F`` is (halo-free); trusted pixels keep at least their value; with
+    every pixel trusted ``F`` is the plain envelope. ``envelope(values, order)`` computes one
+    envelope; ``trusted`` None means all."""
+    if trusted is None:
+        return envelope(u0, order)
+    other = "background" if order == "foreground" else "foreground"
+    weakest = u0.min() if order == "foreground" else u0.max()
+    raised = envelope(np.where(trusted, u0, weakest), order)
+    kept = envelope(u0, other)
+    return np.maximum(raised, kept) if order == "foreground" else np.minimum(raised, kept)
+
+
 def _log_envelope(
     prelim: np.ndarray, slope: float, order: str, metric: str, trusted: np.ndarray | None
 ) -> np.ndarray:
     """Halo-free sensor map ``exp(envelope(ln S0))`` for the chessboard and octagonal
     metrics (:func:`halo.envelope_raises`, the lattice envelope): ``ln S0`` in float64, and
-    ``exp`` only on the pixels the envelope moved (the others keep S0 exactly). Untrusted
-    pixels (``trusted`` False) become the weakest source for this order and always take the
-    envelope's value. Peak memory: the float64 log map, three uint16 maps and the result."""
+    ``exp`` only on the pixels the envelope moved (the others keep S0 exactly). With
+    ``trusted``, only trusted pixels are sources (:func:`_trusted_envelope`). Peak memory: the
+    float64 log map, three uint16 maps and the result (twice the maps with ``trusted``)."""
     # OpenCV's log: twice as fast as numpy's, and within a few ulp of it, far inside the
     # lattice's rounding margin (0.05 of a quantum, 1/277 of one pixel step's change)
     u = cv2.log(np.ascontiguousarray(prelim, dtype=np.float64))
     final = np.array(prelim, dtype=np.float64, copy=True)
-    if trusted is not None:
-        untrusted = ~trusted
-        weakest = u.min() if order == "foreground" else u.max()
-        u[untrusted] = weakest
-        final[untrusted] = math.exp(float(weakest))
-    raised, new = halo.envelope_raises(u, slope * (1 - 1e-5), order=order, metric=metric)
-    del u
-    final.flat[raised] = np.exp(new)
+    if trusted is None:
+        raised, new = halo.envelope_raises(u, slope * (1 - 1e-5), order=order, metric=metric)
+        del u
+        final.flat[raised] = np.exp(new)
+        return final
+    f = _trusted_envelope(u, trusted, order, lambda v, o: _envelope(v, slope, o, metric))
+    moved = f != u
+    final[moved] = np.exp(f[moved])
     return final
 
 
@@ -1502,7 +1699,7 @@ def composite_stack(
     align: str = "auto",
     calibration=None,
     preset: str = "balanced",
-    interpolation: str = "interpolate",
+    interpolation: str = "auto",
     out_dtype: str = "float32",
     depth_options: dict | None = None,
     progress=None,

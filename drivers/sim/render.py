@@ -504,7 +504,8 @@ class SimulatedStack:
         timestamp_ns
     depth_dpt : (H, W) float32 true depth (dioptres) in the reference geometry
     allinfocus : (H, W, 3) float32 linear all-in-focus image in the reference geometry
-    reference_index : int, the frame focused nearest (largest lens_position_dpt)
+    reference_index : int, the pipeline's default reference frame, the middle of the sweep
+        (:func:`focusd.pipeline.align.reference_slice`)
     optics, scene_name, seed, samples : what produced it
     """
 
@@ -586,7 +587,8 @@ def simulate_stack(
     Returns
     -------
     SimulatedStack; truth (``depth_dpt``, ``allinfocus``) is in the geometry of the frame
-    focused nearest, ``reference_index``.
+    ``reference_index``, the one the pipeline composites into by default (the middle of the
+    sweep).
     """
     positions = [_check_position(optics, p) for p in lens_positions_dpt]
     if not positions:
@@ -626,7 +628,9 @@ def simulate_stack(
         used.append(k)
         if progress is not None:
             progress(i, p, k, time.monotonic() - started)
-    ref = int(np.argmax(positions))
+    from focusd.pipeline.align import reference_slice
+
+    ref = reference_slice(positions)
     allinfocus, depth = render_pinhole(scene, optics, positions[ref])
     return SimulatedStack(frames, info, depth, allinfocus, ref, optics, scene.name, int(seed), used)
 

@@ -31,14 +31,14 @@ def test_simulate_writes_stack_and_truth(tmp_path, capsys):
 
     truth = json.loads((out / "truth" / "truth.json").read_text())
     assert truth["scene"] == "layers" and truth["seed"] == 5
-    assert truth["reference_index"] == 2 and truth["reference_lens_position_dpt"] == 2.5
+    assert truth["reference_index"] == 1 and truth["reference_lens_position_dpt"] == 1.25
     assert truth["optics"]["f_number"] == 2.8
     depth, _ = read_image(out / "truth" / "depth_dpt.exr")
     allinfocus, _ = read_image(out / "truth" / "allinfocus.exr")
     preview, _ = read_image(out / "truth" / "allinfocus.png")
     assert depth.dtype == np.float32 and allinfocus.dtype == np.float32 and preview.dtype == np.uint8
     optics = SimOptics.preset("dslr", width=64, height=48)
-    expected_image, expected_depth = render_pinhole(make_scene("layers", seed=5), optics, 2.5)
+    expected_image, expected_depth = render_pinhole(make_scene("layers", seed=5), optics, 1.25)
     np.testing.assert_allclose(depth[..., 0], expected_depth, rtol=1e-6)
     np.testing.assert_allclose(allinfocus, expected_image, rtol=1e-5, atol=1e-6)
     assert preview.shape == (48, 64, 3)

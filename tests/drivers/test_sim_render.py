@@ -325,13 +325,13 @@ def test_simulate_stack_frames_truth_and_reference():
     positions = [0.5, 2.0, 1.0]
     sim = simulate_stack(scene, opt, positions, seed=3, samples=8)
     assert sim.frames.shape == (3, 48, 64, 3) and sim.frames.dtype == np.uint8
-    assert sim.reference_index == 1
+    assert sim.reference_index == 2  # the middle lens position, 1.0 dpt
     assert [f["lens_position_dpt"] for f in sim.info] == positions
     assert all(f["f_number"] == 4.5 for f in sim.info)
     assert [f["timestamp_ns"] for f in sim.info] == sorted(f["timestamp_ns"] for f in sim.info)
     assert sim.depth_dpt.shape == (48, 64) and sim.allinfocus.shape == (48, 64, 3)
-    # Truth is in the reference (nearest-focus) geometry.
-    _, ref_depth = render_pinhole(scene, opt, 2.0)
+    # Truth is in the reference geometry (the middle of the sweep, as the pipeline's).
+    _, ref_depth = render_pinhole(scene, opt, 1.0)
     np.testing.assert_array_equal(sim.depth_dpt, ref_depth)
     truth_depths = 1000.0 / np.array([600.0, 1000.0, 1600.0, 3500.0])
     assert np.abs(sim.depth_dpt[..., None] - truth_depths).min(axis=-1).max() < 1e-5
@@ -364,7 +364,7 @@ def test_sweep_positions_and_one_call_simulation():
         sweep_positions(opt, 3, near_dpt=1.0, far_dpt=2.0)
     sim = simulate_scene("occluder", width=48, height=32, slices=3, f_number=2.0, samples=8, bit_depth=16)
     assert sim.frames.shape == (3, 32, 48, 3) and sim.frames.dtype == np.uint16
-    assert sim.reference_index == 2 and sim.optics.f_number == 2.0
+    assert sim.reference_index == 1 and sim.optics.f_number == 2.0
     assert sim.depth_dpt.max() == pytest.approx(1000 / 450)
 
 

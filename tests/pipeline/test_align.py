@@ -11,6 +11,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from focusd.pipeline.align import (
+    coverage_rank,
+    reference_slice,
     ScaleCalibration,
     align_stack,
     fit_scale_calibration,
@@ -89,7 +91,7 @@ def as_dtype(stack: np.ndarray, dtype) -> np.ndarray:
 
 
 def breathing_stack(scene, positions, *, blur_per_slice=0.8, focused=3):
-    scales = predicted_scales(positions, FOCAL_MM, int(np.argmax(positions)))
+    scales = predicted_scales(positions, FOCAL_MM, reference_slice(positions))
     return np.stack([view(scene, scale=s, blur=blur_per_slice * abs(i - focused))
                      for i, s in enumerate(scales)]), scales
 
@@ -98,12 +100,12 @@ def test_recovers_known_subpixel_shifts(scene):
     rng = np.random.default_rng(1)
     shifts = np.cumsum(rng.uniform(-1.5, 1.5, (8, 2)), axis=0)
     positions = np.linspace(0.0, 7.0, 8)
-    shifts -= shifts[7]  # slice 7 (nearest focus) is the reference
+    shifts -= shifts[4]  # slice 4, the middle of the sweep, is the reference
     stack = as_dtype(np.stack([view(scene, shift=shifts[i], blur=0.7 * abs(i - 4))
                                for i in range(8)]), np.uint8)
     aligned, result = align_stack(stack, positions)
     assert result.model == "translation"
-    assert result.reference_index == 7
+    assert result.reference_index == 4
     err = np.abs(result.transforms[:, :, 2] - shifts).max()
     assert err < 0.1, err
     np.testing.assert_allclose(result.transforms[:, :, :2], np.tile(np.eye(2), (8, 1, 1)))
@@ -145,7 +147,7 @@ def test_optics_prediction_alone_when_it_explains_the_data(scene):
     _, result = align_stack(as_dtype(stack, np.uint8), positions, focal_length_mm=FOCAL_MM,
                             pixel_pitch_mm=0.0014)
     assert result.model == "none" and result.scale_source == "optics"
-    assert result.reference_index == 0
+    assert result.reference_index == 4
     np.testing.assert_allclose(result.scales, scales, rtol=1e-9)
 
 
@@ -200,7 +202,7 @@ def test_calibration_round_trip_and_application(scene, tmp_path):
     positions = np.linspace(0.0, 7.0, 8)
     stack, _ = breathing_stack(scene, positions, blur_per_slice=0.6)
     cal = fit_scale_calibration(as_dtype(stack, np.uint8), positions)
-    truth = predicted_scales(positions, FOCAL_MM, 7)
+    truth = predicted_scales(positions, FOCAL_MM, 7)  # calibrations are relative to the nearest
     np.testing.assert_allclose(cal.magnification, truth, rtol=5e-4)
     path = save_calibration(cal, tmp_path / "scale.json")
     loaded = load_calibration(path)
@@ -212,7 +214,7 @@ def test_calibration_round_trip_and_application(scene, tmp_path):
     later_stack, later_scales = breathing_stack(scene, later, blur_per_slice=0.5)
     _, result = align_stack(as_dtype(later_stack, np.uint8), later, calibration=loaded)
     assert result.model == "scale" and result.scale_source == "calibration"
-    assert result.reference_index == 0
+    assert result.reference_index == 2
     np.testing.assert_allclose(result.scales, later_scales, rtol=5e-4)
 
 
@@ -290,6 +292,43 @@ def test_focal_stack_supplies_positions_and_optics(scene):
     focal = FocalStack(frames, info, camera)
     aligned, result = align_stack(focal)
     assert result.scale_source.startswith("optics")
-    assert result.reference_index == 4
+    assert result.reference_index == 2
     np.testing.assert_allclose(result.scales, scales, rtol=1e-6)
     assert aligned.shape == frames.shape
+
+
+def test_reference_is_the_middle_of_the_sweep():
+    assert reference_slice(np.linspace(0.0, 7.0, 8)) == 4
+    assert reference_slice(np.linspace(7.0, 0.0, 8)) == 4  # either direction
+    assert reference_slice(np.linspace(0.0, 2.5, 5)) == 2
+    assert reference_slice([1.0]) == 0
+    # not in focus order: the slice at the middle rank of the positions
+    assert reference_slice([3.0, 0.0, 2.0, 1.0, 4.0]) == 2
+    # without positions: the median magnification, or the middle of the capture order
+    assert reference_slice(scales=[1.0, 1.02, 0.98, 1.01, 0.99]) == 0
+    assert reference_slice(scales=np.ones(5)) == 2
+    assert reference_slice(z=7) == 3
+    with pytest.raises(StackError, match="reference_slice"):
+        reference_slice(z=0)
+
+
+def test_coverage_rank_knows_which_slices_see_the_border():
+    # a 6 % breathing sweep about the image centre, referenced to its middle slice
+    w, h = 200, 120
+    positions = np.linspace(0.0, 10.0, 11)
+    ref = reference_slice(positions)
+    scales = predicted_scales(positions, 5.2, ref)
+    transforms = np.stack([[[s, 0, (w - 1) / 2 * (1 - s)], [0, s, (h - 1) / 2 * (1 - s)]]
+                           for s in scales])
+    ranks = np.argsort(np.argsort(positions)).astype(float)
+    lo, hi = coverage_rank(transforms, (h, w), ranks)
+    # the centre is seen by every slice, the corners only up to the reference
+    assert lo[h // 2, w // 2] == 0 and hi[h // 2, w // 2] == 10
+    assert hi[0, 0] == ref and hi[-1, -1] == ref and lo.max() == 0
+    # a pixel is seen by a slice exactly when it maps inside that slice's frame
+    for j in range(11):
+        x = np.arange(w)
+        u = scales[j] * x + (w - 1) / 2 * (1 - scales[j])
+        inside = (u >= -0.5) & (u <= w - 0.5)
+        seen = hi[h // 2] >= ranks[j]
+        np.testing.assert_array_equal(seen, inside)

@@ -382,6 +382,7 @@ def composite_sharpest(
     *,
     lower,
     upper,
+    linear: bool = False,
     window: int = SELECTION_WINDOW,
     out_dtype: str = "float32",
     slices=None,
@@ -412,12 +413,15 @@ def composite_sharpest(
         nearest to it is always a candidate.
     lower, upper : (H, W) float
         A slice is a candidate for a pixel where ``lower <= position <= upper``.
+    linear : bool
+        The frames hold linear light (float32; encoded relative to their white,
+        :func:`focusd.pipeline.depth.linear_white`); else they are sRGB-encoded (8/16-bit).
     window : int
-        Odd side (px) of the box summing the squared 3x3 Laplacian of the frames' luminance
-        as encoded (every candidate is in focus, so no defocused highlight can out-contrast
+        Odd side (px) of the box summing the squared 3x3 Laplacian of the sRGB-encoded
+        luminance (:func:`focusd.pipeline.depth.encoded_luminance`, whichever way the frames
+        are stored): every candidate is in focus, so no defocused highlight can out-contrast
         an in-focus one here, and encoded values weigh the window's pixels more evenly than
-        linear light, whose brightest pixels and their shot noise dominate it). Clipped
-        pixels do not count (:func:`focusd.pipeline.depth.clipped_mask`).
+        linear light, whose brightest pixels and their shot noise dominate it.
     out_dtype : "float32" | "input"
     slices : (Z,) bool, optional
         The slices to consider (default :func:`sharpest_candidates`); frames of the others
@@ -427,7 +431,7 @@ def composite_sharpest(
     -------
     (H, W[, C]) like :func:`composite_target`.
     """
-    from focusd.pipeline.depth import clipped_mask, focus_measure, luminance
+    from focusd.pipeline.depth import encoded_luminance, focus_measure, linear_white
 
     f = _check_frames(frames, out_dtype)
     z, h, w = f.shape[:3]
@@ -452,11 +456,12 @@ def composite_sharpest(
     del t
     p = np.asarray(positions, dtype=np.float64).reshape(-1)
     todo = [int(j) for j in np.flatnonzero(use)]
+    white = linear_white(f[todo]) if linear and f.dtype == np.float32 else 1.0
 
     def measured(j):
         frame = f[j]
-        e = focus_measure(luminance(frame), measure="lape", window=int(window),
-                          clipped=clipped_mask(frame))
+        e = focus_measure(encoded_luminance(frame, linear=linear, white=white),
+                          measure="lape", window=int(window))
         pj = np.float32(p[j])
         candidate = (lo <= pj) & (pj <= hi)
         candidate |= nearest == j

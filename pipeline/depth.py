@@ -53,6 +53,8 @@ __all__ = [
     "REGULARIZERS",
     "clipped_mask",
     "default_window",
+    "encoded_luminance",
+    "linear_white",
     "depth_from_focus",
     "focus_measure",
     "linear_luminance",
@@ -102,7 +104,8 @@ class DepthResult:
     raw_depth:
         Sub-slice depth before regularisation (same units as ``depth_dpt``).
     guide:
-        Luminance in [0, 1] of each pixel's sharpest slice: a cheap all-in-focus image.
+        sRGB-encoded luminance in [0, 1] of each pixel's sharpest slice (of its linear light,
+        whichever way the frames are stored): a cheap all-in-focus image.
     slices_used:
         ``(Z,)`` bool in the stack's order: slices that are the confident focus peak of at
         least ``min_used_fraction`` of the pixels.
@@ -148,7 +151,8 @@ def default_window(height: int, width: int, max_blur_px: float | None = None) ->
     """The focus-measure window :func:`depth_from_focus` uses by default, in pixels (odd).
 
     About 1/38 of the longer side, at least 9; with ``max_blur_px`` (the largest blur radius
-    the sweep produces, in pixels of this image), at least ``2 ceil(max_blur_px) + 1``. A
+    the sweep produces, in pixels of this image), at least ``2 ceil(max_blur_px) + 1`` up to
+    half the shorter side. A
     defocused edge is a ramp with kinks at the blur radius R on either side, and a contrast
     measure responds to the kinks: a flat pixel at distance d < R from a strong edge would
     otherwise peak in the slice where R = d, the most defocused one, not where its surface
@@ -157,7 +161,10 @@ def default_window(height: int, width: int, max_blur_px: float | None = None) ->
     """
     window = max(9, int(round(max(height, width) / 38.0)) | 1)
     if max_blur_px is not None and math.isfinite(max_blur_px) and max_blur_px > 0:
-        window = max(window, 2 * int(math.ceil(max_blur_px)) + 1)
+        # never beyond half the shorter side: a window that size no longer measures a place
+        # (a sweep that blurs that much cannot give depth from contrast anyway)
+        cap = max(window, (min(height, width) // 2) | 1)
+        window = max(window, min(2 * int(math.ceil(max_blur_px)) + 1, cap))
     return window
 
 
@@ -188,16 +195,19 @@ def luminance(frame: np.ndarray) -> np.ndarray:
 def clipped_mask(frame: np.ndarray) -> np.ndarray | None:
     """(H, W) bool: pixels with a channel at the top of the integer range (within 0.5 %, as
     sensors and encoders leave clipped highlights), or None when there are none. Float frames
-    are linear light and clip at 1.0 only when nothing exceeds it (an HDR frame is not
-    clipped). A clipped pixel's value says only "at least this bright": it carries no focus
-    information, and the rim of a clipped defocused highlight is a high-contrast edge that
-    no in-focus detail has."""
+    are linear light; they clip (within the same 0.5 % of the encoded scale) when their
+    maximum is 1.0, and an HDR frame, whose values exceed 1.0, is not clipped. A clipped value says only "at least this bright", so its contrast is a lower
+    bound of the true one; where a highlight holds much more light than that, its defocused
+    images out-contrast it (see ``_highlight_reach``)."""
     frame = np.asarray(frame)
     if frame.dtype == np.float32:
         top = float(frame.max(initial=0.0))
         if top != 1.0:
             return None
-        level = 1.0
+        # the same margin as for integer frames, on the encoded scale
+        from focusd.pipeline.io import srgb_to_linear
+
+        level = float(srgb_to_linear(np.float32(0.995)))
     else:
         level = _MAX_FOR_DTYPE.get(frame.dtype)
         if level is None:
@@ -248,8 +258,40 @@ def linear_luminance(frame: np.ndarray) -> np.ndarray:
     return luminance(decoded)
 
 
-def focus_measure(gray: np.ndarray, *, measure: str = "sml", window: int = 9,
-                  clipped: np.ndarray | None = None) -> np.ndarray:
+_ENCODE_STEPS = 1 << 16
+_SRGB_ENCODE: list = []
+
+
+def encoded_luminance(frame: np.ndarray, *, linear: bool, white: float = 1.0) -> np.ndarray:
+    """sRGB-encoded luminance of a frame's linear light, float32 0..1: the same for an sRGB
+    frame (``linear=False``, uint8/uint16) and for its linear decode (``linear=True``,
+    float32), so a measure on it does not depend on how a stack was stored. Linear frames
+    are encoded relative to ``white`` (:func:`linear_white`). Encoding is a 16-bit lookup of
+    the linear luminance (1/65535 steps, below any frame's precision)."""
+    if linear:
+        light = luminance(frame)
+        return _encode(light / np.float32(white) if white != 1.0 else light)
+    return _encode(linear_luminance(frame))
+
+
+def linear_white(frames) -> float:
+    """The white of a linear float stack for its encoded guides: 1.0, or the stack's
+    maximum when that exceeds it (scene-referred HDR keeps its scale: twice the light gives
+    the same guides)."""
+    return max(1.0, float(np.max(frames)))
+
+
+def _encode(light: np.ndarray) -> np.ndarray:
+    """sRGB encoding of linear values 0..1 (float32), by a 16-bit lookup."""
+    if not _SRGB_ENCODE:
+        from focusd.pipeline.io import linear_to_srgb
+
+        _SRGB_ENCODE.append(linear_to_srgb(np.arange(_ENCODE_STEPS) / (_ENCODE_STEPS - 1.0)))
+    index = np.clip(np.rint(light * (_ENCODE_STEPS - 1)), 0, _ENCODE_STEPS - 1).astype(np.int32)
+    return _SRGB_ENCODE[0][index]
+
+
+def focus_measure(gray: np.ndarray, *, measure: str = "sml", window: int = 9) -> np.ndarray:
     """Local focus measure of a luminance image: large where the image is sharp.
 
     Parameters
@@ -261,10 +303,6 @@ def focus_measure(gray: np.ndarray, *, measure: str = "sml", window: int = 9,
         One of :data:`FOCUS_MEASURES`.
     window : int
         Odd side length in pixels of the box over which the pointwise measure is averaged.
-    clipped : (H, W) bool array, optional
-        Clipped pixels (:func:`clipped_mask`): the pointwise measure is zero wherever its 3x3
-        stencil touches one (for ``gvar``, wherever the window does), so clipping never
-        counts as sharpness.
 
     Returns
     -------
@@ -302,22 +340,14 @@ def focus_measure(gray: np.ndarray, *, measure: str = "sml", window: int = 9,
         mean_sq = cv2.boxFilter(cv2.multiply(gray, gray), cv2.CV_32F, (window, window),
                                 borderType=border)
         var = cv2.subtract(mean_sq, cv2.multiply(mean, mean))
-        np.maximum(var, 0.0, out=var)
-        if clipped is not None:
-            var[_touches(clipped, window)] = 0.0
-        return var
-    if clipped is not None:
-        pointwise[_touches(clipped, 3)] = 0.0
+        return np.maximum(var, 0.0, out=var)
+    # at the frame's edge the 3x3 stencil reaches past it: padding mirrors (or repeats) the
+    # image there, which kinks any gradient into a second difference the scene does not have
+    pointwise[[0, -1], :] = 0.0
+    pointwise[:, [0, -1]] = 0.0
     if window == 1:
         return pointwise
     return cv2.boxFilter(pointwise, cv2.CV_32F, (window, window), borderType=border)
-
-
-def _touches(mask: np.ndarray, size: int) -> np.ndarray:
-    """Pixels whose ``size`` x ``size`` neighbourhood holds a pixel of ``mask``."""
-    kernel = np.ones((size, size), np.uint8)
-    return cv2.dilate(mask.view(np.uint8) if mask.dtype == bool else mask.astype(np.uint8),
-                      kernel) > 0
 
 
 def _check_positions(lens_positions_dpt, z: int) -> tuple[np.ndarray, str]:
@@ -422,24 +452,25 @@ def _scan(measures, h: int, w: int) -> dict:
     return out
 
 
-def _colour_of(frame: np.ndarray):
-    """The first three channels of a frame (uint8, uint16 as uint8, float32 as is), or None
-    for grey frames."""
+def _colour_of(frame: np.ndarray, white: float = 1.0):
+    """The first three channels of a frame as sRGB-encoded uint8 (uint16 scaled, linear
+    float32 encoded relative to ``white``), or None for grey frames."""
     if frame.ndim != 3 or frame.shape[2] < 3:
         return None
     rgb = np.ascontiguousarray(frame[..., :3])
     if rgb.dtype == np.uint16:
         return cv2.convertScaleAbs(rgb, alpha=1.0 / 257.0)
+    if rgb.dtype == np.float32:
+        return cv2.convertScaleAbs(_encode(rgb / np.float32(white) if white != 1.0 else rgb),
+                                   alpha=255.0)
     return rgb
 
 
-def _joint8(image: np.ndarray, integer_stack: bool) -> np.ndarray:
-    """A guide image as uint8: [0, 1] luminance or uint8 colour of integer stacks on the
-    fixed scale, float stacks (any range, e.g. linear HDR) relative to their maximum."""
+def _joint8(image: np.ndarray) -> np.ndarray:
+    """A guide image as uint8: encoded [0, 1] luminance, or uint8 colour as it is."""
     if image.dtype == np.uint8:
         return image
-    top = 1.0 if integer_stack else max(float(image.max()), 1e-12)
-    return cv2.convertScaleAbs(image, alpha=255.0 / top)
+    return cv2.convertScaleAbs(image, alpha=255.0)
 
 
 #: Slices whose focus measures are computed ahead of the one being scanned.
@@ -448,7 +479,7 @@ _PREFETCH = 2
 
 def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guided=None,
                      size=None, fine_window=None, colour=False, clipped_union=None,
-                     linear=False):
+                     linear=False, white=1.0):
     """Yield (k, focus measure, luminance, fine measure or None, colour or None) for slices
     in sorted order, in the reference geometry; with ``z_smooth`` the measures are smoothed
     [1, 2, 1] / 4 along the sweep (one slice of delay, three maps of state each) to steady the
@@ -458,10 +489,11 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
     ``colour`` the slice's RGB (uint8, or float32 for float stacks; None for grey stacks)
     comes along too. The measures are taken on linear-light luminance
     (:func:`linear_luminance`; ``linear`` says the frames are linear already), the yielded
-    luminance is the frames' own (a perceptual guide). ``clipped_union`` (a dict) collects under "mask" the union over slices
+    luminance is its sRGB encoding (a perceptual guide, whichever way the frames are stored). ``clipped_union`` (a dict) collects under "mask" the union over slices
     of the clipped pixels (:func:`clipped_mask`), in the reference geometry at the measures'
-    resolution, and under "slices" each slice's clipped pixels, bit-packed (slices are
-    measured one at a time on one worker thread, so both are updated in order)."""
+    resolution, and under "slices" (sorted rank, bit-packed clipped pixels) of each slice that
+    has any (slices are measured one at a time on one worker thread, so both are updated in
+    order)."""
     border = cv2.BORDER_REFLECT_101
 
     def one(src):
@@ -473,24 +505,29 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
                 # a downscaled pixel that holds any clipped pixel is clipped
                 clipped = cv2.resize(clipped.view(np.uint8), size,
                                      interpolation=cv2.INTER_AREA) > 0
-        gray = luminance(frame)
-        light = gray if linear else linear_luminance(frame)
-        rgb = _colour_of(frame) if colour else None
+        light = luminance(frame) if linear else linear_luminance(frame)
+        # the guide: the encoded luminance of that light, the same however the frames are
+        # stored (linear frames relative to their white)
+        gray = _encode(light / np.float32(white) if white != 1.0 else light)
+        rgb = _colour_of(frame, white) if colour else None
         if measure != "gvar":
             # one pointwise measure, up to three box sums: the window, the fine window, and
             # the support window (the pixel's own neighbourhood)
-            pointwise = focus_measure(light, measure=measure, window=1, clipped=clipped)
+            pointwise = focus_measure(light, measure=measure, window=1)
             fms = [cv2.boxFilter(pointwise, cv2.CV_32F, (win, win), borderType=border)
                    if win else None
                    for win in (3 if guided else window, fine_window, SUPPORT_WINDOW)]
         else:
-            fms = [focus_measure(light, measure=measure, window=win, clipped=clipped)
-                   if win else None
+            fms = [focus_measure(light, measure=measure, window=win) if win else None
                    for win in (3 if guided else window, fine_window, SUPPORT_WINDOW)]
         if transforms is not None:
-            # a nearer slice misses a thin border of the reference's view: there its measure
-            # is its edge's, replicated (a peak in such a slice is no measurement: see
-            # _unseen_peaks)
+            # The measure is warped as it is: a slice magnified s times shows a band-limited
+            # texture's derivatives 1/s times smaller, but a natural scene's statistics are
+            # much the same at every scale (power ~ 1/f**2), and measured that way (the
+            # independent scenes; the simulator, whose textures are band-limited, favours the
+            # s**order correction) is better on balance. A nearer slice misses a thin border
+            # of the reference's view: there its measure is its edge's, replicated (a peak in
+            # such a slice is no measurement: see _unseen_peaks).
             fms = [None if fm is None else _to_reference(fm, transforms[src]) for fm in fms]
             gray = _to_reference(gray, transforms[src])
             if rgb is not None:
@@ -502,8 +539,10 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
             seen = seen > 0
             union = clipped_union.get("mask")
             clipped_union["mask"] = seen if union is None else union | seen
-            # each slice's own clipped pixels, packed (8 per byte), for the bloom test
-            clipped_union.setdefault("slices", []).append(np.packbits(seen.reshape(-1)))
+            # each slice's own clipped pixels, packed (8 per byte), with its sorted rank, for
+            # the bloom test
+            rank = int(np.flatnonzero(order == src)[0])
+            clipped_union.setdefault("slices", []).append((rank, np.packbits(seen.reshape(-1))))
         if guided is not None:
             fms[0] = np.maximum(guided.filter(fms[0]), 0.0)
         return fms, gray, rgb
@@ -648,42 +687,81 @@ def _unseen_peaks(best_idx, transforms, order, shape):
     return unseen if unseen.any() else None
 
 
-def _highlight_reach(clipped: dict, shape, window: int, max_blur_px: float | None):
+def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float | None):
     """Pixels whose focus measure a clipped highlight confounds, or None.
 
     A spot of radius r whose radiance is X times the clipping level stays clipped, under a
-    blur of radius R, while ``X (r / R)**2 >= 1``: its clipped area grows with defocus, to
-    about X/2 times its in-focus area, when X exceeds 2. Such a highlight records less than
-    its light where it is sharp, while its defocused images, spread over the blur disc, may
-    not clip, and their rims then out-contrast the clipped in-focus spot: every slice's
-    measure within the largest blur radius of it (plus the window's half-width, over which
-    the measure sums) is not comparable with the others'. A feature that only touches the
-    clipping level (X near 1) is largest in focus and shrinks when defocused, and confounds
-    nothing. So a connected component of the union of the slices' clipped pixels counts as a
-    highlight when its largest clipped area in one slice is at least ``_BLOOM_GROWTH`` times
-    its smallest non-zero one. ``clipped`` holds the union ("mask") and each slice's pixels
-    ("slices", bit-packed); without ``max_blur_px`` the reach is the window's only."""
+    blur of radius R, while ``X (r / (r + R))**2 >= 1``: its clipped area is smallest where
+    it is in focus and grows as it is defocused (to several times that area, when X is large).
+    Such a highlight records less than its light where it is sharp, while its defocused
+    images, spread over the blur disc, may not clip, and their rims then out-contrast the
+    clipped in-focus spot: every slice's measure within the largest blur radius of it (plus
+    the window's half-width, over which the measure sums) is not comparable with the others'.
+    A feature that only touches the clipping level (X near 1) is largest in focus and shrinks
+    when defocused, and confounds nothing. So a connected component of the union of the
+    slices' clipped pixels counts as a highlight when, in some slice, its clipped area is at
+    least ``_BLOOM_GROWTH`` times (and more than ``_BLOOM_NOISE_PX`` pixels above) its area in
+    the slice of its own focus. That focus is the peak (``peak_rank``, sorted slice ranks) in
+    a ring just beyond the component's reach, where the surface it sits on is measured
+    unconfounded: its median, or its quartiles where the ring holds two surfaces. ``clipped`` holds the union ("mask") and each clipped slice's
+    (rank, bit-packed pixels) ("slices"); without ``max_blur_px`` the reach is the window's."""
     union = clipped.get("mask")
     if union is None or not union.any():
         return None
+    radius = window // 2 + (int(math.ceil(max_blur_px)) if max_blur_px else 0)
     n, labels = cv2.connectedComponents(union.view(np.uint8), connectivity=8)
-    areas = np.stack([np.bincount(labels.reshape(-1)[np.unpackbits(bits)[: labels.size] > 0],
-                                  minlength=n) for bits in clipped["slices"]])[:, 1:]
-    largest = areas.max(axis=0)
-    smallest = np.where(areas > 0, areas, np.iinfo(areas.dtype).max).min(axis=0)
-    blooms = np.flatnonzero(largest >= _BLOOM_GROWTH * smallest) + 1
-    if blooms.size == 0:
+    z = int(peak_rank.max()) + 1 if peak_rank.size else 1
+    z = max(z, 1 + max(rank for rank, _ in clipped["slices"]))
+    areas = np.zeros((z, n), np.int64)
+    for rank, bits in clipped["slices"]:
+        areas[rank] = np.bincount(labels.reshape(-1)[np.unpackbits(bits)[: labels.size] > 0],
+                                  minlength=n)
+    # each pixel's nearest component, and the ring beyond the reach where focus is measured
+    _, nearest = cv2.distanceTransformWithLabels(
+        (~union).view(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_CCOMP)
+    comp_of_label = np.zeros(int(nearest.max()) + 1, np.int64)
+    ys, xs = np.nonzero(union)
+    comp_of_label[nearest[ys, xs]] = labels[ys, xs]
+    owner = comp_of_label[nearest]
+    inner = cv2.dilate(union.view(np.uint8), _disc(radius)) > 0
+    ring = (cv2.dilate(union.view(np.uint8), _disc(radius + max(2, window // 2))) > 0) & ~inner
+    # the ring's quartiles: beside a depth edge it holds two surfaces, and the component is
+    # on one of them (missing a bloom costs its discs; flagging a plain clip, a local fill)
+    focus: dict[int, list[int]] = {}
+    for c in np.unique(owner[ring]):
+        ranks = peak_rank[ring & (owner == c)]
+        focus[int(c)] = sorted({int(np.percentile(ranks, q)) for q in (25, 50, 75)})
+    blooms = []
+    for c in range(1, n):
+        a = areas[:, c]
+        if a.max() == 0:
+            continue
+        smallest = a[a > 0].min()
+        for f in focus.get(c, [None]):
+            if f is not None and a[f] == 0:
+                continue  # a highlight clips most where it is sharp: not its focus
+            at_focus = smallest if f is None else a[f]  # unknown: its smallest clipped area
+            # a pixel or two either way is what noise alone makes of a feature at the clip
+            # level
+            if a.max() >= _BLOOM_GROWTH * at_focus and a.max() - at_focus > _BLOOM_NOISE_PX:
+                blooms.append(c)
+                break
+    if not blooms:
         return None
     lut = np.zeros(n, np.uint8)
     lut[blooms] = 1
-    radius = window // 2 + (int(math.ceil(max_blur_px)) if max_blur_px else 0)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
-    return cv2.dilate(lut[labels], kernel) > 0
+    return cv2.dilate(lut[labels], _disc(radius)) > 0
+
+
+def _disc(radius: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
 #: Growth of a clipped area under defocus (largest over smallest non-zero, per component) that
 #: marks a highlight holding more light than the sensor records (see :func:`_highlight_reach`).
 _BLOOM_GROWTH = 2.0
+#: Growth (pixels) of a clipped area that noise alone can make (see :func:`_highlight_reach`).
+_BLOOM_NOISE_PX = 2
 
 
 #: Window (px) of the support measure: a pixel's own neighbourhood, in which its depth must
@@ -1068,6 +1146,8 @@ def depth_from_focus(
             max_blur_px *= min(sx, sy)
     if window is None:
         window = default_window(h, w, max_blur_px)
+    if not isinstance(window, int | np.integer) or window < 1 or window % 2 == 0:
+        raise StackError(f"window={window!r} must be a positive odd integer (pixels)")
     if interpolate not in ("gaussian", "parabolic", "none"):
         raise StackError(f"interpolate={interpolate!r} unknown: use 'gaussian', 'parabolic' "
                          "or 'none'")
@@ -1083,6 +1163,7 @@ def depth_from_focus(
             "linear" if frames.dtype == np.float32 else "srgb")
     if color not in ("srgb", "linear"):
         raise StackError(f"color={color!r} unknown: use 'srgb' or 'linear'")
+    white = linear_white(frames) if color == "linear" and frames.dtype == np.float32 else 1.0
     positions, units = _check_positions(lens_positions_dpt, z)
     order = np.argsort(positions, kind="stable")
     x_sorted = positions[order]
@@ -1119,7 +1200,7 @@ def depth_from_focus(
     scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
                                   size=size, fine_window=fine_window if use_fine else None,
                                   colour=use_snap, clipped_union=clipped_union,
-                                  linear=color == "linear"),
+                                  linear=color == "linear", white=white),
                  h, w)
     if aggregate == "guided" and z > 1:
         # Second pass: aggregate the pointwise measure with a guided filter steered by the
@@ -1130,7 +1211,7 @@ def depth_from_focus(
         gf = cv2.ximgproc.createGuidedFilter(scan["guide"], radius, float(guide_eps))
         scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
                                       guided=gf, size=size, colour=use_snap,
-                                      linear=color == "linear"), h, w)
+                                      linear=color == "linear", white=white), h, w)
     best = scan["best"]
     best_idx = scan["best_idx"].astype(np.intp)
     guide = scan["guide"]
@@ -1141,7 +1222,7 @@ def depth_from_focus(
     if unseen is not None:
         confidence[unseen] = 0.0
         extra["unseen_peak_fraction"] = float(unseen.mean())
-    glare = _highlight_reach(clipped_union, (h, w), window, max_blur_px)
+    glare = _highlight_reach(clipped_union, scan["best_idx"], window, max_blur_px)
     if glare is not None:
         confidence[glare] = 0.0
         extra["highlight_fraction"] = float(glare.mean())
@@ -1197,9 +1278,8 @@ def depth_from_focus(
             extra["fine_farther_fraction"] = float(farther.mean())
             extra["fine_nearer_fraction"] = float(nearer.mean())
         if use_snap:
-            integer_stack = frames.dtype != np.float32
             joint = scan["colour_guide"]
-            joint = _joint8(guide if joint is None else joint, integer_stack)
+            joint = _joint8(guide if joint is None else joint)
             ramp = np.arange(z, dtype=np.float64)
             s = np.interp(depth, x_sorted, ramp).astype(np.float32)
             snapped, band = _edge_snap(s, joint, int(edge_snap), max(1, int(edge_snap) // 4))

@@ -241,6 +241,7 @@ def pilot_range(
     mask,
     *,
     confidence=None,
+    supported=None,
     keep_fraction: float = 0.25,
     clip_to=None,
     percentiles=(10.0, 90.0),
@@ -249,10 +250,12 @@ def pilot_range(
     ``depth_dpt`` (dioptres, or slice ranks for a stack without optics).
 
     Robust percentiles of the depth inside the mask (a brush always catches a little of the
-    neighbouring objects), over the ``keep_fraction`` most confident masked pixels when a
-    depth ``confidence`` map (H, W) is given (textureless patches have unreliable depth),
-    clipped to the stack's depth range when ``clip_to`` (its values, e.g. the lens positions)
-    is given. Raises StackError for an empty mask.
+    neighbouring objects), over the masked pixels whose depth rests on detail of their own
+    when ``supported`` (H, W bool, ``DepthResult.supported``) marks any (a textureless patch,
+    or a rim whose focus window a textured neighbour won, has another surface's depth), and
+    of those the ``keep_fraction`` most confident when a depth ``confidence`` map (H, W) is
+    given; clipped to the stack's depth range when ``clip_to`` (its values, e.g. the lens
+    positions) is given. Raises StackError for an empty mask.
     """
     d = np.asarray(depth_dpt, np.float64)
     m = np.asarray(mask, bool)
@@ -260,6 +263,12 @@ def pilot_range(
         raise StackError(f"pilot mask shape {m.shape} does not match the depth map {d.shape}")
     if not m.any():
         raise StackError("the pilot mask/strokes cover no pixel")
+    if supported is not None:
+        own = np.asarray(supported, bool)
+        if own.shape != d.shape:
+            raise StackError(f"supported shape {own.shape} does not match the depth map {d.shape}")
+        if (m & own).any():
+            m = m & own
     vals = d[m]
     if confidence is not None:
         conf = np.asarray(confidence, np.float64)
@@ -551,7 +560,8 @@ def freeform_defocus(
     if pilot_range_dpt is None and pilot_masks:
         ranges = [
             pilot_range(
-                depth, m, confidence=prepared.depth.confidence, clip_to=(units.lo, units.hi),
+                depth, m, confidence=prepared.depth.confidence,
+                supported=prepared.depth.supported, clip_to=(units.lo, units.hi),
             )
             for m in pilot_masks
         ]

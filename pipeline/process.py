@@ -439,7 +439,7 @@ class UpsampledDepth:
     maps nobody reads are never allocated at full size. ``low`` is the measured result."""
 
     _MAPS = ("depth_dpt", "confidence", "index", "sorted_index", "peak_measure", "raw_depth",
-             "guide")
+             "guide", "supported")
 
     def __init__(self, low, shape: tuple[int, int], scale: float):
         self.low = low
@@ -458,6 +458,11 @@ class UpsampledDepth:
                 if name == "index" and self.low.index is self.low.sorted_index:
                     # an ascending sweep's index is its sorted index: one map, not two
                     self._maps[name] = self.sorted_index
+                elif name == "supported":
+                    low = self.low.supported
+                    self._maps[name] = None if low is None else cv2.resize(
+                        low.view(np.uint8), self.shape[::-1], interpolation=cv2.INTER_NEAREST
+                    ).astype(bool)
                 else:
                     self._maps[name] = _resize_map(getattr(self.low, name), self.shape)
             return self._maps[name]
@@ -1048,6 +1053,7 @@ class PreparedStack:
                 selection["target"],
                 lower=selection["lower"],
                 upper=selection["upper"],
+                linear=self.color == "linear",
                 out_dtype=out_dtype,
                 slices=selection["slices"],
             )
@@ -1063,11 +1069,20 @@ class PreparedStack:
         timings["composite"] = time.perf_counter() - t0 - timings["warp"]
         self._report("done", 1.0)
 
+        def final_full():
+            # the map the gather read: the halo-free map, clamped to the slices that see
+            # each pixel
+            out = np.empty((h, w), np.float64)
+            step = max(1, (1 << 20) // max(w, 1))
+            for y in range(0, h, step):
+                out[y : y + step] = target_rows(y, min(y + step, h))
+            return out
+
         def achieved():
             # the selection's blur differs from the target's by at most SELECTION_BLUR_PX;
             # the map reports the target's (the bracketing the selection starts from)
             plan = compositing.bracket(
-                positions, target.full(), object_rank_map=object_rank,
+                positions, final_full(), object_rank_map=object_rank,
                 mode="interpolate" if interpolation == "sharpest" else interpolation,
             )
             return self._achieved_px(plan.effective_index(positions))
@@ -1117,7 +1132,7 @@ class PreparedStack:
             depth_dpt=lambda: self.depth.depth_dpt,
             confidence=lambda: self.depth.confidence,
             preliminary_map=preliminary.full,
-            final_map=target.full,
+            final_map=final_full,
             requested_defocus=lambda: _resize_map(np.asarray(requested_px, np.float64), (h, w)),
             achieved_defocus=achieved,
             alignment=self.alignment,
@@ -1539,11 +1554,13 @@ class PreparedStack:
             )
             c = self._map_slope(slope, metric) * shrink
             if metric in ("chessboard", "octagonal"):
-                return _log_envelope(prelim, c, order, metric, self._trusted(min_confidence)), slope
-            u0 = np.log(prelim)
-            u = self._gated_envelope(u0, order, min_confidence,
-                                     lambda v, o: _envelope(v, c, o, metric))
-            return np.where(u != u0, np.exp(u), prelim), slope
+                final = _log_envelope(prelim, c, order, metric, self._trusted(min_confidence))
+            else:
+                u0 = np.log(prelim)
+                u = self._gated_envelope(u0, order, min_confidence,
+                                         lambda v, o: _envelope(v, c, o, metric))
+                final = np.where(u != u0, np.exp(u), prelim)
+            return self._within_view(final, c, metric), slope
         if len(self.rank) < 3:
             self.notes.append("halo correction skipped: too few slices to measure blur growth")
             return prelim, None
@@ -1556,8 +1573,40 @@ class PreparedStack:
         if not self.nearest_is_high:
             order = "background" if order == "foreground" else "foreground"
         c = self._map_slope(slope, metric) * shrink
-        return self._gated_envelope(prelim, order, min_confidence,
-                                    lambda v, o: _envelope(v, c, o, metric)), slope
+        final = self._gated_envelope(prelim, order, min_confidence,
+                                     lambda v, o: _envelope(v, c, o, metric))
+        return self._within_view(final, c, metric), slope
+
+    def _within_view(self, final, slope: float, metric: str) -> np.ndarray:
+        """The halo-free ``final`` map (map resolution, the composite's units) kept within the
+        focus range of the slices that see each pixel, and still halo-free: the limits are
+        replaced by their largest (smallest) ``slope``-Lipschitz map below (above), so that
+        the clamp, a minimum (maximum) of Lipschitz maps, keeps the bound; the gather's own
+        clamp to the slices that see a pixel then binds nowhere."""
+        coverage = self._coverage()
+        if coverage is None:
+            return final
+        h, w = self.shape[1:3]
+        hm, wm = self.map_shape
+        k = (int(math.ceil(h / hm)) | 1, int(math.ceil(w / wm)) | 1)
+        kernel = np.ones(k, np.uint8)
+        lo, hi = coverage
+        if (hm, wm) != (h, w):
+            # the most restrictive limit within each map cell
+            lo = cv2.resize(cv2.dilate(lo, kernel), (wm, hm), interpolation=cv2.INTER_NEAREST)
+            hi = cv2.resize(cv2.erode(hi, kernel), (wm, hm), interpolation=cv2.INTER_NEAREST)
+        if self.physical:
+            ps = np.log(np.sort(self.slice_sensor_mm))
+            u = np.log(np.asarray(final, np.float64))
+        else:
+            ps = np.arange(len(self.rank), dtype=np.float64)
+            u = np.asarray(final, np.float64)
+        upper = _envelope(ps[hi], slope, "background", metric)
+        lower = _envelope(ps[lo], slope, "foreground", metric)
+        clamped = np.clip(u, lower, upper)
+        if self.physical:
+            return np.where(clamped != u, np.exp(clamped), final)
+        return clamped
 
     def _map_slope(self, slope: float, metric: str) -> float:
         """The envelope's slope per map pixel for ``slope`` per frame pixel.

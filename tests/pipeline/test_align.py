@@ -11,13 +11,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from focusd.pipeline.align import (
-    coverage_rank,
-    reference_slice,
     ScaleCalibration,
     align_stack,
+    coverage_rank,
     fit_scale_calibration,
     load_calibration,
     predicted_scales,
+    reference_slice,
     save_calibration,
 )
 from focusd.pipeline.errors import StackError

@@ -178,7 +178,10 @@ def test_blur_beyond_reach_uses_the_farthest_slice():
     )
     check_result(r, frames, positions)
     assert any("beyond the stack's reach" in n for n in r.settings["notes"])
-    near = truth == positions.max()
+    # the near layer, away from its rim (where the depth window, as wide as these optics'
+    # blur allows, mixes the layers)
+    near = cv2.erode((truth == positions.max()).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    assert near.sum() > 100
     np.testing.assert_allclose(r.image[near], frames[0][near], atol=1e-6)
 
 
@@ -354,9 +357,10 @@ def test_float_frames_above_one_keep_their_scale():
     frames, _ = layered_stack(POSITIONS)
     hdr = frames * np.float32(20.0)  # linear EXR values well above 1
     r = process.composite_stack(hdr, POSITIONS, align="none", **DSLR)
-    ref = process.composite_stack(frames, POSITIONS, align="none", **DSLR)
+    # twice the light (both above one): the same composite, twice as bright
+    ref = process.composite_stack(hdr * np.float32(2.0), POSITIONS, align="none", **DSLR)
     check_result(r, hdr, POSITIONS)
-    np.testing.assert_allclose(r.image, 20.0 * ref.image, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(ref.image, 2.0 * r.image, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(r.depth_dpt, ref.depth_dpt, atol=0.05)
 
 
@@ -438,12 +442,18 @@ def test_bracket_float32_target_matches_float64():
     np.testing.assert_allclose(p32.weight, p64.weight, atol=2e-3)
 
 
+def _linear_decode(u16: np.ndarray) -> np.ndarray:
+    """The float32 linear-light frames a 16-bit sRGB stack encodes (float stacks are linear)."""
+    from focusd.pipeline.io import srgb_to_linear
+
+    return srgb_to_linear(u16.astype(np.float64) / 65535.0)
+
+
 def test_depth_same_for_16_bit_and_float_frames():
     frames, _ = layered_stack(POSITIONS)
     d16 = depth.depth_from_focus(to_dtype(frames, np.uint16), POSITIONS)
-    # the float32 frames from the same 16-bit values
-    f32 = to_dtype(frames, np.uint16).astype(np.float32) / np.float32(65535)
-    d32 = depth.depth_from_focus(f32, POSITIONS)
+    # the same light as float32 (linear, as float stacks are)
+    d32 = depth.depth_from_focus(_linear_decode(to_dtype(frames, np.uint16)), POSITIONS)
     np.testing.assert_allclose(d32.depth_dpt, d16.depth_dpt, atol=1e-4)
     np.testing.assert_allclose(d32.confidence, d16.confidence, atol=1e-4)
 
@@ -451,12 +461,23 @@ def test_depth_same_for_16_bit_and_float_frames():
 def test_whole_pipeline_float32_matches_float64_reference():
     # the same stack as uint16 and as float32 (the widest pipeline input), through every stage
     frames, _ = layered_stack(POSITIONS)
+    from focusd.pipeline.io import linear_to_srgb
+
     u16 = to_dtype(frames, np.uint16)
-    f32 = u16.astype(np.float32) / np.float32(65535)
+    f32 = _linear_decode(u16)  # the same light, linear float32
     a = process.composite_stack(u16, POSITIONS, align="none", **DSLR)
     b = process.composite_stack(f32, POSITIONS, align="none", **DSLR)
-    np.testing.assert_allclose(b.image * 65535, a.image, atol=0.5)
     np.testing.assert_allclose(b.final_map, a.final_map, rtol=1e-6)
+    # the same slices at every pixel: a blend of encoded values is not the encoding of the
+    # blended light, but both lie within the range of those slices' values there
+    lo, hi = u16.min(axis=0).astype(np.float64), u16.max(axis=0).astype(np.float64)
+    encoded = linear_to_srgb(b.image).astype(np.float64) * 65535
+    assert np.all((encoded >= lo - 1.0) & (encoded <= hi + 1.0))
+    assert np.all((a.image >= lo - 0.5) & (a.image <= hi + 0.5))
+    # where both took one slice alone, they agree to rounding
+    single = (np.abs(a.image - u16[0]) < 0.5).all(axis=-1) | (np.abs(a.image - u16[-1]) < 0.5).all(axis=-1)
+    assert single.mean() > 0.2
+    np.testing.assert_allclose(encoded[single], a.image[single], atol=1.5)
 
 
 def test_freeform_blur_beyond_the_aperture_composites(dslr_prepared):

@@ -118,7 +118,12 @@ def test_no_strokes_is_allfocus_and_pilot_mask_works(sim):
     ss, prepared, masks = sim
     edit = freeform.freeform_defocus(prepared, [])
     assert edit.pilot_range_dpt is None and not edit.defocus_px.any()
-    by_mask = freeform.freeform_defocus(prepared, pilot_mask=_inner(masks["rocket"]))
+    # a brush on the rocket, half a focus window inside the frame: at the frame's edge the
+    # less magnified (farther) slices' windows reach past the view, onto what lies beyond it
+    rocket = _inner(masks["rocket"])
+    edge = prepared.depth.window // 2
+    rocket[:edge], rocket[-edge:], rocket[:, :edge], rocket[:, -edge:] = False, False, False, False
+    by_mask = freeform.freeform_defocus(prepared, pilot_mask=rocket)
     lo, hi = by_mask.pilot_range_dpt
     assert lo <= OBJECTS["rocket"] + 0.1 and hi >= OBJECTS["rocket"] - 0.1 and hi - lo < 0.3
     # composite_freeform does both steps and records the pilot range

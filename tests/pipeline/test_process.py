@@ -78,11 +78,12 @@ def test_allfocus_beats_every_slice_and_is_halo_free(sim, prepared):
 
 
 def _wide_truth(sim, focus_dpt, f_number):
-    # the renderer at a wider aperture, in the reference slice's (2.5 dpt) geometry
+    # the renderer at a wider aperture, in the reference slice's geometry
     render, sc, ss = sim
     wide = render.simulate_stack(sc, ss.optics, [focus_dpt], f_numbers=[f_number], noise=False)
     s = lambda p: optics.sensor_distance_mm(p, 28.0)  # noqa: E731
-    return _to_reference(wide.frames[0], s(focus_dpt), s(2.5)).astype(np.float32) / 255
+    reference = float(ss.lens_positions_dpt()[ss.reference_index])
+    return _to_reference(wide.frames[0], s(focus_dpt), s(reference)).astype(np.float32) / 255
 
 
 def test_reduced_dof_matches_the_wide_aperture_renderer(sim, prepared):
@@ -98,10 +99,21 @@ def test_reduced_dof_matches_the_wide_aperture_renderer(sim, prepared):
     assert p_reduced > _psnr(sharp.image / 255, truth) + 1.0
     assert p_reduced > _psnr(same_focus_slice / 255, truth) + 0.5
     # foreground-favoured: in the flipped map the near objects have the small sensor
-    # distances, so the envelope lowers the map (it raises all-in-focus maps)
+    # distances, so the envelope lowers the map (it raises all-in-focus maps) wherever the
+    # depth rests on the pixel's own detail; the other pixels constrain nobody and keep as
+    # much of their request as the bound allows, from either side
     assert r.settings["halo_map_order"] == "background"
-    assert np.all(r.final_map <= r.preliminary_map) and np.any(r.final_map < r.preliminary_map)
-    assert np.all(sharp.final_map >= sharp.preliminary_map)
+    trusted = prepared.map_depth.supported
+    assert 0.3 < trusted.mean() < 1.0
+    assert np.all(r.final_map[trusted] <= r.preliminary_map[trusted])
+    assert np.any(r.final_map < r.preliminary_map)
+    # (all-in-focus: away from the border the nearer slices do not see, where the map is
+    # kept below their reach, and the halo-free ramp to it)
+    lo, hi = prepared._coverage()
+    seen_by_all = cv2.erode((hi == Z - 1).astype(np.uint8), np.ones((25, 25), np.uint8)) > 0
+    inner = trusted & seen_by_all
+    assert inner.mean() > 0.3
+    assert np.all(sharp.final_map[inner] >= sharp.preliminary_map[inner])
     # C* is zero on the focus plane and grows with distance from it
     assert np.all(np.sign(r.requested_defocus) == np.sign(r.depth_dpt - focus))
 
@@ -157,11 +169,13 @@ def test_reduced_dof_of_a_plain_folder_is_focused_by_slice_number(sim, prepared,
 def test_index_at_reads_the_slice_a_pixel_is_sharpest_in(sim, prepared, plain):
     _, _, ss = sim
     true_index = (Z - 1) * ss.depth_dpt / 2.5
+    # a pixel has a sharpest slice only where it shows detail: ask where the truth has most
+    gray = cv2.cvtColor(np.clip(ss.allinfocus, 0, 1).astype(np.float32), cv2.COLOR_RGB2GRAY)
+    detail = cv2.boxFilter(gray * gray, -1, (7, 7)) - cv2.boxFilter(gray, -1, (7, 7)) ** 2
     for depth_range in ((2.0, 3.0), (0.0, 1.0)):  # inside the cut-out, on the wall
         inside = (ss.depth_dpt > depth_range[0]) & (ss.depth_dpt < depth_range[1])
-        core = cv2.erode(inside.astype(np.uint8), np.ones((15, 15), np.uint8))
-        ys, xs = np.nonzero(core)
-        y, x = int(ys[len(ys) // 2]), int(xs[len(xs) // 2])
+        core = cv2.erode(inside.astype(np.uint8), np.ones((15, 15), np.uint8)) > 0
+        y, x = np.unravel_index(int(np.argmax(np.where(core, detail, -1.0))), core.shape)
         for p in (prepared, plain):
             # measured: 8.6 / 8.9 in the cut-out (truth 8.0), 1.9 on the wall (truth 1.8)
             assert p.index_at(x, y) == pytest.approx(true_index[y, x], abs=1.25)

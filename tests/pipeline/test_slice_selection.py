@@ -45,9 +45,9 @@ def test_allfocus_warps_only_the_selected_slices_and_matches_warping_all(sim):
     )
     np.testing.assert_array_equal(lazy.depth.depth_dpt, direct.depth_dpt)
 
-    image = lazy.composite(mode="allfocus").image
+    # the bracketing gather reads the slices that hold in-focus content, and not every one
+    image = lazy.composite(mode="allfocus", interpolation="interpolate").image
     warped = lazy.slices_warped.copy()
-    # the slices holding in-focus content are warped, and not every slice is
     assert warped[lazy.depth.slices_used].all()
     assert 0 < warped.sum() < Z - 2, warped
 
@@ -58,17 +58,28 @@ def test_allfocus_warps_only_the_selected_slices_and_matches_warping_all(sim):
     np.testing.assert_array_equal(
         every, align.apply_alignment(ss.frames, eager.alignment.transforms)
     )
-    reference = eager.composite(mode="allfocus").image
+    reference = eager.composite(mode="allfocus", interpolation="interpolate").image
     rel = np.abs(image - reference).max() / np.abs(reference).max()
     assert rel <= 1e-3, rel
+    # the sharpest-in-focus selection (this sweep's blur grows 0.3 px a slice) warps exactly
+    # the slices within half a pixel of blur of some pixel's focus, and matches warping all
+    fresh = _prepared(ss, warp="selected")
+    chosen = fresh.composite(mode="allfocus")
+    assert chosen.settings["interpolation"] == "sharpest"
+    h, w = ss.frames.shape[1:3]
+    reads = fresh._selection(fresh.slice_sensor_mm, lambda a, b: chosen.final_map[a:b], (h, w))
+    np.testing.assert_array_equal(fresh.slices_warped, reads["slices"])
+    again = eager.composite(mode="allfocus").image
+    assert np.abs(chosen.image - again).max() / np.abs(again).max() <= 1e-3
 
-    # close to the default (depth on the warped stack) against the simulator's truth:
-    # measured 40.7 vs 41.4 dB here (at 960x640x32: 40.26 vs 40.28 dB)
+    # the same as the default (every slice warped up front) against the simulator's truth,
+    # and the selection well above the bracketing gather at this blur per slice
     from focusd.pipeline.io import to_srgb8
 
     truth = to_srgb8(ss.allinfocus) / 255.0
     default = _prepared(ss).composite(mode="allfocus").image
-    assert _psnr(image / 255, truth) > _psnr(default / 255, truth) - 1.0
+    assert abs(_psnr(chosen.image / 255, truth) - _psnr(default / 255, truth)) < 0.05
+    assert _psnr(chosen.image / 255, truth) > _psnr(image / 255, truth) + 1.0
 
 
 def test_reduced_composite_warps_a_slice_allfocus_left_alone(sim):

@@ -19,6 +19,7 @@ import numpy as np
 from focusd.daemon.cli import UsageError
 from focusd.daemon.stack_args import add_stack_arguments, load_stack_from_args
 from focusd.pipeline.errors import FocusdError
+from focusd.pipeline.halo import HALO_FACTOR
 from focusd.pipeline.io import to_jsonable
 
 HELP = (
@@ -148,9 +149,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--halo-factor",
         type=float,
-        default=2.0,
+        default=HALO_FACTOR,
         metavar="X",
-        help="assumed halo width relative to thin-lens theory (default 2)",
+        help=f"assumed halo width relative to thin-lens theory (default {HALO_FACTOR:g}; the "
+        "paper used 2 for its real lenses)",
     )
     parser.add_argument(
         "--halo-min-confidence",

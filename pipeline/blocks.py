@@ -39,7 +39,7 @@ import numpy as np
 from focusd.pipeline import composite as compositing
 from focusd.pipeline import optics
 from focusd.pipeline.errors import MissingOpticsError, StackError
-from focusd.pipeline.halo import OCTAGONAL_EXCESS, HaloViolations
+from focusd.pipeline.halo import HALO_FACTOR, OCTAGONAL_EXCESS, HaloViolations
 
 __all__ = [
     "BlockComposite",
@@ -157,7 +157,7 @@ def aperture_map(
     apertures_mm,
     *,
     pixel_pitch_mm: float,
-    factor: float = 2.0,
+    factor: float = HALO_FACTOR,
     levels_per_stop: int = 4,
     tolerance: float = 1e-7,
 ) -> np.ndarray:
@@ -185,7 +185,7 @@ def aperture_map(
 
 
 def block_halo_violations(
-    sensor_map_mm, aperture_mm, *, pixel_pitch_mm: float, factor: float = 2.0, max_radius_px=None
+    sensor_map_mm, aperture_mm, *, pixel_pitch_mm: float, factor: float = HALO_FACTOR, max_radius_px=None
 ) -> HaloViolations:
     """Independent brute-force check of a block's maps: for every pixel pair within reach,
     ``ln S(q) - ln S(p) <= |p - q| pitch / (factor A(p))`` (Euclidean distance): the pixel
@@ -358,7 +358,7 @@ def composite_block(
     align: str = "auto",
     calibration=None,
     preset: str = "balanced",
-    factor: float = 2.0,
+    factor: float = HALO_FACTOR,
     levels_per_stop: int = 4,
     compare: bool = False,
     depth_options: dict | None = None,

@@ -122,7 +122,8 @@ class DepthResult:
     supported:
         ``(H, W)`` bool: pixels whose own ``SUPPORT_WINDOW`` neighbourhood shows detail above
         noise (``SUPPORT_RATIO`` times the floor at its brightness) in the slice of their
-        focus peak, away from clipped highlights. Elsewhere the depth was won by detail
+        focus peak, at least ``SUPPORT_SHARE`` of what it shows at its sharpest, away from
+        clipped highlights. Elsewhere the depth was won by detail
         farther off (a flat surface beside a strong edge peaks where the edge's defocus
         reaches it) or filled in: it is no evidence of a surface there, and halo correction
         does not let such pixels constrain their neighbours.
@@ -431,12 +432,14 @@ def _scan(measures, h: int, w: int) -> dict:
     guide = np.zeros((h, w), dtype=np.float32)
     support = np.zeros((h, w), dtype=np.float32)
     support_lowest = np.full((h, w), np.inf, dtype=np.float32)
+    support_best = np.zeros((h, w), dtype=np.float32)
     colour_guide = None
     for k, fm, gray, fm_fine, colour, fm_support in measures:
         better = main.update(k, fm)
         cv2.copyTo(gray, better, guide)
         cv2.copyTo(fm_support, better, support)
         cv2.min(support_lowest, fm_support, dst=support_lowest)
+        cv2.max(support_best, fm_support, dst=support_best)
         if colour is not None:
             if colour_guide is None:
                 colour_guide = np.zeros((h, w, 3), dtype=colour.dtype)
@@ -446,7 +449,7 @@ def _scan(measures, h: int, w: int) -> dict:
                 fine = _PeakState(h, w)
             fine.update(k, fm_fine)
     out = {**main.result(), "guide": guide, "colour_guide": colour_guide,
-           "support": support, "support_lowest": support_lowest}
+           "support": support, "support_lowest": support_lowest, "support_best": support_best}
     if fine is not None:
         out["fine"] = fine.result()
     return out
@@ -688,7 +691,9 @@ def _unseen_peaks(best_idx, transforms, order, shape):
 
 
 def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float | None):
-    """Pixels whose focus measure a clipped highlight confounds, or None.
+    """Pixels whose focus measure a clipped highlight confounds, and each highlight's core
+    (the pixels it clips where sharpest, dilated by a pixel) with the sorted rank of that
+    slice, its own focus; or None.
 
     A spot of radius r whose radiance is X times the clipping level stays clipped, under a
     blur of radius R, while ``X (r / (r + R))**2 >= 1``: its clipped area is smallest where
@@ -697,14 +702,27 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     images, spread over the blur disc, may not clip, and their rims then out-contrast the
     clipped in-focus spot: every slice's measure within the largest blur radius of it (plus
     the window's half-width, over which the measure sums) is not comparable with the others'.
+
     A feature that only touches the clipping level (X near 1) is largest in focus and shrinks
-    when defocused, and confounds nothing. So a connected component of the union of the
-    slices' clipped pixels counts as a highlight when, in some slice, its clipped area is at
-    least ``_BLOOM_GROWTH`` times (and more than ``_BLOOM_NOISE_PX`` pixels above) its area in
-    the slice of its own focus. That focus is the peak (``peak_rank``, sorted slice ranks) in
-    a ring just beyond the component's reach, where the surface it sits on is measured
-    unconfounded: its median, or its quartiles where the ring holds two surfaces. ``clipped`` holds the union ("mask") and each clipped slice's
-    (rank, bit-packed pixels) ("slices"); without ``max_blur_px`` the reach is the window's."""
+    when defocused, and confounds nothing; and a slice focused farther is brighter (image
+    irradiance ~ 1/S**2, several percent over a sweep), so a near-white surface may clip more
+    towards far focus without any excess light. So a connected component of the union of the
+    slices' clipped pixels is a highlight when, at a focus f the surface around it allows
+    (where it clips), its area is smallest (on the farther side too) and its mean area over
+    the slices focused nearer than f (where breathing dims it) is at least ``_BLOOM_GROWTH``
+    times (for a point no larger than the sweep's blur disc: its largest area there, as the
+    mean would drown a faint one in the slices where it no longer clips), and more than
+    ``_BLOOM_NOISE_PX`` pixels above, its area at f; and, for a component
+    larger than the sweep's blur disc, at no such focus does that mean stay at or below the
+    area there (a bright surface clipping where it is sharp; a point's few clipped pixels are
+    too few for their trend to tell its focus from a neighbouring surface's).
+    The foci are the peak (``peak_rank``, sorted slice ranks) in a ring just beyond the
+    component's reach, where the surface it sits on is measured unconfounded: the ring's
+    median, or its quartiles where it holds two surfaces.
+
+    ``clipped`` holds the union ("mask") and each clipped slice's
+    (rank, bit-packed pixels) ("slices"); without ``max_blur_px`` the reach and the disc are
+    the window's half-width."""
     union = clipped.get("mask")
     if union is None or not union.any():
         return None
@@ -712,7 +730,7 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     n, labels = cv2.connectedComponents(union.view(np.uint8), connectivity=8)
     z = int(peak_rank.max()) + 1 if peak_rank.size else 1
     z = max(z, 1 + max(rank for rank, _ in clipped["slices"]))
-    areas = np.zeros((z, n), np.int64)
+    areas = np.zeros((z, n), np.float64)
     for rank, bits in clipped["slices"]:
         areas[rank] = np.bincount(labels.reshape(-1)[np.unpackbits(bits)[: labels.size] > 0],
                                   minlength=n)
@@ -725,41 +743,64 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     owner = comp_of_label[nearest]
     inner = cv2.dilate(union.view(np.uint8), _disc(radius)) > 0
     ring = (cv2.dilate(union.view(np.uint8), _disc(radius + max(2, window // 2))) > 0) & ~inner
-    # the ring's quartiles: beside a depth edge it holds two surfaces, and the component is
-    # on one of them (missing a bloom costs its discs; flagging a plain clip, a local fill)
-    focus: dict[int, list[int]] = {}
+    # beside a depth edge the ring holds two surfaces, and the component is on one of them
+    foci: dict[int, list[int]] = {}
     for c in np.unique(owner[ring]):
         ranks = peak_rank[ring & (owner == c)]
-        focus[int(c)] = sorted({int(np.percentile(ranks, q)) for q in (25, 50, 75)})
+        foci[int(c)] = sorted({int(np.percentile(ranks, q)) for q in (25, 50, 75)})
+    blur = float(max_blur_px) if max_blur_px else float(window // 2)
+    disc_area = math.pi * max(blur, 1.0) ** 2
     blooms = []
     for c in range(1, n):
         a = areas[:, c]
-        if a.max() == 0:
+        candidates = [f for f in foci.get(c, []) if a[f] > 0 and f + 1 < z]
+        # the mean over the nearer slices steadies small pixel counts
+        nearer = {f: float(a[f + 1 :].mean()) for f in candidates}
+        if a.max() > disc_area and any(nearer[f] <= a[f] for f in candidates):
+            # larger than the blur disc, and no growth away from a focus it may have: a
+            # bright surface clipping where it is sharp (a point's clipped area is a few
+            # pixels, too few for its trend to tell which of two foci beside an edge is its)
             continue
-        smallest = a[a > 0].min()
-        for f in focus.get(c, [None]):
-            if f is not None and a[f] == 0:
-                continue  # a highlight clips most where it is sharp: not its focus
-            at_focus = smallest if f is None else a[f]  # unknown: its smallest clipped area
-            # a pixel or two either way is what noise alone makes of a feature at the clip
-            # level
-            if a.max() >= _BLOOM_GROWTH * at_focus and a.max() - at_focus > _BLOOM_NOISE_PX:
+        for f in candidates:
+            farther = a[: f + 1]
+            smallest = a[f] <= farther[farther > 0].min() + _BLOOM_NOISE_PX
+            # a point's growth shows in its largest count (the mean would drown it in the
+            # slices where a faint one no longer clips); an extended one's in its mean
+            grown = float(a[f + 1 :].max()) if a.max() <= disc_area else nearer[f]
+            if smallest and grown >= _BLOOM_GROWTH * a[f] and grown - a[f] > _BLOOM_NOISE_PX:
                 blooms.append(c)
                 break
     if not blooms:
         return None
     lut = np.zeros(n, np.uint8)
     lut[blooms] = 1
-    return cv2.dilate(lut[labels], _disc(radius)) > 0
+    zone = cv2.dilate(lut[labels], _disc(radius)) > 0
+    # each bloom's own focus: where its clipped area is smallest (the middle of the slices
+    # within noise of it); its core there, the pixels it clips in that slice
+    packed = dict(clipped["slices"])
+    cores = []
+    for c in blooms:
+        a = areas[:, c]
+        clipped_at = np.flatnonzero(a > 0)
+        low = clipped_at[a[clipped_at] <= a[clipped_at].min() + _BLOOM_NOISE_PX]
+        rank = int(low[len(low) // 2])
+        bits = np.unpackbits(packed[rank])[: labels.size].reshape(labels.shape) > 0
+        core = bits & (labels == c)
+        cores.append((cv2.dilate(core.view(np.uint8), _KERNEL3) > 0, rank))
+    return zone, cores
+
+
+_KERNEL3 = np.ones((3, 3), np.uint8)
 
 
 def _disc(radius: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
 
 
-#: Growth of a clipped area under defocus (largest over smallest non-zero, per component) that
-#: marks a highlight holding more light than the sensor records (see :func:`_highlight_reach`).
-_BLOOM_GROWTH = 2.0
+#: Growth of a clipped area under defocus (its mean over the slices focused nearer than its
+#: focus, over its area at its focus) that marks a highlight holding more light than the
+#: sensor records (see :func:`_highlight_reach`).
+_BLOOM_GROWTH = 1.5
 #: Growth (pixels) of a clipped area that noise alone can make (see :func:`_highlight_reach`).
 _BLOOM_NOISE_PX = 2
 
@@ -770,6 +811,11 @@ SUPPORT_WINDOW = 5
 #: The support measure at the peak slice must reach this multiple of its noise floor (about
 #: three standard deviations of a 5 x 5 sum of noise above its mean).
 SUPPORT_RATIO = 2.0
+
+#: Share of its own sharpest support measure (over the sweep) a pixel's must keep at its
+#: focus peak: defocus that halves the contrast of the pixel's own neighbourhood is more than
+#: the depth of field of the slice the depth picked.
+SUPPORT_SHARE = 0.5
 
 #: Brightness classes over which :func:`_noise_floor_map` takes its medians.
 _FLOOR_BINS = 16
@@ -1222,8 +1268,10 @@ def depth_from_focus(
     if unseen is not None:
         confidence[unseen] = 0.0
         extra["unseen_peak_fraction"] = float(unseen.mean())
-    glare = _highlight_reach(clipped_union, scan["best_idx"], window, max_blur_px)
-    if glare is not None:
+    glare, glare_cores = None, []
+    found = _highlight_reach(clipped_union, scan["best_idx"], window, max_blur_px)
+    if found is not None:
+        glare, glare_cores = found
         confidence[glare] = 0.0
         extra["highlight_fraction"] = float(glare.mean())
 
@@ -1287,6 +1335,12 @@ def depth_from_focus(
             extra["edge_snap"] = int(edge_snap)
             extra["edge_band_fraction"] = float(band.mean())
 
+    for core, rank in glare_cores:
+        # a highlight is sharpest where its clipped area is smallest: its own focus (a point
+        # light can float in front of what surrounds it)
+        depth[core] = np.float32(x_sorted[rank])
+        confidence[core] = 1.0
+
     # Indices: fractional in sorted order, then in the stack's own numbering.
     ramp = np.arange(z, dtype=np.float64)
     sorted_index = np.interp(depth, x_sorted, ramp).astype(np.float32) if z > 1 else \
@@ -1305,8 +1359,13 @@ def depth_from_focus(
                              borderType=cv2.BORDER_REFLECT)
         support_floor = _noise_floor_map(scan["support_lowest"], seen)
         supported = scan["support"] >= np.float32(SUPPORT_RATIO) * support_floor
+        # ... and its own neighbourhood is near its sharpest there: a pixel whose own detail
+        # is much sharper in another slice had its peak from a neighbour's (fattening)
+        supported &= scan["support"] >= np.float32(SUPPORT_SHARE) * scan["support_best"]
         if glare is not None:
             supported &= ~glare
+        for core, _ in glare_cores:
+            supported |= core
         extra["supported_fraction"] = float(supported.mean())
 
     confident_peak = confidence > 0.1

@@ -8,8 +8,8 @@ in PIXELS, so one pixel step is worth ``pixel_pitch`` mm and the clamp is
     |grad ln S| <= 1 / A   per mm on the sensor,   i.e.   ln S is Lipschitz with
     constant  c = pixel_pitch / (factor * A)  per pixel,
 
-where ``factor`` (default 2, the paper's "halos twice as wide as the theory says") halves the
-allowed slope. In dioptres (dS/dP = S^2/1000) the bound reads
+where ``factor`` (:data:`HALO_FACTOR` by default: 1, the theory; the paper's real lenses
+needed 2, "halos twice as wide as the theory says") divides the allowed slope. In dioptres (dS/dP = S^2/1000) the bound reads
 ``|grad P| <= 1000 * pitch / (factor * A * S)`` dpt per pixel: the inverse of the rate at which
 the blur radius in pixels grows per dioptre. With unknown optics the same bound in slice-index
 units is ``1 / (factor * blur_per_step_px)``, and the blur growth per slice step can be measured
@@ -44,6 +44,7 @@ from focusd.pipeline.errors import StackError
 
 __all__ = [
     "BlurPerStep",
+    "HALO_FACTOR",
     "HaloViolations",
     "envelope_raises",
     "estimate_blur_per_step",
@@ -58,6 +59,17 @@ __all__ = [
     "lipschitz_upsample",
     "lipschitz_violations",
 ]
+
+#: Halo width relative to the thin-lens theory. A background pixel focused far sees, at a near
+#: object's plane, a cone as wide as that object's blur radius there: exactly the transition
+#: Eq. 4 allows, so 1 removes every halo of a lens that follows the thin-lens model - the
+#: model focusd's alignment, blur and defocus maps use throughout, and without optics the
+#: bound comes from the blur growth measured on the stack. The paper doubled it for its real
+#: lenses; a wider factor blurs more of the background beside every near edge (measured on
+#: both the independent renderer's and the simulator's thin-lens stacks: 2 lowers the edge
+#: band below no correction at all, 1 keeps it at or above). Pass 2 for a lens whose halos
+#: are wider than its thin-lens blur.
+HALO_FACTOR = 1.0
 
 _ORDERS = ("foreground", "background")
 _METRICS = ("chessboard", "euclidean", "octagonal")
@@ -96,7 +108,7 @@ def _map2d(name: str, values) -> np.ndarray:
 
 
 def halo_slope_limit(
-    *, aperture_radius_mm: float, pixel_pitch_mm: float, factor: float = 2.0
+    *, aperture_radius_mm: float, pixel_pitch_mm: float, factor: float = HALO_FACTOR
 ) -> float:
     """Largest allowed change of ``ln S`` per pixel: ``pixel_pitch / (factor * A)``."""
     a = _positive("aperture_radius_mm", aperture_radius_mm)
@@ -104,7 +116,7 @@ def halo_slope_limit(
     return pitch / (_positive("factor", factor) * a)
 
 
-def index_slope_limit(*, blur_per_step_px: float, factor: float = 2.0) -> float:
+def index_slope_limit(*, blur_per_step_px: float, factor: float = HALO_FACTOR) -> float:
     """Largest allowed change of the fractional slice index per pixel when the blur radius
     grows by ``blur_per_step_px`` pixels per slice step: ``1 / (factor * blur_per_step_px)``."""
     return 1.0 / (_positive("factor", factor) * _positive("blur_per_step_px", blur_per_step_px))
@@ -593,7 +605,7 @@ def halo_free_sensor_map(
     *,
     aperture_radius_mm: float,
     pixel_pitch_mm: float,
-    factor: float = 2.0,
+    factor: float = HALO_FACTOR,
     order: str = "foreground",
     metric: str = "chessboard",
     method: str = "auto",
@@ -618,7 +630,7 @@ def halo_free_dpt(
     focal_length_mm: float,
     f_number: float,
     pixel_pitch_mm: float,
-    factor: float = 2.0,
+    factor: float = HALO_FACTOR,
     order: str = "foreground",
     metric: str = "chessboard",
     method: str = "auto",
@@ -648,7 +660,7 @@ def halo_free_index(
     index_map,
     *,
     blur_per_step_px: float,
-    factor: float = 2.0,
+    factor: float = HALO_FACTOR,
     order: str = "foreground",
     metric: str = "chessboard",
     method: str = "auto",
@@ -677,7 +689,7 @@ def halo_free_reference(
     *,
     aperture_radius_mm: float,
     pixel_pitch_mm: float,
-    factor: float = 2.0,
+    factor: float = HALO_FACTOR,
     order: str = "foreground",
     clamp: str = "log",
 ) -> np.ndarray:
@@ -791,7 +803,7 @@ def halo_violations(
     *,
     aperture_radius_mm: float,
     pixel_pitch_mm: float,
-    factor: float = 2.0,
+    factor: float = HALO_FACTOR,
     max_radius_px: int | None = None,
     rtol: float = 1e-9,
 ) -> HaloViolations:

@@ -910,7 +910,7 @@ class PreparedStack:
         defocus_px=None,
         halo_correction: bool | None = None,
         halo_order: str = "foreground",
-        halo_factor: float = 2.0,
+        halo_factor: float = halo.HALO_FACTOR,
         halo_metric: str | None = None,
         halo_min_confidence: float = 0.0,
         interpolation: str = "auto",
@@ -939,7 +939,8 @@ class PreparedStack:
             ``halo_order="foreground"``: at a depth edge the nearer object keeps its requested
             focus (for all-in-focus, Algorithm 1 with decreasing S; for flipped reduced-DoF
             maps the envelope runs the other way). ``halo_factor`` widens the assumed halo
-            (paper: 2). See :func:`focusd.pipeline.halo.lipschitz_envelope`.
+            (:data:`focusd.pipeline.halo.HALO_FACTOR`: 1, the theory; the paper used 2). See
+            :func:`focusd.pipeline.halo.lipschitz_envelope`.
         halo_min_confidence : float
             Only pixels whose depth confidence reaches this value constrain their
             neighbours; the others are set to the weakest level before the envelope (their
@@ -1007,8 +1008,11 @@ class PreparedStack:
         if flipped:
             map_order = "background" if halo_order == "foreground" else "foreground"
         target = _FullSize(final, (h, w), log=self.physical)
+        halo_floor = None  # the focus limit the trusted pixels impose (map resolution)
         if do_halo and len(self.rank) > 1:
-            final, slope = self._halo(prelim, map_order, halo_factor, metric, halo_min_confidence)
+            final, slope, halo_floor = self._halo(
+                prelim, map_order, halo_factor, metric, halo_min_confidence
+            )
             target = _FullSize(final, (h, w), log=self.physical, slope=slope)
             for _ in range(3):
                 # the upsampled map must keep the bound; the map-resolution slope guarantees
@@ -1016,7 +1020,7 @@ class PreparedStack:
                 ratio = target.prepare() if slope is not None else 0.0
                 if ratio <= 1.0:
                     break
-                final, _ = self._halo(
+                final, _, halo_floor = self._halo(
                     prelim, map_order, halo_factor, metric, halo_min_confidence,
                     shrink=0.999 / ratio,
                 )
@@ -1036,7 +1040,7 @@ class PreparedStack:
         t_warp = time.perf_counter()
         selection = None
         if interpolation == "sharpest":
-            selection = self._selection(positions, target_rows, (h, w))
+            selection = self._selection(positions, target_rows, (h, w), halo_floor)
             if self._pending is not None and self._pending.any():
                 self.warp_slices(np.flatnonzero(selection["slices"]))
         elif self._pending is not None and self._pending.any():
@@ -1199,18 +1203,20 @@ class PreparedStack:
         step = self._blur_step_px()
         return "sharpest" if step is not None and step < SELECTION_BLUR_PX else "interpolate"
 
-    def _selection(self, positions, rows, shape) -> dict:
+    def _selection(self, positions, rows, shape, halo_floor=None) -> dict:
         """The inputs of :func:`composite.composite_sharpest`: the full target map and the
         per-pixel range of focus its candidates may come from, in the composite's position
         units, and the slices that range reads.
 
-        The range is the target's depth of field, :data:`SELECTION_BLUR_PX` of blur either
-        way, widened towards near focus as far as the nearest object depth within the depth
-        window's half-width: within that reach of a depth edge the window held both surfaces,
-        so the depth there only says the pixel is one of them (a near object's rim beside a
-        strongly textured background reads far). Nearer focus at a pixel never lets a near
-        object's light into it (the halo-free map already raised the pixels beside near
-        objects), and the candidates' measured sharpness, on a far finer window, decides."""
+        A pixel whose depth rests on its own detail (``DepthResult.supported``) takes its
+        candidates within :data:`SELECTION_BLUR_PX` of blur of its target. Elsewhere the depth
+        only says the pixel lies within the depth range around it (within the depth window's
+        half-width: the window held both surfaces, or a textured neighbour won it, as at a
+        near object's rim beside strong texture or a background pixel beside a sharp near
+        edge), so the candidates span that range: from its nearest depth down to its farthest,
+        but never farther than the halo-free map the trusted pixels impose (no focus beyond
+        it lets a near object's light in), half a pixel of blur beyond either end. The
+        candidates' measured sharpness, on a far finer window, decides among them."""
         h, w = shape
         target = np.empty((h, w), np.float64)
         step = max(1, (1 << 20) // max(w, 1))
@@ -1218,24 +1224,33 @@ class PreparedStack:
             target[y : y + step] = rows(y, min(y + step, h))
         radius = max(1, int(self.map_depth.window) // 2)
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+        # work in u = sign * position, so that nearer focus is larger u
+        sign = 1.0 if (self.physical or self.nearest_is_high) else -1.0
+        if self.physical:
+            obj = self.map_object_sensor_mm.astype(np.float32)
+        else:
+            obj = self.map_depth.sorted_index.astype(np.float32)
+        obj = obj * np.float32(sign)
+        near = np.maximum(_resize_map(cv2.dilate(obj, kernel), (h, w)), sign * target)
+        far = _resize_map(cv2.erode(obj, kernel), (h, w))
+        own = np.asarray(sign * target, np.float32)
+        if halo_floor is not None:
+            floor = _resize_map(np.asarray(halo_floor, np.float32) * np.float32(sign), (h, w))
+            far = np.maximum(far, floor)
+        supported = getattr(self.depth, "supported", None)
+        lowest = np.minimum(own, far) if supported is None else np.where(
+            supported, own, np.minimum(own, far))
         if self.physical:
             # blur of an object focused at S~ seen in slice j: A |S_j - S~| / S~ (Eq. 1)
             a = optics.aperture_radius_mm(self.focal_length_mm, self.f_number)
             reach = SELECTION_BLUR_PX * self.pixel_pitch_mm / a
-            near = cv2.dilate(self.map_object_sensor_mm.astype(np.float32), kernel)
-            near = np.maximum(_resize_map(near, (h, w)), target)
-            lower = (target * (1.0 - reach)).astype(np.float32)
-            upper = (near * (1.0 + reach)).astype(np.float32)
+            lower, upper = lowest * (1.0 - reach), near * (1.0 + reach)
         else:
             reach = SELECTION_BLUR_PX / self._blur_step_px()
-            obj = self.map_depth.sorted_index.astype(np.float32)
-            if self.nearest_is_high:
-                near = np.maximum(_resize_map(cv2.dilate(obj, kernel), (h, w)), target)
-                lower, upper = target - reach, near + reach
-            else:
-                near = np.minimum(_resize_map(cv2.erode(obj, kernel), (h, w)), target)
-                lower, upper = near - reach, target + reach
-            lower, upper = lower.astype(np.float32), upper.astype(np.float32)
+            lower, upper = lowest - reach, near + reach
+        if sign < 0:
+            lower, upper = -upper, -lower
+        lower, upper = lower.astype(np.float32), upper.astype(np.float32)
         # the slices that see each pixel (the coverage clamp of the target)
         seen = self._coverage()
         if seen is not None:
@@ -1541,10 +1556,11 @@ class PreparedStack:
             return None
         return trusted
 
-    def _gated_envelope(self, u0, order: str, min_confidence: float, envelope) -> np.ndarray:
+    def _gated_envelope(self, u0, order: str, min_confidence: float, envelope,
+                        floor_out: dict | None = None) -> np.ndarray:
         """The halo-free map with only trusted pixels as sources; ``envelope(values, order)``
         computes one envelope. See :func:`_trusted_envelope`."""
-        return _trusted_envelope(u0, self._trusted(min_confidence), order, envelope)
+        return _trusted_envelope(u0, self._trusted(min_confidence), order, envelope, floor_out)
 
     def _halo(self, prelim, order, factor, metric, min_confidence, shrink: float = 1.0):
         if self.physical:
@@ -1553,29 +1569,33 @@ class PreparedStack:
                 aperture_radius_mm=a, pixel_pitch_mm=self.pixel_pitch_mm, factor=factor
             )
             c = self._map_slope(slope, metric) * shrink
+            floor: dict = {}
             if metric in ("chessboard", "octagonal"):
-                final = _log_envelope(prelim, c, order, metric, self._trusted(min_confidence))
+                final = _log_envelope(prelim, c, order, metric, self._trusted(min_confidence),
+                                      floor)
             else:
                 u0 = np.log(prelim)
                 u = self._gated_envelope(u0, order, min_confidence,
-                                         lambda v, o: _envelope(v, c, o, metric))
+                                         lambda v, o: _envelope(v, c, o, metric), floor)
                 final = np.where(u != u0, np.exp(u), prelim)
-            return self._within_view(final, c, metric), slope
+                floor["floor"] = np.exp(floor["floor"])
+            return self._within_view(final, c, metric), slope, floor["floor"]
         if len(self.rank) < 3:
             self.notes.append("halo correction skipped: too few slices to measure blur growth")
-            return prelim, None
+            return prelim, None, None
         try:
             b = self.measure_blur_per_step().px_per_step
         except StackError as exc:
             self.notes.append(f"halo correction skipped: {exc}")
-            return prelim, None
+            return prelim, None, None
         slope = halo.index_slope_limit(blur_per_step_px=max(b, 1e-3), factor=factor)
         if not self.nearest_is_high:
             order = "background" if order == "foreground" else "foreground"
         c = self._map_slope(slope, metric) * shrink
+        floor: dict = {}
         final = self._gated_envelope(prelim, order, min_confidence,
-                                     lambda v, o: _envelope(v, c, o, metric))
-        return self._within_view(final, c, metric), slope
+                                     lambda v, o: _envelope(v, c, o, metric), floor)
+        return self._within_view(final, c, metric), slope, floor["floor"]
 
     def _within_view(self, final, slope: float, metric: str) -> np.ndarray:
         """The halo-free ``final`` map (map resolution, the composite's units) kept within the
@@ -1663,7 +1683,7 @@ def _plausible(result, w: int, h: int) -> bool:
     return bool(np.all(np.abs(moved) <= 0.25 * max(w, h)))
 
 
-def _trusted_envelope(u0, trusted, order: str, envelope):
+def _trusted_envelope(u0, trusted, order: str, envelope, floor_out: dict | None = None):
     """Algorithm 1 with only ``trusted`` pixels as halo sources.
 
     ``F = max(E_fg(sources), E_bg(u0))`` for the foreground order (min and mirrored for the
@@ -1673,18 +1693,25 @@ def _trusted_envelope(u0, trusted, order: str, envelope):
     of its own focus as the bound allows from below, but raises nobody. Both are Lipschitz
     with the slope, so ``F`` is (halo-free); trusted pixels keep at least their value; with
     every pixel trusted ``F`` is the plain envelope. ``envelope(values, order)`` computes one
-    envelope; ``trusted`` None means all."""
+    envelope; ``trusted`` None means all. ``floor_out["floor"]`` receives the first term: the
+    focus no pixel may go beyond (farther, for the foreground order) without a halo."""
     if trusted is None:
-        return envelope(u0, order)
+        out = envelope(u0, order)
+        if floor_out is not None:
+            floor_out["floor"] = out
+        return out
     other = "background" if order == "foreground" else "foreground"
     weakest = u0.min() if order == "foreground" else u0.max()
     raised = envelope(np.where(trusted, u0, weakest), order)
+    if floor_out is not None:
+        floor_out["floor"] = raised
     kept = envelope(u0, other)
     return np.maximum(raised, kept) if order == "foreground" else np.minimum(raised, kept)
 
 
 def _log_envelope(
-    prelim: np.ndarray, slope: float, order: str, metric: str, trusted: np.ndarray | None
+    prelim: np.ndarray, slope: float, order: str, metric: str, trusted: np.ndarray | None,
+    floor_out: dict | None = None,
 ) -> np.ndarray:
     """Halo-free sensor map ``exp(envelope(ln S0))`` for the chessboard and octagonal
     metrics (:func:`halo.envelope_raises`, the lattice envelope): ``ln S0`` in float64, and
@@ -1699,10 +1726,15 @@ def _log_envelope(
         raised, new = halo.envelope_raises(u, slope * (1 - 1e-5), order=order, metric=metric)
         del u
         final.flat[raised] = np.exp(new)
+        if floor_out is not None:
+            floor_out["floor"] = final
         return final
-    f = _trusted_envelope(u, trusted, order, lambda v, o: _envelope(v, slope, o, metric))
+    f = _trusted_envelope(u, trusted, order, lambda v, o: _envelope(v, slope, o, metric),
+                          floor_out)
     moved = f != u
     final[moved] = np.exp(f[moved])
+    if floor_out is not None:
+        floor_out["floor"] = np.exp(floor_out["floor"])
     return final
 
 
@@ -1742,7 +1774,7 @@ def composite_stack(
     defocus_px=None,
     halo: bool | None = None,
     halo_order: str = "foreground",
-    halo_factor: float = 2.0,
+    halo_factor: float = halo.HALO_FACTOR,
     halo_metric: str | None = None,
     halo_min_confidence: float = 0.0,
     align: str = "auto",

@@ -23,7 +23,7 @@ def test_demo_writes_everything_and_beats_the_best_slice(tmp_path, capsys):
     depth, meta = read_image(out / "depth_dpt.exr")
     assert meta["units"] == "dioptres" and depth.dtype == np.float32
     aif, meta = read_image(out / "allfocus.tif")
-    assert aif.dtype == np.uint16 and meta["reference_slice"] == 7
+    assert aif.dtype == np.uint16 and meta["reference_slice"] == 4  # the middle of 8 slices
     assert read_image(tmp_path / "fig.png")[0].shape[1] > 4 * 192
     psnr = {m.group(1).strip(): float(m.group(2))
             for m in re.finditer(r"^\s+(best single slice \(\d+\)|allfocus)\s+([\d.]+)", text, re.M)}

@@ -21,7 +21,9 @@ def block():
     lens, fnum = render.focus_aperture_grid(np.linspace(0, 2.5, P), F_NUMBERS)
     noisy = render.simulate_stack(sc, opt, lens, f_numbers=fnum, seed=7)
     clean = render.simulate_stack(sc, opt, lens, f_numbers=fnum, seed=7, noise=False)
-    result = blocks.composite_block(noisy.to_focal_stack(), compare=True)
+    # the paper's doubled halo width (its real lenses'), where narrowing the aperture beside
+    # occluders has the most blur to win back
+    result = blocks.composite_block(noisy.to_focal_stack(), compare=True, factor=2.0)
     return noisy, clean, result
 
 

@@ -140,7 +140,7 @@ def test_step_edge_transition_width_uses_pixel_pitch(pitch):
 def test_dpt_and_index_forms_agree_with_sensor_form():
     s0 = _blocky_sensor_map(3)
     p0 = np.asarray(optics.dpt_from_sensor_distance(s0, F))
-    p = halo.halo_free_dpt(p0, focal_length_mm=F, f_number=N, pixel_pitch_mm=PITCH)
+    p = halo.halo_free_dpt(p0, focal_length_mm=F, f_number=N, pixel_pitch_mm=PITCH, factor=2.0)
     s = halo.halo_free_sensor_map(s0, **KW)
     np.testing.assert_allclose(optics.sensor_distance_mm(p, F), s, rtol=1e-12)
     assert np.all(p >= p0 - 1e-12)  # foreground-favoured pushes focus nearer

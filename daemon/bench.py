@@ -147,7 +147,7 @@ class BenchConfig:
     scale: float = 1.0
     slice_step: int = 1
     align: str = "auto"
-    interpolation: str = "interpolate"
+    interpolation: str = "auto"
     depth: dict = field(default_factory=dict)
     overrides: dict = field(default_factory=dict)
 
@@ -159,7 +159,7 @@ class BenchConfig:
             parts.append(f"slices=1/{self.slice_step}")
         if self.align != "auto":
             parts.append(f"align={self.align}")
-        if self.interpolation != "interpolate":
+        if self.interpolation != "auto":
             parts.append(f"interp={self.interpolation}")
         parts += [f"{k}={v}" for k, v in self.depth.items()]
         parts += [f"{k}={v}" for k, v in self.overrides.items()]

@@ -425,7 +425,7 @@ def run(args: argparse.Namespace) -> int:
                 halo_correction=None if args.halo is None else args.halo == "on",
                 halo_order=args.halo_order,
                 halo_factor=args.halo_factor,
-                interpolation="nearest" if args.nearest else "interpolate",
+                interpolation="nearest" if args.nearest else "auto",
             )
     finally:
         progress.close()

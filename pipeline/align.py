@@ -264,10 +264,16 @@ def coverage_rank(transforms, shape: tuple[int, int], ranks) -> tuple[np.ndarray
         out = np.full((h, w), np.nan, np.float32)
         for j in np.argsort(r, kind="stable")[:: -1 if descending else 1]:
             first, last = spans[j]
-            full = (first == 0) & (last == w)
-            out[full] = np.float32(r[j])
-            for y in np.flatnonzero(~full & (last > first)):
-                out[y, first[y]:last[y]] = np.float32(r[j])
+            rows = np.flatnonzero(last > first)
+            if rows.size == 0:
+                continue
+            if np.all(first[rows] == first[rows[0]]) and np.all(last[rows] == last[rows[0]]) \
+                    and rows[-1] - rows[0] + 1 == rows.size:
+                # the same columns on a run of rows (breathing, shifts): a rectangle
+                out[rows[0] : rows[-1] + 1, first[rows[0]] : last[rows[0]]] = np.float32(r[j])
+                continue
+            for y in rows:
+                out[y, first[y] : last[y]] = np.float32(r[j])
         maps.append(out)
     lowest, highest = maps
     unseen = np.isnan(lowest)

@@ -17,6 +17,7 @@ import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 
+import cv2
 import numpy as np
 
 from focusd.pipeline.errors import StackError
@@ -341,6 +342,9 @@ def composite(
 #: phase pattern of a warp changes over hundreds of pixels, so a small window is enough, and
 #: 5 x 5 steadies the measure against noise.
 SELECTION_WINDOW = 5
+#: Memory (bytes) :func:`composite_sharpest` may keep its first pass's measures in, so that the
+#: second pass need not measure again (above it, it does).
+SELECTION_CACHE_BYTES = 256 << 20
 #: Percentile over the image of each pixel's smallest candidate measure: the measure's noise
 #: floor, the level of a pixel where nothing in the window has detail.
 SELECTION_FLOOR_PERCENTILE = 20.0
@@ -477,12 +481,17 @@ def composite_sharpest(
                     pending.append(pool.submit(measured, todo[k + 2]))
                 yield item
 
-    # pass 1: each pixel's best and least candidate measure (the temperature needs both)
+    # pass 1: each pixel's best and least candidate measure (the temperature needs both);
+    # the measures are kept for pass 2 when they fit in SELECTION_CACHE_BYTES
     best = np.full((h, w), -np.inf, np.float32)
     least = np.full((h, w), np.inf, np.float32)
-    for _, e, candidate in each():
-        np.maximum(best, np.where(candidate, e, -np.inf), out=best)
-        np.minimum(least, np.where(candidate, e, np.inf), out=least)
+    kept: list | None = [] if len(todo) * h * w * 5 <= SELECTION_CACHE_BYTES else None
+    low, high = np.float32(-np.inf), np.float32(np.inf)
+    for j, e, candidate in each():
+        cv2.max(best, np.where(candidate, e, low), dst=best)
+        cv2.min(least, np.where(candidate, e, high), dst=least)
+        if kept is not None:
+            kept.append((j, e, candidate))
     floor = float(np.percentile(least, SELECTION_FLOOR_PERCENTILE))
     tau = selection_temperature(best, floor, int(window))
     del least
@@ -490,12 +499,14 @@ def composite_sharpest(
     channels = f.shape[3] if f.ndim == 4 else 1
     total = np.zeros((h, w), np.float32)
     acc = np.zeros((h, w, channels), np.float32)
-    for j, e, candidate in each():
+    for j, e, candidate in (kept if kept is not None else each()):
         # (e - best) <= 0 on candidates; the others weigh nothing
-        weight = np.exp(np.where(candidate, (e - best) / tau, -np.inf)).astype(np.float32)
+        arg = cv2.divide(cv2.subtract(e, best), tau)
+        arg[~candidate] = -np.inf
+        weight = cv2.exp(arg)
         total += weight
-        frame = f[j].reshape(h, w, channels)
-        acc += weight[..., None] * frame.astype(np.float32)
+        frame = f[j].reshape(h, w, channels).astype(np.float32)
+        acc += frame * weight[..., None]
     acc /= total[..., None]
     if out_dtype == "input" and f.dtype != np.float32:
         info = np.iinfo(f.dtype)

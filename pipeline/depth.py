@@ -215,8 +215,14 @@ def clipped_mask(frame: np.ndarray) -> np.ndarray | None:
             return None
         level = math.floor(level * 0.995)
     channels = frame if frame.ndim == 2 else frame[..., : min(3, frame.shape[2])]
+    if float(channels.max()) < level:
+        return None  # the common case, at the cost of one reduction
     if channels.ndim == 3:
-        mask = (channels >= level).any(axis=2)
+        planes = cv2.split(np.ascontiguousarray(channels))
+        brightest = planes[0]
+        for plane in planes[1:]:
+            brightest = cv2.max(brightest, plane)
+        mask = brightest >= level
     else:
         mask = channels >= level
     return mask if mask.any() else None
@@ -232,7 +238,7 @@ def _decode_table(dtype) -> np.ndarray:
         from focusd.pipeline.io import srgb_to_linear
 
         top = _MAX_FOR_DTYPE[np.dtype(dtype)]
-        table = srgb_to_linear(np.arange(int(top) + 1, dtype=np.float64) / top)
+        table = srgb_to_linear(np.arange(int(top) + 1, dtype=np.float64) / top).astype(np.float32)
         _SRGB_DECODE[np.dtype(dtype)] = table
     return table
 
@@ -248,8 +254,11 @@ def linear_luminance(frame: np.ndarray) -> np.ndarray:
     from it, and can out-measure the small in-focus point.
     """
     frame = np.asarray(frame)
-    if frame.dtype in (np.uint8, np.uint16):
-        decoded = _decode_table(frame.dtype)[frame]
+    if frame.dtype == np.uint8:
+        # OpenCV's table lookup keeps the table's float32 depth (4x numpy's gather)
+        decoded = cv2.LUT(np.ascontiguousarray(frame), _decode_table(np.uint8).reshape(1, 256))
+    elif frame.dtype == np.uint16:
+        decoded = np.take(_decode_table(np.uint16), frame)
     elif frame.dtype == np.float32:
         from focusd.pipeline.io import srgb_to_linear
 
@@ -280,6 +289,12 @@ def linear_white(frames) -> float:
     maximum when that exceeds it (scene-referred HDR keeps its scale: twice the light gives
     the same guides)."""
     return max(1.0, float(np.max(frames)))
+
+
+def _guide_of(light: np.ndarray, white: float) -> np.ndarray:
+    """The guide image: the sharpest slice's linear luminance, sRGB-encoded (relative to a
+    linear stack's ``white``), the same however the frames are stored."""
+    return _encode(light / np.float32(white) if white != 1.0 else light)
 
 
 def _encode(light: np.ndarray) -> np.ndarray:
@@ -491,8 +506,8 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
     ``fine_window`` the same pointwise measure is also summed over that smaller window. With
     ``colour`` the slice's RGB (uint8, or float32 for float stacks; None for grey stacks)
     comes along too. The measures are taken on linear-light luminance
-    (:func:`linear_luminance`; ``linear`` says the frames are linear already), the yielded
-    luminance is its sRGB encoding (a perceptual guide, whichever way the frames are stored). ``clipped_union`` (a dict) collects under "mask" the union over slices
+    (:func:`linear_luminance`; ``linear`` says the frames are linear already), and that is
+    the yielded luminance (the guide, once encoded: :func:`_guide_of`). ``clipped_union`` (a dict) collects under "mask" the union over slices
     of the clipped pixels (:func:`clipped_mask`), in the reference geometry at the measures'
     resolution, and under "slices" (sorted rank, bit-packed clipped pixels) of each slice that
     has any (slices are measured one at a time on one worker thread, so both are updated in
@@ -509,9 +524,7 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
                 clipped = cv2.resize(clipped.view(np.uint8), size,
                                      interpolation=cv2.INTER_AREA) > 0
         light = luminance(frame) if linear else linear_luminance(frame)
-        # the guide: the encoded luminance of that light, the same however the frames are
-        # stored (linear frames relative to their white)
-        gray = _encode(light / np.float32(white) if white != 1.0 else light)
+        gray = light  # the guide's light: encoded once, from the sharpest slice's (_guide_of)
         rgb = _colour_of(frame, white) if colour else None
         if measure != "gvar":
             # one pointwise measure, up to three box sums: the window, the fine window, and
@@ -832,20 +845,22 @@ def _noise_floor_map(lowest: np.ndarray, brightness: np.ndarray) -> np.ndarray:
     overall median (a black region's floor is not zero)."""
     b = brightness.reshape(-1)
     low = lowest.reshape(-1)
-    step = max(1, b.size // 200_000)  # a sample is enough for medians
+    step = max(1, b.size // 20_000)  # a sample is enough for 16 medians
     bs, ls = b[::step], low[::step]
-    order = np.argsort(bs, kind="stable")
-    groups = np.array_split(order, min(_FLOOR_BINS, max(1, order.size // 64)))
-    centres = np.array([np.median(bs[g]) for g in groups if g.size])
-    floors = np.array([np.median(ls[g]) for g in groups if g.size])
+    bins = min(_FLOOR_BINS, max(1, bs.size // 64))
+    order = np.argsort(bs)[: bs.size - bs.size % bins].reshape(bins, -1)  # equal classes
+    centres = np.median(bs[order], axis=1)
+    floors = np.median(ls[order], axis=1)
     overall = float(np.median(ls))
     floors = np.maximum(floors, 0.01 * overall)
     if centres.size < 2 or np.ptp(centres) <= 0:
         return np.full(lowest.shape, np.float32(max(overall, 0.0)), np.float32)
-    # bins can share a brightness (large flat areas): keep the first of equal centres
+    # classes can share a brightness (large flat areas): keep the first of equal centres
     centres, first = np.unique(centres, return_index=True)
     floors = floors[first]
-    return np.interp(brightness, centres, floors).astype(np.float32)
+    # brightness is encoded 0..1: a 256-entry table, looked up by OpenCV
+    table = np.interp(np.linspace(0.0, 1.0, 256), centres, floors).astype(np.float32)
+    return cv2.LUT(cv2.convertScaleAbs(brightness, alpha=255.0), table.reshape(1, 256))
 
 
 #: How much farther or nearer (sorted slices) the fine window's peak must be than the
@@ -1248,6 +1263,7 @@ def depth_from_focus(
                                   colour=use_snap, clipped_union=clipped_union,
                                   linear=color == "linear", white=white),
                  h, w)
+    scan["guide"] = _guide_of(scan["guide"], white)
     if aggregate == "guided" and z > 1:
         # Second pass: aggregate the pointwise measure with a guided filter steered by the
         # first pass's all-in-focus luminance, so a sharp foreground edge does not lend its
@@ -1258,6 +1274,7 @@ def depth_from_focus(
         scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
                                       guided=gf, size=size, colour=use_snap,
                                       linear=color == "linear", white=white), h, w)
+        scan["guide"] = _guide_of(scan["guide"], white)
     best = scan["best"]
     best_idx = scan["best_idx"].astype(np.intp)
     guide = scan["guide"]

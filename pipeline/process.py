@@ -1621,8 +1621,11 @@ class PreparedStack:
         else:
             ps = np.arange(len(self.rank), dtype=np.float64)
             u = np.asarray(final, np.float64)
-        upper = _envelope(ps[hi], slope, "background", metric)
-        lower = _envelope(ps[lo], slope, "foreground", metric)
+        # (a limit every slice reaches binds nowhere: no envelope needed)
+        upper = _envelope(ps[hi], slope, "background", metric) if hi.min() < len(ps) - 1 \
+            else np.full(u.shape, ps[-1])
+        lower = _envelope(ps[lo], slope, "foreground", metric) if lo.max() > 0 \
+            else np.full(u.shape, ps[0])
         clamped = np.clip(u, lower, upper)
         if self.physical:
             return np.where(clamped != u, np.exp(clamped), final)

@@ -32,6 +32,7 @@ import re
 import shutil
 import tempfile
 from collections.abc import Iterable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -485,7 +486,9 @@ def _read_frames(files: Sequence[Path], where: str, memory_limit_bytes: int | No
     nbytes = len(files) * h0 * w0 * c0 * d0.itemsize
     _check_memory(nbytes, memory_limit_bytes, where)
     frames = np.empty((len(files), h0, w0, c0), dtype=d0)
-    for i, path in enumerate(files):
+
+    def decode(i: int) -> None:
+        path = files[i]
         try:
             read_image(path, out=frames[i])
         except ImageIOError as exc:
@@ -494,7 +497,22 @@ def _read_frames(files: Sequence[Path], where: str, memory_limit_bytes: int | No
             raise StackError(
                 f"{where}: frame {i} ({path.name}) contains NaN or infinity; re-export it or drop it"
             )
+
+    # OpenImageIO's decoders release the GIL: frames decode in parallel, each into its own
+    # slice of the stack (no copy); the first error in frame order is the one reported
+    workers = max(1, min(len(files), os.cpu_count() or 1, _READ_THREADS))
+    if workers == 1:
+        for i in range(len(files)):
+            decode(i)
+    else:
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="read-frame") as pool:
+            for job in [pool.submit(decode, i) for i in range(len(files))]:
+                job.result()
     return frames, meta0
+
+
+#: Threads decoding a stack's frames at once.
+_READ_THREADS = 4
 
 
 def _parse_positions(value: str | Sequence[float] | None) -> list[float] | None:

@@ -46,6 +46,8 @@ __all__ = [
     "plot_pareto",
     "run_bench",
     "run_large",
+    "run_naive",
+    "run_recorded",
     "upscaled",
     "simulate",
     "ssim",
@@ -432,6 +434,29 @@ def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None) 
     }
 
 
+def run_naive(ss, truth: _Truth | None = None) -> dict[str, Any]:
+    """The floor: the naive per-pixel argmax (:func:`focusd.pipeline.naive.naive_argmax`,
+    bit-identical to the shared tool, 16-bit output) on the simulated stack."""
+    from focusd.pipeline.naive import naive_argmax, to_uint16
+
+    truth = truth or _truth(ss)
+    frames = ss.frames
+    z, h, w = frames.shape[:3]
+    t0 = time.perf_counter()
+    image = to_uint16(naive_argmax(frames, ss.lens_positions_dpt(),
+                                   focal_length_mm=ss.optics.focal_length_mm))
+    elapsed = time.perf_counter() - t0
+    score = _score(image / np.float32(65535), np.full((h, w), np.nan, np.float32), truth,
+                   ss.lens_positions_dpt())
+    return {
+        "scenario": ss.scene_name, "config": "floor: naive argmax", "width": w, "height": h,
+        "knobs": "5x5 squared Laplacian of sRGB luminance, per-pixel argmax (optics magnification)",
+        "slices": z, "t_composite_s": elapsed, "t_total_s": elapsed,
+        "mps_per_s": z * h * w / 1e6 / elapsed, **score, "depth_rmse_slices": "",
+        "depth_off_by_1": "", "align_model": "optics", "notes": "the quality floor",
+    }
+
+
 def run_focusweave(ss, truth: _Truth | None = None) -> dict[str, Any] | None:
     """focusweave (pip: Laplacian-pyramid fusion, its default sharpness 4) on the stack
     aligned by focusd's thin-lens optics; None when the package is not installed."""
@@ -495,6 +520,9 @@ def run_bench(
             row = {"stack": stack, **run_one(ss, config, truth, check_halo=check_halo, repeats=repeats)}
             rows.append(row)
             say(f"  {config.label:<38} {row['t_total_s']:6.2f} s  PSNR {row['psnr_db']:5.2f} dB")
+        row = run_naive(ss, truth)
+        rows.append({"stack": stack, **row})
+        say(f"  {row['config']:<38} {row['t_total_s']:6.2f} s  PSNR {row['psnr_db']:5.2f} dB")
         if peers:
             for peer, missing in (
                 (run_enfuse, "enfuse not installed (apt-get install enfuse): peer skipped"),
@@ -506,6 +534,127 @@ def run_bench(
                     continue
                 rows.append({"stack": stack, **row})
                 say(f"  {row['config']:<38} {row['t_total_s']:6.2f} s  PSNR {row['psnr_db']:5.2f} dB")
+    return rows
+
+
+# ---- recorded scenes with truth -----------------------------------------------------------------
+
+SCENE_FIELDS = ["scene", "method", "psnr_db", "psnr_band_db", "psnr_rest_db", "geometry", "t_total_s"]
+
+
+@dataclass
+class RecordedScene:
+    """A recorded stack with a pinhole all-in-focus truth, in the layout of the project's
+    independent scenes: ``stack/`` (recorded-stack format) and ``truth/truth.json`` whose
+    ``geometries`` name, per slice index, a 16-bit sRGB truth image and a depth-edge band
+    (non-zero inside) in that slice's geometry."""
+
+    name: str
+    stack: Any  # FocalStack
+    truths: dict[int, tuple[np.ndarray, np.ndarray]]  # slice -> (image (H, W, 3) sRGB 0..1, band)
+
+
+def load_recorded_scene(folder: Path) -> RecordedScene:
+    """Read a scene folder (see :class:`RecordedScene`); BenchError naming what is missing."""
+    import json
+
+    from focusd.pipeline.stack import read_stack
+
+    folder = Path(folder)
+    meta = folder / "truth" / "truth.json"
+    if not (folder / "stack").is_dir() or not meta.is_file():
+        raise BenchError(f"{folder}: a scene folder needs stack/ and truth/truth.json")
+    try:
+        geometries = json.loads(meta.read_text())["geometries"]
+    except (ValueError, KeyError) as exc:
+        raise BenchError(f"{meta}: no readable 'geometries' table ({exc})") from None
+    truths = {}
+    for index, g in geometries.items():
+        image, _ = io.read_image(folder / "truth" / g["allfocus"])
+        band, _ = io.read_image(folder / "truth" / g["band"])
+        band = np.asarray(band)
+        truths[int(index)] = (quality.to_unit(image[..., :3]), (band[..., 0] if band.ndim == 3 else band) > 0)
+    return RecordedScene(folder.name, read_stack(folder / "stack"), truths)
+
+
+def score_recorded(image01: np.ndarray, scene: RecordedScene) -> dict[str, Any]:
+    """PSNR overall, in the band and off it, as the independent scorer measures it: sRGB in
+    [0, 1] over the frame minus a 4 % border, in whichever truth geometry fits best (the image
+    must be in one slice's exact geometry; nothing is resampled)."""
+    best = None
+    for index, (truth, band) in scene.truths.items():
+        if truth.shape[:2] != image01.shape[:2]:
+            raise BenchError(f"{scene.name}: image {image01.shape[:2]} vs truth {truth.shape[:2]}")
+        h, w = truth.shape[:2]
+        crop = np.zeros((h, w), bool)
+        bh, bw = round(0.04 * h), round(0.04 * w)
+        crop[bh:h - bh, bw:w - bw] = True
+        e2 = ((np.clip(image01.astype(np.float64), 0, 1) - truth) ** 2).mean(axis=2)
+
+        def psnr(mask, e2=e2):
+            return 10 * math.log10(1 / max(float(e2[mask].mean()), 1e-12)) if mask.any() else float("nan")
+
+        row = {"psnr_db": psnr(crop), "psnr_band_db": psnr(crop & band), "psnr_rest_db": psnr(crop & ~band),
+               "geometry": f"slice_{index}"}
+        if best is None or row["psnr_db"] > best["psnr_db"]:
+            best = row
+    return best
+
+
+def run_recorded(folder: Path, *, progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
+    """The naive floor, focusd's defaults with halo correction on and off, and focusweave (when
+    installed, on the optics-aligned slices) on one recorded scene; rows of :data:`SCENE_FIELDS`."""
+    from focusd.pipeline.align import align_stack
+    from focusd.pipeline.naive import naive_argmax, to_uint16
+
+    say = progress or (lambda msg: None)
+    scene = load_recorded_scene(folder)
+    st = scene.stack
+    cam = st.camera
+    if cam.focal_length_mm is None:
+        raise BenchError(f"{folder}: the stack records no focal length; the floor needs it")
+    keep = [i for i, f in enumerate(st.info) if cam.f_number is None or abs(f.f_number - cam.f_number) < 1e-6]
+    positions = np.array([st.info[i].lens_position_dpt for i in keep])
+    frames = st.frames[keep]
+    frames = frames[..., :3] if frames.shape[-1] >= 3 else frames[..., 0]
+    unit = np.float32(65535 if st.frames.dtype == np.uint16 else 255 if st.frames.dtype == np.uint8 else 1)
+
+    def as_srgb(image):  # a composite (frame units) as sRGB 0..1
+        image = np.asarray(image, np.float32)[..., :3] / unit
+        return image if st.color == "srgb" else io.linear_to_srgb(np.clip(image, 0, 1))
+    rows = []
+
+    def add(method, image01, seconds):
+        rows.append({"scene": scene.name, "method": method, **score_recorded(image01, scene),
+                     "t_total_s": seconds})
+        r = rows[-1]
+        say(f"  {scene.name:<18} {method:<28} {r['psnr_db']:6.2f} / {r['psnr_band_db']:6.2f} dB  "
+            f"({seconds:.2f} s)")
+
+    t0 = time.perf_counter()
+    floor = to_uint16(naive_argmax(frames, positions, focal_length_mm=cam.focal_length_mm))
+    add("floor: naive argmax", floor / np.float32(65535), time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    prepared = process.PreparedStack(st)
+    on = prepared.composite()
+    t_on = time.perf_counter() - t0
+    add("focusd", as_srgb(on.image), t_on)
+    t0 = time.perf_counter()
+    off = prepared.composite(halo_correction=False)
+    add("focusd, halo off", as_srgb(off.image), time.perf_counter() - t0)
+    try:
+        import focusweave
+    except ImportError:
+        say("  focusweave not installed (pip install focusweave): peer skipped")
+    else:
+        t0 = time.perf_counter()
+        aligned, _ = align_stack(frames, positions, focal_length_mm=cam.focal_length_mm, model="none",
+                                 interpolation="cubic")
+        h, w = aligned.shape[1:3]
+        fused = focusweave.stack_images([np.ascontiguousarray(f) for f in aligned],
+                                        [np.eye(2, 3, dtype=np.float32)] * len(aligned),
+                                        focusweave.compute_levels((h, w)), 4.0)
+        add("peer: focusweave", quality.to_unit(fused[..., :3]), time.perf_counter() - t0)
     return rows
 
 
@@ -556,16 +705,16 @@ def run_large(
     return rows
 
 
-def write_csv(rows: Sequence[dict[str, Any]], path: Path) -> Path:
-    """Write the rows atomically (temp file, rename)."""
+def write_csv(rows: Sequence[dict[str, Any]], path: Path, *, fields: Sequence[str] = CSV_FIELDS) -> Path:
+    """Write the rows (columns ``fields``) atomically (temp file, rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     with tmp.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS, extrasaction="ignore")
+        writer = csv.DictWriter(fh, fieldnames=list(fields), extrasaction="ignore")
         writer.writeheader()
         for row in rows:
-            writer.writerow({k: _fmt(row.get(k, "")) for k in CSV_FIELDS})
+            writer.writerow({k: _fmt(row.get(k, "")) for k in fields})
     tmp.replace(path)
     return path
 
@@ -690,7 +839,7 @@ def plot_pareto(summary: Sequence[dict[str, Any]], path: Path, *, title: str = "
     # labels in order of importance: presets, the front, peers, the rest
     def rank(i):
         c = summary[i]["config"]
-        return (c not in process.PRESETS, not summary[i].get("pareto"), not c.startswith("peer"), pts[i][0])
+        return (c not in process.PRESETS, not summary[i].get("pareto"), not c.startswith(("peer", "floor")), pts[i][0])
 
     order = sorted(range(len(summary)), key=rank)
     for i in order:
@@ -698,7 +847,7 @@ def plot_pareto(summary: Sequence[dict[str, Any]], path: Path, *, title: str = "
         t, q = pts[i]
         if not (math.isfinite(t) and math.isfinite(q) and t > 0):
             continue
-        peer = s["config"].startswith("peer")
+        peer = s["config"].startswith(("peer", "floor"))
         preset = s["config"] in process.PRESETS
         colour = (230, 120, 0) if peer else (0, 70, 220) if preset else (90, 90, 90)
         x, y = xy(t, q)

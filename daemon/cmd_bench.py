@@ -47,6 +47,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "upscaled; takes minutes and ~8 GB RAM); writes large.csv",
     )
     parser.add_argument(
+        "--recorded",
+        nargs="+",
+        metavar="SCENE_DIR",
+        help="only score recorded scenes with truth (folders holding stack/ and truth/truth.json, "
+        "like ../shared/data/independent/*): the naive floor, focusd halo on and off, focusweave; "
+        "writes recorded.csv",
+    )
+    parser.add_argument(
         "--cache",
         default=str(Path(tempfile.gettempdir()) / "focusd-bench-stacks"),
         help="folder caching simulated stacks between runs",
@@ -80,6 +88,20 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
+    if args.recorded:
+        rows = []
+        for folder in args.recorded:
+            try:
+                rows += bench.run_recorded(Path(folder), progress=print)
+            except bench.BenchError as exc:
+                raise UsageError(f"--recorded: {exc}") from None
+        bench.write_csv(rows, out / "recorded.csv", fields=bench.SCENE_FIELDS)
+        print(f"\n{'scene':<18} {'method':<24} {'PSNR':>6} {'band':>6} {'rest':>6} {'time s':>7}")
+        for r in rows:
+            print(f"{r['scene']:<18} {r['method']:<24} {r['psnr_db']:6.2f} {r['psnr_band_db']:6.2f} "
+                  f"{r['psnr_rest_db']:6.2f} {r['t_total_s']:7.2f}")
+        print(f"\nwrote {out / 'recorded.csv'} ({time.perf_counter() - started:.0f} s)")
+        return 0
     if args.large:
         rows = bench.run_large(scenes[0] if args.scenes else "layers", cache=Path(args.cache),
                                progress=print)

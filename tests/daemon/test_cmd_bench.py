@@ -65,8 +65,10 @@ def test_bench_tiny_end_to_end(tmp_path, capsys):
     )
     assert rc == 0
     rows = list(csv.DictReader((out / "bench.csv").open()))
-    ours = [r for r in rows if not r["config"].startswith("peer")]
+    ours = [r for r in rows if not r["config"].startswith(("peer", "floor"))]
     assert [r["config"] for r in ours] == ["preview", "halo off", "balanced"]
+    (floor,) = [r for r in rows if r["config"] == "floor: naive argmax"]
+    assert 20.0 < float(floor["psnr_db"]) < float(ours[2]["psnr_db"])
     for r in ours:
         assert r["stack"] == "96x64x6" and r["scenario"] == "occluder"
         t = float(r["t_total_s"])
@@ -93,3 +95,29 @@ def test_bench_tiny_end_to_end(tmp_path, capsys):
 def test_bench_rejects_bad_arguments(tmp_path):
     assert main(["bench", "--scenes", "nowhere", "-o", str(tmp_path)]) == 2
     assert main(["bench", "--sizes", "96x64", "-o", str(tmp_path)]) == 2
+
+
+def test_bench_recorded_scene_scores_the_floor_and_focusd(tmp_path, capsys):
+    """A recorded scene in the independent layout, made from the simulator: the floor, focusd
+    with halo on and off are scored against its truth (the scorer's crop and geometry)."""
+    import json
+
+    from focusd.pipeline.stack import write_stack
+
+    ss = bench.simulate(bench.SCENARIOS["occluder"], 96, 64, 6, cache=tmp_path / "cache")
+    scene = tmp_path / "scene"
+    write_stack(ss.to_focal_stack(), scene / "stack")
+    truth = bench._truth(ss)
+    (scene / "truth").mkdir()
+    io.write_image(scene / "truth" / "allfocus.png", np.round(truth.image * 65535).astype(np.uint16))
+    io.write_image(scene / "truth" / "band.png", truth.band.astype(np.uint8) * 255)
+    ref = ss.frames.shape[0] // 2
+    (scene / "truth" / "truth.json").write_text(
+        json.dumps({"geometries": {str(ref): {"allfocus": "allfocus.png", "band": "band.png"}}}))
+    assert main(["bench", "--recorded", str(scene), "-o", str(tmp_path / "out")]) == 0
+    rows = {r["method"]: r for r in csv.DictReader((tmp_path / "out" / "recorded.csv").open())}
+    assert {"floor: naive argmax", "focusd", "focusd, halo off"} <= set(rows)
+    for r in rows.values():
+        assert r["geometry"] == f"slice_{ref}" and 20.0 < float(r["psnr_db"]) < 60.0
+    assert float(rows["focusd"]["psnr_db"]) > float(rows["floor: naive argmax"]["psnr_db"])
+    assert main(["bench", "--recorded", str(tmp_path), "-o", str(tmp_path / "out")]) == 2

@@ -50,7 +50,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from focusd.drivers.sim.render import simulate_stack
+from focusd.drivers.sim.render import RENDER_VERSION, simulate_stack
 from focusd.drivers.sim.scene import SimOptics, make_scene
 from focusd.pipeline import composite, halo, io, optics, process
 from focusd.pipeline import quality as metrics
@@ -140,7 +140,7 @@ def enfuse_timed(frames: np.ndarray):
 
 
 def cached(cache: Path, key: str, make):
-    path = cache / f"{key}.pkl"
+    path = cache / f"r{RENDER_VERSION}_{key}.pkl"
     if path.exists():
         with path.open("rb") as fh:
             return pickle.load(fh)

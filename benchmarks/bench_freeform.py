@@ -39,7 +39,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from focusd.drivers.sim.render import focus_aperture_grid, render_irradiance, simulate_stack
+from focusd.drivers.sim.render import (
+    RENDER_VERSION,
+    focus_aperture_grid,
+    render_irradiance,
+    simulate_stack,
+)
 from focusd.drivers.sim.scene import SimOptics, make_scene
 from focusd.pipeline import blocks, freeform, halo, io, optics, process, quality, synthetic
 
@@ -48,7 +53,7 @@ LAYERS = {"cup": 1000 / 600, "cat": 1.0, "rocket": 1000 / 1600, "background": 10
 
 
 def cached(cache: Path, key: str, make):
-    path = cache / f"{key}.pkl"
+    path = cache / f"r{RENDER_VERSION}_{key}.pkl"
     if path.exists():
         return pickle.loads(path.read_bytes())
     value = make()

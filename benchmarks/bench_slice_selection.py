@@ -37,14 +37,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from focusd.drivers.sim.render import simulate_stack
+from focusd.drivers.sim.render import RENDER_VERSION, simulate_stack
 from focusd.drivers.sim.scene import SimOptics, make_scene
 from focusd.pipeline.io import to_srgb8
 from focusd.pipeline.process import PreparedStack
 
 
 def _stack(width: int, height: int, slices: int, cache: Path):
-    path = cache / f"layers_{width}x{height}x{slices}.pkl"
+    path = cache / f"r{RENDER_VERSION}_layers_{width}x{height}x{slices}.pkl"
     if path.exists():
         return pickle.loads(path.read_bytes())
     optics = SimOptics.preset("dslr", width=width, height=height)

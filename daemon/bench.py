@@ -108,10 +108,10 @@ def camera_optics(camera: str, width: int, height: int):
 
 def simulate(scenario: Scenario, width: int, height: int, slices: int, *, cache: Path | None = None):
     """The scenario's SimulatedStack (far-to-near sweep), cached as a pickle in ``cache``."""
-    from focusd.drivers.sim.render import simulate_stack
+    from focusd.drivers.sim.render import RENDER_VERSION, simulate_stack
     from focusd.drivers.sim.scene import make_scene
 
-    key = f"{scenario.name}_{scenario.scene}_{scenario.camera}_{width}x{height}x{slices}_{scenario.exposure_scale:g}"
+    key = f"r{RENDER_VERSION}_{scenario.name}_{scenario.scene}_{scenario.camera}_{width}x{height}x{slices}_{scenario.exposure_scale:g}"
     path = None if cache is None else Path(cache) / f"{key}.pkl"
     if path is not None and path.exists():
         with path.open("rb") as fh:

@@ -78,6 +78,8 @@ AUTO_MIN_SAMPLES = 8
 AUTO_MAX_SAMPLES = 128
 MIN_SAMPLES = 4
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
+#: Changes whenever the same scene and optics render differently (caches key on it).
+RENDER_VERSION = 2
 
 
 def lens_samples(count: int, radius_mm: float) -> np.ndarray:
@@ -88,7 +90,13 @@ def lens_samples(count: int, radius_mm: float) -> np.ndarray:
     shrink = math.sqrt(1.0 - math.pi * 4 * LENS_PREFILTER**2 / count)
     r = radius_mm * shrink * np.sqrt((i + 0.5) / count)
     theta = i * GOLDEN_ANGLE
-    return np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1)
+    points = np.stack([r * np.cos(theta), r * np.sin(theta)], axis=1)
+    # A finite spiral is off centre (by 0.4 % of the radius at K = 128, 2.7 % at K = 16): its
+    # blur kernel would shift defocused content by that fraction of the blur radius, a motion
+    # no real on-axis aperture makes and that registration then "corrects". Centre it, and
+    # restore the second moment the centring removed.
+    centred = points - points.mean(axis=0)
+    return centred * math.sqrt(np.mean(np.sum(points**2, 1)) / np.mean(np.sum(centred**2, 1)))
 
 
 def auto_samples(scene: Scene, optics: SimOptics, lens_position_dpt: float, f_number: float | None = None) -> int:

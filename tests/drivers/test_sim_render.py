@@ -117,7 +117,13 @@ def test_lens_samples_fill_the_disc():
     pts = lens_samples(64, 2.0)
     assert pts.shape == (64, 2)
     assert np.hypot(*pts.T).max() <= 2.0
-    assert np.abs(pts.mean(axis=0)).max() < 0.05
+    # centred (a decentred kernel would move defocused content), with the uniform disc's
+    # second moment shrunk for the prefilter, at any count
+    for k in (8, 16, 64, 128):
+        p = lens_samples(k, 2.0)
+        assert np.abs(p.mean(axis=0)).max() < 1e-12, k
+        shrink2 = 1.0 - math.pi * 4 * 0.5**2 / k
+        assert np.mean(np.sum(p**2, 1)) == pytest.approx(4.0 / 2 * shrink2, rel=1.5 / k), k
     with pytest.raises(ValueError, match="samples"):
         lens_samples(2, 1.0)
 

@@ -39,8 +39,9 @@ def test_block_is_sharper_near_depth_edges_halo_free_at_the_cost_of_noise(block)
     truth = io.linear_to_srgb(np.clip(noisy.allinfocus, 0, 1))
     band, near, radius = _band(noisy)
     img, fs = b.result.image / 255, b.focal_stack.image / 255
-    # measured: edge band 32.3 dB (block) vs 29.7 dB (f/1.4 stack alone); bleeding 0.025 vs 0.052
-    assert quality.psnr(img, truth, band) > quality.psnr(fs, truth, band) + 1.5
+    # measured: edge band 35.5 dB (block) vs 34.1 dB (f/1.4 stack alone; 29.7 while the
+    # simulator's aperture was off centre and shifted the wide aperture's defocus)
+    assert quality.psnr(img, truth, band) > quality.psnr(fs, truth, band) + 1.0
     assert quality.psnr(img, truth) > quality.psnr(fs, truth)
     assert quality.bleeding(img, truth, near, band, radius) < quality.bleeding(
         fs, truth, near, band, radius

@@ -774,12 +774,19 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
             # bright surface clipping where it is sharp (a point's clipped area is a few
             # pixels, too few for its trend to tell which of two foci beside an edge is its)
             continue
+        # a point light may float before the surface around it: its own focus, where its
+        # clipped area is smallest, is a candidate too when that is inside the sweep and the
+        # area grows on the farther side as well (a feature that only touches the clipping
+        # level shrinks with defocus: its smallest area is at an end of the sweep)
+        own = _smallest_area_rank(a)
+        if 0 < own < z - 1 and own not in candidates and a[:own].max() - a[own] > _BLOOM_NOISE_PX:
+            candidates.append(own)
         for f in candidates:
             farther = a[: f + 1]
             smallest = a[f] <= farther[farther > 0].min() + _BLOOM_NOISE_PX
             # a point's growth shows in its largest count (the mean would drown it in the
             # slices where a faint one no longer clips); an extended one's in its mean
-            grown = float(a[f + 1 :].max()) if a.max() <= disc_area else nearer[f]
+            grown = float(a[f + 1 :].max()) if a.max() <= disc_area else float(a[f + 1 :].mean())
             if smallest and grown >= _BLOOM_GROWTH * a[f] and grown - a[f] > _BLOOM_NOISE_PX:
                 blooms.append(c)
                 break
@@ -793,10 +800,7 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     packed = dict(clipped["slices"])
     cores = []
     for c in blooms:
-        a = areas[:, c]
-        clipped_at = np.flatnonzero(a > 0)
-        low = clipped_at[a[clipped_at] <= a[clipped_at].min() + _BLOOM_NOISE_PX]
-        rank = int(low[len(low) // 2])
+        rank = _smallest_area_rank(areas[:, c])
         bits = np.unpackbits(packed[rank])[: labels.size].reshape(labels.shape) > 0
         core = bits & (labels == c)
         cores.append((cv2.dilate(core.view(np.uint8), _KERNEL3) > 0, rank))
@@ -804,6 +808,26 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
 
 
 _KERNEL3 = np.ones((3, 3), np.uint8)
+
+
+def _smallest_area_rank(areas: np.ndarray) -> int:
+    """The sorted rank where a clipped component is smallest: the middle of the slices within
+    noise (``_BLOOM_NOISE_PX``) of its smallest non-zero area."""
+    clipped_at = np.flatnonzero(areas > 0)
+    low = clipped_at[areas[clipped_at] <= areas[clipped_at].min() + _BLOOM_NOISE_PX]
+    return int(low[len(low) // 2])
+
+
+def _always_clipped(clipped: dict, z: int, shape: tuple[int, int]) -> np.ndarray | None:
+    """``(row, col)`` bool: pixels clipped in all ``z`` slices (in the reference geometry),
+    or None when some slice clips nowhere."""
+    slices = clipped.get("slices", [])
+    if len(slices) < z or z < 2:
+        return None
+    n = shape[0] * shape[1]
+    packed = np.bitwise_and.reduce(np.stack([bits for _, bits in slices]), axis=0)
+    always = np.unpackbits(packed)[:n].reshape(shape) > 0
+    return always if always.any() else None
 
 
 def _disc(radius: int) -> np.ndarray:
@@ -1291,6 +1315,13 @@ def depth_from_focus(
         glare, glare_cores = found
         confidence[glare] = 0.0
         extra["highlight_fraction"] = float(glare.mean())
+    # a pixel clipped in every slice reads the same in all of them: it holds no focus
+    # information of its own (its measure is its neighbours' rim), so its depth comes from
+    # the fill and it is no surface a halo may spread from
+    always_clipped = _always_clipped(clipped_union, z, (h, w))
+    if always_clipped is not None:
+        confidence[always_clipped] = 0.0
+        extra["always_clipped_fraction"] = float(always_clipped.mean())
 
     if z == 1 or not np.any(confidence > 0):
         depth = raw.copy()
@@ -1333,6 +1364,8 @@ def depth_from_focus(
             fine_raw, fine_conf, _ = _peak_depth(scan["fine"], x_sorted, interpolate, measure)
             if glare is not None:
                 fine_conf[glare] = 0.0
+            if always_clipped is not None:
+                fine_conf[always_clipped] = 0.0
             farther, nearer, value = _fine_overrides(
                 depth, fine_raw, fine_conf >= fine_confidence, x_sorted, window, fine_window)
             take = farther | nearer
@@ -1381,6 +1414,8 @@ def depth_from_focus(
         supported &= scan["support"] >= np.float32(SUPPORT_SHARE) * scan["support_best"]
         if glare is not None:
             supported &= ~glare
+        if always_clipped is not None:
+            supported &= ~always_clipped
         for core, _ in glare_cores:
             supported |= core
         extra["supported_fraction"] = float(supported.mean())

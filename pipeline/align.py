@@ -356,7 +356,8 @@ class _Pyramid:
 
 
 class _Template:
-    """Precomputed steepest-descent images of the template for one pyramid level."""
+    """One pyramid level of the template; its steepest-descent images and Hessian are
+    computed when a fit first needs them (a residual alone does not)."""
 
     def __init__(self, image: np.ndarray, roi):
         h, w = image.shape
@@ -364,6 +365,25 @@ class _Template:
         self.roi = roi
         self.cx, self.cy = (w - 1) / 2.0, (h - 1) / 2.0
         self.length = max(w, h) / 2.0
+        self.image = image
+        self.values = image[roi]
+        self._jac_t = self._hessian = None
+
+    @property
+    def jac_t(self) -> np.ndarray:
+        if self._jac_t is None:
+            self._steepest_descent()
+        return self._jac_t
+
+    @property
+    def hessian(self) -> np.ndarray:
+        if self._hessian is None:
+            self._steepest_descent()
+        return self._hessian
+
+    def _steepest_descent(self) -> None:
+        image, roi = self.image, self.roi
+        h, w = self.shape
         gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)[roi]
         gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)[roi]
         ux = ((np.arange(w, dtype=np.float32)[roi[1]] - self.cx) / self.length)[None, :]
@@ -378,9 +398,8 @@ class _Template:
         jac_t[4] = gx
         jac_t[5] = gy
         jac_t = jac_t.reshape(6, -1)
-        self.jac_t = jac_t
-        self.hessian = np.dot(jac_t, jac_t.T).astype(np.float64)
-        self.values = image[roi]
+        self._jac_t = jac_t
+        self._hessian = np.dot(jac_t, jac_t.T).astype(np.float64)
 
 
 def _residual(template: _Template, image: np.ndarray, matrix: np.ndarray) -> float:

@@ -462,13 +462,17 @@ def composite_sharpest(
     todo = [int(j) for j in np.flatnonzero(use)]
     white = linear_white(f[todo]) if linear and f.dtype == np.float32 else 1.0
 
+    low = np.float32(-np.inf)
+
     def measured(j):
+        # the slice's measure where it is a candidate, -inf elsewhere (weight exp(-inf) = 0)
         frame = f[j]
         e = focus_measure(encoded_luminance(frame, linear=linear, white=white),
                           measure="lape", window=int(window))
         pj = np.float32(p[j])
         candidate = (lo <= pj) & (pj <= hi)
         candidate |= nearest == j
+        e[~candidate] = low
         return j, e, candidate
 
     def each():
@@ -485,13 +489,13 @@ def composite_sharpest(
     # the measures are kept for pass 2 when they fit in SELECTION_CACHE_BYTES
     best = np.full((h, w), -np.inf, np.float32)
     least = np.full((h, w), np.inf, np.float32)
-    kept: list | None = [] if len(todo) * h * w * 5 <= SELECTION_CACHE_BYTES else None
-    low, high = np.float32(-np.inf), np.float32(np.inf)
+    kept: list | None = [] if len(todo) * h * w * 4 <= SELECTION_CACHE_BYTES else None
+    high = np.float32(np.inf)
     for j, e, candidate in each():
-        cv2.max(best, np.where(candidate, e, low), dst=best)
+        cv2.max(best, e, dst=best)
         cv2.min(least, np.where(candidate, e, high), dst=least)
         if kept is not None:
-            kept.append((j, e, candidate))
+            kept.append((j, e, None))
     floor = float(np.percentile(least, SELECTION_FLOOR_PERCENTILE))
     tau = selection_temperature(best, floor, int(window))
     del least
@@ -499,14 +503,17 @@ def composite_sharpest(
     channels = f.shape[3] if f.ndim == 4 else 1
     total = np.zeros((h, w), np.float32)
     acc = np.zeros((h, w, channels), np.float32)
-    for j, e, candidate in (kept if kept is not None else each()):
-        # (e - best) <= 0 on candidates; the others weigh nothing
-        arg = cv2.divide(cv2.subtract(e, best), tau)
-        arg[~candidate] = -np.inf
-        weight = cv2.exp(arg)
+    for j, e, _ in (kept if kept is not None else each()):
+        # (e - best) <= 0 on candidates, -inf on the others (they weigh nothing)
+        weight = cv2.exp(cv2.divide(cv2.subtract(e, best), tau))
+        if not weight.any():
+            continue
         total += weight
-        frame = f[j].reshape(h, w, channels).astype(np.float32)
-        acc += frame * weight[..., None]
+        frame = f[j].reshape(h, w, channels)
+        if channels == 1:  # (the (H, W) view of acc is contiguous: OpenCV writes into it)
+            cv2.accumulateProduct(frame.reshape(h, w).astype(np.float32), weight, acc.reshape(h, w))
+        else:
+            cv2.accumulateProduct(frame.astype(np.float32), cv2.merge([weight] * channels), acc)
     acc /= total[..., None]
     if out_dtype == "input" and f.dtype != np.float32:
         info = np.iinfo(f.dtype)

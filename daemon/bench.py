@@ -48,6 +48,8 @@ __all__ = [
     "run_large",
     "run_naive",
     "run_recorded",
+    "score_scene",
+    "simulated_scene",
     "upscaled",
     "simulate",
     "ssim",
@@ -601,18 +603,39 @@ def score_recorded(image01: np.ndarray, scene: RecordedScene) -> dict[str, Any]:
     return best
 
 
+def simulated_scene(name: str, width: int, height: int, slices: int, *,
+                    cache: Path | None = None) -> RecordedScene:
+    """A bench scenario as a recorded scene: its stack and its truth in the reference
+    (middle) slice's geometry, for :func:`score_scene`."""
+    if name not in SCENARIOS:
+        raise BenchError(f"unknown scenario {name!r}; choose from {', '.join(SCENARIOS)}")
+    ss = simulate(SCENARIOS[name], width, height, slices, cache=cache)
+    truth = _truth(ss)
+    stack = ss.to_focal_stack()
+    from focusd.pipeline.align import reference_slice
+
+    ref = reference_slice(stack.lens_positions_dpt())
+    return RecordedScene(name, stack, {ref: (truth.image, truth.band)})
+
+
 def run_recorded(folder: Path, *, progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
+    """:func:`score_scene` on the scene folder ``folder`` (see :class:`RecordedScene`)."""
+    return score_scene(load_recorded_scene(folder), progress=progress)
+
+
+def score_scene(scene: RecordedScene, *, peers: bool = True,
+                progress: Callable[[str], None] | None = None) -> list[dict[str, Any]]:
     """The naive floor, focusd's defaults with halo correction on and off, and focusweave (when
-    installed, on the optics-aligned slices) on one recorded scene; rows of :data:`SCENE_FIELDS`."""
+    installed and ``peers``, on the optics-aligned slices) on one scene with truth; rows of
+    :data:`SCENE_FIELDS`, scored by :func:`score_recorded`."""
     from focusd.pipeline.align import align_stack
     from focusd.pipeline.naive import naive_argmax, to_uint16
 
     say = progress or (lambda msg: None)
-    scene = load_recorded_scene(folder)
     st = scene.stack
     cam = st.camera
     if cam.focal_length_mm is None:
-        raise BenchError(f"{folder}: the stack records no focal length; the floor needs it")
+        raise BenchError(f"{scene.name}: the stack records no focal length; the floor needs it")
     keep = [i for i, f in enumerate(st.info) if cam.f_number is None or abs(f.f_number - cam.f_number) < 1e-6]
     positions = np.array([st.info[i].lens_position_dpt for i in keep])
     frames = st.frames[keep]
@@ -645,8 +668,11 @@ def run_recorded(folder: Path, *, progress: Callable[[str], None] | None = None)
     try:
         import focusweave
     except ImportError:
-        say("  focusweave not installed (pip install focusweave): peer skipped")
+        if peers:
+            say("  focusweave not installed (pip install focusweave): peer skipped")
     else:
+        if not peers:
+            return rows
         t0 = time.perf_counter()
         aligned, _ = align_stack(frames, positions, focal_length_mm=cam.focal_length_mm, model="none",
                                  interpolation="cubic")

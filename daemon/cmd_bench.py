@@ -55,6 +55,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "writes recorded.csv",
     )
     parser.add_argument(
+        "--floor",
+        action="store_true",
+        help="only score the floor table (as --recorded) on the simulated scenarios (--scenes) at "
+        "--sizes (default 320x213x32), after any --recorded scenes; writes recorded.csv",
+    )
+    parser.add_argument(
         "--cache",
         default=str(Path(tempfile.gettempdir()) / "focusd-bench-stacks"),
         help="folder caching simulated stacks between runs",
@@ -88,17 +94,23 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    if args.recorded:
+    if args.recorded or args.floor:
         rows = []
-        for folder in args.recorded:
+        for folder in args.recorded or []:
             try:
                 rows += bench.run_recorded(Path(folder), progress=print)
             except bench.BenchError as exc:
                 raise UsageError(f"--recorded: {exc}") from None
+        if args.floor:
+            for w, h, z in _sizes(args.sizes) if args.sizes else [(320, 213, 32)]:
+                for name in scenes:
+                    scene = bench.simulated_scene(name, w, h, z, cache=Path(args.cache))
+                    scene.name = f"{name} {w}x{h}x{z}"
+                    rows += bench.score_scene(scene, progress=print)
         bench.write_csv(rows, out / "recorded.csv", fields=bench.SCENE_FIELDS)
-        print(f"\n{'scene':<18} {'method':<24} {'PSNR':>6} {'band':>6} {'rest':>6} {'time s':>7}")
+        print(f"\n{'scene':<24} {'method':<24} {'PSNR':>6} {'band':>6} {'rest':>6} {'time s':>7}")
         for r in rows:
-            print(f"{r['scene']:<18} {r['method']:<24} {r['psnr_db']:6.2f} {r['psnr_band_db']:6.2f} "
+            print(f"{r['scene']:<24} {r['method']:<24} {r['psnr_db']:6.2f} {r['psnr_band_db']:6.2f} "
                   f"{r['psnr_rest_db']:6.2f} {r['t_total_s']:7.2f}")
         print(f"\nwrote {out / 'recorded.csv'} ({time.perf_counter() - started:.0f} s)")
         return 0

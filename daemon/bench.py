@@ -279,10 +279,17 @@ def _prepare_input(ss, config: BenchConfig):
     opt = ss.optics
     pitch = opt.pixel_pitch_mm
     if config.slice_step > 1:
-        # keep the nearest slice (the reference geometry) and every n-th one from it
-        order = np.argsort(positions)[::-1][:: config.slice_step]
-        keep = np.sort(order)
+        # keep the reference slice (the truth's geometry: the middle of the sweep) and every
+        # n-th one from it both ways, so that the thinned stack has the same reference
+        from focusd.pipeline.align import reference_slice
+
+        ref = reference_slice(positions)
+        keep = np.arange(ref % config.slice_step, len(positions), config.slice_step)
         frames, positions = frames[keep], positions[keep]
+        if reference_slice(positions) != int(np.flatnonzero(keep == ref)[0]):
+            # an even count puts the thinned stack's middle elsewhere: drop an end slice
+            keep = keep[1:] if keep[0] != ref else keep[:-1]
+            frames, positions = ss.frames[keep], ss.lens_positions_dpt()[keep]
     if config.scale != 1.0:
         h, w = frames.shape[1:3]
         size = (max(8, round(w * config.scale)), max(8, round(h * config.scale)))
@@ -291,8 +298,11 @@ def _prepare_input(ss, config: BenchConfig):
     return frames, positions, pitch
 
 
-def _timed_run(frames, positions, opt, pitch, config: BenchConfig):
-    tracemalloc.start()
+def _timed_run(frames, positions, opt, pitch, config: BenchConfig, *, trace: bool = False):
+    """One run: (prepared, result, seconds, CPU seconds, peak traced bytes or 0). Only a
+    ``trace`` run traces memory: tracemalloc hooks every allocation and slows the run."""
+    if trace:
+        tracemalloc.start()
     t0, c0 = time.perf_counter(), time.process_time()
     prepared = process.PreparedStack(
         frames,
@@ -307,8 +317,10 @@ def _timed_run(frames, positions, opt, pitch, config: BenchConfig):
     )
     result = prepared.composite(mode="allfocus", interpolation=config.interpolation)
     total, cpu = time.perf_counter() - t0, time.process_time() - c0
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
+    peak = 0
+    if trace:
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
     return prepared, result, total, cpu, peak
 
 
@@ -317,7 +329,8 @@ def run_one(
     repeats: int = 1,
 ) -> dict[str, Any]:
     """Run one configuration on one simulated stack; a CSV row (see :data:`CSV_FIELDS`).
-    With ``repeats`` > 1 the fastest run's times are kept (the machine may be shared)."""
+    With ``repeats`` > 1 the fastest run's times are kept (the machine may be shared); peak
+    memory comes from one more run, traced (tracemalloc would slow the timed ones)."""
     truth = truth or _truth(ss)
     opt = ss.optics
     frames, positions, pitch = _prepare_input(ss, config)
@@ -327,7 +340,8 @@ def run_one(
         run = _timed_run(frames, positions, opt, pitch, config)
         if best is None or run[2] < best[2]:
             best = run
-    prepared, result, total, cpu, peak = best
+    prepared, result, total, cpu, _ = best
+    peak = _timed_run(frames, positions, opt, pitch, config, trace=True)[4]
     image = result.image / np.float32(255 if frames.dtype == np.uint8 else 65535)
     depth_map = result.depth_dpt
     th, tw = truth.image.shape[:2]

@@ -89,6 +89,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from focusd.drivers.sim.render import RENDER_VERSION
 from focusd.pipeline import quality
 from focusd.pipeline.align import (
     MODELS,
@@ -107,7 +108,7 @@ def simulated(name: str, width: int, height: int, slices: int, cache: Path, seed
 
     optics = SimOptics.preset("dslr", width=width, height=height)
     positions = np.linspace(optics.lens_min_dpt, optics.lens_max_dpt, slices)
-    path = cache / f"focusd-sim-{name}-{width}x{height}x{slices}-s{seed}.npz"
+    path = cache / f"focusd-sim-r{RENDER_VERSION}-{name}-{width}x{height}x{slices}-s{seed}.npz"
     if not path.exists():
         t = time.perf_counter()
         sim = simulate_stack(make_scene(name, seed=seed), optics, positions, seed=seed)

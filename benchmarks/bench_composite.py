@@ -9,7 +9,7 @@ Quality (per scene, simulated with the thin-lens renderer):
   pixels of that band (0 = none; halos make it positive);
 * halo violations of the final sensor map by the independent brute-force checker;
 * reduced depth of field: PSNR against the renderer at the virtual f-number N*;
-* baselines: per-pixel argmax of Laplacian energy, and enfuse (hard mask, contrast only) if
+* baselines: the naive per-pixel argmax floor (focusd.pipeline.naive), and enfuse (hard mask, contrast only) if
   installed.
 
 Speed: per-stage seconds for the whole pipeline (the fastest of 3 runs), megapixel-slices per
@@ -75,20 +75,16 @@ def edge_band(depth_dpt: np.ndarray, opt: SimOptics, *, jump_dpt: float = 0.2):
 # ---- baselines -------------------------------------------------------------------------------
 
 
-def argmax_laplacian(frames: np.ndarray, window: int = 9) -> np.ndarray:
-    """Naive all-in-focus: each pixel from the slice of largest local Laplacian energy."""
-    best = None
-    out = np.empty(frames.shape[1:], np.uint8)
-    for f in frames:
-        g = cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float32)
-        e = cv2.boxFilter(cv2.Laplacian(g, cv2.CV_32F) ** 2, -1, (window, window))
-        if best is None:
-            best, out[...] = e, f
-        else:
-            better = e > best
-            best = np.where(better, e, best)
-            out[better] = f[better]
-    return out
+def argmax_laplacian(frames: np.ndarray, positions_dpt=None, focal_length_mm: float = 1.0) -> np.ndarray:
+    """The floor: the naive per-pixel argmax exactly as the shared tool defines it
+    (:func:`focusd.pipeline.naive.naive_argmax`: 5x5 box of the squared Laplacian of float
+    luminance, slices aligned by the optics' magnification), as uint8 like the frames. Without
+    positions (a light-field refocus, no breathing) the slices are taken as they are."""
+    from focusd.pipeline.naive import naive_argmax
+
+    positions = np.zeros(len(frames)) if positions_dpt is None else positions_dpt
+    out = naive_argmax(frames, positions, focal_length_mm=focal_length_mm)
+    return np.clip(np.rint(out * 255), 0, 255).astype(np.uint8)
 
 
 def enfuse(frames: np.ndarray) -> np.ndarray | None:
@@ -119,6 +115,7 @@ def enfuse_timed(frames: np.ndarray):
             "--saturation-weight=0",
             "--contrast-weight=1",
             "--hard-mask",
+            "--gray-projector=luminance",
             "-o",
             out,
             *names,
@@ -152,7 +149,8 @@ def cached(cache: Path, key: str, make):
 
 
 def breathing_aligned(frames, positions, f_mm, ref):
-    """Thin-lens breathing correction (the truth's geometry), to test compositing alone."""
+    """Thin-lens breathing correction (the truth's geometry), cubic like focusd's own warps:
+    compositing alone and the peers get the same input."""
     s = np.asarray(optics.sensor_distance_mm(positions, f_mm))
     h, w = frames.shape[1:3]
     c = ((w - 1) / 2, (h - 1) / 2)
@@ -164,7 +162,7 @@ def breathing_aligned(frames, positions, f_mm, ref):
             frames[i],
             mat,
             (w, h),
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
             borderMode=cv2.BORDER_REPLICATE,
         )
     return out, s
@@ -231,7 +229,7 @@ def quality(
         composite.composite(aligned, s_slices, s_free, object_position=s_hat) / 255,
         s_free,
     )
-    add("argmax Laplacian", argmax_laplacian(aligned) / 255)
+    add("naive argmax (floor)", argmax_laplacian(ss.frames, ss.lens_positions_dpt(), opt.focal_length_mm) / 255)
     if use_enfuse:
         e = enfuse(aligned)
         if e is None:
@@ -333,7 +331,7 @@ def real_hci(rows: list, *, use_enfuse: bool) -> None:
         add(f"focusd {'halo' if on else 'no-halo'} (index units)", r.image / 255)
     r3 = prepared.composite(mode="allfocus", halo_correction=True, halo_min_confidence=0.3)
     add("focusd halo, min confidence 0.3", r3.image / 255)
-    add("argmax Laplacian", argmax_laplacian(stack.frames) / 255)
+    add("naive argmax (floor)", argmax_laplacian(stack.frames) / 255)
     add("best single slice", max((f / 255 for f in stack.frames), key=lambda f: psnr(f, gt)))
     if use_enfuse and (e := enfuse(stack.frames)) is not None:
         add("enfuse hard-mask", e / 255)
@@ -568,14 +566,14 @@ def print_large(rows: list) -> None:
 
 
 def vs_baselines(rows: list) -> None:
-    """focusd halo minus argmax Laplacian and minus enfuse, per scene (dB)."""
+    """focusd halo minus the naive argmax floor and minus enfuse, per scene (dB)."""
     print("\nfocusd halo vs the baselines (dB; + = focusd better): overall / edge band / off band")
     for scene in dict.fromkeys(r["scene"] for r in rows):
         mine = [r for r in rows if r["scene"] == scene and r["method"].startswith("focusd halo")]
         if not mine:
             continue
         m = mine[0]
-        for base in ("argmax Laplacian", "enfuse hard-mask"):
+        for base in ("naive argmax (floor)", "enfuse hard-mask"):
             b = [r for r in rows if r["scene"] == scene and r["method"] == base]
             if b:
                 b = b[0]

@@ -62,6 +62,10 @@ class BenchError(FocusdError, ValueError):
     """A benchmark request that cannot run (unknown scenario, bad size)."""
 
 
+class PeerError(FocusdError, RuntimeError):
+    """A peer program that is installed failed on a stack (its message says how)."""
+
+
 # ---- scenarios ---------------------------------------------------------------------------------
 
 
@@ -383,6 +387,17 @@ def run_one(
 # ---- peers -------------------------------------------------------------------------------------
 
 
+def _fastest(run: Callable[[], Any], repeats: int) -> tuple[Any, float]:
+    """``run()``'s result and its fastest wall time over ``repeats`` calls (untraced, as
+    focusd's own timed runs are)."""
+    best, result = math.inf, None
+    for _ in range(max(1, int(repeats))):
+        t0 = time.perf_counter()
+        result = run()
+        best = min(best, time.perf_counter() - t0)
+    return result, best
+
+
 def _optics_aligned(ss) -> tuple[np.ndarray, float]:
     """The simulated stack warped by focusd's thin-lens breathing prediction with cubic
     interpolation (what the peers get, whatever the presets do), and the seconds that
@@ -396,14 +411,16 @@ def _optics_aligned(ss) -> tuple[np.ndarray, float]:
     return aligned, time.perf_counter() - t0
 
 
-def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None) -> dict[str, Any] | None:
+def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None,
+               repeats: int = 1) -> dict[str, Any] | None:
     """enfuse (contrast-weighted hard mask, the usual focus-stacking recipe) on the stack
-    aligned by focusd's thin-lens optics; None when enfuse is not installed."""
+    aligned by focusd's thin-lens optics; None when enfuse is not installed, PeerError (with
+    its stderr) when it fails."""
     exe = shutil.which("enfuse")
     if exe is None:
         return None
     truth = truth or _truth(ss)
-    aligned, align_s = _optics_aligned(ss)
+    (aligned, _), align_s = _fastest(lambda: _optics_aligned(ss), repeats)
     z, h, w = aligned.shape[:3]
     with tempfile.TemporaryDirectory(dir=workdir) as tmp:
         names = []
@@ -416,11 +433,10 @@ def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None) 
             exe, "--exposure-weight=0", "--saturation-weight=0", "--contrast-weight=1",
             "--hard-mask", "--gray-projector=luminance", "-o", str(out), *names,
         ]
-        t0 = time.perf_counter()
-        done = subprocess.run(cmd, capture_output=True, text=True)
-        elapsed = time.perf_counter() - t0
+        done, elapsed = _fastest(lambda: subprocess.run(cmd, capture_output=True, text=True), repeats)
         if done.returncode != 0:
-            return None
+            raise PeerError(f"enfuse failed (exit {done.returncode}): "
+                            f"{(done.stderr or done.stdout).strip()[-400:] or 'no output'}")
         img, _ = io.read_image(out)
     image = quality.to_unit(img[..., :3])
     score = _score(image, np.full((h, w), np.nan, np.float32), truth, ss.lens_positions_dpt())
@@ -450,7 +466,7 @@ def run_enfuse(ss, truth: _Truth | None = None, *, workdir: Path | None = None) 
     }
 
 
-def run_naive(ss, truth: _Truth | None = None) -> dict[str, Any]:
+def run_naive(ss, truth: _Truth | None = None, *, repeats: int = 1) -> dict[str, Any]:
     """The floor: the naive per-pixel argmax (:func:`focusd.pipeline.naive.naive_argmax`,
     bit-identical to the shared tool, 16-bit output) on the simulated stack."""
     from focusd.pipeline.naive import naive_argmax, to_uint16
@@ -458,10 +474,8 @@ def run_naive(ss, truth: _Truth | None = None) -> dict[str, Any]:
     truth = truth or _truth(ss)
     frames = ss.frames
     z, h, w = frames.shape[:3]
-    t0 = time.perf_counter()
-    image = to_uint16(naive_argmax(frames, ss.lens_positions_dpt(),
-                                   focal_length_mm=ss.optics.focal_length_mm))
-    elapsed = time.perf_counter() - t0
+    image, elapsed = _fastest(lambda: to_uint16(naive_argmax(
+        frames, ss.lens_positions_dpt(), focal_length_mm=ss.optics.focal_length_mm)), repeats)
     score = _score(image / np.float32(65535), np.full((h, w), np.nan, np.float32), truth,
                    ss.lens_positions_dpt())
     return {
@@ -473,7 +487,7 @@ def run_naive(ss, truth: _Truth | None = None) -> dict[str, Any]:
     }
 
 
-def run_focusweave(ss, truth: _Truth | None = None) -> dict[str, Any] | None:
+def run_focusweave(ss, truth: _Truth | None = None, *, repeats: int = 1) -> dict[str, Any] | None:
     """focusweave (pip: Laplacian-pyramid fusion, its default sharpness 4) on the stack
     aligned by focusd's thin-lens optics; None when the package is not installed."""
     try:
@@ -481,14 +495,12 @@ def run_focusweave(ss, truth: _Truth | None = None) -> dict[str, Any] | None:
     except ImportError:
         return None
     truth = truth or _truth(ss)
-    aligned, align_s = _optics_aligned(ss)
+    (aligned, _), align_s = _fastest(lambda: _optics_aligned(ss), repeats)
     z, h, w = aligned.shape[:3]
     identity = [np.eye(2, 3, dtype=np.float32) for _ in range(z)]
-    t0 = time.perf_counter()
-    fused = focusweave.stack_images(
+    fused, elapsed = _fastest(lambda: focusweave.stack_images(
         [np.ascontiguousarray(f) for f in aligned], identity, focusweave.compute_levels((h, w)), 4.0
-    )
-    elapsed = time.perf_counter() - t0
+    ), repeats)
     score = _score(quality.to_unit(fused[..., :3]), np.full((h, w), np.nan, np.float32), truth,
                    ss.lens_positions_dpt())
     total = elapsed + align_s
@@ -536,7 +548,7 @@ def run_bench(
             row = {"stack": stack, **run_one(ss, config, truth, check_halo=check_halo, repeats=repeats)}
             rows.append(row)
             say(f"  {config.label:<38} {row['t_total_s']:6.2f} s  PSNR {row['psnr_db']:5.2f} dB")
-        row = run_naive(ss, truth)
+        row = run_naive(ss, truth, repeats=repeats)
         rows.append({"stack": stack, **row})
         say(f"  {row['config']:<38} {row['t_total_s']:6.2f} s  PSNR {row['psnr_db']:5.2f} dB")
         if peers:
@@ -544,7 +556,11 @@ def run_bench(
                 (run_enfuse, "enfuse not installed (apt-get install enfuse): peer skipped"),
                 (run_focusweave, "focusweave not installed (pip install focusweave): peer skipped"),
             ):
-                row = peer(ss, truth)
+                try:
+                    row = peer(ss, truth, repeats=repeats)
+                except PeerError as exc:
+                    say(f"  {exc}")
+                    continue
                 if row is None:
                     say(f"  {missing}")
                     continue

@@ -35,10 +35,7 @@ def test_pipeline_imports_neither_daemon_nor_drivers():
 
 def test_help_on_every_subcommand(capsys):
     for name in COMMANDS:
-        try:
-            __import__(COMMANDS[name])
-        except ModuleNotFoundError:
-            continue
+        __import__(COMMANDS[name])  # every verb ships: a broken import fails here
         with pytest.raises(SystemExit) as exc:
             main([name, "--help"])
         assert exc.value.code == 0

@@ -68,17 +68,17 @@ def test_bench_tiny_end_to_end(tmp_path, capsys):
     ours = [r for r in rows if not r["config"].startswith(("peer", "floor"))]
     assert [r["config"] for r in ours] == ["preview", "halo off", "balanced"]
     (floor,) = [r for r in rows if r["config"] == "floor: naive argmax"]
-    assert 20.0 < float(floor["psnr_db"]) < float(ours[2]["psnr_db"])
     for r in ours:
         assert r["stack"] == "96x64x6" and r["scenario"] == "occluder"
         t = float(r["t_total_s"])
         assert t > 0 and math.isfinite(t)
         parts = sum(float(r[k]) for k in ("t_align_s", "t_depth_s", "t_halo_s", "t_composite_s"))
         assert parts <= t * 1.01
-        # the simulator's occluder scene composites well above a blurred slice's PSNR
-        assert 25.0 < float(r["psnr_db"]) < 60.0
+        # above the naive floor on the same stack (measured: 46.6-46.8 against 44.7 dB), and
+        # depth nearer the truth than a constant map (measured 0.94-1.18 slices; constant 1.58)
+        assert float(floor["psnr_db"]) + 1.0 < float(r["psnr_db"]) < 60.0
         assert 0.5 < float(r["ssim"]) <= 1.0
-        assert float(r["depth_rmse_slices"]) < 3.0
+        assert float(r["depth_rmse_slices"]) < 1.3
         assert float(r["peak_mb"]) > 0
     balanced = ours[2]
     assert balanced["halo_violations"] == "0"  # the halo-free map passes the checker
@@ -121,3 +121,18 @@ def test_bench_recorded_scene_scores_the_floor_and_focusd(tmp_path, capsys):
         assert r["geometry"] == f"slice_{ref}" and 20.0 < float(r["psnr_db"]) < 60.0
     assert float(rows["focusd"]["psnr_db"]) > float(rows["floor: naive argmax"]["psnr_db"])
     assert main(["bench", "--recorded", str(tmp_path), "-o", str(tmp_path / "out")]) == 2
+
+
+def test_a_failing_peer_is_reported_with_its_error(tmp_path, monkeypatch):
+    """An installed enfuse that fails says so (with its stderr), not "not installed"."""
+    fake = tmp_path / "enfuse"
+    fake.write_text("#!/bin/sh\necho 'enfuse: cannot open TIFF' >&2\nexit 3\n")
+    fake.chmod(0o755)
+    monkeypatch.setattr(bench.shutil, "which", lambda name: str(fake) if name == "enfuse" else None)
+    ss = bench.simulate(bench.SCENARIOS["occluder"], 48, 32, 3, cache=tmp_path / "cache")
+    with pytest.raises(bench.PeerError, match=r"exit 3\).*cannot open TIFF"):
+        bench.run_enfuse(ss)
+    said = []
+    bench.run_bench(["occluder"], width=48, height=32, slices=3, configs=bench.configurations("tiny")[:1],
+                    cache=tmp_path / "cache", progress=said.append, check_halo=False)
+    assert any("enfuse failed (exit 3)" in line and "cannot open TIFF" in line for line in said), said

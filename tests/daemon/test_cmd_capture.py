@@ -104,8 +104,13 @@ def test_composite_is_written_beside_the_stack(tmp_path):
     image, meta = read_image(out / "allinfocus.png")
     assert image.shape == (48, 64, 3) and image.dtype == np.uint8
     stack = read_stack(out / "stack")
-    # The composite is built from the slices: its mean brightness matches theirs within a few DN.
-    assert abs(float(image.mean()) - float(stack.frames.mean())) < 8.0
+    # The composite is the pipeline's all-in-focus image of the stack written beside it (not a
+    # slice, not a mean): recomputed from that stack it agrees to the rounding.
+    from focusd.pipeline.process import PreparedStack
+
+    again = PreparedStack(stack).composite(out_dtype="input").image
+    assert np.abs(image.astype(int) - again.astype(int)).max() <= 1
+    assert not any(np.array_equal(image, f) for f in stack.frames)
     assert main(["capture", "-o", str(out), "--size", "64x48", "--slices", "4", "--composite"]) == 1
 
 

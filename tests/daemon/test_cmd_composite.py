@@ -12,8 +12,8 @@ W, H, Z = 128, 96, 7
 
 @pytest.fixture(scope="module")
 def sim():
-    render = pytest.importorskip("focusd.drivers.sim.render")
-    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    import focusd.drivers.sim.render as render
+    import focusd.drivers.sim.scene as scene
     opt = scene.SimOptics(28.0, 1.4, 22.3 / W, W, H, 0.0, 2.5)
     return render.simulate_stack(scene.make_scene("occluder"), opt, np.linspace(0, 2.5, Z), seed=2)
 
@@ -46,8 +46,20 @@ def test_allfocus_png_with_depth_and_metadata(sim, recorded, tmp_path, capsys):
     assert np.median(d[..., 0][near]) - np.median(d[..., 0][~near]) > 1.0
     # the composite is close to the pinhole truth
     truth = io.to_srgb8(sim.allinfocus).astype(np.float64)
-    psnr = 10 * np.log10(255**2 / np.mean((img.astype(np.float64) - truth) ** 2))
-    assert psnr > 24, psnr
+
+    def psnr(a):
+        return 10 * np.log10(255**2 / np.mean((a.astype(np.float64) - truth) ** 2))
+
+    # above the best single slice and the naive argmax floor, each by a margin
+    from focusd.pipeline.naive import naive_argmax
+    from focusd.pipeline.process import PreparedStack
+
+    best_slice = max(psnr(f) for f in PreparedStack(sim.to_focal_stack()).frames)
+    floor = psnr(np.rint(np.clip(naive_argmax(sim.frames, sim.lens_positions_dpt(),
+                                              focal_length_mm=28.0), 0, 1) * 255))
+    # measured: 39.1 dB, the best slice 34.4, the floor 38.6 (7 slices at f/1.4: few pixels
+    # lie between two slices' depth of field, so the floor's per-pixel pick is nearly right)
+    assert psnr(img) > best_slice + 3.0 and psnr(img) > floor + 0.3, (psnr(img), best_slice, floor)
     assert "sharp.png" in capsys.readouterr().out
 
 
@@ -209,7 +221,7 @@ def test_usage_errors_exit_2(recorded, tmp_path, capsys, monkeypatch, extra, mes
 
 
 def test_align_with_a_scale_calibration_file(sim, recorded, tmp_path):
-    align = pytest.importorskip("focusd.pipeline.align")
+    import focusd.pipeline.align as align
     cal = align.fit_scale_calibration(sim.frames, sim.lens_positions_dpt(), focal_length_mm=28.0)
     path = align.save_calibration(cal, tmp_path / "cal.json")
     out = tmp_path / "cal.png"

@@ -15,8 +15,8 @@ CAT_DPT = 1.0  # the "layers" scene's middle card (the cat) at 1 m
 
 @pytest.fixture(scope="module")
 def sim():
-    render = pytest.importorskip("focusd.drivers.sim.render")
-    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    import focusd.drivers.sim.render as render
+    import focusd.drivers.sim.scene as scene
     opt = scene.SimOptics(28.0, 1.4, 22.3 / W, W, H, 0.0, 2.5)
     return render.simulate_stack(scene.make_scene("layers"), opt, np.linspace(0, 2.5, Z), seed=3)
 
@@ -173,8 +173,8 @@ def test_beyond_synthetic_reports_and_blurs(sim, recorded, tmp_path):
 
 
 def test_focus_aperture_block_uses_the_two_pass_algorithm(tmp_path):
-    render = pytest.importorskip("focusd.drivers.sim.render")
-    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    import focusd.drivers.sim.render as render
+    import focusd.drivers.sim.scene as scene
     opt = scene.SimOptics(28.0, 1.4, 22.3 / 96, 96, 64, 0.0, 2.5)
     lens, fnum = render.focus_aperture_grid(np.linspace(0, 2.5, 5), (1.4, 4.0))
     ss = render.simulate_stack(scene.make_scene("occluder"), opt, lens, f_numbers=fnum, seed=1)

@@ -95,9 +95,15 @@ def test_retention_invariants(tmp_path_factory, sizes, max_jobs, max_bytes, prot
     ids = [_job(store, payload=b"p" * n) for n in sizes]
     protect = {ids[protect_index]} if ids and protect_index >= 0 and protect_index < len(ids) \
         else set()
+    size = {i: store.job_bytes(i) for i in ids}
     removed = store.enforce_retention(max_jobs=max_jobs, max_bytes=max_bytes, protect=protect)
     kept = [j["job"] for j in store.list_jobs()]
     assert not (protect & set(removed))
+    # minimal: keeping the last job removed would break a limit
+    if removed:
+        with_it = kept + [removed[-1]]
+        assert (max_jobs and len(with_it) > max_jobs) or (
+            max_bytes and sum(size[k] for k in with_it) > max_bytes), "removed more than needed"
     assert sorted(kept + removed) == sorted(ids)
     # what goes is always the oldest of the unprotected
     unprotected = [i for i in ids if i not in protect]

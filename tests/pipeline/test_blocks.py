@@ -14,8 +14,8 @@ F_NUMBERS = (1.4, 2.8, 5.6)
 
 @pytest.fixture(scope="module")
 def block():
-    render = pytest.importorskip("focusd.drivers.sim.render")
-    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    import focusd.drivers.sim.render as render
+    import focusd.drivers.sim.scene as scene
     opt = scene.SimOptics(28.0, F_NUMBERS[0], 22.3 / W, W, H, 0.0, 2.5)
     sc = scene.make_scene("occluder")
     lens, fnum = render.focus_aperture_grid(np.linspace(0, 2.5, P), F_NUMBERS)

@@ -89,8 +89,8 @@ W, H, Z = 192, 128, 10
 
 @pytest.fixture(scope="module")
 def sim():
-    render = pytest.importorskip("focusd.drivers.sim.render")
-    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    import focusd.drivers.sim.render as render
+    import focusd.drivers.sim.scene as scene
     # a wide aperture so that halos are several pixels wide at this small size
     opt = scene.SimOptics(28.0, 1.4, 22.3 / W, W, H, 0.0, 2.5)
     ss = render.simulate_stack(scene.make_scene("occluder"), opt, np.linspace(0, 2.5, Z), seed=3)

@@ -254,8 +254,8 @@ def test_luminance_scales_dtypes_to_unit_range():
 
 
 def _simulated(name: str, width: int, height: int, slices: int):
-    sim_render = pytest.importorskip("focusd.drivers.sim.render")
-    sim_scene = pytest.importorskip("focusd.drivers.sim.scene")
+    import focusd.drivers.sim.render as sim_render
+    import focusd.drivers.sim.scene as sim_scene
     optics = sim_scene.SimOptics.preset("dslr", width=width, height=height)
     positions = np.linspace(optics.lens_min_dpt, optics.lens_max_dpt, slices)
     sim = sim_render.simulate_stack(sim_scene.make_scene(name), optics, positions, seed=0)

@@ -17,8 +17,8 @@ OBJECTS = {"cup": 1000 / 600, "cat": 1.0, "rocket": 1000 / 1600, "background": 1
 
 @pytest.fixture(scope="module")
 def sim():
-    render = pytest.importorskip("focusd.drivers.sim.render")
-    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    import focusd.drivers.sim.render as render
+    import focusd.drivers.sim.scene as scene
     opt = scene.SimOptics(28.0, F_NUMBER, 22.3 / W, W, H, 0.0, 2.5)
     ss = render.simulate_stack(scene.make_scene("layers"), opt, np.linspace(0, 2.5, Z), seed=1)
     prepared = process.PreparedStack(ss.to_focal_stack())

@@ -14,8 +14,8 @@ F_NUMBER = 1.4
 
 @pytest.fixture(scope="module")
 def sim():
-    render = pytest.importorskip("focusd.drivers.sim.render")
-    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    import focusd.drivers.sim.render as render
+    import focusd.drivers.sim.scene as scene
     opt = scene.SimOptics(28.0, F_NUMBER, 22.3 / W, W, H, 0.0, 2.5)
     sc = scene.make_scene("occluder")
     ss = render.simulate_stack(sc, opt, np.linspace(0, 2.5, Z), seed=5)
@@ -129,7 +129,9 @@ def test_without_optics_works_in_slice_index_units(sim):
     s_mid = optics.sensor_distance_mm(1.25, o.focal_length_mm)
     true_b = o.aperture_radius_mm() * s_mid * (2.5 / (Z - 1)) / 1000 / o.pixel_pitch_mm
     assert r.blur_per_step.px_per_step == pytest.approx(true_b, rel=0.35), (r.blur_per_step, true_b)
-    assert _psnr(r.image / 255, truth) > 26
+    plain = process.PreparedStack(ss.frames, preset="balanced")
+    best_slice = max(_psnr(f / 255, truth) for f in plain.frames)
+    assert _psnr(r.image / 255, truth) > best_slice + 2.0, (_psnr(r.image / 255, truth), best_slice)
     with pytest.raises(MissingOpticsError, match="--focal-length-mm"):
         process.PreparedStack(ss.frames).composite(
             mode="reduced", focus_dpt=1.0, f_number_virtual=1.0

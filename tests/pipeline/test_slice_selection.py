@@ -11,8 +11,8 @@ W, H, Z = 240, 160, 16
 
 @pytest.fixture(scope="module")
 def sim():
-    render = pytest.importorskip("focusd.drivers.sim.render")
-    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    import focusd.drivers.sim.render as render
+    import focusd.drivers.sim.scene as scene
     opt = scene.SimOptics.preset("dslr", width=W, height=H)
     # a few depth layers: most of the sweep's slices hold no in-focus content
     return render.simulate_stack(scene.make_scene("layers"), opt, np.linspace(0, 2.5, Z), seed=3)

@@ -189,7 +189,13 @@ def test_lens_position_count_must_match(tmp_path):
 def test_focus_aperture_block_allows_repeated_positions_at_other_f_numbers():
     frames = np.zeros((2, 2, 2, 1), np.uint8)
     info = [FrameInfo(lens_position_dpt=1.0, f_number=4.5), FrameInfo(lens_position_dpt=1.0, f_number=8)]
-    FocalStack(frames, info)
+    stack = FocalStack(frames, info)
+    assert len(stack) == 2
+    np.testing.assert_array_equal(stack.lens_positions_dpt(), [1.0, 1.0])
+    assert [f.f_number for f in stack.info] == [4.5, 8]
+    # the same position twice at one f-number is still refused
+    with pytest.raises(StackError, match="position"):
+        FocalStack(frames, [FrameInfo(lens_position_dpt=1.0, f_number=4.5)] * 2)
 
 
 def test_crash_mid_write_leaves_no_stack(tmp_path, monkeypatch):

@@ -14,8 +14,8 @@ SUBJECT_DPT = 1000 / 450  # the occluder scene's horse, near the near end of the
 
 @pytest.fixture(scope="module")
 def sim():
-    render = pytest.importorskip("focusd.drivers.sim.render")
-    scene = pytest.importorskip("focusd.drivers.sim.scene")
+    import focusd.drivers.sim.render as render
+    import focusd.drivers.sim.scene as scene
     opt = scene.SimOptics(28.0, F_NUMBER, 22.3 / W, W, H, 0.0, 2.5)
     sc = scene.make_scene("occluder")
     ss = render.simulate_stack(sc, opt, np.linspace(0, 2.5, Z), seed=4)

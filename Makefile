@@ -16,13 +16,22 @@ install: $(BIN)/python
 demo: install
 	$(BIN)/focusd demo -o demo-out --overwrite
 
-# Browser tests drive Debian's Chromium; install it where we may (CI runs as root).
+# The browser tests drive Debian's Chromium, the unit test runs systemd-analyze: install them
+# where we may (CI runs as root). Under CI (CI set) a missing one fails the build, as the
+# tests that need it then fail rather than skip.
 browser:
 	@command -v chromium >/dev/null 2>&1 || { \
 	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
 	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver) >/dev/null 2>&1 \
-	      || echo "make: could not install chromium; the browser tests will be skipped"; \
-	  else echo "make: chromium not installed (apt-get install chromium as root); the browser tests will be skipped"; fi; }
+	      || { echo "make: could not install chromium"; [ -z "$$CI" ] || exit 1; }; \
+	  else echo "make: chromium not installed (apt-get install chromium as root); the browser tests will be skipped"; \
+	    [ -z "$$CI" ] || exit 1; fi; }
+	@command -v systemd-analyze >/dev/null 2>&1 || { \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq systemd) >/dev/null 2>&1 \
+	      || { echo "make: could not install systemd (systemd-analyze)"; [ -z "$$CI" ] || exit 1; }; \
+	  else echo "make: systemd-analyze not installed (apt-get install systemd); its tests will be skipped"; \
+	    [ -z "$$CI" ] || exit 1; fi; }
 
 test: install browser
 	$(BIN)/ruff check .

@@ -1,8 +1,9 @@
 """Fixtures for the browser tests: headless Chromium (Debian's, driven by Playwright) and a real
 ``focusd run --http`` daemon with the simulated camera, started as a subprocess.
 
-Skipped with a reason when Playwright or /usr/bin/chromium is missing (CI installs both:
-``apt-get install chromium`` and ``pip install playwright``; never ``playwright install``).
+Skipped with a reason when Playwright or /usr/bin/chromium is missing, a failure under CI
+(``make test`` installs both as root: ``apt-get install chromium`` and the test extras; never
+``playwright install``).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from _machine import missing
 
 CHROMIUM = os.environ.get("FOCUSD_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -26,10 +28,12 @@ ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "browser"
 
 @pytest.fixture(scope="session")
 def browser():
-    sync_api = pytest.importorskip("playwright.sync_api",
-                                   reason="browser tests need Playwright (pip install playwright)")
+    try:
+        from playwright import sync_api
+    except ImportError:
+        missing("browser tests need Playwright (pip install playwright)")
     if not (Path(CHROMIUM).is_file() and os.access(CHROMIUM, os.X_OK)):
-        pytest.skip(f"browser tests need Chromium at {CHROMIUM} (apt-get install chromium)")
+        missing(f"browser tests need Chromium at {CHROMIUM} (apt-get install chromium)")
     with sync_api.sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
         try:

@@ -42,6 +42,18 @@ def _wait_final_after(page, previous: str | None, timeout_ms: float = 30_000) ->
     return page.evaluate("document.body.dataset.finalRender")
 
 
+def _capture_new_job(page, timeout_ms: float = 90_000) -> str:
+    """Press capture and wait for that capture's own first final render (the page may show a
+    job an earlier test made); returns the job id."""
+    before = page.evaluate("[document.body.dataset.job || '', document.body.dataset.finalRender || '']")
+    page.click("#capture")
+    page.wait_for_function(
+        "prev => { const d = document.body.dataset; return d.job && d.job !== prev[0] && "
+        "d.finalRender && d.finalRender !== prev[1] && window.focusd && window.focusd.info; }",
+        arg=before, timeout=timeout_ms)
+    return page.evaluate("document.body.dataset.job")
+
+
 def test_capture_tap_stroke_final(browser, web_daemon, artifacts):
     context = browser.new_context(viewport={"width": 412, "height": 860}, device_scale_factor=2,
                                   has_touch=True)
@@ -56,9 +68,8 @@ def test_capture_tap_stroke_final(browser, web_daemon, artifacts):
         # phone-sized: nothing wider than the screen
         assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
 
-        page.click("#capture")
-        first = _wait_final_after(page, None, timeout_ms=90_000)  # sweep, prepare, first final
-        job = page.evaluate("document.body.dataset.job")
+        job = _capture_new_job(page)  # sweep, prepare, first final
+        first = page.evaluate("document.body.dataset.finalRender")
         assert page.evaluate("window.focusd.info.width") == W
         page.screenshot(path=str(artifacts / "01-captured.png"))
 
@@ -121,15 +132,16 @@ def test_capture_tap_stroke_final(browser, web_daemon, artifacts):
 
 
 def test_a_second_capture_opens_and_the_first_becomes_view_only(browser, web_daemon, artifacts):
-    # runs after the test above (same daemon): its job is no longer the last capture, and the
-    # stack was not saved (outputs.save_stack = false), so it can be viewed, not edited
+    # its own first capture (whatever ran before on this daemon), then a second: the first job
+    # is no longer the last capture, and its stack was not saved (outputs.save_stack = false),
+    # so it can be viewed, not edited
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     problems: list[str] = []
     page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
     try:
         page.goto(web_daemon.url)
-        page.wait_for_function("document.body.dataset.finalRender !== undefined", timeout=60_000)
-        old_job = page.evaluate("document.body.dataset.job")
+        page.wait_for_function("!document.querySelector('#status').textContent.includes('connect')")
+        old_job = _capture_new_job(page)
         page.click("#capture")
         page.wait_for_function("prev => document.body.dataset.job !== prev && "
                                "document.body.dataset.finalRender", arg=old_job, timeout=60_000)

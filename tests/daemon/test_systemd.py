@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _machine import missing
 
 REPO = Path(__file__).resolve().parents[2]
 UNIT = REPO / "systemd" / "focusd.service"
@@ -61,7 +62,7 @@ def test_unit_has_what_the_daemon_needs():
 def test_systemd_analyze_verify(tmp_path):
     tool = shutil.which("systemd-analyze")
     if tool is None:
-        pytest.skip("systemd-analyze is not installed (apt-get install systemd)")
+        missing("systemd-analyze is not installed (apt-get install systemd)")
     unit = _unit_for_this_machine(tmp_path)
     result = subprocess.run([tool, "verify", str(unit)], capture_output=True, text=True,
                             timeout=60)
@@ -73,7 +74,7 @@ def test_systemd_analyze_verify(tmp_path):
 def test_systemd_analyze_security_exposure(tmp_path):
     tool = shutil.which("systemd-analyze")
     if tool is None:
-        pytest.skip("systemd-analyze is not installed")
+        missing("systemd-analyze is not installed (apt-get install systemd)")
     unit = _unit_for_this_machine(tmp_path)
     result = subprocess.run([tool, "security", "--offline=yes", str(unit)],
                             capture_output=True, text=True, timeout=60)

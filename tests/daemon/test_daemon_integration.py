@@ -84,6 +84,20 @@ class Daemon:
         raise AssertionError(f"no {prefix!r} within {timeout} s; got {self.messages[-10:]}\n"
                              f"{self.log()}")
 
+    def wait_count(self, prefix: str, count: int, *, timeout: float = 20,
+                   after: float = 0.0) -> list[float]:
+        """The arrival times of the first ``count`` messages with ``prefix`` after ``after``,
+        waiting for them (an event, not a fixed sleep)."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            times = [t for t, _ in self.lines(prefix) if t >= after]
+            if len(times) >= count:
+                return times[:count]
+            if self.proc.poll() is not None:
+                raise AssertionError(f"daemon exited ({self.proc.returncode}):\n{self.log()}")
+            time.sleep(0.02)
+        raise AssertionError(f"fewer than {count} {prefix!r} within {timeout} s\n{self.log()}")
+
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
 
@@ -169,10 +183,9 @@ def test_ready_watchdog_and_a_socket_capture(daemon):
     ready = daemon.wait_message("READY=1")
     assert ready == "READY=1"
     start = time.monotonic()
-    daemon.wait_message("WATCHDOG=1", after=start)
-    time.sleep(1.0)
-    pings = [t for t, _ in daemon.lines("WATCHDOG=1") if t >= start]
-    assert len(pings) >= 3, "WATCHDOG_USEC=400000 asks for a ping every 0.2 s"
+    pings = daemon.wait_count("WATCHDOG=1", 4, after=start)
+    # WATCHDOG_USEC=400000 asks for a ping every 0.2 s: the gaps stay below the watchdog
+    assert max(np.diff(pings)) < 0.4, np.diff(pings)
     assert daemon.lines("STATUS=idle")
 
     cli = subprocess.run([sys.executable, "-m", "focusd.daemon.cli", "trigger", "--socket",
@@ -200,8 +213,9 @@ def test_button_press_through_fifo(daemon):
     before = set(os.listdir(daemon.out))
     fd = os.open(daemon.fifo, os.O_WRONLY)
     try:
-        os.write(fd, b"1\n0\n1\n")  # a bouncing contact...
-        time.sleep(0.15)  # ...held
+        pressed = time.monotonic()
+        os.write(fd, b"1\n0\n1\n")  # a bouncing contact, then held until the daemon has
+        daemon.wait_message("STATUS=job", after=pressed, timeout=60)  # taken the press (a job)
         os.write(fd, b"0\n")
     finally:
         os.close(fd)
@@ -278,17 +292,17 @@ def test_burst_of_100_triggers_is_bounded(daemon):
 def test_worker_killed_mid_job_fails_that_job_only(daemon):
     daemon.wait_idle()
     pid_before = daemon.ask(cmd="status")["worker_pid"]
-    job_id = daemon.ask(cmd="capture")["job"]
-    end = time.monotonic() + 60
-    killed = False
-    while time.monotonic() < end:
-        reply = daemon.ask(cmd="get", job=job_id)
-        if reply.get("stage") == "processing":
-            os.kill(pid_before, signal.SIGKILL)
-            killed = True
-            break
-        time.sleep(0.003)
-    assert killed, "never saw the job in its processing stage"
+    # the worker is stopped before the capture, so the job waits in its processing stage for
+    # as long as the test needs (no race with a fast composite)
+    os.kill(pid_before, signal.SIGSTOP)
+    try:
+        job_id = daemon.ask(cmd="capture")["job"]
+        end = time.monotonic() + 60
+        while daemon.ask(cmd="get", job=job_id).get("stage") != "processing":
+            assert time.monotonic() < end, "never saw the job in its processing stage"
+            time.sleep(0.02)
+    finally:
+        os.kill(pid_before, signal.SIGKILL)
     done = daemon.wait_job(job_id)
     assert done["status"] == "failed"
     assert "worker died during the job (killed by signal 9)" in json.dumps(done["doc"]["errors"])
@@ -445,12 +459,12 @@ def test_sigterm_records_stacks_still_waiting_for_the_worker(tmp_path):
     worker = None
     try:
         worker = d.ask(cmd="status")["worker_pid"]
+        os.kill(worker, signal.SIGSTOP)  # before the capture: the first job cannot finish early
         first = d.ask(cmd="capture")["job"]
         end = time.monotonic() + 60
         while d.ask(cmd="get", job=first).get("stage") != "processing":
             assert time.monotonic() < end, d.log()
-            time.sleep(0.002)
-        os.kill(worker, signal.SIGSTOP)
+            time.sleep(0.02)
         second = d.ask(cmd="capture")["job"]
         while d.ask(cmd="get", job=second).get("stage") != "waiting for the worker":
             assert time.monotonic() < end, d.log()

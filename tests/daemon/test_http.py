@@ -293,6 +293,7 @@ class _SlowBackend:
 
     def __init__(self):
         self.release = threading.Event()
+        self.loading = threading.Semaphore(0)  # released once per load begun
 
     def status(self):
         return {"ok": True, "state": "idle"}
@@ -306,12 +307,14 @@ class _SlowBackend:
     def load_stack(self, job_id):
         from focusd.pipeline.errors import ImageIOError
 
+        self.loading.release()
         self.release.wait(30)
         raise ImageIOError(f"job {job_id}: stack files gone")
 
 
 def test_pending_renders_are_bounded(tmp_path):
-    config = _config(tmp_path, "http.max_pending_renders=2", "http.render_threads=1")
+    # two render threads, so both pending renders are loading (observable) when the third comes
+    config = _config(tmp_path, "http.max_pending_renders=2", "http.render_threads=2")
     backend = _SlowBackend()
     server = HttpServer(backend, config)
     client = Client(server.start())
@@ -321,7 +324,8 @@ def test_pending_renders_are_bounded(tmp_path):
             "POST", f"/api/jobs/20261213-000000-000{j}/session")[:2])) for j in (1, 2)]
         for t in threads:
             t.start()
-        time.sleep(0.5)
+        for _ in threads:  # both renders are under way (an event, not a fixed sleep)
+            assert backend.loading.acquire(timeout=30)
         status, doc, _ = client.call("POST", "/api/jobs/20261213-000000-0003/session")
         assert status == 503 and "max_pending_renders" in doc["error"]
         backend.release.set()

@@ -122,7 +122,12 @@ def test_page_status_and_listing(daemon):
     assert doc["ok"] and doc["camera"]["ok"] and doc["token_required"] is False
     assert "token" not in doc["http"]
     listing = client.ok("GET", "/api/jobs")
-    assert [j["job"] for j in listing["jobs"]] == [job] and listing["jobs"][0]["editable"]
+    # this fixture's capture is listed, done; while it is the only one it is editable (tests
+    # that run before this one on the shared daemon may have made more, which change that)
+    entries = {j["job"]: j for j in listing["jobs"]}
+    assert job in entries and entries[job]["status"] == "ok"
+    if len(entries) == 1:
+        assert entries[job]["editable"]
     thumb = client.image(f"/api/jobs/{job}/files/allfocus.jpg?w=64")
     assert thumb.shape[1] == 64
 

@@ -73,7 +73,9 @@ def test_worker_process_records_the_shared_stack(worker, tmp_path):
 
 
 def test_killed_worker_fails_the_job_and_is_replaced(worker, tmp_path):
+    worker.start()  # a live child whatever the tests before did to the shared worker
     first_pid = worker.pid
+    assert first_pid is not None
     big = _stack(z=3, h=8, w=8)
     shared = SharedStack(big)
     # kill the child while it holds the job: stop it first so the job cannot finish

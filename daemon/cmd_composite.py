@@ -236,6 +236,23 @@ def _check_outputs(args) -> tuple[Path, str, Path | None, Path | None]:
     return out, fmt, depth, debug
 
 
+def _refuse_inputs_as_outputs(args, stack, targets) -> None:
+    """An output may not replace one of the files the stack was read from (``--overwrite``
+    would destroy a slice or stack.json)."""
+    inputs = set()
+    for given in args.stack:
+        path = Path(given)
+        if path.is_dir():
+            inputs.add((path / "stack.json").resolve())
+            inputs.update((path / f.file).resolve() for f in stack.info if f.file)
+        else:
+            inputs.add(path.resolve())
+    for target in targets:
+        if target is not None and target.resolve() in inputs:
+            raise UsageError(f"{target} is one of the stack's own input files; write the output "
+                             "elsewhere (--overwrite never replaces an input)")
+
+
 REDUCED_ONLY = (
     "--focus-dpt/--focus-m/--focus-slice/--focus-at/--f-number/--k apply to --mode reduced only"
 )
@@ -379,6 +396,8 @@ def run(args: argparse.Namespace) -> int:
     if args.halo_min_confidence is not None and not 0.0 <= args.halo_min_confidence <= 1.0:
         raise UsageError(f"--halo-min-confidence must be in 0..1, got {args.halo_min_confidence}")
     stack = load_stack_from_args(args)
+    _refuse_inputs_as_outputs(args, stack, [out, depth_out] + (
+        [debug / n for n in DEBUG_FILES + FREEFORM_DEBUG_FILES] if debug else []))
     if len(stack) < 2:
         raise FocusdError(
             f"{stack.source or 'stack'}: {len(stack)} slice; compositing needs at least 2"

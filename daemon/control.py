@@ -18,6 +18,7 @@ import json
 import logging
 import os
 import socket
+import stat
 import threading
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
@@ -32,6 +33,26 @@ COMMANDS = ("capture", "status", "cancel", "list", "get")
 
 class ControlError(FocusdError, OSError):
     """The control socket could not be served or reached."""
+
+
+def check_socket_path(path: str | os.PathLike) -> bool:
+    """Whether ``path`` holds a stale socket to remove before binding; ControlError when it
+    holds anything else (a file, a directory, a link: never the user's to lose) or a live
+    daemon's socket. False when nothing is there."""
+    path = Path(path)
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        return False
+    if not stat.S_ISSOCK(st.st_mode):
+        kind = "a directory" if stat.S_ISDIR(st.st_mode) else \
+            "a symbolic link" if stat.S_ISLNK(st.st_mode) else "a file, not a socket"
+        raise ControlError(f"{path} is {kind}; focusd removes only a stale socket of its own: "
+                           "choose another triggers.socket (--socket)")
+    if _is_live(path):
+        raise ControlError(f"{path}: another focusd is already listening here; stop it or choose "
+                           "another triggers.socket")
+    return True
 
 
 class RequestError(FocusdError, ValueError):
@@ -97,11 +118,8 @@ class ControlServer:
 
     def start(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        if self.path.exists() or self.path.is_symlink():
-            if _is_live(self.path):
-                raise ControlError(f"{self.path}: another focusd is already listening here; stop it "
-                                   "or choose another triggers.socket")
-            self.path.unlink()
+        if check_socket_path(self.path):
+            self.path.unlink()  # a stale socket left by a daemon that died
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
         try:
             sock.bind(str(self.path))

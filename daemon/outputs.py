@@ -69,6 +69,41 @@ def folder_bytes(path: Path) -> int:
     return total
 
 
+LOCK_FILE = ".focusd.lock"
+
+
+class FolderLock:
+    """An exclusive advisory lock (``flock``) on an output folder's ``.focusd.lock``, held for
+    the life of a daemon: a second daemon on the same folder is refused before it touches
+    anything (its start-up clean-up would delete the first one's jobs in progress). The file
+    holds the holder's pid, for the message."""
+
+    def __init__(self, root: str | os.PathLike):
+        import fcntl
+
+        self.path = Path(root) / LOCK_FILE
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except OSError as exc:
+            raise OutputError(f"{self.path}: cannot open the folder's lock file "
+                              f"({exc.strerror or exc}); check permissions") from exc
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise OutputError(f"{Path(root)}: another focusd (pid {holder}) is using this output "
+                              "folder; stop it or choose another outputs.directory") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd: int | None = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing drops the flock
+            self._fd = None
+
+
 class JobStore:
     """The output root: allocates job ids, builds job folders atomically, lists and prunes them.
 
@@ -151,6 +186,15 @@ class JobStore:
             ):
                 shutil.rmtree(entry.path, ignore_errors=True)
                 removed.append(entry.name)
+        # a stack's half-written copy inside a finished job (a worker killed while saving,
+        # before the daemon kept stacks itself): the job's own record says what it holds
+        for name in self._job_names():
+            for entry in os.scandir(self.root / name):
+                if entry.is_dir() and entry.name.startswith(".stack.") and (
+                    entry.name.endswith(_TEMP_SUFFIX) or entry.name.endswith(".old")
+                ):
+                    shutil.rmtree(entry.path, ignore_errors=True)
+                    removed.append(f"{name}/{entry.name}")
         return removed
 
     # -- reading ------------------------------------------------------------------------

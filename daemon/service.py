@@ -147,6 +147,13 @@ class Service:
     def start(self) -> None:
         cfg = self.config
         check_output_dir(cfg)
+        from focusd.daemon.outputs import FolderLock
+
+        # before anything is touched: the clean-up below would delete another daemon's work
+        self._folder_lock = FolderLock(cfg.outputs.directory)
+        from focusd.daemon.control import check_socket_path
+
+        check_socket_path(cfg.triggers.socket)  # refused now, before a worker or camera starts
         self.store = JobStore(cfg.outputs.directory)
         stale = self.store.clean_stale()
         if stale:
@@ -541,6 +548,7 @@ class Service:
                     job.errors.append({"stage": "processing", "type": type(exc).__name__,
                                        "message": message})
                     log.error("job %s: processing failed: %s", job.id, message)
+                    self._keep_stack(job, building)
                 finally:
                     job.timings["process_s"] = round(time.monotonic() - t0, 4)
                     job.shared.release()
@@ -567,6 +575,38 @@ class Service:
         job.state = "done"
         job.stage = job.status or "failed"
         self._finish(job)
+
+    def _keep_stack(self, job: Job, building) -> None:
+        """After the worker failed: a stack that was to be saved (or a partial one) and is not
+        complete in the job folder is written from the daemon's copy of the frames, which are
+        still in shared memory (the worker saves before it aligns them in place)."""
+        from pathlib import Path
+
+        from focusd.daemon.worker import STACK_DIR, attach_stack
+        from focusd.pipeline.stack import STACK_JSON, write_stack
+
+        partial = bool(job.shared.descriptor and job.shared.descriptor.get("partial"))
+        target = Path(building) / STACK_DIR
+        if not (job.spec.save_stack or partial) or (target / STACK_JSON).is_file():
+            return
+        for leftover in Path(building).glob(f".{STACK_DIR}.*"):  # the worker's half-written copy
+            _remove_tree(leftover)
+        try:
+            stack, shm = attach_stack(job.shared.descriptor)
+            try:
+                write_stack(stack, target)
+            finally:
+                del stack
+                shm.close()
+        except (FocusdError, OSError) as exc:
+            job.error("outputs", f"the stack could not be saved either: {exc}")
+            log.error("job %s: the stack could not be saved either: %s", job.id, exc)
+            return
+        job.result = {**(job.result or {}), "files": [f"{STACK_DIR}/"]}
+        job.errors.append({"stage": "outputs", "type": "StackKept",
+                           "message": "the worker failed; the daemon saved the captured stack in "
+                                      "stack/ (process it with focusd replay)"})
+        log.info("job %s: the captured stack was saved by the daemon", job.id)
 
     def _job_doc(self, job: Job) -> dict[str, Any]:
         from focusd.daemon import __version__
@@ -748,4 +788,19 @@ class Service:
             self.control.stop()
         if self.http is not None:
             self.http.stop()
+        lock = getattr(self, "_folder_lock", None)
+        if lock is not None:
+            lock.release()
         self.notifier.close()
+
+
+def _remove_tree(path) -> None:
+    import shutil
+
+    if os.path.isdir(path) and not os.path.islink(path):
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        try:
+            os.unlink(path)
+        except OSError:
+            pass

@@ -247,3 +247,21 @@ def test_progress_only_on_a_terminal():
         p.close()
     assert "50%" in tty.getvalue() and "100%" in tty.getvalue() and tty.getvalue().endswith("\n")
     assert pipe.getvalue() == ""
+
+
+def test_an_output_may_not_replace_an_input(recorded, tmp_path, capsys):
+    """Issue 15 item 4: --overwrite never replaces a slice of the stack read."""
+    import shutil
+
+    stack = tmp_path / "stack"
+    shutil.copytree(recorded, stack)
+    frame = sorted(stack.glob("frame_*"))[1]
+    before = {p.name: p.read_bytes() for p in stack.iterdir()}
+    assert main(["composite", str(stack), "-o", str(frame), "--overwrite"]) == 2
+    err = capsys.readouterr().err
+    assert "one of the stack's own input files" in err and err.count("\n") == 1, err
+    assert {p.name: p.read_bytes() for p in stack.iterdir()} == before
+    # a new file beside the slices is fine
+    assert main(["composite", str(stack), "-o", str(stack / "aif.png")]) == 0
+    capsys.readouterr()
+    assert {p.name: p.read_bytes() for p in stack.iterdir() if p.name in before} == before

@@ -145,7 +145,8 @@ class Daemon:
 
 
 def _hidden_leftovers(out: Path) -> list[str]:
-    return [p.name for p in out.rglob(".*")]
+    """Hidden files a job left (the folder's lock file is the daemon's, not a job's)."""
+    return [p.name for p in out.rglob(".*") if p != out / ".focusd.lock"]
 
 
 def _check_image_outputs(folder: Path, job_id: str) -> dict:
@@ -485,3 +486,108 @@ def test_sigterm_records_stacks_still_waiting_for_the_worker(tmp_path):
     assert doc["status"] == "recorded" and "focusd replay" in doc["errors"][-1]["message"]
     stack = read_stack(d.out / second / "stack")
     assert len(stack) == 6 and not stack.partial
+
+
+def test_a_second_daemon_on_the_same_output_folder_changes_nothing(tmp_path):
+    """Issue 15 item 1: the second instance is refused by the folder's lock before its start-up
+    clean-up can delete the first one's job in progress (here: a hidden building folder)."""
+    first = Daemon(tmp_path)
+    try:
+        building = first.out / ".20261220-000000-0099.abc.tmp"
+        building.mkdir()
+        (building / "frame_000.png").write_bytes(b"in progress")
+        second = subprocess.run(
+            [sys.executable, "-m", "focusd.daemon.cli", "run", "--output", str(first.out),
+             "--socket", str(tmp_path / "other.sock"), "--set", SIM],
+            capture_output=True, text=True, timeout=60)
+        assert second.returncode == 1, second.stdout + second.stderr
+        err = second.stderr.strip().splitlines()
+        assert len(err) == 1 and "another focusd (pid" in err[0] and str(first.proc.pid) in err[0]
+        assert "outputs.directory" in err[0] and "Traceback" not in second.stderr
+        assert (building / "frame_000.png").read_bytes() == b"in progress"
+        assert not (tmp_path / "other.sock").exists()
+        assert first.ask(cmd="status")["ok"]  # the first one still answers
+    finally:
+        assert first.stop() == 0, first.log()
+
+
+@pytest.mark.parametrize("kind", ["file", "directory", "symlink"])
+def test_the_socket_path_is_never_a_file_of_the_users(tmp_path, kind):
+    """Issue 15 item 2: only a stale socket is removed; anything else at --socket is refused."""
+    path = tmp_path / "notes.txt"
+    if kind == "file":
+        path.write_text("my notes")
+    elif kind == "directory":
+        path.mkdir()
+    else:
+        (tmp_path / "target").write_text("keep")
+        path.symlink_to(tmp_path / "target")
+    done = subprocess.run(
+        [sys.executable, "-m", "focusd.daemon.cli", "run", "--output", str(tmp_path / "out"),
+         "--socket", str(path), "--set", SIM], capture_output=True, text=True, timeout=60)
+    assert done.returncode != 0 and "Traceback" not in done.stderr, done.stderr
+    err = done.stderr.strip().splitlines()
+    assert "removes only a stale socket" in err[-1] and "INFO worker" not in done.stderr, err
+    if kind == "file":
+        assert path.read_text() == "my notes"
+    elif kind == "directory":
+        assert path.is_dir()
+    else:
+        assert path.is_symlink() and (tmp_path / "target").read_text() == "keep"
+
+
+def test_a_stale_socket_is_replaced(tmp_path):
+    stale = tmp_path / "c.sock"
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.bind(str(stale))
+    s.close()  # the path stays, nobody listens: a daemon that died
+    d = Daemon(tmp_path)
+    try:
+        assert d.ask(cmd="status")["ok"]
+    finally:
+        assert d.stop() == 0, d.log()
+
+
+def test_a_worker_killed_while_saving_keeps_the_captured_stack(tmp_path):
+    """Issue 15 item 3: the frames are still in the daemon's shared memory; when the worker dies
+    before the stack is complete, the daemon writes it, and no half-written copy stays."""
+    d = Daemon(tmp_path, "outputs.save_stack=true")
+    try:
+        worker = d.ask(cmd="status")["worker_pid"]
+        os.kill(worker, signal.SIGSTOP)  # it will hold the job and not finish it
+        try:
+            job_id = d.ask(cmd="capture")["job"]
+            end = time.monotonic() + 60
+            while d.ask(cmd="get", job=job_id).get("stage") != "processing":
+                assert time.monotonic() < end, d.log()
+                time.sleep(0.02)
+            (building,) = [p for p in d.out.iterdir() if p.name.startswith(f".{job_id}.")]
+            half = building / ".stack.abc123.tmp"  # what a worker killed mid-save leaves
+            half.mkdir()
+            (half / "frame_000.png").write_bytes(b"half")
+        finally:
+            os.kill(worker, signal.SIGKILL)
+        done = d.wait_job(job_id)
+        assert done["status"] == "failed"
+        folder = d.out / job_id
+        stack = read_stack(folder / "stack")
+        assert len(stack) == 6 and not stack.partial
+        assert not [p for p in folder.iterdir() if p.name.startswith(".")]
+        doc = json.loads((folder / "job.json").read_text())
+        assert "stack/" in doc["files"]
+        assert any(e["type"] == "StackKept" for e in doc["errors"]), doc["errors"]
+        assert "worker died" in json.dumps(doc["errors"])
+    finally:
+        assert d.stop() == 0, d.log()
+
+
+def test_half_written_stacks_in_finished_jobs_are_cleaned_at_start(tmp_path):
+    out = tmp_path / "out"
+    job = out / "20261220-000000-0001"
+    (job / ".stack.x1.tmp").mkdir(parents=True)
+    (job / "job.json").write_text("{}")
+    d = Daemon(tmp_path)
+    try:
+        assert not (job / ".stack.x1.tmp").exists() and (job / "job.json").exists()
+    finally:
+        assert d.stop() == 0, d.log()

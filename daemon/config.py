@@ -153,10 +153,16 @@ class HttpConfig:
                        "this machine only); any other address requires the token")
     token_file: str = _opt("", help="token file, created with mode 0600 at first start ('' = "
                            "<outputs>/http-token)")
-    require_token: bool | None = _opt(None, help="unset: required unless bound to loopback; "
-                                      "true: always")
+    require_token: bool = _opt(True, help="true: every request needs the token, loopback too "
+                               "(any local user can reach a loopback port); false: no token on "
+                               "loopback, for a machine with one user (ignored off loopback)")
     max_body_bytes: int = _opt(262144, help="largest accepted request body", min=1024,
                                max=16 << 20)
+    max_connections: int = _opt(64, help="open HTTP connections at once; more are answered 503 "
+                                "and closed", min=1, max=4096)
+    header_timeout_s: float = _opt(5.0, help="time a connection has to send a request's headers "
+                                   "(the first one, and each one after a reply) before it is "
+                                   "closed", min=0.5, max=300.0)
     max_strokes: int = _opt(64, help="strokes per render request", min=1, max=256)
     max_points: int = _opt(8192, help="stroke points per render request", min=1, max=65536)
     max_sessions: int = _opt(2, help="jobs kept prepared in RAM for editing", min=1, max=16)

@@ -20,6 +20,7 @@ import os
 import socket
 import stat
 import threading
+import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -169,17 +170,28 @@ class ControlServer:
 
     def _serve(self, conn: socket.socket) -> None:
         try:
-            conn.settimeout(self.idle_timeout_s)
             buffer = b""
+            # the whole next request must arrive within idle_timeout_s (not each byte: a client
+            # trickling a byte at a time would otherwise hold a slot for ever)
+            deadline = time.monotonic() + self.idle_timeout_s
             while not self._closing.is_set():
                 newline = buffer.find(b"\n")
                 if newline < 0:
                     if len(buffer) > self.max_request_bytes:
                         self._refuse(conn, f"request longer than {self.max_request_bytes} bytes")
                         return
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        if buffer.strip():
+                            self._refuse(conn, f"request not complete within "
+                                               f"{self.idle_timeout_s:g} s")
+                        return
+                    conn.settimeout(left)
                     try:
                         chunk = conn.recv(4096)
-                    except (TimeoutError, OSError):
+                    except TimeoutError:
+                        continue  # the deadline decides
+                    except OSError:
                         return
                     if not chunk:
                         if buffer.strip():  # a last request without its newline
@@ -201,6 +213,7 @@ class ControlServer:
                     return
                 if not self._answer(conn, request):
                     return
+                deadline = time.monotonic() + self.idle_timeout_s
         finally:
             conn.close()
             self._slots.release()

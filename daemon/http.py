@@ -658,6 +658,145 @@ def _map_png(result, kind: str) -> bytes:
 
 # -- the server thread --------------------------------------------------------------------------
 
+class _ConnectionGuard:
+    """Bounds what a client can hold without sending a request: at most ``max_connections``
+    open connections (more are answered 503 and closed at once, so descriptors never run out),
+    and ``header_timeout_s`` to send each request's headers (a half-open or trickling client is
+    closed). The accept loop's errors are logged at most once per ``_LOG_EVERY_S``."""
+
+    _LOG_EVERY_S = 10.0
+
+    def __init__(self, loop, max_connections: int, header_timeout_s: float):
+        self.loop = loop
+        self.max_connections = int(max_connections)
+        self.header_timeout_s = float(header_timeout_s)
+        self.open: set = set()
+        self._waiting: dict = {}  # handler -> timer until its next request's headers
+        self._last_log = 0.0
+        self._suppressed = 0
+
+    def protocol(self, server):
+        # counted when made: the loop may make a batch of protocols before any connects
+        if len(self.open) >= self.max_connections:
+            return _Refusal()
+        guarded = _Guarded(server(), self)
+        self.open.add(guarded.inner)
+        return guarded
+
+    def opened(self, handler, transport) -> None:
+        self.arm(handler, transport)
+
+    def closed(self, handler) -> None:
+        self.open.discard(handler)
+        timer = self._waiting.pop(handler, None)
+        if timer is not None:
+            timer.cancel()
+
+    def arm(self, handler, transport) -> None:
+        def expire():
+            self._waiting.pop(handler, None)
+            if not transport.is_closing():
+                transport.close()
+
+        old = self._waiting.pop(handler, None)
+        if old is not None:
+            old.cancel()
+        self._waiting[handler] = self.loop.call_later(self.header_timeout_s, expire)
+
+    @property
+    def middleware(self):
+        from aiohttp import web
+
+        @web.middleware
+        async def headers_arrived(request, handler):
+            protocol = request.protocol
+            timer = self._waiting.pop(protocol, None)
+            if timer is not None:
+                timer.cancel()
+            try:
+                return await handler(request)
+            finally:
+                transport = request.transport
+                if transport is not None and protocol in self.open:
+                    self.arm(protocol, transport)  # the next request's headers, on keep-alive
+
+        return headers_arrived
+
+    def exception_handler(self, loop, context) -> None:
+        now = time.monotonic()
+        if now - self._last_log < self._LOG_EVERY_S:
+            self._suppressed += 1
+            return
+        more = f" ({self._suppressed} more like it suppressed)" if self._suppressed else ""
+        self._last_log, self._suppressed = now, 0
+        exc = context.get("exception")
+        log.error("http: %s%s%s", context.get("message", "error"),
+                  f": {exc}" if exc is not None else "", more)
+
+
+class _Guarded(asyncio.Protocol):
+    """aiohttp's request handler, with the guard told when it opens and closes."""
+
+    def __init__(self, inner, guard: _ConnectionGuard):
+        self.inner = inner
+        self.guard = guard
+
+    def connection_made(self, transport) -> None:
+        self.inner.connection_made(transport)
+        self.guard.opened(self.inner, transport)
+
+    def data_received(self, data: bytes) -> None:
+        self.inner.data_received(data)
+
+    def eof_received(self):
+        return self.inner.eof_received()
+
+    def connection_lost(self, exc) -> None:
+        self.guard.closed(self.inner)
+        self.inner.connection_lost(exc)
+
+    def pause_writing(self) -> None:
+        self.inner.pause_writing()
+
+    def resume_writing(self) -> None:
+        self.inner.resume_writing()
+
+
+class _Refusal(asyncio.Protocol):
+    """A connection over the limit: one 503, then closed."""
+
+    def connection_made(self, transport) -> None:
+        body = b'{"ok": false, "error": "too many connections (http.max_connections); retry"}'
+        transport.write(b"HTTP/1.1 503 Service Unavailable\r\nContent-Type: application/json\r\n"
+                        b"Content-Length: " + str(len(body)).encode() + b"\r\nConnection: close"
+                        b"\r\n\r\n" + body)
+        transport.close()
+
+
+def _guarded_site_class():
+    from aiohttp import web
+
+    class GuardedSite(web.TCPSite):
+        """TCPSite whose connections go through a :class:`_ConnectionGuard`."""
+
+        def __init__(self, runner, host, port, *, guard: _ConnectionGuard):
+            super().__init__(runner, host, port)
+            self._guard = guard
+
+        async def start(self) -> None:
+            await web.BaseSite.start(self)
+            server = self._runner.server
+            self._server = await asyncio.get_event_loop().create_server(
+                lambda: self._guard.protocol(server), self._host, self._port,
+                backlog=self._backlog, reuse_address=self._reuse_address)
+
+    return GuardedSite
+
+
+def _GuardedSite(runner, host, port, *, guard):  # noqa: N802 - a class, built lazily (aiohttp)
+    return _guarded_site_class()(runner, host, port, guard=guard)
+
+
 class HttpServer:
     """The web interface in a thread with its own event loop.
 
@@ -675,8 +814,9 @@ class HttpServer:
         self.config = config
         self.http = config.http
         self.host, self.port = parse_listen(listen or self.http.listen)
-        required = self.http.require_token
-        self.token_required = True if required else not is_loopback(self.host)
+        # loopback is no trust boundary on a shared machine: only an explicit
+        # require_token = false serves without the token, and only there
+        self.token_required = bool(self.http.require_token) or not is_loopback(self.host)
         self.token = load_or_create_token(self.http.token_file) if self.token_required else None
         self.url: str | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -707,10 +847,13 @@ class HttpServer:
         try:
             app = create_app(self.backend, self.http, token=self.token, bound_host=self.host,
                              session_options=session_options_from(self.config))
+            guard = _ConnectionGuard(loop, self.http.max_connections, self.http.header_timeout_s)
+            app.middlewares.append(guard.middleware)
+            loop.set_exception_handler(guard.exception_handler)
             self._runner = web.AppRunner(app, handle_signals=False, access_log=None,
-                                         shutdown_timeout=2.0)
+                                         shutdown_timeout=2.0, keepalive_timeout=15.0)
             loop.run_until_complete(self._runner.setup())
-            site = web.TCPSite(self._runner, self.host, self.port)
+            site = _GuardedSite(self._runner, self.host, self.port, guard=guard)
             loop.run_until_complete(site.start())
             host, port = self._runner.addresses[0][:2]
             self.port = int(port)

@@ -62,6 +62,16 @@ class WebDaemon:
                                      env=dict(os.environ, PYTHONUNBUFFERED="1"))
         self.url = self._wait_url(timeout_s)
 
+    @property
+    def token(self) -> str:
+        """The access token (required on loopback too), from the default token file."""
+        return (self.log_path.parent / "out" / "http-token").read_text().strip()
+
+    @property
+    def link(self) -> str:
+        """The link `focusd status` prints: it logs the browser in (a cookie) and redirects."""
+        return f"{self.url}?token={self.token}"
+
     def _wait_url(self, timeout_s: float) -> str:
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:

@@ -63,7 +63,7 @@ def test_capture_tap_stroke_final(browser, web_daemon, artifacts):
     page.on("console", lambda msg: problems.append(msg.text) if msg.type == "error" else None)
     page.on("response", lambda r: problems.append(f"{r.status} {r.url}") if r.status >= 400 else None)
     try:
-        page.goto(web_daemon.url)
+        page.goto(web_daemon.link)
         page.wait_for_function("!document.querySelector('#status').textContent.includes('connect')")
         # phone-sized: nothing wider than the screen
         assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
@@ -139,7 +139,7 @@ def test_a_second_capture_opens_and_the_first_becomes_view_only(browser, web_dae
     problems: list[str] = []
     page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
     try:
-        page.goto(web_daemon.url)
+        page.goto(web_daemon.link)
         page.wait_for_function("!document.querySelector('#status').textContent.includes('connect')")
         old_job = _capture_new_job(page)
         page.click("#capture")

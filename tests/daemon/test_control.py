@@ -118,3 +118,47 @@ def test_live_socket_is_not_stolen_and_stale_one_is_replaced(server, tmp_path):
 def test_client_error_when_no_daemon(tmp_path):
     with pytest.raises(ControlError, match="no focusd is listening"):
         request(tmp_path / "none.sock", {"cmd": "status"})
+
+
+def test_a_trickling_client_is_cut_off_at_the_request_deadline(tmp_path):
+    """Issue 15 item 6: a byte every fraction of the timeout used to keep a connection (and its
+    slot) for ever; the whole request must arrive within ``idle_timeout_s``, and the other
+    clients are served meanwhile."""
+    import threading
+    import time
+
+    srv = ControlServer(tmp_path / "c.sock", _handler, idle_timeout_s=0.6, max_connections=2)
+    srv.start()
+    try:
+        results = []
+
+        def trickle():
+            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+                s.connect(str(srv.path))
+                s.settimeout(5)
+                t0 = time.monotonic()
+                try:
+                    for byte in b'{"cmd": "status"':  # never the newline
+                        s.sendall(bytes([byte]))
+                        time.sleep(0.1)
+                except OSError:
+                    pass  # the server closed on us: that is the point
+                data = b""
+                try:
+                    while chunk := s.recv(4096):
+                        data += chunk
+                except OSError:
+                    pass
+                results.append((time.monotonic() - t0, data))
+
+        threads = [threading.Thread(target=trickle) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(10)
+        for elapsed, data in results:
+            assert elapsed < 2.5, elapsed  # cut at the deadline, not after 16 bytes x 0.1 s each
+            assert b"not complete within" in data, data
+        assert request(srv.path, {"cmd": "status"})["ok"]  # the slots are free again
+    finally:
+        srv.stop()

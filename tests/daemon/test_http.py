@@ -99,7 +99,7 @@ def daemon(tmp_path_factory):
     service = Service(_config(out))
     service.start()
     try:
-        client = Client(service.http.url)
+        client = Client(service.http.url, token=service.http.token)  # loopback needs it too
         job = client.ok("POST", "/api/capture")["job"]
         assert wait_job(client, job)["status"] == "ok"
         yield service, client, job
@@ -119,7 +119,7 @@ def test_page_status_and_listing(daemon):
     for name in ("app.js", "style.css"):
         assert client.call("GET", f"/static/{name}")[0] == 200
     doc = client.ok("GET", "/api/status")
-    assert doc["ok"] and doc["camera"]["ok"] and doc["token_required"] is False
+    assert doc["ok"] and doc["camera"]["ok"] and doc["token_required"] is True
     assert "token" not in doc["http"]
     listing = client.ok("GET", "/api/jobs")
     # this fixture's capture is listed, done; while it is the only one it is editable (tests
@@ -213,9 +213,10 @@ def test_bad_requests_get_json_errors(daemon):
     assert status == 415 and not doc["ok"]
     status, doc, _ = client.call("POST", "/api/capture", headers={"Origin": "http://evil.example"})
     assert status == 403 and "cross-origin" in doc["error"]
-    # without a token only this machine's names are served (DNS rebinding)
-    status, doc, _ = client.call("GET", "/api/status", headers={"Host": "evil.example"})
-    assert status == 403
+    # a rebinding page (Host evil.example) has no token: the token keeps it out
+    status, doc, _ = Client(service.http.url).call("GET", "/api/status",
+                                                   headers={"Host": "evil.example"})
+    assert status == 401
     # a finished job without a stack (not the last capture, no stack/) is not editable
     store = service.store
     other = store.next_job_id()
@@ -322,7 +323,7 @@ def test_pending_renders_are_bounded(tmp_path):
     config = _config(tmp_path, "http.max_pending_renders=2", "http.render_threads=2")
     backend = _SlowBackend()
     server = HttpServer(backend, config)
-    client = Client(server.start())
+    client = Client(server.start(), token=server.token)
     results = []
     try:
         threads = [threading.Thread(target=lambda j=j: results.append(client.call(
@@ -348,7 +349,7 @@ def test_pending_renders_are_bounded(tmp_path):
 def test_events_stream_reports_renders(daemon):
     _, client, job = daemon
     conn = http.client.HTTPConnection(client.host, client.port, timeout=30)
-    conn.request("GET", "/api/events")
+    conn.request("GET", "/api/events", headers={"Authorization": f"Bearer {client.token}"})
     resp = conn.getresponse()
     assert resp.status == 200 and resp.getheader("Content-Type").startswith("text/event-stream")
     first = resp.readline()
@@ -563,7 +564,8 @@ def test_focusd_status_prints_the_web_link(daemon, capsys):
     args = argparse.Namespace(socket=str(service.config.socket_path), json=False)
     assert cmd_status.run(args) == 0
     out = capsys.readouterr().out
-    assert f"web: {service.http.url}\n" in out and "token" not in out  # loopback: no token
+    # the token is required on loopback too: the owner's link carries it
+    assert f"web: {service.http.url}?token={service.http.token}\n" in out
 
 
 def test_prefetched_markup_gives_the_same_final(small_stack):
@@ -581,3 +583,66 @@ def test_prefetched_markup_gives_the_same_final(small_stack):
     assert not warm.prefetch_final_markup(RenderRequest(quality="preview"))
     assert not warm.prefetch_final_markup(RenderRequest(strokes=(
         {"kind": "pilot", "points": [[5, 5]], "radius_px": 3}, stroke)))
+
+
+def test_loopback_needs_the_token_unless_explicitly_opted_out(tmp_path):
+    """Issue 15 item 5: any local user can reach a loopback port, so the token is required
+    there by default; ``http.require_token = false`` (one-user machines) serves without it on
+    loopback only, and then only this machine's Host names (DNS rebinding)."""
+    for sub in "abc":
+        (tmp_path / sub).mkdir()
+    server = HttpServer(_SlowBackend(), _config(tmp_path / "a"))
+    url = server.start()
+    try:
+        assert server.token_required and server.token
+        assert Client(url).call("GET", "/api/status")[0] == 401
+        assert Client(url, token=server.token).call("GET", "/api/status")[0] == 200
+    finally:
+        server.stop()
+    open_server = HttpServer(_SlowBackend(), _config(tmp_path / "b", "http.require_token=false"))
+    url = open_server.start()
+    try:
+        assert not open_server.token_required
+        assert Client(url).call("GET", "/api/status")[0] == 200
+        assert Client(url).call("GET", "/api/status", headers={"Host": "evil.example"})[0] == 403
+    finally:
+        open_server.stop()
+    # off loopback, false is ignored: the token stays required
+    off = HttpServer(_SlowBackend(), _config(tmp_path / "c", "http.require_token=false",
+                                             'http.listen="0.0.0.0:0"'))
+    assert off.token_required
+
+
+def test_half_open_connections_are_capped_and_timed_out(tmp_path):
+    """Issue 15 item 6: clients that open connections and send partial headers can hold at
+    most ``max_connections``; past that they get 503 at once, each is closed after
+    ``header_timeout_s``, and a real client is served throughout (or right after)."""
+    import socket as sk
+
+    server = HttpServer(_SlowBackend(), _config(tmp_path, "http.max_connections=8",
+                                                "http.header_timeout_s=1.0"))
+    url = server.start()
+    client = Client(url, token=server.token)
+    held = []
+    try:
+        t0 = time.monotonic()
+        for _ in range(40):
+            s = sk.create_connection((client.host, client.port), timeout=5)
+            s.sendall(b"GET /api/status HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ")  # never ends
+            held.append(s)
+        refused = 0
+        for s in held[8:]:
+            data = s.recv(4096)
+            refused += data.startswith(b"HTTP/1.1 503")
+        assert refused == 32, refused
+        # the eight held ones are closed by the server after the header timeout
+        for s in held[:8]:
+            s.settimeout(5)
+            assert s.recv(4096) == b""  # EOF: closed by the server
+        assert time.monotonic() - t0 < 5
+        status, doc, _ = client.call("GET", "/api/status")
+        assert status == 200 and doc["ok"]
+    finally:
+        for s in held:
+            s.close()
+        server.stop()

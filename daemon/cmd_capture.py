@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
@@ -13,6 +12,7 @@ from focusd.daemon.sweep import plan_positions, plan_sweep, run_autofocus_ramp, 
 from focusd.drivers import CAMERAS, open_camera, open_focus
 from focusd.drivers.errors import SweepAborted
 from focusd.pipeline.errors import FocusdError, StackError
+from focusd.pipeline.io import loads_json
 from focusd.pipeline.stack import write_stack
 
 HELP = "capture one focus sweep (sim, picamera2, v4l2 or replay camera; optional serial focus motor)"
@@ -224,7 +224,7 @@ def open_focus_from_args(args: argparse.Namespace):
     options: dict[str, Any] = {"port": args.focus_port, "protocol": protocol}
     if args.focus_calibration:
         try:
-            doc = json.loads(Path(args.focus_calibration).read_text())
+            doc = loads_json(Path(args.focus_calibration).read_text())
         except (OSError, ValueError) as exc:
             raise UsageError(f"--focus-calibration {args.focus_calibration}: {exc}") from None
         if "rail" in doc:

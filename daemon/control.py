@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from focusd.pipeline.errors import FocusdError
+from focusd.pipeline.io import loads_json
 
 log = logging.getLogger("focusd.control")
 
@@ -70,10 +71,11 @@ def _encode(reply: Mapping[str, Any]) -> bytes:
 def parse_request(line: bytes) -> dict[str, Any]:
     """Decode and check one request line; raises RequestError naming the problem."""
     try:
-        request = json.loads(line.decode("utf-8"))
+        request = loads_json(line.decode("utf-8"))
     except (UnicodeDecodeError, ValueError) as exc:
-        raise RequestError(f"not a JSON object ({exc.__class__.__name__}); send one JSON object "
-                           'per line, e.g. {"cmd": "status"}') from None
+        why = str(exc) if "nested deeper" in str(exc) else exc.__class__.__name__
+        raise RequestError(f"not a JSON object ({why}); send one JSON object per line, e.g. "
+                           '{"cmd": "status"}') from None
     if not isinstance(request, dict):
         raise RequestError('a request must be a JSON object, e.g. {"cmd": "status"}')
     cmd = request.get("cmd")
@@ -301,7 +303,7 @@ def request_stream(path: str | os.PathLike, message: Mapping[str, Any], *,
             newline = buffer.find(b"\n")
             if newline >= 0:
                 line, buffer = buffer[:newline], buffer[newline + 1:]
-                reply = json.loads(line)
+                reply = loads_json(line)
                 yield reply
                 if reply.get("final", True):
                     return

@@ -51,6 +51,7 @@ from focusd.daemon.config import parse_listen
 from focusd.daemon.editor import EditError, EditorPool, RenderRequest, encode_rgb
 from focusd.daemon.outputs import JOB_ID_RE, OutputError
 from focusd.pipeline.errors import FocusdError, StackError
+from focusd.pipeline.io import loads_json
 
 log = logging.getLogger("focusd.http")
 
@@ -357,7 +358,7 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
 
     async def body_json(request) -> Any:
         try:
-            return await request.json()
+            return loads_json(await request.text())
         except ValueError as exc:
             raise EditError(f"the body is not valid JSON ({exc})") from None
 

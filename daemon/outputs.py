@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from focusd.pipeline.errors import FocusdError
-from focusd.pipeline.io import fsync_path, write_bytes_atomic
+from focusd.pipeline.io import fsync_path, loads_json, write_bytes_atomic
 
 log = logging.getLogger("focusd.outputs")
 
@@ -206,7 +206,7 @@ class JobStore:
     def read_job(self, job_id: str) -> dict[str, Any]:
         path = self.job_path(job_id) / JOB_JSON
         try:
-            return json.loads(path.read_text())
+            return loads_json(path.read_text())
         except FileNotFoundError:
             raise OutputError(f"job {job_id}: no such job in {self.root}") from None
         except (OSError, ValueError) as exc:
@@ -217,7 +217,7 @@ class JobStore:
         out = []
         for name in self._job_names():
             try:
-                doc = json.loads((self.root / name / JOB_JSON).read_text())
+                doc = loads_json((self.root / name / JOB_JSON).read_text())
                 status = doc.get("status", "unknown")
             except (OSError, ValueError):
                 status = "unreadable"

@@ -38,6 +38,7 @@ import cv2
 import numpy as np
 
 from focusd.pipeline.errors import StackError
+from focusd.pipeline.io import loads_json
 
 __all__ = [
     "MODELS",
@@ -826,7 +827,7 @@ def load_calibration(path: str | os.PathLike) -> ScaleCalibration:
     """Read a calibration written by :func:`save_calibration`."""
     path = Path(path)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        doc = loads_json(path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise StackError(f"cannot read scale calibration {path}: {exc}") from exc
     if not isinstance(doc, dict) or doc.get("format") != _CALIBRATION_FORMAT:

@@ -54,6 +54,7 @@ import numpy as np
 
 from focusd.pipeline import optics
 from focusd.pipeline.errors import StackError
+from focusd.pipeline.io import loads_json
 
 __all__ = [
     "HALO_MIN_CONFIDENCE",
@@ -197,9 +198,11 @@ def load_strokes(path: str | os.PathLike, *, shape: tuple[int, int]) -> list[Str
     except OSError as exc:
         raise StrokeError(f"{p}: cannot read the stroke file ({exc.strerror or exc})") from exc
     try:
-        data = json.loads(text)
+        data = loads_json(text)
     except json.JSONDecodeError as exc:
         raise StrokeError(f"{p}: not valid JSON ({exc.msg} at line {exc.lineno})") from exc
+    except ValueError as exc:
+        raise StrokeError(f"{p}: not valid JSON ({exc})") from exc
     return parse_strokes(data, shape=shape, source=str(p))
 
 

@@ -61,12 +61,46 @@ def image_extension(path: str | os.PathLike) -> str:
     return ext
 
 
+#: Deepest nesting of arrays and objects :func:`loads_json` accepts: far beyond any document
+#: focusd reads or writes (3-4 levels), far below the recursion that would crash the parser.
+JSON_MAX_DEPTH = 64
+
+
+def loads_json(text: str | bytes, *, max_depth: int = JSON_MAX_DEPTH) -> Any:
+    """``json.loads`` with the nesting bounded first: a few kilobytes of ``[[[[...`` would
+    otherwise raise RecursionError from the parser. Raises ValueError (as json.loads does for
+    bad JSON) naming the limit."""
+    if isinstance(text, bytes | bytearray):
+        text = bytes(text).decode("utf-8")
+    depth = deepest = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            if depth > deepest:
+                deepest = depth
+                if deepest > max_depth:
+                    raise ValueError(f"nested deeper than {max_depth} levels")
+        elif ch in "]}":
+            depth -= 1
+    return json.loads(text)
+
+
 def _spec_metadata(spec) -> dict[str, Any]:
     meta: dict[str, Any] = {}
     desc = spec.getattribute("ImageDescription")
     if isinstance(desc, str) and desc.startswith("{"):
         try:
-            parsed = json.loads(desc)
+            parsed = loads_json(desc)
         except ValueError:
             parsed = None
         if isinstance(parsed, dict):

@@ -43,6 +43,7 @@ from focusd.pipeline.errors import ImageIOError, MissingOpticsError, StackError
 from focusd.pipeline.io import (
     IMAGE_EXTENSIONS,
     fsync_path,
+    loads_json,
     read_image,
     read_image_header,
     write_bytes_atomic,
@@ -644,7 +645,7 @@ def read_stack(
 
 def _load_stack_json(path: Path) -> dict[str, Any]:
     try:
-        doc = json.loads(path.read_text())
+        doc = loads_json(path.read_text())
     except (OSError, UnicodeDecodeError) as exc:
         raise StackError(f"{path}: unreadable ({exc})") from None
     except ValueError as exc:

@@ -220,6 +220,9 @@ def _check_outputs(args) -> tuple[Path, str, Path | None, Path | None]:
     if depth is not None and depth.suffix.lower() not in _DEPTH_FORMATS:
         raise UsageError(f"--depth-out {depth}: depth is float32; use .exr or .tif")
     debug = Path(args.debug_dir) if args.debug_dir else None
+    if debug is not None and debug.exists() and not debug.is_dir():
+        raise UsageError(f"--debug-dir {debug}: exists and is not a folder; name a folder (it is "
+                         "created if missing)")
     debug_files = DEBUG_FILES + (FREEFORM_DEBUG_FILES if args.mode == "freeform" else ())
     targets = (
         [out] + ([depth] if depth else []) + ([debug / n for n in debug_files] if debug else [])

@@ -659,6 +659,37 @@ def _map_png(result, kind: str) -> bytes:
 
 # -- the server thread --------------------------------------------------------------------------
 
+class _BadRequestLog(logging.Filter):
+    """aiohttp logs a malformed request (a header over 8190 bytes, bad syntax) with a full
+    traceback: make it one line, at most once per 10 s."""
+
+    def __init__(self):
+        super().__init__()
+        self._last = 0.0
+        self._suppressed = 0
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        from aiohttp.http_exceptions import HttpProcessingError
+
+        exc = record.exc_info[1] if record.exc_info else None
+        if not isinstance(exc, HttpProcessingError):
+            return True
+        now = time.monotonic()
+        if now - self._last < 10.0:
+            self._suppressed += 1
+            return False
+        more = f" ({self._suppressed} more suppressed)" if self._suppressed else ""
+        self._last, self._suppressed = now, 0
+        message = " ".join(str(getattr(exc, "message", exc)).split())[:160]
+        record.msg, record.args = f"http: refused a malformed request: {message}{more}", ()
+        record.exc_info = record.exc_text = None
+        record.levelno, record.levelname = logging.WARNING, "WARNING"
+        return True
+
+
+_BAD_REQUEST_LOG = _BadRequestLog()
+
+
 class _ConnectionGuard:
     """Bounds what a client can hold without sending a request: at most ``max_connections``
     open connections (more are answered 503 and closed at once, so descriptors never run out),
@@ -848,6 +879,9 @@ class HttpServer:
         try:
             app = create_app(self.backend, self.http, token=self.token, bound_host=self.host,
                              session_options=session_options_from(self.config))
+            server_log = logging.getLogger("aiohttp.server")
+            if _BAD_REQUEST_LOG not in server_log.filters:
+                server_log.addFilter(_BAD_REQUEST_LOG)
             guard = _ConnectionGuard(loop, self.http.max_connections, self.http.header_timeout_s)
             app.middlewares.append(guard.middleware)
             loop.set_exception_handler(guard.exception_handler)

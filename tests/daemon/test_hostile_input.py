@@ -1,5 +1,6 @@
-"""Issue 15 item 7: deeply nested JSON anywhere focusd reads it is refused in one line (no
-RecursionError, no empty reply, no 500)."""
+"""Hostile input (issue 15 items 7-8): deeply nested JSON anywhere focusd reads it, an
+oversized HTTP header, a --debug-dir that is a file: each refused in one line (no
+RecursionError, no empty reply, no 500, no traceback)."""
 
 import json
 import socket
@@ -86,3 +87,46 @@ def test_http_body_is_a_400(tmp_path):
         assert resp.status == 400 and "nested deeper than 64 levels" in doc["error"], doc
     finally:
         server.stop()
+
+
+def test_an_oversized_header_is_one_log_line(tmp_path, caplog):
+    """Issue 15 item 8: a header over 8190 bytes is a 400 and one warning, not a traceback."""
+    import logging
+
+    pytest.importorskip("aiohttp", reason="the web interface needs aiohttp")
+    from focusd.daemon.config import load_config
+    from focusd.daemon.http import HttpServer
+
+    config = load_config(None, ['http.listen="127.0.0.1:0"'], output_dir=tmp_path,
+                         socket_path=tmp_path / "c.sock")
+    server = HttpServer(_Backend(), config)
+    host, port = server.start().split("//")[1].rstrip("/").rsplit(":", 1)
+    try:
+        with caplog.at_level(logging.INFO):
+            s = socket.create_connection((host, int(port)), timeout=5)
+            s.sendall(b"GET /api/status HTTP/1.1\r\nHost: x\r\nX-Big: " + b"a" * 9000 + b"\r\n\r\n")
+            assert s.recv(64).startswith(b"HTTP/1.0 400")
+            s.close()
+            import time
+
+            time.sleep(0.3)
+        records = [r for r in caplog.records if r.name == "aiohttp.server"]
+        assert records and all(r.exc_info is None and "\n" not in r.getMessage() for r in records)
+        assert "malformed request" in records[0].getMessage()
+    finally:
+        server.stop()
+
+
+def test_debug_dir_that_is_a_file_is_refused_before_anything_is_written(tmp_path, capsys):
+    from focusd.drivers.sim.render import simulate_stack
+    from focusd.drivers.sim.scene import SimOptics, make_scene
+
+    opt = SimOptics(28.0, 4.0, 22.3 / 48, 48, 32, 0.0, 2.5)
+    ss = simulate_stack(make_scene("occluder"), opt, np.linspace(0, 2.5, 3), seed=1)
+    stack = write_stack(ss.to_focal_stack(), tmp_path / "s")
+    (tmp_path / "debug").write_text("not a folder")
+    code = main(["composite", str(stack), "-o", str(tmp_path / "aif.png"),
+                 "--debug-dir", str(tmp_path / "debug")])
+    err = capsys.readouterr().err
+    assert code == 2 and "--debug-dir" in err and "not a folder" in err and "Traceback" not in err
+    assert not (tmp_path / "aif.png").exists()

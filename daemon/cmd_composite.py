@@ -301,8 +301,13 @@ def _request(args) -> dict:
         raise UsageError(
             "--mode reduced needs --f-number N (virtual camera) or --k K (flip factor)"
         )
-    if args.f_number is not None and not args.f_number > 0:
-        raise UsageError(f"--f-number must be > 0, got {args.f_number}")
+    from focusd.pipeline.process import check_reduced_request
+
+    try:
+        check_reduced_request(f_number_virtual=args.f_number, k=args.k)
+    except FocusdError as exc:
+        raise UsageError(str(exc).replace("f_number_virtual", "--f-number")
+                         .replace("k (flip factor)", "--k (flip factor)")) from None
     return {"mode": "reduced", **focus, "f_number_virtual": args.f_number, "k": args.k}
 
 

@@ -45,6 +45,9 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config, overrides, output_dir=args.output,
                          socket_path=args.socket)
     if args.check:
+        from focusd.daemon.service import Service
+
+        Service(config).check()  # the same checks run makes, before it serves
         print(json.dumps(as_dict(config), indent=1, default=str))
         return 0
     setup_logging(config.service.log_level)

@@ -426,6 +426,14 @@ def _finish(config: Config, checker: _Checker, raw: Mapping[str, Any]) -> Config
         if preset.name in names:
             checker.fail(f"{where}.name", f"duplicate name {preset.name!r}", "give each a new name")
         names.add(preset.name)
+        from focusd.pipeline.errors import StackError
+        from focusd.pipeline.process import check_reduced_request
+
+        try:
+            check_reduced_request(f_number_virtual=preset.f_number, k=preset.k)
+        except StackError as exc:
+            checker.fail(where, str(exc).replace("f_number_virtual", "f_number"),
+                         "e.g. f_number = 1.4, or k = 1")
         if (preset.f_number is None) == (preset.k is None):
             checker.fail(where, "give exactly one of f_number (virtual aperture) or k (flip factor)",
                          "e.g. f_number = 1.4 for a shallower depth of field")
@@ -446,6 +454,10 @@ def _finish(config: Config, checker: _Checker, raw: Mapping[str, Any]) -> Config
     if not 0 <= mode <= 0o777:
         checker.fail("triggers.socket_mode", f"{triggers.socket_mode!r} is not an octal mode",
                      'write it as a string like "0660"')
+    elif mode & 0o007:
+        checker.fail("triggers.socket_mode", f"{triggers.socket_mode!r} lets every user on the "
+                     "machine capture, cancel and read jobs", '"0660" (the service\'s group) or '
+                     '"0600" (its user only)')
     if len(os.fsencode(triggers.socket)) > 107:
         checker.fail("triggers.socket", "path longer than the 107 bytes a Unix socket allows",
                      "choose a shorter path")

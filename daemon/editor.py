@@ -107,6 +107,12 @@ class RenderRequest:
         k = None if data.get("k") is None else _finite(data["k"], "k")
         if f_number is not None and k is not None:
             raise EditError("give f_number (virtual aperture) or k (flip factor), not both")
+        from focusd.pipeline.process import check_reduced_request
+
+        try:
+            check_reduced_request(f_number_virtual=f_number, k=k)
+        except StackError as exc:
+            raise EditError(str(exc).replace("f_number_virtual", "f_number")) from None
         strokes = data.get("strokes", [])
         if not isinstance(strokes, list):
             raise EditError("strokes must be a list of {kind, points, radius_px, strength}")

@@ -196,19 +196,30 @@ class Service:
                  cfg.outputs.directory, cfg.triggers.socket)
         self.notifier.ready(self._status_text())
 
-    def _open_camera(self) -> None:
-        from focusd.drivers import open_camera, open_focus
+    def check(self) -> None:
+        """What ``run`` checks before it serves, for ``focusd run --check``: the output folder,
+        the camera options (the driver constructed with them, no device opened), the sweep plan
+        and the memory and disk it needs. Nothing is locked, bound or written. ConfigError (or
+        the output folder's error) names the first problem."""
+        check_output_dir(self.config)
+        self._open_camera(open_devices=False)
+        self._plan()
+        check_output_dir(self.config, needed_bytes=self.plan.nbytes() or 0)
+
+    def _open_camera(self, *, open_devices: bool = True) -> None:
+        from focusd.drivers import camera_class, open_focus
 
         cam = self.config.camera
         try:
-            if cam.focus_driver:
+            if cam.focus_driver and open_devices:
                 self.focus = self._open_focus(open_focus)
             options = dict(cam.options)
             if "size" in options and isinstance(options["size"], list):
                 options["size"] = tuple(options["size"])
             if self.focus is not None and cam.driver == "sim":
                 options["lens_follows"] = self.focus  # the simulated lens shows the motor's focus
-            self.camera = open_camera(cam.driver, **options)
+            camera = camera_class(cam.driver)(**options)
+            self.camera = camera.open() if open_devices else camera
         except TypeError as exc:
             raise ConfigError(f"{self.config.source}: camera.options: {exc}; see the driver's "
                               "documented options") from exc

@@ -336,6 +336,35 @@ def depth_scale_for(settings: dict, height: int, width: int) -> float:
     return 1.0 / max(1, round(1.0 / scale))
 
 
+#: Virtual f-numbers a reduced depth of field accepts (``inf``, all in focus, too): the widest
+#: is far beyond any lens (f/0.05), the narrowest beyond any pinhole (f/10000).
+F_NUMBER_VIRTUAL_RANGE = (0.05, 10000.0)
+#: Flip factors (section 5.1) accepted: k > 0 reduces the depth of field (N* = N / (1 + k)
+#: in the paper's small-blur limit), 0 is the lens's own, -1 < k < 0 extends it part of the
+#: way; k = -1 is all-in-focus (ask for that mode) and below it the map would overshoot.
+K_RANGE = (-1.0, 100.0)
+
+
+def check_reduced_request(*, f_number_virtual: float | None = None,
+                          k: float | None = None) -> None:
+    """Raise StackError naming the parameter when ``f_number_virtual`` or ``k`` lies outside
+    :data:`F_NUMBER_VIRTUAL_RANGE` / :data:`K_RANGE` (k: ``-1 < k <= 100``). One check for
+    the pipeline, the command line, the configuration and the web API."""
+    if f_number_virtual is not None:
+        n = float(f_number_virtual)
+        lo, hi = F_NUMBER_VIRTUAL_RANGE
+        if not (n == math.inf or lo <= n <= hi):
+            raise StackError(f"f_number_virtual must be in {lo:g}..{hi:g} (or inf for all in "
+                             f"focus), got {f_number_virtual!r}")
+    if k is not None:
+        value = float(k)
+        lo, hi = K_RANGE
+        if not (math.isfinite(value) and lo < value <= hi):
+            raise StackError(f"k (flip factor) must be in ({lo:g}, {hi:g}]: above 0 reduces the "
+                             f"depth of field (1 is the paper's flip), -1 would be all in focus; "
+                             f"got {k!r}")
+
+
 def warp_interpolation_for(settings: dict, height: int, width: int) -> str:
     """How slices of a ``height`` x ``width`` stack are warped under preset ``settings``:
     ``warp_interpolation``, or "linear" from ``warp_linear_above_mp`` megapixels on."""
@@ -1291,12 +1320,9 @@ class PreparedStack:
             raise StackError(
                 "reduced mode needs exactly one of f_number_virtual (--f-number) or k (--k)"
             )
+        check_reduced_request(f_number_virtual=f_number_virtual, k=k)
         if f_number_virtual is not None:
             n_star = float(f_number_virtual)
-            if not n_star > 0:
-                raise StackError(
-                    f"f_number_virtual must be > 0 (inf for all-in-focus), got {n_star!r}"
-                )
             # Eq. 2, C* = A* S* (P_hat - P*) / 1000, then Eq. 3, S0 = S_hat (1 - C*/A), in
             # place (these maps are image-sized float64; fewer temporaries is most of the cost)
             c_star = depth - focus
@@ -1307,8 +1333,6 @@ class PreparedStack:
             s0 *= s_hat
         else:
             k = float(k)
-            if not math.isfinite(k):
-                raise StackError(f"k must be finite, got {k!r}")
             s_focus = optics.sensor_distance_mm(focus, f)
             s0 = s_focus + k * (s_focus - s_hat)  # section 5.1 flip form
             c_star = a * (1.0 - s0 / s_hat)

@@ -32,6 +32,11 @@ import numpy as np
 from focusd.drivers.base import Camera, Capabilities, FocusActuator, FocusRange, Frame
 from focusd.drivers.errors import DriverError, DriverTimeout
 
+#: Largest frame side the simulated camera renders (pixels).
+MAX_SIDE_PX = 16384
+#: Most lens samples per pixel it accepts.
+MAX_SAMPLES = 4096
+
 # A render function: lens position (dpt, the glass position during the exposure) -> sensor image
 # (H, W, C) uint8/uint16. The default one is built from the sim renderer (scene + optics).
 RenderFn = Callable[[float], np.ndarray]
@@ -158,6 +163,21 @@ class SimCamera(Camera):
             raise ValueError("sim camera: lens_slew_dpt_per_frame must be > 0 or None (instant)")
         if bit_depth not in (8, 16):
             raise ValueError(f"sim camera: bit_depth must be 8 or 16, got {bit_depth}")
+        if width > MAX_SIDE_PX or height > MAX_SIDE_PX:
+            raise ValueError(f"sim camera: size {width}x{height} is larger than {MAX_SIDE_PX} "
+                             "pixels a side")
+        from focusd.drivers.sim.render import MIN_SAMPLES
+
+        if samples is not None and not (isinstance(samples, int) and not isinstance(samples, bool)
+                                        and MIN_SAMPLES <= samples <= MAX_SAMPLES):
+            raise ValueError(f"sim camera: samples must be an integer in {MIN_SAMPLES}.."
+                             f"{MAX_SAMPLES} (lens samples per pixel) or left out, got {samples!r}")
+        if isinstance(scene, str):
+            from focusd.drivers.sim.scene import SCENES
+
+            if scene not in SCENES:
+                raise ValueError(f"sim camera: unknown scene {scene!r}; choose from "
+                                 f"{', '.join(SCENES)}")
         self._width, self._height = width, height
         self._bit_depth = bit_depth
         self._frame_period_ns = int(round(1e9 / frame_rate_fps))

@@ -26,10 +26,24 @@ def run(args: argparse.Namespace) -> int:
     print(f"  outputs: {reply.get('outputs')}  queue: {reply.get('queued')}/"
           f"{reply.get('queue_size')}  worker pid: {reply.get('worker_pid')}")
     if (web := reply.get("http")) and web.get("url"):  # the link carries the token when needed
-        print(f"  web: {web['url']}" + (f"?token={web['token']}" if web.get("token") else ""))
+        url = _reachable(web["url"])
+        print(f"  web: {url}" + (f"?token={web['token']}" if web.get("token") else ""))
     counts = reply.get("counts", {})
     print("  jobs: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     for job in reply.get("recent", []):
         print(f"  {job['job']}  {job.get('status', job.get('state'))}  {job.get('path', '')}"
               + (f"  ({job['error']})" if job.get("error") else ""))
     return 0 if reply.get("ok") else 1
+
+
+def _reachable(url: str) -> str:
+    """A link a browser can open: a wildcard bind address (0.0.0.0, ::) becomes this machine's
+    name."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    if parts.hostname in ("0.0.0.0", "::"):
+        port = f":{parts.port}" if parts.port else ""
+        return f"{parts.scheme}://{socket.gethostname()}{port}{parts.path}"
+    return url

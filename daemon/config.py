@@ -355,7 +355,7 @@ def load_config(
     ConfigError
         Unreadable file, TOML syntax error, unknown key, wrong type, out-of-range value.
     """
-    source = str(path) if path is not None else "<default config>"
+    source = str(path) if path is not None else "--set" if overrides else "<default config>"
     raw: dict[str, Any] = {}
     if path is not None:
         try:

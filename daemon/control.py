@@ -294,6 +294,10 @@ def request_stream(path: str | os.PathLike, message: Mapping[str, Any], *,
     try:
         try:
             sock.connect(str(path))
+        except PermissionError:
+            raise ControlError(f"{path}: permission denied: the control socket is open to the "
+                               "service's user and group only; run as a member of that group "
+                               "(e.g. sudo usermod -aG focusd $USER, then log in again)") from None
         except OSError as exc:
             raise ControlError(f"{path}: no focusd is listening ({exc.strerror or exc}); start "
                                "`focusd run` or pass --socket PATH") from None

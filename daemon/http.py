@@ -47,7 +47,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
-from focusd.daemon.config import parse_listen
+from focusd.daemon.config import ConfigError, parse_listen
 from focusd.daemon.editor import EditError, EditorPool, RenderRequest, encode_rgb
 from focusd.daemon.outputs import JOB_ID_RE, OutputError
 from focusd.pipeline.errors import FocusdError, StackError
@@ -84,7 +84,7 @@ def load_or_create_token(path: str | os.PathLike) -> str:
     except FileExistsError:
         return _read_token(p)
     except OSError as exc:
-        raise HttpError(f"http.token_file = {str(p)!r}: cannot create it "
+        raise ConfigError(f"http.token_file = {str(p)!r}: cannot create it "
                         f"({exc.strerror or exc}); choose another path") from exc
     token = secrets.token_urlsafe(24)
     with os.fdopen(fd, "w") as fh:
@@ -100,10 +100,10 @@ def _read_token(p: Path) -> str:
             os.chmod(p, 0o600)  # a copied file must not stay readable by others
         token = p.read_text().strip()
     except OSError as exc:
-        raise HttpError(f"http.token_file = {str(p)!r}: unreadable ({exc.strerror or exc}); "
+        raise ConfigError(f"http.token_file = {str(p)!r}: unreadable ({exc.strerror or exc}); "
                         "fix its permissions or delete it to make a new token") from exc
     if len(token) < 16:
-        raise HttpError(f"http.token_file = {str(p)!r}: the token is shorter than 16 "
+        raise ConfigError(f"http.token_file = {str(p)!r}: the token is shorter than 16 "
                         "characters; delete the file to make a new one")
     return token
 
@@ -318,8 +318,10 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
                 origin = request.headers.get("Origin")
                 if origin and urlsplit(origin).netloc != request.host:
                     return fail(403, f"cross-origin request from {origin} refused")
-                if request.content_type != "application/json":
-                    return fail(415, "POST bodies must be JSON (Content-Type: application/json)")
+                if request.content_type != "application/json" and (
+                        request.method != "DELETE" or request.can_read_body):
+                    return fail(415, f"{request.method} bodies must be JSON (Content-Type: "
+                                     "application/json)")
                 if request.content_length is not None and \
                         request.content_length > cfg.max_body_bytes:
                     return fail(413, f"request body of {request.content_length} bytes exceeds "

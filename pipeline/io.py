@@ -61,6 +61,11 @@ def image_extension(path: str | os.PathLike) -> str:
     return ext
 
 
+def _oneline(message: object) -> str:
+    """A library's (possibly multi-line) message as one line."""
+    return " ".join(str(message).split())
+
+
 #: Deepest nesting of arrays and objects :func:`loads_json` accepts: far beyond any document
 #: focusd reads or writes (3-4 levels), far below the recursion that would crash the parser.
 JSON_MAX_DEPTH = 64
@@ -132,7 +137,7 @@ def read_image_header(path: str | os.PathLike) -> tuple[int, int, int, np.dtype,
     oiio = _oiio()
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        raise ImageIOError(f"{path}: cannot open image ({oiio.geterror() or 'unknown error'})")
+        raise ImageIOError(f"{path}: cannot open image ({_oneline(oiio.geterror() or 'unknown error')})")
     try:
         spec = inp.spec()
         return spec.height, spec.width, spec.nchannels, _read_dtype(spec), _spec_metadata(spec)
@@ -175,14 +180,14 @@ def read_image(
     oiio = _oiio()
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
-        raise ImageIOError(f"{path}: cannot read image ({oiio.geterror() or 'unknown error'})")
+        raise ImageIOError(f"{path}: cannot read image ({_oneline(oiio.geterror() or 'unknown error')})")
     try:
         spec = inp.spec()
         dtype = _read_dtype(spec)
         typedesc = {np.uint8: oiio.UINT8, np.uint16: oiio.UINT16}.get(dtype.type, oiio.FLOAT)
         pixels = inp.read_image(0, 0, 0, spec.nchannels, typedesc)
         if pixels is None:
-            raise ImageIOError(f"{path}: cannot decode pixels ({inp.geterror() or 'corrupt file?'})")
+            raise ImageIOError(f"{path}: cannot decode pixels ({_oneline(inp.geterror() or 'corrupt file?')})")
         pixels = np.asarray(pixels, dtype=dtype)
         if pixels.ndim == 2:
             pixels = pixels[:, :, None]
@@ -317,15 +322,22 @@ def write_image(
     try:
         out = oiio.ImageOutput.create(str(tmp))
         if out is None:
-            raise ImageIOError(f"{target}: no writer for {ext} ({oiio.geterror()})")
+            raise ImageIOError(f"{target}: no writer for {ext} ({_oneline(oiio.geterror())})")
         if not out.open(str(tmp), spec):
-            raise ImageIOError(f"{target}: cannot open for writing ({out.geterror()})")
+            raise ImageIOError(f"{target}: cannot open for writing ({_oneline(out.geterror())})")
         written = out.write_image(np.ascontiguousarray(arr))
         error = out.geterror()
         closed = out.close()
         if not (written and closed):
-            raise ImageIOError(f"{target}: write failed ({error or out.geterror() or 'disk full?'})")
+            raise ImageIOError(f"{target}: write failed ({_oneline(error or out.geterror() or 'disk full?')})")
         _publish(tmp, target)
+    except ImageIOError:
+        tmp.unlink(missing_ok=True)
+        raise
+    except OSError as exc:  # ENOSPC, EFBIG, EACCES while writing or publishing
+        tmp.unlink(missing_ok=True)
+        raise ImageIOError(f"{target}: cannot write ({exc.strerror or exc}); check free space "
+                           "and permissions") from exc
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -344,6 +356,13 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, overwrite: bool 
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
         _publish(Path(tmp_name), target)
+    except ImageIOError:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    except OSError as exc:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise ImageIOError(f"{target}: cannot write ({exc.strerror or exc}); check free space "
+                           "and permissions") from exc
     except BaseException:
         Path(tmp_name).unlink(missing_ok=True)
         raise

@@ -30,6 +30,7 @@ import math
 import os
 import re
 import shutil
+import stat
 import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -458,11 +459,45 @@ def _frames_in_folder(folder: Path, pattern: str | None) -> tuple[list[Path], li
     return chosen, notes
 
 
+def _check_frame_files(files: Sequence[Path], folder: Path) -> None:
+    """A recorded stack's frames are its own files: none may lead out of the folder (a symbolic
+    link elsewhere) and no two may be one file (one slice twice, with two lens positions)."""
+    root = folder.resolve()
+    seen: dict[Path, str] = {}
+    for f in files:
+        real = f.resolve()
+        if real.parent != root:
+            raise StackError(f"{folder / STACK_JSON}: frame {f.name} is a link to {real}, outside the "
+                             "stack folder; copy the image into the folder")
+        if real in seen:
+            raise StackError(f"{folder / STACK_JSON}: frames {seen[real]} and {f.name} are one file; "
+                             "each slice needs its own image")
+        seen[real] = f.name
+
+
+def _not_a_file(path: Path) -> str:
+    """What ``path`` is instead of a regular file, in words."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return "is missing" if not os.path.islink(path) else "is a broken symbolic link"
+    except OSError as exc:
+        return f"cannot be read ({exc.strerror or exc})"
+    for test, what in ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO (named pipe)"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return f"is {what}, not an image file"
+    return "is not a regular file"
+
+
 def _read_frames(files: Sequence[Path], where: str, memory_limit_bytes: int | None) -> tuple[np.ndarray, dict]:
     headers = []
     for i, path in enumerate(files):
         if not path.is_file():
-            raise StackError(f"{where}: frame {i} file {path.name} is missing; restore it or remove it from stack.json")
+            kind = _not_a_file(path)
+            raise StackError(f"{where}: frame {i} ({path.name}) {kind}; restore the image file or "
+                             "remove it from stack.json")
         try:
             headers.append(read_image_header(path))
         except ImageIOError as exc:
@@ -576,6 +611,11 @@ def read_stack(
             raise StackError(f"{path}: no such stack (folder or stack.json) ")
         if path.is_file() and path.name == STACK_JSON:
             path = path.parent
+        if path.is_dir() and (os.path.lexists(path / STACK_JSON)) and not (path / STACK_JSON).is_file():
+            # a stack.json that is not a file would otherwise be skipped, and the folder read as
+            # plain images without their lens positions
+            raise StackError(f"{path / STACK_JSON} {_not_a_file(path / STACK_JSON)}; it must be "
+                             "the stack's JSON file (or remove it to read the folder as images)")
         if path.is_dir() and (path / STACK_JSON).is_file():
             doc = _load_stack_json(path / STACK_JSON)
             camera = CameraInfo.from_json(doc.get("camera") or {})
@@ -593,6 +633,7 @@ def read_stack(
                         f"folder, got {f.file!r}"
                     )
             files = [path / f.file for f in info]  # type: ignore[operator]
+            _check_frame_files(files, path)
             partial = bool(doc.get("partial", False))
             extra = {k: v for k, v in doc.items() if k not in ("version", "camera", "color", "frames", "partial")}
         elif path.is_dir():

@@ -130,7 +130,7 @@ px = np.zeros((4, 5, 3), np.uint8)
 @pytest.mark.parametrize(
     "doc, frames, message",
     [
-        (_doc(["a.png", "b.png"], [1, 2]), {"a.png": px}, r"frame 1 file b\.png is missing"),
+        (_doc(["a.png", "b.png"], [1, 2]), {"a.png": px}, r"frame 1 \(b\.png\) is missing"),
         (_doc(["a.png", "b.png"], [1, 2]), {"a.png": px, "b.png": np.zeros((4, 6, 3), np.uint8)}, r"frame 1 \(b\.png\) is 6x4 but frame 0 is 5x4"),
         (_doc(["a.png", "b.png"], [1, 2]), {"a.png": px, "b.png": np.zeros((4, 5, 1), np.uint8)}, r"has 1 channels but frame 0 has 3"),
         (_doc(["a.png", "b.png"], [1, 1]), {"a.png": px, "b.png": px}, r"b\.png repeats the lens position 1\.0 dpt"),

@@ -84,4 +84,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    # `python -m focusd.daemon.cli` runs this file as __main__; the verbs import
+    # focusd.daemon.cli, a second copy, whose UsageError is another class: run that copy's main
+    # so that usage errors keep their exit code 2
+    from focusd.daemon.cli import main as _main
+
+    sys.exit(_main())

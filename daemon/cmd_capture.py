@@ -209,7 +209,8 @@ def write_composite(stack, path: Path, *, overwrite: bool) -> None:
 
 # A simulated rail for simfw:// ports: units per dioptre over the sim lens range 0..10 dpt.
 SIM_FOCUS_CALIBRATION = {
-    "grbl": {"units": [0.0, 20.0], "dpt": [0.0, 10.0]},
+    # machine Z after homing: negative space, the switch at 0 and a 1 mm pull-off (grbl)
+    "grbl": {"units": [-21.0, -1.0], "dpt": [0.0, 10.0]},
     "sangaboard": {"units": [0, 10000], "dpt": [0.0, 10.0]},
 }
 

@@ -592,6 +592,8 @@ def run_sweep(
         raise SweepAborted(
             f"sweep aborted after {n} of {total} slices: {exc}", stack=partial
         ) from exc
+    if focus is not None:
+        focus.release()  # the sweep is over: let the motor's coils go
     return _make_stack(camera, state, runner, started, partial=False, count=plan.slices)
 
 

@@ -274,6 +274,10 @@ class FocusActuator(_Device):
     def capabilities(self) -> Capabilities:
         return Capabilities(pixels=False, reports_lens_position=True)
 
+    def release(self) -> None:
+        """Idle the actuator between sweeps (de-energise a stepper's coils, where the device
+        lets go of them on request); the next move takes it up again. Default: nothing."""
+
     @abstractmethod
     def _move_to(self, position_dpt: float, timeout_s: float) -> float: ...
 

@@ -42,7 +42,8 @@ GRBL_ALARMS = {
     9: "homing fail: could not find the limit switch",
 }
 _NOT_PRINTABLE = re.compile(r"[^\x20-\x7e]")
-_STATUS = re.compile(r"<(\w+)[|,].*?MPos:(-?[\d.]+),(-?[\d.]+),(-?[\d.]+)")
+# <State[:sub]|field:value|...>; grbl 0.9's comma-separated form is not supported
+_STATUS = re.compile(r"<(\w+)(?::\d+)?\|(.*)>")
 
 
 class SerialLink:
@@ -118,24 +119,104 @@ class SerialLink:
 
 
 class GrblProtocol:
+    """grbl 1.1 (gnea/grbl), checked against its sources:
+
+    * banner ``\\r\\nGrbl 1.1h ['$' for help]\\r\\n`` on power-up and after every reset
+      (``report.c: report_init_message``); a controller that was powered before the port opened
+      (no reset on open: many USB bridges, 32-bit boards) prints nothing, so a soft reset
+      (Ctrl-X, 0x18) is sent to make it print the banner again;
+    * positions are whole steps (``$102`` steps/mm, 250 by default, ``defaults.h``) reported to
+      ``N_DECIMAL_COORDVALUE_MM`` = 3 decimals (``config.h``): arrival is "within half a step";
+    * after homing the machine position is ``-$27`` (pull-off) and the workspace is negative
+      space: ``limits.c: limits_go_home`` sets ``-homing_pulloff * steps_per_mm`` and
+      ``limits_soft_check`` treats any target outside ``[-$132, 0]`` as a soft limit. Native
+      units here are **machine** Z mm (moves use ``G53``, so a work offset changes nothing);
+      calibrate in those coordinates;
+    * a soft or hard limit is a critical event: ``ALARM:2``/``ALARM:1``, ``[MSG:Reset to
+      continue]``, and every line is ignored until a reset (``protocol.c:
+      protocol_exec_rt_system``); then the banner, ``[MSG:'$H'|'$X' to unlock]``, and ``$X`` or
+      ``$H``, which is what :meth:`recover` does;
+    * ``$H`` runs ``HOMING_CYCLE_0`` (Z) and then ``HOMING_CYCLE_1`` (X, Y) (``config.h``): on a
+      Z-only rail the X/Y cycle finds no switch and fails with ``ALARM:9`` (then resets itself:
+      banner again);
+    * status reports are ``<State|MPos:x,y,z|...>`` or ``|WPos:`` (``$10``), with ``Hold:N`` and
+      ``Door:N`` sub-states and a ``WCO:`` offset in some reports (``report.c:
+      report_realtime_status``).
+    """
+
     units = "mm"
+    BANNER_WAIT_S = 2.5  # an Arduino's bootloader delay before the banner, with margin
 
     def __init__(self, *, feed_mm_min: float, home: bool):
         self.feed = feed_mm_min
         self.home = home
+        self.steps_per_mm = 250.0  # grbl's default until $$ says otherwise
+        self._wco = (0.0, 0.0, 0.0)
+
+    @property
+    def tolerance_mm(self) -> float:
+        """Half a step, plus the rounding of the 3-decimal report."""
+        return 0.5 / self.steps_per_mm + 0.0005
 
     def startup(self, link: SerialLink, timeout_s: float, homing_timeout_s: float) -> float:
-        deadline = link.clock() + timeout_s
-        while not link.read_line(deadline, "the grbl banner").startswith("Grbl "):
-            pass
+        self._await_banner(link, timeout_s)
+        self._read_settings(link, timeout_s)
         state, z = self.status(link, timeout_s)
         if state == "Alarm":
-            if self.home:
-                self.command(link, "$H", homing_timeout_s)
-            else:
-                self.command(link, "$X", timeout_s)
+            self._unlock(link, timeout_s, homing_timeout_s)
             state, z = self.status(link, timeout_s)
         return z
+
+    def _await_banner(self, link: SerialLink, timeout_s: float) -> None:
+        try:
+            deadline = link.clock() + min(timeout_s, self.BANNER_WAIT_S)
+            while not link.read_line(deadline, "the grbl banner").startswith("Grbl "):
+                pass
+            return
+        except DriverTimeout:
+            pass
+        # Powered before we opened the port: no reset, no banner. A soft reset prints it.
+        link.write(b"\x18")
+        deadline = link.clock() + timeout_s
+        while not link.read_line(deadline, "the grbl banner after a soft reset (Ctrl-X)"
+                                 ).startswith("Grbl "):
+            pass
+
+    def _read_settings(self, link: SerialLink, timeout_s: float) -> None:
+        link.send("$$")
+        deadline = link.clock() + timeout_s
+        while True:
+            reply = link.read_line(deadline, "grbl's settings ($$)")
+            if reply == "ok":
+                return
+            if reply.startswith("error:"):
+                return  # $$ is refused in some states; keep the defaults
+            m = re.fullmatch(r"\$(\d+)=(-?[\d.]+)", reply)
+            if m and m.group(1) == "102" and float(m.group(2)) > 0:
+                self.steps_per_mm = float(m.group(2))
+
+    def _unlock(self, link: SerialLink, timeout_s: float, homing_timeout_s: float) -> None:
+        if not self.home:
+            self.command(link, "$X", timeout_s)
+            return
+        try:
+            self.command(link, "$H", homing_timeout_s)
+        except DriverError as exc:
+            if "ALARM:9" in str(exc):
+                raise DriverError(
+                    f"{link.name}: grbl homing failed (ALARM:9): $H homes Z and then X/Y, and a "
+                    "Z-only rail has no X/Y switches; build grbl with HOMING_CYCLE_0 = Z only "
+                    "(config.h) or use home=false (unlock with $X, no homing)") from None
+            raise
+
+    def recover(self, link: SerialLink, timeout_s: float, homing_timeout_s: float) -> None:
+        """Out of an alarm lockout ("Reset to continue"): soft reset, the banner, then $X or
+        $H (a hard limit loses the position: home again)."""
+        link.write(b"\x18")
+        deadline = link.clock() + timeout_s
+        while not link.read_line(deadline, "the grbl banner after a reset").startswith("Grbl "):
+            pass
+        self._unlock(link, timeout_s, homing_timeout_s)
 
     def command(self, link: SerialLink, line: str, timeout_s: float) -> None:
         link.send(line)
@@ -155,28 +236,63 @@ class GrblProtocol:
             # [MSG:...], status reports and stray lines are not the answer.
 
     def status(self, link: SerialLink, timeout_s: float) -> tuple[str, float]:
+        """(state, machine Z mm) from a ``?`` report."""
         link.write(b"?")
         deadline = link.clock() + timeout_s
         while True:
             reply = link.read_line(deadline, "a grbl status report")
-            m = _STATUS.match(reply)
-            if m:
-                return m.group(1), float(m.group(4))
+            parsed = self.parse_status(reply)
+            if parsed is not None:
+                return parsed
             if reply.startswith("ALARM:"):
                 raise DriverError(f"{link.name}: grbl {reply}: {_alarm_text(reply)}")
 
-    def move(self, link: SerialLink, target: float, timeout_s: float, reply_timeout_s: float) -> float:
-        self.command(link, f"G90 G1 Z{target:.4f} F{self.feed:g}", reply_timeout_s)
+    def parse_status(self, reply: str) -> tuple[str, float] | None:
+        m = _STATUS.fullmatch(reply)
+        if not m:
+            return None
+        fields = dict(f.split(":", 1) for f in m.group(2).split("|") if ":" in f)
+        if "WCO" in fields:
+            self._wco = tuple(float(v) for v in fields["WCO"].split(","))
+        if "MPos" in fields:
+            z = float(fields["MPos"].split(",")[2])
+        elif "WPos" in fields:  # machine = work + offset
+            z = float(fields["WPos"].split(",")[2]) + self._wco[2]
+        else:
+            return None
+        return m.group(1), z
+
+    def move(self, link: SerialLink, target: float, timeout_s: float, reply_timeout_s: float,
+             homing_timeout_s: float = 60.0) -> float:
+        # a long travel at the feed rate takes longer than a sweep step's timeout: allow it
+        _, start_z = self.status(link, reply_timeout_s)
+        timeout_s = max(timeout_s, 1.5 * abs(target - start_z) / (self.feed / 60.0) + 1.0)
+        # G53: machine coordinates, whatever work offset the user set
+        try:
+            self.command(link, f"G53 G1 Z{target:.4f} F{self.feed:g}", reply_timeout_s)
+        except DriverError as exc:
+            if "ALARM:" not in str(exc):
+                raise
+            self.recover(link, reply_timeout_s, homing_timeout_s)  # out of the lockout
+            raise DriverError(f"{exc}; recovered (reset and {'$H' if self.home else '$X'})"
+                              ) from None
         deadline = link.clock() + timeout_s
         z, state = math.nan, "?"
         while link.clock() < deadline:
-            state, z = self.status(link, reply_timeout_s)
+            try:
+                state, z = self.status(link, reply_timeout_s)
+            except DriverError as exc:  # an ALARM line during the move
+                self.recover(link, reply_timeout_s, homing_timeout_s)
+                raise DriverError(f"{exc}; recovered (reset and {'$H' if self.home else '$X'})"
+                                  ) from None
             if state == "Alarm":
+                self.recover(link, reply_timeout_s, homing_timeout_s)
                 raise DriverError(
-                    f"{link.name}: grbl went into Alarm during the move to Z{target:g} (at Z{z:g}); "
-                    "check limit switches, then home ($H)"
+                    f"{link.name}: grbl went into Alarm during the move to Z{target:g} (at "
+                    f"Z{z:g}); reset and {'re-homed' if self.home else 'unlocked'}: check the "
+                    "limit switches and the travel ($132, negative machine space after homing)"
                 )
-            if state == "Idle" and abs(z - target) < 1e-3:
+            if state == "Idle" and abs(z - target) <= self.tolerance_mm:
                 return z
             link.sleep(link.poll_s)
         raise DriverTimeout(
@@ -186,18 +302,29 @@ class GrblProtocol:
 
 
 class SangaboardProtocol:
+    """Sangaboard / OpenFlexure motor boards, checked against the firmware sources
+    (openflexure_nano_motor_controller ``sangaboard.ino``, v0.5; the v0.3/0.4 sketch):
+    banners ``Sangaboard Firmware v0.5`` or ``OpenFlexure Motor Board v0.x``; ``mrz N`` blocks
+    until the move ends and prints ``done`` (``mr x y z``: ``done.``); v1 firmware ends a
+    blocking move with ``stopped``; ``p?`` prints ``x y z``; ``release`` de-energises the coils
+    (``motors released``); an unknown command gets ``Type 'help' for a list of commands.``
+    (v1: ``Invalid command``)."""
+
     units = "steps"
+    BANNERS = ("Sangaboard", "OpenFlexure Motor Board")
+    MOVE_ENDS = ("done", "done.", "stopped")
+    REFUSALS = ("error", "type 'help'", "invalid command", "bad command")
 
     def startup(self, link: SerialLink, timeout_s: float, homing_timeout_s: float) -> float:
         deadline = link.clock() + timeout_s
         try:
-            while not link.read_line(deadline, "the Sangaboard banner").startswith("Sangaboard"):
+            while not link.read_line(deadline, "the Sangaboard banner").startswith(self.BANNERS):
                 pass
         except DriverTimeout:
             # Boards on a USB-serial bridge that does not reset stay silent: ask instead.
             link.send("version")
             deadline = link.clock() + timeout_s
-            while not link.read_line(deadline, "a reply to 'version'").startswith("Sangaboard"):
+            while not link.read_line(deadline, "a reply to 'version'").startswith(self.BANNERS):
                 pass
         return self.position(link, timeout_s)
 
@@ -210,7 +337,8 @@ class SangaboardProtocol:
             if len(parts) == 3 and all(_is_int(p) for p in parts):
                 return float(int(parts[2]))
 
-    def move(self, link: SerialLink, target: float, timeout_s: float, reply_timeout_s: float) -> float:
+    def move(self, link: SerialLink, target: float, timeout_s: float, reply_timeout_s: float,
+             homing_timeout_s: float = 60.0) -> float:
         current = self.position(link, reply_timeout_s)
         delta = int(round(target - current))
         if delta:
@@ -218,17 +346,28 @@ class SangaboardProtocol:
             deadline = link.clock() + timeout_s
             while True:
                 try:
-                    reply = link.read_line(deadline, f"'done' after 'mrz {delta}'")
+                    reply = link.read_line(deadline, f"the end of 'mrz {delta}'")
                 except DriverTimeout as exc:
                     raise DriverTimeout(
                         f"{link.name}: move of {delta} steps not done within {timeout_s:g} s; the "
                         "motor may be stalled or unpowered"
                     ) from exc
-                if reply == "done":
+                if reply.lower() in self.MOVE_ENDS:
                     break
-                if reply.lower().startswith(("error", "type 'help'")):
+                if reply.lower().startswith(self.REFUSALS):
                     raise DriverError(f"{link.name}: Sangaboard rejected 'mrz {delta}': {reply}")
         return self.position(link, reply_timeout_s)
+
+    def release(self, link: SerialLink, timeout_s: float) -> None:
+        """De-energise the coils (they heat the rail and draw current while holding)."""
+        link.send("release")
+        deadline = link.clock() + timeout_s
+        while True:
+            reply = link.read_line(deadline, "a reply to 'release'")
+            if reply.lower().startswith(("motors released", "done")):
+                return
+            if reply.lower().startswith(self.REFUSALS):
+                return  # a board without the command: nothing to release
 
 
 def _int(text: str) -> int | None:
@@ -388,6 +527,18 @@ class SerialFocus(FocusActuator):
     def _close(self) -> None:
         self._link.close()
 
+    def release(self) -> None:
+        """Between sweeps: a Sangaboard de-energises its coils (grbl idles its steppers on its
+        own, after ``$1`` ms). Best effort: a failure here is logged by nobody and harms none."""
+        if self._link.port is None or not hasattr(self._protocol, "release"):
+            return
+        import serial
+
+        try:
+            self._protocol.release(self._link, self._timeouts[1])
+        except (DriverError, serial.SerialException, OSError):
+            pass
+
     def _with_reconnect(self, operation: Callable[[], float]) -> float:
         import serial
 
@@ -410,8 +561,8 @@ class SerialFocus(FocusActuator):
                 ) from again
 
     def _move_native(self, target: float, timeout_s: float) -> float:
-        _, reply, _ = self._timeouts
-        reached = self._protocol.move(self._link, target, timeout_s, reply)
+        _, reply, homing = self._timeouts
+        reached = self._protocol.move(self._link, target, timeout_s, reply, homing)
         self.moves.append((target, reached))
         self._native = reached
         return reached

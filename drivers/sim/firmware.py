@@ -54,6 +54,9 @@ class Firmware:
         self.resets = 0
         #: Every line received, in order (what the driver sent).
         self.received: list[str] = []
+        #: Every real-time byte received (grbl's ``?``, Ctrl-X...), in order.
+        self.realtime_received: list[bytes] = []
+        self._booted_at = 0.0
         self._out: list[tuple[float, bytes]] = []
         self._inbuf = b""
         self._replies = 0
@@ -69,6 +72,7 @@ class Firmware:
             self._inbuf = b""
             self.reset_state()
             t = self.clock()
+            self._booted_at = t + self.boot_s  # a booting controller reads nothing
             for _ in range(self.noise_lines):
                 self._out.append((t, b"\x00\xf0\x8c"))  # bootloader noise, no newline
             self._out.append((t + self.boot_s, self.banner()))
@@ -81,6 +85,8 @@ class Firmware:
         with self.lock:
             if not self.connected:
                 raise SerialException(f"{self.kind}: device disconnected")
+            if self.clock() < self._booted_at:
+                return  # still in the bootloader: the bytes are lost
             self._inbuf += data
             while True:
                 realtime = self.realtime_bytes()
@@ -90,6 +96,7 @@ class Firmware:
                     i = min(hits)
                     char = self._inbuf[i : i + 1]
                     self._inbuf = self._inbuf[:i] + self._inbuf[i + 1 :]
+                    self.realtime_received.append(char)
                     self.handle_realtime(char)
                     continue
                 if nl < 0:
@@ -184,24 +191,60 @@ class _Axis:
 
 
 class GrblFirmware(Firmware):
-    """grbl 1.1 (Z axis only), with homing, soft limits, alarms and ``?`` status reports.
+    """grbl 1.1h (Z axis), as its sources (gnea/grbl) behave:
 
-    ``max_travel_mm``: soft limit (0 .. max); ``homing=True``: starts in Alarm until ``$H`` (or ``$X``).
+    * positions are whole steps (``steps_per_mm``, ``$102``; 250 in ``defaults.h``) and reported
+      to 3 decimals (``config.h: N_DECIMAL_COORDVALUE_MM``);
+    * with homing enabled (``$22``, ``HOMING_INIT_LOCK``) it starts in Alarm; ``$H`` runs the
+      homing cycles of ``homing_cycles`` (``config.h``: Z, then X and Y; each axis without a
+      switch fails with ``ALARM:9`` and a reset, ``limits.c: limits_go_home``) and leaves Z at
+      ``-pulloff_mm`` (``$27``): the workspace is negative space, ``[-max_travel_mm, 0]``
+      (``$132``), checked when soft limits are on (``$20``, ``limits.c: limits_soft_check``);
+    * a soft (``ALARM:2``) or hard (``ALARM:1``) limit is a critical event: ``[MSG:Reset to
+      continue]`` and every line is ignored until Ctrl-X (``protocol.c``); after the reset the
+      banner, ``[MSG:'$H'|'$X' to unlock]``, Alarm state (kept across a soft reset, ``main.c``);
+    * ``reset_on_open=False``: the controller was powered before the port opened (a USB bridge
+      that does not reset it): opening prints nothing, Ctrl-X prints the banner;
+    * status: ``<State|MPos:x,y,z|FS:f,s>`` (``status_wpos``: ``WPos`` plus a ``WCO`` field,
+      ``$10=0``); ``hold`` reports ``Hold:0`` (``report.c: report_realtime_status``).
     """
 
     kind = "grbl"
 
     def __init__(self, *, max_travel_mm: float = 50.0, homing: bool = True, homing_s: float = 3.0,
-                 **kw):
-        self.max_travel_mm = max_travel_mm
+                 steps_per_mm: float = 250.0, pulloff_mm: float = 1.0,
+                 homing_cycles: tuple[str, ...] = ("Z",), soft_limits: bool | None = None,
+                 reset_on_open: bool = True, status_wpos: bool = False, **kw):
+        self.max_travel_mm = float(max_travel_mm)
         self.homing = homing
         self.homing_s = homing_s
+        self.steps_per_mm = float(steps_per_mm)
+        self.pulloff_mm = float(pulloff_mm)
+        self.homing_cycles = tuple(homing_cycles)
+        self.soft_limits = homing if soft_limits is None else soft_limits
+        self.reset_on_open = reset_on_open
+        self.status_wpos = status_wpos
+        self.work_offset_mm = 0.0
         self.alarm_on_move = False
+        self.hold = False
+        self.critical = False
         super().__init__(**kw)
+        if not reset_on_open:  # powered long ago: the banner went nowhere
+            self.reset_state()
+
+    def connect(self) -> None:
+        if self.reset_on_open:
+            super().connect()
+            return
+        with self.lock:
+            self.connected = True
+            self._inbuf = b""
 
     def reset_state(self) -> None:
+        """Power-up: position 0, Alarm until homed when homing is enabled."""
         self.state = "Alarm" if self.homing else "Idle"
-        self.axis = _Axis(0.0)  # position is lost on reset
+        self.critical = False
+        self.axis = _Axis(0.0)
         self.feed = 100.0
         self.busy_until = 0.0
 
@@ -214,11 +257,17 @@ class GrblFirmware(Firmware):
     def realtime_bytes(self) -> tuple[bytes, ...]:
         return (b"?", b"!", b"~", b"\x18")
 
+    def _z(self, now: float) -> float:
+        steps = round(self.axis.position(now) * self.steps_per_mm)  # whole steps
+        return steps / self.steps_per_mm
+
     def status_state(self, now: float) -> str:
         if self.state == "Alarm":
             return "Alarm"
         if now < self.busy_until:
             return "Home"
+        if self.hold:
+            return "Hold:0"
         if self.stall and self.axis.frozen_at is not None:
             return "Run"
         return "Run" if self.axis.moving(now) else "Idle"
@@ -226,25 +275,59 @@ class GrblFirmware(Firmware):
     def handle_realtime(self, char: bytes) -> None:
         now = self.clock()
         if char == b"?":
+            z = self._z(now)
+            if self.status_wpos:
+                pos = f"WPos:0.000,0.000,{z - self.work_offset_mm:.3f}"
+                pos += f"|FS:{self.feed:.0f},0|WCO:0.000,0.000,{self.work_offset_mm:.3f}"
+            else:
+                pos = f"MPos:0.000,0.000,{z:.3f}|FS:{self.feed:.0f},0"
+            self.reply(f"<{self.status_state(now)}|{pos}>")
+        elif char == b"\x18":  # soft reset: motion stops where it is, the state is kept
             z = self.axis.position(now)
-            self.reply(
-                f"<{self.status_state(now)}|MPos:0.000,0.000,{z:.3f}|FS:{self.feed:.0f},0>"
-            )
-        elif char == b"\x18":
-            self.reset_state()
+            self.axis = _Axis(z)
+            self.busy_until = 0.0
+            self.critical = False
+            self._out = [(t, c) for t, c in self._out if t <= now]
             self._out.append((now, self.banner()))
+
+    def _critical(self, alarm: int, at: float) -> None:
+        self.state = "Alarm"
+        self.critical = True
+        self.reply(f"ALARM:{alarm}", at=at)
+        self.reply("[MSG:Reset to continue]", at=at)
 
     def handle_line(self, text: str) -> None:
         now = self.clock()
+        if self.critical:
+            return  # blocked until Ctrl-X: nothing but reset and status reports
         cmd = text.upper().replace(" ", "")
+        if cmd == "$$":
+            for key, value in ((10, 0 if self.status_wpos else 1), (20, int(self.soft_limits)),
+                               (22, int(self.homing)), (27, self.pulloff_mm),
+                               (102, self.steps_per_mm), (132, self.max_travel_mm)):
+                self.reply(f"${key}={value:.3f}" if isinstance(value, float) else f"${key}={value}")
+            self.reply("ok")
+            return
         if cmd == "$X":
             self.state = "Idle"
             self.reply("[MSG:Caution: Unlocked]")
             self.reply("ok")
             return
         if cmd == "$H":
-            done = now + self.homing_s
-            self.axis = _Axis(0.0)
+            if not self.homing:
+                self.reply("error:5")  # homing not enabled in settings
+                return
+            start = max(now, self.busy_until)
+            done = start + self.homing_s * ("Z" in self.homing_cycles)
+            self.axis = _Axis(-self.pulloff_mm)
+            if any(axis in self.homing_cycles for axis in "XY"):
+                # the X/Y cycle finds no switch on a Z-only rail: ALARM:9, then grbl resets
+                self.busy_until = done
+                self.state = "Alarm"
+                self.reply("ALARM:9", at=done)
+                self._out.append((done, self.banner()))
+                self._out.sort(key=lambda e: e[0])
+                return
             self.state = "Idle"
             self.busy_until = done
             self.reply("ok", at=done)  # grbl answers $H when the cycle completes
@@ -255,7 +338,7 @@ class GrblFirmware(Firmware):
         if self.state == "Alarm":
             self.reply("error:9")  # G-code locked out during alarm or jog state
             return
-        m = re.fullmatch(r"(?:G90)?(?:G[01])?Z(-?[\d.]+)(?:F([\d.]+))?", cmd)
+        m = re.fullmatch(r"(?:G53)?(?:G90)?(?:G53)?(?:G[01])?Z(-?[\d.]+)(?:F([\d.]+))?", cmd)
         if not m:
             if re.fullmatch(r"G9[01]|G21|G4P[\d.]+", cmd):
                 self.reply("ok")
@@ -263,14 +346,15 @@ class GrblFirmware(Firmware):
                 self.reply("error:20")  # unsupported or invalid g-code command
             return
         z = float(m.group(1))
+        if "G53" not in cmd:
+            z += self.work_offset_mm
         if m.group(2):
             self.feed = float(m.group(2))
-        if not 0.0 <= z <= self.max_travel_mm:
-            self.state = "Alarm"
-            self.reply("ALARM:2")  # soft limit
-            self.reply("ok")
+        if self.soft_limits and not -self.max_travel_mm <= z <= 0.0:
+            self._critical(2, now)  # soft limit: no "ok", a reset is needed
             return
-        finish = self.axis.move(z, self.feed / 60.0, max(now, self.busy_until))
+        target = round(z * self.steps_per_mm) / self.steps_per_mm  # whole steps
+        finish = self.axis.move(target, self.feed / 60.0, max(now, self.busy_until))
         self.reply("ok")
         if self.stall:
             self.axis.frozen_at = now + 0.5 * (finish - now)
@@ -278,18 +362,28 @@ class GrblFirmware(Firmware):
             self.alarm_on_move = False
             at = now + 0.5 * (finish - now)
             self.axis.frozen_at = at
-            self.state = "Alarm"
-            self.reply("ALARM:1", at=at)  # hard limit triggered
+            self._critical(1, at)  # hard limit triggered
 
 
 class SangaboardFirmware(Firmware):
-    """Sangaboard / OpenFlexure motor board: ``mrz N`` / ``mr x y z`` (relative steps, "done" when
-    finished), ``p?`` ("x y z"), ``version``, ``zero``."""
+    """Sangaboard / OpenFlexure motor board, as ``sangaboard.ino`` (v0.5) behaves: ``mrz N``
+    (relative steps; blocks, then ``done``), ``mr x y z`` (``done.``), ``p?`` ("x y z"),
+    ``release`` (``motors released``), ``zero`` (``position reset to 0 0 0``), ``version``; an
+    unknown command gets ``Type 'help' for a list of commands.``. ``version="v1"``: the v1
+    firmware's endings, ``stopped`` after a blocking move and ``Invalid command``;
+    ``version="v0.4"``: the older board's banner ``OpenFlexure Motor Board v0.4``."""
 
     kind = "sangaboard"
+    BANNERS = {"v0.5": "Sangaboard Firmware v0.5", "v1": "Sangaboard Firmware v1.0.1",
+               "v0.4": "OpenFlexure Motor Board v0.4"}
 
-    def __init__(self, *, steps_per_s: float = 1000.0, **kw):
+    def __init__(self, *, steps_per_s: float = 1000.0, version: str = "v0.5", **kw):
+        if version not in self.BANNERS:
+            raise ValueError(f"version must be one of {', '.join(self.BANNERS)}, got {version!r}")
         self.steps_per_s = steps_per_s
+        self.version = version
+        self.released = 0
+        self.energised = False
         super().__init__(**kw)
 
     def reset_state(self) -> None:
@@ -297,35 +391,42 @@ class SangaboardFirmware(Firmware):
         self.busy_until = 0.0
 
     def banner(self) -> bytes:
-        return b"Sangaboard Firmware v0.5.1\r\n"
+        return (self.BANNERS[self.version] + "\r\n").encode()
 
     def handle_line(self, text: str) -> None:
         now = self.clock()
         parts = text.split()
         cmd = parts[0].lower()
         if cmd == "version":
-            self.reply("Sangaboard Firmware v0.5.1")
-        elif cmd == "p?":
+            self.reply(self.BANNERS[self.version])
+        elif cmd in ("p?", "position?"):
             self.reply(f"0 0 {int(round(self.axis.position(now)))}")
         elif cmd == "zero":
             self.axis = _Axis(0.0)
-            self.reply("done")
+            self.reply("position reset to 0 0 0")
+        elif cmd == "release":
+            self.released += 1
+            self.energised = False
+            self.reply("motors released")
         elif cmd in ("mrz", "mr") and len(parts) in (2, 4):
             try:
                 delta = int(parts[-1])
             except ValueError:
-                self.reply("Error: could not parse steps")
+                self.reply("Bad command.")
                 return
             start_at = max(now, self.busy_until)
             target = self.axis.position(now) + delta
             finish = self.axis.move(target, self.steps_per_s, start_at)
             self.busy_until = finish
+            self.energised = True
             if self.stall:
                 self.axis.frozen_at = now + 0.5 * (finish - now)
-                return  # never says done
-            self.reply("done", at=finish)
+                return  # never finishes
+            ending = "stopped" if self.version == "v1" else ("done" if cmd == "mrz" else "done.")
+            self.reply(ending, at=finish)
         else:
-            self.reply(f"Type 'help' for a list of commands. Unknown command: {text}")
+            self.reply("Invalid command" if self.version == "v1"
+                       else "Type 'help' for a list of commands.")
 
 
 # --------------------------------------------------------------------------- pyserial glue
@@ -412,11 +513,13 @@ def unregister(url_or_name: str) -> None:
     _REGISTRY.pop(url_or_name.split("://", 1)[-1], None)
 
 
-def serve_pty(firmware: Firmware) -> tuple[str, Callable[[], None]]:
+def serve_pty(firmware: Firmware, *, already_on: bool = False) -> tuple[str, Callable[[], None]]:
     """Run ``firmware`` behind a pseudo-terminal pair in a thread; returns (slave path, stop).
 
     The driver opens the slave path like a real serial port. The firmware thread copies bytes both
-    ways; replies are written when the firmware clock releases them.
+    ways; replies are written when the firmware clock releases them. ``already_on``: the
+    controller booted (and printed its banner) before anyone opened the port, so the banner is
+    gone by the time the driver reads.
     """
     import termios
     import tty
@@ -429,6 +532,11 @@ def serve_pty(firmware: Firmware) -> tuple[str, Callable[[], None]]:
     path = os.ttyname(slave)
     stop = threading.Event()
     firmware.connect()
+    if already_on:
+        while firmware.clock() < firmware._booted_at:  # let it finish booting, unheard
+            time.sleep(0.005)
+        while firmware.waiting():
+            firmware.read_available(4096)  # printed to nobody
 
     def pump():
         import select

@@ -89,6 +89,31 @@ def test_focus_port_pairs_a_serial_motor_with_the_sim_camera(tmp_path, protocol)
         assert [f["motor_steps"] for f in doc["frames"]] == [0, 1000, 2000, 3000]
 
 
+def test_capture_with_a_grbl_rail_on_a_pty_that_was_on_before_the_port_opened(tmp_path):
+    """Issue 16: `focusd capture --driver sim --focus-port PTY --focus-protocol grbl
+    --focus-calibration CAL --slices 6 -o DIR` against a grbl controller (the emulator behind a
+    pseudo-terminal) whose banner went out before the port was opened: the driver soft-resets
+    it for the banner, homes, and sweeps in machine coordinates."""
+    from focusd.drivers.sim.firmware import GrblFirmware, serve_pty
+
+    fw = GrblFirmware(boot_s=0.05, homing_s=0.05)
+    path, stop = serve_pty(fw, already_on=True)
+    cal = tmp_path / "rail.json"
+    cal.write_text(json.dumps({"units": [-21.0, -1.0], "dpt": [0.0, 10.0]}))
+    try:
+        rc = main(["capture", "--driver", "sim", "--focus-port", path, "--focus-protocol", "grbl",
+                   "--focus-calibration", str(cal), "--slices", "6", "--size", "32x24",
+                   "--near-dpt", "2", "-o", str(tmp_path / "out")])
+    finally:
+        stop()
+    assert rc == 0
+    assert fw.realtime_received[0] == b"\x18" and "$H" in fw.received
+    doc = json.loads((tmp_path / "out" / "stack" / "stack.json").read_text())
+    assert [f["lens_position_dpt"] for f in doc["frames"]] == pytest.approx(
+        [0.0, 0.4, 0.8, 1.2, 1.6, 2.0], abs=1e-3)
+    assert any(line.startswith("G53 G1 Z-21.0000") for line in fw.received)
+
+
 def test_real_focus_port_without_calibration_is_a_usage_error(tmp_path, capsys):
     assert main(["capture", "-o", str(tmp_path / "x"), "--focus-port", "/dev/ttyUSB9"]) == 2
     assert "--focus-calibration" in capsys.readouterr().err

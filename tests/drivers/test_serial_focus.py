@@ -19,8 +19,9 @@ from focusd.drivers.serial_focus import SerialFocus
 from focusd.drivers.sim.camera import SimCamera
 from focusd.drivers.sim.firmware import GrblFirmware, SangaboardFirmware, register, serve_pty
 
-# grbl: 0..20 mm of a motorised focus <-> 0..5 dpt; Sangaboard: 0..5000 steps <-> 0..5 dpt.
-GRBL_CAL = {"units": [0.0, 20.0], "dpt": [0.0, 5.0]}
+# grbl: 20 mm of a motorised focus <-> 0..5 dpt, in machine Z after homing (negative space:
+# the switch at 0, a 1 mm pull-off); Sangaboard: 0..5000 steps <-> 0..5 dpt.
+GRBL_CAL = {"units": [-21.0, -1.0], "dpt": [0.0, 5.0]}
 SANGA_CAL = {"units": [0, 5000], "dpt": [0.0, 5.0]}
 
 
@@ -61,15 +62,17 @@ def focus(url, clock, protocol="grbl", **kw):
 def test_grbl_waits_for_banner_homes_and_moves_to_dioptres(clock):
     fw, url = grbl(clock, boot_s=1.5, homing_s=4.0)
     with focus(url, clock, backlash=0.5, settle_s=0.2) as rail:
-        assert fw.received[:1] == ["$H"]  # start-up Alarm -> home
+        assert fw.received[:2] == ["$$", "$H"]  # settings, then out of the start-up Alarm
+        assert b"\x18" not in fw.realtime_received  # the banner came: no reset needed
         assert clock.t - 1000.0 >= 1.5 + 4.0  # waited for the banner and the homing cycle
+        assert rail.position_native == pytest.approx(-1.0)  # homed: -pull-off, machine Z
         assert rail.move_to(2.5) == pytest.approx(2.5)
-        assert fw.axis.position(clock.now()) == pytest.approx(10.0)
-        assert "G90 G1 Z10.0000 F200" in fw.received
+        assert fw.axis.position(clock.now()) == pytest.approx(-11.0)
+        assert "G53 G1 Z-11.0000 F200" in fw.received
         # Moving down approaches from below: overshoot by the backlash, then up.
         rail.move_to(1.25)
-        assert rail.moves[-2:] == [(pytest.approx(4.5), pytest.approx(4.5)),
-                                   (pytest.approx(5.0), pytest.approx(5.0))]
+        assert rail.moves[-2:] == [(pytest.approx(-16.5), pytest.approx(-16.5)),
+                                   (pytest.approx(-16.0), pytest.approx(-16.0))]
         assert rail.position_dpt == pytest.approx(1.25)
         assert rail.focus_range.near_dpt == 5.0
         with pytest.raises(FocusRangeError, match="grbl focus on simfw"):
@@ -81,7 +84,43 @@ def test_grbl_unlocks_without_homing_and_reports_motor_steps(clock):
     with focus(url, clock, home=False, steps_per_mm=80) as rail:
         assert "$X" in fw.received and "$H" not in fw.received
         rail.move_to(1.0)
-        assert rail.motor_steps == 4.0 * 80
+        assert rail.motor_steps == -17.0 * 80
+
+
+def test_grbl_positions_are_whole_steps_and_arrive_within_half_a_step(clock):
+    """grbl moves in steps of 1/$102 mm and reports 3 decimals: a target between two steps is
+    reached to within half a step, which is arrival (an exact check waited for ever)."""
+    fw, url = grbl(clock, steps_per_mm=100.0)
+    cal = {"units": [-21.0, -1.0], "dpt": [0.0, 5.0]}
+    with focus(url, clock, calibration=cal) as rail:
+        assert rail._protocol.steps_per_mm == 100.0  # read from $$
+        reached = rail.move_to(2.5011)  # -10.9956 mm: between the steps -11.00 and -10.99
+        native = rail.position_native
+        assert native in (pytest.approx(-11.0), pytest.approx(-10.99))
+        assert abs(native - (-21.0 + 2.5011 * 4)) <= 0.5 / 100 + 0.0005
+        assert reached == pytest.approx(2.5011, abs=0.0015)
+
+
+def test_grbl_already_powered_controller_is_reset_for_its_banner(clock):
+    """A controller powered before the port opened (no reset on open) prints nothing; a soft
+    reset (Ctrl-X) makes grbl print its banner (report.c: report_init_message)."""
+    fw, url = grbl(clock, reset_on_open=False)
+    with focus(url, clock) as rail:
+        assert fw.realtime_received[0] == b"\x18"
+        assert rail.move_to(1.0) == pytest.approx(1.0)
+
+
+def test_grbl_status_with_work_coordinates_and_hold_states(clock):
+    fw, url = grbl(clock, status_wpos=True)
+    fw.work_offset_mm = -5.0
+    with focus(url, clock) as rail:
+        assert rail.move_to(2.5) == pytest.approx(2.5)  # WPos + WCO = machine Z
+        proto = rail._protocol
+        assert proto.parse_status("<Hold:0|MPos:0.000,0.000,-3.000|FS:0,0>") == ("Hold", -3.0)
+        assert proto.parse_status("<Door:1|WPos:0.000,0.000,1.000|FS:0,0|WCO:0.000,0.000,-5.000>"
+                                  ) == ("Door", -4.0)
+        assert proto.parse_status("<Idle|MPos:0.000,0.000,-2.500|FS:0,0|Pn:Z>") == ("Idle", -2.5)
+        assert proto.parse_status("ok") is None
 
 
 def test_grbl_survives_garbage_lines(clock):
@@ -103,19 +142,48 @@ def test_grbl_stalled_motor_times_out_with_a_clear_error(clock):
         assert clock.t - start == pytest.approx(3.0, abs=0.1)  # simulated seconds, not real ones
 
 
-def test_grbl_alarm_mid_move_is_an_error_naming_the_alarm(clock):
+def test_grbl_hard_limit_locks_it_out_until_a_reset_and_the_driver_recovers(clock):
+    """ALARM:1 is a critical event: "[MSG:Reset to continue]" and every line ignored until
+    Ctrl-X (protocol.c); the driver resets, re-homes and the next move works."""
     fw, url = grbl(clock)
     with focus(url, clock) as rail:
         fw.alarm_on_move = True
-        with pytest.raises(DriverError, match="Alarm|ALARM:1"):
+        with pytest.raises(DriverError, match=r"ALARM:1|Alarm.*re-homed"):
             rail.move_to(4.0)
+        assert b"\x18" in fw.realtime_received and fw.received.count("$H") == 2
+        assert not fw.critical and fw.state == "Idle"
+        assert rail.move_to(2.0) == pytest.approx(2.0)
 
 
-def test_grbl_soft_limit_and_rejected_gcode(clock):
+def test_grbl_locked_out_ignores_lines():
+    fw = GrblFirmware(clock=lambda: 0.0, boot_s=0.0, noise_lines=0)
+    fw.connect()
+    fw.read_available(4096)  # the banner
+    fw.write(b"$X\n")
+    fw.write(b"G53 G1 Z5 F100\n")  # positive machine Z: a soft limit
+    fw.write(b"$X\n")
+    out = fw.read_available(4096).decode()
+    assert "ALARM:2" in out and "[MSG:Reset to continue]" in out
+    assert out.count("ok") == 1  # the first $X only: the lockout ignores the second
+    fw.write(b"\x18")
+    out = fw.read_available(4096).decode()
+    assert "Grbl 1.1h" in out and "'$H'|'$X' to unlock" in out
+
+
+def test_grbl_soft_limit_is_recovered_and_named(clock):
     fw, url = grbl(clock, max_travel_mm=10.0)
     with focus(url, clock) as rail:
-        with pytest.raises(DriverError, match="ALARM:2.*soft limit"):
-            rail.move_to(4.0)  # 16 mm > 10 mm travel
+        with pytest.raises(DriverError, match="ALARM:2.*soft limit.*recovered"):
+            rail.move_to(0.5)  # -19 mm, beyond the 10 mm travel
+        assert rail.move_to(4.5) == pytest.approx(4.5)  # -3 mm: fine, after the recovery
+
+
+def test_grbl_homing_on_a_z_only_rail_with_stock_cycles_is_explained(clock):
+    """Stock grbl homes Z and then X/Y (config.h HOMING_CYCLE_0/1): a rail without X/Y
+    switches fails with ALARM:9, and the error says what to do."""
+    fw, url = grbl(clock, homing_cycles=("Z", "X", "Y"))
+    with pytest.raises(DriverError, match=r"ALARM:9.*Z-only rail.*home=false"):
+        focus(url, clock)
 
 
 def test_grbl_reconnects_once_after_a_dropped_port_and_rehomes(clock):
@@ -129,7 +197,7 @@ def test_grbl_reconnects_once_after_a_dropped_port_and_rehomes(clock):
 
 
 def test_grbl_missing_banner_times_out(clock):
-    fw, url = grbl(clock, boot_s=100.0)
+    fw, url = grbl(clock, boot_s=100.0)  # still in its bootloader: even Ctrl-X goes nowhere
     with pytest.raises(DriverTimeout, match="grbl banner"):
         focus(url, clock)
 
@@ -162,6 +230,47 @@ def test_sangaboard_garbage_stall_and_disconnect(clock):
         fw.stall = True
         with pytest.raises(DriverTimeout, match="not done within 2 s"):
             stage.move_to(4.0, timeout_s=2.0)
+
+
+@pytest.mark.parametrize(("version", "ending"), [("v0.5", "done"), ("v1", "stopped"),
+                                               ("v0.4", "done")])
+def test_sangaboard_firmware_versions(clock, version, ending):
+    """v0.5 ends a blocking move with "done", v1 with "stopped"; the v0.4 board's banner is
+    "OpenFlexure Motor Board"; an unknown command is refused in each one's words."""
+    fw, url = sanga(clock, version=version)
+    with focus(url, clock, "sangaboard", settle_s=0.0) as stage:
+        assert stage.move_to(2.0) == pytest.approx(2.0)
+        assert "mrz 2000" in fw.received
+        fw.read_available(4096)
+        fw.write(b"bogus\n")
+        refusal = fw.read_available(4096).decode()
+    assert refusal.startswith("Invalid command" if version == "v1" else "Type 'help'")
+
+
+def test_sangaboard_refusal_is_an_error(clock):
+    fw, url = sanga(clock, version="v1")
+    with focus(url, clock, "sangaboard", settle_s=0.0) as stage:
+        original = fw.handle_line
+
+        def refuse_moves(text):
+            if text.startswith("mrz"):
+                fw.reply("Invalid command")
+            else:
+                original(text)
+
+        fw.handle_line = refuse_moves
+        with pytest.raises(DriverError, match="rejected 'mrz 3000': Invalid command"):
+            stage.move_to(3.0)
+
+
+def test_sangaboard_coils_are_released_after_a_sweep(clock):
+    fw, url = sanga(clock)
+    with focus(url, clock, "sangaboard") as stage:
+        cam = SimCamera(render=lambda p: np.zeros((8, 8, 3), np.uint8), size=(8, 8),
+                        lens_follows=stage).open()
+        run_sweep(cam, plan_sweep(cam.focus_range, slices=3, near_dpt=5.0, far_dpt=0.0),
+                  focus=stage)
+        assert fw.released == 1 and not fw.energised and fw.received[-1] == "release"
 
 
 def test_rail_geometry_maps_mm_through_the_optics(clock):
@@ -205,7 +314,7 @@ def test_sweep_with_sim_camera_following_the_motor_records_steps(clock):
 
 def test_disconnect_for_good_mid_sweep_aborts_with_partial_stack(clock):
     fw, url = grbl(clock)
-    with focus(url, clock) as rail:
+    with focus(url, clock, feed_mm_min=2000.0) as rail:
         cam = SimCamera(render=lambda p: np.full((8, 8, 3), 1, np.uint8), size=(8, 8),
                         lens_follows=rail).open()
         plan = plan_sweep(cam.focus_range, slices=5)
@@ -229,11 +338,12 @@ def test_disconnect_for_good_mid_sweep_aborts_with_partial_stack(clock):
 def test_real_port_path_over_a_pty(protocol):
     fw = (GrblFirmware(boot_s=0.05, homing_s=0.05) if protocol == "grbl"
           else SangaboardFirmware(boot_s=0.05, steps_per_s=1e6))
-    path, stop = serve_pty(fw)
+    path, stop = serve_pty(fw, already_on=True)  # the banner went out before we opened
     try:
         cal = GRBL_CAL if protocol == "grbl" else SANGA_CAL
         start = time.monotonic()
-        # The port was opened (and the banner queued) before the driver connects: no reset on open.
+        # The controller was on before the port opened: grbl is reset (Ctrl-X) for its banner,
+        # the Sangaboard asked for its version.
         with SerialFocus(path, protocol=protocol, calibration=cal, settle_s=0.0,
                          feed_mm_min=60000.0, startup_timeout_s=0.3).open() as dev:
             assert dev.move_to(2.0) == pytest.approx(2.0)

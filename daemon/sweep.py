@@ -355,7 +355,8 @@ def _frame_info(frame: Frame) -> FrameInfo:
         sensor_timestamp_ns=frame.sensor_timestamp_ns,
         colour_gains=None if frame.colour_gains is None else tuple(frame.colour_gains),
         motor_steps=frame.motor_steps,
-        extra={k: v for k, v in frame.extra.items() if isinstance(v, (int, float, str, bool))},
+        extra={k: v for k, v in frame.extra.items() if isinstance(v, (int, float, str, bool))}
+        | ({} if frame.sequence is None else {"sequence": frame.sequence}),
     )
 
 
@@ -381,9 +382,10 @@ class _Runner:
             slew = caps.lens_slew_dpt_per_frame
             # Unknown speed: leave room for drivers that detect settling themselves (V4L2).
             moving = int(math.ceil(travel / slew)) if slew else 64
-            max_settle_frames = moving + caps.lens_lag_frames + 8
+            max_settle_frames = moving + caps.lens_lag_frames + caps.control_latency_frames + 8
         self.max_settle_frames = int(max_settle_frames)
         self.frames_seen = 0
+        self.ramp_skipped = 0  # planned ramp positions the lens passed between two captures
 
     def check_cancel(self) -> None:
         if self.cancel is not None and self.cancel.is_set():
@@ -407,9 +409,12 @@ class _Runner:
     def ramp(self, positions: Sequence[float]):
         """Yield one frame per planned position while the lens moves continuously (see run_sweep)."""
         yield self.frame_at(positions[0])
-        requests = list(positions[1:])
+        targets = list(positions[1:])
+        requests = list(targets)
         budget = len(positions) + self.max_settle_frames
-        for target in positions[1:]:
+        i = 0
+        while i < len(targets):
+            target = targets[i]
             while True:
                 if requests:
                     self.camera.set_lens_position(requests.pop(0))
@@ -417,7 +422,13 @@ class _Runner:
                 budget -= 1
                 p = frame.lens_position_dpt
                 if p is not None and p >= target - SETTLE_TOLERANCE_DPT:
-                    frame.lens_position_requested_dpt = target
+                    # Frames lost between captures (a consumer slower than the sensor) let the
+                    # lens pass later targets: this frame stands for the furthest one it reached.
+                    while i + 1 < len(targets) and p >= targets[i + 1] - SETTLE_TOLERANCE_DPT:
+                        i += 1
+                        self.ramp_skipped += 1
+                    frame.lens_position_requested_dpt = targets[i]
+                    i += 1
                     yield frame
                     break
                 if budget <= 0:
@@ -594,7 +605,10 @@ def run_sweep(
         ) from exc
     if focus is not None:
         focus.release()  # the sweep is over: let the motor's coils go
-    return _make_stack(camera, state, runner, started, partial=False, count=plan.slices)
+    stack = _make_stack(camera, state, runner, started, partial=False, count=len(state["info"]))
+    if runner.ramp_skipped:
+        stack.extra["sweep"]["ramp_positions_passed"] = runner.ramp_skipped
+    return stack
 
 
 def _check_out(out: Any, shape: tuple[int, ...], dtype: np.dtype, name: str) -> None:
@@ -714,13 +728,16 @@ def run_autofocus_ramp(
     Triggers ``camera.autofocus_scan()`` (AfMode auto + AfTrigger start on libcamera), keeps every scan
     frame with its lag-corrected position, drops near-duplicates (:func:`merge_autofocus_ramp`), sweeps the
     gap positions wider than ``spacing_dpt`` inside ``far_dpt .. near_dpt`` (default the lens range), and
-    returns one stack sorted far -> near. ``extra["sweep"]["autofocus"]`` says how many slices came from
-    the scan and how many were filled.
+    returns one stack sorted far -> near. Exposure is locked before the scan. ``extra["sweep"]
+    ["autofocus"]`` says how many slices came from the scan and how many were filled.
     """
     rng = camera.focus_range
     near = rng.near_dpt if near_dpt is None else rng.check(near_dpt, device="autofocus ramp")
     far = rng.far_dpt if far_dpt is None else rng.check(far_dpt, device="autofocus ramp")
     try:
+        # Exposure frozen first: the scan's frames become slices, and AE converging during the
+        # scan would make them differ in brightness as well as focus.
+        locked = camera.lock_exposure()
         scan = camera.autofocus_scan(timeout_s=timeout_s)
     except Exception as exc:
         if release_on_abort:
@@ -761,9 +778,10 @@ def run_autofocus_ramp(
         spacing_dpt=float(spacing_dpt), frame_shape=tuple(camera.frame_shape),
         frame_dtype=np.dtype(camera.frame_dtype).name, lens_range=(rng.near_dpt, rng.far_dpt),
     )
-    state = {"frames": frames, "info": info, "plan": plan, "locked": {}}
+    state = {"frames": frames, "info": info, "plan": plan, "locked": locked}
     runner = _Runner(camera, None, timeout_s, None, 1, 0)
-    runner.frames_seen = len(scan) + (0 if fill_frames is None else len(filled))
+    runner.frames_seen = len(scan) + (0 if fill_frames is None
+                                      else fill_stack.extra["sweep"]["frames_read"])
     stack = _make_stack(camera, state, runner, time.monotonic(), partial=False, count=len(info))
     stack.extra["sweep"]["autofocus"] = {
         "scan_frames": len(scan),

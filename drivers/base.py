@@ -84,6 +84,8 @@ class Capabilities:
     * ``frame_rate_fps``: nominal frame rate (None for an actuator).
     * ``autofocus``: has a contrast-AF scan (:meth:`Camera.autofocus_scan`).
     * ``position_units``: "dpt", or "raw" when the lens position is in device units without calibration.
+    * ``control_latency_frames``: frames between a lens request and the first frame that reports it
+      (libcamera: the requests already queued ahead of the one carrying the control).
     """
 
     pixels: bool = True
@@ -93,6 +95,7 @@ class Capabilities:
     frame_rate_fps: float | None = None
     autofocus: bool = False
     position_units: str = "dpt"
+    control_latency_frames: int = 0
 
 
 @dataclass
@@ -115,6 +118,8 @@ class Frame:
     f_number: float | None = None
     colour_gains: tuple[float, float] | None = None
     motor_steps: int | None = None
+    #: The sensor's frame sequence number (counts every sensor frame, delivered or dropped).
+    sequence: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -407,13 +412,15 @@ def measure_lens_lag(camera: Camera, *, frames: int | None = None, timeout_s: fl
     first_report = first_pixels = None
     for k in range(frames):
         frame = camera.capture_frame(timeout_s=timeout_s)
+        # Counted in sensor frames where the driver knows them: a slow consumer loses frames.
+        seq = frame.sequence if frame.sequence is not None else k
         if first_report is None and frame.lens_position_reported_dpt is not None and abs(
             frame.lens_position_reported_dpt - (previous.lens_position_reported_dpt or 0.0)
         ) > POSITION_TOLERANCE_DPT:
-            first_report = k
+            first_report = seq
         diff = float(np.mean(np.abs(frame.pixels.astype(np.float32) - previous.pixels)))
         if first_pixels is None and diff > max(threshold_dn, 3.0 * noise):
-            first_pixels = k
+            first_pixels = seq
         previous = frame
     if first_report is None or first_pixels is None:
         raise DriverError(

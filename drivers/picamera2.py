@@ -5,13 +5,22 @@
 * For a sweep, exposure, gain, white balance and frame duration are frozen from converged auto values
   (:meth:`lock_exposure`), so slices differ only in focus.
 * Every frame: ``capture_request()``, pixels copied out with ``request.make_array("main")``, metadata
-  read, and the request released at once, so the buffer queue never runs dry.
-* The Camera Module 3's VCM moves ~1.5 dpt per frame and its reported ``LensPosition`` is the commanded
-  value, which runs ahead of the pixels. The lag (frames) is measured at open from the pixels
-  (:func:`~focusd.drivers.base.measure_lens_lag`) unless given, and each frame records the position
-  reported ``lag`` frames earlier as the one in effect during its exposure.
-* ``--from-autofocus``: :meth:`autofocus_scan` triggers one AF cycle (``AfMode`` auto, ``AfTrigger``
-  start) and returns every frame of the scan with its position.
+  read, and the request released at once, so the buffer queue never runs dry. A ``capture_request``
+  that times out leaves its job queued in picamera2 (``dispatch_functions``); the driver calls
+  ``cancel_all_and_flush()`` so a late completion is not handed to nobody and its buffer lost.
+* picamera2 keeps only the newest completed request, so a consumer slower than the sensor loses
+  frames. Each frame is therefore identified by its sensor sequence number (libcamera
+  ``FrameMetadata.sequence`` of its buffer), not by counting captures.
+* The Camera Module 3's VCM moves at most 1.5 dpt per frame (``max_slew`` of the imx708 tuning) and
+  the reported ``LensPosition`` is the commanded value, which runs ahead of the pixels. The lag
+  (frames) is measured at open from the pixels (:func:`~focusd.drivers.base.measure_lens_lag`)
+  unless given, and each frame records the position reported by sensor frame ``sequence - lag``.
+* ``create_video_configuration`` fixes video at 30 fps (``FrameDurationLimits`` 33333 us) unless told
+  otherwise: the driver passes the sensor mode's own limits so a sweep runs at the mode's rate.
+* ``--from-autofocus``: :meth:`autofocus_scan` triggers one AF cycle (``AfMode`` auto, ``AfRange``
+  full, ``AfSpeed`` normal, ``AfTrigger`` start) and returns every frame of the cycle with its
+  position. On the Camera Module 3 that is a phase-detect jump to focus (a few frames near it), or,
+  without phase data, rpi's contrast scan.
 
 picamera2 is imported only when this backend is opened. Tests inject
 :class:`focusd.drivers.sim.libcamera_emu.EmulatedPicamera2` through ``picamera2_factory``.
@@ -19,7 +28,6 @@ picamera2 is imported only when this backend is opened. Tests inject
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -28,9 +36,12 @@ import numpy as np
 from focusd.drivers.base import Camera, Capabilities, FocusRange, Frame, measure_lens_lag
 from focusd.drivers.errors import DriverError, DriverTimeout
 
+# libcamera enum values (src/libcamera/control_ids_core.yaml).
 AF_MODE_MANUAL, AF_MODE_AUTO = 0, 1
 AF_TRIGGER_START = 0
-AF_STATE_SCANNING, AF_STATE_FOCUSED, AF_STATE_FAILED = 1, 2, 3
+AF_RANGE_FULL, AF_SPEED_NORMAL = 2, 0
+AF_STATE_IDLE, AF_STATE_SCANNING, AF_STATE_FOCUSED, AF_STATE_FAILED = 0, 1, 2, 3
+AE_STATE_CONVERGED = 2
 
 # Camera Module 3 (IMX708) lens: f = 4.74 mm, f/1.8.
 CM3_FOCAL_LENGTH_MM = 4.74
@@ -97,7 +108,7 @@ class Picamera2Camera(Camera):
         self._af_max_frames = af_max_frames
         self._factory = picamera2_factory
         self._cam = None
-        self._reported: deque[float] = deque(maxlen=16)
+        self._reported: dict[int, float] = {}  # sensor sequence -> reported LensPosition
         self._requested: float | None = None
         self._locked: dict[str, Any] = {}
 
@@ -122,10 +133,26 @@ class Picamera2Camera(Camera):
                 f"{self.name}: this camera has no LensPosition control (fixed-focus module?); use a "
                 "Camera Module 3 / motorised lens, or pair a focus motor (--focus-port)"
             )
+        # Without its own limits a video configuration is capped at 30 fps.
+        lo, hi, _ = cam.camera_controls.get("FrameDurationLimits", (None, None, None))
+        limits = {} if lo is None else {"FrameDurationLimits": (int(lo), int(hi))}
+        if self._frame_duration_us is not None:
+            limits = {"FrameDurationLimits": (int(self._frame_duration_us),) * 2}
         config = cam.create_video_configuration(
-            main={"size": self._size, "format": "RGB888"}, buffer_count=self._buffer_count
+            main={"size": self._size, "format": "RGB888"}, buffer_count=self._buffer_count,
+            controls=limits,
         )
         cam.configure(config)
+        if self._frame_duration_us is not None and lo is not None:
+            # libcamera clamps a frame duration outside the mode's limits without a word.
+            lo, hi, _ = cam.camera_controls["FrameDurationLimits"]
+            if not lo <= self._frame_duration_us <= hi:
+                cam.close()
+                raise DriverError(
+                    f"{self.name}: frame_duration_us={self._frame_duration_us} is outside what the "
+                    f"{self._size[0]}x{self._size[1]} sensor mode allows ({lo}..{hi} us); choose a "
+                    "duration in that range or leave it unset"
+                )
         cam.start()
         self._reported.clear()
         cam.set_controls({"AfMode": AF_MODE_MANUAL})
@@ -158,6 +185,8 @@ class Picamera2Camera(Camera):
             lens_slew_dpt_per_frame=1.5,
             frame_rate_fps=None,
             autofocus=True,
+            # A control rides on the next recycled request, behind the ones already queued.
+            control_latency_frames=self._buffer_count + 1,
         )
 
     @property
@@ -190,10 +219,12 @@ class Picamera2Camera(Camera):
         }
 
     # ------------------------------------------------------------------------ frames
-    def _capture(self, timeout_s: float) -> tuple[np.ndarray, dict[str, Any]]:
+    def _capture(self, timeout_s: float) -> tuple[np.ndarray, dict[str, Any], int]:
         try:
             request = self._cam.capture_request(wait=timeout_s)
         except TimeoutError as exc:
+            # The timed-out job stays queued; a late frame would be handed to it and never released.
+            self._cam.cancel_all_and_flush()
             raise DriverTimeout(
                 f"{self.name}: no frame within {timeout_s:g} s; check the camera cable and that the "
                 "frame duration is shorter than the timeout"
@@ -201,18 +232,34 @@ class Picamera2Camera(Camera):
         try:
             array = request.make_array("main")
             metadata = request.get_metadata()
+            sequence = int(next(iter(request.request.buffers.values())).metadata.sequence)
         finally:
             request.release()  # give the buffer back before any processing
         # "RGB888" is B, G, R in memory; the copy makes the frame own its pixels.
-        return np.ascontiguousarray(array[..., 2::-1]), metadata
+        return np.ascontiguousarray(array[..., 2::-1]), metadata, sequence
 
-    def _to_frame(self, pixels: np.ndarray, md: dict[str, Any]) -> Frame:
+    def _in_effect(self, sequence: int) -> float | None:
+        """The position reported by sensor frame ``sequence - lag``: what the glass did during
+        ``sequence``. When that frame was dropped, its report is known only if the frames either
+        side of it (that we saw) report the same position."""
+        wanted = sequence - self._lag
+        if wanted in self._reported:
+            return self._reported[wanted]
+        before = [s for s in self._reported if s < wanted]
+        after = [s for s in self._reported if wanted < s <= sequence]
+        if before and after:
+            a, b = self._reported[max(before)], self._reported[min(after)]
+            if abs(a - b) <= 1e-6:
+                return a
+        return None
+
+    def _to_frame(self, pixels: np.ndarray, md: dict[str, Any], sequence: int) -> Frame:
         reported = md.get("LensPosition")
         if reported is not None:
-            self._reported.append(float(reported))
-        in_effect = None
-        if len(self._reported) > self._lag:
-            in_effect = self._reported[-1 - self._lag]
+            self._reported[sequence] = float(reported)
+            for old in [s for s in self._reported if s < sequence - 64]:
+                del self._reported[old]
+        in_effect = self._in_effect(sequence)
         timestamp = int(md.get("SensorTimestamp", 0))
         gains = md.get("ColourGains")
         return Frame(
@@ -226,7 +273,8 @@ class Picamera2Camera(Camera):
             analogue_gain=md.get("AnalogueGain"),
             f_number=self._f_number,
             colour_gains=None if gains is None else (float(gains[0]), float(gains[1])),
-            extra={k: md[k] for k in ("AfState", "FocusFoM", "FrameDuration", "AeLocked") if k in md},
+            sequence=sequence,
+            extra={k: md[k] for k in ("AfState", "FocusFoM", "FrameDuration", "AeState") if k in md},
         )
 
     def _next_frame(self, timeout_s: float) -> Frame:
@@ -237,13 +285,14 @@ class Picamera2Camera(Camera):
         self._cam.set_controls({"AfMode": AF_MODE_MANUAL, "LensPosition": float(position_dpt)})
 
     def _lock_exposure(self) -> dict[str, Any]:
-        """Let AE/AWB converge (AeLocked, or exposure stable within 1% for 3 frames), then freeze."""
+        """Let AE/AWB converge (AeState converged, or exposure stable within 1% for 3 frames), then
+        freeze. (libcamera 0.5 removed AeLocked; AeState is Idle once exposure and gain are manual.)"""
         # Through _next_frame, so the lens-position history used for lag correction stays complete.
         history: list[Frame] = []
         for _ in range(self._ae_settle_frames):
             frame = self._next_frame(5.0)
             history.append(frame)
-            if frame.extra.get("AeLocked"):
+            if frame.extra.get("AeState") == AE_STATE_CONVERGED:
                 break
             if len(history) >= 3:
                 e = [h.exposure_us for h in history[-3:]]
@@ -266,11 +315,23 @@ class Picamera2Camera(Camera):
                 locked[key] = type(locked[key])(min(max(locked[key], lo), hi))
         self._cam.set_controls(locked)
         self._locked = locked
+        # The lock rides on a request behind those already queued: wait until frames carry it, so
+        # the next frame a caller keeps (an AF scan's first, say) is exposed with it.
+        for _ in range(self.capabilities.control_latency_frames + 4):
+            md_exposure = self._next_frame(5.0).exposure_us
+            if md_exposure is not None and abs(md_exposure - locked["ExposureTime"]) <= 1:
+                break
         return {"exposure_us": locked["ExposureTime"], "analogue_gain": locked["AnalogueGain"],
                 "colour_gains": locked["ColourGains"], "frame_duration_us": frame_duration}
 
     def _autofocus_scan(self, timeout_s: float) -> list[Frame]:
-        self._cam.set_controls({"AfMode": AF_MODE_AUTO, "AfTrigger": AF_TRIGGER_START})
+        # Range and speed explicit: the tuning's defaults (normal range 0-12 dpt) would not cover
+        # the lens range a sweep uses.
+        controls = {"AfMode": AF_MODE_AUTO, "AfTrigger": AF_TRIGGER_START}
+        for name, value in (("AfRange", AF_RANGE_FULL), ("AfSpeed", AF_SPEED_NORMAL)):
+            if name in self._cam.camera_controls:
+                controls[name] = value
+        self._cam.set_controls(controls)
         frames: list[Frame] = []
         scanning_seen = False
         for _ in range(self._af_max_frames):

@@ -302,17 +302,19 @@ class GrblProtocol:
 
 
 class SangaboardProtocol:
-    """Sangaboard / OpenFlexure motor boards, checked against the firmware sources
-    (openflexure_nano_motor_controller ``sangaboard.ino``, v0.5; the v0.3/0.4 sketch):
-    banners ``Sangaboard Firmware v0.5`` or ``OpenFlexure Motor Board v0.x``; ``mrz N`` blocks
-    until the move ends and prints ``done`` (``mr x y z``: ``done.``); v1 firmware ends a
-    blocking move with ``stopped``; ``p?`` prints ``x y z``; ``release`` de-energises the coils
-    (``motors released``); an unknown command gets ``Type 'help' for a list of commands.``
-    (v1: ``Invalid command``)."""
+    """Sangaboard / OpenFlexure motor boards, checked against the firmware sources:
+    openflexure_nano_motor_controller ``sangaboard.ino`` (v0.5; the v0.3/0.4 sketch) and
+    sangaboard-firmware v1 (``src/main.cpp``, ``src/modules/stage/stage.cpp``). Banners
+    ``Sangaboard Firmware v...`` or ``OpenFlexure Motor Board v0.x``; ``mrz N`` moves N steps and
+    ends with ``done`` (v0.5) or ``stopped`` (v1, blocking moves); a v1 board set to non-blocking
+    moves answers ``done.`` at the start, so the driver then polls ``moving?`` until ``false``;
+    ``p?`` prints ``x y z``; ``release`` de-energises the coils (``motors released``; v1:
+    ``done``); an unknown command gets ``Type 'help' for a list of commands.`` (``Invalid
+    command`` on a v1 build without its help module)."""
 
     units = "steps"
     BANNERS = ("Sangaboard", "OpenFlexure Motor Board")
-    MOVE_ENDS = ("done", "done.", "stopped")
+    MOVE_ENDS = ("done", "stopped")
     REFUSALS = ("error", "type 'help'", "invalid command", "bad command")
 
     def startup(self, link: SerialLink, timeout_s: float, homing_timeout_s: float) -> float:
@@ -352,11 +354,29 @@ class SangaboardProtocol:
                         f"{link.name}: move of {delta} steps not done within {timeout_s:g} s; the "
                         "motor may be stalled or unpowered"
                     ) from exc
+                if reply.lower() == "done.":
+                    # v1 in non-blocking mode: "done." means the move started.
+                    self._wait_until_still(link, deadline, delta, timeout_s)
+                    break
                 if reply.lower() in self.MOVE_ENDS:
                     break
                 if reply.lower().startswith(self.REFUSALS):
                     raise DriverError(f"{link.name}: Sangaboard rejected 'mrz {delta}': {reply}")
         return self.position(link, reply_timeout_s)
+
+    def _wait_until_still(self, link: SerialLink, deadline: float, delta: int,
+                          timeout_s: float) -> None:
+        while True:
+            link.send("moving?")
+            reply = link.read_line(deadline, "a reply to 'moving?'").lower()
+            if reply == "false" or reply.startswith(self.REFUSALS):
+                return  # still, or a board without the query (its moves block)
+            if reply == "true":
+                if link.clock() >= deadline:
+                    raise DriverTimeout(
+                        f"{link.name}: move of {delta} steps not done within {timeout_s:g} s; "
+                        "the motor may be stalled or unpowered")
+                link.sleep(link.poll_s)
 
     def release(self, link: SerialLink, timeout_s: float) -> None:
         """De-energise the coils (they heat the rail and draw current while holding)."""

@@ -366,22 +366,37 @@ class GrblFirmware(Firmware):
 
 
 class SangaboardFirmware(Firmware):
-    """Sangaboard / OpenFlexure motor board, as ``sangaboard.ino`` (v0.5) behaves: ``mrz N``
-    (relative steps; blocks, then ``done``), ``mr x y z`` (``done.``), ``p?`` ("x y z"),
-    ``release`` (``motors released``), ``zero`` (``position reset to 0 0 0``), ``version``; an
-    unknown command gets ``Type 'help' for a list of commands.``. ``version="v1"``: the v1
-    firmware's endings, ``stopped`` after a blocking move and ``Invalid command``;
-    ``version="v0.4"``: the older board's banner ``OpenFlexure Motor Board v0.4``."""
+    """Sangaboard / OpenFlexure motor boards as their firmware behaves.
+
+    * ``version="v0.5"`` (openflexure_nano_motor_controller ``sangaboard.ino``): ``mrz N`` blocks
+      the command loop until the move ends, then ``done`` (``mr x y z``: ``done.``); ``p?``
+      prints "x y z"; ``release`` prints ``motors released``; an unknown command gets ``Type
+      'help' for a list of commands.``. ``version="v0.4"``: the same with the banner
+      ``OpenFlexure Motor Board v0.4``.
+    * ``version="v1"`` (sangaboard-firmware ``src/main.cpp`` and ``modules/stage/stage.cpp``,
+      banner ``Sangaboard Firmware v1.0-beta``): commands match by prefix and are served during a
+      move (the move runs in ``stage_loop``); a blocking move ends with ``stopped``
+      (``notify_on_stop``); with ``blocking_moves false`` (kept in EEPROM, so a board may
+      arrive that way: ``non_blocking=True``) ``mrz`` answers ``done.`` at once and the motor is
+      still moving: ``moving`` says ``true``/``false``; ``release`` prints ``done``; an unknown
+      command gets ``Type 'help' for a list of commands.``, or ``Invalid command`` when built
+      without the help module (``help_module=False``).
+    """
 
     kind = "sangaboard"
-    BANNERS = {"v0.5": "Sangaboard Firmware v0.5", "v1": "Sangaboard Firmware v1.0.1",
+    BANNERS = {"v0.5": "Sangaboard Firmware v0.5", "v1": "Sangaboard Firmware v1.0-beta",
                "v0.4": "OpenFlexure Motor Board v0.4"}
 
-    def __init__(self, *, steps_per_s: float = 1000.0, version: str = "v0.5", **kw):
+    def __init__(self, *, steps_per_s: float = 1000.0, version: str = "v0.5",
+                 non_blocking: bool = False, help_module: bool = True, **kw):
         if version not in self.BANNERS:
             raise ValueError(f"version must be one of {', '.join(self.BANNERS)}, got {version!r}")
+        if non_blocking and version != "v1":
+            raise ValueError("non-blocking moves exist only in the v1 firmware")
         self.steps_per_s = steps_per_s
         self.version = version
+        self.non_blocking = non_blocking
+        self.help_module = help_module
         self.released = 0
         self.energised = False
         super().__init__(**kw)
@@ -393,40 +408,60 @@ class SangaboardFirmware(Firmware):
     def banner(self) -> bytes:
         return (self.BANNERS[self.version] + "\r\n").encode()
 
+    def _unknown(self) -> str:
+        return ("Invalid command" if self.version == "v1" and not self.help_module
+                else "Type 'help' for a list of commands.")
+
     def handle_line(self, text: str) -> None:
         now = self.clock()
+        # v0.5 runs a move inside the command: later commands wait for it in the serial buffer.
+        at = now if self.version == "v1" else max(now, self.busy_until)
         parts = text.split()
         cmd = parts[0].lower()
+        if self.version == "v1":  # handle_command: the first registered command it starts with
+            for name in ("version", "mrz", "mr", "release", "p", "zero", "moving", "blocking_moves"):
+                if cmd.startswith(name):
+                    cmd = {"p": "p?"}.get(name, name)
+                    break
         if cmd == "version":
-            self.reply(self.BANNERS[self.version])
+            self.reply(self.BANNERS[self.version], at=at)
         elif cmd in ("p?", "position?"):
-            self.reply(f"0 0 {int(round(self.axis.position(now)))}")
+            self.reply(f"0 0 {int(round(self.axis.position(at)))}", at=at)
         elif cmd == "zero":
             self.axis = _Axis(0.0)
-            self.reply("position reset to 0 0 0")
+            self.reply("position reset to 0 0 0", at=at)
         elif cmd == "release":
             self.released += 1
             self.energised = False
-            self.reply("motors released")
+            self.reply("done" if self.version == "v1" else "motors released", at=at)
+        elif cmd == "moving" and self.version == "v1":
+            self.reply("true" if self.axis.moving(now) else "false")
+        elif cmd == "blocking_moves" and self.version == "v1" and len(parts) == 2:
+            self.non_blocking = not parts[1].startswith("t")
+            self.reply("done.")
         elif cmd in ("mrz", "mr") and len(parts) in (2, 4):
             try:
                 delta = int(parts[-1])
             except ValueError:
-                self.reply("Bad command.")
+                self.reply(self._unknown(), at=at)
                 return
-            start_at = max(now, self.busy_until)
-            target = self.axis.position(now) + delta
+            start_at = max(now, self.busy_until) if self.version != "v1" else now
+            target = self.axis.position(start_at) + delta
             finish = self.axis.move(target, self.steps_per_s, start_at)
             self.busy_until = finish
             self.energised = True
+            if self.version == "v1" and self.non_blocking:
+                self.reply("done.")  # stage.cpp start_move: said at the start, not the end
+                if self.stall:
+                    self.axis.frozen_at = now + 0.5 * (finish - now)
+                return
             if self.stall:
                 self.axis.frozen_at = now + 0.5 * (finish - now)
                 return  # never finishes
             ending = "stopped" if self.version == "v1" else ("done" if cmd == "mrz" else "done.")
             self.reply(ending, at=finish)
         else:
-            self.reply("Invalid command" if self.version == "v1"
-                       else "Type 'help' for a list of commands.")
+            self.reply(self._unknown(), at=at)
 
 
 # --------------------------------------------------------------------------- pyserial glue

@@ -232,19 +232,30 @@ def test_sangaboard_garbage_stall_and_disconnect(clock):
             stage.move_to(4.0, timeout_s=2.0)
 
 
-@pytest.mark.parametrize(("version", "ending"), [("v0.5", "done"), ("v1", "stopped"),
-                                               ("v0.4", "done")])
-def test_sangaboard_firmware_versions(clock, version, ending):
+@pytest.mark.parametrize(("version", "help_module", "refusal"),
+                         [("v0.5", True, "Type 'help'"), ("v1", True, "Type 'help'"),
+                          ("v1", False, "Invalid command"), ("v0.4", True, "Type 'help'")])
+def test_sangaboard_firmware_versions(clock, version, help_module, refusal):
     """v0.5 ends a blocking move with "done", v1 with "stopped"; the v0.4 board's banner is
-    "OpenFlexure Motor Board"; an unknown command is refused in each one's words."""
-    fw, url = sanga(clock, version=version)
+    "OpenFlexure Motor Board"; an unknown command is refused in each one's words (v1 without its
+    help module: "Invalid command")."""
+    fw, url = sanga(clock, version=version, help_module=help_module)
     with focus(url, clock, "sangaboard", settle_s=0.0) as stage:
         assert stage.move_to(2.0) == pytest.approx(2.0)
         assert "mrz 2000" in fw.received
         fw.read_available(4096)
         fw.write(b"bogus\n")
-        refusal = fw.read_available(4096).decode()
-    assert refusal.startswith("Invalid command" if version == "v1" else "Type 'help'")
+        assert fw.read_available(4096).decode().startswith(refusal)
+
+
+def test_a_v1_sangaboard_in_non_blocking_mode_is_waited_for(clock):
+    """stage.cpp start_move prints "done." at the start of a non-blocking move: taking it for the
+    end would read the position mid-move. The driver polls "moving?" until "false"."""
+    fw, url = sanga(clock, version="v1", non_blocking=True, steps_per_s=1000.0)
+    with focus(url, clock, "sangaboard", settle_s=0.0) as stage:
+        assert stage.move_to(3.0) == pytest.approx(3.0)
+        assert stage.motor_steps == 3000
+        assert fw.received.count("moving?") >= 2  # asked while it moved, then once still
 
 
 def test_sangaboard_refusal_is_an_error(clock):

@@ -1,7 +1,9 @@
 """Real devices (deselected by default; run with ``pytest -m hardware``).
 
 * picamera2: a Camera Module 3 on camera 0.
-* v4l2: a UVC webcam with focus_absolute on /dev/video0 (or FOCUSD_V4L2_DEVICE).
+* v4l2: a UVC webcam with focus_absolute on /dev/video0 (or FOCUSD_V4L2_DEVICE; frame size
+  FOCUSD_V4L2_SIZE, default 640x480; FOCUSD_V4L2_FORMAT YUYV or MJPG); needs linuxpy. It prints
+  what it found (control ranges, locked exposure, per-slice positions and timestamps).
 * serial: a grbl or Sangaboard controller on FOCUSD_SERIAL_PORT (protocol FOCUSD_SERIAL_PROTOCOL,
   default grbl), with a units -> dpt table in FOCUSD_SERIAL_CALIBRATION (JSON file).
 Point the camera at a textured scene.
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -40,14 +43,58 @@ def test_picamera2_camera_module_3_sweep():
     assert _distinct_slices(stack)
 
 
-def test_v4l2_webcam_sweep_in_raw_units():
+def _sharpness(rgb) -> float:
+    import cv2
+
+    grey = cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    return float(np.mean(np.abs(cv2.Laplacian(grey, cv2.CV_32F))))
+
+
+def test_v4l2_webcam_sweep_in_raw_units(capsys):
+    pytest.importorskip("linuxpy")
     device = os.environ.get("FOCUSD_V4L2_DEVICE", "/dev/video0")
     if not Path(device).exists():
         pytest.skip(f"no {device}")
-    with open_camera("v4l2", device=device, size=(640, 480)) as cam:
-        stack = run_sweep(cam, plan_sweep(cam.focus_range, slices=4), timeout_s=2.0)
-    assert [i.extra["focus_absolute"] for i in stack.info] == sorted(
-        i.extra["focus_absolute"] for i in stack.info)
+    size = tuple(int(v) for v in os.environ.get("FOCUSD_V4L2_SIZE", "640x480").split("x"))
+    pixel_format = os.environ.get("FOCUSD_V4L2_FORMAT", "YUYV")
+    with open_camera("v4l2", device=device, size=size, pixel_format=pixel_format) as cam:
+        found = cam.camera_info()["extra"]
+        plan = plan_sweep(cam.focus_range, slices=5)
+        began = time.monotonic_ns()
+        stack = run_sweep(cam, plan, timeout_s=2.0)
+        ended = time.monotonic_ns()
+    rng, locked = found["focus_absolute_range"], stack.extra["sweep"]["locked"]
+    sharp = [_sharpness(f) for f in stack.frames]
+    with capsys.disabled():
+        print(f"\n{found.get('card')} on {device}: {size[0]}x{size[1]} {pixel_format}, "
+              f"{found['buffer_count']} buffers; timestamps: {found['timestamps']}")
+        print(f"focus_absolute: {rng['minimum']}..{rng['maximum']} step {rng['step']} "
+              f"(default {rng['default']})")
+        print(f"locked at open: {found.get('locked')}")
+        print(f"locked for the sweep: {locked}")
+        for i, (asked, info) in enumerate(zip(plan.positions_dpt, stack.info, strict=True)):
+            print(f"slice {i}: asked {asked:.1f}, camera holds {info.extra['focus_absolute']:g}; "
+                  f"buffer {info.extra['sequence']} stamped {(info.timestamp_ns - began) / 1e6:.1f} ms "
+                  f"into the sweep ({info.extra['timestamp_source']}); stale frames dropped so far "
+                  f"{info.extra['stale_dropped']}, lost {info.extra['frames_lost']}; "
+                  f"sharpness {sharp[i]:.2f}")
+    held = [i.extra["focus_absolute"] for i in stack.info]
+    assert held == sorted(held) and len(set(held)) == len(held), "the camera held the same focus twice"
+    for asked, h in zip(plan.positions_dpt, held, strict=True):
+        assert abs(h - asked) <= max(rng["step"], 1) / 2 + 1e-9
+    stamps = [i.timestamp_ns for i in stack.info]
+    assert stamps == sorted(stamps)
+    if stack.info[0].extra["timestamp_source"] == "buffer":
+        # Buffer stamps in CLOCK_MONOTONIC, each after the sweep began (no frame from before it).
+        assert all(began <= t <= ended for t in stamps)
+    if "exposure_us" in locked:
+        assert len({i.exposure_us for i in stack.info}) == 1
+    # The lens really moved: the picture's sharpness changes across the sweep and the ends differ
+    # by more than the picture's own noise.
+    assert max(sharp) > 1.1 * min(sharp), "sharpness did not change: did the lens move?"
+    noise = locked.get("noise_dn", 1.0)
+    ends = float(np.mean(np.abs(stack.frames[0].astype(np.float32) - stack.frames[-1])))
+    assert ends > max(3 * noise, 1.0)
     assert _distinct_slices(stack)
 
 

@@ -1,7 +1,7 @@
 """focusd.drivers: cameras and focus actuators behind two small interfaces.
 
 ``open_camera(name, **opts)`` / ``open_focus(name, **opts)`` look the backend up by name, import its module
-only then (so picamera2 or OpenCV's V4L2 layer load only when chosen), construct and open it::
+only then (so picamera2 or linuxpy for V4L2 load only when chosen), construct and open it::
 
     from focusd.drivers import open_camera, open_focus
     with open_camera("sim", scene="layers", size=(320, 240)) as cam, \\

@@ -17,10 +17,11 @@ What a real UVC webcam needs, and what the driver does about it:
   from the request raises :class:`~focusd.drivers.errors.FocusRangeError` naming both.
 * **No stale frames.** The kernel keeps ``buffer_count`` buffers filling while the host is busy, so
   the frames dequeued just after a control change were exposed before it. uvcvideo stamps each buffer
-  with CLOCK_MONOTONIC at the start of the frame (``V4L2_BUF_FLAG_TIMESTAMP_MONOTONIC |
-  TSTAMP_SRC_SOE``); after a change a frame counts only when its stamp is at least one exposure time
-  later than the change. Without a monotonic stamp the driver drops ``buffer_count + 1`` frames
-  instead. Settling is then judged from the pixels of fresh frames: two consecutive frames differ by
+  with CLOCK_MONOTONIC (``V4L2_BUF_FLAG_TIMESTAMP_MONOTONIC``): by default the time the frame's first
+  packet arrived, which is after its first rows were exposed, or with the ``hwtimestamps`` module
+  parameter the device's start of exposure. After a change a frame counts only when its stamp is at
+  least one exposure time later than the change: its exposure began after the change either way.
+  Without a monotonic stamp the driver drops ``buffer_count + 1`` frames instead. Settling is then judged from the pixels of fresh frames: two consecutive frames differ by
   less than the static noise (measured after each lock), ``stable_frames`` times in a row, within
   ``max_settle_frames``.
 * **Time.** Reads honour ``timeout_s`` (select on the device; :class:`DriverTimeout` on expiry).
@@ -569,7 +570,8 @@ class V4L2Camera(Camera):
         dev = self._dev
         deadline = dev.now_ns() + int(timeout_s * 1e9)
         # Frames that can predate a change: the buffer_count queued ones and the one being exposed
-        # during it; with start-of-frame stamps one more can start inside the exposure window.
+        # during it; with start-of-exposure stamps (hwtimestamps) the fence is one exposure late,
+        # so one more may fall short of it.
         most_stale = dev.buffer_count + 2
         while True:
             remaining = (deadline - dev.now_ns()) / 1e9
@@ -679,7 +681,7 @@ class V4L2Camera(Camera):
                                              "default": self._focus.default}
         if self._locked:
             extra["locked"] = dict(self._locked)
-        extra["timestamps"] = ("buffer (CLOCK_MONOTONIC, start of frame)" if self._monotonic else
+        extra["timestamps"] = ("buffer (CLOCK_MONOTONIC)" if self._monotonic else
                                "host (time of dequeue): the camera's buffers carry no monotonic stamp")
         if self.raw_units:
             extra["focus_units"] = (

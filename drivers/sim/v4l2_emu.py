@@ -36,9 +36,14 @@ af1e010, the same in release 0.25.0; Linux: ``drivers/media/usb/uvc``):
   again at once (``MemorySource.raw_grab``, ``BufferQueue.__exit__``). While no buffer is queued the
   device's frames are dropped, but the sequence number still counts them (``uvc_video.c:
   uvc_video_decode_start``: "so that discontinuous sequence numbers always indicate lost frames").
-* Buffers are stamped CLOCK_MONOTONIC at the start of the frame (``uvc_queue.c: uvc_queue_init``:
-  ``V4L2_BUF_FLAG_TIMESTAMP_MONOTONIC | V4L2_BUF_FLAG_TSTAMP_SRC_SOE``); ``Frame.timestamp`` is
-  ``secs + usecs * 1e-6`` (microseconds), ``Frame.frame_nb`` the sequence, ``Frame.flags`` the flags.
+* Buffers are flagged ``V4L2_BUF_FLAG_TIMESTAMP_MONOTONIC | V4L2_BUF_FLAG_TSTAMP_SRC_SOE``
+  (``uvc_queue.c: uvc_queue_init``) but by default stamped with the host's CLOCK_MONOTONIC when the
+  frame's first packet arrives (``uvc_video.c: uvc_video_decode_start``, "TODO: Handle PTS and
+  SCR"): ``uvc_video_clock_update`` replaces that with the device's start-of-exposure time only with
+  the ``hwtimestamps`` module parameter, off by default (``uvc_driver.c``). Here the first packet
+  leaves when the first row's exposure ends (``hw_timestamps=False``), or the stamp is the exposure
+  start (``hw_timestamps=True``). ``Frame.timestamp`` is ``secs + usecs * 1e-6`` (microseconds),
+  ``Frame.frame_nb`` the sequence, ``Frame.flags`` the flags.
 
 The device itself is a model (its parameters are the constructor's; the defaults are a plausible
 webcam, not a measured one): frames every ``1 / frame_rate_fps`` s, exposure starting at the frame
@@ -274,6 +279,8 @@ class UVCEmulator:
     focus_hold_limits : (lo, hi) the device really holds, when narrower than advertised
     focus_reports_motion : GET_CUR of focus_absolute reports the motor, not the target
     refuses : control ids whose writes the device refuses (EINVAL)
+    hw_timestamps : stamps from the device clock (uvcvideo ``hwtimestamps=1``: start of exposure)
+        instead of the host's time of the first packet
     timestamp_flags : v4l2_buffer flags of every buffer (uvcvideo: MONOTONIC | TSTAMP_SRC_SOE; 0 as
         linuxpy's read() I/O gives, ``ReadSource.raw_grab``: then the stamp is host CLOCK_REALTIME)
     scene_light : optional (t_ns) -> brightness factor of the scene (flicker, lights switched)
@@ -291,6 +298,7 @@ class UVCEmulator:
                  noise_dn: float = 1.0, control_latency_s: float = 0.001,
                  focus_hold_limits: tuple[float, float] | None = None,
                  focus_reports_motion: bool = False, refuses: Sequence[int] = (),
+                 hw_timestamps: bool = False,
                  timestamp_flags: int = BUF_FLAG_TIMESTAMP_MONOTONIC | BUF_FLAG_TSTAMP_SRC_SOE,
                  scene_light: Callable[[int], float] | None = None, seed: int = 0):
         self.sizes = [tuple(int(v) for v in s) for s in sizes]
@@ -306,6 +314,7 @@ class UVCEmulator:
         self.focus_hold_limits = focus_hold_limits
         self.focus_reports_motion = bool(focus_reports_motion)
         self.refuses = set(refuses)
+        self.hw_timestamps = bool(hw_timestamps)
         self.timestamp_flags = int(timestamp_flags)
         self.scene_light = scene_light
         self._rng_seed = int(seed)
@@ -345,8 +354,9 @@ class UVCEmulator:
         self._render_cache: dict[tuple[float, tuple[int, int]], np.ndarray] = {}
         #: Every control write: dict(t_ns, control, asked, held, error).
         self.control_log: list[dict[str, Any]] = []
-        #: Every frame the device sent: dict(sequence, timestamp_ns, exposure, white_balance_k,
-        #: focus_units (motor mid-exposure), lens_dpt, delivered (a buffer took it), dequeued_ns).
+        #: Every frame the device sent: dict(sequence, timestamp_ns (its buffer stamp),
+        #: exposure_start_ns, exposure, white_balance_k, focus_units (motor mid-exposure), lens_dpt,
+        #: delivered (a buffer took it), dequeued_ns).
         self.frame_log: list[dict[str, Any]] = []
 
     # -------------------------------------------------------------- linuxpy-like API
@@ -542,9 +552,11 @@ class UVCEmulator:
             wb = self._awb_k
         exposure_ns = min(exposure * 100_000, self.frame_ns)
         units = self.motor_units(start + int(exposure_ns / 2))
-        # The buffer's stamp is a struct timeval: whole microseconds.
-        entry = {"sequence": k, "timestamp_ns": start // 1000 * 1000, "exposure": exposure,
-                 "white_balance_k": wb,
+        # The buffer's stamp (a struct timeval: whole microseconds): the first packet goes out when
+        # the first row's exposure ends, unless the device's own clock is used.
+        stamp = start if self.hw_timestamps else start + int(exposure_ns)
+        entry = {"sequence": k, "timestamp_ns": stamp // 1000 * 1000, "exposure_start_ns": start,
+                 "exposure": exposure, "white_balance_k": wb,
                  "focus_units": units, "lens_dpt": self.lens_dpt(units), "delivered": False,
                  "dequeued_ns": None}
         self.frame_log.append(entry)

@@ -48,7 +48,7 @@ def calibration(maximum: float = 250.0) -> dict:
 
 def fresh_after(emu: UVCEmulator, frame, t_ns: int) -> bool:
     """The frame's exposure began after ``t_ns`` (emulator truth)."""
-    return emu.frame(frame.extra["sequence"])["timestamp_ns"] >= t_ns
+    return emu.frame(frame.extra["sequence"])["exposure_start_ns"] >= t_ns
 
 
 # ------------------------------------------------------------------- existing intent
@@ -182,8 +182,9 @@ def test_auto_exposure_and_white_balance_are_locked_and_stay_locked_across_the_s
         == (1, 400)
 
 
-def test_frames_queued_before_a_move_are_not_used_for_settling_or_positions():
-    emu = emulator(focus_speed_units_per_s=1000.0)
+@pytest.mark.parametrize("hw_timestamps", [False, True], ids=["first-packet", "device-clock"])
+def test_frames_queued_before_a_move_are_not_used_for_settling_or_positions(hw_timestamps):
+    emu = emulator(focus_speed_units_per_s=1000.0, hw_timestamps=hw_timestamps)
     cam = camera(emu, buffer_count=4).open()
     emu.advance(1.0)  # the host is busy elsewhere: all four buffers fill at the old focus
     cam.set_lens_position(200.0)
@@ -269,8 +270,9 @@ def test_frames_record_buffer_timestamps_and_sequence_numbers():
     frames = [cam.capture_frame() for _ in range(3)]
     for f in frames:
         truth = emu.frame(f.extra["sequence"])
-        assert f.timestamp_ns == f.sensor_timestamp_ns == truth["timestamp_ns"]  # not host time
-        assert truth["dequeued_ns"] > f.timestamp_ns
+        # The buffer's stamp (uvcvideo: the first packet's arrival), not the host's time of reading.
+        assert f.timestamp_ns == f.sensor_timestamp_ns == truth["timestamp_ns"]
+        assert truth["exposure_start_ns"] < f.timestamp_ns < truth["dequeued_ns"]
         assert f.extra["timestamp_source"] == "buffer"
     seqs = [f.extra["sequence"] for f in frames]
     assert seqs == list(range(seqs[0], seqs[0] + 3))

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from focusd.daemon.cli import UsageError
+from focusd.daemon.progress import Progress
 from focusd.daemon.stack_args import add_stack_arguments, load_stack_from_args
 from focusd.pipeline.errors import FocusdError
 from focusd.pipeline.halo import HALO_FACTOR
@@ -192,6 +192,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--debug-dir", metavar="DIR", help="write every stage's intermediate as PNG here"
     )
     parser.add_argument("--overwrite", action="store_true", help="replace existing output files")
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="no progress display (it shows only on a terminal anyway)")
 
 
 def _parse_align(values: list[str]) -> tuple[str, str | None]:
@@ -323,25 +325,6 @@ def _pixel(text: str) -> tuple[float, float]:
     return x, y
 
 
-class _Progress:
-    """One self-overwriting line on a terminal; silent when stderr is not one."""
-
-    def __init__(self, stream=None):
-        self.stream = stream or sys.stderr
-        self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
-
-    def __call__(self, stage: str, fraction: float) -> None:
-        if self.enabled:
-            bar = "#" * int(20 * fraction)
-            self.stream.write(f"\rfocusd composite: [{bar:<20}] {100 * fraction:3.0f}% {stage:<10}")
-            self.stream.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            self.stream.write("\n")
-            self.stream.flush()
-
-
 def _gray8(values: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
     v = np.nan_to_num(np.asarray(values, dtype=np.float64))
     lo = float(v.min()) if lo is None else lo
@@ -393,7 +376,6 @@ def _write_debug(
 
 def run(args: argparse.Namespace) -> int:
     from focusd.daemon.worker import encode_for, value_scale
-    from focusd.pipeline.io import write_image
     from focusd.pipeline.process import PreparedStack
 
     out, fmt, depth_out, debug = _check_outputs(args)
@@ -403,7 +385,12 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--halo-factor must be > 0, got {args.halo_factor}")
     if args.halo_min_confidence is not None and not 0.0 <= args.halo_min_confidence <= 1.0:
         raise UsageError(f"--halo-min-confidence must be in 0..1, got {args.halo_min_confidence}")
-    stack = load_stack_from_args(args)
+    progress = Progress("focusd composite", quiet=args.quiet)
+    try:
+        stack = load_stack_from_args(args, progress=lambda done, total: progress("load", done,
+                                                                                 total))
+    finally:
+        progress.close()
     _refuse_inputs_as_outputs(args, stack, [out, depth_out] + (
         [debug / n for n in DEBUG_FILES + FREEFORM_DEBUG_FILES] if debug else []))
     if len(stack) < 2:
@@ -413,7 +400,6 @@ def run(args: argparse.Namespace) -> int:
 
     from focusd.pipeline import blocks
 
-    progress = _Progress()
     block_note = focus_note = None
     try:
         edit = None
@@ -425,7 +411,7 @@ def run(args: argparse.Namespace) -> int:
                 calibration=calibration,
                 preset=args.preset,
                 factor=args.halo_factor,
-                progress=progress,
+                progress=progress.fraction,
             )
             prepared, result = block.prepared, block.result
         else:
@@ -435,7 +421,8 @@ def run(args: argparse.Namespace) -> int:
                     f"focus-aperture block: --mode {request['mode']} uses the widest aperture only"
                 )
             prepared = PreparedStack(
-                stack, align=align, calibration=calibration, preset=args.preset, progress=progress,
+                stack, align=align, calibration=calibration, preset=args.preset,
+                progress=progress.fraction,
                 copy=False,  # the loaded frames are not reused: align them in place
                 sweep=args.sweep,
             )
@@ -480,7 +467,31 @@ def run(args: argparse.Namespace) -> int:
         meta["encoding"] = "linear"
     else:
         meta["encoding"] = "srgb"
+    progress.stage("write", 1 + (depth_out is not None) + (debug is not None))
+    try:
+        _write_outputs(args, out, image, meta, result, prepared, request, edit, depth_out, debug,
+                       progress)
+    finally:
+        progress.close()
+    t = result.timings
+    total = sum(t.values())
+    print(
+        f"{out}: {request['mode']}, {result.image.shape[1]}x{result.image.shape[0]} from {len(stack)} slices, "
+        f"halo {'on' if result.settings['halo'] else 'off'}, reference slice {result.reference_index}, "
+        f"{total:.2f} s"
+    )
+    for note in result.settings.get("notes", []) + meta.get("beyond", {}).get("notes", []):
+        print(f"note: {note}")
+    return 0
+
+
+def _write_outputs(args, out, image, meta, result, prepared, request, edit, depth_out, debug,
+                   progress) -> None:
+    """Every output file of one composite, each written atomically."""
+    from focusd.pipeline.io import write_image
+
     write_image(out, image, metadata=meta, overwrite=args.overwrite)
+    progress.advance()
     if depth_out is not None:
         units = "dioptres" if result.units == "dpt" else "slice_index"
         depth = np.ascontiguousarray(np.nan_to_num(result.depth_dpt), dtype=np.float32)
@@ -490,6 +501,7 @@ def run(args: argparse.Namespace) -> int:
             metadata={**meta, "kind": "depth", "units": units},
             overwrite=args.overwrite,
         )
+        progress.advance()
     if debug is not None:
         _write_debug(
             debug,
@@ -501,16 +513,7 @@ def run(args: argparse.Namespace) -> int:
         )
         if request["mode"] == "freeform":
             _write_freeform_debug(debug, result, edit, args.overwrite, meta)
-    t = result.timings
-    total = sum(t.values())
-    print(
-        f"{out}: {request['mode']}, {result.image.shape[1]}x{result.image.shape[0]} from {len(stack)} slices, "
-        f"halo {'on' if result.settings['halo'] else 'off'}, reference slice {result.reference_index}, "
-        f"{total:.2f} s"
-    )
-    for note in result.settings.get("notes", []) + meta.get("beyond", {}).get("notes", []):
-        print(f"note: {note}")
-    return 0
+        progress.advance()
 
 
 def _beyond(args, result, prepared) -> dict:

@@ -20,13 +20,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where the job folders go (default: outputs.directory)")
     parser.add_argument("--workers", type=int, default=1, metavar="N",
                         help="stacks processed at once, each in its own process (default 1)")
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="no progress display (it shows only on a terminal anyway)")
 
 
 def run(args: argparse.Namespace) -> int:
     from focusd.daemon.cli import UsageError
     from focusd.daemon.config import check_output_dir, load_config
     from focusd.daemon.outputs import JobStore
-    from focusd.daemon.worker import ProcessingSpec, replay_one
+    from focusd.daemon.progress import Progress
+    from focusd.daemon.worker import ProcessingSpec
 
     if args.workers < 1:
         raise UsageError(f"--workers must be at least 1, got {args.workers}")
@@ -47,9 +50,25 @@ def run(args: argparse.Namespace) -> int:
                f"({summary['source']}, {summary['timings_s'].get('total_s', 0):.2f} s)"
         if summary["errors"]:
             line += f": {summary['errors'][-1]['message']}"
-        print(line, flush=True)
+        progress.write(line)
+        progress.advance()
 
     summaries = []
+    progress = Progress("focusd replay", quiet=args.quiet)
+    progress.stage("stacks", len(jobs))
+    try:
+        _replay(args, jobs, out_root, spec, read_options, summaries, report)
+    finally:
+        progress.close()
+    failed = sum(s["status"] != "ok" for s in summaries)
+    if failed:
+        print(f"focusd replay: {failed} of {len(jobs)} stacks failed", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def _replay(args, jobs, out_root, spec, read_options, summaries, report) -> None:
+    from focusd.daemon.worker import replay_one
+
     if args.workers == 1 or len(jobs) == 1:
         for source, job_id in jobs:
             summaries.append(replay_one(source, str(out_root), job_id, spec, read_options))
@@ -71,7 +90,3 @@ def run(args: argparse.Namespace) -> int:
                     summaries.append({"status": "failed"})
                     continue
                 report(summaries[-1])
-    failed = sum(s["status"] != "ok" for s in summaries)
-    if failed:
-        print(f"focusd replay: {failed} of {len(jobs)} stacks failed", file=sys.stderr)
-    return 1 if failed else 0

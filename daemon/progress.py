@@ -23,14 +23,18 @@ class Progress:
         Draw nothing.
     stream : file, optional
         Where to draw (default ``sys.stderr``); drawing needs it to be a terminal.
+    min_interval_s : float
+        Redraw at most this often (tqdm's ``mininterval``).
 
     Use ``stage(name, total)`` to begin a stage of ``total`` items (``None``: unknown count),
     ``advance()`` as items finish, or call the object as ``progress(stage, done, total)`` (the
     form the pipeline reports in). ``close()`` (or leaving a ``with`` block) ends the display.
     """
 
-    def __init__(self, label: str, *, quiet: bool = False, stream: IO[str] | None = None):
+    def __init__(self, label: str, *, quiet: bool = False, stream: IO[str] | None = None,
+                 min_interval_s: float = 0.1):
         self.label = label
+        self.min_interval_s = float(min_interval_s)
         self.stream = stream if stream is not None else sys.stderr
         self.enabled = not quiet and bool(getattr(self.stream, "isatty", lambda: False)())
         self._bar: Any = None
@@ -48,6 +52,7 @@ class Progress:
         self._stage = name
         self._bar = tqdm(total=total, desc=f"{self.label}: {name}", file=self.stream,
                          leave=False, dynamic_ncols=True, unit="",
+                         mininterval=self.min_interval_s,
                          bar_format="{desc} {n_fmt}/{total_fmt} |{bar}| {elapsed}<{remaining}"
                          if total else "{desc} {n_fmt} {elapsed}")
 
@@ -63,12 +68,28 @@ class Progress:
         if self._bar is not None and done > self._bar.n:
             self._bar.update(done - self._bar.n)
 
-    def write(self, line: str) -> None:
-        """Print a line above the bar (or plainly when not drawing)."""
-        if self._bar is not None:
-            self._bar.write(line, file=self.stream)
+    def fraction(self, stage: str, fraction: float) -> None:
+        """The pipeline's stage form: ``fraction`` (0..1) of the processing done, now in
+        ``stage`` (PreparedStack's ``progress`` callback)."""
+        if not self.enabled:
+            return
+        if self._stage != "processing":
+            self.stage("processing", 100)
+        self._bar.set_description_str(f"{self.label}: {stage}", refresh=False)
+        done = int(round(100 * min(max(fraction, 0.0), 1.0)))
+        if done > self._bar.n:
+            self._bar.update(done - self._bar.n)
         else:
-            print(line, file=self.stream, flush=True)
+            self._bar.refresh()
+
+    def write(self, line: str) -> None:
+        """Print a result line on stdout without tearing the bar (which is redrawn below it)."""
+        if self._bar is not None:
+            self._bar.clear()
+            print(line, flush=True)
+            self._bar.refresh()
+        else:
+            print(line, flush=True)
 
     def _close_bar(self) -> None:
         if self._bar is not None:

@@ -573,6 +573,10 @@ class Service:
                     time.monotonic() - job.marks["sweep_start"], 4)
             path = self.store.commit(building, job.id, self._job_doc(job))
             job.path = str(path)
+            # One line per job with every stage's time, for the journal (no progress bars here).
+            log.info("job %s: %s; %s", job.id, job.status,
+                     ", ".join(f"{k.removesuffix('_s')} {v:.2f} s"
+                               for k, v in job.timings.items() if isinstance(v, int | float)))
         except OutputError as exc:
             job.status = "failed"
             job.error("outputs", exc)

@@ -32,7 +32,9 @@ def add_stack_arguments(parser: argparse.ArgumentParser, *, many: bool = False) 
     )
 
 
-def load_stack_from_args(args: argparse.Namespace, paths: list[str] | None = None) -> FocalStack:
+def load_stack_from_args(args: argparse.Namespace, paths: list[str] | None = None, *,
+                         progress=None) -> FocalStack:
+    """The stack the arguments name; ``progress(done, total)`` as frames are decoded."""
     paths = paths if paths is not None else args.stack
     source = paths[0] if len(paths) == 1 else paths
     return read_stack(
@@ -42,4 +44,5 @@ def load_stack_from_args(args: argparse.Namespace, paths: list[str] | None = Non
         pixel_pitch_mm=args.pixel_pitch_mm,
         lens_positions_dpt=args.lens_positions_dpt,
         glob=args.glob,
+        progress=progress,
     )

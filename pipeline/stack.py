@@ -32,7 +32,7 @@ import re
 import shutil
 import stat
 import tempfile
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -491,7 +491,8 @@ def _not_a_file(path: Path) -> str:
     return "is not a regular file"
 
 
-def _read_frames(files: Sequence[Path], where: str, memory_limit_bytes: int | None) -> tuple[np.ndarray, dict]:
+def _read_frames(files: Sequence[Path], where: str, memory_limit_bytes: int | None,
+                 progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, dict]:
     headers = []
     for i, path in enumerate(files):
         if not path.is_file():
@@ -537,13 +538,16 @@ def _read_frames(files: Sequence[Path], where: str, memory_limit_bytes: int | No
     # OpenImageIO's decoders release the GIL: frames decode in parallel, each into its own
     # slice of the stack (no copy); the first error in frame order is the one reported
     workers = max(1, min(len(files), os.cpu_count() or 1, _READ_THREADS))
+    report = progress or (lambda done, total: None)
     if workers == 1:
         for i in range(len(files)):
             decode(i)
+            report(i + 1, len(files))
     else:
         with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="read-frame") as pool:
-            for job in [pool.submit(decode, i) for i in range(len(files))]:
+            for done, job in enumerate([pool.submit(decode, i) for i in range(len(files))], 1):
                 job.result()
+                report(done, len(files))
     return frames, meta0
 
 
@@ -573,6 +577,7 @@ def read_stack(
     lens_positions_dpt: str | Sequence[float] | None = None,
     glob: str | None = None,
     memory_limit_bytes: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> FocalStack:
     """Read a recorded stack, a plain folder of images or a list of image files.
 
@@ -589,6 +594,8 @@ def read_stack(
         sharing one numbered name pattern).
     memory_limit_bytes : int, optional
         Refuse stacks larger than this (default: 80% of available memory).
+    progress : callable(done: int, total: int), optional
+        Called as frames finish decoding (for a progress display).
 
     Returns
     -------
@@ -653,7 +660,7 @@ def read_stack(
         camera = CameraInfo()
         info = [FrameInfo(file=p.name) for p in files]
 
-    frames, meta0 = _read_frames(files, where, memory_limit_bytes)
+    frames, meta0 = _read_frames(files, where, memory_limit_bytes, progress)
     if color is None:
         color = "linear" if frames.dtype.kind == "f" else "srgb"
     if color == "linear" and frames.dtype.kind != "f":

@@ -232,21 +232,40 @@ def test_align_with_a_scale_calibration_file(sim, recorded, tmp_path):
     assert meta["settings"]["align"] == "calibration"
 
 
-def test_progress_only_on_a_terminal():
+def test_progress_only_on_a_terminal_and_not_when_quiet():
+    """Issue 17 item 2: stage, k of n, elapsed and an estimate on a terminal; nothing in a pipe
+    or with --quiet."""
     import io as stdio
+
+    from focusd.daemon.progress import Progress
 
     class Tty(stdio.StringIO):
         def isatty(self):
             return True
 
-    tty, pipe = Tty(), stdio.StringIO()
-    for stream in (tty, pipe):
-        p = cmd_composite._Progress(stream)
-        p("depth", 0.5)
-        p("done", 1.0)
+    tty, pipe, quiet = Tty(), stdio.StringIO(), Tty()
+    for stream, kw in ((tty, {}), (pipe, {}), (quiet, {"quiet": True})):
+        p = Progress("focusd composite", stream=stream, min_interval_s=0.0, **kw)
+        for done in range(1, 33):
+            p("load", done, 32)
+        p.fraction("depth", 0.5)
         p.close()
-    assert "50%" in tty.getvalue() and "100%" in tty.getvalue() and tty.getvalue().endswith("\n")
-    assert pipe.getvalue() == ""
+    drawn = tty.getvalue()
+    assert "focusd composite: load" in drawn and "32/32" in drawn and "<" in drawn  # elapsed<eta
+    assert "focusd composite: depth" in drawn and "50/100" in drawn
+    assert pipe.getvalue() == "" and quiet.getvalue() == ""
+
+
+def test_composite_reports_loading_frame_by_frame(recorded, tmp_path, monkeypatch):
+    from focusd.daemon import progress as progress_mod
+
+    calls = []
+    monkeypatch.setattr(progress_mod.Progress, "__call__",
+                        lambda self, stage, done, total: calls.append((stage, done, total)))
+    assert main(["composite", str(recorded), "-o", str(tmp_path / "aif.png"), "--quiet"]) == 0
+    loads = [c for c in calls if c[0] == "load"]
+    n = loads[-1][2]
+    assert [d for _, d, _ in loads] == list(range(1, n + 1)) and n >= 2
 
 
 def test_an_output_may_not_replace_an_input(recorded, tmp_path, capsys):

@@ -469,7 +469,9 @@ class _Runner:
                     return frame
                 continue
             last = frame.lens_position_dpt
-            if (last is not None and abs(last - position) <= SETTLE_TOLERANCE_DPT
+            # A lens that moves in steps (V4L2 focus units) lands within half a step.
+            tolerance = max(SETTLE_TOLERANCE_DPT, frame.extra.get("position_tolerance_dpt", 0.0))
+            if (last is not None and abs(last - position) <= tolerance + 1e-12
                     and frame.extra.get("settled", True)):
                 frame.lens_position_requested_dpt = position
                 return frame

@@ -724,15 +724,24 @@ class V4L2Camera(Camera):
                 )
         self._previous = pixels
         position = None
+        tolerance = None
         if self._settled and self._requested is not None and not self.raw_units:
-            # The requested position, which the held units realise to within half a step; the
-            # calibrated value of the held units is in extra["focus_absolute_dpt"].
-            position = self._requested
+            # Where the lens is: the held units through the calibration (within half a focus
+            # step of the request: the sweep accepts that much).
+            held = self._held_units if self._held_units is not None else self._asked_units
+            position = float(self._calibration.to_dpt(held))
+            step = max(float(self._focus.step), 1.0)
+            nxt = min(held + step, float(self._focus.maximum))
+            prv = max(held - step, float(self._focus.minimum))
+            tolerance = 0.5 * max(abs(self._calibration.to_dpt(nxt) - position),
+                                  abs(position - self._calibration.to_dpt(prv)))
         host_ns = self._dev.now_ns()
         extra: dict[str, Any] = {"settled": self._settled, "frame_index": self._frame_index,
                                  "sequence": buf.sequence, "frames_lost": self._frames_lost,
                                  "stale_dropped": self._stale_dropped,
                                  "timestamp_source": "buffer" if buf.monotonic else "host"}
+        if tolerance is not None:
+            extra["position_tolerance_dpt"] = tolerance
         if self._held_units is not None:
             extra["focus_absolute"] = self._held_units
             if not self.raw_units:

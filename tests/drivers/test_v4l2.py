@@ -58,14 +58,16 @@ def test_calibrated_sweep_lands_on_the_planned_dioptres():
         assert cam.focus_range == FocusRange(10.0, 0.0)
         plan = plan_sweep(cam.focus_range, near_dpt=8.0, far_dpt=1.0, slices=5)
         stack = run_sweep(cam, plan)
-    assert stack.lens_positions_dpt() == pytest.approx(plan.positions_dpt)
     step_dpt = 10.0 * 1.5 / 250 * 2.5  # the lens curve's steepest slope times half a 5-unit step
-    for info in stack.info:
+    for info, planned in zip(stack.info, plan.positions_dpt, strict=True):
         truth = emu.frame(info.extra["sequence"])
         # The motor really stood at the units the camera held while the frame was exposed...
         assert truth["focus_units"] == info.extra["focus_absolute"]
-        # ...and those units realise the planned position to within half a step.
-        assert abs(truth["lens_dpt"] - info.lens_position_dpt) <= step_dpt + 1e-9
+        # ...the frame records where those units put the lens, not the request...
+        assert info.lens_position_dpt == info.extra["focus_absolute_dpt"]
+        # ...which they realise to within half a step.
+        assert abs(info.lens_position_dpt - planned) <= info.extra["position_tolerance_dpt"]
+        assert info.extra["position_tolerance_dpt"] <= step_dpt + 1e-9
         # (the table interpolates the curve linearly between its 11 points: error < 0.05 dpt)
         assert info.extra["focus_absolute_dpt"] == pytest.approx(truth["lens_dpt"], abs=0.05)
     assert not emu.streaming
@@ -83,7 +85,7 @@ def test_settling_drops_frames_while_the_motor_moves():
         while not frames[-1].extra["settled"]:
             frames.append(cam.capture_frame())
         waited[speed] = len(frames)
-        assert frames[-1].lens_position_dpt == 9.0
+        assert abs(frames[-1].lens_position_dpt - 9.0) <= frames[-1].extra["position_tolerance_dpt"]
         assert all(f.lens_position_dpt is None for f in frames[:-1])
         # Settled only once the motor had stopped at the held value.
         last = emu.frame(frames[-1].extra["sequence"])

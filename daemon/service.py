@@ -203,7 +203,13 @@ class Service:
         the output folder's error) names the first problem."""
         check_output_dir(self.config)
         self._open_camera(open_devices=False)
-        self._plan()
+        from focusd.drivers.errors import DriverError
+
+        try:
+            self._plan()
+        except DriverError as exc:  # a range only the device knows (an uncalibrated V4L2 lens)
+            raise ConfigError(f"{self.config.source}: [sweep]: --check cannot plan the sweep "
+                              f"without opening the camera ({exc})") from exc
         check_output_dir(self.config, needed_bytes=self.plan.nbytes() or 0)
 
     def _open_camera(self, *, open_devices: bool = True) -> None:

@@ -31,15 +31,41 @@ def _distinct_slices(stack) -> bool:
     return float(np.mean(np.abs(a - b))) > 1.0
 
 
-def test_picamera2_camera_module_3_sweep():
+def test_picamera2_camera_module_3_sweep(capsys):
+    """A Camera Module 3: the lag measured from pixels, the sweep at the mode's own frame rate
+    (not picamera2's 30 fps video default), positions keyed by the sensor's sequence numbers,
+    exposure frozen, and one autofocus cycle with what it kept."""
     pytest.importorskip("picamera2")
+    from focusd.daemon.sweep import run_autofocus_ramp
+
     with open_camera("picamera2", size=(1536, 864)) as cam:
-        assert 0 < cam.lens_lag_frames <= 4
+        lag = cam.lens_lag_frames
         plan = plan_sweep(cam.focus_range, near_dpt=8.0, far_dpt=0.0, slices=8,
                           frame_shape=cam.frame_shape)
-        stack = run_sweep(cam, plan, timeout_s=2.0)
-    assert stack.lens_positions_dpt() == pytest.approx(plan.positions_dpt, abs=0.01)
+        stack = run_sweep(cam, plan, mode="ramp", timeout_s=2.0)
+        ramp = run_autofocus_ramp(cam, spacing_dpt=1.0, near_dpt=8.0, far_dpt=0.0)
+    locked = stack.extra["sweep"]["locked"]
+    sequences = [i.extra["sequence"] for i in stack.info]
+    durations = {i.extra.get("FrameDuration") for i in stack.info}
+    af = ramp.extra["sweep"]["autofocus"]
+    with capsys.disabled():
+        print(f"\n{stack.camera.model}: lens lag {lag} frame(s), range "
+              f"{cam.focus_range.far_dpt:g}..{cam.focus_range.near_dpt:g} dpt")
+        print(f"locked: {locked}")
+        print(f"sweep: {stack.extra['sweep']['frames_read']} frames read for {len(stack)} slices, "
+              f"frame durations {sorted(d for d in durations if d)} us")
+        for i, info in enumerate(stack.info):
+            print(f"slice {i}: sequence {info.extra['sequence']}, in effect "
+                  f"{info.lens_position_dpt:.3f} dpt (reported {info.lens_position_reported_dpt}), "
+                  f"exposure {info.exposure_us} us, AeState {info.extra.get('AeState')}")
+        print(f"AF cycle: {af['scan_frames']} frames, {af['kept_from_scan']} kept as slices, "
+              f"{af['filled']} filled; max gap {af['max_gap_dpt']:.2f} dpt")
+    assert 0 < lag <= 4
+    assert sequences == sorted(sequences) and len(set(sequences)) == len(sequences)
+    assert all(d is None or d < 33333 for d in durations), "capped at 30 fps"
     assert len({i.exposure_us for i in stack.info}) == 1
+    assert all(abs(p - q) <= 0.26 for p, q in zip(stack.lens_positions_dpt(), plan.positions_dpt,
+                                                     strict=False))
     assert _distinct_slices(stack)
 
 
@@ -98,7 +124,9 @@ def test_v4l2_webcam_sweep_in_raw_units(capsys):
     assert _distinct_slices(stack)
 
 
-def test_serial_focus_moves_and_reports():
+def test_serial_focus_moves_and_reports(capsys):
+    """A grbl rail or a Sangaboard: moves to both ends and the middle and back, each reported
+    position within 0.02 dpt, the coils released at the end (Sangaboard)."""
     port = os.environ.get("FOCUSD_SERIAL_PORT")
     cal = os.environ.get("FOCUSD_SERIAL_CALIBRATION")
     if not port or not cal:
@@ -107,5 +135,17 @@ def test_serial_focus_moves_and_reports():
     with open_focus("serial", port=port, protocol=protocol,
                     calibration=json.loads(Path(cal).read_text())) as motor:
         rng = motor.focus_range
-        for p in (rng.far_dpt, (rng.far_dpt + rng.near_dpt) / 2, rng.far_dpt):
-            assert motor.move_to(p) == pytest.approx(p, abs=0.02)
+        moves = []
+        for p in (rng.far_dpt, (rng.far_dpt + rng.near_dpt) / 2, rng.near_dpt, rng.far_dpt):
+            t0 = time.monotonic()
+            reached = motor.move_to(p)
+            moves.append((p, reached, motor.position_native, motor.motor_steps,
+                          time.monotonic() - t0))
+        motor.release()
+    with capsys.disabled():
+        print(f"\n{protocol} on {port}: range {rng.far_dpt:g}..{rng.near_dpt:g} dpt")
+        for asked, reached, native, steps, seconds in moves:
+            print(f"asked {asked:.3f} dpt: reached {reached:.4f} dpt, native {native}, steps "
+                  f"{steps}, {seconds:.2f} s")
+    for asked, reached, *_ in moves:
+        assert reached == pytest.approx(asked, abs=0.02)

@@ -54,7 +54,8 @@ class WorkerTimeout(FocusdError, TimeoutError):
 class ProcessingSpec:
     """What to compute and write for one stack: plain, picklable data (not the config object).
 
-    ``reduced`` holds dicts with ``name`` and ``focus_dpt`` + ``f_number`` or ``k``; ``halo``
+    ``reduced`` holds dicts with ``name`` and ``focus_dpt`` (or ``focus_index``, a slice number,
+    for stacks without lens positions) + ``f_number`` or ``k``; ``halo``
     None follows the preset (off for "preview"). Optics
     overrides fill in what a stack does not carry. ``composite=False`` only records the stack
     (used for partial stacks on shutdown).
@@ -245,6 +246,7 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
     for preset in spec.reduced:
         t0 = time.perf_counter()
         reduced = prepared.composite(mode="reduced", focus_dpt=preset.get("focus_dpt"),
+                                     focus_index=preset.get("focus_index"),
                                      f_number_virtual=preset.get("f_number"), k=preset.get("k"),
                                      halo_correction=spec.halo)
         meta = {**base_meta, "kind": "reduced", "preset": dict(preset),

@@ -24,6 +24,7 @@ COMMANDS: dict[str, str] = {
     "trigger": "focusd.daemon.cmd_trigger",
     "status": "focusd.daemon.cmd_status",
     "replay": "focusd.daemon.cmd_replay",
+    "batch": "focusd.daemon.cmd_batch",
     "bench": "focusd.daemon.cmd_bench",
     "demo": "focusd.daemon.cmd_demo",
 }

@@ -412,6 +412,7 @@ def resolve_settings(row: dict[str, Any], defaults: dict[str, Any], config, wher
 
 
 _FLAG_NAMES = {c: "--" + c.replace("_", "-") for c in MANIFEST_COLUMNS}
+_CMDLINE = "the command line"
 
 
 def processing_spec(settings: dict[str, Any], config):
@@ -641,7 +642,15 @@ def build_plan(stacks: list[str], manifest: str | None, defaults: dict[str, Any]
     plan: list[dict[str, Any]] = []
     by_name: dict[str, dict[str, Any]] = {}
     for where, row, base, names in sources:
-        settings = resolve_settings(row, defaults, config, where, names)
+        # a STACK argument's settings are the flags': their mistakes are the command line's
+        try:
+            settings = resolve_settings(row, defaults, config,
+                                        _CMDLINE if names is flags else where, names)
+        except ValueError as exc:
+            text = str(exc)
+            if text.startswith(_CMDLINE):
+                raise _usage_error(text[len(_CMDLINE) + 2:]) from None
+            raise
         spec = processing_spec(settings, config)
         if settings["mode"] == "reduced" and sum(p["name"] == DOF_NAME for p in spec.reduced) > 1:
             raise _usage_error(f"[processing] reduced already has an output named {DOF_NAME!r}, "
@@ -1237,6 +1246,7 @@ def _start_local(args, largest: int, todo: int, say):
     import logging
     import warnings
 
+    import dask.config
     from distributed import Client, LocalCluster
 
     from focusd.pipeline.stack import available_memory_bytes
@@ -1246,7 +1256,11 @@ def _start_local(args, largest: int, todo: int, say):
                                              workers=args.workers, memory_limit=memory_limit)
     for note in notes:
         say(f"focusd batch: {note}")
-    with warnings.catch_warnings(), _sigint_ignored():
+    # Dask's workers start with MALLOC_TRIM_THRESHOLD_ set, which also fixes glibc's mmap
+    # threshold at 128 KiB: every large temporary of the pipeline is then a fresh mmap, page
+    # faults and all (a 12-slice 640x426 stack: 2.2 s instead of 1.5 s, 5x the system time)
+    trim = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+    with warnings.catch_warnings(), _sigint_ignored(), dask.config.set(trim):
         # the port-in-use warning: the link printed below is the one served
         warnings.simplefilter("ignore")
         cluster = LocalCluster(n_workers=count, threads_per_worker=1, processes=True,

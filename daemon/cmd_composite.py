@@ -488,20 +488,24 @@ def run(args: argparse.Namespace) -> int:
 def _write_outputs(args, out, image, meta, result, prepared, request, edit, depth_out, debug,
                    progress) -> None:
     """Every output file of one composite, each written atomically."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from focusd.pipeline.io import write_image
 
-    write_image(out, image, metadata=meta, overwrite=args.overwrite)
-    progress.advance()
-    if depth_out is not None:
-        units = "dioptres" if result.units == "dpt" else "slice_index"
-        depth = np.ascontiguousarray(np.nan_to_num(result.depth_dpt), dtype=np.float32)
-        write_image(
-            depth_out,
-            depth,
-            metadata={**meta, "kind": "depth", "units": units},
-            overwrite=args.overwrite,
-        )
+    # The composite and the depth map encode at once (OpenImageIO's writers release the GIL).
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="write") as pool:
+        depth_job = None
+        if depth_out is not None:
+            units = "dioptres" if result.units == "dpt" else "slice_index"
+            depth = np.ascontiguousarray(np.nan_to_num(result.depth_dpt), dtype=np.float32)
+            depth_job = pool.submit(write_image, depth_out, depth,
+                                    metadata={**meta, "kind": "depth", "units": units},
+                                    overwrite=args.overwrite)
+        write_image(out, image, metadata=meta, overwrite=args.overwrite)
         progress.advance()
+        if depth_job is not None:
+            depth_job.result()
+            progress.advance()
     if debug is not None:
         _write_debug(
             debug,

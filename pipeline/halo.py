@@ -908,10 +908,14 @@ def estimate_blur_per_step(
     pad = int(math.ceil(max_radius_px)) + 1
     tile = int(max(8, min(tile, min(h, w) // 4)))
     candidates = []
-    for y in range(0, h - tile + 1, tile):
-        for x in range(0, w - tile + 1, tile):
-            t = idx[y : y + tile, x : x + tile]
-            q1, med, q3 = np.percentile(t, [25, 50, 75])
+    # Quartiles of every tile at once (one percentile call per tile cost ~1 s at 12 MP).
+    ny, nx = (h - tile) // tile + 1, (w - tile) // tile + 1
+    tiles = idx[: ny * tile, : nx * tile].reshape(ny, tile, nx, tile).transpose(0, 2, 1, 3)
+    quartiles = np.percentile(tiles.reshape(ny, nx, tile * tile), [25, 50, 75], axis=-1)
+    for ty in range(ny):
+        for tx in range(nx):
+            y, x = ty * tile, tx * tile
+            q1, med, q3 = quartiles[:, ty, tx]
             k = int(round(med))
             if q3 - q1 > max_index_spread or k < 1 or k > z - 2:
                 continue

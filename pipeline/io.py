@@ -316,6 +316,10 @@ def write_image(
         spec.attribute("Compression", f"jpeg:{int(quality)}")
     if ext == ".exr":
         spec.attribute("compression", "zip")
+    if ext in (".tif", ".tiff"):
+        # LZW, not OpenImageIO's default deflate: a 12 MP 16-bit composite writes in 1.0 s
+        # instead of 4.3 s and reads twice as fast, for a file 13 % larger.
+        spec.attribute("compression", "lzw")
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=f".tmp{ext}", dir=directory)
     os.close(fd)
     tmp = Path(tmp_name)

@@ -286,3 +286,18 @@ def test_written_files_get_umask_permissions_not_private_temp_ones(tmp_path):
     assert (tmp_path / "a.png").stat().st_mode & 0o777 == 0o644
     assert (tmp_path / "s" / "stack.json").stat().st_mode & 0o777 == 0o644
     assert (tmp_path / "s" / "frame_000.png").stat().st_mode & 0o777 == 0o644
+
+
+def test_tiff_outputs_are_lzw_compressed_and_lossless(tmp_path):
+    """Issue 17: LZW rather than OpenImageIO's default deflate (4x faster to write a 12 MP
+    16-bit composite), still lossless."""
+    import OpenImageIO as oiio
+
+    from focusd.pipeline.io import read_image, write_image
+
+    pixels = np.random.default_rng(3).integers(0, 65535, (64, 96, 3), dtype=np.uint16)
+    path = write_image(tmp_path / "out.tif", pixels)
+    inp = oiio.ImageInput.open(str(path))
+    assert inp.spec().getattribute("compression") == "lzw"
+    inp.close()
+    assert np.array_equal(read_image(path)[0], pixels)

@@ -157,7 +157,6 @@ MANIFEST_COLUMNS = ("stack", "name", "mode", "preset", "halo", "focus_dpt", "foc
                     "pixel_pitch_mm", "lens_positions_dpt", "glob")
 _FOCUS = ("focus_dpt", "focus_m", "focus_slice")
 _APERTURE = ("f_number", "k")
-_OPTICS = ("focal_length_mm", "f_number_stack", "pixel_pitch_mm")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,99}$")
 _GLOB_CHARS = re.compile(r"[*?\[]")
 
@@ -274,10 +273,10 @@ def _check_arguments(args: argparse.Namespace) -> None:
 
 
 def _parse_bytes(text: str, flag: str) -> int:
-    match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([kmgt]?i?b?)?\s*", str(text), re.IGNORECASE)
+    match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([kmgt]i?)?b?\s*", str(text), re.IGNORECASE)
     if not match:
         raise _usage_error(f"{flag} {text!r}: expected a size such as 4GiB, 1500MB or 2000000000")
-    number, unit = float(match.group(1)), (match.group(2) or "").lower().rstrip("b")
+    number, unit = float(match.group(1)), (match.group(2) or "").lower()
     factor = {"": 1, "k": 1e3, "m": 1e6, "g": 1e9, "t": 1e12,
               "ki": 2**10, "mi": 2**20, "gi": 2**30, "ti": 2**40}[unit]
     value = int(number * factor)
@@ -534,8 +533,11 @@ def _expand(text: str, base: Path, out_root: Path) -> tuple[list[Path], str | No
     path = Path(os.path.expanduser(text))
     if not path.is_absolute():
         path = base / path
-    if _GLOB_CHARS.search(text):
-        matches = sorted(globbing.glob(str(path), recursive=True), key=_natural)
+    if _GLOB_CHARS.search(text) and not os.path.lexists(path):
+        pattern = os.path.expanduser(text)
+        if not os.path.isabs(pattern):  # the base folder's own name is no pattern
+            pattern = os.path.join(globbing.escape(str(base)), pattern)
+        matches = sorted(globbing.glob(pattern, recursive=True), key=_natural)
         if not matches:
             return [], f"{text}: matches nothing"
         stacks: list[Path] = []
@@ -1016,9 +1018,12 @@ class ResultsTable:
         return counts
 
     def all_rows(self) -> list[dict[str, Any]]:
+        # a stack of this run not done yet (interrupted) keeps its earlier row, if any: its
+        # earlier folder stays until a new one replaces it
         mine = set(self.order)
         rows = [row for key, row in self.previous.items() if key not in mine]
-        rows.extend(self.rows[key] for key in self.order if key in self.rows)
+        rows.extend(self.rows.get(key) or self.previous[key] for key in self.order
+                    if key in self.rows or key in self.previous)
         return rows
 
     def write(self, *, force: bool = False) -> None:

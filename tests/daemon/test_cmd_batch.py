@@ -429,3 +429,24 @@ def test_ctrl_c_leaves_only_complete_outputs(scheduler, source, tmp_path, capsys
     rows = _by_stack(_rows(out))
     assert {s: r["status"] for s, r in rows.items()} == {
         str(p): "skipped" if str(p) in done else "ok" for p in stacks}
+
+
+def test_results_table_keeps_other_and_unfinished_rows(tmp_path):
+    """The table covers every stack batched into OUTDIR: rows of stacks this run does not
+    name stay, and so does the earlier row of a stack this run has not finished yet."""
+    from focusd.daemon.cmd_batch import ResultsTable
+
+    def row(stack, status):
+        return {c: None for c in COLUMNS} | {"stack": stack, "output": f"{stack}-0", "status": status}
+
+    first = ResultsTable(tmp_path, ["a-0", "b-0"])
+    first.set("a-0", row("a", "ok"))
+    first.set("b-0", row("b", "failed"))
+    first.write(force=True)
+    second = ResultsTable(tmp_path, ["b-0", "c-0"])
+    second.set("c-0", row("c", "ok"))
+    second.write(force=True)
+    assert [(r["stack"], r["status"]) for r in _rows(tmp_path)] == [
+        ("a", "ok"), ("b", "failed"), ("c", "ok")]
+    assert second.counts() == {"ok": 1, "failed": 0, "skipped": 0}
+    assert not list(tmp_path.glob(".results*"))  # written through temporary files, renamed

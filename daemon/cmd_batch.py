@@ -49,7 +49,8 @@ Outputs
     ``results.csv`` (and ``results.parquet``) is rewritten atomically (temporary file, fsync,
     rename) as stacks finish, at most once a second, and at the end, so an interrupted batch
     leaves a valid table. One row per stack, in input order after the rows of earlier runs'
-    other stacks (the table covers every stack batched into OUTDIR): ``stack`` (absolute
+    other stacks (the table covers every stack batched into OUTDIR; a stack an interrupted run
+    did not redo keeps its earlier row, as its earlier folder stays): ``stack`` (absolute
     path), ``output`` (the folder name; it exists when status is ok or skipped), ``status``
     (``ok``, ``failed``, ``skipped``), ``error`` (one line), the settings used (``mode``,
     ``preset``, ``halo``, ``focus_dpt``, ``focus_slice``, ``f_number``, ``k``), ``slices``,

@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from focusd.daemon.worker import colourise_depth, encode_for, value_scale
+from focusd.daemon.output_images import depth_picture, encode_for, value_scale
 from focusd.pipeline.io import write_image
 from focusd.pipeline.process import PreparedStack
 from focusd.pipeline.stack import read_stack
@@ -58,7 +58,7 @@ def figure(name: str, out_dir: Path, width: int) -> dict:
     depth = result.depth_dpt
     # Slice-index units: without lens positions nothing says which end is near (magnification
     # does not either: internal-focus lenses breathe both ways), so show the index as it is.
-    depth_rgb = colourise_depth(depth, float(len(stack) - 1), 0.0)
+    depth_rgb = depth_picture(depth, float(len(stack) - 1), 0.0)
     ref = result.reference_index
     tiles = [
         (f"slice {ref} of {len(stack)}", encode_for("png", stack.frames[ref], stack.color, scale)),

@@ -193,18 +193,18 @@ def _write_outputs(stack, args: argparse.Namespace, out: Path, stack_dir: Path) 
 
 def write_composite(stack, path: Path, *, overwrite: bool) -> None:
     """The default all-in-focus composite of ``stack`` (focusd.pipeline.process) as an 8-bit PNG."""
-    from focusd.daemon import __version__
-    from focusd.daemon.worker import encode_for, value_scale
-    from focusd.pipeline.io import write_image
+    from focusd.daemon.output_images import stack_metadata, value_scale
+    from focusd.daemon.output_images import write_composite as write_image_file
+    from focusd.pipeline.io import to_jsonable
     from focusd.pipeline.process import composite_stack
 
     if len(stack) < 2:
         raise StackError(f"--composite needs at least 2 slices, the sweep gave {len(stack)}")
     result = composite_stack(stack, mode="allfocus")
-    image = encode_for("png", result.image, stack.color, value_scale(stack.frames.dtype))
-    meta = {"software": f"focusd {__version__}", "kind": "allfocus", "encoding": "srgb",
-            "source": str(path.parent / STACK_SUBDIR), "reference_index": int(result.reference_index)}
-    write_image(path, image, metadata=meta, overwrite=overwrite)
+    meta = stack_metadata(stack, kind="allfocus", settings=to_jsonable(result.settings))
+    meta["source"] = str(path.parent / STACK_SUBDIR)
+    write_image_file(path, result.image, color=stack.color, scale=value_scale(stack.frames.dtype),
+                     metadata=meta, overwrite=overwrite)
 
 
 # A simulated rail for simfw:// ports: units per dioptre over the sim lens range 0..10 dpt.

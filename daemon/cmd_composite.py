@@ -336,7 +336,7 @@ def _gray8(values: np.ndarray, lo: float | None = None, hi: float | None = None)
 def _write_debug(
     debug: Path, result, positions, nearest_is_high: bool, overwrite: bool, meta: dict
 ) -> None:
-    from focusd.daemon.worker import colourise_depth
+    from focusd.daemon.output_images import depth_picture
     from focusd.pipeline.defocus import defocus_to_rgb
     from focusd.pipeline.io import write_image
 
@@ -356,9 +356,9 @@ def _write_debug(
     images = {
         "focus_measure.png": _gray8(measure),
         # red = near: with slice 0 nearest (no lens positions), flip the index scale
-        "depth.png": colourise_depth(result.depth_dpt, near, far)
+        "depth.png": depth_picture(result.depth_dpt, near, far)
         if nearest_is_high
-        else colourise_depth(-result.depth_dpt, -far, -near),
+        else depth_picture(-result.depth_dpt, -far, -near),
         "confidence.png": _gray8(result.confidence, 0.0, 1.0),
         "sensor_preliminary.png": _gray8(result.preliminary_map, lo, hi),
         "sensor_final.png": _gray8(result.final_map, lo, hi),
@@ -375,10 +375,9 @@ def _write_debug(
 
 
 def run(args: argparse.Namespace) -> int:
-    from focusd.daemon.worker import encode_for, value_scale
     from focusd.pipeline.process import PreparedStack
 
-    out, fmt, depth_out, debug = _check_outputs(args)
+    out, _, depth_out, debug = _check_outputs(args)
     request = _request(args)
     align, calibration = _parse_align(args.align)
     if not (math.isfinite(args.halo_factor) and args.halo_factor > 0):
@@ -449,27 +448,21 @@ def run(args: argparse.Namespace) -> int:
         if note:
             result.settings["notes"] = [*result.settings.get("notes", []), note]
 
-    from focusd.daemon import __version__
+    from focusd.daemon.output_images import stack_metadata
 
-    meta = {
-        "software": f"focusd {__version__}",
-        "kind": request["mode"],
-        "source": str(stack.source or ""),
-        "settings": to_jsonable(result.settings),
-        "timings_s": {k: round(float(v), 4) for k, v in result.timings.items()},
-    }
+    meta = stack_metadata(
+        stack,
+        kind=request["mode"],
+        settings=to_jsonable(result.settings),
+        timings_s={k: round(float(v), 4) for k, v in result.timings.items()},
+    )
     if request["mode"] == "freeform":
         meta["freeform"] = _freeform_meta(args, edit)
     if request["mode"] != "allfocus":
         meta["beyond"] = _beyond(args, result, prepared)
-    image = encode_for(fmt, result.image, stack.color, value_scale(stack.frames.dtype))
-    if fmt == "exr":
-        meta["encoding"] = "linear"
-    else:
-        meta["encoding"] = "srgb"
     progress.stage("write", 1 + (depth_out is not None) + (debug is not None))
     try:
-        _write_outputs(args, out, image, meta, result, prepared, request, edit, depth_out, debug,
+        _write_outputs(args, out, stack, meta, result, prepared, request, edit, depth_out, debug,
                        progress)
     finally:
         progress.close()
@@ -485,23 +478,23 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_outputs(args, out, image, meta, result, prepared, request, edit, depth_out, debug,
+def _write_outputs(args, out, stack, meta, result, prepared, request, edit, depth_out, debug,
                    progress) -> None:
     """Every output file of one composite, each written atomically."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from focusd.pipeline.io import write_image
+    from focusd.daemon.output_images import value_scale, write_composite, write_depth
 
     # The composite and the depth map encode at once (OpenImageIO's writers release the GIL).
     with ThreadPoolExecutor(max_workers=2, thread_name_prefix="write") as pool:
         depth_job = None
         if depth_out is not None:
-            units = "dioptres" if result.units == "dpt" else "slice_index"
-            depth = np.ascontiguousarray(np.nan_to_num(result.depth_dpt), dtype=np.float32)
-            depth_job = pool.submit(write_image, depth_out, depth,
-                                    metadata={**meta, "kind": "depth", "units": units},
-                                    overwrite=args.overwrite)
-        write_image(out, image, metadata=meta, overwrite=args.overwrite)
+            units = "dpt" if result.units == "dpt" else "slice_index"
+            depth_job = pool.submit(write_depth, depth_out, result.depth_dpt, units=units,
+                                    metadata=meta, overwrite=args.overwrite)
+        write_composite(out, result.image, color=stack.color,
+                        scale=value_scale(stack.frames.dtype), metadata=meta,
+                        overwrite=args.overwrite)
         progress.advance()
         if depth_job is not None:
             depth_job.result()

@@ -18,10 +18,17 @@ import numpy as np
 
 from focusd.daemon import cmd_simulate
 from focusd.daemon.cli import UsageError
-from focusd.daemon.worker import colourise_depth, encode_for, value_scale
+from focusd.daemon.output_images import (
+    depth_picture,
+    encode_for,
+    stack_metadata,
+    value_scale,
+    write_composite,
+    write_depth,
+)
 from focusd.pipeline import quality
 from focusd.pipeline.errors import FocusdError
-from focusd.pipeline.io import linear_to_srgb, read_image, write_image
+from focusd.pipeline.io import linear_to_srgb, read_image, to_jsonable, write_image
 from focusd.pipeline.process import PreparedStack
 from focusd.pipeline.stack import FocalStack, read_stack
 
@@ -120,29 +127,25 @@ def run(args: argparse.Namespace) -> int:
         timings[name] = time.monotonic() - t0
 
     scale = value_scale(stack.frames.dtype)
-    meta_common = {
-        "scene": args.scene,
-        "reference_slice": ref,
-        "lens_positions_dpt": positions.tolist(),
-        "focal_length_mm": cam.focal_length_mm,
-        "f_number": cam.f_number,
-        "pixel_pitch_mm": cam.pixel_pitch_mm,
-    }
+    meta_common = stack_metadata(stack, scene=args.scene, reference_slice=ref)
     written = []
     for name, result in results.items():
-        meta = {**meta_common, **{k: v for k, v in result.settings.items() if isinstance(v, (str, int, float, bool, list))}}
-        for ext, fmt in ((".png", "png"), (".tif", "tiff")):
+        meta = {**meta_common, "kind": "reduced" if name == "reduced" else "allfocus",
+                "settings": to_jsonable(result.settings)}
+        for ext in (".png", ".tif"):
             path = out / f"{name}{ext}"
-            write_image(path, encode_for(fmt, result.image, stack.color, scale), metadata=meta, overwrite=True)
+            write_composite(path, result.image, color=stack.color, scale=scale, metadata=meta,
+                            overwrite=True)
             written.append(path)
     depth = results["allfocus"].depth_dpt
-    write_image(out / "depth_dpt.exr", depth.astype(np.float32), metadata={**meta_common, "units": "dioptres"},
-                overwrite=True)
+    write_depth(out / "depth.exr", depth, units="dpt", metadata=meta_common, overwrite=True)
     lo, hi = float(positions.min()), float(positions.max())
-    depth_png = colourise_depth(depth, hi, lo)
-    write_image(out / "depth.png", depth_png, metadata={**meta_common, "units": "dioptres"}, overwrite=True)
+    depth_png = depth_picture(depth, hi, lo)
+    write_image(out / "depth.png", depth_png,
+                metadata={**meta_common, "kind": "depth-colour", "units": "dpt", "near": hi,
+                          "far": lo, "colormap": "turbo, red = near"}, overwrite=True)
     write_image(out / "contact_sheet.png", contact_sheet(stack), overwrite=True)
-    written += [out / "depth_dpt.exr", out / "depth.png", out / "contact_sheet.png"]
+    written += [out / "depth.exr", out / "depth.png", out / "contact_sheet.png"]
 
     # Quality against ground truth.
     blur_px_per_dpt = (cam.focal_length_mm / (2 * cam.f_number)) * (

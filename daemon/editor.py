@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from focusd.daemon.output_images import depth_picture, preview_srgb8, value_scale
 from focusd.pipeline.errors import FocusdError, StackError
 
 QUALITIES = ("preview", "final")
@@ -192,28 +193,6 @@ def encode_rgb(rgb: np.ndarray, fmt: str = "jpeg", *, jpeg_quality: int = 90) ->
     return buf.tobytes()
 
 
-def to_srgb8(image: np.ndarray, color: str, scale: float) -> np.ndarray:
-    """A composite (float32 in the frames' value scale ``scale``, encoding ``color``) as 8-bit
-    sRGB for display. sRGB-encoded values only need rescaling (one saturating OpenCV pass, ~10x
-    faster than the general converter); linear ones go through the sRGB transfer function."""
-    import cv2
-
-    if color == "srgb":
-        # composites are convex blends of non-negative frames, so the absolute value is a no-op
-        return cv2.convertScaleAbs(image, alpha=255.0 / float(scale))
-    from focusd.daemon.worker import encode_for
-
-    return encode_for("jpeg", image, color, scale)
-
-
-def depth_to_rgb(depth_dpt: np.ndarray, near_dpt: float, far_dpt: float) -> np.ndarray:
-    """Depth as the paper's Figure 2 shows it: intensity, black = near, white = far (uint8 RGB)."""
-    span = max(float(near_dpt) - float(far_dpt), 1e-9)
-    norm = np.clip((float(near_dpt) - np.nan_to_num(depth_dpt, nan=far_dpt)) / span, 0.0, 1.0)
-    grey = (norm * 255.0 + 0.5).astype(np.uint8)
-    return np.repeat(grey[..., None], 3, axis=2)
-
-
 class EditSession:
     """One job's stack, prepared for interactive compositing.
 
@@ -342,10 +321,10 @@ class EditSession:
     def depth_rgb(self) -> np.ndarray:
         d = self.full.depth
         if self.full.physical:
-            return depth_to_rgb(d.depth_dpt, self.near_dpt, self.far_dpt)
+            return depth_picture(d.depth_dpt, self.near_dpt, self.far_dpt, style="grey")
         top = float(len(self.full.rank) - 1)
         near, far = (top, 0.0) if self.full.nearest_is_high else (0.0, top)
-        return depth_to_rgb(d.sorted_index, near, far)
+        return depth_picture(d.sorted_index, near, far, style="grey")
 
     # -- rendering --------------------------------------------------------------------------
     def render(self, request: RenderRequest) -> Render:
@@ -442,7 +421,6 @@ class EditSession:
         return True
 
     def _render(self, request: RenderRequest, render_id: str) -> Render:
-        from focusd.daemon.worker import value_scale
         from focusd.pipeline import freeform
 
         preview = request.quality == "preview"
@@ -505,7 +483,7 @@ class EditSession:
         for stage in ("defocus", "halo", "composite"):
             timings[stage] = float(result.timings.get(stage, 0.0))
         t1 = time.perf_counter()
-        image = to_srgb8(result.image, self.color, value_scale(self.dtype))
+        image = preview_srgb8(result.image, self.color, value_scale(self.dtype))
         if image.ndim == 2 or image.shape[2] == 1:
             image = np.repeat(image.reshape(h, w, 1), 3, axis=2)
         timings["encode"] = time.perf_counter() - t1
@@ -598,6 +576,6 @@ def session_options_from(config) -> dict[str, Any]:
             "preview_max_px": config.http.preview_max_px}
 
 
-__all__ = ["EditError", "EditSession", "EditorPool", "Render", "RenderRequest", "depth_to_rgb",
-           "encode_rgb", "session_options_from", "to_srgb8"]
+__all__ = ["EditError", "EditSession", "EditorPool", "Render", "RenderRequest", "encode_rgb",
+           "session_options_from"]
 

@@ -634,7 +634,7 @@ def _sse(kind: str, data: Any) -> bytes:
 def _downscaled_jpeg(path: Path, width: int) -> bytes:
     import cv2
 
-    from focusd.daemon.worker import encode_for, value_scale
+    from focusd.daemon.output_images import encode_for, value_scale
     from focusd.pipeline.io import read_image
 
     pixels, _meta = read_image(path)

@@ -95,47 +95,6 @@ class ProcessingSpec:
 _EXTENSIONS = {"jpeg": ".jpg", "tiff": ".tif", "exr": ".exr", "png": ".png"}
 
 
-# -- pixel encodings for the output files -----------------------------------------------------
-
-def value_scale(dtype: np.dtype) -> float:
-    """Full-scale value of frames of ``dtype`` (the composite comes in the frames' scale)."""
-    dtype = np.dtype(dtype)
-    if dtype == np.uint8:
-        return 255.0
-    if dtype == np.uint16:
-        return 65535.0
-    return 1.0
-
-
-def encode_for(fmt: str, image: np.ndarray, color: str, scale: float) -> np.ndarray:
-    """Convert a composite (any dtype, full scale ``scale``, encoding ``color``) to what ``fmt``
-    stores: 8-bit sRGB (jpeg/png), 16-bit sRGB (tiff), float32 linear (exr)."""
-    from focusd.pipeline.io import linear_to_srgb, srgb_to_linear
-
-    if fmt in ("jpeg", "png") and image.dtype == np.uint8:
-        return image
-    if fmt == "tiff" and image.dtype == np.uint16:
-        return image
-    values = np.clip(image.astype(np.float32) / np.float32(scale), 0.0, None)
-    if fmt == "exr":
-        linear = srgb_to_linear(np.clip(values, 0, 1)) if color == "srgb" else values
-        return np.ascontiguousarray(linear, dtype=np.float32)
-    srgb = np.clip(linear_to_srgb(values) if color == "linear" else values, 0.0, 1.0)
-    if fmt == "tiff":
-        return (srgb * 65535.0 + 0.5).astype(np.uint16)
-    return (srgb * 255.0 + 0.5).astype(np.uint8)
-
-
-def colourise_depth(depth_dpt: np.ndarray, near_dpt: float, far_dpt: float) -> np.ndarray:
-    """Depth map (dioptres) as an 8-bit RGB picture: near = warm (red), far = cool (blue)."""
-    import cv2
-
-    span = max(near_dpt - far_dpt, 1e-9)
-    norm = np.clip((np.nan_to_num(depth_dpt, nan=far_dpt) - far_dpt) / span, 0.0, 1.0)
-    bgr = cv2.applyColorMap((norm * 255.0 + 0.5).astype(np.uint8), cv2.COLORMAP_TURBO)
-    return np.ascontiguousarray(bgr[..., ::-1])
-
-
 # -- the processing step ----------------------------------------------------------------------
 
 def _optics_of(stack: FocalStack, spec: ProcessingSpec) -> FocalStack:
@@ -169,7 +128,13 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
     Returns a JSON-friendly dict: ``files`` (names), ``timings_s`` (per stage), ``settings``
     (the pipeline's), ``reference_index``. Errors propagate (the caller records them).
     """
-    from focusd.pipeline.io import write_image
+    from focusd.daemon.output_images import (
+        stack_metadata,
+        value_scale,
+        write_composite,
+        write_depth,
+        write_depth_picture,
+    )
     from focusd.pipeline.stack import write_stack
 
     out = Path(out_dir)
@@ -177,16 +142,7 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
     files: list[str] = []
     result: dict[str, Any] = {"files": files, "timings_s": timings}
     stack = _optics_of(stack, spec)
-    positions = stack.lens_positions_dpt()
-    base_meta: dict[str, Any] = {
-        "focusd_version": _version(),
-        "job": job_id,
-        "camera": stack.camera.to_json(),
-        "lens_positions_dpt": None if positions is None else [float(p) for p in positions],
-        "slices": len(stack),
-        "partial": stack.partial,
-        "source": stack.source,
-    }
+    base_meta = stack_metadata(stack, job=job_id)
 
     if spec.save_stack or stack.partial:
         t0 = time.perf_counter()
@@ -222,24 +178,17 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
     meta = {**base_meta, "kind": "allfocus", "settings": settings}
     for fmt in spec.allfocus_formats:
         name = f"allfocus{_EXTENSIONS[fmt]}"
-        write_image(out / name, encode_for(fmt, allfocus.image, stack.color, scale),
-                    metadata={**meta, "encoding": "linear" if fmt == "exr" else "srgb"},
-                    quality=spec.jpeg_quality)
+        write_composite(out / name, allfocus.image, color=stack.color, scale=scale,
+                        metadata=meta, quality=spec.jpeg_quality)
         files.append(name)
     if spec.depth:
         depth = np.ascontiguousarray(np.nan_to_num(allfocus.depth_dpt, nan=0.0), dtype=np.float32)
         units = "dpt" if allfocus.units == "dpt" else "slice_index"
-        depth_meta = {**base_meta, "kind": "depth", "units": units, "settings": settings}
-        write_image(out / "depth.exr", depth, metadata=depth_meta)
+        depth_meta = {**base_meta, "settings": settings}
+        write_depth(out / "depth.exr", depth, units=units, metadata=depth_meta)
         files.append("depth.exr")
-        # Colours span the depths present (1st..99th percentile), not the whole sweep: a scene
-        # in a small part of the lens range still shows its layers. The span is in the metadata.
-        far, near = (float(v) for v in np.percentile(depth, [1.0, 99.0]))
-        if near - far < 1e-6:
-            far, near = far - 0.5, near + 0.5
-        write_image(out / "depth.png", colourise_depth(depth, near, far),
-                    metadata={**depth_meta, "kind": "depth-colour", "near": near, "far": far,
-                              "colormap": "turbo, red = near"})
+        # Colours span the depths present, not the whole sweep (recorded in the metadata).
+        write_depth_picture(out / "depth.png", depth, units=units, metadata=depth_meta)
         files.append("depth.png")
     timings["write_allfocus"] = round(time.perf_counter() - t0, 4)
 
@@ -253,8 +202,8 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
                 "settings": to_jsonable(reduced.settings)}
         for fmt in spec.reduced_formats:
             name = f"reduced-{preset['name']}{_EXTENSIONS[fmt]}"
-            write_image(out / name, encode_for(fmt, reduced.image, stack.color, scale),
-                        metadata=meta, quality=spec.jpeg_quality)
+            write_composite(out / name, reduced.image, color=stack.color, scale=scale,
+                            metadata=meta, quality=spec.jpeg_quality)
             files.append(name)
         timings[f"reduced_{preset['name']}"] = round(time.perf_counter() - t0, 4)
     return result

@@ -41,7 +41,7 @@ def test_allfocus_png_with_depth_and_metadata(sim, recorded, tmp_path, capsys):
     assert settings["pipeline_version"] and len(settings["lens_positions_dpt"]) == Z
     assert "alignment_model" in settings
     d, dmeta = io.read_image(depth)
-    assert d.dtype == np.float32 and dmeta["units"] == "dioptres"
+    assert d.dtype == np.float32 and dmeta["units"] == "dpt" and dmeta["kind"] == "depth"
     near = sim.depth_dpt > 1.5  # the occluder (2.2 dpt) against the background (0.5 dpt)
     assert np.median(d[..., 0][near]) - np.median(d[..., 0][~near]) > 1.0
     # the composite is close to the pinhole truth

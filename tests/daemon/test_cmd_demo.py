@@ -16,12 +16,12 @@ def test_demo_writes_everything_and_beats_the_best_slice(tmp_path, capsys):
     assert main(["demo", "-o", str(out), "--size", "192x128", "--slices", "8",
                  "--figure", str(tmp_path / "fig.png")]) == 0
     text = capsys.readouterr().out
-    for name in ("allfocus.png", "allfocus.tif", "allfocus_nohalo.png", "reduced.png", "depth_dpt.exr",
+    for name in ("allfocus.png", "allfocus.tif", "allfocus_nohalo.png", "reduced.png", "depth.exr",
                  "depth.png", "contact_sheet.png"):
         assert (out / name).is_file(), name
     assert read_stack(out / "sim" / "stack").shape == (8, 128, 192, 3)
-    depth, meta = read_image(out / "depth_dpt.exr")
-    assert meta["units"] == "dioptres" and depth.dtype == np.float32
+    depth, meta = read_image(out / "depth.exr")
+    assert meta["units"] == "dpt" and depth.dtype == np.float32
     aif, meta = read_image(out / "allfocus.tif")
     assert aif.dtype == np.uint16 and meta["reference_slice"] == 4  # the middle of 8 slices
     assert read_image(tmp_path / "fig.png")[0].shape[1] > 4 * 192

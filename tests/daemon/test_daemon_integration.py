@@ -156,7 +156,7 @@ def _check_image_outputs(folder: Path, job_id: str) -> dict:
         assert name in doc["files"]
         pixels, meta = read_image(folder / name)
         assert pixels.shape[:2] == (120, 160)
-        assert meta["job"] == job_id and meta["focusd_version"]
+        assert meta["job"] == job_id and meta["software"].startswith("focusd ")
         assert len(meta["lens_positions_dpt"]) == 6
         assert meta["camera"]["focal_length_mm"] > 0
         assert meta["settings"]["preset"] == "balanced"

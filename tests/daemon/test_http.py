@@ -383,8 +383,8 @@ def test_events_stream_reports_renders(daemon):
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from focusd.daemon.editor import EditError, EditorPool, EditSession, RenderRequest, to_srgb8  # noqa: E402
-from focusd.daemon.worker import encode_for  # noqa: E402
+from focusd.daemon.editor import EditError, EditorPool, EditSession, RenderRequest  # noqa: E402
+from focusd.daemon.output_images import encode_for, preview_srgb8  # noqa: E402
 
 
 @pytest.mark.parametrize("body, fragment", [
@@ -411,7 +411,7 @@ def test_display_conversion_matches_the_output_encoder(h, w, scale, data):
     values = data.draw(st.lists(st.floats(0, scale * 1.2, width=32), min_size=h * w * 3,
                                 max_size=h * w * 3))
     image = np.array(values, np.float32).reshape(h, w, 3)
-    fast = to_srgb8(image, "srgb", scale).astype(int)
+    fast = preview_srgb8(image, "srgb", scale).astype(int)
     reference = encode_for("jpeg", image, "srgb", scale).astype(int)
     # equal up to rounding exact halves (OpenCV rounds them to even)
     assert np.abs(fast - reference).max() <= 1

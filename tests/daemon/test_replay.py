@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from focusd.daemon import cli
-from focusd.daemon.worker import ProcessingSpec, encode_for, value_scale
+from focusd.daemon.output_images import encode_for, value_scale
+from focusd.daemon.worker import ProcessingSpec
 from focusd.pipeline.io import read_image, to_srgb8
 from focusd.pipeline.stack import read_stack, write_stack
 
@@ -181,7 +182,7 @@ def test_every_shared_stack_replays_into_valid_job_folders(tmp_path):
             assert pixels.shape[:2] == (height, width), (folder.name, name, pixels.shape)
             assert pixels.shape[2] in (1, 3) and np.ptp(pixels) > 0, (folder.name, name)
             assert meta["job"] == job.name and meta["kind"] == "allfocus"
-            assert meta["focusd_version"] and meta["source"].endswith(folder.name)
+            assert meta["software"].startswith("focusd ") and meta["source"].endswith(folder.name)
             assert meta["slices"] == len(slices)
             settings = meta["settings"]
             assert settings["pipeline_version"].startswith("focusd-pipeline/")

@@ -12,6 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from focusd.daemon.output_images import encode_for
 from focusd.daemon.worker import (
     ProcessingSpec,
     ProcessingWorker,
@@ -19,7 +20,6 @@ from focusd.daemon.worker import (
     WorkerCrashed,
     WorkerTimeout,
     attach_stack,
-    encode_for,
 )
 from focusd.pipeline.io import linear_to_srgb
 from focusd.pipeline.stack import CameraInfo, FocalStack, FrameInfo, read_stack

@@ -84,17 +84,28 @@ def value_scale(dtype: np.dtype) -> float:
 
 def encode_for(fmt: str, image: np.ndarray, color: str, scale: float) -> np.ndarray:
     """A composite (any dtype, full scale ``scale``, encoding ``color`` "srgb" | "linear") as
-    ``fmt`` stores it: 8-bit sRGB (jpeg, png), 16-bit sRGB (tiff), float32 linear (exr)."""
-    from focusd.pipeline.io import linear_to_srgb, srgb_to_linear
+    ``fmt`` stores it: 8-bit sRGB (jpeg, png), 16-bit sRGB (tiff), float32 linear (exr).
 
+    Converted a block of rows at a time into the output array, so a 12 MP composite needs no
+    image-sized float temporaries (they were the peak of a whole ``focusd composite``)."""
     if fmt in ("jpeg", "png") and image.dtype == np.uint8:
         return image
     if fmt == "tiff" and image.dtype == np.uint16:
         return image
-    values = np.clip(image.astype(np.float32) / np.float32(scale), 0.0, None)
+    dtype = {"exr": np.float32, "tiff": np.uint16}.get(fmt, np.uint8)
+    out = np.empty(image.shape, dtype)
+    rows = max(1, (1 << 20) // max(1, int(np.prod(image.shape[1:]))))  # ~1 M values per block
+    for y in range(0, image.shape[0], rows):
+        out[y:y + rows] = _encode_block(fmt, image[y:y + rows], color, scale)
+    return out
+
+
+def _encode_block(fmt: str, block: np.ndarray, color: str, scale: float) -> np.ndarray:
+    from focusd.pipeline.io import linear_to_srgb, srgb_to_linear
+
+    values = np.clip(block.astype(np.float32) / np.float32(scale), 0.0, None)
     if fmt == "exr":
-        linear = srgb_to_linear(np.clip(values, 0, 1)) if color == "srgb" else values
-        return np.ascontiguousarray(linear, dtype=np.float32)
+        return srgb_to_linear(np.clip(values, 0, 1)) if color == "srgb" else values
     srgb = np.clip(linear_to_srgb(values) if color == "linear" else values, 0.0, 1.0)
     if fmt == "tiff":
         return (srgb * 65535.0 + 0.5).astype(np.uint16)

@@ -31,7 +31,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="comma-separated WxHxZ stack sizes (default 320x208x16; --quick 256x176x12)",
     )
     parser.add_argument("-o", "--output", default="bench-out", help="output folder (default bench-out)")
-    parser.add_argument("--quick", action="store_true", help="small grid, under 2 minutes")
+    parser.add_argument("--quick", action="store_true",
+                        help="small grid: about 20 s with the renders cached, a minute without")
     parser.add_argument(
         "--configs", choices=("full", "quick", "tiny"), help="configuration grid (default full; quick with --quick)"
     )

@@ -29,7 +29,7 @@ import argparse
 
 import numpy as np
 
-from focusd.daemon.sweep import plan_sweep, run_autofocus_ramp, run_sweep
+from focusd.daemon.sweep import SweepOptions, plan_sweep, run_autofocus_ramp, run_sweep
 from focusd.drivers.sim.camera import SimCamera
 from focusd.drivers.sim.render import render_pinhole
 from focusd.drivers.sim.scene import SimOptics, make_scene
@@ -97,7 +97,7 @@ def libcamera_rows(scene_name: str, width: int, height: int, slices: int, spacin
             def planned(cam, mode=mode):
                 plan = plan_sweep(cam.focus_range, near_dpt=10.0, far_dpt=0.0, slices=slices,
                                   frame_shape=cam.frame_shape)
-                return run_sweep(cam, plan, mode=mode)
+                return run_sweep(cam, plan, options=SweepOptions(mode=mode))
             run(f"{behaviour}: planned {slices}, {mode}", confidence, planned)
         for spacing in spacings:
             run(f"{behaviour}: AF ramp, fill > {spacing:g}", confidence,

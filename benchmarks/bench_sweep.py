@@ -27,7 +27,7 @@ import tracemalloc
 
 import numpy as np
 
-from focusd.daemon.sweep import plan_sweep, run_autofocus_ramp, run_sweep
+from focusd.daemon.sweep import SweepOptions, plan_sweep, run_autofocus_ramp, run_sweep
 from focusd.drivers.sim.camera import SimCamera
 
 MODES = [("4608x2592", 14.0), ("2304x1296", 56.0), ("1536x864", 120.0)]
@@ -48,7 +48,7 @@ def sweep_row(size: str, fps: float, slew: float, label: str, slices: int,
     plan = plan_sweep(cam.focus_range, slices=slices, frame_shape=cam.frame_shape)
     tracemalloc.start()
     t0 = time.perf_counter()
-    stack = run_sweep(cam, plan, mode=mode)
+    stack = run_sweep(cam, plan, options=SweepOptions(mode=mode))
     wall = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()

@@ -8,7 +8,13 @@ from pathlib import Path
 from typing import Any
 
 from focusd.daemon.cli import UsageError
-from focusd.daemon.sweep import plan_positions, plan_sweep, run_autofocus_ramp, run_sweep
+from focusd.daemon.sweep import (
+    SweepOptions,
+    plan_positions,
+    plan_sweep,
+    run_autofocus_ramp,
+    run_sweep,
+)
 from focusd.drivers import CAMERAS, open_camera, open_focus
 from focusd.drivers.errors import SweepAborted
 from focusd.pipeline.errors import FocusdError, StackError
@@ -270,7 +276,7 @@ def _capture(camera, focus, args):
         recorded = [p for p in camera.recorded_positions_dpt() if lo - 1e-9 <= p <= hi + 1e-9]
         plan = plan_positions(focus_range, recorded, frame_shape=camera.frame_shape,
                               frame_dtype=camera.frame_dtype)
-        return run_sweep(camera, plan, timeout_s=args.timeout_s)
+        return run_sweep(camera, plan, options=SweepOptions(timeout_s=args.timeout_s))
     plan = plan_sweep(
         focus_range,
         near_dpt=args.near_dpt,
@@ -287,7 +293,8 @@ def _capture(camera, focus, args):
             return run_autofocus_ramp(camera, spacing_dpt=plan.spacing_dpt or focus_range.span_dpt,
                                       near_dpt=plan.near_dpt, far_dpt=plan.far_dpt,
                                       timeout_s=args.timeout_s)
-        return run_sweep(camera, plan, focus=focus, timeout_s=args.timeout_s, mode=args.mode)
+        return run_sweep(camera, plan, focus=focus,
+                         options=SweepOptions(timeout_s=args.timeout_s, mode=args.mode))
     except SweepAborted as exc:
         if exc.stack is not None:
             partial_dir = Path(args.output) / STACK_SUBDIR

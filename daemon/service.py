@@ -399,7 +399,7 @@ class Service:
         self._finish(job)
 
     def _sweep(self, job: Job) -> None:
-        from focusd.daemon.sweep import run_sweep
+        from focusd.daemon.sweep import SweepOptions, run_sweep
         from focusd.drivers.errors import SweepAborted
 
         with self._lock:
@@ -428,9 +428,10 @@ class Service:
                 self._queue_processing(job)
                 return
             # Straight into the shared segment the worker reads: the stack is never copied.
-            stack = run_sweep(self.camera, self.plan, focus=self.focus,
-                              timeout_s=self.config.camera.frame_timeout_s, cancel=self._cancel,
-                              on_frame=on_frame, out=shared.frames)
+            stack = run_sweep(
+                self.camera, self.plan, focus=self.focus, cancel=self._cancel, on_frame=on_frame,
+                out=shared.frames,
+                options=SweepOptions(timeout_s=self.config.camera.frame_timeout_s))
         except SweepAborted as exc:
             stack = exc.stack
             if self._cancel.is_set():

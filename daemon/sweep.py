@@ -11,7 +11,7 @@ Typical use (what ``focusd capture`` and the daemon do)::
 
     with open_camera("sim", scene="layers") as cam:
         plan = plan_sweep(cam.focus_range, slices=16, frame_shape=cam.frame_shape)
-        stack = run_sweep(cam, plan, timeout_s=2.0, cancel=stop_event)
+        stack = run_sweep(cam, plan, options=SweepOptions(timeout_s=2.0), cancel=stop_event)
 """
 
 from __future__ import annotations
@@ -481,20 +481,49 @@ class _Runner:
         )
 
 
+@dataclass(frozen=True)
+class SweepOptions:
+    """How a sweep reads frames (:func:`run_sweep`).
+
+    timeout_s : float
+        Per-frame deadline handed to the driver (DriverTimeout beyond it).
+    mode : "settle" | "ramp"
+        ``settle``: wait at every position until a frame is exposed there. ``ramp``: settle at
+        the first position, then request the next position every frame and keep each frame as
+        soon as its lag-corrected position reaches the next planned one, recording where the
+        lens actually was (one frame per slice when the spacing is within the lens slew: ~4x
+        fewer frames on a Camera Module 3). Needs a camera that reports its lens position per
+        frame; not with a focus actuator.
+    lock_exposure : bool
+        Freeze exposure/gain/white balance first (``camera.lock_exposure()``).
+    settle_frames : int
+        Frames dropped after a move when the position cannot be read back per frame.
+    max_settle_frames : int, optional
+        Frame budget to reach each position (default from the lens slew, lag and latency).
+    frame_retries : int
+        Consecutive frame timeouts tolerated (a dropped frame) before the sweep aborts; the
+        count of dropped frames goes into ``extra["sweep"]["frames_dropped"]``.
+    release_on_abort : bool
+        Close the camera (and actuator) when the sweep fails or is cancelled.
+    """
+
+    timeout_s: float = 5.0
+    mode: str = "settle"
+    lock_exposure: bool = True
+    settle_frames: int = 1
+    max_settle_frames: int | None = None
+    frame_retries: int = 1
+    release_on_abort: bool = True
+
+
 def run_sweep(
     camera: Camera,
     plan: SweepPlan,
     *,
     focus: FocusActuator | None = None,
-    timeout_s: float = 5.0,
+    options: SweepOptions = SweepOptions(),
     cancel: Any = None,
     on_frame: Callable[[int, Frame], None] | None = None,
-    lock_exposure: bool = True,
-    settle_frames: int = 1,
-    max_settle_frames: int | None = None,
-    frame_retries: int = 1,
-    release_on_abort: bool = True,
-    mode: str = "settle",
     out: np.ndarray | None = None,
 ) -> FocalStack:
     """Capture ``plan`` into an in-RAM :class:`FocalStack` (frames ``(Z, H, W, C)`` in the camera dtype).
@@ -506,29 +535,14 @@ def run_sweep(
 
     Parameters
     ----------
-    timeout_s : float
-        Per-frame deadline handed to the driver (DriverTimeout beyond it).
+    focus : FocusActuator, optional
+        A focus motor or rail that moves the focus instead of the camera's own lens.
+    options : SweepOptions
+        Frame deadline, settle or ramp mode, exposure lock, settling budgets, retries.
     cancel : threading.Event-like, optional
         Checked before every frame; when set the sweep stops.
     on_frame : callable(index, Frame), optional
         Called after slice ``index`` has been stored.
-    lock_exposure : bool
-        Freeze exposure/gain/white balance first (``camera.lock_exposure()``).
-    settle_frames : int
-        Frames dropped after a move when the position cannot be read back per frame.
-    max_settle_frames : int, optional
-        Frame budget to reach each position (default from the lens slew and lag).
-    frame_retries : int
-        Consecutive frame timeouts tolerated (a dropped frame) before the sweep aborts; the count
-        of dropped frames goes into ``extra["sweep"]["frames_dropped"]``.
-    release_on_abort : bool
-        Close the camera (and actuator) when the sweep fails or is cancelled.
-    mode : "settle" | "ramp"
-        ``settle`` (default): wait at every position until a frame is exposed there. ``ramp``: settle at
-        the first position, then request the next position every frame and keep each frame as soon as
-        its lag-corrected position reaches the next planned one, recording where the lens actually was
-        (one frame per slice when the spacing is within the lens slew: ~4x fewer frames on a Camera
-        Module 3). Needs a camera that reports its lens position per frame; not with ``focus``.
     out : ndarray, optional
         Where to store the frames instead of a fresh array (e.g. a shared-memory segment, so the
         stack is never copied): C-contiguous, writeable, shape ``(plan.slices, *camera.frame_shape)``,
@@ -543,6 +557,7 @@ def run_sweep(
         On cancel or any device error; ``.stack`` holds the slices captured so far (``partial=True``),
         or None if none was; ``__cause__`` is the original error.
     """
+    mode, release_on_abort = options.mode, options.release_on_abort
     if mode not in ("settle", "ramp"):
         raise SweepPlanError(f"mode must be 'settle' or 'ramp', got {mode!r}")
     if mode == "ramp" and (focus is not None or not camera.capabilities.reports_lens_position
@@ -553,12 +568,12 @@ def run_sweep(
         )
     if out is not None:
         _check_out(out, (plan.slices, *camera.frame_shape), np.dtype(camera.frame_dtype), camera.name)
-    runner = _Runner(camera, focus, float(timeout_s), cancel, max_settle_frames, int(settle_frames),
-                     frame_retries)
+    runner = _Runner(camera, focus, float(options.timeout_s), cancel, options.max_settle_frames,
+                     int(options.settle_frames), options.frame_retries)
     started = time.monotonic()
     state: dict[str, Any] = {"frames": None, "info": [], "plan": plan, "locked": {}}
     try:
-        if lock_exposure:
+        if options.lock_exposure:
             state["locked"] = camera.lock_exposure()
         if plan.presweep_positions_dpt:
             # Keep only each coarse frame's small sharpness map, not its pixels.
@@ -756,8 +771,9 @@ def run_autofocus_ramp(
             frame_shape=tuple(camera.frame_shape), frame_dtype=np.dtype(camera.frame_dtype).name,
             lens_range=(rng.near_dpt, rng.far_dpt),
         )
-        fill_stack = run_sweep(camera, plan, timeout_s=timeout_s, cancel=cancel, on_frame=on_frame,
-                               lock_exposure=False, release_on_abort=release_on_abort)
+        fill_stack = run_sweep(camera, plan, cancel=cancel, on_frame=on_frame,
+                               options=SweepOptions(timeout_s=timeout_s, lock_exposure=False,
+                                                    release_on_abort=release_on_abort))
         filled, fill_frames = fill_stack.info, fill_stack.frames
     entries = [(f.lens_position_dpt, "scan", i) for i, f in enumerate(kept)]
     entries += [(info.lens_position_dpt, "fill", i) for i, info in enumerate(filled)]

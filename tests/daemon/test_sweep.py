@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from focusd.daemon.sweep import (
     LensNotSettledError,
+    SweepOptions,
     SweepPlanError,
     max_spacing_dpt,
     merge_autofocus_ramp,
@@ -126,7 +127,7 @@ def test_timeout_mid_sweep_keeps_partial_stack_and_releases_camera():
     cam = sim(stop_after_frames=7)
     plan = plan_sweep(cam.focus_range, near_dpt=4.0, far_dpt=0.0, slices=5)
     with pytest.raises(SweepAborted) as info:
-        run_sweep(cam, plan, timeout_s=0.1)
+        run_sweep(cam, plan, options=SweepOptions(timeout_s=0.1))
     partial = info.value.stack
     assert isinstance(info.value.__cause__, DriverTimeout)
     # Slice 0 at frame 0, slice 1 at frame 3, slice 2 at frame 6 (1 frame control delay + 1 lag).
@@ -157,7 +158,7 @@ def test_lens_that_never_arrives_aborts_with_a_clear_error():
     cam = sim(lens_slew_dpt_per_frame=0.01)
     plan = plan_sweep(cam.focus_range, near_dpt=5.0, far_dpt=0.0, slices=2)
     with pytest.raises(SweepAborted) as info:
-        run_sweep(cam, plan, max_settle_frames=20)
+        run_sweep(cam, plan, options=SweepOptions(max_settle_frames=20))
     assert isinstance(info.value.__cause__, LensNotSettledError)
     assert "did not reach 5 dpt within 20 frames" in str(info.value)
     assert len(info.value.stack) == 1
@@ -205,7 +206,7 @@ def test_merge_autofocus_ramp_drops_duplicates_and_fills_gaps():
 def test_ramp_keeps_one_frame_per_slice_at_the_true_positions(slew, max_plan_error):
     cam = sim(lens_slew_dpt_per_frame=slew, control_delay_frames=2, lens_lag_frames=1)
     plan = plan_sweep(cam.focus_range, slices=32)
-    stack = run_sweep(cam, plan, mode="ramp")
+    stack = run_sweep(cam, plan, options=SweepOptions(mode="ramp"))
     truth = np.array([cam.history[i.extra["frame_index"]].glass_dpt for i in stack.info])
     positions = stack.lens_positions_dpt()
     assert positions == pytest.approx(truth)  # what the pixels show, always
@@ -221,9 +222,10 @@ def test_ramp_keeps_one_frame_per_slice_at_the_true_positions(slew, max_plan_err
 def test_ramp_needs_a_reporting_camera_lens():
     cam = sim()
     with pytest.raises(SweepPlanError, match="ramp"):
-        run_sweep(cam, plan_sweep(cam.focus_range, slices=3), mode="ramp", focus=object())
+        run_sweep(cam, plan_sweep(cam.focus_range, slices=3), focus=object(),
+                  options=SweepOptions(mode="ramp"))
     with pytest.raises(SweepPlanError, match="settle' or 'ramp"):
-        run_sweep(cam, plan_sweep(cam.focus_range, slices=3), mode="fast")
+        run_sweep(cam, plan_sweep(cam.focus_range, slices=3), options=SweepOptions(mode="fast"))
 
 
 # ------------------------------------------------------------------------------ out=
@@ -246,7 +248,7 @@ def test_partial_sweep_into_out_is_its_first_slices():
     plan = plan_sweep(cam.focus_range, near_dpt=4.0, far_dpt=0.0, slices=5)
     out = np.full((5, 8, 8, 3), 255, np.uint8)
     with pytest.raises(SweepAborted) as info:
-        run_sweep(cam, plan, timeout_s=0.1, out=out)
+        run_sweep(cam, plan, out=out, options=SweepOptions(timeout_s=0.1))
     partial = info.value.stack
     assert len(partial) == 3 and np.shares_memory(partial.frames, out)
     assert list(out[:3, 0, 0, 0]) == [0, 20, 40] and (out[3:] == 255).all()  # rest untouched

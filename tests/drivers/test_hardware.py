@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from focusd.daemon.sweep import plan_sweep, run_sweep
+from focusd.daemon.sweep import SweepOptions, plan_sweep, run_sweep
 from focusd.drivers import open_camera, open_focus
 
 pytestmark = pytest.mark.hardware
@@ -42,7 +42,7 @@ def test_picamera2_camera_module_3_sweep(capsys):
         lag = cam.lens_lag_frames
         plan = plan_sweep(cam.focus_range, near_dpt=8.0, far_dpt=0.0, slices=8,
                           frame_shape=cam.frame_shape)
-        stack = run_sweep(cam, plan, mode="ramp", timeout_s=2.0)
+        stack = run_sweep(cam, plan, options=SweepOptions(mode="ramp", timeout_s=2.0))
         ramp = run_autofocus_ramp(cam, spacing_dpt=1.0, near_dpt=8.0, far_dpt=0.0)
     locked = stack.extra["sweep"]["locked"]
     sequences = [i.extra["sequence"] for i in stack.info]
@@ -87,7 +87,7 @@ def test_v4l2_webcam_sweep_in_raw_units(capsys):
         found = cam.camera_info()["extra"]
         plan = plan_sweep(cam.focus_range, slices=5)
         began = time.monotonic_ns()
-        stack = run_sweep(cam, plan, timeout_s=2.0)
+        stack = run_sweep(cam, plan, options=SweepOptions(timeout_s=2.0))
         ended = time.monotonic_ns()
     rng, locked = found["focus_absolute_range"], stack.extra["sweep"]["locked"]
     sharp = [_sharpness(f) for f in stack.frames]

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from focusd.daemon.sweep import plan_sweep, run_autofocus_ramp, run_sweep
+from focusd.daemon.sweep import SweepOptions, plan_sweep, run_autofocus_ramp, run_sweep
 from focusd.drivers import open_camera
 from focusd.drivers.errors import DriverError, DriverTimeout, FocusRangeError
 from focusd.drivers.picamera2 import Picamera2Camera
@@ -130,7 +130,7 @@ def test_autofocus_scan_and_ramp_cover_the_range():
 def test_ramp_sweep_on_the_emulated_camera_module_3():
     cam, emu = driver({"lens_lag_frames": 1}, lens_lag_frames=None)
     plan = plan_sweep(cam.focus_range, near_dpt=10.0, far_dpt=0.0, slices=21)
-    stack = run_sweep(cam, plan, mode="ramp")
+    stack = run_sweep(cam, plan, options=SweepOptions(mode="ramp"))
     truth = {e["metadata"]["SensorTimestamp"]: e["glass_dpt"] for e in emu.frame_log}
     assert [truth[i.timestamp_ns] for i in stack.info] == pytest.approx(stack.lens_positions_dpt())
     assert stack.lens_positions_dpt() == pytest.approx(plan.positions_dpt)  # 0.5 dpt <= 1.5 slew
@@ -153,7 +153,7 @@ def test_a_consumer_slower_than_the_sensor_loses_frames_and_positions_stay_right
     cam, emu = driver({"lens_lag_frames": 1, "app_seconds_per_capture": 1.6 * frame_s},
                       lens_lag_frames=1)
     plan = plan_sweep(cam.focus_range, near_dpt=10.0, far_dpt=0.0, slices=21)
-    stack = run_sweep(cam, plan, mode="ramp")
+    stack = run_sweep(cam, plan, options=SweepOptions(mode="ramp"))
     assert emu.frames_dropped > 10
     truth = _truth_by_sequence(emu)
     sequences = [i.extra["sequence"] for i in stack.info]

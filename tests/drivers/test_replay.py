@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from focusd.daemon.cli import main
-from focusd.daemon.sweep import plan_positions, plan_sweep, run_sweep
+from focusd.daemon.sweep import SweepOptions, plan_positions, plan_sweep, run_sweep
 from focusd.drivers import open_camera
 from focusd.drivers.errors import DriverError, SweepAborted
 from focusd.pipeline.stack import CameraInfo, FocalStack, FrameInfo, read_stack, write_stack
@@ -65,7 +65,7 @@ def test_plan_between_recorded_positions_fails_clearly():
     cam = open_camera("replay", stack=recorded())
     plan = plan_sweep(cam.focus_range, slices=4)  # 0.5, 1.17, 1.83, 2.5: not recorded
     with pytest.raises(SweepAborted, match="did not reach 1.16"):
-        run_sweep(cam, plan, max_settle_frames=3)
+        run_sweep(cam, plan, options=SweepOptions(max_settle_frames=3))
 
 
 def test_cli_replay_round_trip(tmp_path):

@@ -12,7 +12,7 @@ import json
 import numpy as np
 import pytest
 
-from focusd.daemon.sweep import plan_sweep, run_sweep
+from focusd.daemon.sweep import SweepOptions, plan_sweep, run_sweep
 from focusd.drivers import open_camera
 from focusd.drivers.base import FocusRange
 from focusd.drivers.errors import DriverError, DriverTimeout, FocusRangeError, SweepAborted
@@ -133,7 +133,7 @@ def test_never_settling_scene_aborts_the_sweep():
     emu.scene_light = lambda t: 1.0 + 0.06 * ((t // frame_ns) % 2)
     with pytest.raises(SweepAborted, match="still changing 10 frames"):
         run_sweep(cam, plan_sweep(cam.focus_range, near_dpt=9.0, far_dpt=1.0, slices=2),
-                  lock_exposure=False)
+                  options=SweepOptions(lock_exposure=False))
 
 
 def test_registry_opens_v4l2_with_an_injected_layer():

@@ -12,7 +12,7 @@ import importlib
 import importlib.util
 import sys
 
-from focusd.pipeline.errors import FocusdError
+from focusd.pipeline.errors import FocusdError, worded
 
 # Verb -> module. Order is the order shown by --help.
 COMMANDS: dict[str, str] = {
@@ -27,6 +27,33 @@ COMMANDS: dict[str, str] = {
     "batch": "focusd.daemon.cmd_batch",
     "bench": "focusd.daemon.cmd_bench",
     "demo": "focusd.daemon.cmd_demo",
+}
+
+
+#: The flag that sets each pipeline parameter: a pipeline error names its parameters
+#: (``FocusdError.parameters``), and the command line shows them as these flags.
+PARAMETER_FLAGS: dict[str, str] = {
+    "focal_length_mm": "--focal-length-mm",
+    "f_number": "--f-number-stack",
+    "pixel_pitch_mm": "--pixel-pitch-mm",
+    "lens_positions_dpt": "--lens-positions-dpt",
+    "glob": "--glob",
+    "overwrite": "--overwrite",
+    "focus_dpt": "--focus-dpt or --focus-m",
+    "focus_index": "--focus-slice",
+    "f_number_virtual": "--f-number",
+    "k": "--k",
+    "defocus_px": "--defocus-map",
+    "defocus_mm": "--defocus-map",
+    "mode": "--mode",
+    "preset": "--preset",
+    "align": "--align",
+    "calibration": "--align calibration FILE",
+    "sweep": "--sweep",
+    "halo_order": "--halo-order",
+    "halo_factor": "--halo-factor",
+    "halo_min_confidence": "--halo-min-confidence",
+    "max_blur_px": "--max-blur-px",
 }
 
 
@@ -75,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args._run(args) or 0)
     except FocusdError as exc:
-        print(f"focusd {args.command}: error: {exc}", file=sys.stderr)
+        print(f"focusd {args.command}: error: {worded(exc, PARAMETER_FLAGS)}", file=sys.stderr)
         return _exit_code_for(exc)
     except KeyboardInterrupt:
         print(f"focusd {args.command}: interrupted", file=sys.stderr)

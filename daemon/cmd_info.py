@@ -6,8 +6,9 @@ import argparse
 import json
 import math
 
+from focusd.daemon.cli import PARAMETER_FLAGS
 from focusd.daemon.stack_args import add_stack_arguments, load_stack_from_args
-from focusd.pipeline.stack import OPTICS_FLAGS, describe_stack
+from focusd.pipeline.stack import describe_stack
 
 HELP = "print a summary of a focal stack: frames, size, dtype, lens range, optics present or missing"
 
@@ -53,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
         optics.insert(0, str(s["camera_model"]))
     lines.append("optics      " + (", ".join(optics) if optics else "none recorded"))
     if s["optics_missing"]:
-        flags = ", ".join(OPTICS_FLAGS[m] for m in s["optics_missing"])
+        flags = ", ".join(PARAMETER_FLAGS[m] for m in s["optics_missing"])
         lines.append(f"missing     {', '.join(s['optics_missing'])} (supply with {flags})")
     for note in s["notes"]:
         lines.append(f"note        {note}")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from focusd.daemon.stack_args import add_stack_arguments
+from focusd.daemon.stack_args import add_stack_arguments, parse_lens_positions
 
 HELP = "process recorded stacks (or folders of images) into job folders, as live captures are"
 
@@ -41,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
     spec = ProcessingSpec.from_config(config)
     read_options = {"focal_length_mm": args.focal_length_mm, "f_number": args.f_number_stack,
                     "pixel_pitch_mm": args.pixel_pitch_mm,
-                    "lens_positions_dpt": args.lens_positions_dpt, "glob": args.glob}
+                    "lens_positions_dpt": parse_lens_positions(args.lens_positions_dpt),
+                    "glob": args.glob}
     store = JobStore(out_root)
     jobs = [(source, store.next_job_id()) for source in args.stack]
 

@@ -50,7 +50,7 @@ from urllib.parse import urlsplit
 from focusd.daemon.config import ConfigError, parse_listen
 from focusd.daemon.editor import EditError, EditorPool, RenderRequest, encode_rgb
 from focusd.daemon.outputs import JOB_ID_RE, OutputError
-from focusd.pipeline.errors import FocusdError, StackError
+from focusd.pipeline.errors import FocusdError, StackError, worded
 from focusd.pipeline.io import loads_json
 
 log = logging.getLogger("focusd.http")
@@ -64,6 +64,21 @@ FILE_TYPES = {".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".png": "image/png",
               ".json": "application/json"}
 PREVIEWABLE = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 PREFETCH_DELAY_S = 0.2  # after a preview with strokes, before spreading them at full size
+#: What a client knows each pipeline parameter as: a pipeline error names its parameters
+#: (``FocusdError.parameters``), and error replies show them as the render request's JSON
+#: fields, or as the stack's own stack.json entries for optics no request can supply.
+PARAMETER_FIELDS: dict[str, str] = {
+    "f_number_virtual": "f_number",
+    "k": "k",
+    "focus_dpt": "focus_dpt",
+    "focus_index": "focus",
+    "defocus_px": "strokes",
+    "defocus_mm": "strokes",
+    "focal_length_mm": "stack.json camera.focal_length_mm",
+    "f_number": "stack.json camera.f_number",
+    "pixel_pitch_mm": "stack.json camera.pixel_pitch_mm",
+    "lens_positions_dpt": "stack.json frames[].lens_position_dpt",
+}
 
 
 class HttpError(FocusdError, OSError):
@@ -340,7 +355,7 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
         except NotEditable as exc:
             return fail(409, str(exc))
         except (EditError, StackError) as exc:
-            return fail(400, str(exc))
+            return fail(400, worded(exc, PARAMETER_FIELDS))
         except OutputError as exc:
             return fail(404 if "no such job" in str(exc) else 400, str(exc))
         except FocusdError as exc:
@@ -349,7 +364,7 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
             if isinstance(exc, Busy):
                 return fail(409, str(exc))
             log.warning("%s %s: %s", request.method, request.path, exc)
-            return fail(500, f"{type(exc).__name__}: {exc}")
+            return fail(500, f"{type(exc).__name__}: {worded(exc, PARAMETER_FIELDS)}")
         except (ConnectionResetError, asyncio.CancelledError):
             raise
         except Exception as exc:  # noqa: BLE001 - a bug must not take the server down

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from focusd.pipeline.errors import StackError
 from focusd.pipeline.stack import FocalStack, read_stack
 
 
@@ -32,6 +33,18 @@ def add_stack_arguments(parser: argparse.ArgumentParser, *, many: bool = False) 
     )
 
 
+def parse_lens_positions(text: str | None) -> list[float] | None:
+    """``--lens-positions-dpt D1,D2,...`` as a list of dioptres (None when not given)."""
+    if text is None:
+        return None
+    try:
+        return [float(v) for v in text.replace(" ", "").split(",") if v]
+    except ValueError:
+        raise StackError(
+            f"--lens-positions-dpt must be comma-separated numbers, got {text!r}"
+        ) from None
+
+
 def load_stack_from_args(args: argparse.Namespace, paths: list[str] | None = None, *,
                          progress=None) -> FocalStack:
     """The stack the arguments name; ``progress(done, total)`` as frames are decoded."""
@@ -42,7 +55,7 @@ def load_stack_from_args(args: argparse.Namespace, paths: list[str] | None = Non
         focal_length_mm=args.focal_length_mm,
         f_number=args.f_number_stack,
         pixel_pitch_mm=args.pixel_pitch_mm,
-        lens_positions_dpt=args.lens_positions_dpt,
+        lens_positions_dpt=parse_lens_positions(args.lens_positions_dpt),
         glob=args.glob,
         progress=progress,
     )

@@ -377,17 +377,18 @@ def composite_block(
     positions, fnums = stack.lens_positions_dpt(), stack.f_numbers()
     cam = stack.camera
     missing = [
-        flag
-        for flag, v in (
-            ("--lens-positions-dpt", positions),
+        name
+        for name, v in (
+            ("lens_positions_dpt", positions),
             ("per-frame f-numbers", fnums),
-            ("--focal-length-mm", cam.focal_length_mm),
-            ("--pixel-pitch-mm", cam.pixel_pitch_mm),
+            ("focal_length_mm", cam.focal_length_mm),
+            ("pixel_pitch_mm", cam.pixel_pitch_mm),
         )
         if v is None
     ]
     if missing:
-        raise MissingOpticsError(f"a focus-aperture block needs {', '.join(missing)}")
+        raise MissingOpticsError(f"a focus-aperture block needs {', '.join(missing)}",
+                                 parameter=[m for m in missing if " " not in m])
     layout = block_layout(positions, fnums)
     if layout is None:
         raise StackError("not a focus-aperture block: every frame has the same f-number")

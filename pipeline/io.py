@@ -298,7 +298,8 @@ def write_image(
     if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
         raise ImageIOError(f"{target}: pixels contain NaN or infinity")
     if target.exists() and not overwrite:
-        raise ImageIOError(f"{target}: already exists (pass overwrite=True / --overwrite to replace it)")
+        raise ImageIOError(f"{target}: already exists (set overwrite to replace it)",
+                           parameter="overwrite")
     directory = target.parent if str(target.parent) else Path(".")
     if not directory.is_dir():
         raise ImageIOError(f"{target}: folder {directory} does not exist")

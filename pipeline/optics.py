@@ -210,9 +210,10 @@ def sorted_lens_positions(lens_positions_dpt) -> tuple[np.ndarray, np.ndarray]:
     """
     p = np.asarray(lens_positions_dpt, dtype=np.float64)
     if p.ndim != 1 or p.size == 0:
-        raise StackError("lens_positions_dpt must be a non-empty 1-D sequence (one per slice)")
+        raise StackError("lens_positions_dpt must be a non-empty 1-D sequence (one per slice)",
+                         parameter="lens_positions_dpt")
     if not np.all(np.isfinite(p)):
-        raise StackError("lens_positions_dpt must be finite")
+        raise StackError("lens_positions_dpt must be finite", parameter="lens_positions_dpt")
     order = np.argsort(p, kind="stable")
     ps = p[order]
     dup = np.nonzero(np.diff(ps) == 0)[0]
@@ -220,6 +221,7 @@ def sorted_lens_positions(lens_positions_dpt) -> tuple[np.ndarray, np.ndarray]:
         i, j = order[dup[0]], order[dup[0] + 1]
         raise StackError(
             f"slices {i} and {j} have the same lens position {ps[dup[0]]:g} dpt; "
-            "drop one or give the true positions with --lens-positions-dpt"
+            "drop one or give the true positions in lens_positions_dpt",
+            parameter="lens_positions_dpt",
         )
     return ps, order

@@ -115,12 +115,8 @@ INTERPOLATIONS = ("auto", "interpolate", "nearest", "sharpest")
 SELECTION_BLUR_PX = 0.5
 #: Preset ``warp_interpolation`` values (:func:`focusd.pipeline.align.warp_slice`).
 WARP_INTERPOLATIONS = ("linear", "cubic", "lanczos")
-OPTICS_FLAGS = {
-    "focal_length_mm": "--focal-length-mm",
-    "f_number": "--f-number-stack",
-    "pixel_pitch_mm": "--pixel-pitch-mm",
-    "lens_positions_dpt": "--lens-positions-dpt",
-}
+#: The stack's optics, as the pipeline's parameters name them.
+OPTICS = ("focal_length_mm", "f_number", "pixel_pitch_mm", "lens_positions_dpt")
 
 
 class _Lazy:
@@ -249,7 +245,8 @@ def _frames_and_optics(stack, lens_positions_dpt, focal_length_mm, f_number, pix
         if lens_positions_dpt.size != frames.shape[0]:
             raise StackError(
                 f"lens_positions_dpt has {lens_positions_dpt.size} values for "
-                f"{frames.shape[0]} slices: give one per slice ({OPTICS_FLAGS['lens_positions_dpt']})"
+                f"{frames.shape[0]} slices: give one per slice",
+                parameter="lens_positions_dpt",
             )
         optics.sorted_lens_positions(lens_positions_dpt)
     for name, value in (
@@ -258,9 +255,7 @@ def _frames_and_optics(stack, lens_positions_dpt, focal_length_mm, f_number, pix
         ("pixel_pitch_mm", pixel_pitch_mm),
     ):
         if value is not None and not (math.isfinite(float(value)) and float(value) > 0):
-            raise StackError(
-                f"{name} must be a positive number ({OPTICS_FLAGS[name]}), got {value!r}"
-            )
+            raise StackError(f"{name} must be a positive number, got {value!r}", parameter=name)
     if color is None:
         color = "linear" if frames.dtype == np.float32 else "srgb"
     return frames, lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm, color
@@ -355,14 +350,14 @@ def check_reduced_request(*, f_number_virtual: float | None = None,
         lo, hi = F_NUMBER_VIRTUAL_RANGE
         if not (n == math.inf or lo <= n <= hi):
             raise StackError(f"f_number_virtual must be in {lo:g}..{hi:g} (or inf for all in "
-                             f"focus), got {f_number_virtual!r}")
+                             f"focus), got {f_number_virtual!r}", parameter="f_number_virtual")
     if k is not None:
         value = float(k)
         lo, hi = K_RANGE
         if not (math.isfinite(value) and lo < value <= hi):
             raise StackError(f"k (flip factor) must be in ({lo:g}, {hi:g}]: above 0 reduces the "
                              f"depth of field (1 is the paper's flip), -1 would be all in focus; "
-                             f"got {k!r}")
+                             f"got {k!r}", parameter="k")
 
 
 def warp_interpolation_for(settings: dict, height: int, width: int) -> str:
@@ -570,16 +565,20 @@ class PreparedStack:
     ):
         if sweep not in (None, *SWEEPS):
             raise StackError(
-                f"sweep must be one of {', '.join(SWEEPS)} (or None to guess); got {sweep!r}"
+                f"sweep must be one of {', '.join(SWEEPS)} (or None to guess); got {sweep!r}",
+                parameter="sweep",
             )
         if warp not in WARP_MODES:
-            raise StackError(f"warp must be one of {', '.join(WARP_MODES)}; got {warp!r}")
+            raise StackError(f"warp must be one of {', '.join(WARP_MODES)}; got {warp!r}",
+                             parameter="warp")
         if preset not in PRESETS:
-            raise StackError(f"preset must be one of {', '.join(PRESETS)}; got {preset!r}")
+            raise StackError(f"preset must be one of {', '.join(PRESETS)}; got {preset!r}",
+                             parameter="preset")
         unknown = set(preset_overrides or {}) - set(PRESETS[preset])
         if unknown:
             raise StackError(
-                f"preset_overrides has unknown keys {sorted(unknown)}; use {sorted(PRESETS[preset])}"
+                f"preset_overrides has unknown keys {sorted(unknown)}; use {sorted(PRESETS[preset])}",
+                parameter="preset_overrides",
             )
         settings = {**PRESETS[preset], **(preset_overrides or {})}
         if settings["warp_interpolation"] not in WARP_INTERPOLATIONS:
@@ -775,9 +774,8 @@ class PreparedStack:
         else:
             if align == "calibration":
                 if calibration is None:
-                    raise StackError(
-                        "align='calibration' needs a calibration file (--align calibration FILE)"
-                    )
+                    raise StackError("align='calibration' needs a calibration file (calibration)",
+                                     parameter="calibration")
                 if not isinstance(calibration, aligning.ScaleCalibration):
                     calibration = aligning.load_calibration(calibration)
                 kwargs["calibration"] = calibration
@@ -912,7 +910,9 @@ class PreparedStack:
             self.timings["blur_estimate"] = time.perf_counter() - t0
         return self.blur_per_step
 
-    def _require(self, what: str, *names: str) -> None:
+    def _require(self, what: str, *names: str, mentions: tuple[str, ...] = ()) -> None:
+        """MissingOpticsError unless the optics ``names`` are known; ``what`` needs them
+        (``mentions``: parameters ``what`` names, for the error's ``parameters``)."""
         values = {
             "focal_length_mm": self.focal_length_mm,
             "f_number": self.f_number,
@@ -921,9 +921,9 @@ class PreparedStack:
         }
         missing = [n for n in names if values[n] is None]
         if missing:
-            flags = ", ".join(f"{OPTICS_FLAGS[m]} ({m})" for m in missing)
             raise MissingOpticsError(
-                f"{what} needs optics the stack does not carry; supply {flags}"
+                f"{what} needs optics the stack does not carry; supply {', '.join(missing)}",
+                parameter=(*missing, *mentions),
             )
 
     # ---- compositing --------------------------------------------------------------------
@@ -989,15 +989,18 @@ class PreparedStack:
         out_dtype : "float32" | "input"
         """
         if mode not in MODES:
-            raise StackError(f"mode must be one of {', '.join(MODES)}; got {mode!r}")
+            raise StackError(f"mode must be one of {', '.join(MODES)}; got {mode!r}",
+                             parameter="mode")
         if interpolation not in INTERPOLATIONS:
             raise StackError(
-                f"interpolation must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}"
+                f"interpolation must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}",
+                parameter="interpolation",
             )
         if interpolation == "sharpest" and mode != "allfocus":
             raise StackError(
                 "interpolation='sharpest' makes all-in-focus images only; use 'interpolate' "
-                f"for mode={mode!r}"
+                f"for mode={mode!r}",
+                parameter="interpolation",
             )
         requested_interpolation = interpolation
         interpolation = self._interpolation_for(mode, interpolation)
@@ -1027,7 +1030,8 @@ class PreparedStack:
         final = prelim
         slope = None
         if halo_order not in ("foreground", "background"):
-            raise StackError(f"halo_order must be 'foreground' or 'background', got {halo_order!r}")
+            raise StackError(f"halo_order must be 'foreground' or 'background', got "
+                             f"{halo_order!r}", parameter="halo_order")
         # "foreground" means the nearer object keeps its requested focus at a depth edge. In
         # all-in-focus maps the sensor distance grows with nearness, so that is Algorithm 1's
         # decreasing-S order (raise the map); a flipped map (reduced depth of field, k > 0)
@@ -1317,9 +1321,8 @@ class PreparedStack:
             return self._reachable(s_hat * (1.0 - c_star / a)), c_star / pitch
         focus = float(focus_dpt)  # resolved by _resolve_focus
         if (f_number_virtual is None) == (k is None):
-            raise StackError(
-                "reduced mode needs exactly one of f_number_virtual (--f-number) or k (--k)"
-            )
+            raise StackError("reduced mode needs exactly one of f_number_virtual or k",
+                             parameter=("f_number_virtual", "k"))
         check_reduced_request(f_number_virtual=f_number_virtual, k=k)
         if f_number_virtual is not None:
             n_star = float(f_number_virtual)
@@ -1364,7 +1367,8 @@ class PreparedStack:
             # Eq. 1 in slice steps: a positive C* is a focus beyond the object, C* / b slices
             return obj + farther * (c_px / b), c_px
         if k is None:
-            raise StackError("reduced mode needs f_number_virtual (--f-number) or k (--k)")
+            raise StackError("reduced mode needs f_number_virtual or k",
+                             parameter=("f_number_virtual", "k"))
         t = defocus.flip_index_map(obj, focus_index=focus_rank, k=k)
         return t, self._index_defocus_px(t, obj)
 
@@ -1382,7 +1386,8 @@ class PreparedStack:
         beyond the object); NaN without optics when the blur growth per slice is not
         measurable. For editors that adjust a reduced depth of field (freeform markup)."""
         if mode not in ("allfocus", "reduced"):
-            raise StackError(f"mode must be 'allfocus' or 'reduced', got {mode!r}")
+            raise StackError(f"mode must be 'allfocus' or 'reduced', got {mode!r}",
+                             parameter="mode")
         focus_rank = None
         if mode == "reduced":
             focus_dpt, focus_rank = self._resolve_focus(focus_dpt, focus_index, f_number_virtual)
@@ -1410,14 +1415,16 @@ class PreparedStack:
         if len(self.rank) < 3:
             raise MissingOpticsError(
                 f"{what} needs the blur growth per slice, which {len(self.rank)} slices cannot "
-                f"show (3 or more); or supply the optics: {', '.join(OPTICS_FLAGS.values())}"
+                f"show (3 or more); or supply the optics: {', '.join(OPTICS)}",
+                parameter=OPTICS,
             )
         b = self.measure_blur_per_step().px_per_step
         if not (math.isfinite(b) and b > 0):
             raise MissingOpticsError(
                 f"{what} needs the blur growth per slice, and these slices differ too little in "
                 f"blur to measure it ({b:.2g} px per step); supply the optics: "
-                f"{', '.join(OPTICS_FLAGS.values())}"
+                f"{', '.join(OPTICS)}",
+                parameter=OPTICS,
             )
         return b
 
@@ -1426,7 +1433,8 @@ class PreparedStack:
         if (defocus_mm is None) == (defocus_px is None):
             raise StackError(
                 "freeform mode needs one defocus map: defocus_px (H, W, pixels of blur radius, "
-                "signed as Eq. 1) or defocus_mm (H, W, mm on the sensor)"
+                "signed as Eq. 1) or defocus_mm (H, W, mm on the sensor)",
+                parameter=("defocus_px", "defocus_mm"),
             )
         pitch = self.pixel_pitch_mm
         if defocus_px is not None:
@@ -1437,8 +1445,9 @@ class PreparedStack:
             return c
         if pitch is None:
             raise MissingOpticsError(
-                "defocus_mm needs the pixel pitch (--pixel-pitch-mm, pixel_pitch_mm); or give "
-                "the map in pixels (defocus_px)"
+                "defocus_mm needs the pixel pitch (pixel_pitch_mm); or give the map in pixels "
+                "(defocus_px)",
+                parameter=("pixel_pitch_mm", "defocus_mm", "defocus_px"),
             )
         return c / pitch
 
@@ -1449,9 +1458,11 @@ class PreparedStack:
         rank in sorted focus order)."""
         if f_number_virtual is not None and not self.physical:
             # Eq. 2 needs all of the optics: say so before anything about the focus
-            self._require("mode='reduced' with f_number_virtual", *OPTICS_FLAGS)
+            self._require("mode='reduced' with f_number_virtual", *OPTICS,
+                          mentions=("f_number_virtual",))
         if focus_dpt is not None and focus_index is not None:
-            raise StackError("give the focus as focus_dpt or as focus_index, not both")
+            raise StackError("give the focus as focus_dpt or as focus_index, not both",
+                             parameter=("focus_dpt", "focus_index"))
         z = len(self.rank)
         sorted_dpt = None if self.lens_positions_dpt is None else self.lens_positions_dpt[self.order]
         if focus_index is not None:
@@ -1461,17 +1472,17 @@ class PreparedStack:
             return float(np.interp(rank, np.arange(z), sorted_dpt)), rank
         if focus_dpt is None:
             raise StackError(
-                "reduced mode needs a focus: a distance (focus_dpt; --focus-dpt or --focus-m) "
-                "or a slice (focus_index; --focus-slice or --focus-at)"
+                "reduced mode needs a focus: a distance (focus_dpt) or a slice (focus_index)",
+                parameter=("focus_dpt", "focus_index"),
             )
         focus = float(focus_dpt)
         if not math.isfinite(focus):
-            raise StackError(f"focus_dpt must be finite, got {focus_dpt!r}")
+            raise StackError(f"focus_dpt must be finite, got {focus_dpt!r}", parameter="focus_dpt")
         if sorted_dpt is None:
             raise MissingOpticsError(
                 "a focus distance (focus_dpt) needs the stack's lens positions; supply "
-                f"{OPTICS_FLAGS['lens_positions_dpt']} (lens_positions_dpt), or give the focus "
-                "as a slice (focus_index; --focus-slice or --focus-at)"
+                "lens_positions_dpt, or give the focus as a slice (focus_index)",
+                parameter=("focus_dpt", "lens_positions_dpt", "focus_index"),
             )
         return focus, float(np.interp(focus, sorted_dpt, np.arange(z)))
 
@@ -1482,18 +1493,21 @@ class PreparedStack:
         try:
             i = float(focus_index)
         except (TypeError, ValueError):
-            raise StackError(f"focus_index must be a number, got {focus_index!r}") from None
+            raise StackError(f"focus_index must be a number, got {focus_index!r}",
+                             parameter="focus_index") from None
         if not (math.isfinite(i) and 0.0 <= i <= z - 1):
             raise StackError(
-                f"focus_index (--focus-slice) must be a slice number in 0..{z - 1} (the "
-                f"stack's own order, 0 = first frame), got {focus_index!r}"
+                f"focus_index must be a slice number in 0..{z - 1} (the stack's own order, "
+                f"0 = first frame), got {focus_index!r}",
+                parameter="focus_index",
             )
         steps = np.diff(self.rank)
         monotonic = bool(np.all(steps > 0) or np.all(steps < 0))
         if not monotonic and i != round(i):
             raise StackError(
                 f"focus_index {i:g}: this stack's slices are not in focus order, so only whole "
-                "slice numbers name a focus"
+                "slice numbers name a focus",
+                parameter="focus_index",
             )
         return float(np.interp(i, np.arange(z), self.rank)) if monotonic else float(
             self.rank[int(round(i))])
@@ -1530,7 +1544,7 @@ class PreparedStack:
             )
         r = int(radius_px)
         if r < 0:
-            raise StackError(f"radius_px must be >= 0, got {radius_px!r}")
+            raise StackError(f"radius_px must be >= 0, got {radius_px!r}", parameter="radius_px")
         cx, cy = int(round(x)), int(round(y))
         rows = slice(max(0, cy - r), cy + r + 1)
         cols = slice(max(0, cx - r), cx + r + 1)
@@ -1548,7 +1562,8 @@ class PreparedStack:
         shape = self.shape[1:3]
         c = np.asarray(values, dtype=np.float64)
         if c.shape != shape or not np.all(np.isfinite(c)):
-            raise StackError(f"{name} must be a finite {shape} map, got shape {c.shape}")
+            raise StackError(f"{name} must be a finite {shape} map, got shape {c.shape}",
+                             parameter=name)
         if self.upsampled:
             c = cv2.resize(c, self.map_shape[::-1], interpolation=cv2.INTER_AREA)
         return c

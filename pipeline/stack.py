@@ -56,15 +56,6 @@ STACK_JSON = "stack.json"
 COLORS = ("srgb", "linear")
 FRAME_DTYPES = (np.dtype(np.uint8), np.dtype(np.uint16), np.dtype(np.float32))
 
-# The command-line flag that supplies each optical quantity, for error messages.
-OPTICS_FLAGS = {
-    "focal_length_mm": "--focal-length-mm",
-    "f_number": "--f-number-stack",
-    "pixel_pitch_mm": "--pixel-pitch-mm",
-    "lens_positions_dpt": "--lens-positions-dpt",
-}
-
-
 def _finite_or_none(value: Any, what: str, *, positive: bool = False) -> float | None:
     if value is None:
         return None
@@ -268,7 +259,8 @@ class FocalStack:
         return np.array(values, dtype=np.float64)
 
     def require(self, *names: str) -> dict[str, Any]:
-        """The named optical quantities, or a :class:`MissingOpticsError` naming the flags.
+        """The named optical quantities, or a :class:`MissingOpticsError` naming the missing
+        ones (its ``parameters``).
 
         Names: ``focal_length_mm``, ``f_number``, ``pixel_pitch_mm``, ``lens_positions_dpt``.
         """
@@ -289,9 +281,10 @@ class FocalStack:
                 missing.append(name)
             found[name] = value
         if missing:
-            flags = ", ".join(f"{OPTICS_FLAGS[m]} ({m})" for m in missing)
             raise MissingOpticsError(
-                f"{self.source or 'stack'}: needs optics it does not carry; supply {flags}"
+                f"{self.source or 'stack'}: needs optics it does not carry; supply "
+                f"{', '.join(missing)}",
+                parameter=missing,
             )
         return found
 
@@ -321,8 +314,9 @@ class FocalStack:
             positions = list(lens_positions_dpt)
             if len(positions) != len(info):
                 raise StackError(
-                    f"{len(positions)} lens positions given (--lens-positions-dpt) for "
-                    f"{len(info)} frames; give exactly one per frame, in frame order"
+                    f"{len(positions)} lens positions given (lens_positions_dpt) for "
+                    f"{len(info)} frames; give exactly one per frame, in frame order",
+                    parameter="lens_positions_dpt",
                 )
             for frame, p in zip(info, positions, strict=True):
                 frame.lens_position_dpt = p
@@ -451,7 +445,8 @@ def _frames_in_folder(folder: Path, pattern: str | None) -> tuple[list[Path], li
         names = ", ".join(repr(k.replace("#", "N")) for k, _ in ranked[:3])
         raise StackError(
             f"{folder}: cannot tell which images are the slices (equal groups {names}); "
-            "pass --glob PATTERN or list the files"
+            "give glob (a pattern of their names) or list the files",
+            parameter="glob",
         )
     chosen = sorted(ranked[0][1], key=lambda p: _natural_key(p.name))
     ignored = sorted(p.name for _, g in ranked[1:] for p in g)
@@ -555,26 +550,13 @@ def _read_frames(files: Sequence[Path], where: str, memory_limit_bytes: int | No
 _READ_THREADS = 4
 
 
-def _parse_positions(value: str | Sequence[float] | None) -> list[float] | None:
-    if value is None:
-        return None
-    if isinstance(value, str):
-        try:
-            return [float(v) for v in value.replace(" ", "").split(",") if v]
-        except ValueError:
-            raise StackError(
-                f"--lens-positions-dpt must be comma-separated numbers, got {value!r}"
-            ) from None
-    return [float(v) for v in value]
-
-
 def read_stack(
     source: str | os.PathLike | Sequence[str | os.PathLike],
     *,
     focal_length_mm: float | None = None,
     f_number: float | None = None,
     pixel_pitch_mm: float | None = None,
-    lens_positions_dpt: str | Sequence[float] | None = None,
+    lens_positions_dpt: Sequence[float] | None = None,
     glob: str | None = None,
     memory_limit_bytes: int | None = None,
     progress: Callable[[int, int], None] | None = None,
@@ -586,8 +568,8 @@ def read_stack(
     source : path or sequence of paths
         A directory with ``stack.json``, a directory of images, or image files in slice order.
     focal_length_mm, f_number, pixel_pitch_mm : float, optional
-        Optics to fill in (or override) — what the command-line flags supply.
-    lens_positions_dpt : sequence of float or "a,b,c", optional
+        Optics to fill in (or override).
+    lens_positions_dpt : sequence of float, optional
         One focus position per frame in dioptres, in frame order.
     glob : str, optional
         For a plain folder: a pattern selecting the slices (default: the largest group of files
@@ -671,7 +653,8 @@ def read_stack(
     if exif and not (camera.focal_length_mm or camera.f_number):
         camera = dataclasses.replace(camera, extra={**camera.extra, "exif_hint": exif})
         hints = ", ".join(f"{k}={v}" for k, v in exif.items())
-        notes.append(f"EXIF of the first frame says {hints} (not used unless given as flags)")
+        notes.append(f"EXIF of the first frame says {hints} (not used unless given as "
+                     "focal_length_mm, f_number)")
     if camera.width is not None and (camera.width, camera.height) != (frames.shape[2], frames.shape[1]):
         raise StackError(
             f"{where}: stack.json says {camera.width}x{camera.height} but the frames are "
@@ -680,7 +663,7 @@ def read_stack(
     stack = FocalStack(
         frames, info, camera, color=color, partial=partial, extra=extra, source=where, notes=notes
     )
-    positions = _parse_positions(lens_positions_dpt)
+    positions = None if lens_positions_dpt is None else [float(v) for v in lens_positions_dpt]
     if any(v is not None for v in (focal_length_mm, f_number, pixel_pitch_mm, positions)):
         stack = stack.with_optics(
             focal_length_mm=focal_length_mm,
@@ -730,7 +713,8 @@ def write_stack(stack: FocalStack, directory: str | os.PathLike, *, overwrite: b
     """
     target = Path(directory)
     if target.exists() and not overwrite:
-        raise StackError(f"{target}: already exists (pass --overwrite to replace it)")
+        raise StackError(f"{target}: already exists (set overwrite to replace it)",
+                         parameter="overwrite")
     parent = target.parent if str(target.parent) else Path(".")
     parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=parent))

@@ -193,10 +193,11 @@ def test_freeform_without_optics_errors_name_the_fix(sim, bare):
     two = process.PreparedStack(ss.frames[:2], align="none")
     with pytest.raises(MissingOpticsError, match="blur growth per slice"):
         freeform.freeform_defocus(two, [])
-    # identical flat slices show no blur growth at all: the same error, naming the flags
+    # identical flat slices show no blur growth at all: the same error, naming the optics
     flat = process.PreparedStack(np.full((4, H, W, 3), 128, np.uint8), align="none")
-    with pytest.raises(MissingOpticsError, match="too little in blur.*--focal-length-mm"):
+    with pytest.raises(MissingOpticsError, match="too little in blur.*focal_length_mm") as exc:
         freeform.freeform_defocus(flat, [])
+    assert "focal_length_mm" in exc.value.parameters
     assert np.all(flat.composite(mode="reduced", focus_index=1.5, k=1.0).image == 128)
 
 

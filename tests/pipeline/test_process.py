@@ -132,10 +132,12 @@ def test_without_optics_works_in_slice_index_units(sim):
     plain = process.PreparedStack(ss.frames, preset="balanced")
     best_slice = max(_psnr(f / 255, truth) for f in plain.frames)
     assert _psnr(r.image / 255, truth) > best_slice + 2.0, (_psnr(r.image / 255, truth), best_slice)
-    with pytest.raises(MissingOpticsError, match="--focal-length-mm"):
+    with pytest.raises(MissingOpticsError, match="supply focal_length_mm") as missing:
         process.PreparedStack(ss.frames).composite(
             mode="reduced", focus_dpt=1.0, f_number_virtual=1.0
         )
+    # the error names the pipeline's parameters, never a command-line flag
+    assert missing.value.parameter == "focal_length_mm" and "--" not in str(missing.value)
 
 
 def test_reduced_dof_of_a_plain_folder_is_focused_by_slice_number(sim, prepared, plain):
@@ -157,9 +159,11 @@ def test_reduced_dof_of_a_plain_folder_is_focused_by_slice_number(sim, prepared,
     np.testing.assert_array_equal(by_index.image, physical.image)
     assert by_index.settings["focus_dpt"] == pytest.approx(focus)
     assert physical.settings["focus_index"] == pytest.approx(focus_index)
-    with pytest.raises(MissingOpticsError, match="--focus-slice"):
+    with pytest.raises(MissingOpticsError, match="focus_index") as by_distance:
         plain.composite(mode="reduced", focus_dpt=focus, k=1.0)
-    with pytest.raises(MissingOpticsError, match="--focal-length-mm"):
+    assert by_distance.value.parameter == "focus_dpt"
+    assert "lens_positions_dpt" in by_distance.value.parameters
+    with pytest.raises(MissingOpticsError, match="focal_length_mm"):
         plain.composite(mode="reduced", focus_index=focus_index, f_number_virtual=1.0)
     with pytest.raises(StackError, match="not both"):
         prepared.composite(mode="reduced", focus_dpt=focus, focus_index=focus_index, k=1.0)
@@ -236,8 +240,9 @@ def test_optics_alignment_is_the_thin_lens_breathing(sim):
     assert r.settings["align"] == "optics" and r.reference_index == ss.reference_index
     best_slice = max(_psnr(f / 255, truth) for f in ss.frames)
     assert _psnr(r.image / 255, truth) > best_slice + 2.0
-    with pytest.raises(MissingOpticsError, match="--focal-length-mm"):
+    with pytest.raises(MissingOpticsError, match="focal_length_mm") as missing:
         process.PreparedStack(ss.frames, ss.lens_positions_dpt(), align="optics")
+    assert missing.value.parameters == ("focal_length_mm",)
 
 
 HCI = (

@@ -96,13 +96,15 @@ def test_plain_folder_name_order_and_flags(tmp_path):
     assert s.frames[:, 0, 0, 0].tolist() == [1, 2, 10]
     assert s.lens_positions_dpt() is None
     assert any("reference_allinfocus.png" in n for n in s.notes)
-    with pytest.raises(MissingOpticsError, match="--lens-positions-dpt"):
+    with pytest.raises(MissingOpticsError, match="supply lens_positions_dpt") as missing:
         s.require("lens_positions_dpt")
-    s2 = read_stack(tmp_path, lens_positions_dpt="0.5,0.25,0", focal_length_mm=5.0, f_number=2.8)
+    assert missing.value.parameter == "lens_positions_dpt"
+    s2 = read_stack(tmp_path, lens_positions_dpt=[0.5, 0.25, 0], focal_length_mm=5.0, f_number=2.8)
     np.testing.assert_allclose(s2.lens_positions_dpt(), [0.5, 0.25, 0.0])
     assert s2.require("focal_length_mm", "f_number")["f_number"] == 2.8
-    with pytest.raises(MissingOpticsError, match="--pixel-pitch-mm"):
+    with pytest.raises(MissingOpticsError, match="pixel_pitch_mm") as missing:
         s2.require("pixel_pitch_mm")
+    assert missing.value.parameters == ("pixel_pitch_mm",) and "--" not in str(missing.value)
     files = [tmp_path / "img_10.png", tmp_path / "img_1.png"]
     assert read_stack(files).frames[:, 0, 0, 0].tolist() == [10, 1]
     assert read_stack(tmp_path, glob="img_1*.png").frames.shape[0] == 2
@@ -182,8 +184,9 @@ def test_memory_limit_is_checked_before_reading(tmp_path):
 
 def test_lens_position_count_must_match(tmp_path):
     write_stack(make_stack(), tmp_path / "s")
-    with pytest.raises(StackError, match="2 lens positions given .* for 3 frames"):
+    with pytest.raises(StackError, match="2 lens positions given .* for 3 frames") as wrong:
         read_stack(tmp_path / "s", lens_positions_dpt=[1, 2])
+    assert wrong.value.parameter == "lens_positions_dpt"
 
 
 def test_focus_aperture_block_allows_repeated_positions_at_other_f_numbers():

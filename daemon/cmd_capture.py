@@ -252,9 +252,8 @@ def open_focus_from_args(args: argparse.Namespace):
             fw = (firmware.GrblFirmware(boot_s=0.05, homing_s=0.05) if protocol == "grbl"
                   else firmware.SangaboardFirmware(boot_s=0.05, steps_per_s=100000.0))
             firmware.register(fw, name)
-        options.setdefault("settle_s", 0.0)
-        if protocol == "grbl":
-            options["feed_mm_min"] = 60000.0
+        options["motion"] = {"settle_s": 0.0, **({"feed_mm_min": 60000.0}
+                                                  if protocol == "grbl" else {})}
     try:
         return open_focus("serial", **options)
     except ValueError as exc:

@@ -22,6 +22,7 @@ import math
 import re
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from focusd.drivers.base import FocusActuator, FocusRange, RailGeometry, TableCalibration
@@ -206,7 +207,7 @@ class GrblProtocol:
                 raise DriverError(
                     f"{link.name}: grbl homing failed (ALARM:9): $H homes Z and then X/Y, and a "
                     "Z-only rail has no X/Y switches; build grbl with HOMING_CYCLE_0 = Z only "
-                    "(config.h) or use home=false (unlock with $X, no homing)") from None
+                    "(config.h) or use motion.home = false (unlock with $X, no homing)") from None
             raise
 
     def recover(self, link: SerialLink, timeout_s: float, homing_timeout_s: float) -> None:
@@ -405,6 +406,65 @@ def _alarm_text(reply: str) -> str:
     return GRBL_ALARMS.get(_int(reply[6:]), "see the grbl 1.1 alarm codes")
 
 
+@dataclass(frozen=True)
+class SerialMotion:
+    """How a serial focus motor moves.
+
+    backlash : float
+        Overshoot (native units) so that every move ends approaching in the ``+`` direction.
+    settle_s : float
+        Wait after each move (vibration of a rail), seconds.
+    feed_mm_min : float
+        grbl feed rate, mm/min.
+    home : bool
+        grbl: home with ``$H`` out of the start-up Alarm (else unlock with ``$X``).
+    """
+
+    backlash: float = 0.0
+    settle_s: float = 0.1
+    feed_mm_min: float = 200.0
+    home: bool = True
+
+    def __post_init__(self):
+        if self.backlash < 0 or self.settle_s < 0:
+            raise ValueError("serial focus: motion.backlash and motion.settle_s must be >= 0")
+        if self.feed_mm_min <= 0:
+            raise ValueError("serial focus: motion.feed_mm_min must be > 0")
+
+
+@dataclass(frozen=True)
+class SerialTiming:
+    """The serial link's speed and deadlines.
+
+    baudrate : int
+    startup_timeout_s : float
+        For the banner after opening (and after a reset).
+    reply_timeout_s : float
+        For an ``ok`` or a status report.
+    homing_timeout_s : float
+        For ``$H``.
+    poll_s : float
+        Wait between reads of a quiet port.
+    """
+
+    baudrate: int = 115200
+    startup_timeout_s: float = 5.0
+    reply_timeout_s: float = 2.0
+    homing_timeout_s: float = 60.0
+    poll_s: float = 0.02
+
+
+def _options(cls, value, name):
+    if isinstance(value, cls):
+        return value
+    if isinstance(value, dict):
+        try:
+            return cls(**value)
+        except TypeError as exc:
+            raise ValueError(f"serial focus: {name}: {exc}") from None
+    raise ValueError(f"serial focus: {name} must be a table of {cls.__name__} fields")
+
+
 class SerialFocus(FocusActuator):
     """A focus motor or macro rail on a serial port (``open_focus("serial", port=..., protocol=...)``).
 
@@ -419,14 +479,10 @@ class SerialFocus(FocusActuator):
         Instead of ``calibration``: the optics of a rail (mm; Sangaboard steps via ``steps_per_mm``).
     steps_per_mm : float, optional
         Sangaboard: steps per mm for ``rail``; grbl: to report ``motor_steps``.
-    backlash : float
-        Overshoot (native units) so that every move ends approaching in the ``+`` direction.
-    settle_s : float
-        Wait after each move (vibration of a rail).
-    feed_mm_min : float
-        grbl feed rate.
-    home : bool
-        grbl: home with ``$H`` out of the start-up Alarm (else unlock with ``$X``).
+    motion : SerialMotion or dict
+        Backlash, settling, feed rate, homing.
+    timing : SerialTiming or dict
+        Baud rate, deadlines, polling.
     clock, sleep : callables
         Time source (seconds) and sleep, injectable so tests run on simulated time.
     """
@@ -441,15 +497,8 @@ class SerialFocus(FocusActuator):
         calibration: TableCalibration | dict[str, Any] | None = None,
         rail: RailGeometry | dict[str, Any] | None = None,
         steps_per_mm: float | None = None,
-        baudrate: int = 115200,
-        backlash: float = 0.0,
-        settle_s: float = 0.1,
-        feed_mm_min: float = 200.0,
-        home: bool = True,
-        startup_timeout_s: float = 5.0,
-        reply_timeout_s: float = 2.0,
-        homing_timeout_s: float = 60.0,
-        poll_s: float = 0.02,
+        motion: SerialMotion | dict[str, Any] = SerialMotion(),
+        timing: SerialTiming | dict[str, Any] = SerialTiming(),
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
     ):
@@ -467,21 +516,21 @@ class SerialFocus(FocusActuator):
             rail = RailGeometry(**rail)
         if protocol == "sangaboard" and rail is not None and not steps_per_mm:
             raise ValueError("serial focus: a Sangaboard with rail geometry needs steps_per_mm")
-        if backlash < 0 or settle_s < 0:
-            raise ValueError("serial focus: backlash and settle_s must be >= 0")
+        motion = _options(SerialMotion, motion, "motion")
+        timing = _options(SerialTiming, timing, "timing")
         self.port = port
         self.protocol_name = protocol
         self._calibration = calibration
         self._rail = rail
         self._steps_per_mm = steps_per_mm
-        self._backlash = float(backlash)
-        self._settle_s = float(settle_s)
-        self._timeouts = (startup_timeout_s, reply_timeout_s, homing_timeout_s)
+        self._backlash = float(motion.backlash)
+        self._settle_s = float(motion.settle_s)
+        self._timeouts = (timing.startup_timeout_s, timing.reply_timeout_s, timing.homing_timeout_s)
         self._clock, self._sleep = clock, sleep
-        self._link = SerialLink(port, baudrate=baudrate, name=self.name, clock=clock, sleep=sleep,
-                                poll_s=poll_s)
-        self._protocol = (GrblProtocol(feed_mm_min=feed_mm_min, home=home) if protocol == "grbl"
-                          else SangaboardProtocol())
+        self._link = SerialLink(port, baudrate=timing.baudrate, name=self.name, clock=clock,
+                                sleep=sleep, poll_s=timing.poll_s)
+        self._protocol = (GrblProtocol(feed_mm_min=motion.feed_mm_min, home=motion.home)
+                          if protocol == "grbl" else SangaboardProtocol())
         self._native: float | None = None
         #: Moves made (native target, native reached), backlash overshoots included.
         self.moves: list[tuple[float, float]] = []

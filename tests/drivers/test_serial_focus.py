@@ -61,7 +61,7 @@ def focus(url, clock, protocol="grbl", **kw):
 # ------------------------------------------------------------------------------ grbl
 def test_grbl_waits_for_banner_homes_and_moves_to_dioptres(clock):
     fw, url = grbl(clock, boot_s=1.5, homing_s=4.0)
-    with focus(url, clock, backlash=0.5, settle_s=0.2) as rail:
+    with focus(url, clock, motion={"backlash": 0.5, "settle_s": 0.2}) as rail:
         assert fw.received[:2] == ["$$", "$H"]  # settings, then out of the start-up Alarm
         assert b"\x18" not in fw.realtime_received  # the banner came: no reset needed
         assert clock.t - 1000.0 >= 1.5 + 4.0  # waited for the banner and the homing cycle
@@ -81,7 +81,7 @@ def test_grbl_waits_for_banner_homes_and_moves_to_dioptres(clock):
 
 def test_grbl_unlocks_without_homing_and_reports_motor_steps(clock):
     fw, url = grbl(clock)
-    with focus(url, clock, home=False, steps_per_mm=80) as rail:
+    with focus(url, clock, motion={"home": False}, steps_per_mm=80) as rail:
         assert "$X" in fw.received and "$H" not in fw.received
         rail.move_to(1.0)
         assert rail.motor_steps == -17.0 * 80
@@ -182,7 +182,7 @@ def test_grbl_homing_on_a_z_only_rail_with_stock_cycles_is_explained(clock):
     """Stock grbl homes Z and then X/Y (config.h HOMING_CYCLE_0/1): a rail without X/Y
     switches fails with ALARM:9, and the error says what to do."""
     fw, url = grbl(clock, homing_cycles=("Z", "X", "Y"))
-    with pytest.raises(DriverError, match=r"ALARM:9.*Z-only rail.*home=false"):
+    with pytest.raises(DriverError, match=r"ALARM:9.*Z-only rail.*motion.home = false"):
         focus(url, clock)
 
 
@@ -205,7 +205,7 @@ def test_grbl_missing_banner_times_out(clock):
 # ------------------------------------------------------------------------ sangaboard
 def test_sangaboard_moves_in_steps_and_waits_for_done(clock):
     fw, url = sanga(clock, steps_per_s=500.0)
-    with focus(url, clock, "sangaboard", settle_s=0.0) as stage:
+    with focus(url, clock, "sangaboard", motion={"settle_s": 0.0}) as stage:
         # The banner shares its line with bootloader noise and is still recognised.
         assert "version" not in fw.received
         t0 = clock.t
@@ -220,7 +220,7 @@ def test_sangaboard_moves_in_steps_and_waits_for_done(clock):
 def test_sangaboard_garbage_stall_and_disconnect(clock):
     fw, url = sanga(clock)
     fw.garbage_every = 3
-    with focus(url, clock, "sangaboard", backlash=100) as stage:
+    with focus(url, clock, "sangaboard", motion={"backlash": 100}) as stage:
         stage.move_to(3.0)
         stage.move_to(2.0)  # down: overshoot to 1900 steps, then up to 2000
         assert [t for t, _ in stage.moves[-2:]] == [1900, 2000]
@@ -240,7 +240,7 @@ def test_sangaboard_firmware_versions(clock, version, help_module, refusal):
     "OpenFlexure Motor Board"; an unknown command is refused in each one's words (v1 without its
     help module: "Invalid command")."""
     fw, url = sanga(clock, version=version, help_module=help_module)
-    with focus(url, clock, "sangaboard", settle_s=0.0) as stage:
+    with focus(url, clock, "sangaboard", motion={"settle_s": 0.0}) as stage:
         assert stage.move_to(2.0) == pytest.approx(2.0)
         assert "mrz 2000" in fw.received
         fw.read_available(4096)
@@ -252,7 +252,7 @@ def test_a_v1_sangaboard_in_non_blocking_mode_is_waited_for(clock):
     """stage.cpp start_move prints "done." at the start of a non-blocking move: taking it for the
     end would read the position mid-move. The driver polls "moving?" until "false"."""
     fw, url = sanga(clock, version="v1", non_blocking=True, steps_per_s=1000.0)
-    with focus(url, clock, "sangaboard", settle_s=0.0) as stage:
+    with focus(url, clock, "sangaboard", motion={"settle_s": 0.0}) as stage:
         assert stage.move_to(3.0) == pytest.approx(3.0)
         assert stage.motor_steps == 3000
         assert fw.received.count("moving?") >= 2  # asked while it moved, then once still
@@ -260,7 +260,7 @@ def test_a_v1_sangaboard_in_non_blocking_mode_is_waited_for(clock):
 
 def test_sangaboard_refusal_is_an_error(clock):
     fw, url = sanga(clock, version="v1")
-    with focus(url, clock, "sangaboard", settle_s=0.0) as stage:
+    with focus(url, clock, "sangaboard", motion={"settle_s": 0.0}) as stage:
         original = fw.handle_line
 
         def refuse_moves(text):
@@ -325,7 +325,7 @@ def test_sweep_with_sim_camera_following_the_motor_records_steps(clock):
 
 def test_disconnect_for_good_mid_sweep_aborts_with_partial_stack(clock):
     fw, url = grbl(clock)
-    with focus(url, clock, feed_mm_min=2000.0) as rail:
+    with focus(url, clock, motion={"feed_mm_min": 2000.0}) as rail:
         cam = SimCamera(render=lambda p: np.full((8, 8, 3), 1, np.uint8), size=(8, 8),
                         lens_follows=rail).open()
         plan = plan_sweep(cam.focus_range, slices=5)
@@ -355,8 +355,9 @@ def test_real_port_path_over_a_pty(protocol):
         start = time.monotonic()
         # The controller was on before the port opened: grbl is reset (Ctrl-X) for its banner,
         # the Sangaboard asked for its version.
-        with SerialFocus(path, protocol=protocol, calibration=cal, settle_s=0.0,
-                         feed_mm_min=60000.0, startup_timeout_s=0.3).open() as dev:
+        with SerialFocus(path, protocol=protocol, calibration=cal,
+                         motion={"settle_s": 0.0, "feed_mm_min": 60000.0},
+                         timing={"startup_timeout_s": 0.3}).open() as dev:
             assert dev.move_to(2.0) == pytest.approx(2.0)
         assert time.monotonic() - start < 5.0
     finally:
@@ -369,3 +370,12 @@ def test_focus_registry_lists_valid_names():
     assert focus_class("serial") is SerialFocus
     with pytest.raises(UnknownDriverError, match="valid names: serial"):
         focus_class("stepper")
+
+
+def test_motion_and_timing_options_are_checked_by_name():
+    with pytest.raises(ValueError, match=r"motion: .*unexpected keyword argument 'speed'"):
+        SerialFocus("loop://", calibration=GRBL_CAL, motion={"speed": 3})
+    with pytest.raises(ValueError, match="motion.backlash and motion.settle_s must be >= 0"):
+        SerialFocus("loop://", calibration=GRBL_CAL, motion={"backlash": -1})
+    with pytest.raises(ValueError, match="timing must be a table"):
+        SerialFocus("loop://", calibration=GRBL_CAL, timing=5)

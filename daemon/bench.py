@@ -845,7 +845,10 @@ def pareto_front(points: Sequence[tuple[float, float]]) -> list[int]:
 def plot_pareto(summary: Sequence[dict[str, Any]], path: Path, *, title: str = "", size=(1200, 760)) -> Path:
     """Quality (mean all-in-focus PSNR, dB) against time (mean seconds per stack, log scale)
     for every configuration; the Pareto front joined and labelled, presets in blue, peers in
-    orange. Written through :func:`focusd.pipeline.io.write_image` (8-bit PNG)."""
+    orange. Written through :func:`focusd.pipeline.io.write_image` (8-bit PNG).
+
+    Long because it is one drawing (axes, front, labels placed around each other, legend) whose
+    steps all share the coordinate mapping and the list of boxes already taken."""
     w, h = size
     left, right, top, bottom = 90, 30, 60, 70
     img = np.full((h, w, 3), 255, np.uint8)

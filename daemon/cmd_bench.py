@@ -88,97 +88,111 @@ def run(args: argparse.Namespace) -> int:
     unknown = [s for s in scenes if s not in bench.SCENARIOS]
     if unknown:
         raise UsageError(f"--scenes: unknown {unknown}; choose from {', '.join(bench.SCENARIOS)}")
-    sizes = _sizes(args.sizes) if args.sizes else [(256, 176, 12) if args.quick else (320, 208, 16)]
-    configs = bench.configurations(args.configs or ("quick" if args.quick else "full"))
     if args.repeats is not None and args.repeats < 1:
         raise UsageError(f"--repeats must be >= 1, got {args.repeats}")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
     if args.recorded or args.floor:
-        rows = []
-        for folder in args.recorded or []:
-            try:
-                rows += bench.run_recorded(Path(folder), progress=print)
-            except bench.BenchError as exc:
-                raise UsageError(f"--recorded: {exc}") from None
-        if args.floor:
-            for w, h, z in _sizes(args.sizes) if args.sizes else [(320, 213, 32)]:
-                for name in scenes:
-                    scene = bench.simulated_scene(name, w, h, z, cache=Path(args.cache))
-                    scene.name = f"{name} {w}x{h}x{z}"
-                    rows += bench.score_scene(scene, progress=print)
-        bench.write_csv(rows, out / "recorded.csv", fields=bench.SCENE_FIELDS)
-        print(f"\n{'scene':<24} {'method':<24} {'PSNR':>6} {'band':>6} {'rest':>6} {'time s':>7}")
-        for r in rows:
-            print(f"{r['scene']:<24} {r['method']:<24} {r['psnr_db']:6.2f} {r['psnr_band_db']:6.2f} "
-                  f"{r['psnr_rest_db']:6.2f} {r['t_total_s']:7.2f}")
-        print(f"\nwrote {out / 'recorded.csv'} ({time.perf_counter() - started:.0f} s)")
-        return 0
-    if args.large:
-        rows = bench.run_large(scenes[0] if args.scenes else "layers", cache=Path(args.cache),
-                               progress=print)
-        bench.write_csv(rows, out / "large.csv")
-        print(f"\n{'preset':<10} {'align':>6} {'depth':>6} {'halo':>6} {'comp':>6} {'total':>7} "
-              f"{'cpu':>7} {'MPs/s':>6} {'peakMB':>7} {'PSNR':>6} {'edge':>6} {'SSIM':>6}")
-        for r in rows:
-            print(f"{r['config']:<10} {r['t_align_s']:6.1f} {r['t_depth_s']:6.1f} {r['t_halo_s']:6.1f} "
-                  f"{r['t_composite_s'] + r['t_defocus_s']:6.1f} {r['t_total_s']:7.1f} "
-                  f"{r['t_cpu_s']:7.1f} {r['mps_per_s']:6.1f} {r['peak_mb']:7.0f} "
-                  f"{r['psnr_db']:6.2f} {r['psnr_edge_db']:6.2f} {r['ssim']:6.3f}")
-        print(f"\nwrote {out / 'large.csv'} ({time.perf_counter() - started:.0f} s)")
-        return 0
+        _run_scenes(args, scenes, out)
+    elif args.large:
+        _run_large(args, scenes, out)
+    else:
+        _run_grid(args, scenes, out)
+    return 0
+
+
+def _done(names: str, started: float, what: str = "") -> None:
+    print(f"\nwrote {names} ({what}{time.perf_counter() - started:.0f} s)")
+
+
+def _run_scenes(args, scenes: list[str], out: Path) -> None:
+    """--recorded / --floor: the floor, focusd and its peers per scene."""
+    started = time.perf_counter()
+    rows = []
+    for folder in args.recorded or []:
+        try:
+            rows += bench.run_recorded(Path(folder), progress=print)
+        except bench.BenchError as exc:
+            raise UsageError(f"--recorded: {exc}") from None
+    if args.floor:
+        for w, h, z in _sizes(args.sizes) if args.sizes else [(320, 213, 32)]:
+            for name in scenes:
+                scene = bench.simulated_scene(name, w, h, z, cache=Path(args.cache))
+                scene.name = f"{name} {w}x{h}x{z}"
+                rows += bench.score_scene(scene, progress=print)
+    bench.write_csv(rows, out / "recorded.csv", fields=bench.SCENE_FIELDS)
+    print(f"\n{'scene':<24} {'method':<24} {'PSNR':>6} {'band':>6} {'rest':>6} {'time s':>7}")
+    for r in rows:
+        print(f"{r['scene']:<24} {r['method']:<24} {r['psnr_db']:6.2f} {r['psnr_band_db']:6.2f} "
+              f"{r['psnr_rest_db']:6.2f} {r['t_total_s']:7.2f}")
+    _done(str(out / "recorded.csv"), started)
+
+
+def _run_large(args, scenes: list[str], out: Path) -> None:
+    """--large: the presets on a 12 MP, 32-slice stack."""
+    started = time.perf_counter()
+    rows = bench.run_large(scenes[0] if args.scenes else "layers", cache=Path(args.cache),
+                           progress=print)
+    bench.write_csv(rows, out / "large.csv")
+    print(f"\n{'preset':<10} {'align':>6} {'depth':>6} {'halo':>6} {'comp':>6} {'total':>7} "
+          f"{'cpu':>7} {'MPs/s':>6} {'peakMB':>7} {'PSNR':>6} {'edge':>6} {'SSIM':>6}")
+    for r in rows:
+        print(f"{r['config']:<10} {r['t_align_s']:6.1f} {r['t_depth_s']:6.1f} {r['t_halo_s']:6.1f} "
+              f"{r['t_composite_s'] + r['t_defocus_s']:6.1f} {r['t_total_s']:7.1f} "
+              f"{r['t_cpu_s']:7.1f} {r['mps_per_s']:6.1f} {r['peak_mb']:7.0f} "
+              f"{r['psnr_db']:6.2f} {r['psnr_edge_db']:6.2f} {r['ssim']:6.3f}")
+    _done(str(out / "large.csv"), started)
+
+
+SUMMARY_FIELDS = ["size", "config", "knobs", "t_total_s", "mps_per_s", "peak_mb", "psnr_db",
+                  "psnr_edge_db", "ssim", "ssim_edge", "depth_rmse_slices", "halo_violations",
+                  "slices_in_focus", "slices", "pareto"]
+
+
+def _run_grid(args, scenes: list[str], out: Path) -> None:
+    """The speed/quality grid: every configuration on every scene, means per size."""
+    started = time.perf_counter()
+    sizes = _sizes(args.sizes) if args.sizes else [(256, 176, 12) if args.quick else (320, 208, 16)]
+    configs = bench.configurations(args.configs or ("quick" if args.quick else "full"))
     rows = []
     for w, h, z in sizes:
         rows += bench.run_bench(
-            scenes,
-            width=w,
-            height=h,
-            slices=z,
-            configs=configs,
-            cache=Path(args.cache) if args.cache else None,
-            peers=not args.no_peers,
-            check_halo=not args.no_halo_check,
-            repeats=args.repeats or (2 if args.quick else 3),
+            scenes, width=w, height=h, slices=z, configs=configs,
+            cache=Path(args.cache) if args.cache else None, peers=not args.no_peers,
+            check_halo=not args.no_halo_check, repeats=args.repeats or (2 if args.quick else 3),
             progress=print,
         )
     bench.write_csv(rows, out / "bench.csv")
-    size_text = ", ".join(f"{w}x{h}x{z}" for w, h, z in sizes)
-    summaries = []
-    for w, h, z in sizes:
-        summary = bench.summarise([r for r in rows if r["stack"] == f"{w}x{h}x{z}"])
-        summaries.append(((w, h, z), summary))
+    summaries = [((w, h, z), bench.summarise([r for r in rows if r["stack"] == f"{w}x{h}x{z}"]))
+                 for w, h, z in sizes]
     with (out / "summary.csv").open("w", newline="") as fh:
-        fields = ["size", "config", "knobs", "t_total_s", "mps_per_s", "peak_mb", "psnr_db",
-                  "psnr_edge_db", "ssim", "ssim_edge", "depth_rmse_slices", "halo_violations",
-                  "slices_in_focus", "slices", "pareto"]
-        writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+        writer = csv.DictWriter(fh, fieldnames=SUMMARY_FIELDS, extrasaction="ignore")
         writer.writeheader()
         for (w, h, z), summary in summaries:
             for s in summary:
                 writer.writerow({"size": f"{w}x{h}x{z}", **{k: bench._fmt(v) for k, v in s.items()}})
     (w, h, z), summary = summaries[-1]
     bench.plot_pareto(
-        summary,
-        out / "pareto.png",
+        summary, out / "pareto.png",
         title=f"focusd all-in-focus: mean over {len(scenes)} simulated scenes, {w}x{h}x{z}",
     )
     for (w, h, z), summary in summaries:
-        print(f"\n{w}x{h}x{z}, mean over {len(scenes)} scenario(s): {', '.join(scenes)}")
-        print(
-            f"{'configuration':<38} {'time s':>7} {'MPs/s':>6} {'peakMB':>7} {'PSNR':>6} {'edge':>6} "
-            f"{'SSIM':>6} {'depthE':>6} {'viol':>5} {'used':>5}  front"
-        )
-        for s in sorted(summary, key=lambda s: s["t_total_s"]):
-            print(
-                f"{s['config']:<38} {s['t_total_s']:7.3f} {s['mps_per_s']:6.1f} {s['peak_mb']:7.1f} "
-                f"{s['psnr_db']:6.2f} {s['psnr_edge_db']:6.2f} {s['ssim']:6.3f} "
-                f"{s['depth_rmse_slices']:6.2f} {s['halo_violations']!s:>5} "
-                f"{s['slices_in_focus']:4.1f}/{s['slices']:.0f}  {'*' if s['pareto'] else ''}"
-            )
-    print(
-        f"\nwrote {out / 'bench.csv'}, {out / 'summary.csv'}, {out / 'pareto.png'} "
-        f"({size_text}; {time.perf_counter() - started:.0f} s)"
-    )
-    return 0
+        _print_summary(f"{w}x{h}x{z}", scenes, summary)
+    size_text = ", ".join(f"{w}x{h}x{z}" for w, h, z in sizes)
+    _done(f"{out / 'bench.csv'}, {out / 'summary.csv'}, {out / 'pareto.png'}", started,
+          f"{size_text}; ")
 
+
+def _print_summary(size: str, scenes: list[str], summary) -> None:
+    print(f"\n{size}, mean over {len(scenes)} scenario(s): {', '.join(scenes)}")
+    print(
+        f"{'configuration':<38} {'time s':>7} {'MPs/s':>6} {'peakMB':>7} {'PSNR':>6} {'edge':>6} "
+        f"{'SSIM':>6} {'depthE':>6} {'viol':>5} {'used':>5}  front"
+    )
+    for s in sorted(summary, key=lambda s: s["t_total_s"]):
+        print(
+            f"{s['config']:<38} {s['t_total_s']:7.3f} {s['mps_per_s']:6.1f} {s['peak_mb']:7.1f} "
+            f"{s['psnr_db']:6.2f} {s['psnr_edge_db']:6.2f} {s['ssim']:6.3f} "
+            f"{s['depth_rmse_slices']:6.2f} {s['halo_violations']!s:>5} "
+            f"{s['slices_in_focus']:4.1f}/{s['slices']:.0f}  {'*' if s['pareto'] else ''}"
+        )

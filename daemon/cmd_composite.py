@@ -61,6 +61,8 @@ FREEFORM_DEBUG_FILES = ("markup.png", "defocus_freeform.exr")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The verb's flags. Long because it is one declaration per flag, in the order ``--help``
+    shows them; split up, the help would be read from several places."""
     add_stack_arguments(parser)
     parser.add_argument(
         "-o", "--output", required=True, metavar="OUT", help="output image (.exr, .tif, .png, .jpg)"

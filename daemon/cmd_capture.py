@@ -206,7 +206,7 @@ def write_composite(stack, path: Path, *, overwrite: bool) -> None:
 
     if len(stack) < 2:
         raise StackError(f"--composite needs at least 2 slices, the sweep gave {len(stack)}")
-    result = composite_stack(stack, mode="allfocus")
+    result = composite_stack(stack)
     meta = stack_metadata(stack, kind="allfocus", settings=to_jsonable(result.settings))
     meta["source"] = str(path.parent / STACK_SUBDIR)
     write_image_file(path, result.image, color=stack.color, scale=value_scale(stack.frames.dtype),

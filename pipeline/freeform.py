@@ -52,7 +52,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from focusd.pipeline import optics
 from focusd.pipeline.errors import StackError
 from focusd.pipeline.io import loads_json
 
@@ -293,33 +292,12 @@ def pilot_range(
     return lo, hi
 
 
-@dataclass(frozen=True)
-class _DepthUnits:
-    """How a PreparedStack's depth reads for freeform editing."""
-
-    depth: np.ndarray  # (H, W): dioptres with optics, else fractional slice rank (sorted)
-    lo: float  # the stack's depth range in those units
-    hi: float
-    spread_sigma: float  # depth edge scale of spread_markup in those units
-
-
-#: Without optics, depth edges for the markup spread are this many slice steps (the 0.1 dpt of
-#: the optical case is 1.2 steps of the simulated 32-slice sweep).
+#: Depth edges for the markup spread, in each unit system's depth unit: 0.1 dpt with optics;
+#: without them this many slice steps (the 0.1 dpt is 1.2 steps of the simulated 32-slice
+#: sweep).
 RANK_DEPTH_SIGMA = 1.0
-
-
-def _units(prepared) -> _DepthUnits:
-    if prepared.physical:
-        ps = np.asarray(prepared.lens_positions_dpt, np.float64)
-        return _DepthUnits(prepared.depth.depth_dpt, float(ps.min()), float(ps.max()), 0.1)
-    z = len(prepared.rank)
-    return _DepthUnits(prepared.depth.sorted_index, 0.0, float(z - 1), RANK_DEPTH_SIGMA)
-
-
-def _check_blur(prepared) -> None:
-    # without optics every blur below comes from the measured growth per slice
-    if not prepared.physical:
-        prepared._blur_for("freeform depth of field without optics")
+_SPREAD_SIGMA = {"dpt": 0.1, "slice_index": RANK_DEPTH_SIGMA}
+_WITHOUT_OPTICS = "freeform depth of field without optics"
 
 
 def pilot_defocus_px(prepared, pilot_range: tuple[float, float] | None) -> np.ndarray:
@@ -330,15 +308,11 @@ def pilot_defocus_px(prepared, pilot_range: tuple[float, float] | None) -> np.nd
     if pilot_range is None:
         return np.zeros((h, w))
     lo, hi = sorted(float(v) for v in pilot_range)
-    if not prepared.physical:
-        _check_blur(prepared)
-        rank = np.asarray(prepared.depth.sorted_index, np.float64)
-        return prepared._index_defocus_px(np.clip(rank, lo, hi), rank)
-    s_hat = prepared.object_sensor_mm
-    f = prepared.focal_length_mm
-    s_lo, s_hi = optics.sensor_distance_mm(lo, f), optics.sensor_distance_mm(hi, f)
-    a = optics.aperture_radius_mm(f, prepared.f_number)
-    return a * (1.0 - np.clip(s_hat, s_lo, s_hi) / s_hat) / prepared.pixel_pitch_mm
+    units = prepared.focus_units
+    units.check_blur(_WITHOUT_OPTICS)
+    obj = np.asarray(units.object_focus(), np.float64)
+    clipped = np.clip(obj, units.focus_of_depth(lo), units.focus_of_depth(hi))
+    return units.defocus_px(clipped, obj)
 
 
 # ---- phase 2: area edits ---------------------------------------------------------------
@@ -423,9 +397,9 @@ def spread_markup(
 def spread_on(prepared, values, marked, guide, **options) -> np.ndarray:
     """:func:`spread_markup` with a PreparedStack's depth in its own units (dioptres, or slice
     ranks without optics) and the matching depth edge scale; ``options`` as there."""
-    units = _units(prepared)
-    return spread_markup(values, marked, guide, units.depth,
-                         **{"depth_sigma_dpt": units.spread_sigma, **options})
+    units = prepared.focus_units
+    return spread_markup(values, marked, guide, units.depth_map(),
+                         **{"depth_sigma_dpt": _SPREAD_SIGMA[units.name], **options})
 
 
 def apply_markup(c0, markup, *, c_far_end, c_near_end, max_blur=None) -> np.ndarray:
@@ -489,19 +463,10 @@ class FreeformEdit:
 def stack_extremes_px(prepared) -> tuple[np.ndarray, np.ndarray]:
     """(H, W) float64 blur radii in pixels (Eq. 1 signs) of every pixel focused at the
     farthest slice (>= 0) and at the nearest (<= 0): the most blur the stack holds."""
-    if not prepared.physical:
-        _check_blur(prepared)
-        rank = np.asarray(prepared.depth.sorted_index, np.float64)
-        far, near = (0.0, len(prepared.rank) - 1.0) if prepared.nearest_is_high else (
-            len(prepared.rank) - 1.0, 0.0)
-        return (prepared._index_defocus_px(np.full_like(rank, far), rank),
-                prepared._index_defocus_px(np.full_like(rank, near), rank))
-    a = optics.aperture_radius_mm(prepared.focal_length_mm, prepared.f_number)
-    s_hat = prepared.object_sensor_mm
-    s = prepared.slice_sensor_mm
-    pitch = prepared.pixel_pitch_mm
-    return (a * (1.0 - float(s.min()) / s_hat) / pitch,
-            a * (1.0 - float(s.max()) / s_hat) / pitch)
+    units = prepared.focus_units
+    units.check_blur(_WITHOUT_OPTICS)
+    obj = np.asarray(units.object_focus(), np.float64)
+    return units.defocus_px(units.far_focus, obj), units.defocus_px(units.near_focus, obj)
 
 
 def freeform_defocus(
@@ -534,7 +499,8 @@ def freeform_defocus(
     spread_options : dict, optional
         Keyword arguments for :func:`spread_markup`.
     """
-    _check_blur(prepared)
+    units = prepared.focus_units
+    units.check_blur(_WITHOUT_OPTICS)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     h, w = prepared.shape[1:3]
@@ -548,8 +514,7 @@ def freeform_defocus(
             raise StrokeError(f"a {s.kind} stroke has points outside the {w}x{h} output")
     if max_blur_px is not None and not (math.isfinite(max_blur_px) and max_blur_px > 0):
         raise StackError(f"max_blur_px must be > 0 pixels, got {max_blur_px!r}")
-    units = _units(prepared)
-    depth = units.depth
+    depth = units.depth_map()
 
     # phase 1: the pilot range, the union of each pilot stroke's (and the mask's) depth range
     pilot_masks = [
@@ -564,7 +529,7 @@ def freeform_defocus(
         ranges = [
             pilot_range(
                 depth, m, confidence=prepared.depth.confidence,
-                supported=prepared.depth.supported, clip_to=(units.lo, units.hi),
+                supported=prepared.depth.supported, clip_to=units.depth_range,
             )
             for m in pilot_masks
         ]

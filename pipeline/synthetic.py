@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from focusd.pipeline import optics
 from focusd.pipeline.errors import StackError
 
 __all__ = [
@@ -104,15 +103,12 @@ def residual_blur_px(requested_px, available_px, *, min_px: float = 0.5) -> np.n
 
 def clamped_defocus_px(result, prepared) -> np.ndarray:
     """The blur (H, W, px, signed) each pixel gets when the preliminary focus map is clamped to
-    the stack's range (no halo correction): what the stack can give at most."""
-    if result.units == "dpt":
-        s = prepared.slice_sensor_mm
-        s_clip = np.clip(result.preliminary_map, float(s.min()), float(s.max()))
-        a = optics.aperture_radius_mm(prepared.focal_length_mm, prepared.f_number)
-        return a * (1.0 - s_clip / prepared.object_sensor_mm) / prepared.pixel_pitch_mm
-    z = len(prepared.rank)
-    t = np.clip(result.preliminary_map, 0.0, z - 1.0)
-    return prepared._index_defocus_px(t, prepared.depth.sorted_index)
+    the stack's range (no halo correction): what the stack can give at most. ``result`` is a
+    CompositeResult of the PreparedStack ``prepared`` (whose unit system its maps are in)."""
+    units = prepared.focus_units
+    focus = units.slice_focus
+    t = np.clip(result.preliminary_map, float(focus.min()), float(focus.max()))
+    return units.defocus_px(t, units.object_focus())
 
 
 def beyond_stack_pixels(result, prepared, *, min_px: float = 0.5) -> int:
@@ -232,7 +228,7 @@ def layered_disc_blur(
 
 def extend_blur(result, prepared, *, min_px: float = 0.5, layers: int = 24) -> SyntheticBlur:
     """Add synthetic blur to a :class:`~focusd.pipeline.process.CompositeResult` where its
-    request ``C*`` exceeds what the stack holds (``--beyond synthetic``).
+    request ``C*`` exceeds what the stack holds.
 
     The residual per pixel is ``sqrt(C*^2 - C_clamp^2)`` with ``C_clamp`` from
     :func:`clamped_defocus_px`; the composite's own pixels there already come from the

@@ -173,8 +173,8 @@ def test_blur_beyond_reach_uses_the_farthest_slice():
     frames, truth = layered_stack(positions)
     optics67 = {"focal_length_mm": 67.0, "f_number": 1.0, "pixel_pitch_mm": 0.001}
     r = process.composite_stack(
-        frames, positions, align="none", mode="reduced", focus_dpt=1.25, k=10.0, halo=False,
-        **optics67,
+        frames, positions, process.DepthOfField.reduced(focus_dpt=1.25, k=10.0), align="none",
+        halo=False, **optics67,
     )
     check_result(r, frames, positions)
     assert any("beyond the stack's reach" in n for n in r.settings["notes"])
@@ -203,7 +203,8 @@ def test_few_slices(z, align):
     r = process.composite_stack(frames8, positions, align=align, **DSLR)
     check_result(r, frames8, positions)
     r = process.composite_stack(
-        frames8, positions, align=align, mode="reduced", focus_dpt=1.0, k=1.0, **DSLR
+        frames8, positions, process.DepthOfField.reduced(focus_dpt=1.0, k=1.0), align=align,
+        **DSLR
     )
     check_result(r, frames8, positions)
 
@@ -339,7 +340,8 @@ def test_tiny_and_thin_images(shape):
     for align in ("none", "auto"):
         r = process.composite_stack(frames, positions, align=align, **DSLR)
         check_result(r, frames, positions)
-    r = process.composite_stack(frames, positions, mode="reduced", focus_dpt=1.0, k=1.0, **DSLR)
+    r = process.composite_stack(frames, positions, process.DepthOfField.reduced(
+        focus_dpt=1.0, k=1.0), **DSLR)
     check_result(r, frames, positions)
     # without optics (slice-index units) too
     check_result(process.composite_stack(frames, positions), frames)

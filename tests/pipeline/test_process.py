@@ -5,6 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
+from focusd.pipeline import composite as compositing
 from focusd.pipeline import halo, io, optics, process
 from focusd.pipeline.errors import MissingOpticsError, StackError
 
@@ -109,7 +110,7 @@ def test_reduced_dof_matches_the_wide_aperture_renderer(sim, prepared):
     assert np.any(r.final_map < r.preliminary_map)
     # (all-in-focus: away from the border the nearer slices do not see, where the map is
     # kept below their reach, and the halo-free ramp to it)
-    lo, hi = prepared._coverage()
+    lo, hi = prepared.coverage()
     seen_by_all = cv2.erode((hi == Z - 1).astype(np.uint8), np.ones((25, 25), np.uint8)) > 0
     inner = trusted & seen_by_all
     assert inner.mean() > 0.3
@@ -363,10 +364,10 @@ def test_maps_at_depth_resolution_are_halo_free_at_the_frames_resolution(sim, pr
             # measured 36.9 dB with half-resolution maps vs 36.2 dB at full resolution
             assert _psnr(r.image / 255, truth) > _psnr(full.image / 255, truth) - 1.0
         # the image is the gather of exactly the map the result reports
-        plan = process.compositing.bracket(
-            half.slice_sensor_mm, r.final_map, object_rank_map=half._object_rank
+        plan = compositing.bracket(
+            half.slice_sensor_mm, r.final_map, object_rank_map=half.object_rank_map()
         )
-        rebuilt = process.compositing.composite_from_plan(half.frames, plan)
+        rebuilt = compositing.composite_from_plan(half.frames, plan)
         np.testing.assert_array_equal(rebuilt, r.image)
 
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from focusd.pipeline import align, depth, process
+from focusd.pipeline import align, compositor, depth, process
 from focusd.pipeline.errors import StackError
 
 W, H, Z = 240, 160, 16
@@ -67,7 +67,7 @@ def test_allfocus_warps_only_the_selected_slices_and_matches_warping_all(sim):
     chosen = fresh.composite(mode="allfocus")
     assert chosen.settings["interpolation"] == "sharpest"
     h, w = ss.frames.shape[1:3]
-    reads = fresh._selection(fresh.slice_sensor_mm, lambda a, b: chosen.final_map[a:b], (h, w))
+    reads = compositor.selection(fresh, lambda a, b: chosen.final_map[a:b])
     np.testing.assert_array_equal(fresh.slices_warped, reads["slices"])
     again = eager.composite(mode="allfocus").image
     assert np.abs(chosen.image - again).max() / np.abs(again).max() <= 1e-3

@@ -1,0 +1,585 @@
+"""Compositing a prepared stack: a depth-of-field request in, a :class:`CompositeResult` out.
+
+:func:`composite_prepared` runs the request's stages on a
+:class:`~focusd.pipeline.prepare.PreparedStack` (alignment and depth done once there):
+
+1. the requested defocus ``C*`` and the preliminary map (Eqs. 2-3, the flip form of section
+   5.1, or a freeform map), in the stack's unit system (:mod:`focusd.pipeline.units`);
+2. the halo-free map (Eq. 4, :func:`focusd.pipeline.envelope.halo_free_map`), upsampled to
+   the frames by a bound-keeping interpolation (:class:`focusd.pipeline.maps.FullSizeMap`);
+3. the gather (section 3.3, :mod:`focusd.pipeline.composite`), warping only the slices it
+   reads.
+
+All maps up to the last upsampling live at the resolution depth was measured at.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from focusd.pipeline import composite as compositing
+from focusd.pipeline import envelope
+from focusd.pipeline.errors import MissingOpticsError, StackError
+from focusd.pipeline.maps import FullSizeMap, full_rows, resize_map
+from focusd.pipeline.request import ALL_IN_FOCUS, DepthOfField, HaloOptions
+
+__all__ = [
+    "INTERPOLATIONS",
+    "PIPELINE_VERSION",
+    "SELECTION_BLUR_PX",
+    "CompositeResult",
+    "composite_prepared",
+    "requested_defocus",
+]
+
+PIPELINE_VERSION = "focusd-pipeline/1"
+#: ``interpolation`` values of :func:`composite_prepared`.
+INTERPOLATIONS = ("auto", "interpolate", "nearest", "sharpest")
+#: Blur radius (pixels) within which slices count as equally in focus for the "sharpest"
+#: all-in-focus selection: a blur disc of half a pixel's radius stays inside the pixel.
+SELECTION_BLUR_PX = 0.5
+
+
+class _Lazy:
+    """A CompositeResult map given as an array or computed on first access (then kept)."""
+
+    def __set_name__(self, owner, name):
+        self.name = "_" + name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        value = getattr(obj, self.name)
+        if callable(value):
+            value = value()
+            setattr(obj, self.name, value)
+        return value
+
+
+class CompositeResult:
+    """Everything one composite produced.
+
+    The maps may be computed on first access (when depth ran at a lower resolution, they are
+    upsampled only when read, so compositing itself never holds them at full size).
+
+    Attributes
+    ----------
+    image : (H, W, C) float32 in the frames' value scale (0..255 for uint8 frames, 0..65535
+        for uint16, linear 0..1 for float32), in the geometry of slice ``reference_index``.
+    depth_dpt : (H, W) float32 depth in dioptres (fractional sorted slice index when
+        ``units == "slice_index"``).
+    confidence : (H, W) float32 in [0, 1].
+    preliminary_map, final_map : (H, W) float64 sensor distances in mm
+        (``units == "dpt"``) or fractional sorted slice indices; ``final_map`` is halo-free
+        when halo correction ran, else equal to ``preliminary_map``. ``final_map`` is the
+        map the image was composited from.
+    requested_defocus : (H, W) float64 ``C*`` in pixels of blur radius (signed).
+    achieved_defocus : (H, W) float64 blur radius (pixels, signed) the final map gives.
+    alignment : the AlignmentResult, or None when alignment was skipped.
+    timings : seconds per stage ("align", "depth", "blur_estimate", "defocus", "halo",
+        "composite").
+    settings : JSON-able dict of everything that determined the result (for metadata).
+    reference_index : stack index of the slice whose geometry the outputs are in.
+    units : "dpt" (physical optics) or "slice_index".
+    blur_per_step : halo.BlurPerStep when measured on the stack, else None.
+    depth : the stack's DepthResult (full-resolution maps).
+    """
+
+    depth_dpt = _Lazy()
+    confidence = _Lazy()
+    preliminary_map = _Lazy()
+    final_map = _Lazy()
+    requested_defocus = _Lazy()
+    achieved_defocus = _Lazy()
+
+    def __init__(
+        self,
+        *,
+        image: np.ndarray,
+        depth_dpt,
+        confidence,
+        preliminary_map,
+        final_map,
+        requested_defocus,
+        achieved_defocus,
+        alignment: Any,
+        timings: dict[str, float],
+        settings: dict[str, Any],
+        reference_index: int,
+        units: str,
+        blur_per_step: Any = None,
+        depth: Any = None,
+    ):
+        """Map arguments are arrays or zero-argument callables that return them."""
+        self.image = image
+        self._depth_dpt = depth_dpt
+        self._confidence = confidence
+        self._preliminary_map = preliminary_map
+        self._final_map = final_map
+        self._requested_defocus = requested_defocus
+        self._achieved_defocus = achieved_defocus
+        self.alignment = alignment
+        self.timings = timings
+        self.settings = settings
+        self.reference_index = reference_index
+        self.units = units
+        self.blur_per_step = blur_per_step
+        self.depth = depth
+
+    def __repr__(self) -> str:
+        h, w = self.image.shape[:2]
+        return f"CompositeResult({w}x{h}, units={self.units!r}, mode={self.settings.get('mode')!r})"
+
+
+# ---- the request -----------------------------------------------------------------------
+
+
+def _interpolation_for(prepared, mode: str, interpolation: str) -> str:
+    """``interpolation`` checked against ``mode``, "auto" resolved: "sharpest" for
+    all-in-focus where the blur grows by less than :data:`SELECTION_BLUR_PX` per slice step,
+    else "interpolate"."""
+    if interpolation not in INTERPOLATIONS:
+        raise StackError(
+            f"interpolation must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}",
+            parameter="interpolation",
+        )
+    if interpolation == "sharpest" and mode != "allfocus":
+        raise StackError(
+            "interpolation='sharpest' makes all-in-focus images only; use 'interpolate' "
+            f"for mode={mode!r}",
+            parameter="interpolation",
+        )
+    if interpolation != "auto":
+        return interpolation
+    if mode != "allfocus":
+        return "interpolate"
+    step = prepared.focus_units.blur_step_px()
+    return "sharpest" if step is not None and step < SELECTION_BLUR_PX else "interpolate"
+
+
+def resolve_focus(prepared, dof: DepthOfField) -> tuple[float | None, float]:
+    """A reduced request's focus as (dioptres, or None without lens positions; fractional
+    rank in sorted focus order)."""
+    # Eq. 2 needs all of the optics: say so before anything about the focus
+    prepared.focus_units.check_aperture(dof.f_number_virtual)
+    focus_dpt, focus_index = dof.focus_dpt, dof.focus_index
+    if focus_dpt is not None and focus_index is not None:
+        raise StackError("give the focus as focus_dpt or as focus_index, not both",
+                         parameter=("focus_dpt", "focus_index"))
+    order = prepared.focus_order
+    z = len(order.rank)
+    positions = prepared.lens_positions_dpt
+    sorted_dpt = None if positions is None else positions[order.order]
+    if focus_index is not None:
+        rank = order.rank_of(focus_index)
+        if sorted_dpt is None:
+            return None, rank
+        return float(np.interp(rank, np.arange(z), sorted_dpt)), rank
+    if focus_dpt is None:
+        raise StackError(
+            "reduced mode needs a focus: a distance (focus_dpt) or a slice (focus_index)",
+            parameter=("focus_dpt", "focus_index"),
+        )
+    focus = float(focus_dpt)
+    if not np.isfinite(focus):
+        raise StackError(f"focus_dpt must be finite, got {focus_dpt!r}", parameter="focus_dpt")
+    if sorted_dpt is None:
+        raise MissingOpticsError(
+            "a focus distance (focus_dpt) needs the stack's lens positions; supply "
+            "lens_positions_dpt, or give the focus as a slice (focus_index)",
+            parameter=("focus_dpt", "lens_positions_dpt", "focus_index"),
+        )
+    return focus, float(np.interp(focus, sorted_dpt, np.arange(z)))
+
+
+def _defocus_map(prepared, values, name: str) -> np.ndarray:
+    """A requested defocus (H, W) at the frames' resolution, as a map-resolution float64 map
+    (area-averaged when depth ran at a lower resolution)."""
+    shape = prepared.shape[1:3]
+    c = np.asarray(values, dtype=np.float64)
+    if c.shape != shape or not np.all(np.isfinite(c)):
+        raise StackError(f"{name} must be a finite {shape} map, got shape {c.shape}",
+                         parameter=name)
+    if prepared.upsampled:
+        c = cv2.resize(c, prepared.map_shape[::-1], interpolation=cv2.INTER_AREA)
+    return c
+
+
+def _freeform_map(prepared, dof: DepthOfField, unit: str) -> np.ndarray:
+    """The freeform request at map resolution, float64, in ``unit`` ("mm" or "px")."""
+    if (dof.defocus_mm is None) == (dof.defocus_px is None):
+        raise StackError(
+            "freeform mode needs one defocus map: defocus_px (H, W, pixels of blur radius, "
+            "signed as Eq. 1) or defocus_mm (H, W, mm on the sensor)",
+            parameter=("defocus_px", "defocus_mm"),
+        )
+    pitch = prepared.pixel_pitch_mm
+    if dof.defocus_px is not None:
+        c = _defocus_map(prepared, dof.defocus_px, "defocus_px")
+        return c * pitch if unit == "mm" else c
+    c = _defocus_map(prepared, dof.defocus_mm, "defocus_mm")
+    if unit == "mm":
+        return c
+    if pitch is None:
+        raise MissingOpticsError(
+            "defocus_mm needs the pixel pitch (pixel_pitch_mm); or give the map in pixels "
+            "(defocus_px)",
+            parameter=("pixel_pitch_mm", "defocus_mm", "defocus_px"),
+        )
+    return c / pitch
+
+
+def preliminary_map(prepared, dof: DepthOfField, focus_dpt, focus_rank):
+    """(preliminary map, requested ``C*`` in px), both (h, w) float64 at map resolution, in
+    the stack's unit system; ``focus_dpt``/``focus_rank`` from :func:`resolve_focus`."""
+    units = prepared.focus_units
+    if dof.mode == "allfocus":
+        return units.all_in_focus()
+    if dof.mode == "freeform":
+        return units.freeform(_freeform_map(prepared, dof, units.freeform_unit))
+    return units.reduced(focus_dpt, focus_rank, dof.f_number_virtual, dof.k)
+
+
+def requested_defocus(prepared, dof: DepthOfField) -> np.ndarray:
+    """The defocus ``C*`` that compositing ``dof`` requests, without compositing: (H, W)
+    float64, pixels of blur radius, signed as Eq. 1; NaN without optics when the blur growth
+    per slice is not measurable. All-in-focus and reduced requests only."""
+    if dof.mode not in ("allfocus", "reduced"):
+        raise StackError(f"mode must be 'allfocus' or 'reduced', got {dof.mode!r}",
+                         parameter="mode")
+    focus_dpt, focus_rank = dof.focus_dpt, None
+    if dof.mode == "reduced":
+        focus_dpt, focus_rank = resolve_focus(prepared, dof)
+    _, requested = preliminary_map(prepared, dof, focus_dpt, focus_rank)
+    return resize_map(np.asarray(requested, np.float64), prepared.shape[1:3])
+
+
+# ---- halo correction -------------------------------------------------------------------
+
+
+@dataclass
+class _HaloMap:
+    """The map the gather reads, and how it was made."""
+
+    final: np.ndarray  # (h, w) float64, map resolution
+    target: FullSizeMap  # ``final`` at the frames' resolution
+    slope: float | None  # the bound per frame pixel, None without halo correction
+    floor: np.ndarray | None  # the focus limit the trusted pixels impose (map resolution)
+    map_order: str  # the envelope's order on this map
+
+
+def _is_flipped(prepared, dof: DepthOfField, prelim) -> bool:
+    """Whether the requested map decreases with the object's nearness."""
+    if dof.mode == "allfocus":
+        return False
+    if dof.mode == "reduced":
+        return prepared.focus_units.is_flipped(dof.f_number_virtual, dof.k)
+    # freeform: the sign of the map's correlation with the object's own focus
+    obj = prepared.focus_units.map_object
+    a = np.asarray(prelim, np.float64).ravel() - float(np.mean(prelim))
+    b = np.asarray(obj, np.float64).ravel() - float(np.mean(obj))
+    return float(a @ b) < 0
+
+
+def _halo_step(prepared, dof: DepthOfField, prelim, halo: HaloOptions, enabled: bool,
+               metric: str) -> _HaloMap:
+    """The halo-free map of ``prelim`` (or ``prelim`` itself when ``enabled`` is false), and
+    its upsampling to the frames, planned so that the bound holds at full size."""
+    if halo.order not in ("foreground", "background"):
+        raise StackError(f"halo_order must be 'foreground' or 'background', got "
+                         f"{halo.order!r}", parameter="halo_order")
+    # "foreground" means the nearer object keeps its requested focus at a depth edge. In
+    # all-in-focus maps the sensor distance grows with nearness, so that is Algorithm 1's
+    # decreasing-S order (raise the map); a flipped map (reduced depth of field, k > 0)
+    # runs the other way, so the same intent lowers it.
+    map_order = halo.order
+    if _is_flipped(prepared, dof, prelim):
+        map_order = "background" if halo.order == "foreground" else "foreground"
+    units, shape = prepared.focus_units, prepared.shape[1:3]
+    if not (enabled and len(prepared.rank) > 1):
+        return _HaloMap(prelim, FullSizeMap(prelim, shape, log=units.log), None, None, map_order)
+    options = {"order": map_order, "factor": halo.factor, "metric": metric,
+               "trusted": envelope.trusted_pixels(prepared.map_depth, halo.min_confidence),
+               "coverage": prepared.coverage(), "shape": shape,
+               "map_shape": prepared.map_shape}
+    final, slope, floor = envelope.halo_free_map(prelim, units, **options)
+    target = FullSizeMap(final, shape, log=units.log, slope=slope)
+    for _ in range(3):
+        # the upsampled map must keep the bound; the map-resolution slope guarantees it for
+        # isotropic scaling, anisotropic scaling may need a smaller one
+        ratio = target.prepare() if slope is not None else 0.0
+        if ratio <= 1.0:
+            break
+        final, _, floor = envelope.halo_free_map(prelim, units, shrink=0.999 / ratio, **options)
+        target = FullSizeMap(final, shape, log=units.log, slope=slope)
+    else:
+        raise StackError(
+            f"halo correction could not keep its bound at full size (ratio {ratio:.4f}); "
+            "report this stack, or use halo_correction=False"
+        )
+    return _HaloMap(final, target, slope, floor, map_order)
+
+
+# ---- the gather ------------------------------------------------------------------------
+
+
+def _seen_rows(prepared, rows):
+    """``rows`` (the target, a block of rows at a time) clamped per pixel to the focus
+    range of the slices that see the pixel: a slice magnified more than the reference
+    misses a thin border of its view, where its warp only replicates its edge."""
+    coverage = prepared.coverage()
+    if coverage is None:
+        return rows
+    lo, hi = coverage
+    sorted_positions = np.sort(np.asarray(prepared.focus_units.slice_focus, np.float64))
+
+    def clamped(y0, y1):
+        t = np.asarray(rows(y0, y1), np.float64)
+        return np.clip(t, sorted_positions[lo[y0:y1]], sorted_positions[hi[y0:y1]])
+
+    return clamped
+
+
+def selection(prepared, rows, halo_floor=None) -> dict:
+    """The inputs of :func:`composite.composite_sharpest`: the full target map and the
+    per-pixel range of focus its candidates may come from, in the composite's position
+    units, and the slices that range reads.
+
+    A pixel whose depth rests on its own detail (``DepthResult.supported``) takes its
+    candidates within :data:`SELECTION_BLUR_PX` of blur of its target. Elsewhere the depth
+    only says the pixel lies within the depth range around it (within the depth window's
+    half-width: the window held both surfaces, or a textured neighbour won it, as at a
+    near object's rim beside strong texture or a background pixel beside a sharp near
+    edge), so the candidates span that range: from its nearest depth down to its farthest,
+    but never farther than the halo-free map the trusted pixels impose (no focus beyond
+    it lets a near object's light in), half a pixel of blur beyond either end. The
+    candidates' measured sharpness, on a far finer window, decides among them."""
+    units, shape = prepared.focus_units, prepared.shape[1:3]
+    target = full_rows(rows, shape)
+    radius = max(1, int(prepared.map_depth.window) // 2)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+    # work in u = sign * position, so that nearer focus is larger u
+    sign = units.nearer_sign
+    obj = units.map_object.astype(np.float32) * np.float32(sign)
+    near = np.maximum(resize_map(cv2.dilate(obj, kernel), shape), sign * target)
+    far = resize_map(cv2.erode(obj, kernel), shape)
+    own = np.asarray(sign * target, np.float32)
+    if halo_floor is not None:
+        floor = resize_map(np.asarray(halo_floor, np.float32) * np.float32(sign), shape)
+        far = np.maximum(far, floor)
+    supported = getattr(prepared.depth, "supported", None)
+    lowest = np.minimum(own, far) if supported is None else np.where(
+        supported, own, np.minimum(own, far))
+    lower, upper = units.selection_bounds(lowest, near, SELECTION_BLUR_PX)
+    if sign < 0:
+        lower, upper = -upper, -lower
+    lower, upper = lower.astype(np.float32), upper.astype(np.float32)
+    # the slices that see each pixel (the coverage clamp of the target)
+    seen = prepared.coverage()
+    positions = units.slice_focus
+    if seen is not None:
+        ps = np.sort(np.asarray(positions, np.float64)).astype(np.float32)
+        np.minimum(upper, ps[seen[1]], out=upper)
+        np.maximum(lower, ps[seen[0]], out=lower)
+    slices = compositing.sharpest_candidates(positions, target, lower, upper)
+    return {"target": target, "lower": lower, "upper": upper, "slices": slices}
+
+
+def _gather(prepared, interpolation: str, halo_map: _HaloMap, out_dtype: str,
+            timings: dict[str, float]):
+    """(image, the target's rows as read) of the gather, warping only the slices it reads;
+    adds the "warp" and "composite" timings."""
+    t0 = time.perf_counter()
+    positions = prepared.focus_units.slice_focus
+    h, w = prepared.shape[1:3]
+    target_rows = _seen_rows(prepared, halo_map.target.rows)
+    object_rank = prepared.object_rank_map()
+    t_warp = time.perf_counter()
+    chosen = needed = None
+    if interpolation == "sharpest":
+        chosen = selection(prepared, target_rows, halo_map.floor)
+        needed = chosen["slices"]
+    elif not prepared.slices_warped.all():
+        # warp only the slices this composite reads (the gather touches no other slice)
+        needed = compositing.target_slices(
+            positions, target_rows, (h, w), object_rank_map=object_rank, mode=interpolation
+        )
+    frames = prepared.frames_for(needed)
+    timings["warp"] = time.perf_counter() - t_warp
+    if chosen is not None:
+        image = compositing.composite_sharpest(
+            frames,
+            positions,
+            chosen["target"],
+            lower=chosen["lower"],
+            upper=chosen["upper"],
+            linear=prepared.color == "linear",
+            out_dtype=out_dtype,
+            slices=chosen["slices"],
+        )
+    else:
+        image = compositing.composite_target(
+            frames,
+            positions,
+            target_rows,
+            object_rank_map=object_rank,
+            mode=interpolation,
+            out_dtype=out_dtype,
+        )
+    timings["composite"] = time.perf_counter() - t0 - timings["warp"]
+    return image, target_rows
+
+
+# ---- the result ------------------------------------------------------------------------
+
+
+def _settings(prepared, dof: DepthOfField, focus_dpt, focus_rank, halo: HaloOptions,
+              enabled: bool, metric: str, halo_map: _HaloMap, interpolation: str,
+              requested_interpolation: str) -> dict[str, Any]:
+    """The JSON-able settings of one composite (for metadata)."""
+    h, w = prepared.shape[1:3]
+    alignment = prepared.alignment
+    positions = prepared.lens_positions_dpt
+    blur = prepared.blur_per_step
+    return {
+        "pipeline_version": PIPELINE_VERSION,
+        "mode": dof.mode,
+        "focus_dpt": focus_dpt,
+        "focus_index": None if focus_rank is None else prepared.focus_order.stack_index(
+            focus_rank),
+        "f_number_virtual": dof.f_number_virtual,
+        "k": dof.k,
+        "halo": enabled,
+        "halo_order": halo.order,
+        "halo_map_order": halo_map.map_order,
+        "halo_factor": halo.factor,
+        "halo_metric": metric,
+        "halo_min_confidence": halo.min_confidence,
+        "halo_slope_per_px": halo_map.slope,
+        "map_size": [int(prepared.map_shape[1]), int(prepared.map_shape[0])],
+        "interpolation": interpolation,
+        "interpolation_requested": requested_interpolation,
+        "blur_per_step_px_optics": prepared.focus_units.blur_step_px(),
+        "selection_blur_px": SELECTION_BLUR_PX if interpolation == "sharpest" else None,
+        "preset": prepared.preset,
+        "warp_interpolation": None if alignment is None else prepared.warp_interpolation,
+        "units": prepared.units,
+        "focal_length_mm": prepared.focal_length_mm,
+        "f_number": prepared.f_number,
+        "pixel_pitch_mm": prepared.pixel_pitch_mm,
+        "lens_positions_dpt": None if positions is None else [float(p) for p in positions],
+        "reference_index": prepared.reference_index,
+        "alignment_model": None if alignment is None else alignment.model,
+        "align": prepared.align,
+        "blur_per_step_px": None if blur is None else blur.px_per_step,
+        "color": prepared.color,
+        "size": [int(w), int(h)],
+        "slices": int(len(prepared.rank)),
+        "notes": list(prepared.notes),
+    }
+
+
+def _result(prepared, image, prelim, requested_px, target_rows, interpolation: str,
+            timings: dict[str, float], settings: dict[str, Any]) -> CompositeResult:
+    """The CompositeResult, its full-size maps computed when read."""
+    shape = prepared.shape[1:3]
+    units = prepared.focus_units
+    positions = units.slice_focus
+
+    def final_full():
+        # the map the gather read: the halo-free map, clamped to the slices that see each pixel
+        return full_rows(target_rows, shape)
+
+    def achieved():
+        # the selection's blur differs from the target's by at most SELECTION_BLUR_PX;
+        # the map reports the target's (the bracketing the selection starts from)
+        plan = compositing.bracket(
+            positions, final_full(), object_rank_map=prepared.object_rank_map(),
+            mode="interpolate" if interpolation == "sharpest" else interpolation,
+        )
+        return units.achieved_px(plan.effective_index(positions))
+
+    depth = prepared.depth
+    return CompositeResult(
+        image=image,
+        depth_dpt=lambda: depth.depth_dpt,
+        confidence=lambda: depth.confidence,
+        preliminary_map=FullSizeMap(prelim, shape, log=units.log).full,
+        final_map=final_full,
+        requested_defocus=lambda: resize_map(np.asarray(requested_px, np.float64), shape),
+        achieved_defocus=achieved,
+        alignment=prepared.alignment,
+        timings=timings,
+        settings=settings,
+        reference_index=prepared.reference_index,
+        units=prepared.units,
+        blur_per_step=prepared.blur_per_step,
+        depth=depth,
+    )
+
+
+def composite_prepared(
+    prepared,
+    dof: DepthOfField = ALL_IN_FOCUS,
+    *,
+    halo: HaloOptions | bool | None = None,
+    interpolation: str = "auto",
+    out_dtype: str = "float32",
+) -> CompositeResult:
+    """Composite a prepared stack with a depth-of-field request.
+
+    Parameters
+    ----------
+    prepared : PreparedStack
+    dof : DepthOfField
+        All-in-focus (default), reduced or freeform; see :class:`DepthOfField`. Without
+        optics a freeform ``defocus_px`` becomes slice steps through the measured blur growth
+        per slice, so a plain folder takes freeform maps too.
+    halo : HaloOptions, bool or None
+        How the map is made halo-free; a bool or None is ``HaloOptions(enabled=halo)``
+        (None: the preset decides).
+    interpolation : "auto" | "interpolate" | "nearest" | "sharpest"
+        Blend bracketing slices (section 3.3), take the nearest slice only, or take per
+        pixel the sharpest slice (after warping) among those focused within
+        :data:`SELECTION_BLUR_PX` of its target (:func:`composite.composite_sharpest`;
+        all-in-focus only). "auto": "sharpest" for all-in-focus where the blur grows by
+        less than :data:`SELECTION_BLUR_PX` per slice step (several slices are then in
+        focus at every depth, and the resampling of each decides which is sharpest),
+        else "interpolate".
+    out_dtype : "float32" | "input"
+
+    Returns
+    -------
+    CompositeResult
+    """
+    halo = HaloOptions.of(halo)
+    chosen = _interpolation_for(prepared, dof.mode, interpolation)
+    enabled = prepared.settings["halo"] if halo.enabled is None else bool(halo.enabled)
+    metric = halo.metric or prepared.settings["halo_metric"]
+    timings = dict(prepared.timings)
+    focus_dpt, focus_rank = dof.focus_dpt, None
+    if dof.mode == "reduced":
+        focus_dpt, focus_rank = resolve_focus(prepared, dof)
+
+    # Eqs. 2-3 and the halo envelope run at map resolution
+    t0 = time.perf_counter()
+    prelim, requested_px = preliminary_map(prepared, dof, focus_dpt, focus_rank)
+    timings["defocus"] = time.perf_counter() - t0
+
+    prepared.report("halo", 0.75)
+    t0 = time.perf_counter()
+    halo_map = _halo_step(prepared, dof, prelim, halo, enabled, metric)
+    timings["halo"] = time.perf_counter() - t0
+
+    prepared.report("composite", 0.85)
+    image, target_rows = _gather(prepared, chosen, halo_map, out_dtype, timings)
+    prepared.report("done", 1.0)
+    settings = _settings(prepared, dof, focus_dpt, focus_rank, halo, enabled, metric, halo_map,
+                         chosen, interpolation)
+    return _result(prepared, image, prelim, requested_px, target_rows, chosen, timings,
+                   settings)

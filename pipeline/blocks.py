@@ -479,7 +479,8 @@ def composite_block(
     a_ach = a_map * (1.0 - s_final / prepared.object_sensor_mm) / pitch
     result = CompositeResult(
         image=image,
-        depth_dpt=prepared.depth.depth_dpt,
+        depth_map=prepared.depth.depth,
+        depth_units=prepared.depth.units,
         confidence=prepared.depth.confidence,
         preliminary_map=prepared.object_sensor_mm.copy(),
         final_map=s_final,

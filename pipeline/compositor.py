@@ -71,8 +71,10 @@ class CompositeResult:
     ----------
     image : (H, W, C) float32 in the frames' value scale (0..255 for uint8 frames, 0..65535
         for uint16, linear 0..1 for float32), in the geometry of slice ``reference_index``.
-    depth_dpt : (H, W) float32 depth in dioptres (fractional sorted slice index when
-        ``units == "slice_index"``).
+    depth_map : (H, W) float32 each pixel's depth in ``depth_units``: "dpt" (dioptres) when
+        the stack has lens positions, else "slice_index" (fractional slice index in sorted
+        focus order, ``depth.sorted_index``). ``depth_dpt`` is the map in dioptres only
+        (None without lens positions).
     confidence : (H, W) float32 in [0, 1].
     preliminary_map, final_map : (H, W) float64 sensor distances in mm
         (``units == "dpt"``) or fractional sorted slice indices; ``final_map`` is halo-free
@@ -90,7 +92,7 @@ class CompositeResult:
     depth : the stack's DepthResult (full-resolution maps).
     """
 
-    depth_dpt = _Lazy()
+    depth_map = _Lazy()
     confidence = _Lazy()
     preliminary_map = _Lazy()
     final_map = _Lazy()
@@ -101,7 +103,8 @@ class CompositeResult:
         self,
         *,
         image: np.ndarray,
-        depth_dpt,
+        depth_map,
+        depth_units: str,
         confidence,
         preliminary_map,
         final_map,
@@ -117,7 +120,8 @@ class CompositeResult:
     ):
         """Map arguments are arrays or zero-argument callables that return them."""
         self.image = image
-        self._depth_dpt = depth_dpt
+        self._depth_map = depth_map
+        self.depth_units = depth_units
         self._confidence = confidence
         self._preliminary_map = preliminary_map
         self._final_map = final_map
@@ -130,6 +134,11 @@ class CompositeResult:
         self.units = units
         self.blur_per_step = blur_per_step
         self.depth = depth
+
+    @property
+    def depth_dpt(self) -> np.ndarray | None:
+        """``depth_map`` in dioptres, or None when it is in slice-index units."""
+        return self.depth_map if self.depth_units == "dpt" else None
 
     def __repr__(self) -> str:
         h, w = self.image.shape[:2]
@@ -507,7 +516,8 @@ def _result(prepared, image, prelim, requested_px, target_rows, interpolation: s
     depth = prepared.depth
     return CompositeResult(
         image=image,
-        depth_dpt=lambda: depth.depth_dpt,
+        depth_map=lambda: depth.depth,
+        depth_units=depth.units,
         confidence=lambda: depth.confidence,
         preliminary_map=FullSizeMap(prelim, shape, log=units.log).full,
         final_map=final_full,

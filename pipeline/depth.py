@@ -86,10 +86,11 @@ class DepthResult:
 
     Attributes
     ----------
-    depth_dpt:
-        Regularised depth in dioptres (1000 / distance_mm; larger is nearer), or in fractional
-        slice-index units when the stack came without lens positions (then ``units`` is
-        ``"slice_index"``).
+    depth:
+        Regularised depth in ``units``: dioptres (1000 / distance_mm; larger is nearer), or
+        the fractional slice index (as ``sorted_index``) when the stack came without lens
+        positions. ``depth_dpt`` is the same map in dioptres only (None without lens
+        positions).
     confidence:
         Per-pixel confidence of the *measured* depth in [0, 1]; 0 means no usable focus peak
         (textureless, single slice, identical slices) and the depth there was filled in.
@@ -102,7 +103,7 @@ class DepthResult:
     peak_measure:
         Focus measure at the peak slice (luminance in [0, 1] units, summed over the window).
     raw_depth:
-        Sub-slice depth before regularisation (same units as ``depth_dpt``).
+        Sub-slice depth before regularisation (in ``units``, as ``depth``).
     guide:
         sRGB-encoded luminance in [0, 1] of each pixel's sharpest slice (of its linear light,
         whichever way the frames are stored): a cheap all-in-focus image.
@@ -129,7 +130,7 @@ class DepthResult:
         does not let such pixels constrain their neighbours.
     """
 
-    depth_dpt: np.ndarray
+    depth: np.ndarray
     confidence: np.ndarray
     index: np.ndarray
     sorted_index: np.ndarray
@@ -146,6 +147,12 @@ class DepthResult:
     noise_floor: float
     extra: dict = field(default_factory=dict)
     supported: np.ndarray | None = None
+
+    @property
+    def depth_dpt(self) -> np.ndarray | None:
+        """``depth`` in dioptres, or None when it is in slice-index units (no lens
+        positions)."""
+        return self.depth if self.units == "dpt" else None
 
 
 def default_window(height: int, width: int, max_blur_px: float | None = None) -> int:
@@ -1427,7 +1434,7 @@ def depth_from_focus(
     slices_used[order] = used_sorted
 
     return DepthResult(
-        depth_dpt=depth.astype(np.float32),
+        depth=depth.astype(np.float32),
         confidence=confidence,
         index=np.ascontiguousarray(index, dtype=np.float32),
         sorted_index=sorted_index,

@@ -239,7 +239,7 @@ def rasterize_strokes(
 
 
 def pilot_range(
-    depth_dpt,
+    depth,
     mask,
     *,
     confidence=None,
@@ -249,7 +249,7 @@ def pilot_range(
     percentiles=(10.0, 90.0),
 ) -> tuple[float, float]:
     """Depth range ``(low, high)`` of the pixels under ``mask`` (H, W bool), in the units of
-    ``depth_dpt`` (dioptres, or slice ranks for a stack without optics).
+    ``depth`` (H, W) (dioptres, or slice ranks for a stack without optics).
 
     Robust percentiles of the depth inside the mask (a brush always catches a little of the
     neighbouring objects), over the masked pixels whose depth rests on detail of their own
@@ -259,7 +259,7 @@ def pilot_range(
     given; clipped to the stack's depth range when ``clip_to`` (its values, e.g. the lens
     positions) is given. Raises StackError for an empty mask.
     """
-    d = np.asarray(depth_dpt, np.float64)
+    d = np.asarray(depth, np.float64)
     m = np.asarray(mask, bool)
     if m.shape != d.shape:
         raise StackError(f"pilot mask shape {m.shape} does not match the depth map {d.shape}")
@@ -322,11 +322,11 @@ def spread_markup(
     values,
     marked,
     guide,
-    depth_dpt=None,
+    depth=None,
     *,
     sigma_space_px: float | None = None,
     sigma_color: float = 0.5,
-    depth_sigma_dpt: float = 0.1,
+    depth_sigma: float = 0.1,
     marked_weight: float = 1.0,
     unmarked_weight: float = 1e-3,
     median_px: int = 5,
@@ -339,10 +339,10 @@ def spread_markup(
     values : (H, W) float, the rasterised markup (0 where unmarked).
     marked : (H, W) bool.
     guide : (H, W, C) image whose colour edges stop the spread (any value scale: it is
-        normalised by its maximum); ``depth_dpt`` (H, W) adds depth edges.
+        normalised by its maximum); ``depth`` (H, W) adds depth edges.
     sigma_space_px : spatial reach of the filter (default a quarter of the image diagonal).
     sigma_color : colour edge scale on the normalised guide (0..1).
-    depth_sigma_dpt : depth edge scale in dioptres.
+    depth_sigma : depth edge scale in ``depth``'s unit (0.1: dioptres).
     marked_weight, unmarked_weight : confidence of marked and unmarked pixels (unmarked pixels
         vote for "unspecified", 0, so a stroke fades where its object ends).
     median_px : 3 or 5 (OpenCV's float median), or 1 for none.
@@ -368,12 +368,12 @@ def spread_markup(
         raise StackError(f"guide shape {g.shape[:2]} does not match the markup {v.shape}")
     g = g[..., :3] / max(float(g.max()), 1e-6)
     channels = [g[..., i] for i in range(g.shape[2])]
-    if depth_dpt is not None:
-        d = np.nan_to_num(np.asarray(depth_dpt, np.float32))
+    if depth is not None:
+        d = np.nan_to_num(np.asarray(depth, np.float32))
         if d.shape != v.shape:
             raise StackError(f"depth shape {d.shape} does not match the markup {v.shape}")
-        # one guide, one sigma: scale depth so depth_sigma_dpt counts like sigma_color
-        channels.append(d * np.float32(sigma_color / depth_sigma_dpt))
+        # one guide, one sigma: scale depth so depth_sigma counts like sigma_color
+        channels.append(d * np.float32(sigma_color / depth_sigma))
     joint = np.ascontiguousarray(np.stack(channels[:4], axis=2))
     if guide_smooth_px > 0:
         # flatten texture (and depth noise) first, so only object edges stop the spread
@@ -399,7 +399,7 @@ def spread_on(prepared, values, marked, guide, **options) -> np.ndarray:
     ranks without optics) and the matching depth edge scale; ``options`` as there."""
     units = prepared.focus_units
     return spread_markup(values, marked, guide, units.depth_map(),
-                         **{"depth_sigma_dpt": _SPREAD_SIGMA[units.name], **options})
+                         **{"depth_sigma": _SPREAD_SIGMA[units.name], **options})
 
 
 def apply_markup(c0, markup, *, c_far_end, c_near_end, max_blur=None) -> np.ndarray:

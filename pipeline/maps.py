@@ -132,7 +132,7 @@ class UpsampledDepth:
     attributes, each (H, W) map upsampled (bilinear, float32) on first access and kept, so
     maps nobody reads are never allocated at full size. ``low`` is the measured result."""
 
-    _MAPS = ("depth_dpt", "confidence", "index", "sorted_index", "peak_measure", "raw_depth",
+    _MAPS = ("depth", "confidence", "index", "sorted_index", "peak_measure", "raw_depth",
              "guide", "supported")
 
     def __init__(self, low, shape: tuple[int, int], scale: float):
@@ -141,6 +141,11 @@ class UpsampledDepth:
         self.extra = {**low.extra, "scale": scale}
         self._maps: dict[str, np.ndarray] = {}
         self._lock = threading.RLock()  # "index" may resolve "sorted_index" inside
+
+    @property
+    def depth_dpt(self) -> np.ndarray | None:
+        """``depth`` in dioptres, or None in slice-index units (see ``DepthResult``)."""
+        return self.depth if self.low.units == "dpt" else None
 
     def __getattr__(self, name):
         if name.startswith("__") or name in ("low", "shape", "_maps", "_lock"):

@@ -483,7 +483,7 @@ class PreparedStack:
             self.warp_slices(np.arange(z))
             self.timings["align"] += time.perf_counter() - t_warp
         t0 = time.perf_counter()
-        self.map_shape = tuple(self.map_depth.depth_dpt.shape)
+        self.map_shape = tuple(self.map_depth.depth.shape)
         if self.map_shape == (h, w):
             self.depth = self.map_depth
         else:

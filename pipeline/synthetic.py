@@ -246,7 +246,7 @@ def extend_blur(result, prepared, *, min_px: float = 0.5, layers: int = 24) -> S
     )
     return layered_disc_blur(
         result.image,
-        result.depth_dpt,
+        result.depth_map,
         residual,
         nearest_is_high=prepared.nearest_is_high,
         color=prepared.color,

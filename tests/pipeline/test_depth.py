@@ -154,10 +154,11 @@ def test_descending_sweep_index_counts_in_stack_order(scene):
 def test_without_positions_depth_is_in_slice_units(scene):
     stack8 = to_uint8(scene["stack"], noise=0.005)
     result = depth_from_focus(stack8)
-    assert result.units == "slice_index"
-    np.testing.assert_allclose(result.depth_dpt, result.index, atol=1e-5)
+    assert result.units == "slice_index" and result.depth_dpt is None  # no dioptres known
+    np.testing.assert_allclose(result.depth, result.index, atol=1e-5)
+    np.testing.assert_array_equal(result.depth, result.sorted_index)
     true_index = scene["depth"] / scene["spacing"]
-    err = (result.depth_dpt - true_index)[scene["textured"]]
+    err = (result.depth - true_index)[scene["textured"]]
     assert np.sqrt(np.mean(err**2)) <= 0.25
 
 
@@ -561,7 +562,7 @@ def test_prefetching_thread_gives_the_serial_result_and_passes_errors_on(scene, 
     with monkeypatch.context() as m:
         m.setattr(depth_module, "ThreadPoolExecutor", _SerialExecutor)
         serial = depth_from_focus(stack8[shuffled], scene["positions"][shuffled])
-    for name in ("depth_dpt", "confidence", "raw_depth", "peak_measure", "guide"):
+    for name in ("depth", "confidence", "raw_depth", "peak_measure", "guide"):
         np.testing.assert_array_equal(getattr(threaded, name), getattr(serial, name), name)
 
     # an error in one slice's measure reaches the caller from the worker thread, and

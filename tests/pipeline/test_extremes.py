@@ -75,11 +75,12 @@ def check_result(result, frames, positions=None):
         # limits); float frames are clipped to their range after alignment
         tol = 0.1 * (hi - lo)
     assert img.min() >= lo - tol and img.max() <= hi + tol
-    for name in ("depth_dpt", "confidence", "final_map", "preliminary_map"):
+    for name in ("depth_map", "confidence", "final_map", "preliminary_map"):
         m = getattr(result, name)
         assert m.shape == (h, w), name
         assert np.all(np.isfinite(m)), name
     assert np.all((result.confidence >= 0) & (result.confidence <= 1))
+    assert (result.depth_dpt is None) == (result.depth_units == "slice_index")
     if positions is not None and result.units == "dpt":
         p = np.asarray(positions, np.float64)
         assert result.depth_dpt.min() >= p.min() - 1e-4

@@ -125,6 +125,9 @@ def test_without_optics_works_in_slice_index_units(sim):
     r = process.composite_stack(ss.frames, preset="balanced")
     assert r.units == "slice_index"
     assert r.settings["lens_positions_dpt"] is None
+    # the depth map says what it holds: slice indices here, no dioptres
+    assert r.depth_units == "slice_index" and r.depth_dpt is None
+    np.testing.assert_array_equal(r.depth_map, r.depth.sorted_index)
     assert r.blur_per_step is not None
     o = ss.optics
     s_mid = optics.sensor_distance_mm(1.25, o.focal_length_mm)
@@ -441,3 +444,14 @@ def test_sweep_direction_of_a_stack_without_lens_positions(sim):
     assert any("ignored" in n for n in with_positions.notes)
     with pytest.raises(StackError, match="sweep must be one of near-to-far, far-to-near"):
         process.PreparedStack(ss.frames, sweep="up")
+
+
+def test_lens_positions_without_the_other_optics_give_depth_in_dioptres(sim):
+    # the composite works in slice-index units (no pixel pitch, no f-number), but the depth
+    # is known in dioptres and says so
+    _, _, ss = sim
+    p = process.PreparedStack(ss.frames, ss.lens_positions_dpt(), focal_length_mm=28.0)
+    r = p.composite()
+    assert r.units == "slice_index" and r.depth_units == "dpt"
+    np.testing.assert_array_equal(r.depth_dpt, p.depth.depth)
+    assert float(r.depth_dpt.max()) <= 2.5 + 1e-4 and float(r.depth_dpt.min()) >= -1e-4

@@ -55,7 +55,7 @@ def figure(name: str, out_dir: Path, width: int) -> dict:
     focus_index = prepared.index_at(*at)
     reduced = prepared.composite(mode="reduced", focus_index=focus_index, k=1.0)
     scale = value_scale(stack.frames.dtype)
-    depth = result.depth_dpt
+    depth = result.depth_map
     # Slice-index units: without lens positions nothing says which end is near (magnification
     # does not either: internal-focus lenses breathe both ways), so show the index as it is.
     depth_rgb = depth_picture(depth, float(len(stack) - 1), 0.0)

@@ -358,9 +358,9 @@ def _write_debug(
     images = {
         "focus_measure.png": _gray8(measure),
         # red = near: with slice 0 nearest (no lens positions), flip the index scale
-        "depth.png": depth_picture(result.depth_dpt, near, far)
+        "depth.png": depth_picture(result.depth_map, near, far)
         if nearest_is_high
-        else depth_picture(-result.depth_dpt, -far, -near),
+        else depth_picture(-result.depth_map, -far, -near),
         "confidence.png": _gray8(result.confidence, 0.0, 1.0),
         "sensor_preliminary.png": _gray8(result.preliminary_map, lo, hi),
         "sensor_final.png": _gray8(result.final_map, lo, hi),
@@ -491,8 +491,8 @@ def _write_outputs(args, out, stack, meta, result, prepared, request, edit, dept
     with ThreadPoolExecutor(max_workers=2, thread_name_prefix="write") as pool:
         depth_job = None
         if depth_out is not None:
-            units = "dpt" if result.units == "dpt" else "slice_index"
-            depth_job = pool.submit(write_depth, depth_out, result.depth_dpt, units=units,
+            units = result.depth_units
+            depth_job = pool.submit(write_depth, depth_out, result.depth_map, units=units,
                                     metadata=meta, overwrite=args.overwrite)
         write_composite(out, result.image, color=stack.color,
                         scale=value_scale(stack.frames.dtype), metadata=meta,

@@ -182,8 +182,8 @@ def process_stack(stack: FocalStack, out_dir: str | os.PathLike, spec: Processin
                         metadata=meta, quality=spec.jpeg_quality)
         files.append(name)
     if spec.depth:
-        depth = np.ascontiguousarray(np.nan_to_num(allfocus.depth_dpt, nan=0.0), dtype=np.float32)
-        units = "dpt" if allfocus.units == "dpt" else "slice_index"
+        depth = np.ascontiguousarray(np.nan_to_num(allfocus.depth_map, nan=0.0), dtype=np.float32)
+        units = allfocus.depth_units
         depth_meta = {**base_meta, "settings": settings}
         write_depth(out / "depth.exr", depth, units=units, metadata=depth_meta)
         files.append("depth.exr")

@@ -39,7 +39,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from itertools import islice
 
 import cv2
@@ -50,6 +50,8 @@ from focusd.pipeline.errors import StackError
 __all__ = [
     "DepthResult",
     "FOCUS_MEASURES",
+    "FillOptions",
+    "MeasureOptions",
     "REGULARIZERS",
     "clipped_mask",
     "default_window",
@@ -1098,40 +1100,13 @@ def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
     return filled.astype(np.float32)
 
 
-def depth_from_focus(
-    stack,
-    lens_positions_dpt=None,
-    *,
-    measure: str = "sml",
-    window: int | None = None,
-    interpolate: str = "gaussian",
-    regularize: str = "auto",
-    smoothness: float = 300.0,
-    sigma_color: float = 0.02,
-    keep_confident: float = 0.25,
-    min_weight_confidence: float = 0.2,
-    min_used_fraction: float = 0.002,
-    transforms=None,
-    z_smooth: bool = True,
-    aggregate: str = "box",
-    guide_eps: float = 1e-3,
-    scale: float = 1.0,
-    fine_window: int | None = None,
-    fine_confidence: float = 0.2,
-    edge_snap: int | None = None,
-    max_blur_px: float | None = None,
-    color: str | None = None,
-) -> DepthResult:
-    """Depth of every pixel from the slice where it is sharpest.
+@dataclass(frozen=True)
+class MeasureOptions:
+    """How :func:`depth_from_focus` measures focus and finds each pixel's peak (steps 1-3 of
+    the module text).
 
-    Parameters
+    Attributes
     ----------
-    stack : (Z, H, W) or (Z, H, W, C) array, uint8, uint16 or float32, or a ``FocalStack``
-        Slices in any order: aligned (see :func:`focusd.pipeline.align.align_stack`), or
-        unaligned together with ``transforms`` (more accurate).
-    lens_positions_dpt : (Z,) array of float, optional
-        Focus position of each slice in dioptres, any order and spacing, finite and distinct.
-        Without it, depth is returned in slice-index units (``result.units == "slice_index"``).
     measure : str
         Focus measure, one of :data:`FOCUS_MEASURES` (see :func:`focus_measure`).
     window : int, optional
@@ -1140,8 +1115,51 @@ def depth_from_focus(
         blur by a fraction of a pixel per slice, and a window that grows with the image keeps
         the measure's statistics steady (benchmark: at 960x640x32 window 25 has a third of
         the error of window 9); and at least ``2 ceil(max_blur_px) + 1`` when that is given.
+    fine_window : int, optional
+        Odd window of a second, fine focus measure summed from the same pointwise measure in
+        the same pass (default ``max(5, window // 5)``, made odd; 0 turns it off). A large
+        window "fattens" a sharp near object: its edge contrast wins the window of the
+        background pixels beside it, whose depth then comes out too near by many slices
+        (measured: half of the far side of the depth-edge band on the simulated layers
+        scene). Where the fine measure's own peak is confident (``FillOptions.
+        fine_confidence``) and more than two slices FARTHER than the regularised depth,
+        towards a surface that exists within ``2 window + 1`` px in the regularised map, its
+        depth is taken instead (the fine window sees the pixel's own texture); likewise
+        NEARER, at the rim of a near object whose box window sees the background through it,
+        where the fine depth is flat over the fine window's own fattening radius (see
+        :func:`_fine_overrides`). With the fine window, the fast global smoother also runs a
+        second pass steered by depth as well as luminance, so the fill stops at depth edges.
+        Needs lens positions (which way is far) and a main ``window`` at least 3x wider (the
+        fine window can itself thin a near object by half its width where it straddles the
+        edge); only with ``aggregate="box"``.
+    aggregate : {"box", "guided"}
+        How the pointwise measure is summed over the window: a box, or (two passes) a
+        guided filter steered by the first pass's all-in-focus luminance.
+    guide_eps : float
+        Guided-filter regularisation (luminance units squared) for ``aggregate="guided"``.
+    z_smooth : bool
+        Smooth each pixel's focus curve [1, 2, 1] / 4 along the sweep before finding its
+        peak (needs Z >= 3).
     interpolate : {"gaussian", "parabolic", "none"}
         Sub-slice peak fit through the peak slice and its two neighbours, in dioptres.
+    """
+
+    measure: str = "sml"
+    window: int | None = None
+    fine_window: int | None = None
+    aggregate: str = "box"
+    guide_eps: float = 1e-3
+    z_smooth: bool = True
+    interpolate: str = "gaussian"
+
+
+@dataclass(frozen=True)
+class FillOptions:
+    """How :func:`depth_from_focus` fills in and refines the depth where the measure is weak
+    (steps 4-5 of the module text).
+
+    Attributes
+    ----------
     regularize : str
         One of :data:`REGULARIZERS`: edge-aware filling of low-confidence pixels. ``"auto"``
         uses the measured best (``"fgs"``, fast global smoother).
@@ -1154,59 +1172,8 @@ def depth_from_focus(
         blends towards the filled-in depth (linearly in confidence).
     min_weight_confidence : float
         Pixels below this confidence do not vote in the regulariser (they only receive).
-    min_used_fraction : float
-        A slice is in ``slices_used`` when it is the confident peak of at least this fraction
-        of the pixels.
-    z_smooth : bool
-        Smooth each pixel's focus curve [1, 2, 1] / 4 along the sweep before finding its
-        peak (needs Z >= 3).
-    aggregate : {"box", "guided"}
-        How the pointwise measure is summed over the window: a box, or (two passes) a
-        guided filter steered by the first pass's all-in-focus luminance.
-    guide_eps : float
-        Guided-filter regularisation (luminance units squared) for ``aggregate="guided"``.
-    transforms : (Z, 2, 3) array, optional
-        When given, ``stack`` is NOT aligned and ``transforms[i]`` maps reference pixel
-        coordinates to slice ``i``'s (``AlignmentResult.transforms``). Each slice's focus
-        measure is computed in its own geometry and then warped to the reference. This is
-        more accurate than measuring on warped frames: interpolating an image smooths it by
-        an amount that varies across the frame (and between slices with different scales),
-        which modulates any sharpness measure; the measure itself is smooth and warps safely.
-    scale : float
-        Resolution factor in (0, 1]: each slice is area-downscaled by it as it is read (the
-        stack is never copied), and every map of the result is
-        ``(round(H * scale), round(W * scale))``. The default ``window`` follows the
-        downscaled size, so the window covers the same part of the scene. Large frames
-        lose little (the window is tens of pixels wide anyway) and the cost falls ~1/scale^2.
-    fine_window : int, optional
-        Odd window of a second, fine focus measure summed from the same pointwise measure in
-        the same pass (default ``max(5, window // 5)``, made odd; 0 turns it off). A large
-        window "fattens" a sharp near object: its edge contrast wins the window of the
-        background pixels beside it, whose depth then comes out too near by many slices
-        (measured: half of the far side of the depth-edge band on the simulated layers
-        scene). Where the fine measure's own peak is confident (``fine_confidence``) and more
-        than two slices FARTHER than the regularised depth, towards a surface that exists
-        within ``2 window + 1`` px in the regularised map, its depth is taken instead (the
-        fine window sees the pixel's own texture); likewise NEARER, at the rim of a near
-        object whose box window sees the background through it, where the fine depth is
-        flat over the fine window's own fattening radius (see :func:`_fine_overrides`).
-        With the fine window, the fast global smoother also runs a second pass steered by
-        depth as well as luminance, so the fill stops at depth edges. Needs lens positions
-        (which way is far) and a main ``window`` at least 3x wider (the fine window can
-        itself thin a near object by half its width where it straddles the edge); only with
-        ``aggregate="box"``.
     fine_confidence : float
         Confidence the fine measure's peak needs to override the regularised depth.
-    color : {"srgb", "linear"}, optional
-        How the frames encode light (a ``FocalStack``'s ``color``; default: "srgb" for integer
-        frames, "linear" for float32). The focus measure is taken in linear light
-        (:func:`linear_luminance`), where defocus is a linear blur; the regulariser's guide is
-        the frames' own luminance.
-    max_blur_px : float, optional
-        The largest blur radius the sweep produces, in pixels of ``stack`` (for a thin lens,
-        ``A (S_near / S_far - 1) / pitch``): the default ``window`` is at least
-        ``2 ceil(max_blur_px) + 1`` so that a defocused edge cannot fake a focus peak on a flat
-        surface beside it (see :func:`default_window`).
     edge_snap : int, optional
         Radius in pixels of the colour-guided edge snapping, the last step (see
         :func:`_edge_snap`): in the band around depth jumps each pixel goes to the side of
@@ -1214,13 +1181,64 @@ def depth_from_focus(
         sharpest slice's (kept while streaming, O(pixels); its luminance for grey stacks).
         Default ``max(2, window // 2)`` (12 at 960 px); 0 turns it off. Needs Z >= 3 and a
         ``window`` of at least 13 px (smaller images: the band would be much of the object).
-
-    Returns
-    -------
-    DepthResult
     """
-    frames = _frames_of(stack)
-    z = frames.shape[0]
+
+    regularize: str = "auto"
+    smoothness: float = 300.0
+    sigma_color: float = 0.02
+    keep_confident: float = 0.25
+    min_weight_confidence: float = 0.2
+    fine_confidence: float = 0.2
+    edge_snap: int | None = None
+
+
+_MEASURE_FIELDS = frozenset(f.name for f in fields(MeasureOptions))
+_FILL_FIELDS = frozenset(f.name for f in fields(FillOptions))
+
+
+def _grouped_options(measure_options, fill_options, flat: dict):
+    """(MeasureOptions, FillOptions): the given ones (defaults when None) with the ``flat``
+    keyword arguments of :func:`depth_from_focus` set on the one each names."""
+    m = measure_options or MeasureOptions()
+    f = fill_options or FillOptions()
+    unknown = set(flat) - _MEASURE_FIELDS - _FILL_FIELDS
+    if unknown:
+        raise TypeError(f"depth_from_focus() got unexpected keyword argument(s) "
+                        f"{', '.join(sorted(unknown))}")
+    m = replace(m, **{k: v for k, v in flat.items() if k in _MEASURE_FIELDS})
+    f = replace(f, **{k: v for k, v in flat.items() if k in _FILL_FIELDS})
+    return m, f
+
+
+@dataclass
+class _Plan:
+    """Everything :func:`depth_from_focus` resolved before reading a slice."""
+
+    frames: np.ndarray
+    h: int  # the maps' size (after ``scale``)
+    w: int
+    size: tuple[int, int] | None  # (w, h) each slice is downscaled to, or None
+    measure: MeasureOptions  # window, fine_window and the rest resolved
+    fill: FillOptions  # regularize and edge_snap resolved
+    color: str
+    white: float
+    positions: np.ndarray
+    units: str
+    order: np.ndarray
+    x_sorted: np.ndarray
+    transforms: np.ndarray | None
+    max_blur_px: float | None
+    smooth_z: bool
+    use_fine: bool
+    use_snap: bool
+
+    @property
+    def z(self) -> int:
+        return int(self.frames.shape[0])
+
+
+def _scaled_size(frames, scale, max_blur_px):
+    """((h, w) of the maps, (w, h) to downscale to or None, max_blur_px in those pixels)."""
     h, w = frames.shape[1], frames.shape[2]
     scale = float(scale)
     if not (0.0 < scale <= 1.0):
@@ -1236,18 +1254,44 @@ def depth_from_focus(
             raise StackError(f"max_blur_px={max_blur_px!r} must be a finite number of pixels >= 0")
         if size is not None:
             max_blur_px *= min(sx, sy)
-    if window is None:
-        window = default_window(h, w, max_blur_px)
+    return (h, w), size, max_blur_px
+
+
+def _scaled_transforms(transforms, z: int, frames, size):
+    """``transforms`` checked, and mapped between the downscaled pixel grids with ``size``."""
+    if transforms is None:
+        return None
+    transforms = np.asarray(transforms, dtype=np.float64)
+    if transforms.shape != (z, 2, 3) or not np.all(np.isfinite(transforms)):
+        raise StackError(f"transforms must be a finite (Z, 2, 3) array for Z={z} slices "
+                         f"(AlignmentResult.transforms), got shape {transforms.shape}")
+    if size is not None:
+        h, w = frames.shape[1], frames.shape[2]
+        sx, sy = size[0] / w, size[1] / h
+        # the same maps between downscaled pixel grids (pixel centres at (i + 0.5) / s)
+        d = np.diag([sx, sy, 1.0])
+        d[:2, 2] = 0.5 * np.array([sx, sy]) - 0.5
+        full = np.concatenate([transforms, np.tile([[[0.0, 0.0, 1.0]]], (z, 1, 1))], 1)
+        transforms = (d @ full @ np.linalg.inv(d))[:, :2, :]
+    return transforms
+
+
+def _plan(stack, lens_positions_dpt, m: MeasureOptions, f: FillOptions, transforms, scale,
+          max_blur_px, color) -> _Plan:
+    """Check every argument of :func:`depth_from_focus` and resolve its defaults."""
+    frames = _frames_of(stack)
+    z = frames.shape[0]
+    (h, w), size, max_blur_px = _scaled_size(frames, scale, max_blur_px)
+    window = default_window(h, w, max_blur_px) if m.window is None else m.window
     if not isinstance(window, int | np.integer) or window < 1 or window % 2 == 0:
         raise StackError(f"window={window!r} must be a positive odd integer (pixels)")
-    if interpolate not in ("gaussian", "parabolic", "none"):
-        raise StackError(f"interpolate={interpolate!r} unknown: use 'gaussian', 'parabolic' "
+    if m.interpolate not in ("gaussian", "parabolic", "none"):
+        raise StackError(f"interpolate={m.interpolate!r} unknown: use 'gaussian', 'parabolic' "
                          "or 'none'")
-    if aggregate not in ("box", "guided"):
-        raise StackError(f"aggregate={aggregate!r} unknown: use 'box' or 'guided'")
-    if regularize not in REGULARIZERS:
-        raise StackError(f"regularize={regularize!r} unknown: choose one of {REGULARIZERS}")
-    method = "fgs" if regularize == "auto" else regularize
+    if m.aggregate not in ("box", "guided"):
+        raise StackError(f"aggregate={m.aggregate!r} unknown: use 'box' or 'guided'")
+    if f.regularize not in REGULARIZERS:
+        raise StackError(f"regularize={f.regularize!r} unknown: choose one of {REGULARIZERS}")
     if lens_positions_dpt is None and hasattr(stack, "lens_positions_dpt"):
         lens_positions_dpt = stack.lens_positions_dpt()
     if color is None:
@@ -1258,66 +1302,80 @@ def depth_from_focus(
     white = linear_white(frames) if color == "linear" and frames.dtype == np.float32 else 1.0
     positions, units = _check_positions(lens_positions_dpt, z)
     order = np.argsort(positions, kind="stable")
-    x_sorted = positions[order]
-
-    if transforms is not None:
-        transforms = np.asarray(transforms, dtype=np.float64)
-        if transforms.shape != (z, 2, 3) or not np.all(np.isfinite(transforms)):
-            raise StackError(f"transforms must be a finite (Z, 2, 3) array for Z={z} slices "
-                             f"(AlignmentResult.transforms), got shape {transforms.shape}")
-        if size is not None:
-            # the same maps between downscaled pixel grids (pixel centres at (i + 0.5) / s)
-            d = np.diag([sx, sy, 1.0])
-            d[:2, 2] = 0.5 * np.array([sx, sy]) - 0.5
-            full = np.concatenate([transforms, np.tile([[[0.0, 0.0, 1.0]]], (z, 1, 1))], 1)
-            transforms = (d @ full @ np.linalg.inv(d))[:, :2, :]
-    smooth_z = bool(z_smooth and z >= 3)
-    if fine_window is None:
-        fine_window = max(5, (window // 5) | 1)
+    transforms = _scaled_transforms(transforms, z, frames, size)
+    fine_window = max(5, (window // 5) | 1) if m.fine_window is None else m.fine_window
     if not isinstance(fine_window, int | np.integer) or fine_window < 0 or (
             fine_window and fine_window % 2 == 0):
         raise StackError(f"fine_window={fine_window!r} must be 0 (off) or a positive odd "
                          "integer (pixels)")
-    # the fine window may thin a near object by half its width where it straddles the edge;
-    # that is a net gain only against a main window at least three times wider
-    use_fine = bool(fine_window and 3 * fine_window <= window and units == "dpt" and z >= 3
-                    and aggregate == "box")
-    if edge_snap is None:
-        edge_snap = max(2, window // 2)
+    edge_snap = max(2, window // 2) if f.edge_snap is None else f.edge_snap
     if not isinstance(edge_snap, int | np.integer) or edge_snap < 0:
         raise StackError(f"edge_snap={edge_snap!r} must be 0 (off) or a positive integer (px)")
-    # on small images (window below 13 px, under ~480 px) the band is much of the object
-    use_snap = bool(edge_snap and z >= 3 and window >= _SNAP_MIN_WINDOW)
-    clipped_union: dict = {}
-    scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
-                                  size=size, fine_window=fine_window if use_fine else None,
-                                  colour=use_snap, clipped_union=clipped_union,
-                                  linear=color == "linear", white=white),
-                 h, w)
-    scan["guide"] = _guide_of(scan["guide"], white)
-    if aggregate == "guided" and z > 1:
+    return _Plan(
+        frames, h, w, size,
+        replace(m, window=window, fine_window=fine_window),
+        replace(f, regularize="fgs" if f.regularize == "auto" else f.regularize,
+                edge_snap=edge_snap),
+        color, white, positions, units, order, positions[order], transforms, max_blur_px,
+        smooth_z=bool(m.z_smooth and z >= 3),
+        # the fine window may thin a near object by half its width where it straddles the
+        # edge; that is a net gain only against a main window at least three times wider
+        use_fine=bool(fine_window and 3 * fine_window <= window and units == "dpt" and z >= 3
+                      and m.aggregate == "box"),
+        # on small images (window below 13 px, under ~480 px) the band is much of the object
+        use_snap=bool(edge_snap and z >= 3 and window >= _SNAP_MIN_WINDOW),
+    )
+
+
+def _scan_stack(plan: _Plan, clipped_union: dict) -> dict:
+    """The streamed scan of the focus measures (:func:`_scan`), with ``guide`` encoded; a
+    second, guided pass with ``aggregate="guided"``."""
+    m = plan.measure
+    linear = plan.color == "linear"
+    scan = _scan(_sorted_measures(plan.frames, plan.order, m.measure, m.window, plan.transforms,
+                                  plan.smooth_z, size=plan.size,
+                                  fine_window=m.fine_window if plan.use_fine else None,
+                                  colour=plan.use_snap, clipped_union=clipped_union,
+                                  linear=linear, white=plan.white),
+                 plan.h, plan.w)
+    scan["guide"] = _guide_of(scan["guide"], plan.white)
+    if m.aggregate == "guided" and plan.z > 1:
         # Second pass: aggregate the pointwise measure with a guided filter steered by the
         # first pass's all-in-focus luminance, so a sharp foreground edge does not lend its
         # contrast to the background pixels inside the window (the "fattening" of box
         # windows at depth edges).
-        radius = max(1, window // 2)
-        gf = cv2.ximgproc.createGuidedFilter(scan["guide"], radius, float(guide_eps))
-        scan = _scan(_sorted_measures(frames, order, measure, window, transforms, smooth_z,
-                                      guided=gf, size=size, colour=use_snap,
-                                      linear=color == "linear", white=white), h, w)
-        scan["guide"] = _guide_of(scan["guide"], white)
-    best = scan["best"]
-    best_idx = scan["best_idx"].astype(np.intp)
-    guide = scan["guide"]
-    extra: dict = {}
-    raw, confidence, noise_floor = _peak_depth(scan, x_sorted, interpolate, measure,
-                                               window=window, guide=scan["guide"])
-    unseen = _unseen_peaks(scan["best_idx"], transforms, order, (h, w))
+        radius = max(1, m.window // 2)
+        gf = cv2.ximgproc.createGuidedFilter(scan["guide"], radius, float(m.guide_eps))
+        scan = _scan(_sorted_measures(plan.frames, plan.order, m.measure, m.window,
+                                      plan.transforms, plan.smooth_z, guided=gf, size=plan.size,
+                                      colour=plan.use_snap, linear=linear, white=plan.white),
+                     plan.h, plan.w)
+        scan["guide"] = _guide_of(scan["guide"], plan.white)
+    return scan
+
+
+@dataclass
+class _Unreliable:
+    """Pixels whose measured peak is no evidence of their own focus."""
+
+    glare: np.ndarray | None  # reached by a clipped highlight's bloom
+    glare_cores: list  # (mask, rank): highlights, at the focus of their smallest clipped area
+    always_clipped: np.ndarray | None  # clipped in every slice
+
+
+def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict):
+    """(raw sub-slice depth, its confidence, noise floor, _Unreliable): the peak of every
+    pixel's focus curve, with no confidence where the peak is no evidence (a peak outside the
+    slice's view, a highlight's bloom, a pixel clipped in every slice)."""
+    m = plan.measure
+    raw, confidence, noise_floor = _peak_depth(scan, plan.x_sorted, m.interpolate, m.measure,
+                                               window=m.window, guide=scan["guide"])
+    unseen = _unseen_peaks(scan["best_idx"], plan.transforms, plan.order, (plan.h, plan.w))
     if unseen is not None:
         confidence[unseen] = 0.0
         extra["unseen_peak_fraction"] = float(unseen.mean())
     glare, glare_cores = None, []
-    found = _highlight_reach(clipped_union, scan["best_idx"], window, max_blur_px)
+    found = _highlight_reach(clipped_union, scan["best_idx"], m.window, plan.max_blur_px)
     if found is not None:
         glare, glare_cores = found
         confidence[glare] = 0.0
@@ -1325,114 +1383,226 @@ def depth_from_focus(
     # a pixel clipped in every slice reads the same in all of them: it holds no focus
     # information of its own (its measure is its neighbours' rim), so its depth comes from
     # the fill and it is no surface a halo may spread from
-    always_clipped = _always_clipped(clipped_union, z, (h, w))
+    always_clipped = _always_clipped(clipped_union, plan.z, (plan.h, plan.w))
     if always_clipped is not None:
         confidence[always_clipped] = 0.0
         extra["always_clipped_fraction"] = float(always_clipped.mean())
+    return raw, confidence, noise_floor, _Unreliable(glare, glare_cores, always_clipped)
 
-    if z == 1 or not np.any(confidence > 0):
+
+def _filled(plan: _Plan, raw, confidence, guide, glare) -> np.ndarray:
+    """The regularised (filled-in) depth of every pixel (step 4)."""
+    f, z = plan.fill, plan.z
+    fill_guide = guide
+    if glare is not None:
+        # the guide shows each highlight as an island of strong edges, which would keep
+        # its own (meaningless) depth through the edge-aware fill: smooth it there
+        sigma = max(1.0, plan.measure.window / 2.0)
+        fill_guide = np.where(glare, cv2.GaussianBlur(guide, (0, 0), sigma), guide)
+    options = {"smoothness": f.smoothness, "sigma_color": f.sigma_color,
+               "min_weight_confidence": f.min_weight_confidence}
+    filled = _regularize(raw, confidence, fill_guide, f.regularize, **options)
+    if f.regularize == "fgs" and plan.use_fine:
+        # Second pass, steered by depth too: at the rim of a near object the guide (the
+        # sharpest slice) shows the background seen through the defocused rim, so the
+        # first pass fills the rim's weak-confidence pixels with the background's depth.
+        # The depth channel (confident raw depth, the first fill elsewhere) has its step
+        # at the object's edge, and the fill stops there. Measured (bench_depth_align,
+        # bench_composite): at 960x640x32 the occluder's textured pixels off by > 1
+        # slice 2.7 -> 2.0 %, its all-in-focus +0.11 dB; but -0.02 to -0.15 dB at
+        # 240x160 and 480x320, where the window is too small for the fine one, so it
+        # runs only with the fine window.
+        ramp = np.arange(z, dtype=np.float64)
+        levels = min(_DEPTH_GUIDE_LEVELS_PER_SLICE, 255.0 / (z - 1))
+        steer = np.where(confidence >= f.min_weight_confidence, raw, filled)
+        steer8 = np.clip(np.interp(steer, plan.x_sorted, ramp) * levels + 0.5, 0,
+                         255).astype(np.uint8)
+        filled = _regularize(raw, confidence, fill_guide, f.regularize, **options,
+                             depth_guide=steer8)
+    return filled
+
+
+def _take_fine(plan: _Plan, scan: dict, depth, confidence, unreliable: _Unreliable,
+               extra: dict) -> None:
+    """The fine window's depth where it overrides the regularised one (in place)."""
+    m = plan.measure
+    fine_raw, fine_conf, _ = _peak_depth(scan["fine"], plan.x_sorted, m.interpolate, m.measure)
+    if unreliable.glare is not None:
+        fine_conf[unreliable.glare] = 0.0
+    if unreliable.always_clipped is not None:
+        fine_conf[unreliable.always_clipped] = 0.0
+    farther, nearer, value = _fine_overrides(
+        depth, fine_raw, fine_conf >= plan.fill.fine_confidence, plan.x_sorted, m.window,
+        m.fine_window)
+    take = farther | nearer
+    depth[take] = value[take]
+    np.maximum(confidence, np.where(take, fine_conf, 0), out=confidence)
+    extra["fine_window"] = int(m.fine_window)
+    extra["fine_fraction"] = float(take.mean())
+    extra["fine_farther_fraction"] = float(farther.mean())
+    extra["fine_nearer_fraction"] = float(nearer.mean())
+
+
+def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict) -> np.ndarray:
+    """``depth`` after the colour-guided edge snapping (step 5, :func:`_edge_snap`)."""
+    edge_snap = int(plan.fill.edge_snap)
+    joint = scan["colour_guide"]
+    joint = _joint8(guide if joint is None else joint)
+    ramp = np.arange(plan.z, dtype=np.float64)
+    s = np.interp(depth, plan.x_sorted, ramp).astype(np.float32)
+    snapped, band = _edge_snap(s, joint, edge_snap, max(1, edge_snap // 4))
+    extra["edge_snap"] = edge_snap
+    extra["edge_band_fraction"] = float(band.mean())
+    return np.interp(snapped, ramp, plan.x_sorted).astype(np.float32)
+
+
+def _final_depth(plan: _Plan, scan: dict, raw, confidence, unreliable: _Unreliable,
+                 extra: dict) -> np.ndarray:
+    """The depth of every pixel (steps 4-5): the measured depth where confident, blended
+    into the fill elsewhere, refined by the fine window and edge snapping; highlights at
+    their own focus."""
+    guide, x_sorted = scan["guide"], plan.x_sorted
+    if plan.z == 1 or not np.any(confidence > 0):
         depth = raw.copy()
         if not np.any(confidence > 0):
             # Nothing measurable: a constant depth (the middle of the sweep) is the honest answer.
             depth[...] = np.float32(np.median(x_sorted))
     else:
-        fill_guide = guide
-        if glare is not None:
-            # the guide shows each highlight as an island of strong edges, which would keep
-            # its own (meaningless) depth through the edge-aware fill: smooth it there
-            sigma = max(1.0, window / 2.0)
-            fill_guide = np.where(glare, cv2.GaussianBlur(guide, (0, 0), sigma), guide)
-        filled = _regularize(raw, confidence, fill_guide, method, smoothness=smoothness,
-                             sigma_color=sigma_color, min_weight_confidence=min_weight_confidence)
-        if method == "fgs" and use_fine:
-            # Second pass, steered by depth too: at the rim of a near object the guide (the
-            # sharpest slice) shows the background seen through the defocused rim, so the
-            # first pass fills the rim's weak-confidence pixels with the background's depth.
-            # The depth channel (confident raw depth, the first fill elsewhere) has its step
-            # at the object's edge, and the fill stops there. Measured (bench_depth_align,
-            # bench_composite): at 960x640x32 the occluder's textured pixels off by > 1
-            # slice 2.7 -> 2.0 %, its all-in-focus +0.11 dB; but -0.02 to -0.15 dB at
-            # 240x160 and 480x320, where the window is too small for the fine one, so it
-            # runs only with the fine window.
-            ramp = np.arange(z, dtype=np.float64)
-            levels = min(_DEPTH_GUIDE_LEVELS_PER_SLICE, 255.0 / (z - 1))
-            steer = np.where(confidence >= min_weight_confidence, raw, filled)
-            steer8 = np.clip(np.interp(steer, x_sorted, ramp) * levels + 0.5, 0,
-                             255).astype(np.uint8)
-            filled = _regularize(raw, confidence, fill_guide, method, smoothness=smoothness,
-                                 sigma_color=sigma_color,
-                                 min_weight_confidence=min_weight_confidence,
-                                 depth_guide=steer8)
-        keep = np.clip(confidence / max(keep_confident, 1e-6), 0.0, 1.0)
+        filled = _filled(plan, raw, confidence, guide, unreliable.glare)
+        keep = np.clip(confidence / max(plan.fill.keep_confident, 1e-6), 0.0, 1.0)
         depth = (keep * raw + (1.0 - keep) * filled).astype(np.float32)
         lo, hi = float(x_sorted[0]), float(x_sorted[-1])
         np.clip(depth, lo, hi, out=depth)
-        if use_fine:
-            fine_raw, fine_conf, _ = _peak_depth(scan["fine"], x_sorted, interpolate, measure)
-            if glare is not None:
-                fine_conf[glare] = 0.0
-            if always_clipped is not None:
-                fine_conf[always_clipped] = 0.0
-            farther, nearer, value = _fine_overrides(
-                depth, fine_raw, fine_conf >= fine_confidence, x_sorted, window, fine_window)
-            take = farther | nearer
-            depth[take] = value[take]
-            np.maximum(confidence, np.where(take, fine_conf, 0), out=confidence)
-            extra["fine_window"] = int(fine_window)
-            extra["fine_fraction"] = float(take.mean())
-            extra["fine_farther_fraction"] = float(farther.mean())
-            extra["fine_nearer_fraction"] = float(nearer.mean())
-        if use_snap:
-            joint = scan["colour_guide"]
-            joint = _joint8(guide if joint is None else joint)
-            ramp = np.arange(z, dtype=np.float64)
-            s = np.interp(depth, x_sorted, ramp).astype(np.float32)
-            snapped, band = _edge_snap(s, joint, int(edge_snap), max(1, int(edge_snap) // 4))
-            depth = np.interp(snapped, ramp, x_sorted).astype(np.float32)
-            extra["edge_snap"] = int(edge_snap)
-            extra["edge_band_fraction"] = float(band.mean())
-
-    for core, rank in glare_cores:
+        if plan.use_fine:
+            _take_fine(plan, scan, depth, confidence, unreliable, extra)
+        if plan.use_snap:
+            depth = _snapped(plan, scan, depth, guide, extra)
+    for core, rank in unreliable.glare_cores:
         # a highlight is sharpest where its clipped area is smallest: its own focus (a point
         # light can float in front of what surrounds it)
         depth[core] = np.float32(x_sorted[rank])
         confidence[core] = 1.0
+    return depth
 
-    # Indices: fractional in sorted order, then in the stack's own numbering.
+
+def _indices(plan: _Plan, depth) -> tuple[np.ndarray, np.ndarray]:
+    """(index in the stack's own numbering, sorted index), fractional, float32."""
+    z = plan.z
     ramp = np.arange(z, dtype=np.float64)
-    sorted_index = np.interp(depth, x_sorted, ramp).astype(np.float32) if z > 1 else \
-        np.zeros((h, w), np.float32)
-    steps = np.diff(positions)
+    sorted_index = np.interp(depth, plan.x_sorted, ramp).astype(np.float32) if z > 1 else \
+        np.zeros((plan.h, plan.w), np.float32)
+    steps = np.diff(plan.positions)
     if z == 1 or np.all(steps > 0):
         index = sorted_index
     elif np.all(steps < 0):
         index = (np.float32(z - 1) - sorted_index).astype(np.float32)
     else:
-        index = order[np.rint(sorted_index).astype(np.int64)].astype(np.float32)
+        index = plan.order[np.rint(sorted_index).astype(np.int64)].astype(np.float32)
+    return index, sorted_index
 
-    supported = np.zeros((h, w), bool)
-    if z > 1:
-        seen = cv2.boxFilter(guide, cv2.CV_32F, (SUPPORT_WINDOW, SUPPORT_WINDOW),
+
+def _supported(plan: _Plan, scan: dict, unreliable: _Unreliable, extra: dict) -> np.ndarray:
+    """(H, W) bool: pixels whose own neighbourhood shows detail in the slice of their peak
+    (see ``DepthResult.supported``)."""
+    supported = np.zeros((plan.h, plan.w), bool)
+    if plan.z > 1:
+        seen = cv2.boxFilter(scan["guide"], cv2.CV_32F, (SUPPORT_WINDOW, SUPPORT_WINDOW),
                              borderType=cv2.BORDER_REFLECT)
         support_floor = _noise_floor_map(scan["support_lowest"], seen)
         supported = scan["support"] >= np.float32(SUPPORT_RATIO) * support_floor
         # ... and its own neighbourhood is near its sharpest there: a pixel whose own detail
         # is much sharper in another slice had its peak from a neighbour's (fattening)
         supported &= scan["support"] >= np.float32(SUPPORT_SHARE) * scan["support_best"]
-        if glare is not None:
-            supported &= ~glare
-        if always_clipped is not None:
-            supported &= ~always_clipped
-        for core, _ in glare_cores:
+        if unreliable.glare is not None:
+            supported &= ~unreliable.glare
+        if unreliable.always_clipped is not None:
+            supported &= ~unreliable.always_clipped
+        for core, _ in unreliable.glare_cores:
             supported |= core
         extra["supported_fraction"] = float(supported.mean())
+    return supported
 
+
+def depth_from_focus(
+    stack,
+    lens_positions_dpt=None,
+    *,
+    measure_options: MeasureOptions | None = None,
+    fill_options: FillOptions | None = None,
+    transforms=None,
+    scale: float = 1.0,
+    max_blur_px: float | None = None,
+    color: str | None = None,
+    min_used_fraction: float = 0.002,
+    **options,
+) -> DepthResult:
+    """Depth of every pixel from the slice where it is sharpest.
+
+    Parameters
+    ----------
+    stack : (Z, H, W) or (Z, H, W, C) array, uint8, uint16 or float32, or a ``FocalStack``
+        Slices in any order: aligned (see :func:`focusd.pipeline.align.align_stack`), or
+        unaligned together with ``transforms`` (more accurate).
+    lens_positions_dpt : (Z,) array of float, optional
+        Focus position of each slice in dioptres, any order and spacing, finite and distinct.
+        Without it, depth is returned in slice-index units (``result.units == "slice_index"``).
+    measure_options : MeasureOptions, optional
+        The focus measure, its windows and the peak fit (defaults: :class:`MeasureOptions`).
+    fill_options : FillOptions, optional
+        The edge-aware fill, the fine window's overrides and edge snapping (defaults:
+        :class:`FillOptions`).
+    transforms : (Z, 2, 3) array, optional
+        When given, ``stack`` is NOT aligned and ``transforms[i]`` maps reference pixel
+        coordinates to slice ``i``'s (``AlignmentResult.transforms``). Each slice's focus
+        measure is computed in its own geometry and then warped to the reference. This is
+        more accurate than measuring on warped frames: interpolating an image smooths it by
+        an amount that varies across the frame (and between slices with different scales),
+        which modulates any sharpness measure; the measure itself is smooth and warps safely.
+    scale : float
+        Resolution factor in (0, 1]: each slice is area-downscaled by it as it is read (the
+        stack is never copied), and every map of the result is
+        ``(round(H * scale), round(W * scale))``. The default ``window`` follows the
+        downscaled size, so the window covers the same part of the scene. Large frames
+        lose little (the window is tens of pixels wide anyway) and the cost falls ~1/scale^2.
+    max_blur_px : float, optional
+        The largest blur radius the sweep produces, in pixels of ``stack`` (for a thin lens,
+        ``A (S_near / S_far - 1) / pitch``): the default ``window`` is at least
+        ``2 ceil(max_blur_px) + 1`` so that a defocused edge cannot fake a focus peak on a flat
+        surface beside it (see :func:`default_window`).
+    color : {"srgb", "linear"}, optional
+        How the frames encode light (a ``FocalStack``'s ``color``; default: "srgb" for integer
+        frames, "linear" for float32). The focus measure is taken in linear light
+        (:func:`linear_luminance`), where defocus is a linear blur; the regulariser's guide is
+        the frames' own luminance.
+    min_used_fraction : float
+        A slice is in ``slices_used`` when it is the confident peak of at least this fraction
+        of the pixels.
+    **options
+        Fields of :class:`MeasureOptions` or :class:`FillOptions` by name, set on the one
+        each belongs to (``window=15`` is ``measure_options=MeasureOptions(window=15)``).
+
+    Returns
+    -------
+    DepthResult
+    """
+    m, f = _grouped_options(measure_options, fill_options, options)
+    plan = _plan(stack, lens_positions_dpt, m, f, transforms, scale, max_blur_px, color)
+    z = plan.z
+    clipped_union: dict = {}
+    scan = _scan_stack(plan, clipped_union)
+    extra: dict = {}
+    raw, confidence, noise_floor, unreliable = _measured_depth(plan, scan, clipped_union, extra)
+    depth = _final_depth(plan, scan, raw, confidence, unreliable, extra)
+    index, sorted_index = _indices(plan, depth)
+    supported = _supported(plan, scan, unreliable, extra)
+
+    best_idx = scan["best_idx"].astype(np.intp)
     confident_peak = confidence > 0.1
     counts = np.bincount(best_idx[confident_peak], minlength=z)
-    used_sorted = counts >= max(1, min_used_fraction * h * w)
+    used_sorted = counts >= max(1, min_used_fraction * plan.h * plan.w)
     slices_used = np.zeros(z, dtype=bool)
-    slices_used[order] = used_sorted
-
+    slices_used[plan.order] = used_sorted
+    best = scan["best"]
     return DepthResult(
         depth=depth.astype(np.float32),
         confidence=confidence,
@@ -1440,14 +1610,14 @@ def depth_from_focus(
         sorted_index=sorted_index,
         peak_measure=np.where(np.isfinite(best), best, 0.0).astype(np.float32),
         raw_depth=raw.astype(np.float32),
-        guide=guide,
+        guide=scan["guide"],
         slices_used=slices_used,
-        order=order,
-        positions=positions,
-        units=units,
-        measure=measure,
-        window=int(window),
-        regularize=method if z > 1 else "none",
+        order=plan.order,
+        positions=plan.positions,
+        units=plan.units,
+        measure=m.measure,
+        window=int(plan.measure.window),
+        regularize=plan.fill.regularize if z > 1 else "none",
         noise_floor=noise_floor,
         extra=extra,
         supported=supported,

@@ -10,6 +10,8 @@ from hypothesis import strategies as st
 
 from focusd.pipeline.depth import (
     FOCUS_MEASURES,
+    FillOptions,
+    MeasureOptions,
     depth_from_focus,
     focus_measure,
     luminance,
@@ -221,6 +223,25 @@ def test_bad_parameters_are_named():
         depth_from_focus(stack.astype(np.int32))
     with pytest.raises(StackError, match="shape"):
         depth_from_focus(np.zeros((8, 8), np.uint8))
+    with pytest.raises(TypeError, match="windw"):
+        depth_from_focus(stack, windw=5)
+
+
+def test_options_group_the_tuning_parameters(scene):
+    # the option dataclasses and the same fields given by name make one result
+    stack8 = to_uint8(scene["stack"], noise=0.005)
+    grouped = depth_from_focus(stack8, scene["positions"],
+                               measure_options=MeasureOptions(measure="sml2", window=11),
+                               fill_options=FillOptions(regularize="guided", edge_snap=0))
+    flat = depth_from_focus(stack8, scene["positions"], measure="sml2", window=11,
+                            regularize="guided", edge_snap=0)
+    # a name given besides its group replaces that field only
+    mixed = depth_from_focus(stack8, scene["positions"],
+                             measure_options=MeasureOptions(measure="sml2", window=9),
+                             window=11, regularize="guided", edge_snap=0)
+    for r in (flat, mixed):
+        np.testing.assert_array_equal(r.depth, grouped.depth)
+        assert (r.window, r.measure, r.regularize) == (11, "sml2", "guided")
 
 
 def test_sharpest_slice_composite_takes_the_indexed_slice():

@@ -631,7 +631,7 @@ def align_stack(
     (aligned, AlignmentResult): ``aligned`` has the stack's shape and dtype.
     """
     frames = _frames_of(stack)
-    z, h, w = frames.shape[:3]
+    z = frames.shape[0]
     if lens_positions_dpt is None and hasattr(stack, "lens_positions_dpt"):
         lens_positions_dpt = stack.lens_positions_dpt()
     camera = getattr(stack, "camera", None)  # a FocalStack carries its optics
@@ -640,6 +640,48 @@ def align_stack(
     if pixel_pitch_mm is None and camera is not None:
         pixel_pitch_mm = getattr(camera, "pixel_pitch_mm", None)
     positions = _positions(lens_positions_dpt, z)
+    _check_align_options(frames, model, pixel_pitch_mm, max_size, reference, interpolation, out)
+
+    chain = np.argsort(positions, kind="stable") if positions is not None else np.arange(z)
+    if positions is not None and reference is None:
+        reference = reference_slice(positions)
+    if calibration is not None:
+        est = _calibrated(frames, positions, calibration, reference)
+    elif z == 1:
+        est = _Estimate(np.eye(3)[None].copy(), "none", "none", 0.0, 0.0, np.zeros(z), 0)
+    else:
+        est = _registered(frames, positions, chain, focal_length_mm, model=model,
+                          max_size=max_size, margin=margin, reference=reference)
+
+    transforms = est.mats[:, :2, :].copy()
+    scales = np.sqrt(np.abs(np.linalg.det(est.mats[:, :2, :2])))
+    aligned = _apply(frames, transforms, out, interpolation) if apply else frames
+    return aligned, AlignmentResult(
+        model=est.model, transforms=transforms, reference_index=int(est.reference),
+        scales=scales, residuals=est.residuals, residual_before=float(est.before),
+        residual_after=float(est.after), candidates=est.candidates, scale_source=est.source,
+        chain=np.asarray(chain), extra=est.extra)
+
+
+@dataclass
+class _Estimate:
+    """One way of estimating the alignment's outcome, before it becomes an AlignmentResult."""
+
+    mats: np.ndarray  # (Z, 3, 3) reference coordinates -> slice coordinates
+    model: str
+    source: str
+    before: float
+    after: float
+    residuals: np.ndarray
+    reference: int
+    candidates: dict = field(default_factory=dict)
+    extra: dict = field(default_factory=dict)
+
+
+def _check_align_options(frames, model, pixel_pitch_mm, max_size, reference, interpolation,
+                         out) -> None:
+    """StackError for an :func:`align_stack` argument it cannot use."""
+    z = frames.shape[0]
     if model != "auto" and model not in MODELS:
         raise StackError(f"model={model!r} unknown: choose 'auto' or one of {MODELS}")
     if pixel_pitch_mm is not None and not (math.isfinite(pixel_pitch_mm) and pixel_pitch_mm > 0):
@@ -655,78 +697,80 @@ def align_stack(
         raise StackError(f"out has shape {out.shape} {out.dtype}; it must match the stack "
                          f"{frames.shape} {frames.dtype}")
 
-    chain = np.argsort(positions, kind="stable") if positions is not None else np.arange(z)
-    if positions is not None and reference is None:
-        reference = reference_slice(positions)
 
+def _calibrated(frames, positions, calibration, reference) -> _Estimate:
+    """The calibrated per-position scales about the frame centre; no registration."""
+    z, h, w = frames.shape[:3]
+    if positions is None:
+        raise StackError("calibration needs lens_positions_dpt to look the scales up")
+    ref = int(reference)
+    mags = calibration.magnification_at(positions)
+    mats = np.stack([_centre_scale(mags[i] / mags[ref], w, h) for i in range(z)])
+    nan = float("nan")
+    return _Estimate(mats, "scale", "calibration", nan, nan, np.full(z, np.nan), reference)
+
+
+def _model_fits(frames, chain, pair_init, *, model: str, max_size: int, margin: float,
+                candidates: dict) -> tuple[dict, str]:
+    """(fits of every chain pair by model, the model chosen). With ``model="auto"`` the model
+    is chosen on a few pairs spread over the sweep (their RMS residual per model goes to
+    ``candidates``), then only that one (and "none") is fitted everywhere else."""
+    z = len(chain)
+    grays: dict = {}
+    all_pairs = list(range(1, z))
+    if model != "auto":
+        fits = _register_chain(frames, chain, pair_init,
+                               models=list(dict.fromkeys(["none", model])),
+                               max_size=max_size, grays=grays)
+        return fits, model
+    probe = sorted({int(round(k)) for k in np.linspace(1, z - 1, min(z - 1, 6))})
+    fits = _register_chain(frames, chain, pair_init, models=list(MODELS),
+                           max_size=max_size, pairs=probe, grays=grays)
+    for m in MODELS:
+        res = np.array([fits[m][k][1] for k in probe])
+        candidates[m] = float(np.sqrt(np.mean(res**2)))
+    chosen = _choose(candidates, margin)
+    rest = [k for k in all_pairs if k not in probe]
+    if rest:
+        more = _register_chain(frames, chain, pair_init,
+                               models=list(dict.fromkeys(["none", chosen])),
+                               max_size=max_size, pairs=rest, grays=grays)
+        for m in more:
+            fits[m].update(more[m])
+    return fits, chosen
+
+
+def _registered(frames, positions, chain, focal_length_mm, *, model: str, max_size: int,
+                margin: float, reference) -> _Estimate:
+    """Registration of neighbouring slices along ``chain`` (seeded by the thin-lens breathing
+    when the optics allow), composed into one transform per slice about ``reference`` (the
+    slice of median magnification when None)."""
+    z, h, w = frames.shape[:3]
     candidates: dict[str, float] = {}
+    use_optics = positions is not None and focal_length_mm is not None
+    pair_init = _pair_inits(positions if use_optics else None, chain, focal_length_mm, w, h)
+    fits, chosen = _model_fits(frames, chain, pair_init, model=model, max_size=max_size,
+                               margin=margin, candidates=candidates)
+    all_pairs = list(range(1, z))
+    chain_res = {m: np.array([fits[m][k][1] for k in all_pairs]) for m in ("none", chosen)}
+    for m, res in chain_res.items():
+        candidates.setdefault(m, float(np.sqrt(np.mean(res**2))))
+    pair_mats = [fits[chosen][k][0] for k in all_pairs]
+    mats = _compose(chain, pair_mats, z)
     residuals = np.zeros(z)
-    extra: dict = {}
-    if calibration is not None:
-        if positions is None:
-            raise StackError("calibration needs lens_positions_dpt to look the scales up")
-        ref = int(reference)
-        mags = calibration.magnification_at(positions)
-        mats = np.stack([_centre_scale(mags[i] / mags[ref], w, h) for i in range(z)])
-        chosen, source = "scale", "calibration"
-        residuals[:] = np.nan
-        before = after = float("nan")
-    elif z == 1:
-        mats = np.eye(3)[None].copy()
-        chosen, source, before, after = "none", "none", 0.0, 0.0
-        reference = 0
+    residuals[chain[1:]] = chain_res[chosen]
+    before = float(np.sqrt(np.mean(chain_res["none"] ** 2)))
+    after = float(np.sqrt(np.mean(chain_res[chosen] ** 2)))
+    if chosen == "none":
+        source = "optics" if use_optics else "none"
     else:
-        use_optics = positions is not None and focal_length_mm is not None
-        pair_init = _pair_inits(positions if use_optics else None, chain, focal_length_mm, w, h)
-        grays: dict = {}
-        all_pairs = list(range(1, z))
-        if model == "auto":
-            # Choose the model on a few pairs spread over the sweep, then fit only that one
-            # everywhere else.
-            probe = sorted({int(round(k)) for k in np.linspace(1, z - 1, min(z - 1, 6))})
-            fits = _register_chain(frames, chain, pair_init, models=list(MODELS),
-                                   max_size=max_size, pairs=probe, grays=grays)
-            for m in MODELS:
-                res = np.array([fits[m][k][1] for k in probe])
-                candidates[m] = float(np.sqrt(np.mean(res**2)))
-            chosen = _choose(candidates, margin)
-            rest = [k for k in all_pairs if k not in probe]
-            if rest:
-                more = _register_chain(frames, chain, pair_init,
-                                       models=list(dict.fromkeys(["none", chosen])),
-                                       max_size=max_size, pairs=rest, grays=grays)
-                for m in more:
-                    fits[m].update(more[m])
-        else:
-            chosen = model
-            fits = _register_chain(frames, chain, pair_init,
-                                   models=list(dict.fromkeys(["none", model])),
-                                   max_size=max_size, grays=grays)
-        del grays
-        chain_res = {m: np.array([fits[m][k][1] for k in all_pairs]) for m in ("none", chosen)}
-        for m, res in chain_res.items():
-            candidates.setdefault(m, float(np.sqrt(np.mean(res**2))))
-        pair_mats = [fits[chosen][k][0] for k in all_pairs]
-        mats = _compose(chain, pair_mats, z)
-        residuals[chain[1:]] = chain_res[chosen]
-        before = float(np.sqrt(np.mean(chain_res["none"] ** 2)))
-        after = float(np.sqrt(np.mean(chain_res[chosen] ** 2)))
-        if chosen == "none":
-            source = "optics" if use_optics else "none"
-        else:
-            source = "optics+registration" if use_optics else "registration"
-        if reference is None:
-            reference = reference_slice(scales=np.linalg.det(mats[:, :2, :2]))
-        mats = mats @ np.linalg.inv(mats[int(reference)])
-        extra["pairs"] = [(int(chain[k - 1]), int(chain[k])) for k in range(1, z)]
-
-    transforms = mats[:, :2, :].copy()
-    scales = np.sqrt(np.abs(np.linalg.det(mats[:, :2, :2])))
-    aligned = _apply(frames, transforms, out, interpolation) if apply else frames
-    return aligned, AlignmentResult(
-        model=chosen, transforms=transforms, reference_index=int(reference), scales=scales,
-        residuals=residuals, residual_before=float(before), residual_after=float(after),
-        candidates=candidates, scale_source=source, chain=np.asarray(chain), extra=extra)
+        source = "optics+registration" if use_optics else "registration"
+    if reference is None:
+        reference = reference_slice(scales=np.linalg.det(mats[:, :2, :2]))
+    mats = mats @ np.linalg.inv(mats[int(reference)])
+    extra = {"pairs": [(int(chain[k - 1]), int(chain[k])) for k in range(1, z)]}
+    return _Estimate(mats, chosen, source, before, after, residuals, reference, candidates,
+                     extra)
 
 
 def apply_alignment(frames, transforms, *, out: np.ndarray | None = None,

@@ -352,28 +352,8 @@ def compose_block(
     return (out * np.float32(scale)).astype(np.float32)
 
 
-def composite_block(
-    stack,
-    *,
-    align: str = "auto",
-    calibration=None,
-    preset: str = "balanced",
-    factor: float = HALO_FACTOR,
-    levels_per_stop: int = 4,
-    compare: bool = False,
-    depth_options: dict | None = None,
-    progress=None,
-) -> BlockComposite:
-    """All-in-focus from a focus-aperture block (a FocalStack with per-frame f-numbers).
-
-    Depth and alignment come from the widest aperture's focal stack (shallowest depth of
-    field: the sharpest depth cue); its transforms are applied to the other apertures'
-    frames at the same focus. Needs focal length, pixel pitch, lens positions and f-numbers.
-    """
-    from focusd.pipeline.process import PIPELINE_VERSION, CompositeResult, PreparedStack
-    from focusd.pipeline.stack import FocalStack
-
-    t0 = time.perf_counter()
+def _checked_layout(stack) -> BlockLayout:
+    """The block's layout, or an error naming what it lacks."""
     positions, fnums = stack.lens_positions_dpt(), stack.f_numbers()
     cam = stack.camera
     missing = [
@@ -392,29 +372,94 @@ def composite_block(
     layout = block_layout(positions, fnums)
     if layout is None:
         raise StackError("not a focus-aperture block: every frame has the same f-number")
-    f_mm, pitch = float(cam.focal_length_mm), float(cam.pixel_pitch_mm)
+    return layout
+
+
+def _prepared_widest(stack, layout: BlockLayout, **options):
+    """(PreparedStack of the widest aperture's frames, every aperture's aligned frames)."""
+    from focusd.pipeline.process import PreparedStack
+    from focusd.pipeline.stack import FocalStack
+
     wide = layout.index[0]
     sub = FocalStack(
         stack.frames[wide],
         [stack.info[i] for i in wide],
-        cam,
+        stack.camera,
         color=stack.color,
     )
-    prepared = PreparedStack(
-        sub,
-        f_number=float(layout.f_numbers[0]),
-        align=align,
-        calibration=calibration,
-        preset=preset,
-        depth_options=depth_options,
-        progress=progress,
-    )
+    prepared = PreparedStack(sub, f_number=float(layout.f_numbers[0]), **options)
     # the other apertures share the widest one's focus positions, hence its transforms
     narrower = BlockLayout(layout.f_numbers[1:], layout.lens_positions_dpt, layout.index[1:])
     frames_by_aperture = [
         prepared.frames,
         *_split_aligned(stack.frames, narrower, prepared.alignment),
     ]
+    return prepared, frames_by_aperture
+
+
+def _block_settings(stack, layout: BlockLayout, prepared, gains, a_map, apertures, *,
+                    factor: float, preset: str, align: str, shape) -> dict:
+    """The JSON-able settings of a block composite (for metadata)."""
+    cam = stack.camera
+    f_mm = float(cam.focal_length_mm)
+    f_map = f_mm / (2.0 * a_map)
+    h, w = shape
+    from focusd.pipeline.process import PIPELINE_VERSION
+
+    return {
+        "pipeline_version": PIPELINE_VERSION,
+        "mode": "allfocus",
+        "focus_aperture_block": True,
+        "block_f_numbers": [float(n) for n in layout.f_numbers],
+        "block_exposure_gains": [round(float(g), 6) for g in gains],
+        "block_algorithm": "two-pass (aperture, then focus) halo correction, section 3.5",
+        "block_f_number_used": [float(f_map.min()), float(f_map.max())],
+        "block_narrowed_pixels": int(np.count_nonzero(a_map < apertures.max())),
+        "halo": True,
+        "halo_factor": factor,
+        "halo_metric": "octagonal",
+        "preset": preset,
+        "units": "dpt",
+        "focal_length_mm": f_mm,
+        "f_number": float(layout.f_numbers[0]),
+        "pixel_pitch_mm": float(cam.pixel_pitch_mm),
+        "lens_positions_dpt": [float(p) for p in layout.lens_positions_dpt],
+        "reference_index": int(layout.index[0][prepared.reference_index]),
+        "alignment_model": None if prepared.alignment is None else prepared.alignment.model,
+        "align": align,
+        "color": prepared.color,
+        "size": [int(w), int(h)],
+        "slices": int(stack.frames.shape[0]),
+        "notes": list(prepared.notes),
+    }
+
+
+def composite_block(
+    stack,
+    *,
+    align: str = "auto",
+    calibration=None,
+    preset: str = "balanced",
+    factor: float = HALO_FACTOR,
+    levels_per_stop: int = 4,
+    compare: bool = False,
+    depth_options: dict | None = None,
+    progress=None,
+) -> BlockComposite:
+    """All-in-focus from a focus-aperture block (a FocalStack with per-frame f-numbers).
+
+    Depth and alignment come from the widest aperture's focal stack (shallowest depth of
+    field: the sharpest depth cue); its transforms are applied to the other apertures'
+    frames at the same focus. Needs focal length, pixel pitch, lens positions and f-numbers.
+    """
+    from focusd.pipeline.process import CompositeResult
+
+    t0 = time.perf_counter()
+    layout = _checked_layout(stack)
+    f_mm, pitch = float(stack.camera.focal_length_mm), float(stack.camera.pixel_pitch_mm)
+    prepared, frames_by_aperture = _prepared_widest(
+        stack, layout, align=align, calibration=calibration, preset=preset,
+        depth_options=depth_options, progress=progress)
     t_align = time.perf_counter() - t0
 
     t1 = time.perf_counter()
@@ -428,7 +473,7 @@ def composite_block(
     t_halo = time.perf_counter() - t1
 
     t2 = time.perf_counter()
-    gains = _exposure_gains(stack.info, layout, fnums)
+    gains = _exposure_gains(stack.info, layout, stack.f_numbers())
     scale = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}.get(stack.frames.dtype, 1.0)
     rank = compositing.object_rank(prepared.slice_sensor_mm, prepared.object_sensor_mm)
     image = compose_block(
@@ -446,33 +491,8 @@ def composite_block(
     focal = prepared.composite(mode="allfocus", halo_correction=True) if compare else None
 
     h, w = image.shape[:2]
-    f_map = f_mm / (2.0 * a_map)
-    settings = {
-        "pipeline_version": PIPELINE_VERSION,
-        "mode": "allfocus",
-        "focus_aperture_block": True,
-        "block_f_numbers": [float(n) for n in layout.f_numbers],
-        "block_exposure_gains": [round(float(g), 6) for g in gains],
-        "block_algorithm": "two-pass (aperture, then focus) halo correction, section 3.5",
-        "block_f_number_used": [float(f_map.min()), float(f_map.max())],
-        "block_narrowed_pixels": int(np.count_nonzero(a_map < apertures.max())),
-        "halo": True,
-        "halo_factor": factor,
-        "halo_metric": "octagonal",
-        "preset": preset,
-        "units": "dpt",
-        "focal_length_mm": f_mm,
-        "f_number": float(layout.f_numbers[0]),
-        "pixel_pitch_mm": pitch,
-        "lens_positions_dpt": [float(p) for p in layout.lens_positions_dpt],
-        "reference_index": int(wide[prepared.reference_index]),
-        "alignment_model": None if prepared.alignment is None else prepared.alignment.model,
-        "align": align,
-        "color": prepared.color,
-        "size": [int(w), int(h)],
-        "slices": int(stack.frames.shape[0]),
-        "notes": list(prepared.notes),
-    }
+    settings = _block_settings(stack, layout, prepared, gains, a_map, apertures, factor=factor,
+                               preset=preset, align=align, shape=(h, w))
     timings = dict(prepared.timings)
     timings.update({"align_apertures": t_align, "halo": t_halo, "composite": t_comp})
     # the blur each pixel ends up with, Eq. 1 with its own aperture (pixels, signed)
@@ -488,11 +508,12 @@ def composite_block(
         alignment=prepared.alignment,
         timings=timings,
         settings=settings,
-        reference_index=int(wide[prepared.reference_index]),
+        reference_index=int(layout.index[0][prepared.reference_index]),
         units="dpt",
         depth=prepared.depth,
         achieved_defocus=a_ach,
     )
+    f_map = f_mm / (2.0 * a_map)
     return BlockComposite(
         result, a_map, f_map, layout, gains, focal, prepared, apertures, frames_by_aperture
     )

@@ -589,60 +589,10 @@ def read_stack(
         Missing or unreadable frames, mismatched sizes or channels, duplicate or non-finite lens
         positions, an unknown format version, NaN in float frames, or too little memory.
     """
-    notes: list[str] = []
-    extra: dict[str, Any] = {}
-    partial = False
-    color = None
-    if isinstance(source, (str, os.PathLike)):
-        path = Path(source)
-        where = str(path)
-        if not path.exists():
-            raise StackError(f"{path}: no such stack (folder or stack.json) ")
-        if path.is_file() and path.name == STACK_JSON:
-            path = path.parent
-        if path.is_dir() and (os.path.lexists(path / STACK_JSON)) and not (path / STACK_JSON).is_file():
-            # a stack.json that is not a file would otherwise be skipped, and the folder read as
-            # plain images without their lens positions
-            raise StackError(f"{path / STACK_JSON} {_not_a_file(path / STACK_JSON)}; it must be "
-                             "the stack's JSON file (or remove it to read the folder as images)")
-        if path.is_dir() and (path / STACK_JSON).is_file():
-            doc = _load_stack_json(path / STACK_JSON)
-            camera = CameraInfo.from_json(doc.get("camera") or {})
-            color = doc.get("color", "srgb")
-            if color not in COLORS:
-                raise StackError(f"{path / STACK_JSON}: color must be one of {COLORS}, got {color!r}")
-            frames_doc = doc.get("frames")
-            if not isinstance(frames_doc, list) or not frames_doc:
-                raise StackError(f"{path / STACK_JSON}: 'frames' must be a non-empty list")
-            info = [FrameInfo.from_json(f, i) for i, f in enumerate(frames_doc)]
-            for i, f in enumerate(info):
-                if not isinstance(f.file, str) or not f.file or Path(f.file).name != f.file:
-                    raise StackError(
-                        f"{path / STACK_JSON}: frames[{i}].file must be a file name inside the stack "
-                        f"folder, got {f.file!r}"
-                    )
-            files = [path / f.file for f in info]  # type: ignore[operator]
-            _check_frame_files(files, path)
-            partial = bool(doc.get("partial", False))
-            extra = {k: v for k, v in doc.items() if k not in ("version", "camera", "color", "frames", "partial")}
-        elif path.is_dir():
-            files, notes = _frames_in_folder(path, glob)
-            camera = CameraInfo()
-            info = [FrameInfo(file=p.name) for p in files]
-        elif path.is_file():
-            files, camera = [path], CameraInfo()
-            info = [FrameInfo(file=path.name)]
-        else:
-            raise StackError(f"{path}: not a folder or image file")
-    else:
-        files = [Path(p) for p in source]
-        if not files:
-            raise StackError("an empty list of files is not a stack")
-        where = f"{files[0].parent}/ ({len(files)} files)"
-        camera = CameraInfo()
-        info = [FrameInfo(file=p.name) for p in files]
-
-    frames, meta0 = _read_frames(files, where, memory_limit_bytes, progress)
+    src = _stack_source(source, glob)
+    where, camera = src.where, src.camera
+    frames, meta0 = _read_frames(src.files, where, memory_limit_bytes, progress)
+    color = src.color
     if color is None:
         color = "linear" if frames.dtype.kind == "f" else "srgb"
     if color == "linear" and frames.dtype.kind != "f":
@@ -653,15 +603,16 @@ def read_stack(
     if exif and not (camera.focal_length_mm or camera.f_number):
         camera = dataclasses.replace(camera, extra={**camera.extra, "exif_hint": exif})
         hints = ", ".join(f"{k}={v}" for k, v in exif.items())
-        notes.append(f"EXIF of the first frame says {hints} (not used unless given as "
-                     "focal_length_mm, f_number)")
+        src.notes.append(f"EXIF of the first frame says {hints} (not used unless given as "
+                         "focal_length_mm, f_number)")
     if camera.width is not None and (camera.width, camera.height) != (frames.shape[2], frames.shape[1]):
         raise StackError(
             f"{where}: stack.json says {camera.width}x{camera.height} but the frames are "
             f"{frames.shape[2]}x{frames.shape[1]}"
         )
     stack = FocalStack(
-        frames, info, camera, color=color, partial=partial, extra=extra, source=where, notes=notes
+        frames, src.info, camera, color=color, partial=src.partial, extra=src.extra,
+        source=where, notes=src.notes,
     )
     positions = None if lens_positions_dpt is None else [float(v) for v in lens_positions_dpt]
     if any(v is not None for v in (focal_length_mm, f_number, pixel_pitch_mm, positions)):
@@ -672,6 +623,74 @@ def read_stack(
             lens_positions_dpt=positions,
         )
     return stack
+
+
+@dataclass
+class _Source:
+    """What a stack's files and stack.json say, before any frame is decoded."""
+
+    files: list[Path]
+    info: list[FrameInfo]
+    camera: CameraInfo
+    where: str  # for messages
+    color: str | None = None  # None: from the frames' dtype
+    partial: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+
+def _stack_source(source, glob: str | None) -> _Source:
+    """The files of ``source`` (see :func:`read_stack`) and what is known about them."""
+    if not isinstance(source, (str, os.PathLike)):
+        files = [Path(p) for p in source]
+        if not files:
+            raise StackError("an empty list of files is not a stack")
+        return _Source(files, [FrameInfo(file=p.name) for p in files], CameraInfo(),
+                       f"{files[0].parent}/ ({len(files)} files)")
+    path = Path(source)
+    where = str(path)
+    if not path.exists():
+        raise StackError(f"{path}: no such stack (folder or stack.json) ")
+    if path.is_file() and path.name == STACK_JSON:
+        path = path.parent
+    if path.is_dir() and (os.path.lexists(path / STACK_JSON)) and not (path / STACK_JSON).is_file():
+        # a stack.json that is not a file would otherwise be skipped, and the folder read as
+        # plain images without their lens positions
+        raise StackError(f"{path / STACK_JSON} {_not_a_file(path / STACK_JSON)}; it must be "
+                         "the stack's JSON file (or remove it to read the folder as images)")
+    if path.is_dir() and (path / STACK_JSON).is_file():
+        return _recorded_source(path, where)
+    if path.is_dir():
+        files, notes = _frames_in_folder(path, glob)
+        return _Source(files, [FrameInfo(file=p.name) for p in files], CameraInfo(), where,
+                       notes=notes)
+    if path.is_file():
+        return _Source([path], [FrameInfo(file=path.name)], CameraInfo(), where)
+    raise StackError(f"{path}: not a folder or image file")
+
+
+def _recorded_source(path: Path, where: str) -> _Source:
+    """A recorded stack's folder: its stack.json checked, its frame files listed."""
+    doc = _load_stack_json(path / STACK_JSON)
+    camera = CameraInfo.from_json(doc.get("camera") or {})
+    color = doc.get("color", "srgb")
+    if color not in COLORS:
+        raise StackError(f"{path / STACK_JSON}: color must be one of {COLORS}, got {color!r}")
+    frames_doc = doc.get("frames")
+    if not isinstance(frames_doc, list) or not frames_doc:
+        raise StackError(f"{path / STACK_JSON}: 'frames' must be a non-empty list")
+    info = [FrameInfo.from_json(f, i) for i, f in enumerate(frames_doc)]
+    for i, f in enumerate(info):
+        if not isinstance(f.file, str) or not f.file or Path(f.file).name != f.file:
+            raise StackError(
+                f"{path / STACK_JSON}: frames[{i}].file must be a file name inside the stack "
+                f"folder, got {f.file!r}"
+            )
+    files = [path / f.file for f in info]  # type: ignore[operator]
+    _check_frame_files(files, path)
+    extra = {k: v for k, v in doc.items() if k not in ("version", "camera", "color", "frames", "partial")}
+    return _Source(files, info, camera, where, color=color,
+                   partial=bool(doc.get("partial", False)), extra=extra)
 
 
 def _load_stack_json(path: Path) -> dict[str, Any]:

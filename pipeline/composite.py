@@ -190,11 +190,8 @@ def composite_target(
     """
     if mode not in _MODES:
         raise StackError(f"mode must be one of {', '.join(_MODES)}; got {mode!r}")
-    f = _check_frames(frames, out_dtype)
+    f, ps, order = _frames_and_positions(frames, positions, out_dtype)
     z, h, w = f.shape[:3]
-    ps, order = sorted_lens_positions(positions)
-    if ps.size != z:
-        raise StackError(f"frames have {z} slices but {ps.size} positions were given")
     rows_of = _target_rows(target, (h, w))
     use_object = mode != "nearest" and object_rank_map is not None
     if use_object and np.shape(object_rank_map) != (h, w):
@@ -435,22 +432,11 @@ def composite_sharpest(
     -------
     (H, W[, C]) like :func:`composite_target`.
     """
-    from focusd.pipeline.depth import encoded_luminance, focus_measure, linear_white
+    from focusd.pipeline.depth import linear_white
 
-    f = _check_frames(frames, out_dtype)
-    z, h, w = f.shape[:3]
-    ps, order = sorted_lens_positions(positions)
-    if ps.size != z:
-        raise StackError(f"frames have {z} slices but {ps.size} positions were given")
-    maps = []
-    for name, m in (("target", target), ("lower", lower), ("upper", upper)):
-        m = np.asarray(m, dtype=np.float64 if name == "target" else np.float32)
-        if m.shape != (h, w):
-            raise StackError(f"{name} shape {m.shape} does not match the frames' {(h, w)}")
-        if not np.all(np.isfinite(m)):
-            raise StackError(f"{name} must be finite everywhere")
-        maps.append(m)
-    t, lo, hi = maps
+    f, ps, order = _frames_and_positions(frames, positions, out_dtype)
+    h, w = f.shape[1:3]
+    t, lo, hi = _selection_maps(target, lower, upper, (h, w))
     if not isinstance(window, int | np.integer) or window < 1 or window % 2 == 0:
         raise StackError(f"window={window!r} must be a positive odd integer (pixels)")
     use = sharpest_candidates(positions, t, lo, hi) if slices is None \
@@ -462,28 +448,9 @@ def composite_sharpest(
     todo = [int(j) for j in np.flatnonzero(use)]
     white = linear_white(f[todo]) if linear and f.dtype == np.float32 else 1.0
 
-    low = np.float32(-np.inf)
-
-    def measured(j):
-        # the slice's measure where it is a candidate, -inf elsewhere (weight exp(-inf) = 0)
-        frame = f[j]
-        e = focus_measure(encoded_luminance(frame, linear=linear, white=white),
-                          measure="lape", window=int(window))
-        pj = np.float32(p[j])
-        candidate = (lo <= pj) & (pj <= hi)
-        candidate |= nearest == j
-        e[~candidate] = low
-        return j, e, candidate
-
     def each():
-        # the measures are computed a slice ahead in a worker (OpenCV releases the GIL)
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sharpest") as pool:
-            pending = deque(pool.submit(measured, j) for j in todo[:2])
-            for k in range(len(todo)):
-                item = pending.popleft().result()
-                if k + 2 < len(todo):
-                    pending.append(pool.submit(measured, todo[k + 2]))
-                yield item
+        return _candidate_measures(f, p, todo, lo, hi, nearest, linear=linear, white=white,
+                                   window=int(window))
 
     # pass 1: each pixel's best and least candidate measure (the temperature needs both);
     # the measures are kept for pass 2 when they fit in SELECTION_CACHE_BYTES
@@ -500,10 +467,74 @@ def composite_sharpest(
     tau = selection_temperature(best, floor, int(window))
     del least
     # pass 2: the weighted sum
+    acc = _weighted_sum(f, kept if kept is not None else each(), best, tau)
+    if out_dtype == "input" and f.dtype != np.float32:
+        info = np.iinfo(f.dtype)
+        np.rint(acc, out=acc)
+        np.clip(acc, info.min, info.max, out=acc)
+        acc = acc.astype(f.dtype)
+    return acc.reshape((h, w) if f.ndim == 3 else (h, w, acc.shape[2]))
+
+
+def _frames_and_positions(frames, positions, out_dtype: str):
+    """(frames (Z, H, W[, C]) checked, sorted positions, their order), one position per
+    slice."""
+    f = _check_frames(frames, out_dtype)
+    z = f.shape[0]
+    ps, order = sorted_lens_positions(positions)
+    if ps.size != z:
+        raise StackError(f"frames have {z} slices but {ps.size} positions were given")
+    return f, ps, order
+
+
+def _selection_maps(target, lower, upper, shape: tuple[int, int]):
+    """(target float64, lower float32, upper float32), each a finite ``shape`` map."""
+    maps = []
+    for name, m in (("target", target), ("lower", lower), ("upper", upper)):
+        m = np.asarray(m, dtype=np.float64 if name == "target" else np.float32)
+        if m.shape != tuple(shape):
+            raise StackError(f"{name} shape {m.shape} does not match the frames' {tuple(shape)}")
+        if not np.all(np.isfinite(m)):
+            raise StackError(f"{name} must be finite everywhere")
+        maps.append(m)
+    return tuple(maps)
+
+
+def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: float,
+                        window: int):
+    """``(j, measure, candidate)`` for each slice ``j`` of ``todo`` in turn: its sharpness
+    (5x5 Laplacian energy of the encoded luminance) where it is a candidate (focused within
+    ``[lo, hi]``, or the slice nearest the target), -inf elsewhere (weight exp(-inf) = 0).
+    The measures are computed a slice ahead in a worker (OpenCV releases the GIL)."""
+    from focusd.pipeline.depth import encoded_luminance, focus_measure
+
+    low = np.float32(-np.inf)
+
+    def measured(j):
+        e = focus_measure(encoded_luminance(f[j], linear=linear, white=white),
+                          measure="lape", window=window)
+        pj = np.float32(p[j])
+        candidate = (lo <= pj) & (pj <= hi)
+        candidate |= nearest == j
+        e[~candidate] = low
+        return j, e, candidate
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sharpest") as pool:
+        pending = deque(pool.submit(measured, j) for j in todo[:2])
+        for k in range(len(todo)):
+            item = pending.popleft().result()
+            if k + 2 < len(todo):
+                pending.append(pool.submit(measured, todo[k + 2]))
+            yield item
+
+
+def _weighted_sum(f, measures, best, tau) -> np.ndarray:
+    """(H, W, C) float32: the slices' mean weighted by ``exp((E_j - E_max) / tau)``."""
+    z, h, w = f.shape[:3]
     channels = f.shape[3] if f.ndim == 4 else 1
     total = np.zeros((h, w), np.float32)
     acc = np.zeros((h, w, channels), np.float32)
-    for j, e, _ in (kept if kept is not None else each()):
+    for j, e, _ in measures:
         # (e - best) <= 0 on candidates, -inf on the others (they weigh nothing)
         weight = cv2.exp(cv2.divide(cv2.subtract(e, best), tau))
         if not weight.any():
@@ -515,9 +546,4 @@ def composite_sharpest(
         else:
             cv2.accumulateProduct(frame.astype(np.float32), cv2.merge([weight] * channels), acc)
     acc /= total[..., None]
-    if out_dtype == "input" and f.dtype != np.float32:
-        info = np.iinfo(f.dtype)
-        np.rint(acc, out=acc)
-        np.clip(acc, info.min, info.max, out=acc)
-        acc = acc.astype(f.dtype)
-    return acc.reshape((h, w) if f.ndim == 3 else (h, w, channels))
+    return acc

@@ -185,7 +185,6 @@ def layered_disc_blur(
         if not mask.any():
             continue
         used += 1
-        m = mask.astype(np.float32)
         sel = mask & need
         rad = (
             float(np.median(r[sel])) if np.count_nonzero(sel) * 4 >= np.count_nonzero(mask) else 0.0
@@ -193,21 +192,8 @@ def layered_disc_blur(
         radii.append(rad)
         if rad < min_px:
             out[mask] = lin[mask]
-            continue
-        k = disc_kernel(rad)
-        # only the layer's bounding box grown by the kernel changes (same result, faster)
-        n = k.shape[0] // 2
-        rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
-        y0, y1 = max(rows[0] - n, 0), min(rows[-1] + n + 1, mask.shape[0])
-        x0, x1 = max(cols[0] - n, 0), min(cols[-1] + n + 1, mask.shape[1])
-        mr = m[y0:y1, x0:x1]
-        alpha = cv2.filter2D(mr, -1, k, borderType=cv2.BORDER_REFLECT)
-        colour = cv2.filter2D(
-            lin[y0:y1, x0:x1] * mr[..., None], -1, k, borderType=cv2.BORDER_REFLECT
-        )
-        if colour.ndim == 2:
-            colour = colour[..., None]
-        out[y0:y1, x0:x1] = colour + (1.0 - alpha)[..., None] * out[y0:y1, x0:x1]
+        else:
+            _blur_layer_over(out, lin, mask, rad)
     result = linear_to_srgb(out) if color == "srgb" else out
     notes = []
     if n_sat:
@@ -224,6 +210,27 @@ def layered_disc_blur(
         radii,
         notes,
     )
+
+
+def _blur_layer_over(out, lin, mask, radius_px: float) -> None:
+    """Composite the layer ``mask`` of the linear image ``lin``, blurred by a disc of
+    ``radius_px`` (colour premultiplied by coverage, both blurred alike), over ``out`` (in
+    place)."""
+    m = mask.astype(np.float32)
+    k = disc_kernel(radius_px)
+    # only the layer's bounding box grown by the kernel changes (same result, faster)
+    n = k.shape[0] // 2
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    y0, y1 = max(rows[0] - n, 0), min(rows[-1] + n + 1, mask.shape[0])
+    x0, x1 = max(cols[0] - n, 0), min(cols[-1] + n + 1, mask.shape[1])
+    mr = m[y0:y1, x0:x1]
+    alpha = cv2.filter2D(mr, -1, k, borderType=cv2.BORDER_REFLECT)
+    colour = cv2.filter2D(
+        lin[y0:y1, x0:x1] * mr[..., None], -1, k, borderType=cv2.BORDER_REFLECT
+    )
+    if colour.ndim == 2:
+        colour = colour[..., None]
+    out[y0:y1, x0:x1] = colour + (1.0 - alpha)[..., None] * out[y0:y1, x0:x1]
 
 
 def extend_blur(result, prepared, *, min_px: float = 0.5, layers: int = 24) -> SyntheticBlur:

@@ -569,8 +569,8 @@ def composite_prepared(
     """
     halo = HaloOptions.of(halo)
     chosen = _interpolation_for(prepared, dof.mode, interpolation)
-    enabled = prepared.settings["halo"] if halo.enabled is None else bool(halo.enabled)
-    metric = halo.metric or prepared.settings["halo_metric"]
+    enabled = prepared.preset_settings["halo"] if halo.enabled is None else bool(halo.enabled)
+    metric = halo.metric or prepared.preset_settings["halo_metric"]
     timings = dict(prepared.timings)
     focus_dpt, focus_rank = dof.focus_dpt, None
     if dof.mode == "reduced":

@@ -278,7 +278,9 @@ class PreparedStack:
         "calibration" needs ``calibration`` (a ``ScaleCalibration`` or a path to one).
     preset : "preview" | "balanced" | "best" (see :data:`PRESETS`)
     depth_options : dict, optional
-        Extra keyword arguments for ``depth_from_focus``.
+        Extra keyword arguments for ``depth_from_focus``: fields of its ``MeasureOptions``
+        and ``FillOptions`` by name (e.g. ``{"window": 15}``; ``edge_snap`` replaces the
+        preset's).
     progress : callable(stage: str, fraction: float), optional
         Called as stages start and finish (for a progress display).
     memory_limit_bytes : int, optional
@@ -310,7 +312,7 @@ class PreparedStack:
 
     Attributes
     ----------
-    settings : the preset's settings (``preset_overrides`` applied)
+    preset_settings : the preset's settings (``preset_overrides`` applied)
     alignment : AlignmentResult, or None when not aligned; ``reference_index`` the slice whose
         geometry the outputs are in
     map_depth : DepthResult at map resolution (what depth from focus measured); ``depth`` the
@@ -354,7 +356,7 @@ class PreparedStack:
         )
         self.preset = preset
         #: the preset's settings, ``preset_overrides`` applied (keys of :data:`PRESETS`)
-        self.settings = settings
+        self.preset_settings = settings
         #: how the slices are warped into the reference geometry (see PRESETS)
         self.warp_interpolation = warp_interpolation_for(settings, *frames.shape[1:3])
         self.color = color
@@ -488,7 +490,7 @@ class PreparedStack:
             self.depth = self.map_depth
         else:
             self.depth = UpsampledDepth(
-                self.map_depth, (h, w), depth_scale_for(self.settings, h, w)
+                self.map_depth, (h, w), depth_scale_for(self.preset_settings, h, w)
             )
         self.timings["depth"] += time.perf_counter() - t0
 
@@ -542,7 +544,7 @@ class PreparedStack:
         kwargs: dict[str, Any] = {
             "focal_length_mm": self.focal_length_mm,
             "pixel_pitch_mm": self.pixel_pitch_mm,
-            "max_size": int(self.settings["align_size"]),
+            "max_size": int(self.preset_settings["align_size"]),
             # estimate first, warp once the fit is known to be plausible (so an in-place
             # warp never has to be undone)
             "apply": False,
@@ -654,11 +656,11 @@ class PreparedStack:
     def _depth(self, options: dict):
         from focusd.pipeline import depth as depthing
 
-        if self.settings.get("edge_snap") is not None:
-            options = {"edge_snap": self.settings["edge_snap"], **options}
+        if self.preset_settings.get("edge_snap") is not None:
+            options = {"edge_snap": self.preset_settings["edge_snap"], **options}
 
         z, h, w = self._raw.shape[:3]
-        scale = depth_scale_for(self.settings, h, w)
+        scale = depth_scale_for(self.preset_settings, h, w)
         frames = self._raw
         if self.alignment is not None:
             # Each slice's focus measure is computed in its own geometry and then warped (the

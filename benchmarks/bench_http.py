@@ -1,7 +1,7 @@
 """Benchmark: latency per edit of the web interface on loopback.
 
 A simulated 960x640x32 stack ("layers" scene, 28 mm f/4.5, 0..2.5 dpt) is served as one job by
-the real :class:`focusd.daemon.http.HttpServer` (own thread and event loop, render thread pool)
+the real :class:`focusd.daemon.web.server.HttpServer` (own thread and event loop, render thread pool)
 and edited over HTTP like the page does: open the session (align + depth, once), then for each
 kind of edit a preview (reduced resolution, no halo correction) and a final (full size,
 halo-free). Per edit: server time (compositing + JPEG encoding, measured in the server) and the
@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from focusd.daemon.config import load_config
-from focusd.daemon.http import HttpServer
+from focusd.daemon.web.server import HttpServer
 from focusd.pipeline.stack import read_stack, write_stack
 
 JOB = "20260101-000000-0001"

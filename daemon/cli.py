@@ -16,17 +16,17 @@ from focusd.pipeline.errors import FocusdError, worded
 
 # Verb -> module. Order is the order shown by --help.
 COMMANDS: dict[str, str] = {
-    "simulate": "focusd.daemon.cmd_simulate",
-    "info": "focusd.daemon.cmd_info",
-    "composite": "focusd.daemon.cmd_composite",
-    "capture": "focusd.daemon.cmd_capture",
-    "run": "focusd.daemon.cmd_run",
-    "trigger": "focusd.daemon.cmd_trigger",
-    "status": "focusd.daemon.cmd_status",
-    "replay": "focusd.daemon.cmd_replay",
-    "batch": "focusd.daemon.cmd_batch",
-    "bench": "focusd.daemon.cmd_bench",
-    "demo": "focusd.daemon.cmd_demo",
+    "simulate": "focusd.daemon.commands.simulate",
+    "info": "focusd.daemon.commands.info",
+    "composite": "focusd.daemon.commands.composite",
+    "capture": "focusd.daemon.commands.capture",
+    "run": "focusd.daemon.commands.run",
+    "trigger": "focusd.daemon.commands.trigger",
+    "status": "focusd.daemon.commands.status",
+    "replay": "focusd.daemon.commands.replay",
+    "batch": "focusd.daemon.commands.batch",
+    "bench": "focusd.daemon.commands.bench",
+    "demo": "focusd.daemon.commands.demo",
 }
 
 

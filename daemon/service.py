@@ -31,6 +31,7 @@ import types
 from collections import deque
 from typing import Any
 
+from focusd.daemon.backend import Busy
 from focusd.daemon.config import Config, ConfigError, check_output_dir, socket_mode
 from focusd.daemon.notify import Notifier
 from focusd.daemon.outputs import JobStore, OutputError
@@ -57,10 +58,6 @@ def _private_copy(stack):
     own.info = list(stack.info)
     own.extra = dict(stack.extra)
     return own
-
-
-class Busy(FocusdError, RuntimeError):
-    """A trigger arrived while the capture queue was full."""
 
 
 class Job:
@@ -118,7 +115,7 @@ class Service:
         self.plan = None
         self.worker = ProcessingWorker()
         self.control = None
-        self.http = None  # the web interface (focusd.daemon.http), when [http] listen is set
+        self.http = None  # the web interface (focusd.daemon.web.server), when [http] listen is set
         self.on_stack = None  # callable(job_id, stack) after each sweep (the web editor's RAM copy)
         self.button = None
         self._triggers: queue.Queue[Job] = queue.Queue(maxsize=max(1, config.triggers.queue_size))
@@ -169,7 +166,8 @@ class Service:
                                      max_request_bytes=cfg.triggers.max_request_bytes)
         self.control.start()
         if cfg.http.listen:
-            from focusd.daemon.http import HttpServer, ServiceBackend
+            from focusd.daemon.backend import ServiceBackend
+            from focusd.daemon.web.server import HttpServer
 
             backend = ServiceBackend(self)
             self.on_stack = backend.stacks.put if cfg.http.keep_last_stack else None
@@ -243,7 +241,7 @@ class Service:
             # A simulated firmware (what `focusd capture --focus-port simfw://NAME` uses).
             import argparse
 
-            from focusd.daemon.cmd_capture import open_focus_from_args
+            from focusd.daemon.commands.capture import open_focus_from_args
 
             return open_focus_from_args(argparse.Namespace(
                 focus_port=port, focus_protocol=options.get("protocol", "grbl"),

@@ -22,7 +22,7 @@ import pytest
 from _machine import missing
 
 from focusd.daemon import cli
-from focusd.daemon.cmd_batch import COLUMNS, output_name, size_local_cluster
+from focusd.daemon.commands.batch import COLUMNS, output_name, size_local_cluster
 from focusd.pipeline.io import read_image_header, write_image
 
 REPO = Path(__file__).resolve().parents[2]
@@ -369,7 +369,7 @@ def test_local_cluster_sizing():
 
 def test_dask_is_imported_by_the_batch_command_only():
     code = ("import sys; from focusd.daemon import cli; cli.build_parser(); "
-            "import focusd.daemon.cmd_batch; "
+            "import focusd.daemon.commands.batch; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
@@ -434,7 +434,7 @@ def test_ctrl_c_leaves_only_complete_outputs(scheduler, source, tmp_path, capsys
 def test_results_table_keeps_other_and_unfinished_rows(tmp_path):
     """The table covers every stack batched into OUTDIR: rows of stacks this run does not
     name stay, and so does the earlier row of a stack this run has not finished yet."""
-    from focusd.daemon.cmd_batch import ResultsTable
+    from focusd.daemon.commands.batch import ResultsTable
 
     def row(stack, status):
         return {c: None for c in COLUMNS} | {"stack": stack, "output": f"{stack}-0", "status": status}

@@ -2,8 +2,8 @@ import cv2
 import numpy as np
 import pytest
 
-from focusd.daemon import cmd_composite
 from focusd.daemon.cli import main
+from focusd.daemon.commands import composite as cmd_composite
 from focusd.pipeline import io
 from focusd.pipeline.stack import write_stack
 
@@ -237,7 +237,7 @@ def test_progress_only_on_a_terminal_and_not_when_quiet():
     or with --quiet."""
     import io as stdio
 
-    from focusd.daemon.progress import Progress
+    from focusd.daemon.commands.progress import Progress
 
     class Tty(stdio.StringIO):
         def isatty(self):
@@ -257,7 +257,7 @@ def test_progress_only_on_a_terminal_and_not_when_quiet():
 
 
 def test_composite_reports_loading_frame_by_frame(recorded, tmp_path, monkeypatch):
-    from focusd.daemon import progress as progress_mod
+    from focusd.daemon.commands import progress as progress_mod
 
     calls = []
     monkeypatch.setattr(progress_mod.Progress, "__call__",

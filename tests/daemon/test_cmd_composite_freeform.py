@@ -4,8 +4,8 @@ import cv2
 import numpy as np
 import pytest
 
-from focusd.daemon import cmd_composite
 from focusd.daemon.cli import main
+from focusd.daemon.commands import composite as cmd_composite
 from focusd.pipeline import io
 from focusd.pipeline.stack import write_stack
 

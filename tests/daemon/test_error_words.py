@@ -64,7 +64,7 @@ def test_the_web_api_names_the_request_fields(frames):
     from aiohttp.test_utils import TestClient, TestServer
 
     from focusd.daemon.config import load_config
-    from focusd.daemon.http import create_app
+    from focusd.daemon.web.server import create_app
     from focusd.pipeline.stack import FocalStack, FrameInfo
 
     stack = FocalStack(frames, [FrameInfo() for _ in frames])

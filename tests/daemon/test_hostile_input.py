@@ -71,7 +71,7 @@ def test_http_body_is_a_400(tmp_path):
 
     pytest.importorskip("aiohttp", reason="the web interface needs aiohttp")
     from focusd.daemon.config import load_config
-    from focusd.daemon.http import HttpServer
+    from focusd.daemon.web.server import HttpServer
 
     config = load_config(None, ['http.listen="127.0.0.1:0"'], output_dir=tmp_path,
                          socket_path=tmp_path / "c.sock")
@@ -95,7 +95,7 @@ def test_an_oversized_header_is_one_log_line(tmp_path, caplog):
 
     pytest.importorskip("aiohttp", reason="the web interface needs aiohttp")
     from focusd.daemon.config import load_config
-    from focusd.daemon.http import HttpServer
+    from focusd.daemon.web.server import HttpServer
 
     config = load_config(None, ['http.listen="127.0.0.1:0"'], output_dir=tmp_path,
                          socket_path=tmp_path / "c.sock")

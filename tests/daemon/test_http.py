@@ -21,9 +21,10 @@ import pytest
 
 pytest.importorskip("aiohttp", reason="the web interface needs aiohttp (pip install aiohttp)")
 
+from focusd.daemon.backend import ServiceBackend  # noqa: E402
 from focusd.daemon.config import load_config  # noqa: E402
-from focusd.daemon.http import HttpServer, ServiceBackend  # noqa: E402
 from focusd.daemon.service import Service  # noqa: E402
+from focusd.daemon.web.server import HttpServer  # noqa: E402
 
 W, H = 160, 120
 SIM = f'camera.options={{scene="layers", size=[{W}, {H}], optics="dslr", realtime=false}}'
@@ -383,8 +384,8 @@ def test_events_stream_reports_renders(daemon):
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from focusd.daemon.editor import EditError, EditorPool, EditSession, RenderRequest  # noqa: E402
 from focusd.daemon.output_images import encode_for, preview_srgb8  # noqa: E402
+from focusd.daemon.web.editor import EditError, EditorPool, EditSession, RenderRequest  # noqa: E402
 
 
 @pytest.mark.parametrize("body, fragment", [
@@ -535,7 +536,7 @@ def test_listen_address_is_checked_and_a_busy_port_is_a_clear_error(tmp_path):
     import sys
 
     from focusd.daemon.config import ConfigError
-    from focusd.daemon.http import HttpError
+    from focusd.daemon.web.server import HttpError
 
     with pytest.raises(ConfigError, match="http.listen"):
         load_config(None, ['http.listen="localhost"'], output_dir=tmp_path)
@@ -558,7 +559,7 @@ def test_listen_address_is_checked_and_a_busy_port_is_a_clear_error(tmp_path):
 def test_focusd_status_prints_the_web_link(daemon, capsys):
     import argparse
 
-    from focusd.daemon import cmd_status
+    from focusd.daemon.commands import status as cmd_status
 
     service, client, _ = daemon
     args = argparse.Namespace(socket=str(service.config.socket_path), json=False)

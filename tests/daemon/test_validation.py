@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from focusd.daemon.editor import EditError, RenderRequest
+from focusd.daemon.web.editor import EditError, RenderRequest
 from focusd.pipeline.errors import StackError
 from focusd.pipeline.process import check_reduced_request
 

@@ -111,7 +111,7 @@ def test_a_short_token_file_is_a_configuration_error(tmp_path):
 
 
 def test_status_link_of_a_wildcard_bind_names_this_machine():
-    from focusd.daemon.cmd_status import _reachable
+    from focusd.daemon.commands.status import _reachable
 
     assert _reachable("http://0.0.0.0:8080/") == f"http://{socket.gethostname()}:8080/"
     assert _reachable("http://127.0.0.1:8080/") == "http://127.0.0.1:8080/"
@@ -133,7 +133,7 @@ def test_delete_is_not_told_its_post_body_is_wrong(tmp_path):
 
     pytest.importorskip("aiohttp", reason="the web interface needs aiohttp")
     from focusd.daemon.config import load_config
-    from focusd.daemon.http import HttpServer
+    from focusd.daemon.web.server import HttpServer
 
     class Backend:
         def status(self):

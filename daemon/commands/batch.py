@@ -1172,7 +1172,7 @@ def _report_line(row: dict[str, Any]) -> str:
 
 
 def _run_batch(args: argparse.Namespace, plan: list[dict[str, Any]], root: Path) -> int:
-    from focusd.daemon.progress import Progress
+    from focusd.daemon.commands.progress import Progress
 
     started = time.perf_counter()
     removed = _remove_leftovers(root)

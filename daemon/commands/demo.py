@@ -16,8 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from focusd.daemon import cmd_simulate
 from focusd.daemon.cli import UsageError
+from focusd.daemon.commands import simulate as cmd_simulate
 from focusd.daemon.output_images import (
     depth_picture,
     encode_for,

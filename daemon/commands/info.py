@@ -7,7 +7,7 @@ import json
 import math
 
 from focusd.daemon.cli import PARAMETER_FLAGS
-from focusd.daemon.stack_args import add_stack_arguments, load_stack_from_args
+from focusd.daemon.commands.stack_args import add_stack_arguments, load_stack_from_args
 from focusd.pipeline.stack import describe_stack
 
 HELP = "print a summary of a focal stack: frames, size, dtype, lens range, optics present or missing"

@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from focusd.daemon.cli import UsageError
-from focusd.daemon.progress import Progress
-from focusd.daemon.stack_args import add_stack_arguments, load_stack_from_args
+from focusd.daemon.commands.progress import Progress
+from focusd.daemon.commands.stack_args import add_stack_arguments, load_stack_from_args
 from focusd.pipeline.errors import FocusdError
 from focusd.pipeline.halo import HALO_FACTOR
 from focusd.pipeline.io import to_jsonable

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from focusd.daemon.stack_args import add_stack_arguments, parse_lens_positions
+from focusd.daemon.commands.stack_args import add_stack_arguments, parse_lens_positions
 
 HELP = "process recorded stacks (or folders of images) into job folders, as live captures are"
 
@@ -26,9 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from focusd.daemon.cli import UsageError
+    from focusd.daemon.commands.progress import Progress
     from focusd.daemon.config import check_output_dir, load_config
     from focusd.daemon.outputs import JobStore
-    from focusd.daemon.progress import Progress
     from focusd.daemon.worker import ProcessingSpec
 
     if args.workers < 1:

@@ -3,7 +3,7 @@
 ``focusd run --http HOST:PORT`` (or ``[http] listen``) starts :class:`HttpServer`: an asyncio
 event loop in a thread of its own, so requests never block the capture loop or the watchdog.
 Compositing runs in a bounded thread pool (``http.render_threads``); each job being edited keeps
-its stack prepared in RAM (:mod:`focusd.daemon.editor`). Routes (all JSON unless noted)::
+its stack prepared in RAM (:mod:`focusd.daemon.web.editor`). Routes (all JSON unless noted)::
 
     GET  /                                   the page (?token=... stores the token as a cookie)
     GET  /static/{app.js,style.css}          the page's code
@@ -47,15 +47,16 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
+from focusd.daemon.backend import Busy, NotEditable
 from focusd.daemon.config import ConfigError, parse_listen
-from focusd.daemon.editor import EditError, EditorPool, RenderRequest, encode_rgb
 from focusd.daemon.outputs import JOB_ID_RE, OutputError
+from focusd.daemon.web.editor import EditError, EditorPool, RenderRequest, encode_rgb
 from focusd.pipeline.errors import FocusdError, StackError, worded
 from focusd.pipeline.io import loads_json
 
 log = logging.getLogger("focusd.http")
 
-WEB_DIR = Path(__file__).resolve().parent / "web"
+WEB_DIR = Path(__file__).resolve().parent  # the page lives beside this module
 STATIC_FILES = {"app.js": "text/javascript", "style.css": "text/css"}
 COOKIE = "focusd_token"
 FILE_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
@@ -83,10 +84,6 @@ PARAMETER_FIELDS: dict[str, str] = {
 
 class HttpError(FocusdError, OSError):
     """The web interface could not start (address in use, bad token file)."""
-
-
-class NotEditable(EditError):
-    """The job has no stack to edit (not the last capture, no stack/ in its folder)."""
 
 
 # -- token ------------------------------------------------------------------------------------
@@ -130,94 +127,6 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
-
-
-# -- the daemon as the web API sees it ---------------------------------------------------------
-
-class RecentStacks:
-    """The last captures' stacks, kept in RAM so they are editable at once (thread-safe)."""
-
-    def __init__(self, max_stacks: int = 1):
-        self.max_stacks = max_stacks
-        self._lock = threading.Lock()
-        self._stacks: OrderedDict[str, Any] = OrderedDict()
-
-    def put(self, job_id: str, stack) -> None:
-        if self.max_stacks <= 0:
-            return
-        with self._lock:
-            self._stacks[job_id] = stack
-            while len(self._stacks) > self.max_stacks:
-                self._stacks.popitem(last=False)
-
-    def get(self, job_id: str):
-        with self._lock:
-            return self._stacks.get(job_id)
-
-    def __contains__(self, job_id: str) -> bool:
-        with self._lock:
-            return job_id in self._stacks
-
-
-class ServiceBackend:
-    """Adapter from the HTTP API to a :class:`~focusd.daemon.service.Service`."""
-
-    def __init__(self, service):
-        self.service = service
-        self.config = service.config
-        self.stacks = RecentStacks(1 if self.config.http.keep_last_stack else 0)
-
-    def status(self) -> dict[str, Any]:
-        doc = self.service.status()
-        http = dict(doc.get("http") or {})
-        http.pop("token", None)  # never over HTTP
-        return {**doc, "http": http}
-
-    def capture(self) -> dict[str, Any]:
-        return self.service.trigger("web").summary()
-
-    def cancel(self) -> dict[str, Any]:
-        return self.service.handle_request({"cmd": "cancel"})
-
-    def list_jobs(self) -> dict[str, Any]:
-        reply = self.service.handle_request({"cmd": "list"})
-        jobs = []
-        for job in reply.get("jobs", []):
-            jobs.append({"job": job["job"], "status": job["status"],
-                         "editable": self.editable(job["job"])})
-        active = [{**a, "editable": self.editable(a["job"])} for a in reply.get("active", [])]
-        return {"jobs": jobs, "active": active}
-
-    def job(self, job_id: str) -> dict[str, Any]:
-        reply = self.service.handle_request({"cmd": "get", "job": job_id})
-        if not reply.get("ok"):
-            raise OutputError(reply.get("error", f"job {job_id}: unknown"))
-        reply = {k: v for k, v in reply.items() if k not in ("final", "path")}
-        reply["editable"] = self.editable(job_id)
-        return reply
-
-    def job_dir(self, job_id: str) -> Path:
-        return self.service.store.job_path(job_id)
-
-    def editable(self, job_id: str) -> bool:
-        return job_id in self.stacks or (self.job_dir(job_id) / "stack" / "stack.json").is_file()
-
-    def load_stack(self, job_id: str):
-        stack = self.stacks.get(job_id)
-        if stack is None:
-            folder = self.job_dir(job_id) / "stack"
-            if not (folder / "stack.json").is_file():
-                raise NotEditable(
-                    f"job {job_id} cannot be edited: its stack is not in RAM (only the last "
-                    "capture is) and its folder has no stack/; set outputs.save_stack = true "
-                    "to keep stacks")
-            from focusd.pipeline.stack import read_stack
-
-            stack = read_stack(folder)
-        p, cam = self.config.processing, stack.camera
-        missing = {k: getattr(p, k) for k in ("focal_length_mm", "f_number", "pixel_pitch_mm")
-                   if getattr(cam, k) is None and getattr(p, k) is not None}
-        return stack.with_optics(**missing) if missing else stack
 
 
 # -- events --------------------------------------------------------------------------------
@@ -359,8 +268,6 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
         except OutputError as exc:
             return fail(404 if "no such job" in str(exc) else 400, str(exc))
         except FocusdError as exc:
-            from focusd.daemon.service import Busy
-
             if isinstance(exc, Busy):
                 return fail(409, str(exc))
             log.warning("%s %s: %s", request.method, request.path, exc)
@@ -888,7 +795,7 @@ class HttpServer:
     def _run(self) -> None:
         from aiohttp import web
 
-        from focusd.daemon.editor import session_options_from
+        from focusd.daemon.web.editor import session_options_from
 
         loop = asyncio.new_event_loop()
         asyncio.set_event_loop(loop)

@@ -21,7 +21,7 @@ like the paper's interface (section 5.3):
 Stroke coordinates are always full-resolution pixels of the reference slice (the geometry of
 every output); previews scale them. :class:`EditorPool` keeps a bounded number of sessions
 (least recently used dropped first) and opens each job once even when several clients ask at the
-same moment. Nothing here touches HTTP: :mod:`focusd.daemon.http` maps errors to status codes.
+same moment. Nothing here touches HTTP: :mod:`focusd.daemon.web.server` maps errors to status codes.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from focusd.daemon.cmd_trigger import add_socket_argument, resolve_socket
+from focusd.daemon.commands.trigger import add_socket_argument, resolve_socket
 
 HELP = "show the state of a running focusd (camera, current job, queue, recent jobs)"
 

@@ -88,8 +88,11 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def _exit_code_for(exc: BaseException) -> int:
-    # Configuration and usage mistakes are the user's to fix: exit 2, like argparse.
-    if isinstance(exc, UsageError) or type(exc).__name__ == "ConfigError":
+    # Configuration and usage mistakes are the user's to fix: exit 2, like argparse. (The
+    # configuration module is imported here, not at the top: most verbs never load it.)
+    from focusd.daemon.config import ConfigError
+
+    if isinstance(exc, UsageError | ConfigError):
         return 2
     return 1
 

@@ -185,280 +185,289 @@ class _Refused(Exception):
 
 # -- the application ---------------------------------------------------------------------------
 
-def create_app(backend, http_config, *, token: str | None, bound_host: str = "127.0.0.1",
-               executor: concurrent.futures.Executor | None = None,
-               session_options: dict[str, Any] | None = None):
-    """The aiohttp application over ``backend`` (a :class:`ServiceBackend` or lookalike).
+class WebApp:
+    """The aiohttp application over ``backend`` (a :class:`~focusd.daemon.backend.Backend`):
+    the state the handlers share, and one method per route (:meth:`build` lists them).
 
-    ``token`` None serves without authentication (loopback only). Must be called with the
-    event loop that will serve it running or set (the event hub binds to it).
+    ``token`` None serves without authentication (loopback only). Must be made with the event
+    loop that will serve it running or set (the event hub binds to it).
     """
-    from aiohttp import web
 
-    cfg = http_config
-    loop = asyncio.get_event_loop()
-    hub = EventHub(loop, cfg.max_event_clients)
-    own_executor = executor is None
-    executor = executor or concurrent.futures.ThreadPoolExecutor(
-        max_workers=cfg.render_threads, thread_name_prefix="http-render")
-    pool = EditorPool(backend.load_stack, max_sessions=cfg.max_sessions,
-                      session_options=session_options or {}, progress=hub.publish)
-    pending = {"n": 0}
-    previews: OrderedDict[tuple, bytes] = OrderedDict()
-    allowed_hosts = {"127.0.0.1", "localhost", "::1", bound_host.lower()}
+    def __init__(self, backend, http_config, *, token: str | None,
+                 bound_host: str = "127.0.0.1",
+                 executor: concurrent.futures.Executor | None = None,
+                 session_options: dict[str, Any] | None = None):
+        from aiohttp import web
 
-    def fail(status: int, message: str):
-        return web.json_response({"ok": False, "error": message}, status=status)
+        self.web = web
+        self.backend = backend
+        self.cfg = http_config
+        self.token = token
+        self.loop = asyncio.get_event_loop()
+        self.hub = EventHub(self.loop, self.cfg.max_event_clients)
+        self.own_executor = executor is None
+        self.executor = executor or concurrent.futures.ThreadPoolExecutor(
+            max_workers=self.cfg.render_threads, thread_name_prefix="http-render")
+        self.pool = EditorPool(backend.load_stack, max_sessions=self.cfg.max_sessions,
+                               session_options=session_options or {}, progress=self.hub.publish)
+        self.pending = 0  # renders waiting for or running in the executor
+        self.previews: OrderedDict[tuple, bytes] = OrderedDict()
+        self.allowed_hosts = {"127.0.0.1", "localhost", "::1", bound_host.lower()}
+        self.latest_preview: dict[str, int] = {}  # job -> the sequence number of its newest edit
+        self.background: list[asyncio.Future] = []
 
-    async def offload(fn: Callable, *args):
+    def fail(self, status: int, message: str):
+        return self.web.json_response({"ok": False, "error": message}, status=status)
+
+    async def offload(self, fn: Callable, *args):
         """Run blocking work in the pool; refuse when too much is already waiting."""
-        if pending["n"] >= cfg.max_pending_renders:
-            raise _Refused(503, f"{pending['n']} renders are already waiting "
+        if self.pending >= self.cfg.max_pending_renders:
+            raise _Refused(503, f"{self.pending} renders are already waiting "
                                 f"(http.max_pending_renders); try again shortly")
-        pending["n"] += 1
+        self.pending += 1
         try:
-            return await loop.run_in_executor(executor, fn, *args)
+            return await self.loop.run_in_executor(self.executor, fn, *args)
         finally:
-            pending["n"] -= 1
+            self.pending -= 1
 
-    def authorised(request) -> bool:
-        if token is None:
+    def authorised(self, request) -> bool:
+        if self.token is None:
             return True
         header = request.headers.get("Authorization", "")
         given = header[7:].strip() if header.startswith("Bearer ") else \
             request.cookies.get(COOKIE, "")
-        return bool(given) and secrets.compare_digest(given.encode(), token.encode())
+        return bool(given) and secrets.compare_digest(given.encode(), self.token.encode())
 
-    @web.middleware
-    async def guard(request, handler):
+    async def guard(self, request, handler):
         try:
             path = request.path
-            if token is None:
+            if self.token is None:
                 host = (request.url.host or "").lower().strip("[]")
-                if host not in allowed_hosts:
-                    return fail(403, f"unexpected Host {host!r}: without a token only this "
+                if host not in self.allowed_hosts:
+                    return self.fail(403, f"unexpected Host {host!r}: without a token only this "
                                      "machine's addresses are served")
             if request.method not in ("GET", "HEAD"):
                 origin = request.headers.get("Origin")
                 if origin and urlsplit(origin).netloc != request.host:
-                    return fail(403, f"cross-origin request from {origin} refused")
+                    return self.fail(403, f"cross-origin request from {origin} refused")
                 if request.content_type != "application/json" and (
                         request.method != "DELETE" or request.can_read_body):
-                    return fail(415, f"{request.method} bodies must be JSON (Content-Type: "
+                    return self.fail(415, f"{request.method} bodies must be JSON (Content-Type: "
                                      "application/json)")
                 if request.content_length is not None and \
-                        request.content_length > cfg.max_body_bytes:
-                    return fail(413, f"request body of {request.content_length} bytes exceeds "
-                                     f"{cfg.max_body_bytes} (http.max_body_bytes)")
-            if path.startswith("/api/") and path != "/api/login" and not authorised(request):
-                return fail(401, "missing or wrong token: open the link `focusd status` shows, "
-                                 "or send Authorization: Bearer <token>")
+                        request.content_length > self.cfg.max_body_bytes:
+                    return self.fail(413, f"request body of {request.content_length} bytes exceeds "
+                                     f"{self.cfg.max_body_bytes} (http.max_body_bytes)")
+            if path.startswith("/api/") and path != "/api/login" and not self.authorised(request):
+                return self.fail(401, "missing or wrong token: open the link `focusd status` "
+                                      "shows, or send Authorization: Bearer <token>")
             return await handler(request)
-        except web.HTTPException as exc:
+        except self.web.HTTPException as exc:
             if exc.status < 400:
                 raise
-            return fail(exc.status, exc.reason if exc.text is None or exc.text.startswith(
+            return self.fail(exc.status, exc.reason if exc.text is None or exc.text.startswith(
                 str(exc.status)) else exc.text)
         except _Refused as exc:
-            return fail(exc.status, str(exc))
+            return self.fail(exc.status, str(exc))
         except NotEditable as exc:
-            return fail(409, str(exc))
+            return self.fail(409, str(exc))
         except (EditError, StackError) as exc:
-            return fail(400, worded(exc, PARAMETER_FIELDS))
+            return self.fail(400, worded(exc, PARAMETER_FIELDS))
         except OutputError as exc:
-            return fail(404 if "no such job" in str(exc) else 400, str(exc))
+            return self.fail(404 if "no such job" in str(exc) else 400, str(exc))
         except FocusdError as exc:
             if isinstance(exc, Busy):
-                return fail(409, str(exc))
+                return self.fail(409, str(exc))
             log.warning("%s %s: %s", request.method, request.path, exc)
-            return fail(500, f"{type(exc).__name__}: {worded(exc, PARAMETER_FIELDS)}")
+            return self.fail(500, f"{type(exc).__name__}: {worded(exc, PARAMETER_FIELDS)}")
         except (ConnectionResetError, asyncio.CancelledError):
             raise
         except Exception as exc:  # noqa: BLE001 - a bug must not take the server down
             log.exception("%s %s failed", request.method, request.path)
-            return fail(500, f"internal error ({type(exc).__name__}); see the daemon's log")
+            return self.fail(500, f"internal error ({type(exc).__name__}); see the daemon's log")
 
-    app = web.Application(middlewares=[guard], client_max_size=cfg.max_body_bytes)
+    # aiohttp's mark of a new-style middleware (what ``web.middleware`` sets); a bound method
+    # reads it from its function.
+    guard.__middleware_version__ = 1
 
-    async def body_json(request) -> Any:
+    async def body_json(self, request) -> Any:
         try:
             return loads_json(await request.text())
         except ValueError as exc:
             raise EditError(f"the body is not valid JSON ({exc})") from None
 
-    def job_id_of(request) -> str:
+    def job_id_of(self, request) -> str:
         job = request.match_info["job"]
         if not JOB_ID_RE.match(job):
             raise EditError(f"not a job id: {job[:40]!r} (expected YYYYMMDD-HHMMSS-NNNN)")
         return job
 
     # -- page ----------------------------------------------------------------------------
-    async def index(request):
+    async def index(self, request):
         given = request.query.get("token")
-        if given is not None and token is not None:
-            if not secrets.compare_digest(given.encode(), token.encode()):
-                return fail(401, "wrong token in the link; copy it again from `focusd status`")
-            resp = web.Response(status=303, headers={"Location": "/"})
-            resp.set_cookie(COOKIE, token, httponly=True, samesite="Strict",
+        if given is not None and self.token is not None:
+            if not secrets.compare_digest(given.encode(), self.token.encode()):
+                return self.fail(401, "wrong token in the link; copy it again from `focusd status`")
+            resp = self.web.Response(status=303, headers={"Location": "/"})
+            resp.set_cookie(COOKIE, self.token, httponly=True, samesite="Strict",
                             max_age=365 * 86400)
             return resp
-        return web.FileResponse(WEB_DIR / "index.html", headers={"Cache-Control": "no-cache"})
+        return self.web.FileResponse(WEB_DIR / "index.html", headers={"Cache-Control": "no-cache"})
 
-    async def static(request):
+    async def static(self, request):
         name = request.match_info["name"]
         if name not in STATIC_FILES:
-            return fail(404, f"no static file {name[:40]!r}")
-        return web.FileResponse(WEB_DIR / name, headers={"Cache-Control": "no-cache",
+            return self.fail(404, f"no static file {name[:40]!r}")
+        return self.web.FileResponse(WEB_DIR / name, headers={"Cache-Control": "no-cache",
                                                          "Content-Type": STATIC_FILES[name]})
 
-    async def login(request):
-        body = await body_json(request)
+    async def login(self, request):
+        body = await self.body_json(request)
         given = body.get("token") if isinstance(body, dict) else None
-        if token is None:
-            return web.json_response({"ok": True, "token_required": False})
+        if self.token is None:
+            return self.web.json_response({"ok": True, "token_required": False})
         if not isinstance(given, str) or not secrets.compare_digest(given.encode(),
-                                                                    token.encode()):
-            return fail(401, "wrong token; `focusd status` shows it")
-        resp = web.json_response({"ok": True, "token_required": True})
-        resp.set_cookie(COOKIE, token, httponly=True, samesite="Strict", max_age=365 * 86400)
+                                                                    self.token.encode()):
+            return self.fail(401, "wrong token; `focusd status` shows it")
+        resp = self.web.json_response({"ok": True, "token_required": True})
+        resp.set_cookie(COOKIE, self.token, httponly=True, samesite="Strict", max_age=365 * 86400)
         return resp
 
     # -- daemon --------------------------------------------------------------------------
-    async def status(request):
-        doc = backend.status()
-        return web.json_response({**doc, "editing": pool.jobs(),
-                                  "token_required": token is not None}, dumps=_dumps)
+    async def status(self, request):
+        doc = self.backend.status()
+        return self.web.json_response({**doc, "editing": self.pool.jobs(),
+                                  "token_required": self.token is not None}, dumps=_dumps)
 
-    async def capture(request):
-        return web.json_response({"ok": True, **backend.capture()}, status=202, dumps=_dumps)
+    async def capture(self, request):
+        return self.web.json_response({"ok": True, **self.backend.capture()}, status=202,
+                                      dumps=_dumps)
 
-    async def cancel(request):
-        return web.json_response(backend.cancel(), dumps=_dumps)
+    async def cancel(self, request):
+        return self.web.json_response(self.backend.cancel(), dumps=_dumps)
 
-    async def jobs(request):
-        return web.json_response({"ok": True, **backend.list_jobs()}, dumps=_dumps)
+    async def jobs(self, request):
+        return self.web.json_response({"ok": True, **self.backend.list_jobs()}, dumps=_dumps)
 
-    async def job(request):
-        return web.json_response(backend.job(job_id_of(request)), dumps=_dumps)
+    async def job(self, request):
+        return self.web.json_response(self.backend.job(self.job_id_of(request)), dumps=_dumps)
 
-    async def job_file(request):
-        job = job_id_of(request)
+    async def job_file(self, request):
+        job = self.job_id_of(request)
         name = request.match_info["name"]
         ext = os.path.splitext(name)[1].lower()
         if not FILE_NAME_RE.match(name) or ext not in FILE_TYPES:
             raise EditError(f"not a servable file name: {name[:40]!r} (images and JSON of the "
                             "job folder only)")
-        folder = backend.job_dir(job)
+        folder = self.backend.job_dir(job)
         path = (folder / name).resolve()
         if path.parent != folder.resolve() or not path.is_file():
-            return fail(404, f"job {job} has no file {name}")
+            return self.fail(404, f"job {job} has no file {name}")
         width = request.query.get("w")
         if width is None:
-            return web.FileResponse(path, headers={"Content-Type": FILE_TYPES[ext],
+            return self.web.FileResponse(path, headers={"Content-Type": FILE_TYPES[ext],
                                                    "Cache-Control": "max-age=3600"})
         if ext not in PREVIEWABLE or not width.isdigit() or not 16 <= int(width) <= 4096:
             raise EditError("w must be a width of 16..4096 pixels, for jpg, png or tif files")
         key = (job, name, int(width))
-        data = previews.get(key)
+        data = self.previews.get(key)
         if data is None:
-            data = await offload(_downscaled_jpeg, path, int(width))
-            previews[key] = data
-            while len(previews) > 64:
-                previews.popitem(last=False)
-        return web.Response(body=data, content_type="image/jpeg",
+            data = await self.offload(_downscaled_jpeg, path, int(width))
+            self.previews[key] = data
+            while len(self.previews) > 64:
+                self.previews.popitem(last=False)
+        return self.web.Response(body=data, content_type="image/jpeg",
                             headers={"Cache-Control": "max-age=3600"})
 
     # -- editing -------------------------------------------------------------------------
-    async def open_session(request):
-        job = job_id_of(request)
-        if pool.cached(job) is None:
-            backend.job(job)  # an unknown job is a 404, not "cannot be edited"
-        if not backend.editable(job) and pool.cached(job) is None:
+    async def open_session(self, request):
+        job = self.job_id_of(request)
+        if self.pool.cached(job) is None:
+            self.backend.job(job)  # an unknown job is a 404, not "cannot be edited"
+        if not self.backend.editable(job) and self.pool.cached(job) is None:
             raise NotEditable(f"job {job} cannot be edited: its stack is not in RAM and its "
                               "folder has no stack/ (outputs.save_stack = true keeps stacks)")
-        session = await offload(pool.get, job)
-        return web.json_response({"ok": True, **session.info()}, dumps=_dumps)
+        session = await self.offload(self.pool.get, job)
+        return self.web.json_response({"ok": True, **session.info()}, dumps=_dumps)
 
-    async def session_of(request):
-        job = job_id_of(request)
-        session = pool.cached(job)
+    async def session_of(self, request):
+        job = self.job_id_of(request)
+        session = self.pool.cached(job)
         if session is None:
-            session = await offload(pool.get, job)
+            session = await self.offload(self.pool.get, job)
         return session
 
-    async def depth(request):
-        session = await session_of(request)
+    async def depth(self, request):
+        session = await self.session_of(request)
         try:
             x, y = float(request.query["x"]), float(request.query["y"])
         except (KeyError, ValueError):
             raise EditError("give x and y (full-resolution pixels), e.g. ?x=120&y=80") from None
         value = session.depth_at(x, y)
-        return web.json_response({"ok": True, "x": x, "y": y, "depth": value,
+        return self.web.json_response({"ok": True, "x": x, "y": y, "depth": value,
                                   "units": session.full.units})
 
-    async def render(request):
-        job = job_id_of(request)
-        body = await body_json(request)
-        req = RenderRequest.from_json(body, max_strokes=cfg.max_strokes,
-                                      max_points=cfg.max_points)
+    async def render(self, request):
+        job = self.job_id_of(request)
+        body = await self.body_json(request)
+        req = RenderRequest.from_json(body, max_strokes=self.cfg.max_strokes,
+                                      max_points=self.cfg.max_points)
         t0 = time.perf_counter()
-        session = await session_of(request)
-        seq = latest_preview[job] = latest_preview.get(job, 0) + 1
-        result = await offload(session.render, req)
+        session = await self.session_of(request)
+        seq = self.latest_preview[job] = self.latest_preview.get(job, 0) + 1
+        result = await self.offload(session.render, req)
         if req.quality == "preview" and req.strokes:
-            loop.call_later(PREFETCH_DELAY_S, prefetch, session, job, seq, req)
+            self.loop.call_later(PREFETCH_DELAY_S, self.prefetch, session, job, seq, req)
         base = f"/api/jobs/{job}/renders/{result.id}"
-        return web.json_response({
+        return self.web.json_response({
             "ok": True, **result.summary(), "job": job, "image": f"{base}.jpg",
             "png": f"{base}.png", "defocus": f"{base}/defocus.png",
             "markup": f"{base}/markup.png" if result.markup is not None else None,
             "request_s": round(time.perf_counter() - t0, 4),
             "full_width": session.width, "full_height": session.height}, dumps=_dumps)
 
-    latest_preview: dict[str, int] = {}
-
-    def prefetch(session, job: str, seq: int, req: RenderRequest) -> None:
+    def prefetch(self, session, job: str, seq: int, req: RenderRequest) -> None:
         # Spread the strokes at full size while the user looks at the preview, so "Render
         # final" only composites. Only for the newest edit of the job and when no render waits:
         # a burst of edits (dragging the slider, quick strokes) never queues behind it.
-        if latest_preview.get(job) == seq and pending["n"] == 0 and not hub.closed:
-            loop.run_in_executor(executor, session.prefetch_final_markup, req)
+        if self.latest_preview.get(job) == seq and self.pending == 0 and not self.hub.closed:
+            self.loop.run_in_executor(self.executor, session.prefetch_final_markup, req)
 
-    async def render_image(request):
-        job = job_id_of(request)
-        session = pool.cached(job)
+    async def render_image(self, request):
+        job = self.job_id_of(request)
+        session = self.pool.cached(job)
         result = session.render_by_id(request.match_info["render"]) if session else None
         if result is None:
-            return fail(404, f"job {job} has no render {request.match_info['render'][:16]!r} "
+            return self.fail(404, f"job {job} has no render {request.match_info['render'][:16]!r} "
                              "in RAM (only the last few are kept)")
         fmt = request.match_info["fmt"]
         kind = request.match_info.get("kind")
         if kind is None:
-            data = await offload(result.encoded, "jpeg" if fmt == "jpg" else "png")
+            data = await self.offload(result.encoded, "jpeg" if fmt == "jpg" else "png")
             ctype = "image/jpeg" if fmt == "jpg" else "image/png"
             name = f"focusd-{job}-{result.id}-{result.quality}.{fmt}"
         else:
-            data = await offload(_map_png, result, kind)
+            data = await self.offload(_map_png, result, kind)
             ctype, name = "image/png", f"focusd-{job}-{result.id}-{kind}.png"
         headers = {"Cache-Control": "private, max-age=600"}
         if request.query.get("download"):
             headers["Content-Disposition"] = f'attachment; filename="{name}"'
-        return web.Response(body=data, content_type=ctype, headers=headers)
+        return self.web.Response(body=data, content_type=ctype, headers=headers)
 
-    async def depth_map(request):
-        session = await session_of(request)
-        data = await offload(lambda: encode_rgb(session.depth_rgb(), "png"))
-        return web.Response(body=data, content_type="image/png",
+    async def depth_map(self, request):
+        session = await self.session_of(request)
+        data = await self.offload(lambda: encode_rgb(session.depth_rgb(), "png"))
+        return self.web.Response(body=data, content_type="image/png",
                             headers={"Cache-Control": "private, max-age=600"})
 
     # -- events --------------------------------------------------------------------------
-    async def events(request):
-        q = hub.subscribe()
-        resp = web.StreamResponse(headers={"Content-Type": "text/event-stream",
+    async def events(self, request):
+        q = self.hub.subscribe()
+        resp = self.web.StreamResponse(headers={"Content-Type": "text/event-stream",
                                            "Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
         try:
             await resp.prepare(request)
-            await resp.write(_sse("status", _status_doc()))
+            await resp.write(_sse("status", self._status_doc()))
             while True:
                 try:
                     kind, data = await asyncio.wait_for(q.get(), timeout=15.0)
@@ -471,68 +480,81 @@ def create_app(backend, http_config, *, token: str | None, bound_host: str = "12
         except (ConnectionResetError, asyncio.CancelledError):
             pass
         finally:
-            hub.unsubscribe(q)
+            self.hub.unsubscribe(q)
         return resp
 
-    def _status_doc() -> dict[str, Any]:
-        doc = backend.status()
+    def _status_doc(self) -> dict[str, Any]:
+        doc = self.backend.status()
         return {k: doc.get(k) for k in ("state", "status_text", "camera", "current", "jobs",
                                         "recent", "queued", "counts")}
 
-    async def poll_status(app_):
+    async def poll_status(self, app_):
         last = None
         while True:
-            if not hub.has_clients():  # nobody listening: do not poll the daemon
+            if not self.hub.has_clients():  # nobody listening: do not poll the daemon
                 last = None
                 await asyncio.sleep(0.25)
                 continue
             try:
-                doc = _status_doc()
+                doc = self._status_doc()
                 text = json.dumps(doc, sort_keys=True, default=str)
                 if text != last:
                     last = text
-                    hub._fanout("status", doc)
+                    self.hub._fanout("status", doc)
             except Exception:  # noqa: BLE001 - the poller must survive a bad moment
                 log.debug("status poll failed", exc_info=True)
             await asyncio.sleep(0.25)
 
-    background: list[asyncio.Future] = []
+    async def start_background(self, app_):
+        self.background.append(asyncio.ensure_future(self.poll_status(app_)))
 
-    async def start_background(app_):
-        background.append(asyncio.ensure_future(poll_status(app_)))
-
-    async def stop_background(app_):
-        hub.close()
-        for task in background:
+    async def stop_background(self, app_):
+        self.hub.close()
+        for task in self.background:
             task.cancel()
-        if own_executor:
-            executor.shutdown(wait=False, cancel_futures=True)
+        if self.own_executor:
+            self.executor.shutdown(wait=False, cancel_futures=True)
 
-    app.on_startup.append(start_background)
-    app.on_shutdown.append(stop_background)
-    app.router.add_get("/", index)
-    app.router.add_get("/static/{name}", static)
-    app.router.add_post("/api/login", login)
-    app.router.add_get("/api/status", status)
-    app.router.add_post("/api/capture", capture)
-    app.router.add_post("/api/cancel", cancel)
-    app.router.add_get("/api/jobs", jobs)
-    app.router.add_get("/api/events", events)
-    app.router.add_get("/api/jobs/{job}", job)
-    app.router.add_get("/api/jobs/{job}/files/{name}", job_file)
-    app.router.add_post("/api/jobs/{job}/session", open_session)
-    app.router.add_get("/api/jobs/{job}/depth", depth)
-    app.router.add_post("/api/jobs/{job}/render", render)
-    app.router.add_get("/api/jobs/{job}/maps/depth.png", depth_map)
-    app.router.add_get(r"/api/jobs/{job}/renders/{render:r\d+}.{fmt:jpg|png}", render_image)
-    app.router.add_get(r"/api/jobs/{job}/renders/{render:r\d+}/{kind:defocus|markup}.{fmt:png}",
-                       render_image)
+    async def not_found(self, request):
+        return self.fail(404, f"no such route: {request.method} {request.path[:80]}")
 
-    async def not_found(request):
-        return fail(404, f"no such route: {request.method} {request.path[:80]}")
+    def build(self):
+        """The application with its middleware, background task and routes."""
+        app = self.web.Application(middlewares=[self.guard],
+                                   client_max_size=self.cfg.max_body_bytes)
+        app.on_startup.append(self.start_background)
+        app.on_shutdown.append(self.stop_background)
+        routes = [
+            ("GET", "/", self.index),
+            ("GET", "/static/{name}", self.static),
+            ("POST", "/api/login", self.login),
+            ("GET", "/api/status", self.status),
+            ("POST", "/api/capture", self.capture),
+            ("POST", "/api/cancel", self.cancel),
+            ("GET", "/api/jobs", self.jobs),
+            ("GET", "/api/events", self.events),
+            ("GET", "/api/jobs/{job}", self.job),
+            ("GET", "/api/jobs/{job}/files/{name}", self.job_file),
+            ("POST", "/api/jobs/{job}/session", self.open_session),
+            ("GET", "/api/jobs/{job}/depth", self.depth),
+            ("POST", "/api/jobs/{job}/render", self.render),
+            ("GET", "/api/jobs/{job}/maps/depth.png", self.depth_map),
+            ("GET", r"/api/jobs/{job}/renders/{render:r\d+}.{fmt:jpg|png}", self.render_image),
+            ("GET", r"/api/jobs/{job}/renders/{render:r\d+}/{kind:defocus|markup}.{fmt:png}",
+             self.render_image),
+            ("*", "/{tail:.*}", self.not_found),
+        ]
+        for method, path, handler in routes:
+            app.router.add_route(method, path, handler)
+        return app
 
-    app.router.add_route("*", "/{tail:.*}", not_found)
-    return app
+
+def create_app(backend, http_config, *, token: str | None, bound_host: str = "127.0.0.1",
+               executor: concurrent.futures.Executor | None = None,
+               session_options: dict[str, Any] | None = None):
+    """The aiohttp application of a :class:`WebApp` over ``backend``."""
+    return WebApp(backend, http_config, token=token, bound_host=bound_host, executor=executor,
+                  session_options=session_options).build()
 
 
 def _dumps(obj: Any) -> str:

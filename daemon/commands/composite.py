@@ -377,11 +377,9 @@ def _write_debug(
 
 
 def run(args: argparse.Namespace) -> int:
-    from focusd.pipeline.process import PreparedStack
-
     out, _, depth_out, debug = _check_outputs(args)
     request = _request(args)
-    align, calibration = _parse_align(args.align)
+    align = _parse_align(args.align)
     if not (math.isfinite(args.halo_factor) and args.halo_factor > 0):
         raise UsageError(f"--halo-factor must be > 0, got {args.halo_factor}")
     if args.halo_min_confidence is not None and not 0.0 <= args.halo_min_confidence <= 1.0:
@@ -398,57 +396,10 @@ def run(args: argparse.Namespace) -> int:
         raise FocusdError(
             f"{stack.source or 'stack'}: {len(stack)} slice; compositing needs at least 2"
         )
-
-    from focusd.pipeline import blocks
-
-    block_note = focus_note = None
     try:
-        edit = None
-        if blocks.is_block(stack) and request["mode"] == "allfocus":
-            # focus-aperture block: two-pass aperture + focus halo correction (section 3.5)
-            block = blocks.composite_block(
-                stack,
-                align=align,
-                calibration=calibration,
-                preset=args.preset,
-                factor=args.halo_factor,
-                progress=progress.fraction,
-            )
-            prepared, result = block.prepared, block.result
-        else:
-            if blocks.is_block(stack):
-                stack = blocks.widest_focal_stack(stack)
-                block_note = (
-                    f"focus-aperture block: --mode {request['mode']} uses the widest aperture only"
-                )
-            prepared = PreparedStack(
-                stack, align=align, calibration=calibration, preset=args.preset,
-                progress=progress.fraction,
-                copy=False,  # the loaded frames are not reused: align them in place
-                sweep=args.sweep,
-            )
-            if request["mode"] == "freeform":
-                request, edit = _freeform_request(args, prepared)
-            if "focus_at" in request:
-                x, y = request.pop("focus_at")
-                request["focus_index"] = prepared.index_at(x, y)
-                focus_note = f"--focus-at {x:g},{y:g}: sharpest in slice {request['focus_index']:.2f}"
-            if args.halo_min_confidence is not None:
-                request = {**request, "halo_min_confidence": args.halo_min_confidence}
-            result = prepared.composite(
-                **request,
-                halo_correction=None if args.halo is None else args.halo == "on",
-                halo_order=args.halo_order,
-                halo_factor=args.halo_factor,
-                interpolation="nearest" if args.nearest else "auto",
-            )
+        stack, prepared, result, request, edit = _composite(args, stack, request, align, progress)
     finally:
         progress.close()
-    if focus_note and result.settings["focus_dpt"] is not None:
-        focus_note += f" ({result.settings['focus_dpt']:.3f} dpt)"
-    for note in (block_note, focus_note):
-        if note:
-            result.settings["notes"] = [*result.settings.get("notes", []), note]
 
     from focusd.daemon.output_images import stack_metadata
 
@@ -468,16 +419,65 @@ def run(args: argparse.Namespace) -> int:
                        progress)
     finally:
         progress.close()
-    t = result.timings
-    total = sum(t.values())
+    total = sum(result.timings.values())
     print(
-        f"{out}: {request['mode']}, {result.image.shape[1]}x{result.image.shape[0]} from {len(stack)} slices, "
-        f"halo {'on' if result.settings['halo'] else 'off'}, reference slice {result.reference_index}, "
-        f"{total:.2f} s"
+        f"{out}: {request['mode']}, {result.image.shape[1]}x{result.image.shape[0]} from "
+        f"{len(stack)} slices, halo {'on' if result.settings['halo'] else 'off'}, reference "
+        f"slice {result.reference_index}, {total:.2f} s"
     )
     for note in result.settings.get("notes", []) + meta.get("beyond", {}).get("notes", []):
         print(f"note: {note}")
     return 0
+
+
+def _composite(args, stack, request: dict, align: tuple, progress):
+    """Prepare ``stack`` and composite the request; returns (stack, prepared, result, request,
+    edit): the stack actually composited (a focus-aperture block's widest aperture), the
+    request as resolved (freeform markup, ``--focus-at``) and the freeform edit or None."""
+    from focusd.pipeline import blocks
+    from focusd.pipeline.process import PreparedStack
+
+    align, calibration = align
+    notes = []
+    edit = None
+    if blocks.is_block(stack) and request["mode"] == "allfocus":
+        # focus-aperture block: two-pass aperture + focus halo correction (section 3.5)
+        block = blocks.composite_block(stack, align=align, calibration=calibration,
+                                       preset=args.preset, factor=args.halo_factor,
+                                       progress=progress.fraction)
+        return stack, block.prepared, block.result, request, edit
+    if blocks.is_block(stack):
+        stack = blocks.widest_focal_stack(stack)
+        notes.append(f"focus-aperture block: --mode {request['mode']} uses the widest aperture "
+                     "only")
+    prepared = PreparedStack(
+        stack, align=align, calibration=calibration, preset=args.preset,
+        progress=progress.fraction,
+        copy=False,  # the loaded frames are not reused: align them in place
+        sweep=args.sweep,
+    )
+    if request["mode"] == "freeform":
+        request, edit = _freeform_request(args, prepared)
+    focus_note = None
+    if "focus_at" in request:
+        x, y = request.pop("focus_at")
+        request["focus_index"] = prepared.index_at(x, y)
+        focus_note = f"--focus-at {x:g},{y:g}: sharpest in slice {request['focus_index']:.2f}"
+    if args.halo_min_confidence is not None:
+        request = {**request, "halo_min_confidence": args.halo_min_confidence}
+    result = prepared.composite(
+        **request,
+        halo_correction=None if args.halo is None else args.halo == "on",
+        halo_order=args.halo_order,
+        halo_factor=args.halo_factor,
+        interpolation="nearest" if args.nearest else "auto",
+    )
+    if focus_note and result.settings["focus_dpt"] is not None:
+        focus_note += f" ({result.settings['focus_dpt']:.3f} dpt)"
+    notes += [focus_note] if focus_note else []
+    if notes:
+        result.settings["notes"] = [*result.settings.get("notes", []), *notes]
+    return stack, prepared, result, request, edit
 
 
 def _write_outputs(args, out, stack, meta, result, prepared, request, edit, depth_out, debug,

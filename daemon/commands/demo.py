@@ -101,22 +101,28 @@ def run(args: argparse.Namespace) -> int:
     sim_dir = out / "sim"
     t0 = time.monotonic()
     _simulate(args, sim_dir)
-    t_sim = time.monotonic() - t0
-
+    timings = {"simulate": time.monotonic() - t0}
     stack = read_stack(sim_dir / "stack")
     truth_linear, _ = read_image(sim_dir / "truth" / "allinfocus.exr")
     true_depth = read_image(sim_dir / "truth" / "depth_dpt.exr")[0][..., 0]
-    truth = np.clip(linear_to_srgb(truth_linear[..., :3]), 0, 1)
-    positions = stack.lens_positions_dpt()
-    cam = stack.camera
+    focus_dpt = float(np.percentile(true_depth, 95))  # the nearest object
+    ref, results = _composites(stack, focus_dpt, timings)
+    written, depth_png = _write_results(args, out, stack, ref, results)
+    _report(args, stack, ref, results, truth_linear, true_depth, focus_dpt, timings)
+    if args.figure is not None:
+        _write_figure(args.figure, stack, results, true_depth, depth_png)
+        written.append(args.figure)
+    print("  wrote " + ", ".join(str(p) for p in written[:3])
+          + f" and {len(written) - 3} more in {out}/")
+    return 0
 
+
+def _composites(stack, focus_dpt: float, timings: dict) -> tuple[int, dict]:
+    """The demo's three composites of one prepared stack (timed into ``timings``)."""
     t0 = time.monotonic()
     prepared = PreparedStack(stack)
-    t_prepare = time.monotonic() - t0
-    ref = prepared.reference_index
-    focus_dpt = float(np.percentile(true_depth, 95))  # the nearest object
+    timings["align+depth"] = time.monotonic() - t0
     results = {}
-    timings = {}
     for name, kwargs in (
         ("allfocus", {"mode": "allfocus"}),
         ("allfocus_nohalo", {"mode": "allfocus", "halo_correction": False}),
@@ -125,7 +131,12 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.monotonic()
         results[name] = prepared.composite(**kwargs)
         timings[name] = time.monotonic() - t0
+    return prepared.reference_index, results
 
+
+def _write_results(args, out, stack, ref: int, results: dict) -> tuple[list, np.ndarray]:
+    """Composites (PNG and TIFF), the depth map and its picture, the contact sheet."""
+    positions = stack.lens_positions_dpt()
     scale = value_scale(stack.frames.dtype)
     meta_common = stack_metadata(stack, scene=args.scene, reference_slice=ref)
     written = []
@@ -146,51 +157,66 @@ def run(args: argparse.Namespace) -> int:
                           "far": lo, "colormap": "turbo, red = near"}, overwrite=True)
     write_image(out / "contact_sheet.png", contact_sheet(stack), overwrite=True)
     written += [out / "depth.exr", out / "depth.png", out / "contact_sheet.png"]
+    return written, depth_png
 
-    # Quality against ground truth.
+
+def _report(args, stack, ref, results, truth_linear, true_depth, focus_dpt, timings) -> None:
+    """Quality against the simulator's truth: PSNR overall / edge band / off band, bleeding,
+    depth errors."""
+    positions, cam = stack.lens_positions_dpt(), stack.camera
+    scale = value_scale(stack.frames.dtype)
+    truth = np.clip(linear_to_srgb(truth_linear[..., :3]), 0, 1)
     blur_px_per_dpt = (cam.focal_length_mm / (2 * cam.f_number)) * (
         1.0 / (1.0 / cam.focal_length_mm - positions[ref] / 1000.0)) / 1000.0 / cam.pixel_pitch_mm
     band, near, radius = quality.edge_band(true_depth, blur_px_per_dpt=blur_px_per_dpt)
     spacing = float(np.mean(np.diff(np.sort(positions))))
-    rows = []
-    slice_psnr = [quality.psnr(quality.to_unit(stack.frames[i][..., :3]), truth) for i in range(len(stack))]
+    slice_psnr = [quality.psnr(quality.to_unit(stack.frames[i][..., :3]), truth)
+                  for i in range(len(stack))]
     best = int(np.argmax(slice_psnr))
     candidates = [(f"best single slice ({best})", quality.to_unit(stack.frames[best][..., :3]))]
-    candidates += [(n, np.clip(r.image[..., :3] / scale, 0, 1)) for n, r in results.items() if n != "reduced"]
-    for title, img in candidates:
-        rows.append((title, quality.psnr(img, truth), quality.psnr(img, truth, band),
-                     quality.psnr(img, truth, ~band), quality.bleeding(img, truth, near, band, radius)))
+    candidates += [(n, np.clip(r.image[..., :3] / scale, 0, 1)) for n, r in results.items()
+                   if n != "reduced"]
+    rows = [(title, quality.psnr(img, truth), quality.psnr(img, truth, band),
+             quality.psnr(img, truth, ~band), quality.bleeding(img, truth, near, band, radius))
+            for title, img in candidates]
+    depth = results["allfocus"].depth_dpt
     derr = quality.depth_errors(depth, true_depth, spacing)
     textured = quality.textured_mask(truth_linear)
     derr_textured = quality.depth_errors(depth, true_depth, spacing, textured)
-
     print()
     print(f"focusd demo: scene {args.scene!r}, {len(stack)} slices {cam.width}x{cam.height}, "
           f"f={cam.focal_length_mm:g} mm f/{cam.f_number:g}, reference slice {ref}")
-    print(f"  simulate {t_sim:.1f} s | align+depth {t_prepare:.2f} s | composite "
-          + ", ".join(f"{k} {v:.2f} s" for k, v in timings.items()))
-    print(f"  {'all-in-focus vs truth':<32}{'PSNR dB':>9}{'edge band':>11}{'off band':>10}{'bleeding':>10}")
+    print(f"  simulate {timings['simulate']:.1f} s | align+depth {timings['align+depth']:.2f} s | "
+          "composite " + ", ".join(f"{k} {v:.2f} s" for k, v in timings.items()
+                                   if k in results))
+    print(f"  {'all-in-focus vs truth':<32}{'PSNR dB':>9}{'edge band':>11}{'off band':>10}"
+          f"{'bleeding':>10}")
     for title, p_all, p_band, p_off, bleed in rows:
         print(f"  {title:<32}{p_all:>9.2f}{p_band:>11.2f}{p_off:>10.2f}{bleed:>10.3f}")
     print(f"  edge band: {int(band.sum())} px ({100 * band.mean():.1f}%), radius up to {radius} px")
-    print(f"  depth (slice spacing {spacing:.3f} dpt): textured pixels ({100 * textured.mean():.0f}%) "
-          f"RMSE {derr_textured['rmse_slices']:.3f} spacings, "
+    print(f"  depth (slice spacing {spacing:.3f} dpt): textured pixels "
+          f"({100 * textured.mean():.0f}%) RMSE {derr_textured['rmse_slices']:.3f} spacings, "
           f"{100 * derr_textured['off_by_more_than_one']:.2f}% off by > 1 slice; all pixels "
           f"RMSE {derr['rmse_slices']:.3f}, {100 * derr['off_by_more_than_one']:.2f}%")
-    print(f"  reduced depth of field: focus {focus_dpt:.2f} dpt ({1 / focus_dpt:.2f} m), flip factor k=1")
+    print(f"  reduced depth of field: focus {focus_dpt:.2f} dpt ({1 / focus_dpt:.2f} m), flip "
+          "factor k=1")
 
-    if args.figure is not None:
-        # The slice focused on the farthest surface: sharp background, blurred foreground.
-        far_slice = int(np.argmin(np.abs(positions - float(np.percentile(true_depth, 5)))))
-        srgb_ref = encode_for("png", stack.frames[far_slice], stack.color, scale)
-        figure = _labelled([
-            (f"slice {far_slice} (focused at {1 / max(positions[far_slice], 1e-9):.1f} m)", srgb_ref),
-            ("halo-free all-in-focus", encode_for("png", results["allfocus"].image, stack.color, scale)),
-            ("reduced depth of field", encode_for("png", results["reduced"].image, stack.color, scale)),
-            ("depth (near = warm)", depth_png),
-        ])
-        args.figure.parent.mkdir(parents=True, exist_ok=True)
-        write_image(args.figure, figure, overwrite=True)
-        written.append(args.figure)
-    print("  wrote " + ", ".join(str(p) for p in written[:3]) + f" and {len(written) - 3} more in {out}/")
-    return 0
+
+def _write_figure(path, stack, results, true_depth, depth_png) -> None:
+    """The README figure: the slice focused farthest, the halo-free all-in-focus, the reduced
+    depth of field and the depth picture, side by side."""
+    positions = stack.lens_positions_dpt()
+    scale = value_scale(stack.frames.dtype)
+    # The slice focused on the farthest surface: sharp background, blurred foreground.
+    far_slice = int(np.argmin(np.abs(positions - float(np.percentile(true_depth, 5)))))
+    figure = _labelled([
+        (f"slice {far_slice} (focused at {1 / max(positions[far_slice], 1e-9):.1f} m)",
+         encode_for("png", stack.frames[far_slice], stack.color, scale)),
+        ("halo-free all-in-focus",
+         encode_for("png", results["allfocus"].image, stack.color, scale)),
+        ("reduced depth of field",
+         encode_for("png", results["reduced"].image, stack.color, scale)),
+        ("depth (near = warm)", depth_png),
+    ])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_image(path, figure, overwrite=True)

@@ -574,8 +574,8 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
 
     def raw():
         # The next slices' measures are computed in a worker thread while this one updates
-        # the running peak state: OpenCV and numpy release the GIL, so the two cores overlap
-        # (measured 960x640x32: depth 0.52 -> 0.40 s, median of 6; the same maps). At most
+        # the running peak state: OpenCV and numpy release the GIL, so two cores overlap
+        # (the maps are the same). At most
         # _PREFETCH slices are in flight, so the extra state stays O(pixels); results come
         # in the slices' order.
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="focus-measure") as pool:
@@ -1407,11 +1407,9 @@ def _filled(plan: _Plan, raw, confidence, guide, glare) -> np.ndarray:
         # sharpest slice) shows the background seen through the defocused rim, so the
         # first pass fills the rim's weak-confidence pixels with the background's depth.
         # The depth channel (confident raw depth, the first fill elsewhere) has its step
-        # at the object's edge, and the fill stops there. Measured (bench_depth_align,
-        # bench_composite): at 960x640x32 the occluder's textured pixels off by > 1
-        # slice 2.7 -> 2.0 %, its all-in-focus +0.11 dB; but -0.02 to -0.15 dB at
-        # 240x160 and 480x320, where the window is too small for the fine one, so it
-        # runs only with the fine window.
+        # at the object's edge, and the fill stops there. It helps only where the window
+        # is large enough for the fine one (bench_depth_align), so it runs only with the
+        # fine window.
         ramp = np.arange(z, dtype=np.float64)
         levels = min(_DEPTH_GUIDE_LEVELS_PER_SLICE, 255.0 / (z - 1))
         steer = np.where(confidence >= f.min_weight_confidence, raw, filled)

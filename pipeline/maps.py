@@ -52,10 +52,9 @@ def resize_map(m: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     )
 
 
-# Measured (1920x1280x32, maps at 1/2): the upsampled halo-free map composites 0.1-0.2 dB
-# below the full-resolution envelope; at 4608x2592x32 (maps at 1/4) halo correction takes
-# 0.07-0.09 s instead of 1.0 s and the pipeline's peak memory is 1.42x the raw stack instead
-# of 1.85x (benchmarks/bench_composite.py --large).
+# The halo-free map is computed at depth resolution and upsampled with a bound-keeping
+# interpolation: a little below the full-resolution envelope in quality, far cheaper in time
+# and memory on large frames (benchmarks/bench_composite.py --large; docs/presets.md).
 class FullSizeMap:
     """A map-resolution map (sensor distances in mm, or slice indices) at the frames'
     resolution: ``rows(y0, y1)`` gives float64 rows (what the gather asks for, a block at a

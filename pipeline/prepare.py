@@ -44,25 +44,21 @@ __all__ = [
 
 #: Processing presets. ``depth_scale``: resolution factor for depth from focus;
 #: ``depth_max_mp``: when set, depth runs at a lower resolution still so that its maps have at
-#: most this many megapixels (see :func:`depth_scale_for`). Measured on the simulator
-#: (all-in-focus PSNR overall / edge band, 1920x1280x32 occluder): full-resolution depth
-#: 37.7 / 33.6 dB, at 0.64x 42.5 / 35.8, at 0.51x 42.6 / 36.0, at 0.33x 42.3 / 35.5 - the
-#: per-pixel noise swamps the focus measure at full resolution and area-downscaling averages
-#: it away, while the window (tens of pixels) limits the depth's resolution anyway; at
-#: 960x640 half resolution is within +-0.4 dB. Cost falls with the square of the scale.
+#: most this many megapixels (see :func:`depth_scale_for`): on large frames the per-pixel
+#: noise swamps the focus measure at full resolution and area-downscaling averages it away,
+#: while the window (tens of pixels) limits the depth's resolution anyway; the cost falls with
+#: the square of the scale (figures in docs/presets.md).
 #: ``halo``: whether halo correction runs by default; ``halo_metric``: pixel metric of Eq. 4.
 #: ``edge_snap``: ``depth_from_focus``'s colour-guided edge snapping radius (None: its default,
 #: 0: off). Off for ``preview``, whose composites skip halo correction: snapping moves the
 #: background beside an occluder to its true (far) depth, and a far slice there shows the
-#: occluder's blurred rim - the halo that only the correction removes (measured without halo
-#: correction, 960x640x32: occluder 40.30 -> 39.36 dB, layers 39.98 -> 38.96 dB with snapping).
+#: occluder's blurred rim - the halo that only the correction removes.
 #: ``warp_interpolation``: how slices are warped into the reference geometry. Cubic keeps detail
-#: that bilinear smooths by an amount varying with the sub-pixel phase, but costs 0.11 s per
-#: 12 MP slice against 0.01-0.03 s, most of the alignment stage there.
+#: that bilinear smooths by an amount varying with the sub-pixel phase, but costs several
+#: times as much, most of the alignment stage on large frames.
 #: ``warp_linear_above_mp``: frames of at least this many megapixels are warped bilinearly
-#: instead (None: never). ``preview`` does so from 4 MP, where the cubic warp of 32 slices is
-#: about half its time: at 12 MP 8.0 -> 3.9 s; below, the bilinear warp would save 10 % of the
-#: time for 1.1 dB (640x416x16, 8 scenes; see docs/presets.md).
+#: instead (None: never). ``preview`` does so from 4 MP, where the cubic warp is about half its
+#: time; below, the saving is small and the loss is not (docs/presets.md).
 PRESETS: dict[str, dict[str, Any]] = {
     "preview": {
         "depth_scale": 0.5, "depth_max_mp": 0.3, "halo": False, "halo_metric": "chessboard",
@@ -446,10 +442,8 @@ class PreparedStack:
         # Alignment estimates the transforms here; with warp="selected" a slice is warped
         # only when a composite selects it (or ``frames`` is read) and depth is measured on
         # the raw frames in each slice's own geometry, so slices without in-focus content
-        # are never warped for an all-in-focus composite. Measured (simulated "layers" scene,
-        # 32 slices, benchmarks/bench_slice_selection.py): 24 slices warped - the regularised
-        # depth between the layers selects most slices in between, a few pixels each -;
-        # prepare + all-in-focus 1.05 -> 1.03 s at 960x640, 8.9 -> 8.0 s at 3840x2560.
+        # are never warped for an all-in-focus composite (benchmarks/bench_slice_selection.py
+        # measures what that saves; docs/presets.md).
         self._raw = frames
         self._stack = frames
         self._pending: np.ndarray | None = None  # (Z,) bool: slices not warped yet

@@ -136,10 +136,9 @@ class HaloOptions:
     min_confidence : float
         Only pixels whose depth confidence reaches this value constrain their neighbours;
         the others are set to the weakest level before the envelope (their focus is free to
-        move). Default 0: Algorithm 1 on the depth map as given, which measured best or near
-        best on every test stack (simulated scenes: -0.2..+0.8 dB against no correction; HCI
-        antinous: +2.9 dB). 0.3 gains another 0.8 dB on HCI's textureless wall but costs up
-        to 0.7 dB where textureless parts of a near object get pushed to far focus.
+        move). Default 0: Algorithm 1 on the depth map as given, best or near best on every
+        test stack (`focusd bench`); higher values help textureless walls but can push
+        textureless parts of a near object to far focus.
     """
 
     enabled: bool | None = None

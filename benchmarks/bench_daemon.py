@@ -74,8 +74,9 @@ def bench(width: int, height: int, runs: int, slices: int, tmp: Path, warmup: in
     out, sock = tmp / f"out-{width}", tmp / f"c-{width}.sock"
     args = [sys.executable, "-m", "focusd.daemon.cli", "run", "--output", str(out), "--socket",
             str(sock), "--set",
-            f'camera.options={{scene="layers", size=[{width}, {height}], realtime=true, '
-            f'frame_rate_fps={fps}, samples=4, noise={str(noise).lower()}}}',
+            f'camera.options={{scene="layers", size=[{width}, {height}], '
+            f'timing={{realtime=true, frame_rate_fps={fps}}}, '
+            f'sensor={{samples=4, noise={str(noise).lower()}}}}}',
             "--set", f"sweep.slices={slices}", "--set", "camera.frame_timeout_s=120",
             "--set", "service.log_level=\"warning\""]
     env = dict(os.environ)

@@ -28,7 +28,7 @@ import tracemalloc
 import numpy as np
 
 from focusd.daemon.sweep import SweepOptions, plan_sweep, run_autofocus_ramp, run_sweep
-from focusd.drivers.sim.camera import SimCamera
+from focusd.drivers.sim.camera import SimCamera, SimTiming
 
 MODES = [("4608x2592", 14.0), ("2304x1296", 56.0), ("1536x864", 120.0)]
 LAYERS_DPT = (1000 / 3500, 1000 / 1600, 1.0, 1000 / 600)
@@ -43,8 +43,7 @@ def constant_card(width: int, height: int):
 def sweep_row(size: str, fps: float, slew: float, label: str, slices: int,
               mode: str = "settle") -> str:
     w, h = (int(v) for v in size.split("x"))
-    cam = SimCamera(render=constant_card(w, h), size=(w, h), frame_rate_fps=fps,
-                    lens_slew_dpt_per_frame=slew, control_delay_frames=2, lens_lag_frames=1).open()
+    cam = SimCamera(render=constant_card(w, h), size=(w, h), timing=SimTiming(frame_rate_fps=fps, lens_slew_dpt_per_frame=slew, control_delay_frames=2, lens_lag_frames=1)).open()
     plan = plan_sweep(cam.focus_range, slices=slices, frame_shape=cam.frame_shape)
     tracemalloc.start()
     t0 = time.perf_counter()
@@ -66,9 +65,7 @@ def lag_rows(slices: int) -> list[str]:
     rows = []
     for correction in (True, False):
         for lag in (1, 2):
-            cam = SimCamera(render=constant_card(64, 36), size=(64, 36), lens_slew_dpt_per_frame=1.5,
-                            control_delay_frames=2, lens_lag_frames=lag,
-                            lag_correction=correction).open()
+            cam = SimCamera(render=constant_card(64, 36), size=(64, 36), timing=SimTiming(lens_slew_dpt_per_frame=1.5, control_delay_frames=2, lens_lag_frames=lag, lag_correction=correction)).open()
             stack = run_sweep(cam, plan_sweep(cam.focus_range, slices=slices))
             truth = np.array([cam.history[i.extra["frame_index"]].glass_dpt for i in stack.info])
             err = np.abs(stack.lens_positions_dpt() - truth)
@@ -81,7 +78,7 @@ def af_rows(size: tuple[int, int], spacings: list[float]) -> list[str]:
     rows = []
     lo, hi = min(LAYERS_DPT), max(LAYERS_DPT)
     for spacing in spacings:
-        cam = SimCamera("layers", size=size, lens_slew_dpt_per_frame=1.5).open()
+        cam = SimCamera("layers", size=size, timing=SimTiming(lens_slew_dpt_per_frame=1.5)).open()
         t0 = time.perf_counter()
         stack = run_autofocus_ramp(cam, spacing_dpt=spacing, near_dpt=4.0, far_dpt=0.0)
         wall = time.perf_counter() - t0

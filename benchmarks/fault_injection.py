@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 PY = sys.executable
-SIM = 'camera.options={scene="layers", size=[96, 64], realtime=false}'
+SIM = 'camera.options={scene="layers", size=[96, 64], timing={realtime=false}}'
 ROWS: list[tuple[str, str, str, bool]] = []
 
 
@@ -208,7 +208,7 @@ def attacks(tmp: Path, d: Daemon) -> None:
         f"{first[:16].decode(errors='replace')}, traceback {'yes' if traced else 'no'}",
         first.startswith(b"HTTP/1.0 400") and not traced)
     # 9 validation
-    for what, setting in (("samples=2", "camera.options={samples=2}"),
+    for what, setting in (("samples=2", "camera.options={sensor={samples=2}}"),
                           ("size=[0,0]", "camera.options={size=[0, 0]}"),
                           ("options={bogus=1}", "camera.options={bogus=1}"),
                           ('socket_mode="0777"', 'triggers.socket_mode="0777"')):

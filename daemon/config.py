@@ -210,7 +210,8 @@ SECTIONS: dict[str, type] = {
 
 # The simulated camera's defaults when the user says nothing: a quick, visible first run
 # (about 12 s from trigger to job folder on a 2-core machine; the renderer sets the pace).
-DEFAULT_SIM_OPTIONS = {"scene": "layers", "size": [640, 432], "samples": 4, "realtime": True}
+DEFAULT_SIM_OPTIONS = {"scene": "layers", "size": [640, 432], "sensor": {"samples": 4},
+                       "timing": {"realtime": True}}
 
 
 def _suggest(name: str, valid: Iterable[str]) -> str:

@@ -93,7 +93,7 @@ def camera_options(args: argparse.Namespace, focus: Any = None) -> dict[str, Any
         if args.scene not in SCENES:
             raise UsageError(f"--scene {args.scene!r} is unknown; valid: {', '.join(SCENES)}")
         opts: dict[str, Any] = {"scene": args.scene, "size": size, "optics": args.camera_preset,
-                                "seed": args.seed}
+                                "sensor": {"seed": args.seed}}
         if focus is not None:
             opts["lens_follows"] = focus
         return opts

@@ -1,6 +1,6 @@
 """SimCamera: a simulated camera that behaves like the real ones, on the thin-lens renderer.
 
-What it models (all on a simulated frame clock, so nothing sleeps unless ``realtime=True``):
+What it models (all on a simulated frame clock, so nothing sleeps unless ``timing.realtime``):
 
 * a lens with a published range (dioptres) that moves at most ``lens_slew_dpt_per_frame`` per frame;
 * controls that take effect ``control_delay_frames`` frames after the request (libcamera's pipeline depth);
@@ -73,6 +73,93 @@ def contrast_figure_of_merit(pixels: np.ndarray) -> float:
     return float(np.mean(dx * dx) + np.mean(dy * dy))
 
 
+@dataclass(frozen=True)
+class SimTiming:
+    """The simulated camera's clock and lens dynamics.
+
+    frame_rate_fps : float
+        Frame clock.
+    lens_slew_dpt_per_frame : float or None
+        Lens speed limit (None: reaches the target in one frame).
+    control_delay_frames : int
+        Frames between a request and the frame whose control list carries it.
+    lens_lag_frames : int
+        Frames the glass trails the commanded (reported) position.
+    lag_correction : bool
+        Whether :attr:`Frame.lens_position_dpt` is corrected for ``lens_lag_frames`` (True, as a
+        driver that measured its lag does) or is simply the reported value (False, the naive
+        driver).
+    realtime : bool
+        Sleep to keep the frame clock in real time (for demos); tests leave it False. After an
+        idle gap (no frame read for more than a frame period) the pacing restarts from the next
+        read, as a streaming sensor's next frame is due within a period.
+    start_time_ns : int
+        Timestamp of the first frame.
+    """
+
+    frame_rate_fps: float = 30.0
+    lens_slew_dpt_per_frame: float | None = 1.5
+    control_delay_frames: int = 1
+    lens_lag_frames: int = 1
+    lag_correction: bool = True
+    realtime: bool = False
+    start_time_ns: int = 0
+
+
+@dataclass(frozen=True)
+class SimSensor:
+    """The simulated sensor: exposure settings, encoding, rendering quality and noise.
+
+    exposure_us, analogue_gain, colour_gains : what each frame's metadata reports.
+    bit_depth : 8 or 16.
+    samples : int, optional
+        Lens samples per pixel of the renderer (default: the renderer's own choice).
+    noise : bool
+        Poisson-Gaussian sensor noise.
+    seed : int
+        Noise and texture seed.
+    """
+
+    exposure_us: float = 10000.0
+    analogue_gain: float = 1.0
+    colour_gains: tuple[float, float] = (1.9, 1.6)
+    bit_depth: int = 8
+    samples: int | None = None
+    noise: bool = True
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class SimFaults:
+    """Fault injection: ``stop_after_frames`` (frames stop arriving -> DriverTimeout) and
+    ``stuck_after_frames`` (the glass stops moving while the reports carry on)."""
+
+    stop_after_frames: int | None = None
+    stuck_after_frames: int | None = None
+
+
+@dataclass(frozen=True)
+class SimAutofocus:
+    """The contrast-AF scan's tuning (Raspberry Pi's rpi/af.cpp defaults)."""
+
+    step_coarse_dpt: float = AF_STEP_COARSE_DPT
+    step_fine_dpt: float = AF_STEP_FINE_DPT
+    contrast_ratio: float = AF_CONTRAST_RATIO
+
+
+def _group(cls, value, name: str):
+    """An option group from its dataclass or a mapping of its fields (a TOML table)."""
+    if isinstance(value, cls):
+        return value
+    if isinstance(value, dict):
+        try:
+            return cls(**value)
+        except TypeError as exc:
+            fields = ", ".join(f.name for f in dataclasses.fields(cls))
+            raise ValueError(f"sim camera: {name}: {exc}; its fields are {fields}") from None
+    raise ValueError(f"sim camera: {name} must be a table of {cls.__name__} fields")
+
+
 class SimCamera(Camera):
     """A simulated camera (see the module docstring for the model).
 
@@ -91,27 +178,20 @@ class SimCamera(Camera):
         ``pixel_pitch_mm``.
     focus_range : FocusRange or (near_dpt, far_dpt), optional
         Lens range; default the optics preset's.
-    frame_rate_fps : float
-        Frame clock.
-    lens_slew_dpt_per_frame : float or None
-        Lens speed limit (None: reaches the target in one frame).
-    control_delay_frames : int
-        Frames between a request and the frame whose control list carries it.
-    lens_lag_frames : int
-        Frames the glass trails the commanded (reported) position.
-    lag_correction : bool
-        Whether :attr:`Frame.lens_position_dpt` is corrected for ``lens_lag_frames`` (True, as a driver
-        that measured its lag does) or is simply the reported value (False, the naive driver).
-    realtime : bool
-        Sleep to keep the frame clock in real time (for demos); tests leave it False. After an
-        idle gap (no frame read for more than a frame period) the pacing restarts from the next
-        read, as a streaming sensor's next frame is due within a period.
-    stop_after_frames, stuck_after_frames : int, optional
+    timing : SimTiming or dict
+        Frame clock, lens slew, control delay, lens lag and its correction, real-time pacing.
+    sensor : SimSensor or dict
+        Exposure metadata, bit depth, lens samples, noise, seed.
+    faults : SimFaults or dict
         Fault injection (see the module docstring).
+    autofocus : SimAutofocus or dict
+        The contrast-AF scan's steps and stopping ratio.
+    initial_position_dpt : float, optional
+        Where the lens starts (default the far end).
     lens_follows : FocusActuator or callable, optional
         Take the lens position from an actuator (its ``position_dpt`` and ``motor_steps``) or a callable.
     clock_ns, sleep : callables, optional
-        Injected real-time clock and sleep (used only with ``realtime=True``).
+        Injected real-time clock and sleep (used only with ``timing.realtime``).
     """
 
     driver_name = "sim"
@@ -127,31 +207,23 @@ class SimCamera(Camera):
         f_number: float | None = None,
         focal_length_mm: float | None = None,
         pixel_pitch_mm: float | None = None,
-        frame_rate_fps: float = 30.0,
-        lens_slew_dpt_per_frame: float | None = 1.5,
-        control_delay_frames: int = 1,
-        lens_lag_frames: int = 1,
-        lag_correction: bool = True,
-        exposure_us: float = 10000.0,
-        analogue_gain: float = 1.0,
-        colour_gains: tuple[float, float] = (1.9, 1.6),
-        bit_depth: int = 8,
-        samples: int | None = None,
-        noise: bool = True,
-        seed: int = 0,
+        timing: SimTiming | dict[str, Any] = SimTiming(),
+        sensor: SimSensor | dict[str, Any] = SimSensor(),
+        faults: SimFaults | dict[str, Any] = SimFaults(),
+        autofocus: SimAutofocus | dict[str, Any] = SimAutofocus(),
         initial_position_dpt: float | None = None,
-        realtime: bool = False,
-        stop_after_frames: int | None = None,
-        stuck_after_frames: int | None = None,
         lens_follows: FocusActuator | Callable[[], float] | None = None,
-        start_time_ns: int = 0,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         sleep: Callable[[float], None] = time.sleep,
-        af_step_coarse_dpt: float = AF_STEP_COARSE_DPT,
-        af_step_fine_dpt: float = AF_STEP_FINE_DPT,
-        af_contrast_ratio: float = AF_CONTRAST_RATIO,
     ):
         super().__init__()
+        timing = _group(SimTiming, timing, "timing")
+        sensor = _group(SimSensor, sensor, "sensor")
+        faults = _group(SimFaults, faults, "faults")
+        autofocus = _group(SimAutofocus, autofocus, "autofocus")
+        frame_rate_fps, lens_slew_dpt_per_frame = timing.frame_rate_fps, timing.lens_slew_dpt_per_frame
+        control_delay_frames, lens_lag_frames = timing.control_delay_frames, timing.lens_lag_frames
+        bit_depth, samples = sensor.bit_depth, sensor.samples
         width, height = (int(v) for v in size)
         if width < 2 or height < 2:
             raise ValueError(f"sim camera: size must be at least 2x2 pixels, got {size!r}")
@@ -185,20 +257,21 @@ class SimCamera(Camera):
         self._slew = lens_slew_dpt_per_frame
         self._control_delay = int(control_delay_frames)
         self._lens_lag = int(lens_lag_frames)
-        self._lag_correction = bool(lag_correction)
-        self._exposure_us = float(exposure_us)
-        self._gain = float(analogue_gain)
-        self._colour_gains = tuple(float(g) for g in colour_gains)
-        self._realtime = realtime
-        self._stop_after = stop_after_frames
-        self._stuck_after = stuck_after_frames
+        self._lag_correction = bool(timing.lag_correction)
+        self._exposure_us = float(sensor.exposure_us)
+        self._gain = float(sensor.analogue_gain)
+        self._colour_gains = tuple(float(g) for g in sensor.colour_gains)
+        self._realtime = timing.realtime
+        self._stop_after = faults.stop_after_frames
+        self._stuck_after = faults.stuck_after_frames
         self._follows = lens_follows
-        self._start_time_ns = int(start_time_ns)
+        self._start_time_ns = int(timing.start_time_ns)
         self._clock_ns = clock_ns
         self._sleep = sleep
-        self._af = (float(af_step_coarse_dpt), float(af_step_fine_dpt), float(af_contrast_ratio))
+        self._af = (float(autofocus.step_coarse_dpt), float(autofocus.step_fine_dpt),
+                    float(autofocus.contrast_ratio))
         self._scene_arg, self._optics_arg = scene, optics
-        self._samples, self._noise, self._seed = samples, noise, int(seed)
+        self._samples, self._noise, self._seed = samples, sensor.noise, int(sensor.seed)
 
         self._optics = None
         self._render_fn = render

@@ -101,7 +101,7 @@ class WebDaemon:
 def web_daemon(tmp_path_factory, artifacts):
     tmp = tmp_path_factory.mktemp("web")
     daemon = WebDaemon(
-        tmp, 'camera.options={scene="layers", size=[320, 213], optics="dslr", realtime=false}',
+        tmp, 'camera.options={scene="layers", size=[320, 213], optics="dslr", timing={realtime=false}}',
         "sweep.slices=6", "sweep.near_dpt=2.5", "sweep.far_dpt=0.0")
     try:
         yield daemon

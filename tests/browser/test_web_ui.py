@@ -160,7 +160,7 @@ def test_a_second_capture_opens_and_the_first_becomes_view_only(browser, web_dae
 
 def test_token_login_in_the_page(browser, start_web_daemon, artifacts):
     daemon = start_web_daemon("http.require_token=true",
-                              'camera.options={scene="layers", size=[64, 48], realtime=false}')
+                              'camera.options={scene="layers", size=[64, 48], timing={realtime=false}}')
     page = browser.new_page(viewport={"width": 412, "height": 860})
     try:
         page.goto(daemon.url)

@@ -24,7 +24,7 @@ from focusd.daemon.control import request
 from focusd.pipeline.io import read_image
 from focusd.pipeline.stack import read_stack
 
-SIM = 'camera.options={scene="layers", size=[160, 120], realtime=false}'
+SIM = 'camera.options={scene="layers", size=[160, 120], timing={realtime=false}}'
 
 
 class Daemon:
@@ -354,8 +354,9 @@ def _wait_frames(d: Daemon, job_id: str, at_least: int) -> None:
 
 
 def test_cancel_then_sigterm_mid_sweep_keep_partial_stacks(tmp_path):
-    d = Daemon(tmp_path, 'camera.options={scene="layers", size=[160, 120], realtime=true, '
-               'frame_rate_fps=8.0}', "sweep.slices=12", "triggers.queue_size=0")
+    d = Daemon(tmp_path, 'camera.options={scene="layers", size=[160, 120], '
+               'timing={realtime=true, frame_rate_fps=8.0}}', "sweep.slices=12",
+               "triggers.queue_size=0")
     try:
         cancelled = d.ask(cmd="capture")["job"]
         _wait_frames(d, cancelled, 2)
@@ -405,8 +406,9 @@ def test_camera_stops_delivering_frames_then_returns(tmp_path):
     # frame plus sweep 3 fit again.
     stop_after = per_sweep + per_sweep // 2
     assert per_sweep + 1 <= stop_after < 2 * per_sweep
-    d = Daemon(tmp_path, 'camera.options={scene="layers", size=[160, 120], realtime=true, '
-               f'frame_rate_fps=60.0, stop_after_frames={stop_after}}}',
+    d = Daemon(tmp_path, 'camera.options={scene="layers", size=[160, 120], '
+               f'timing={{realtime=true, frame_rate_fps=60.0}}, '
+               f'faults={{stop_after_frames={stop_after}}}}}',
                "camera.frame_timeout_s=1.5", "camera.recover_interval_s=0.2",
                "retention.max_jobs=2")
     try:

@@ -27,7 +27,7 @@ from focusd.daemon.service import Service  # noqa: E402
 from focusd.daemon.web.server import HttpServer  # noqa: E402
 
 W, H = 160, 120
-SIM = f'camera.options={{scene="layers", size=[{W}, {H}], optics="dslr", realtime=false}}'
+SIM = f'camera.options={{scene="layers", size=[{W}, {H}], optics="dslr", timing={{realtime=false}}}}'
 # The layers scene through the simulated 28 mm f/4.5 camera at this size (measured on the
 # daemon's own renders): the cup card fills the upper left, grass runs along the bottom edge.
 CUP_XY, CUP_DPT = (35, 50), 1000 / 600

@@ -21,7 +21,7 @@ from focusd.daemon.sweep import (
 )
 from focusd.drivers.base import FocusRange, Frame
 from focusd.drivers.errors import DriverTimeout, FocusRangeError, SweepAborted
-from focusd.drivers.sim.camera import SimCamera, banded_depth_render
+from focusd.drivers.sim.camera import SimCamera, SimFaults, SimTiming, banded_depth_render
 from focusd.drivers.sim.scene import SimOptics
 
 RANGE = FocusRange(10.0, 0.0)
@@ -100,7 +100,7 @@ def test_max_spacing_matches_eq1_by_hand():
 
 # ----------------------------------------------------------------------------- execution
 def test_sweep_records_the_position_the_pixels_were_exposed_at():
-    cam = sim(lens_slew_dpt_per_frame=1.5, control_delay_frames=1, lens_lag_frames=1)
+    cam = sim(timing=SimTiming(lens_slew_dpt_per_frame=1.5, control_delay_frames=1, lens_lag_frames=1))
     plan = plan_sweep(cam.focus_range, near_dpt=6.0, far_dpt=1.0, slices=6)
     stack = run_sweep(cam, plan)
     assert not stack.partial and stack.frames.shape == (6, 8, 8, 3)
@@ -115,7 +115,7 @@ def test_sweep_records_the_position_the_pixels_were_exposed_at():
 
 
 def test_without_lag_correction_the_sweep_keeps_frames_exposed_before_arrival():
-    cam = sim(lens_slew_dpt_per_frame=1.5, lens_lag_frames=1, lag_correction=False)
+    cam = sim(timing=SimTiming(lens_slew_dpt_per_frame=1.5, lens_lag_frames=1, lag_correction=False))
     plan = plan_sweep(cam.focus_range, near_dpt=6.0, far_dpt=1.0, slices=6)
     stack = run_sweep(cam, plan)
     truth = np.array([cam.history[i.extra["frame_index"]].glass_dpt for i in stack.info])
@@ -124,7 +124,7 @@ def test_without_lag_correction_the_sweep_keeps_frames_exposed_before_arrival():
 
 
 def test_timeout_mid_sweep_keeps_partial_stack_and_releases_camera():
-    cam = sim(stop_after_frames=7)
+    cam = sim(faults=SimFaults(stop_after_frames=7))
     plan = plan_sweep(cam.focus_range, near_dpt=4.0, far_dpt=0.0, slices=5)
     with pytest.raises(SweepAborted) as info:
         run_sweep(cam, plan, options=SweepOptions(timeout_s=0.1))
@@ -155,7 +155,7 @@ def test_cancel_event_stops_before_the_next_frame():
 
 
 def test_lens_that_never_arrives_aborts_with_a_clear_error():
-    cam = sim(lens_slew_dpt_per_frame=0.01)
+    cam = sim(timing=SimTiming(lens_slew_dpt_per_frame=0.01))
     plan = plan_sweep(cam.focus_range, near_dpt=5.0, far_dpt=0.0, slices=2)
     with pytest.raises(SweepAborted) as info:
         run_sweep(cam, plan, options=SweepOptions(max_settle_frames=20))
@@ -166,8 +166,7 @@ def test_lens_that_never_arrives_aborts_with_a_clear_error():
 
 def test_presweep_places_fine_slices_only_where_the_scene_is():
     depths = [1.6, 2.4, 3.0]
-    cam = sim(render=banded_depth_render(depths, (96, 48), blur_px_per_dpt=2.0), size=(96, 48),
-              lens_slew_dpt_per_frame=None)
+    cam = sim(render=banded_depth_render(depths, (96, 48), blur_px_per_dpt=2.0), size=(96, 48), timing=SimTiming(lens_slew_dpt_per_frame=None))
     plan = plan_sweep(cam.focus_range, slices=8, presweep=True, presweep_slices=11)
     stack = run_sweep(cam, plan)
     positions = stack.lens_positions_dpt()
@@ -204,7 +203,7 @@ def test_merge_autofocus_ramp_drops_duplicates_and_fills_gaps():
 
 @pytest.mark.parametrize(("slew", "max_plan_error"), [(1.5, 0.0), (0.2, 0.2)])
 def test_ramp_keeps_one_frame_per_slice_at_the_true_positions(slew, max_plan_error):
-    cam = sim(lens_slew_dpt_per_frame=slew, control_delay_frames=2, lens_lag_frames=1)
+    cam = sim(timing=SimTiming(lens_slew_dpt_per_frame=slew, control_delay_frames=2, lens_lag_frames=1))
     plan = plan_sweep(cam.focus_range, slices=32)
     stack = run_sweep(cam, plan, options=SweepOptions(mode="ramp"))
     truth = np.array([cam.history[i.extra["frame_index"]].glass_dpt for i in stack.info])
@@ -215,7 +214,7 @@ def test_ramp_keeps_one_frame_per_slice_at_the_true_positions(slew, max_plan_err
     if slew >= plan.spacing_dpt:
         # 1 frame per slice plus the control delay and the lag, instead of ~4 per slice settling.
         assert stack.extra["sweep"]["frames_read"] == 32 + 2 + 1
-        settle = run_sweep(sim(lens_slew_dpt_per_frame=slew, control_delay_frames=2), plan)
+        settle = run_sweep(sim(timing=SimTiming(lens_slew_dpt_per_frame=slew, control_delay_frames=2)), plan)
         assert settle.extra["sweep"]["frames_read"] > 3 * 32
 
 
@@ -230,21 +229,20 @@ def test_ramp_needs_a_reporting_camera_lens():
 
 # ------------------------------------------------------------------------------ out=
 def test_sweep_into_a_preallocated_array_stores_there_without_a_copy():
-    cam = sim(lens_slew_dpt_per_frame=1.5, control_delay_frames=1, lens_lag_frames=1)
+    cam = sim(timing=SimTiming(lens_slew_dpt_per_frame=1.5, control_delay_frames=1, lens_lag_frames=1))
     plan = plan_sweep(cam.focus_range, near_dpt=6.0, far_dpt=1.0, slices=6)
     out = np.zeros((6, 8, 8, 3), np.uint8)
     stack = run_sweep(cam, plan, out=out)
     assert stack.frames.base is out or np.shares_memory(stack.frames, out)
     assert stack.frames.__array_interface__["data"][0] == out.__array_interface__["data"][0]
     # the same pixels a fresh array gets
-    reference = run_sweep(sim(lens_slew_dpt_per_frame=1.5, control_delay_frames=1,
-                              lens_lag_frames=1), plan)
+    reference = run_sweep(sim(timing=SimTiming(lens_slew_dpt_per_frame=1.5, control_delay_frames=1, lens_lag_frames=1)), plan)
     np.testing.assert_array_equal(out, reference.frames)
     assert [round(truth * 20) for truth in stack.lens_positions_dpt()] == list(out[:, 0, 0, 0])
 
 
 def test_partial_sweep_into_out_is_its_first_slices():
-    cam = sim(stop_after_frames=7)
+    cam = sim(faults=SimFaults(stop_after_frames=7))
     plan = plan_sweep(cam.focus_range, near_dpt=4.0, far_dpt=0.0, slices=5)
     out = np.full((5, 8, 8, 3), 255, np.uint8)
     with pytest.raises(SweepAborted) as info:
@@ -256,8 +254,7 @@ def test_partial_sweep_into_out_is_its_first_slices():
 
 def test_presweep_narrowed_plan_fills_the_first_slices_of_out():
     depths = [1.6, 2.4, 3.0]
-    cam = sim(render=banded_depth_render(depths, (96, 48), blur_px_per_dpt=2.0), size=(96, 48),
-              lens_slew_dpt_per_frame=None)
+    cam = sim(render=banded_depth_render(depths, (96, 48), blur_px_per_dpt=2.0), size=(96, 48), timing=SimTiming(lens_slew_dpt_per_frame=None))
     plan = plan_sweep(cam.focus_range, max_blur_px=2.0,
                       optics=SimOptics.preset("picam3", width=4608, height=2592),
                       presweep=True, presweep_slices=11)

@@ -20,7 +20,7 @@ def _check(tmp_path, *sets):
 
 
 @pytest.mark.parametrize(("option", "message"), [
-    ('camera.options={samples=2}', "samples must be an integer in 4..4096"),
+    ('camera.options={sensor={samples=2}}', "samples must be an integer in 4..4096"),
     ('camera.options={bogus=1}', "bogus"),
     ('camera.options={size=[0, 0]}', "at least 2x2"),
     ('camera.options={size=[100000, 100000]}', "larger than 16384"),

@@ -180,7 +180,7 @@ def service(tmp_path, monkeypatch):
     from focusd.daemon.service import Service
     from focusd.drivers.errors import SweepAborted
 
-    config = load_config(None, ['camera.options={scene="layers", size=[64, 48], realtime=false}',
+    config = load_config(None, ['camera.options={scene="layers", size=[64, 48], timing={realtime=false}}',
                                 "sweep.slices=5", "service.max_pending_stacks=1"],
                          output_dir=tmp_path / "out")
     svc = Service(config)

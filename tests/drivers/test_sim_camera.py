@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from focusd.drivers import UnknownDriverError, camera_class, open_camera
 from focusd.drivers.base import Capabilities, FocusActuator, FocusRange
 from focusd.drivers.errors import DriverError, DriverTimeout, FocusRangeError
-from focusd.drivers.sim.camera import SimCamera, banded_depth_render
+from focusd.drivers.sim.camera import SimCamera, SimFaults, SimTiming, banded_depth_render
 
 
 def flat_render(p: float) -> np.ndarray:
@@ -39,7 +39,7 @@ def test_registry_opens_sim_and_lists_valid_names_for_unknown():
 
 
 def test_lens_slews_at_limited_speed_after_control_delay_and_pixels_trail_reports():
-    cam = make(lens_slew_dpt_per_frame=1.5, control_delay_frames=2, lens_lag_frames=1)
+    cam = make(timing=SimTiming(lens_slew_dpt_per_frame=1.5, control_delay_frames=2, lens_lag_frames=1))
     cam.set_lens_position(5.0)
     frames = [cam.capture_frame() for _ in range(9)]
     commanded = [h.commanded_dpt for h in cam.history]
@@ -55,7 +55,7 @@ def test_lens_slews_at_limited_speed_after_control_delay_and_pixels_trail_report
 
 
 def test_naive_driver_without_lag_correction_records_the_report():
-    cam = make(lens_lag_frames=1, lag_correction=False)
+    cam = make(timing=SimTiming(lens_lag_frames=1, lag_correction=False))
     cam.set_lens_position(3.0)
     frames = [cam.capture_frame() for _ in range(5)]
     errors = [abs(f.lens_position_dpt - h.glass_dpt) for f, h in zip(frames, cam.history, strict=True)]
@@ -71,7 +71,7 @@ def test_naive_driver_without_lag_correction_records_the_report():
     script=st.lists(st.tuples(st.integers(0, 3), st.floats(0.0, 10.0)), min_size=1, max_size=6),
 )
 def test_invariants_corrected_position_is_truth_and_speed_is_bounded(slew, delay, lag, script):
-    cam = make(lens_slew_dpt_per_frame=slew, control_delay_frames=delay, lens_lag_frames=lag)
+    cam = make(timing=SimTiming(lens_slew_dpt_per_frame=slew, control_delay_frames=delay, lens_lag_frames=lag))
     for frames_before, target in script:
         for _ in range(frames_before):
             frame = cam.capture_frame()
@@ -108,7 +108,7 @@ def test_closed_camera_refuses_and_close_is_idempotent():
 
 def test_stop_delivering_frames_raises_timeout_without_sleeping():
     slept = []
-    cam = make(stop_after_frames=3, sleep=slept.append)
+    cam = make(sleep=slept.append, faults=SimFaults(stop_after_frames=3))
     for _ in range(3):
         cam.capture_frame()
     with pytest.raises(DriverTimeout, match=r"no frame within 0\.25 s"):
@@ -118,7 +118,7 @@ def test_stop_delivering_frames_raises_timeout_without_sleeping():
 
 
 def test_stuck_lens_freezes_glass_while_reports_carry_on():
-    cam = make(stuck_after_frames=2, lens_slew_dpt_per_frame=1.0)
+    cam = make(faults=SimFaults(stuck_after_frames=2), timing=SimTiming(lens_slew_dpt_per_frame=1.0))
     cam.set_lens_position(6.0)
     frames = [cam.capture_frame() for _ in range(10)]
     glass = [h.glass_dpt for h in cam.history]
@@ -135,7 +135,7 @@ def test_realtime_paces_on_the_injected_clock():
         slept.append(s)
         now[0] += int(s * 1e9)
 
-    cam = make(realtime=True, frame_rate_fps=50.0, clock_ns=lambda: now[0], sleep=sleep)
+    cam = make(clock_ns=lambda: now[0], sleep=sleep, timing=SimTiming(realtime=True, frame_rate_fps=50.0))
     for _ in range(4):
         cam.capture_frame()
     assert slept == pytest.approx([0.02, 0.02, 0.02])
@@ -150,7 +150,7 @@ def test_realtime_pacing_restarts_after_an_idle_gap():
         slept.append(s)
         now[0] += int(s * 1e9)
 
-    cam = make(realtime=True, frame_rate_fps=50.0, clock_ns=lambda: now[0], sleep=sleep)
+    cam = make(clock_ns=lambda: now[0], sleep=sleep, timing=SimTiming(realtime=True, frame_rate_fps=50.0))
     for _ in range(3):
         cam.capture_frame()
     assert slept == pytest.approx([0.02, 0.02]) and cam.realtime_reanchors == 0
@@ -174,8 +174,7 @@ def test_realtime_pacing_restarts_after_an_idle_gap():
 def test_realtime_consumer_slower_than_the_sensor_is_never_paced():
     now = [0]
     slept = []
-    cam = make(realtime=True, frame_rate_fps=50.0, clock_ns=lambda: now[0],
-               sleep=lambda s: slept.append(s))
+    cam = make(clock_ns=lambda: now[0], sleep=lambda s: slept.append(s), timing=SimTiming(realtime=True, frame_rate_fps=50.0))
     for _ in range(6):
         cam.capture_frame()
         now[0] += 50_000_000  # 50 ms per frame, the sensor gives one every 20 ms
@@ -252,8 +251,19 @@ def test_autofocus_scan_coarse_then_fine_finds_the_subject():
 def test_lens_lag_is_measured_from_the_pixels_of_the_thin_lens_sim(lag):
     from focusd.drivers.base import measure_lens_lag
 
-    cam = SimCamera("layers", size=(320, 180), lens_lag_frames=lag, lag_correction=False).open()
+    cam = SimCamera("layers", size=(320, 180), timing=SimTiming(lens_lag_frames=lag, lag_correction=False)).open()
     assert measure_lens_lag(cam) == lag
     # Fresh sensor noise in every frame, as on a real sensor (same lens position, different pixels).
     a, b = cam.capture_frame().pixels, cam.capture_frame().pixels
     assert 0.3 < np.abs(a.astype(int) - b).mean() < 5
+
+
+def test_option_groups_take_tables_and_name_a_wrong_field():
+    """Issue 18 item 5: the simulated camera's options come in groups (a TOML table each)."""
+    cam = SimCamera(render=flat_render, size=(8, 8), timing={"lens_lag_frames": 2},
+                    sensor={"seed": 3}, faults=SimFaults(stop_after_frames=5))
+    assert cam.capabilities.lens_lag_frames == 2
+    with pytest.raises(ValueError, match=r"timing: .*'fps'.*its fields are frame_rate_fps"):
+        SimCamera(render=flat_render, size=(8, 8), timing={"fps": 60})
+    with pytest.raises(ValueError, match="sensor must be a table of SimSensor fields"):
+        SimCamera(render=flat_render, size=(8, 8), sensor=4)

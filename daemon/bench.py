@@ -941,4 +941,6 @@ def plot_pareto(summary: Sequence[dict[str, Any]], path: Path, *, title: str = "
         y = h - bottom - 90 + 20 * k
         cv2.circle(img, (w - right - 170, y - 4), 6, colour, -1, cv2.LINE_AA)
         cv2.putText(img, text, (w - right - 155, y), font, 0.45, black, 1, cv2.LINE_AA)
-    return io.write_image(Path(path), img, overwrite=True) or Path(path)
+    from focusd.daemon.output_images import write_picture
+
+    return write_picture(Path(path), img, kind="figure", overwrite=True)

@@ -9,7 +9,8 @@ read back with :func:`focusd.pipeline.io.read_image`):
 =====================  ==================================================================
 ``software``           ``"focusd <version>"`` (every file)
 ``kind``               ``allfocus`` | ``reduced`` | ``freeform`` | ``depth`` |
-                       ``depth-colour`` | ``debug:<name>``
+                       ``depth-colour`` | ``debug:<name>`` | ``truth-depth`` |
+                       ``truth-allinfocus`` | ``figure``
 ``encoding``           composites: ``srgb`` (8/16-bit files) or ``linear`` (EXR)
 ``units``              depth maps: ``dpt`` (dioptres) or ``slice_index`` (no lens
                        positions: fractional slice index in sorted focus order)
@@ -198,3 +199,14 @@ def write_depth_picture(path: str | os.PathLike, depth: np.ndarray, *, units: st
     meta = {**metadata, "software": software(), "kind": "depth-colour", "units": units,
             "near": float(near), "far": float(far), "colormap": "turbo, red = near"}
     return write_image(path, depth_picture(depth, near, far), metadata=meta, overwrite=overwrite)
+
+
+def write_picture(path: str | os.PathLike, pixels: np.ndarray, *, kind: str,
+                  metadata: Mapping[str, Any] | None = None, overwrite: bool = False) -> Path:
+    """Write any other image focusd makes (debug maps, the simulator's truth, contact sheets,
+    figures) as given, with the schema's ``software`` and ``kind``."""
+    from focusd.pipeline.io import write_image
+
+    meta = {**(metadata or {}), "software": software(), "kind": kind}
+    return write_image(path, pixels, metadata=meta, overwrite=overwrite)
+

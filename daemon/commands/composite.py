@@ -338,9 +338,8 @@ def _gray8(values: np.ndarray, lo: float | None = None, hi: float | None = None)
 def _write_debug(
     debug: Path, result, positions, nearest_is_high: bool, overwrite: bool, meta: dict
 ) -> None:
-    from focusd.daemon.output_images import depth_picture
+    from focusd.daemon.output_images import depth_picture, write_picture
     from focusd.pipeline.defocus import defocus_to_rgb
-    from focusd.pipeline.io import write_image
 
     debug.mkdir(parents=True, exist_ok=True)
     d = result.depth
@@ -371,9 +370,8 @@ def _write_debug(
         "defocus_achieved.png": defocus_to_rgb(np.nan_to_num(result.achieved_defocus), max_abs=top),
     }
     for name, img in images.items():
-        write_image(
-            debug / name, img, metadata={**meta, "kind": f"debug:{name[:-4]}"}, overwrite=overwrite
-        )
+        write_picture(debug / name, img, kind=f"debug:{name[:-4]}", metadata=meta,
+                      overwrite=overwrite)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -560,22 +558,14 @@ def _freeform_meta(args, edit) -> dict:
 
 
 def _write_freeform_debug(debug: Path, result, edit, overwrite: bool, meta: dict) -> None:
+    from focusd.daemon.output_images import write_picture
     from focusd.pipeline.freeform import markup_to_rgb
-    from focusd.pipeline.io import write_image
 
     markup = edit.markup if edit is not None else np.zeros(result.requested_defocus.shape)
-    write_image(
-        debug / "markup.png",
-        markup_to_rgb(markup),
-        metadata={**meta, "kind": "debug:markup"},
-        overwrite=overwrite,
-    )
+    write_picture(debug / "markup.png", markup_to_rgb(markup), kind="debug:markup",
+                  metadata=meta, overwrite=overwrite)
     c_px = np.ascontiguousarray(np.nan_to_num(result.requested_defocus), dtype=np.float32)
-    write_image(
-        debug / "defocus_freeform.exr",
-        c_px[..., None],
-        metadata={**meta, "kind": "debug:defocus_freeform", "units": "pixels"},
-        overwrite=overwrite,
-    )
+    write_picture(debug / "defocus_freeform.exr", c_px[..., None], kind="debug:defocus_freeform",
+                  metadata={**meta, "units": "pixels"}, overwrite=overwrite)
 
 

@@ -25,10 +25,11 @@ from focusd.daemon.output_images import (
     value_scale,
     write_composite,
     write_depth,
+    write_picture,
 )
 from focusd.pipeline import quality
 from focusd.pipeline.errors import FocusdError
-from focusd.pipeline.io import linear_to_srgb, read_image, to_jsonable, write_image
+from focusd.pipeline.io import linear_to_srgb, read_image, to_jsonable
 from focusd.pipeline.process import PreparedStack
 from focusd.pipeline.stack import FocalStack, read_stack
 
@@ -152,10 +153,11 @@ def _write_results(args, out, stack, ref: int, results: dict) -> tuple[list, np.
     write_depth(out / "depth.exr", depth, units="dpt", metadata=meta_common, overwrite=True)
     lo, hi = float(positions.min()), float(positions.max())
     depth_png = depth_picture(depth, hi, lo)
-    write_image(out / "depth.png", depth_png,
-                metadata={**meta_common, "kind": "depth-colour", "units": "dpt", "near": hi,
-                          "far": lo, "colormap": "turbo, red = near"}, overwrite=True)
-    write_image(out / "contact_sheet.png", contact_sheet(stack), overwrite=True)
+    write_picture(out / "depth.png", depth_png, kind="depth-colour",
+                  metadata={**meta_common, "units": "dpt", "near": hi, "far": lo,
+                            "colormap": "turbo, red = near"}, overwrite=True)
+    write_picture(out / "contact_sheet.png", contact_sheet(stack), kind="figure",
+                  metadata=meta_common, overwrite=True)
     written += [out / "depth.exr", out / "depth.png", out / "contact_sheet.png"]
     return written, depth_png
 
@@ -219,4 +221,4 @@ def _write_figure(path, stack, results, true_depth, depth_png) -> None:
         ("depth (near = warm)", depth_png),
     ])
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_image(path, figure, overwrite=True)
+    write_picture(path, figure, kind="figure", overwrite=True)

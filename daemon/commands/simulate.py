@@ -22,10 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from focusd.daemon.cli import UsageError
+from focusd.daemon.output_images import write_picture
 from focusd.drivers.sim.render import simulate_stack, sweep_positions
 from focusd.drivers.sim.scene import SCENES, SimOptics, make_scene
 from focusd.pipeline.errors import FocusdError
-from focusd.pipeline.io import to_srgb8, write_bytes_atomic, write_image
+from focusd.pipeline.io import to_srgb8, write_bytes_atomic
 from focusd.pipeline.stack import write_stack
 
 HELP = "render a simulated focal sweep (thin-lens physics) with its true depth and all-in-focus image"
@@ -112,11 +113,13 @@ def run(args: argparse.Namespace) -> int:
 
     truth_dir.mkdir(parents=True, exist_ok=True)
     meta = {"scene": args.scene, "reference_index": ref, "reference_lens_position_dpt": positions[ref]}
-    write_image(truth_dir / "depth_dpt.exr", depth.astype(np.float32), metadata={**meta, "units": "dioptres"},
-                overwrite=args.overwrite)
-    write_image(truth_dir / "allinfocus.exr", allinfocus.astype(np.float32), metadata={**meta, "color": "linear"},
-                overwrite=args.overwrite)
-    write_image(truth_dir / "allinfocus.png", to_srgb8(allinfocus), metadata=meta, overwrite=args.overwrite)
+    write_picture(truth_dir / "depth_dpt.exr", depth.astype(np.float32), kind="truth-depth",
+                  metadata={**meta, "units": "dpt"}, overwrite=args.overwrite)
+    write_picture(truth_dir / "allinfocus.exr", allinfocus.astype(np.float32),
+                  kind="truth-allinfocus", metadata={**meta, "encoding": "linear"},
+                  overwrite=args.overwrite)
+    write_picture(truth_dir / "allinfocus.png", to_srgb8(allinfocus), kind="truth-allinfocus",
+                  metadata={**meta, "encoding": "srgb"}, overwrite=args.overwrite)
     truth = {
         "version": 1,
         "scene": args.scene,

@@ -934,20 +934,20 @@ def estimate_blur_per_step(
         y1, x1 = min(y + tile + pad, h), min(x + tile + pad, w)
         region = _gray(st[rank_to_slice[k], y0:y1, x0:x1])
         inner = (slice(y - y0, y - y0 + tile), slice(x - x0, x - x0 + tile))
-        blurred = [
+        # (radii, tile, tile): every disc blur of the sharp tile, compared at once below
+        blurred = np.stack([
             cv2.filter2D(region, -1, kern, borderType=cv2.BORDER_REFLECT)[inner] for kern in kernels
-        ]
+        ])
+        blurred_means = np.maximum(blurred.mean(axis=(1, 2), dtype=np.float64), 1e-12)
         num, den = 0.0, 0.0
         for m in range(1, max_offset + 1):
             if k - m < 0 or k + m > z - 1:
                 break
             for kk in (k - m, k + m):
                 target = _gray(st[rank_to_slice[kk], y : y + tile, x : x + tile])
-                errs = []
-                for b in blurred:
-                    gain = float(target.mean()) / max(float(b.mean()), 1e-12)
-                    errs.append(float(np.mean((b * gain - target) ** 2)))
-                errs = np.asarray(errs)
+                gains = (float(target.mean()) / blurred_means).astype(np.float32)
+                errs = ((blurred * gains[:, None, None] - target) ** 2).mean(
+                    axis=(1, 2), dtype=np.float64)
                 j = int(np.argmin(errs))
                 rho = radii[j]
                 if 0 < j < len(radii) - 1:  # parabolic refinement

@@ -11,6 +11,7 @@ Units: lens positions in dioptres (1/m, 0 = infinity, libcamera's ``LensPosition
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -121,6 +122,21 @@ class Frame:
     #: The sensor's frame sequence number (counts every sensor frame, delivered or dropped).
     sequence: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+
+
+def option_group(cls, value: Any, name: str, device: str):
+    """An option group of a driver: an instance of the dataclass ``cls``, or a mapping of its
+    fields (a TOML table). A wrong field is a ValueError naming ``device``, the group and its
+    fields."""
+    if isinstance(value, cls):
+        return value
+    if isinstance(value, dict):
+        try:
+            return cls(**value)
+        except TypeError as exc:
+            fields = ", ".join(f.name for f in dataclasses.fields(cls))
+            raise ValueError(f"{device}: {name}: {exc}; its fields are {fields}") from None
+    raise ValueError(f"{device}: {name} must be a table of {cls.__name__} fields")
 
 
 class _Device(ABC):

@@ -25,7 +25,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from focusd.drivers.base import FocusActuator, FocusRange, RailGeometry, TableCalibration
+from focusd.drivers.base import (
+    FocusActuator,
+    FocusRange,
+    RailGeometry,
+    TableCalibration,
+    option_group,
+)
 from focusd.drivers.errors import DriverError, DriverTimeout
 
 GRBL_ERRORS = {
@@ -370,14 +376,15 @@ class SangaboardProtocol:
         while True:
             link.send("moving?")
             reply = link.read_line(deadline, "a reply to 'moving?'").lower()
-            if reply == "false" or reply.startswith(self.REFUSALS):
+            while reply not in ("true", "false") and not reply.startswith(self.REFUSALS):
+                reply = link.read_line(deadline, "a reply to 'moving?'").lower()  # stray line
+            if reply != "true":
                 return  # still, or a board without the query (its moves block)
-            if reply == "true":
-                if link.clock() >= deadline:
-                    raise DriverTimeout(
-                        f"{link.name}: move of {delta} steps not done within {timeout_s:g} s; "
-                        "the motor may be stalled or unpowered")
-                link.sleep(link.poll_s)
+            if link.clock() >= deadline:
+                raise DriverTimeout(
+                    f"{link.name}: move of {delta} steps not done within {timeout_s:g} s; "
+                    "the motor may be stalled or unpowered")
+            link.sleep(link.poll_s)
 
     def release(self, link: SerialLink, timeout_s: float) -> None:
         """De-energise the coils (they heat the rail and draw current while holding)."""
@@ -454,17 +461,6 @@ class SerialTiming:
     poll_s: float = 0.02
 
 
-def _options(cls, value, name):
-    if isinstance(value, cls):
-        return value
-    if isinstance(value, dict):
-        try:
-            return cls(**value)
-        except TypeError as exc:
-            raise ValueError(f"serial focus: {name}: {exc}") from None
-    raise ValueError(f"serial focus: {name} must be a table of {cls.__name__} fields")
-
-
 class SerialFocus(FocusActuator):
     """A focus motor or macro rail on a serial port (``open_focus("serial", port=..., protocol=...)``).
 
@@ -516,8 +512,8 @@ class SerialFocus(FocusActuator):
             rail = RailGeometry(**rail)
         if protocol == "sangaboard" and rail is not None and not steps_per_mm:
             raise ValueError("serial focus: a Sangaboard with rail geometry needs steps_per_mm")
-        motion = _options(SerialMotion, motion, "motion")
-        timing = _options(SerialTiming, timing, "timing")
+        motion = option_group(SerialMotion, motion, "motion", "serial focus")
+        timing = option_group(SerialTiming, timing, "timing", "serial focus")
         self.port = port
         self.protocol_name = protocol
         self._calibration = calibration

@@ -199,18 +199,19 @@ def _write_outputs(stack, args: argparse.Namespace, out: Path, stack_dir: Path) 
 
 def write_composite(stack, path: Path, *, overwrite: bool) -> None:
     """The default all-in-focus composite of ``stack`` (focusd.pipeline.process) as an 8-bit PNG."""
-    from focusd.daemon.output_images import stack_metadata, value_scale
-    from focusd.daemon.output_images import write_composite as write_image_file
+    from focusd.daemon import output_images
     from focusd.pipeline.io import to_jsonable
     from focusd.pipeline.process import composite_stack
 
     if len(stack) < 2:
         raise StackError(f"--composite needs at least 2 slices, the sweep gave {len(stack)}")
     result = composite_stack(stack)
-    meta = stack_metadata(stack, kind="allfocus", settings=to_jsonable(result.settings))
+    meta = output_images.stack_metadata(stack, kind="allfocus",
+                                        settings=to_jsonable(result.settings))
     meta["source"] = str(path.parent / STACK_SUBDIR)
-    write_image_file(path, result.image, color=stack.color, scale=value_scale(stack.frames.dtype),
-                     metadata=meta, overwrite=overwrite)
+    output_images.write_composite(path, result.image, color=stack.color,
+                                  scale=output_images.value_scale(stack.frames.dtype),
+                                  metadata=meta, overwrite=overwrite)
 
 
 # A simulated rail for simfw:// ports: units per dioptre over the sim lens range 0..10 dpt.

@@ -29,7 +29,14 @@ from typing import Any
 
 import numpy as np
 
-from focusd.drivers.base import Camera, Capabilities, FocusActuator, FocusRange, Frame
+from focusd.drivers.base import (
+    Camera,
+    Capabilities,
+    FocusActuator,
+    FocusRange,
+    Frame,
+    option_group,
+)
 from focusd.drivers.errors import DriverError, DriverTimeout
 
 #: Largest frame side the simulated camera renders (pixels).
@@ -147,19 +154,6 @@ class SimAutofocus:
     contrast_ratio: float = AF_CONTRAST_RATIO
 
 
-def _group(cls, value, name: str):
-    """An option group from its dataclass or a mapping of its fields (a TOML table)."""
-    if isinstance(value, cls):
-        return value
-    if isinstance(value, dict):
-        try:
-            return cls(**value)
-        except TypeError as exc:
-            fields = ", ".join(f.name for f in dataclasses.fields(cls))
-            raise ValueError(f"sim camera: {name}: {exc}; its fields are {fields}") from None
-    raise ValueError(f"sim camera: {name} must be a table of {cls.__name__} fields")
-
-
 class SimCamera(Camera):
     """A simulated camera (see the module docstring for the model).
 
@@ -217,10 +211,10 @@ class SimCamera(Camera):
         sleep: Callable[[float], None] = time.sleep,
     ):
         super().__init__()
-        timing = _group(SimTiming, timing, "timing")
-        sensor = _group(SimSensor, sensor, "sensor")
-        faults = _group(SimFaults, faults, "faults")
-        autofocus = _group(SimAutofocus, autofocus, "autofocus")
+        timing = option_group(SimTiming, timing, "timing", "sim camera")
+        sensor = option_group(SimSensor, sensor, "sensor", "sim camera")
+        faults = option_group(SimFaults, faults, "faults", "sim camera")
+        autofocus = option_group(SimAutofocus, autofocus, "autofocus", "sim camera")
         frame_rate_fps, lens_slew_dpt_per_frame = timing.frame_rate_fps, timing.lens_slew_dpt_per_frame
         control_delay_frames, lens_lag_frames = timing.control_delay_frames, timing.lens_lag_frames
         bit_depth, samples = sensor.bit_depth, sensor.samples

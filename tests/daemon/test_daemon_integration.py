@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import resource
 import signal
 import socket
@@ -202,6 +203,9 @@ def test_ready_watchdog_and_a_socket_capture(daemon):
     statuses = [m for _, m in daemon.lines("STATUS=")]
     assert any("sweeping" in s for s in statuses) and any("processing" in s for s in statuses)
     assert not _hidden_leftovers(daemon.out)
+    # Issue 17: one log line per job with every stage's time
+    line = next(ln for ln in daemon.log().splitlines() if f"job {folder.name}: ok; " in ln)
+    assert re.search(r"sweep [\d.]+ s, .*process [\d.]+ s", line), line
 
     status = subprocess.run([sys.executable, "-m", "focusd.daemon.cli", "status", "--socket",
                              str(daemon.sock)], capture_output=True, text=True, timeout=60)

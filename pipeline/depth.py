@@ -125,8 +125,11 @@ class DepthResult:
     supported:
         ``(H, W)`` bool: pixels whose own ``SUPPORT_WINDOW`` neighbourhood shows detail above
         noise (``SUPPORT_RATIO`` times the floor at its brightness) in the slice of their
-        focus peak, at least ``SUPPORT_SHARE`` of what it shows at its sharpest, away from
-        clipped highlights. Elsewhere the depth was won by detail
+        focus peak, at least ``SUPPORT_SHARE`` of what it shows at its sharpest, and no
+        pixel clipped in any slice within that neighbourhood (a clipped value is only a lower
+        bound of its light, so the contrast beside it says nothing of the pixel's own focus;
+        a blooming highlight's core, at the focus of its smallest clipped area, is the
+        exception). Elsewhere the depth was won by detail
         farther off (a flat surface beside a strong edge peaks where the edge's defocus
         reaches it) or filled in: it is no evidence of a surface there, and halo correction
         does not let such pixels constrain their neighbours.
@@ -1361,6 +1364,7 @@ class _Unreliable:
     glare: np.ndarray | None  # reached by a clipped highlight's bloom
     glare_cores: list  # (mask, rank): highlights, at the focus of their smallest clipped area
     always_clipped: np.ndarray | None  # clipped in every slice
+    clipped: np.ndarray | None = None  # clipped in some slice (the union)
 
 
 def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict):
@@ -1387,7 +1391,8 @@ def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict):
     if always_clipped is not None:
         confidence[always_clipped] = 0.0
         extra["always_clipped_fraction"] = float(always_clipped.mean())
-    return raw, confidence, noise_floor, _Unreliable(glare, glare_cores, always_clipped)
+    return raw, confidence, noise_floor, _Unreliable(glare, glare_cores, always_clipped,
+                                                     clipped_union.get("mask"))
 
 
 def _filled(plan: _Plan, raw, confidence, guide, glare) -> np.ndarray:
@@ -1515,6 +1520,11 @@ def _supported(plan: _Plan, scan: dict, unreliable: _Unreliable, extra: dict) ->
             supported &= ~unreliable.glare
         if unreliable.always_clipped is not None:
             supported &= ~unreliable.always_clipped
+        if unreliable.clipped is not None:
+            # the support window of a pixel beside a clipped one measures that highlight's
+            # rim, whose contrast clipping caps in focus: no evidence of the pixel's focus
+            square = np.ones((SUPPORT_WINDOW, SUPPORT_WINDOW), np.uint8)
+            supported &= cv2.dilate(unreliable.clipped.view(np.uint8), square) == 0
         for core, _ in unreliable.glare_cores:
             supported |= core
         extra["supported_fraction"] = float(supported.mean())

@@ -37,22 +37,7 @@ def test_bench_scene_clears_the_floor(name, tmp_path):
     _check(*_figures(bench.simulated_scene(name, 320, 213, 32, cache=tmp_path)))
 
 
-@pytest.mark.parametrize(
-    "name",
-    [
-        "dslr-small",
-        "phone-small",
-        pytest.param(
-            "highlights-small",
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="edge band 27.57 dB against the floor's 27.59: point lights beside an "
-                "occluder's edge, partly covered by its blur in the slices where they are sharp, "
-                "take a nearer focus (issue 14, open)",
-            ),
-        ),
-    ],
-)
+@pytest.mark.parametrize("name", ["dslr-small", "phone-small", "highlights-small"])
 def test_independent_scene_clears_the_floor(name):
     folder = INDEPENDENT / name
     if not folder.is_dir():

@@ -601,3 +601,22 @@ def test_prefetching_thread_gives_the_serial_result_and_passes_errors_on(scene, 
         with pytest.raises(StackError, match="slice 4"):
             depth_from_focus(stack8, scene["positions"])
     assert len(calls) >= 4
+
+
+def test_no_pixel_beside_a_clipped_one_counts_as_supported(scene):
+    # bright spots that just clip in focus (1.05 x the clipping level, 3 x 3 px) on the
+    # textured surface: their rim is the strongest detail near them in every slice, but a
+    # clipped value is only a lower bound of its light, so that contrast is no evidence of
+    # the focus of the pixels beside it
+    tex = scene["tex"].copy()
+    spots = [(20, 30), (60, 70), (75, 110)]
+    for r, c in spots:
+        tex[r - 1:r + 2, c - 1:c + 2] = 1.05
+    stack = to_uint8(np.minimum(render(tex, scene["depth"], scene["positions"]), 1.0), 0.01)
+    result = depth_from_focus(stack, scene["positions"])
+    clipped = (stack.max(axis=-1) >= 254).any(axis=0)
+    assert clipped.any()
+    beside = cv2.dilate(clipped.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert not result.supported[beside].any()
+    away = scene["textured"] & ~(cv2.dilate(clipped.astype(np.uint8), np.ones((9, 9))) > 0)
+    assert result.supported[away].mean() > 0.5

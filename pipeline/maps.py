@@ -146,6 +146,15 @@ class UpsampledDepth:
         """``depth`` in dioptres, or None in slice-index units (see ``DepthResult``)."""
         return self.depth if self.low.units == "dpt" else None
 
+    def uncached(self, name: str) -> np.ndarray:
+        """The (H, W) map ``name`` as attribute access gives it, without keeping it: for a
+        caller that needs it once (a full-size map is 48 MB at 12 MP)."""
+        with self._lock:
+            if name in self._maps or name not in ("depth", "sorted_index", "confidence",
+                                                  "peak_measure", "raw_depth", "guide"):
+                return getattr(self, name)
+            return resize_map(getattr(self.low, name), self.shape)
+
     def __getattr__(self, name):
         if name.startswith("__") or name in ("low", "shape", "_maps", "_lock"):
             raise AttributeError(name)  # not set yet (copy, pickle): never recurse

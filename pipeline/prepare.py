@@ -446,6 +446,7 @@ class PreparedStack:
         # measures what that saves; docs/presets.md).
         self._raw = frames
         self._stack = frames
+        self._shape, self._dtype = tuple(frames.shape), frames.dtype
         self._pending: np.ndarray | None = None  # (Z,) bool: slices not warped yet
         self._warp_lock = threading.Lock()
         if align == "none" or z == 1:
@@ -584,18 +585,25 @@ class PreparedStack:
     def frames(self) -> np.ndarray:
         """(Z, H, W, C) stack in the reference geometry: every slice not warped yet is
         warped now (composites warp only the slices they select)."""
-        self.warp_slices(np.arange(self._stack.shape[0]))
+        self.warp_slices(np.arange(self._shape[0]))
         return self._stack
 
     @property
     def shape(self) -> tuple[int, ...]:
         """(Z, H, W, C) of the stack (without warping anything)."""
-        return self._stack.shape
+        return self._shape
 
     @property
     def dtype(self) -> np.dtype:
         """dtype of the frames (without warping anything)."""
-        return self._stack.dtype
+        return self._dtype
+
+    def release_frames(self) -> None:
+        """Let go of the frames, raw and aligned, so that their memory (most of a composite's)
+        can be freed while a caller that composites no more writes its outputs (the CLI). The
+        maps and the results already made stay readable; anything that needs the frames
+        afterwards (:attr:`frames`, another composite) raises StackError."""
+        self._raw = self._stack = None
 
     def frames_for(self, slices=None) -> np.ndarray:
         """(Z, H, W, C) the stack with the slices ``slices`` ((Z,) bool, or None for none) in
@@ -604,12 +612,18 @@ class PreparedStack:
         (:attr:`frames` warps them all)."""
         if slices is not None:
             self.warp_slices(np.flatnonzero(slices))
+        self._check_frames()
         return self._stack
+
+    def _check_frames(self) -> None:
+        if self._stack is None:
+            raise StackError("this PreparedStack's frames were released (release_frames); "
+                             "prepare the stack again to composite it")
 
     @property
     def slices_warped(self) -> np.ndarray:
         """(Z,) bool: slices already in the reference geometry (all when not aligned)."""
-        z = self._stack.shape[0]
+        z = self._shape[0]
         return np.ones(z, bool) if self._pending is None else ~self._pending
 
     def warp_slices(self, indices) -> int:
@@ -617,6 +631,7 @@ class PreparedStack:
         already (cached; in place when ``copy=False``). Returns how many were warped now."""
         from focusd.pipeline import align as aligning
 
+        self._check_frames()
         if self._pending is None:
             return 0
         with self._warp_lock:
@@ -691,8 +706,12 @@ class PreparedStack:
         if self.blur_per_step is None:
             t0 = time.perf_counter()
             # the estimator walks slices in sorted focus order (no copy of the stack)
+            # the full-size sorted index is made for the estimate and dropped after it (the
+            # composite reads it at map resolution), unless something else kept it already
+            sorted_index = self.depth.uncached("sorted_index") \
+                if isinstance(self.depth, UpsampledDepth) else self.depth.sorted_index
             self.blur_per_step = halo.estimate_blur_per_step(
-                self.frames, self.depth.sorted_index, order=self.order
+                self.frames, sorted_index, order=self.order
             )
             self.timings["blur_estimate"] = time.perf_counter() - t0
         return self.blur_per_step
@@ -704,8 +723,8 @@ class PreparedStack:
         require_optics(what, self.optics, names, mentions=mentions)
 
     def coverage(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(lowest, highest) sorted rank of the slices that see each pixel, (H, W) uint16, or
-        None when every slice sees every pixel (cached)."""
+        """(lowest, highest) sorted rank of the slices that see each pixel, (H, W) uint8 (uint16
+        above 256 slices), or None when every slice sees every pixel (cached)."""
         if not hasattr(self, "_coverage_maps"):
             maps = None
             if self.alignment is not None:
@@ -716,7 +735,10 @@ class PreparedStack:
                 )
                 z = len(self.rank)
                 if float(lo.max()) > 0 or float(hi.min()) < z - 1:
-                    maps = (lo.astype(np.uint16), hi.astype(np.uint16))
+                    # ranks index the sorted positions; a byte each is a quarter of the
+                    # float32 maps (two 12 MB maps at 12 MP, not 48 MB ones)
+                    dtype = np.uint8 if z <= 256 else np.uint16
+                    maps = (lo.astype(dtype), hi.astype(dtype))
             self._coverage_maps = maps
         return self._coverage_maps
 

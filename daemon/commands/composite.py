@@ -399,7 +399,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         progress.close()
 
-    from focusd.daemon.output_images import stack_metadata
+    from focusd.daemon.output_images import stack_metadata, value_scale
 
     meta = stack_metadata(
         stack,
@@ -411,16 +411,24 @@ def run(args: argparse.Namespace) -> int:
         meta["freeform"] = _freeform_meta(args, edit)
     if request["mode"] != "allfocus":
         meta["beyond"] = _beyond(args, result, prepared)
+    # Nothing reads the frames from here on: let them go before the outputs are encoded (they
+    # are most of the memory, and the encoders allocate image-sized buffers of their own).
+    encoding = {"color": stack.color, "scale": value_scale(stack.frames.dtype)}
+    slices = len(stack)
+    release = getattr(prepared, "release_frames", None)
+    if release is not None:
+        release()
+    del stack
     progress.stage("write", 1 + (depth_out is not None) + (debug is not None))
     try:
-        _write_outputs(args, out, stack, meta, result, prepared, request, edit, depth_out, debug,
-                       progress)
+        _write_outputs(args, out, encoding, meta, result, prepared, request, edit, depth_out,
+                       debug, progress)
     finally:
         progress.close()
     total = sum(result.timings.values())
     print(
         f"{out}: {request['mode']}, {result.image.shape[1]}x{result.image.shape[0]} from "
-        f"{len(stack)} slices, halo {'on' if result.settings['halo'] else 'off'}, reference "
+        f"{slices} slices, halo {'on' if result.settings['halo'] else 'off'}, reference "
         f"slice {result.reference_index}, {total:.2f} s"
     )
     for note in result.settings.get("notes", []) + meta.get("beyond", {}).get("notes", []):
@@ -478,12 +486,13 @@ def _composite(args, stack, request: dict, align: tuple, progress):
     return stack, prepared, result, request, edit
 
 
-def _write_outputs(args, out, stack, meta, result, prepared, request, edit, depth_out, debug,
-                   progress) -> None:
-    """Every output file of one composite, each written atomically."""
+def _write_outputs(args, out, encoding: dict, meta, result, prepared, request, edit, depth_out,
+                   debug, progress) -> None:
+    """Every output file of one composite, each written atomically; ``encoding`` is the
+    frames' ``color`` and value ``scale`` (:func:`write_composite`'s)."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from focusd.daemon.output_images import value_scale, write_composite, write_depth
+    from focusd.daemon.output_images import write_composite, write_depth
 
     # The composite and the depth map encode at once (OpenImageIO's writers release the GIL).
     with ThreadPoolExecutor(max_workers=2, thread_name_prefix="write") as pool:
@@ -492,9 +501,7 @@ def _write_outputs(args, out, stack, meta, result, prepared, request, edit, dept
             units = result.depth_units
             depth_job = pool.submit(write_depth, depth_out, result.depth_map, units=units,
                                     metadata=meta, overwrite=args.overwrite)
-        write_composite(out, result.image, color=stack.color,
-                        scale=value_scale(stack.frames.dtype), metadata=meta,
-                        overwrite=args.overwrite)
+        write_composite(out, result.image, **encoding, metadata=meta, overwrite=args.overwrite)
         progress.advance()
         if depth_job is not None:
             depth_job.result()

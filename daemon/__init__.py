@@ -1,8 +1,37 @@
 """focusd.daemon: the process: command line, configuration, service, workers."""
 
-from importlib.metadata import PackageNotFoundError, version
+from __future__ import annotations
 
-try:
-    __version__ = version("focusd")
-except PackageNotFoundError:  # pragma: no cover - running from an uninstalled tree
-    __version__ = "0.0.0+unknown"
+import sys
+from pathlib import Path
+
+
+def _installed_version() -> str:
+    """The installed distribution's version, from its ``focusd-<version>.dist-info`` folder on
+    ``sys.path`` (what ``importlib.metadata.version`` finds, without importing
+    ``importlib.metadata``: 80 ms of every command's start-up), else from
+    ``importlib.metadata``."""
+    for entry in sys.path:
+        try:
+            found = sorted(Path(entry or ".").glob("focusd-*.dist-info"))
+        except OSError:
+            continue
+        for info in found:
+            try:
+                lines = (info / "METADATA").read_text(encoding="utf-8").splitlines()
+            except OSError:
+                continue
+            for line in lines:
+                if line.startswith("Version:"):
+                    return line.split(":", 1)[1].strip()
+                if not line.strip():
+                    break  # the headers end at the first blank line
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("focusd")
+    except PackageNotFoundError:  # pragma: no cover - running from an uninstalled tree
+        return "0.0.0+unknown"
+
+
+__version__ = _installed_version()

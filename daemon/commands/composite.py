@@ -461,6 +461,8 @@ def _composite(args, stack, request: dict, align: tuple, progress):
         progress=progress.fraction,
         copy=False,  # the loaded frames are not reused: align them in place
         sweep=args.sweep,
+        # a slice is warped when the composite reads it (all-in-focus reads about 3 in 4)
+        warp="selected",
     )
     if request["mode"] == "freeform":
         request, edit = _freeform_request(args, prepared)

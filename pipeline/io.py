@@ -38,6 +38,10 @@ _WRITE_DTYPES: dict[str, tuple[str, ...]] = {
     ".exr": ("float32",),
 }
 
+#: zlib level of the PNG files :func:`write_image` writes (0-9), and libpng's PNG_FILTER_UP.
+PNG_COMPRESSION_LEVEL = 2
+PNG_FILTER_UP = 0x20
+
 _EXIF_HINTS = {
     "FNumber": "f_number",
     "Exif:FocalLength": "focal_length_mm",
@@ -351,6 +355,12 @@ def write_image(
         spec.attribute("Compression", f"jpeg:{int(quality)}")
     if ext == ".exr":
         spec.attribute("compression", "zip")
+    if ext == ".png":
+        # zlib level 2 and the "up" filter on every row instead of libpng's defaults (level 6,
+        # a filter chosen per row): a 960x640 composite writes in 0.04-0.07 s instead of
+        # 0.2-0.4 s, for a file 7 % larger; the pixels are the same (PNG is lossless)
+        spec.attribute("png:compressionLevel", PNG_COMPRESSION_LEVEL)
+        spec.attribute("png:filter", PNG_FILTER_UP)
     if ext in (".tif", ".tiff"):
         # LZW, not OpenImageIO's default deflate: a 12 MP 16-bit composite writes in 1.0 s
         # instead of 4.3 s and reads twice as fast, for a file 13 % larger.

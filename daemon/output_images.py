@@ -85,7 +85,9 @@ def value_scale(dtype: np.dtype) -> float:
 
 def encode_for(fmt: str, image: np.ndarray, color: str, scale: float) -> np.ndarray:
     """A composite (any dtype, full scale ``scale``, encoding ``color`` "srgb" | "linear") as
-    ``fmt`` stores it: 8-bit sRGB (jpeg, png), 16-bit sRGB (tiff), float32 linear (exr).
+    ``fmt`` stores it: 8-bit sRGB (jpeg), 16-bit sRGB (tiff), float32 linear (exr), and png in
+    the source's precision: 8-bit for 8-bit frames (``scale`` 255), 16-bit for 16-bit and
+    float frames (a 16-bit stack's composite does not lose its low bits to a PNG).
 
     Converted a block of rows at a time into the output array, so a 12 MP composite needs no
     image-sized float temporaries (they were the peak of a whole ``focusd composite``)."""
@@ -93,7 +95,10 @@ def encode_for(fmt: str, image: np.ndarray, color: str, scale: float) -> np.ndar
         return image
     if fmt == "tiff" and image.dtype == np.uint16:
         return image
-    dtype = {"exr": np.float32, "tiff": np.uint16}.get(fmt, np.uint8)
+    if fmt == "png" and image.dtype == np.uint16:
+        return image
+    deep = fmt == "tiff" or (fmt == "png" and float(scale) != 255.0)
+    dtype = np.float32 if fmt == "exr" else np.uint16 if deep else np.uint8
     out = np.empty(image.shape, dtype)
     rows = max(1, (1 << 20) // max(1, int(np.prod(image.shape[1:]))))  # ~1 M values per block
     for y in range(0, image.shape[0], rows):
@@ -108,7 +113,7 @@ def _encode_block(fmt: str, block: np.ndarray, color: str, scale: float) -> np.n
     if fmt == "exr":
         return srgb_to_linear(np.clip(values, 0, 1)) if color == "srgb" else values
     srgb = np.clip(linear_to_srgb(values) if color == "linear" else values, 0.0, 1.0)
-    if fmt == "tiff":
+    if fmt == "tiff" or (fmt == "png" and float(scale) != 255.0):
         return (srgb * 65535.0 + 0.5).astype(np.uint16)
     return (srgb * 255.0 + 0.5).astype(np.uint8)
 

@@ -20,7 +20,7 @@ from focusd.daemon.cli import UsageError
 from focusd.daemon.commands import simulate as cmd_simulate
 from focusd.daemon.output_images import (
     depth_picture,
-    encode_for,
+    preview_srgb8,
     stack_metadata,
     value_scale,
     write_composite,
@@ -69,7 +69,7 @@ def contact_sheet(stack: FocalStack, *, columns: int = 6, thumb_width: int = 200
     scale = value_scale(stack.frames.dtype)
     positions = stack.lens_positions_dpt()
     for i in range(z):
-        thumb = encode_for("png", stack.frames[i], stack.color, scale)[..., :3]
+        thumb = preview_srgb8(stack.frames[i], stack.color, scale)[..., :3]
         thumb = cv2.resize(np.ascontiguousarray(thumb), (tw, th), interpolation=cv2.INTER_AREA)
         r, c = divmod(i, columns)
         y, x = r * (th + 18), c * tw
@@ -213,11 +213,11 @@ def _write_figure(path, stack, results, true_depth, depth_png) -> None:
     far_slice = int(np.argmin(np.abs(positions - float(np.percentile(true_depth, 5)))))
     figure = _labelled([
         (f"slice {far_slice} (focused at {1 / max(positions[far_slice], 1e-9):.1f} m)",
-         encode_for("png", stack.frames[far_slice], stack.color, scale)),
+         preview_srgb8(stack.frames[far_slice], stack.color, scale)),
         ("halo-free all-in-focus",
-         encode_for("png", results["allfocus"].image, stack.color, scale)),
+         preview_srgb8(results["allfocus"].image, stack.color, scale)),
         ("reduced depth of field",
-         encode_for("png", results["reduced"].image, stack.color, scale)),
+         preview_srgb8(results["reduced"].image, stack.color, scale)),
         ("depth (near = warm)", depth_png),
     ])
     path.parent.mkdir(parents=True, exist_ok=True)

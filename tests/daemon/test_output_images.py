@@ -61,18 +61,34 @@ def test_capture_composite_uses_the_schema(tmp_path):
     assert COMMON <= set(meta) and meta["encoding"] == "srgb"
 
 
-@pytest.mark.parametrize(("ext", "dtype", "encoding"), [(".png", np.uint8, "srgb"),
-                                                        (".jpg", np.uint8, "srgb"),
-                                                        (".tif", np.uint16, "srgb"),
-                                                        (".exr", np.float32, "linear")])
-def test_write_composite_encodes_for_the_extension(tmp_path, ext, dtype, encoding):
-    image = np.full((8, 12, 3), 0.5 * 65535, np.float32)
+@pytest.mark.parametrize(("ext", "scale", "dtype", "encoding"),
+                         [(".png", 255.0, np.uint8, "srgb"),
+                          (".png", 65535.0, np.uint16, "srgb"),
+                          (".png", 1.0, np.uint16, "srgb"),
+                          (".jpg", 65535.0, np.uint8, "srgb"),
+                          (".tif", 255.0, np.uint16, "srgb"),
+                          (".exr", 65535.0, np.float32, "linear")])
+def test_write_composite_encodes_for_the_extension(tmp_path, ext, scale, dtype, encoding):
+    # a PNG keeps the source's precision: 8-bit frames give 8 bits, 16-bit or float frames 16
+    image = np.full((8, 12, 3), 0.5 * scale, np.float32)
     path = output_images.write_composite(tmp_path / f"c{ext}", image, color="srgb",
-                                         scale=65535.0, metadata={"kind": "allfocus"})
+                                         scale=scale, metadata={"kind": "allfocus"})
     pixels, meta = io.read_image(path)
     assert pixels.dtype == dtype and meta["encoding"] == encoding
     if encoding == "linear":  # sRGB 0.5 is linear 0.214
         assert pixels[0, 0, 0] == pytest.approx(0.214, abs=1e-3)
+    else:
+        top = np.iinfo(dtype).max
+        assert abs(int(pixels[0, 0, 0]) - round(0.5 * top)) <= 1
+
+
+def test_a_16_bit_stack_composites_to_a_16_bit_png(tmp_path):
+    frames = (np.random.default_rng(1).random((3, 16, 20, 3)) * 65535).astype(np.uint16)
+    out = output_images.write_composite(tmp_path / "aif.png", frames[0], color="srgb",
+                                        scale=output_images.value_scale(frames.dtype),
+                                        metadata={"kind": "allfocus"})
+    pixels = io.read_image(out)[0]
+    np.testing.assert_array_equal(pixels[..., :3], frames[0])
 
 
 def test_depth_units_and_pictures():

@@ -17,6 +17,7 @@ import math
 import threading
 import time
 import weakref
+from concurrent.futures import Future
 from typing import Any
 
 import numpy as np
@@ -259,6 +260,31 @@ def _checked_settings(preset: str, preset_overrides: dict | None, sweep: str | N
     return settings
 
 
+class _Background:
+    """``fn(*args)`` on a thread of its own; :meth:`join` waits for it and raises its error.
+    ``seconds`` is how long it ran."""
+
+    def __init__(self, fn, *args):
+        self.seconds = 0.0
+        self._error: BaseException | None = None
+
+        def run():
+            t0 = time.perf_counter()
+            try:
+                fn(*args)
+            except BaseException as exc:  # handed to join(), in the caller's thread
+                self._error = exc
+            self.seconds = time.perf_counter() - t0
+
+        self._thread = threading.Thread(target=run, name="focusd-warp", daemon=True)
+        self._thread.start()
+
+    def join(self) -> None:
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+
+
 class PreparedStack:
     """A stack aligned and measured once, ready for any number of composites.
 
@@ -369,10 +395,16 @@ class PreparedStack:
         self._estimate_alignment(frames, align, calibration, copy)
         self.warp = warp
         self.timings["align"] = time.perf_counter() - t0
+        notes = self._focus_order(sweep)
+        # the coverage maps need only the transforms and the focus order: they are made on
+        # another thread while depth from focus (which leaves a core partly idle) runs
+        self._coverage_job = _background(self._coverage_now) if self.alignment is not None \
+            else None
         self.report("depth", 0.2)
         self._measure_depth(depth_options or {})
         self.report("depth", 0.7)
-        self._choose_units(sweep)
+        self.notes.extend(notes)
+        self._choose_units()
 
     def _guess_sweep(self) -> tuple[bool, str]:
         """(nearest_is_high, why) for a stack without lens positions. Magnification grows as
@@ -466,16 +498,26 @@ class PreparedStack:
         """Depth from focus (sets ``map_depth``, ``map_shape`` and ``depth``), then, with
         ``warp="all"``, every slice warped."""
         t0 = time.perf_counter()
+        z, h, w = self._raw.shape[:3]
+        warping = None
+        if self.warp == "all" and self._pending is not None and self._stack is not self._raw:
+            # depth reads the raw slices and the warps write a copy: the warps run beside it
+            # (OpenCV releases the GIL; depth alone keeps about one of two cores busy)
+            warping = _Background(self.warp_slices, np.arange(z))
         # Depth and every map derived from it (preliminary and halo-free sensor maps) live at
         # the resolution depth was measured at ("map resolution"): the maps hold no more
         # detail than the depth, and the halo envelope costs 1/scale^2 less there. Only the
         # final map is upsampled, a block of rows at a time as the gather needs it.
-        self.map_depth = self._depth(options)
+        try:
+            self.map_depth = self._depth(options)
+        finally:
+            if warping is not None:
+                warping.join()  # re-raises the warps' error, after depth stopped or failed
         self.timings["depth"] = time.perf_counter() - t0
-        z, h, w = self._raw.shape[:3]
-        if self.warp == "all" and self._pending is not None:
-            # after depth, which measures each slice in its own geometry (so an in-place warp
-            # must wait for it)
+        if warping is not None:
+            self.timings["warp_beside_depth"] = warping.seconds
+        elif self.warp == "all" and self._pending is not None:
+            # in place: after depth, which measures each slice in its own geometry
             t_warp = time.perf_counter()
             self.warp_slices(np.arange(z))
             self.timings["align"] += time.perf_counter() - t_warp
@@ -489,16 +531,17 @@ class PreparedStack:
             )
         self.timings["depth"] += time.perf_counter() - t0
 
-    def _choose_units(self, sweep: str | None) -> None:
-        """The sorted focus order (which way is near, for a stack without lens positions) and
-        the unit system every composite works in: physical with the full optics, slice
-        index otherwise."""
+    def _focus_order(self, sweep: str | None) -> list[str]:
+        """The sorted focus order (which way is near, for a stack without lens positions):
+        sets ``focus_order``, ``order``, ``rank``, ``nearest_is_high`` and ``sweep``; returns
+        the notes to add (after depth's own)."""
         z = self._raw.shape[0]
         positions = self.lens_positions_dpt
+        notes = []
         if positions is not None:
             nearest_is_high = True
             if sweep is not None:
-                self.notes.append(f"sweep={sweep!r} ignored: the lens positions say which way is near")
+                notes.append(f"sweep={sweep!r} ignored: the lens positions say which way is near")
         else:
             if sweep is not None:
                 nearest_is_high, how = sweep == "far-to-near", f"sweep={sweep!r}"
@@ -506,11 +549,17 @@ class PreparedStack:
                 nearest_is_high, how = self._guess_sweep()
                 how += "; set sweep if it is wrong"
             nearest = z - 1 if nearest_is_high else 0
-            self.notes.append(f"no lens positions: slice {nearest} taken as the nearest ({how})")
+            notes.append(f"no lens positions: slice {nearest} taken as the nearest ({how})")
         self.sweep = sweep
         self.focus_order = FocusOrder.of(positions, z, nearest_is_high)
         self.order, self.rank = self.focus_order.order, self.focus_order.rank
         self.nearest_is_high = self.focus_order.nearest_is_high
+        return notes
+
+    def _choose_units(self) -> None:
+        """The unit system every composite works in: physical with the full optics, slice
+        index otherwise."""
+        positions = self.lens_positions_dpt
         self.physical = all(v is not None for v in self.optics.values())
         self.units = "dpt" if self.physical else "slice_index"
         self.blur_per_step: halo.BlurPerStep | None = None
@@ -726,21 +775,23 @@ class PreparedStack:
         """(lowest, highest) sorted rank of the slices that see each pixel, (H, W) uint8 (uint16
         above 256 slices), or None when every slice sees every pixel (cached)."""
         if not hasattr(self, "_coverage_maps"):
-            maps = None
-            if self.alignment is not None:
-                from focusd.pipeline import align as aligning
-
-                lo, hi = aligning.coverage_rank(
-                    self.alignment.transforms, self.shape[1:3], self.rank
-                )
-                z = len(self.rank)
-                if float(lo.max()) > 0 or float(hi.min()) < z - 1:
-                    # ranks index the sorted positions; a byte each is a quarter of the
-                    # float32 maps (two 12 MB maps at 12 MP, not 48 MB ones)
-                    dtype = np.uint8 if z <= 256 else np.uint16
-                    maps = (lo.astype(dtype), hi.astype(dtype))
-            self._coverage_maps = maps
+            job, self._coverage_job = self._coverage_job, None
+            self._coverage_maps = job.result() if job is not None else self._coverage_now()
         return self._coverage_maps
+
+    def _coverage_now(self) -> tuple[np.ndarray, np.ndarray] | None:
+        if self.alignment is None:
+            return None
+        from focusd.pipeline import align as aligning
+
+        lo, hi = aligning.coverage_rank(self.alignment.transforms, self.shape[1:3], self.rank)
+        z = len(self.rank)
+        if float(lo.max()) > 0 or float(hi.min()) < z - 1:
+            # ranks index the sorted positions; a byte each is a quarter of the float32 maps
+            # (two 12 MB maps at 12 MP, not 48 MB ones)
+            dtype = np.uint8 if z <= 256 else np.uint16
+            return lo.astype(dtype), hi.astype(dtype)
+        return None
 
     def object_rank_map(self) -> np.ndarray:
         """(H, W) float32 fractional slice rank of every pixel's depth (section 3.3's rule),
@@ -864,6 +915,22 @@ class PreparedStack:
         if not confident.any():
             raise StackError(f"no depth is known around ({x:g}, {y:g}); pick a textured area")
         return float(np.median(window[confident]))
+
+
+def _background(work) -> Future:
+    """``work()`` started on a thread of its own (a daemon thread: an abandoned result does
+    not keep the process alive); its Future."""
+    future: Future = Future()
+
+    def run():
+        if future.set_running_or_notify_cancel():
+            try:
+                future.set_result(work())
+            except BaseException as exc:  # re-raised where the result is read
+                future.set_exception(exc)
+
+    threading.Thread(target=run, name="prepare-background", daemon=True).start()
+    return future
 
 
 def _plausible(result, w: int, h: int) -> bool:

@@ -260,31 +260,6 @@ def _checked_settings(preset: str, preset_overrides: dict | None, sweep: str | N
     return settings
 
 
-class _Background:
-    """``fn(*args)`` on a thread of its own; :meth:`join` waits for it and raises its error.
-    ``seconds`` is how long it ran."""
-
-    def __init__(self, fn, *args):
-        self.seconds = 0.0
-        self._error: BaseException | None = None
-
-        def run():
-            t0 = time.perf_counter()
-            try:
-                fn(*args)
-            except BaseException as exc:  # handed to join(), in the caller's thread
-                self._error = exc
-            self.seconds = time.perf_counter() - t0
-
-        self._thread = threading.Thread(target=run, name="focusd-warp", daemon=True)
-        self._thread.start()
-
-    def join(self) -> None:
-        self._thread.join()
-        if self._error is not None:
-            raise self._error
-
-
 class PreparedStack:
     """A stack aligned and measured once, ready for any number of composites.
 
@@ -503,7 +478,7 @@ class PreparedStack:
         if self.warp == "all" and self._pending is not None and self._stack is not self._raw:
             # depth reads the raw slices and the warps write a copy: the warps run beside it
             # (OpenCV releases the GIL; depth alone keeps about one of two cores busy)
-            warping = _Background(self.warp_slices, np.arange(z))
+            warping = _background(lambda: _timed(self.warp_slices, np.arange(z)))
         # Depth and every map derived from it (preliminary and halo-free sensor maps) live at
         # the resolution depth was measured at ("map resolution"): the maps hold no more
         # detail than the depth, and the halo envelope costs 1/scale^2 less there. Only the
@@ -511,11 +486,11 @@ class PreparedStack:
         try:
             self.map_depth = self._depth(options)
         finally:
-            if warping is not None:
-                warping.join()  # re-raises the warps' error, after depth stopped or failed
+            # (the warps' error, if any, is raised here, after depth stopped or failed)
+            warp_seconds = None if warping is None else warping.result()
         self.timings["depth"] = time.perf_counter() - t0
-        if warping is not None:
-            self.timings["warp_beside_depth"] = warping.seconds
+        if warp_seconds is not None:
+            self.timings["warp_beside_depth"] = warp_seconds
         elif self.warp == "all" and self._pending is not None:
             # in place: after depth, which measures each slice in its own geometry
             t_warp = time.perf_counter()
@@ -915,6 +890,13 @@ class PreparedStack:
         if not confident.any():
             raise StackError(f"no depth is known around ({x:g}, {y:g}); pick a textured area")
         return float(np.median(window[confident]))
+
+
+def _timed(fn, *args) -> float:
+    """Seconds ``fn(*args)`` took."""
+    t0 = time.perf_counter()
+    fn(*args)
+    return time.perf_counter() - t0
 
 
 def _background(work) -> Future:

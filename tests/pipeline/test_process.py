@@ -296,6 +296,22 @@ def test_copy_false_aligns_the_callers_frames_in_place_with_the_same_result(sim,
     np.testing.assert_array_equal(st.frames, ss.to_focal_stack().frames)
 
 
+def test_warps_beside_depth_pass_their_error_on(sim, monkeypatch):
+    # with copy=True the slices are warped on a thread of their own while depth runs; an
+    # error there reaches the caller, after depth finished
+    from focusd.pipeline import align
+
+    _, _, ss = sim
+    st = ss.to_focal_stack()
+
+    def broken(*args, **kwargs):
+        raise MemoryError("no room for the warp")
+
+    monkeypatch.setattr(align, "warp_slice", broken)
+    with pytest.raises(MemoryError, match="no room for the warp"):
+        process.PreparedStack(st)
+
+
 def test_preview_warps_large_frames_bilinear_and_records_it(sim):
     # preview trades the cubic warp (0.11 s per 12 MP slice) for bilinear (0.01-0.03 s) from
     # 4 MP on, where the warp is about half of its time

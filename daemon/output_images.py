@@ -91,19 +91,27 @@ def encode_for(fmt: str, image: np.ndarray, color: str, scale: float) -> np.ndar
 
     Converted a block of rows at a time into the output array, so a 12 MP composite needs no
     image-sized float temporaries (they were the peak of a whole ``focusd composite``)."""
-    if fmt in ("jpeg", "png") and image.dtype == np.uint8:
+    dtype = _encoded_dtype(fmt, image, scale)
+    if dtype is None:
         return image
-    if fmt == "tiff" and image.dtype == np.uint16:
-        return image
-    if fmt == "png" and image.dtype == np.uint16:
-        return image
-    deep = fmt == "tiff" or (fmt == "png" and float(scale) != 255.0)
-    dtype = np.float32 if fmt == "exr" else np.uint16 if deep else np.uint8
     out = np.empty(image.shape, dtype)
-    rows = max(1, (1 << 20) // max(1, int(np.prod(image.shape[1:]))))  # ~1 M values per block
+    rows = _block_rows(image.shape)
     for y in range(0, image.shape[0], rows):
         out[y:y + rows] = _encode_block(fmt, image[y:y + rows], color, scale)
     return out
+
+
+def _encoded_dtype(fmt: str, image: np.ndarray, scale: float) -> np.dtype | None:
+    """The dtype ``fmt`` stores ``image`` in (see :func:`encode_for`), or None when the image
+    is stored as it is."""
+    if fmt in ("jpeg", "png") and image.dtype == np.uint8:
+        return None
+    if fmt == "tiff" and image.dtype == np.uint16:
+        return None
+    if fmt == "png" and image.dtype == np.uint16:
+        return None
+    deep = fmt == "tiff" or (fmt == "png" and float(scale) != 255.0)
+    return np.dtype(np.float32 if fmt == "exr" else np.uint16 if deep else np.uint8)
 
 
 def _encode_block(fmt: str, block: np.ndarray, color: str, scale: float) -> np.ndarray:
@@ -175,8 +183,29 @@ def write_composite(path: str | os.PathLike, image: np.ndarray, *, color: str, s
     fmt = format_of(path)
     meta = {**metadata, "software": software(),
             "encoding": "linear" if fmt == "exr" else "srgb"}
-    return write_image(path, encode_for(fmt, image, color, scale), metadata=meta,
+    return write_image(path, encoded_bands(fmt, image, color, scale), metadata=meta,
                        overwrite=overwrite, quality=quality)
+
+
+def encoded_bands(fmt: str, image: np.ndarray, color: str, scale: float):
+    """:func:`encode_for` a block of rows at a time as the writer asks for them
+    (:class:`focusd.pipeline.io.RowBands`; the same values): no image-sized buffer in the
+    file's dtype, and each block converted while the encoder compresses the one before. An
+    image already in the file's dtype is given as it is."""
+    from focusd.pipeline.io import RowBands
+
+    dtype = _encoded_dtype(fmt, image, scale)
+    if dtype is None:
+        return image
+    shape = image.shape if image.ndim == 3 else (*image.shape, 1)
+    return RowBands(shape=tuple(shape), dtype=dtype, rows=_block_rows(image.shape),
+                    band=lambda y0, y1: _encode_block(fmt, image[y0:y1], color, scale).reshape(
+                        y1 - y0, *shape[1:]))
+
+
+def _block_rows(shape) -> int:
+    """Rows of ~1 M values: the blocks :func:`encode_for` converts at a time."""
+    return max(1, (1 << 20) // max(1, int(np.prod(shape[1:]))))
 
 
 def write_depth(path: str | os.PathLike, depth: np.ndarray, *, units: str,
@@ -187,7 +216,18 @@ def write_depth(path: str | os.PathLike, depth: np.ndarray, *, units: str,
 
     if units not in ("dpt", "slice_index"):
         raise ValueError(f"units must be 'dpt' or 'slice_index', got {units!r}")
-    values = np.ascontiguousarray(np.nan_to_num(depth, nan=0.0), dtype=np.float32)
+    from focusd.pipeline.io import RowBands
+
+    depth = np.asarray(depth)
+    if depth.ndim == 3 and depth.shape[2] == 1:
+        depth = depth[..., 0]
+    if depth.ndim != 2:
+        values = np.ascontiguousarray(np.nan_to_num(depth, nan=0.0), dtype=np.float32)
+    else:
+        # converted a block of rows at a time as the encoder asks for them (no map-sized copy)
+        values = RowBands(
+            shape=(*depth.shape, 1), dtype=np.dtype(np.float32), rows=_block_rows(depth.shape),
+            band=lambda y0, y1: np.nan_to_num(depth[y0:y1], nan=0.0).astype(np.float32)[..., None])
     meta = {**metadata, "software": software(), "kind": "depth", "units": units}
     return write_image(path, values, metadata=meta, overwrite=overwrite)
 

@@ -17,7 +17,8 @@ import dataclasses
 import json
 import os
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -292,9 +293,23 @@ def to_jsonable(value: Any) -> Any:
     return str(value)
 
 
+@dataclasses.dataclass(frozen=True)
+class RowBands:
+    """An image that :func:`write_image` takes a band of rows at a time, so that it is never
+    whole in memory in the file's dtype and its bands are made while the encoder works:
+    ``band(y0, y1)`` returns rows ``y0:y1`` as ``(y1 - y0, W, C)`` of ``dtype``, called for
+    consecutive bands of ``rows`` rows (the last one shorter), one band ahead of the encoder
+    on a worker thread (numpy and OpenImageIO's encoders release the GIL)."""
+
+    shape: tuple[int, int, int]  # (H, W, C)
+    dtype: np.dtype
+    band: Callable[[int, int], np.ndarray]
+    rows: int
+
+
 def write_image(
     path: str | os.PathLike,
-    pixels: np.ndarray,
+    pixels: np.ndarray | RowBands,
     *,
     metadata: Mapping[str, Any] | None = None,
     overwrite: bool = False,
@@ -308,7 +323,8 @@ def write_image(
         Target file. ``.png`` stores uint8 or uint16, ``.tif`` uint8, uint16 or float32, ``.jpg``
         uint8, ``.exr`` float32 (linear). Convert before calling; a mismatch is an error, not a
         silent conversion.
-    pixels : ndarray ``(row, col)`` or ``(row, col, ch)`` with 1, 3 or 4 channels.
+    pixels : ndarray ``(row, col)`` or ``(row, col, ch)`` with 1, 3 or 4 channels, or
+        :class:`RowBands` of that shape.
     metadata : mapping, optional
         JSON-serialisable key/values stored in the file (see module docstring).
     overwrite : bool
@@ -322,19 +338,7 @@ def write_image(
     """
     target = Path(path)
     ext = image_extension(target)
-    arr = np.asarray(pixels)
-    if arr.ndim == 2:
-        arr = arr[:, :, None]
-    if arr.ndim != 3 or arr.shape[2] not in (1, 2, 3, 4) or arr.shape[0] < 1 or arr.shape[1] < 1:
-        raise ImageIOError(
-            f"{target}: pixels must be (row, col) or (row, col, 1|3|4), got shape {arr.shape}"
-        )
-    if arr.dtype.name not in _WRITE_DTYPES[ext]:
-        raise ImageIOError(
-            f"{target}: {ext} stores {' or '.join(_WRITE_DTYPES[ext])}, got {arr.dtype}; convert first"
-        )
-    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
-        raise ImageIOError(f"{target}: pixels contain NaN or infinity")
+    pixels = _checked_pixels(target, ext, pixels)
     if target.exists() and not overwrite:
         raise ImageIOError(f"{target}: already exists (set overwrite to replace it)",
                            parameter="overwrite")
@@ -343,8 +347,73 @@ def write_image(
         raise ImageIOError(f"{target}: folder {directory} does not exist")
 
     oiio = _oiio()
-    typedesc = {"uint8": oiio.UINT8, "uint16": oiio.UINT16}.get(arr.dtype.name, oiio.FLOAT)
-    spec = oiio.ImageSpec(arr.shape[1], arr.shape[0], arr.shape[2], typedesc)
+    spec = _output_spec(oiio, ext, pixels.shape, pixels.dtype, metadata, quality)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=f".tmp{ext}", dir=directory)
+    os.close(fd)
+    tmp = Path(tmp_name)
+    try:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None:
+            raise ImageIOError(f"{target}: no writer for {ext} ({_oneline(oiio.geterror())})")
+        if not out.open(str(tmp), spec):
+            raise ImageIOError(f"{target}: cannot open for writing ({_oneline(out.geterror())})")
+        try:
+            written = _encode(out, pixels, target)
+        except BaseException:
+            out.close()
+            raise
+        error = out.geterror()
+        closed = out.close()
+        if not (written and closed):
+            raise ImageIOError(f"{target}: write failed ({_oneline(error or out.geterror() or 'disk full?')})")
+        _publish(tmp, target)
+    except ImageIOError:
+        tmp.unlink(missing_ok=True)
+        raise
+    except OSError as exc:  # ENOSPC, EFBIG, EACCES while writing or publishing
+        tmp.unlink(missing_ok=True)
+        raise ImageIOError(f"{target}: cannot write ({exc.strerror or exc}); check free space "
+                           "and permissions") from exc
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_path(directory)
+    return target
+
+
+def _checked_pixels(target: Path, ext: str, pixels) -> np.ndarray | RowBands:
+    """``pixels`` as a (row, col, ch) array (or the RowBands given), checked against what
+    ``ext`` stores."""
+    if isinstance(pixels, RowBands):
+        arr = None
+        shape, dtype = tuple(pixels.shape), np.dtype(pixels.dtype)
+        if len(shape) != 3 or pixels.rows < 1:
+            raise ImageIOError(f"{target}: RowBands must be (row, col, ch) in bands of >= 1 row, "
+                               f"got shape {shape} and {pixels.rows} rows")
+    else:
+        arr = np.asarray(pixels)
+        if arr.ndim == 2:
+            arr = arr[:, :, None]
+        shape, dtype = arr.shape, arr.dtype
+    if len(shape) != 3 or shape[2] not in (1, 2, 3, 4) or shape[0] < 1 or shape[1] < 1:
+        raise ImageIOError(
+            f"{target}: pixels must be (row, col) or (row, col, 1|3|4), got shape {shape}"
+        )
+    if dtype.name not in _WRITE_DTYPES[ext]:
+        raise ImageIOError(
+            f"{target}: {ext} stores {' or '.join(_WRITE_DTYPES[ext])}, got {dtype}; convert first"
+        )
+    if arr is None:
+        return dataclasses.replace(pixels, shape=shape, dtype=dtype)
+    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        raise ImageIOError(f"{target}: pixels contain NaN or infinity")
+    return arr
+
+
+def _output_spec(oiio, ext: str, shape, dtype: np.dtype, metadata, quality: int):
+    """The ImageSpec of a file :func:`write_image` writes: size, type, metadata, compression."""
+    typedesc = {"uint8": oiio.UINT8, "uint16": oiio.UINT16}.get(dtype.name, oiio.FLOAT)
+    spec = oiio.ImageSpec(shape[1], shape[0], shape[2], typedesc)
     meta = dict(metadata or {})
     if meta:
         spec.attribute("ImageDescription", json.dumps(to_jsonable(meta), sort_keys=True))
@@ -365,33 +434,36 @@ def write_image(
         # LZW, not OpenImageIO's default deflate: a 12 MP 16-bit composite writes in 1.0 s
         # instead of 4.3 s and reads twice as fast, for a file 13 % larger.
         spec.attribute("compression", "lzw")
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=f".tmp{ext}", dir=directory)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        out = oiio.ImageOutput.create(str(tmp))
-        if out is None:
-            raise ImageIOError(f"{target}: no writer for {ext} ({_oneline(oiio.geterror())})")
-        if not out.open(str(tmp), spec):
-            raise ImageIOError(f"{target}: cannot open for writing ({_oneline(out.geterror())})")
-        written = out.write_image(np.ascontiguousarray(arr))
-        error = out.geterror()
-        closed = out.close()
-        if not (written and closed):
-            raise ImageIOError(f"{target}: write failed ({_oneline(error or out.geterror() or 'disk full?')})")
-        _publish(tmp, target)
-    except ImageIOError:
-        tmp.unlink(missing_ok=True)
-        raise
-    except OSError as exc:  # ENOSPC, EFBIG, EACCES while writing or publishing
-        tmp.unlink(missing_ok=True)
-        raise ImageIOError(f"{target}: cannot write ({exc.strerror or exc}); check free space "
-                           "and permissions") from exc
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    fsync_path(directory)
-    return target
+    return spec
+
+
+def _encode(out, pixels: np.ndarray | RowBands, target: Path) -> bool:
+    """Encode ``pixels`` into the open ImageOutput ``out``; a RowBands' next band is made on
+    a worker thread while the encoder works on the current one."""
+    if not isinstance(pixels, RowBands):
+        return bool(out.write_image(np.ascontiguousarray(pixels)))
+    h, w, c = pixels.shape
+
+    def band(y0: int) -> np.ndarray:
+        y1 = min(h, y0 + pixels.rows)
+        rows = np.ascontiguousarray(pixels.band(y0, y1), dtype=pixels.dtype)
+        if rows.shape != (y1 - y0, w, c):
+            raise ImageIOError(f"{target}: band {y0}:{y1} is {rows.shape}, expected "
+                               f"{(y1 - y0, w, c)}")
+        if rows.dtype.kind == "f" and not np.all(np.isfinite(rows)):
+            raise ImageIOError(f"{target}: pixels contain NaN or infinity")
+        return rows
+
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="encode-band") as pool:
+        starts = range(0, h, pixels.rows)
+        ahead = pool.submit(band, 0)
+        for k, y0 in enumerate(starts):
+            rows = ahead.result()
+            if k + 1 < len(starts):
+                ahead = pool.submit(band, starts[k + 1])
+            if not out.write_scanlines(y0, y0 + rows.shape[0], 0, rows):
+                return False
+    return True
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, overwrite: bool = True) -> Path:

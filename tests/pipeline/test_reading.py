@@ -127,3 +127,76 @@ def test_the_first_bad_frame_in_order_is_reported(tmp_path, monkeypatch):
         (folder / f"slice_{i:03d}.png").write_bytes(b"\x89PNG\r\n\x1a\n broken")
     with pytest.raises(StackError, match=r"frame 2 \(slice_002\.png\) is unreadable"):
         read_stack(folder)
+
+
+# ---- writing a band of rows at a time ---------------------------------------------------
+
+
+@pytest.mark.parametrize(("ext", "dtype"), [(".tif", np.uint16), (".png", np.uint8),
+                                            (".jpg", np.uint8), (".exr", np.float32)])
+def test_row_bands_write_the_same_file_as_an_array(tmp_path, ext, dtype):
+    pixels = _random((45, 53, 3), dtype, seed=4)
+    calls = []
+
+    def band(y0, y1):
+        calls.append((y0, y1))
+        return pixels[y0:y1]
+
+    io.write_image(tmp_path / f"whole{ext}", pixels, metadata={"kind": "test"})
+    io.write_image(tmp_path / f"bands{ext}", io.RowBands(pixels.shape, np.dtype(dtype), band, 8),
+                   metadata={"kind": "test"})
+    whole, meta_whole = io.read_image(tmp_path / f"whole{ext}")
+    bands, meta_bands = io.read_image(tmp_path / f"bands{ext}")
+    np.testing.assert_array_equal(bands, whole)
+    assert meta_bands == meta_whole
+    assert calls == [(y, min(45, y + 8)) for y in range(0, 45, 8)]
+
+
+def test_a_failing_band_leaves_no_file(tmp_path):
+    pixels = _random((40, 30, 3), np.float32)
+
+    def band(y0, y1):
+        rows = pixels[y0:y1].copy()
+        if y0 >= 20:
+            rows[0, 0, 0] = np.nan
+        return rows
+
+    target = tmp_path / "a.exr"
+    with pytest.raises(ImageIOError, match="NaN"):
+        io.write_image(target, io.RowBands(pixels.shape, np.dtype(np.float32), band, 10))
+
+    def broken(y0, y1):
+        if y0 >= 20:
+            raise RuntimeError("the encoder's input failed")
+        return pixels[y0:y1]
+
+    with pytest.raises(RuntimeError, match="input failed"):
+        io.write_image(target, io.RowBands(pixels.shape, np.dtype(np.float32), broken, 10))
+    with pytest.raises(ImageIOError, match=r"band 0:10 is \(10, 30, 1\)"):
+        io.write_image(target, io.RowBands(pixels.shape, np.dtype(np.float32),
+                                           lambda y0, y1: pixels[y0:y1, :, :1], 10))
+    assert list(tmp_path.iterdir()) == []  # nothing under the name, no temporary left
+    with pytest.raises(ImageIOError, match="stores uint8 or uint16"):
+        io.write_image(tmp_path / "a.png", io.RowBands(pixels.shape, np.dtype(np.float32),
+                                                       band, 10))
+
+
+def test_composite_and_depth_writers_match_the_whole_image_encoding(tmp_path):
+    from focusd.daemon.output_images import encode_for, write_composite, write_depth
+
+    image = _random((37, 29, 3), np.float32) * np.float32(140)  # frames' scale 255, some above
+    depth = _random((37, 29), np.float32)
+    depth[3, 4] = np.nan
+    for ext, fmt in ((".tif", "tiff"), (".png", "png"), (".exr", "exr"), (".jpg", "jpeg")):
+        for scale in (255.0, 65535.0):  # 8-bit frames; 16-bit ones (a 16-bit PNG)
+            path = write_composite(tmp_path / f"c{scale:.0f}{ext}", image * (scale / 255),
+                                   color="srgb", scale=scale, metadata={})
+            written, _ = io.read_image(path)
+            encoded = encode_for(fmt, image * (scale / 255), "srgb", scale)
+            assert written.dtype == encoded.dtype
+            if fmt != "jpeg":  # (lossy)
+                np.testing.assert_array_equal(written, encoded)
+    write_depth(tmp_path / "d.exr", depth, units="dpt", metadata={})
+    written, meta = io.read_image(tmp_path / "d.exr")
+    np.testing.assert_array_equal(written[..., 0], np.nan_to_num(depth, nan=0.0))
+    assert meta["kind"] == "depth" and meta["units"] == "dpt"

@@ -744,8 +744,10 @@ def run_large(
     configs: Sequence[BenchConfig] | None = None,
     cache: Path | None = None,
     progress: Callable[[str], None] | None = None,
+    done: Callable[[], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """Time the presets on a 12-megapixel 32-slice stack (rendered smaller, upscaled)."""
+    """Time the presets on a 12-megapixel 32-slice stack (rendered smaller, upscaled);
+    ``progress`` gets each result line, ``done`` is called as each configuration finishes."""
     say = progress or (lambda msg: None)
     configs = list(configs or [BenchConfig(name, preset=name) for name in process.PRESETS])
     ss = simulate(SCENARIOS[scenario], render_width, render_height, slices, cache=cache)
@@ -758,6 +760,8 @@ def run_large(
         rows.append(row)
         say(f"  {config.label:<38} {row['t_total_s']:6.1f} s  PSNR {row['psnr_db']:5.2f} dB  "
             f"peak {row['peak_mb']:.0f} MB")
+        if done is not None:
+            done()
     return rows
 
 

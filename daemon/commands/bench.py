@@ -66,6 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=str(Path(tempfile.gettempdir()) / "focusd-bench-stacks"),
         help="folder caching simulated stacks between runs",
     )
+    parser.add_argument("-q", "--quiet", action="store_true",
+                        help="no progress display (it shows only on a terminal anyway)")
 
 
 def _sizes(text: str) -> list[tuple[int, int, int]]:
@@ -92,12 +94,16 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--repeats must be >= 1, got {args.repeats}")
     out = Path(args.output)
     out.mkdir(parents=True, exist_ok=True)
-    if args.recorded or args.floor:
-        _run_scenes(args, scenes, out)
-    elif args.large:
-        _run_large(args, scenes, out)
-    else:
-        _run_grid(args, scenes, out)
+    from focusd.daemon.commands.progress import Progress
+
+    # scene k of n (configurations k of n with --large), the result lines printed above it
+    with Progress("focusd bench", quiet=args.quiet) as progress:
+        if args.recorded or args.floor:
+            _run_scenes(args, scenes, out, progress)
+        elif args.large:
+            _run_large(args, scenes, out, progress)
+        else:
+            _run_grid(args, scenes, out, progress)
     return 0
 
 
@@ -105,21 +111,25 @@ def _done(names: str, started: float, what: str = "") -> None:
     print(f"\nwrote {names} ({what}{time.perf_counter() - started:.0f} s)")
 
 
-def _run_scenes(args, scenes: list[str], out: Path) -> None:
+def _run_scenes(args, scenes: list[str], out: Path, progress) -> None:
     """--recorded / --floor: the floor, focusd and its peers per scene."""
     started = time.perf_counter()
     rows = []
+    sizes = (_sizes(args.sizes) if args.sizes else [(320, 213, 32)]) if args.floor else []
+    progress.stage("scenes", len(args.recorded or []) + len(sizes) * len(scenes))
     for folder in args.recorded or []:
         try:
-            rows += bench.run_recorded(Path(folder), progress=print)
+            rows += bench.run_recorded(Path(folder), progress=progress.write)
         except bench.BenchError as exc:
             raise UsageError(f"--recorded: {exc}") from None
-    if args.floor:
-        for w, h, z in _sizes(args.sizes) if args.sizes else [(320, 213, 32)]:
-            for name in scenes:
-                scene = bench.simulated_scene(name, w, h, z, cache=Path(args.cache))
-                scene.name = f"{name} {w}x{h}x{z}"
-                rows += bench.score_scene(scene, progress=print)
+        progress.advance()
+    for w, h, z in sizes:
+        for name in scenes:
+            scene = bench.simulated_scene(name, w, h, z, cache=Path(args.cache))
+            scene.name = f"{name} {w}x{h}x{z}"
+            rows += bench.score_scene(scene, progress=progress.write)
+            progress.advance()
+    progress.close()
     bench.write_csv(rows, out / "recorded.csv", fields=bench.SCENE_FIELDS)
     print(f"\n{'scene':<24} {'method':<24} {'PSNR':>6} {'band':>6} {'rest':>6} {'time s':>7}")
     for r in rows:
@@ -128,11 +138,13 @@ def _run_scenes(args, scenes: list[str], out: Path) -> None:
     _done(str(out / "recorded.csv"), started)
 
 
-def _run_large(args, scenes: list[str], out: Path) -> None:
+def _run_large(args, scenes: list[str], out: Path, progress) -> None:
     """--large: the presets on a 12 MP, 32-slice stack."""
     started = time.perf_counter()
+    progress.stage("presets", len(bench.process.PRESETS))
     rows = bench.run_large(scenes[0] if args.scenes else "layers", cache=Path(args.cache),
-                           progress=print)
+                           progress=progress.write, done=progress.advance)
+    progress.close()
     bench.write_csv(rows, out / "large.csv")
     print(f"\n{'preset':<10} {'align':>6} {'depth':>6} {'halo':>6} {'comp':>6} {'total':>7} "
           f"{'cpu':>7} {'MPs/s':>6} {'peakMB':>7} {'PSNR':>6} {'edge':>6} {'SSIM':>6}")
@@ -149,19 +161,23 @@ SUMMARY_FIELDS = ["size", "config", "knobs", "t_total_s", "mps_per_s", "peak_mb"
                   "slices_in_focus", "slices", "pareto"]
 
 
-def _run_grid(args, scenes: list[str], out: Path) -> None:
+def _run_grid(args, scenes: list[str], out: Path, progress) -> None:
     """The speed/quality grid: every configuration on every scene, means per size."""
     started = time.perf_counter()
     sizes = _sizes(args.sizes) if args.sizes else [(256, 176, 12) if args.quick else (320, 208, 16)]
     configs = bench.configurations(args.configs or ("quick" if args.quick else "full"))
     rows = []
+    progress.stage("scenes", len(sizes) * len(scenes))
     for w, h, z in sizes:
-        rows += bench.run_bench(
-            scenes, width=w, height=h, slices=z, configs=configs,
-            cache=Path(args.cache) if args.cache else None, peers=not args.no_peers,
-            check_halo=not args.no_halo_check, repeats=args.repeats or (2 if args.quick else 3),
-            progress=print,
-        )
+        for name in scenes:
+            rows += bench.run_bench(
+                [name], width=w, height=h, slices=z, configs=configs,
+                cache=Path(args.cache) if args.cache else None, peers=not args.no_peers,
+                check_halo=not args.no_halo_check,
+                repeats=args.repeats or (2 if args.quick else 3), progress=progress.write,
+            )
+            progress.advance()
+    progress.close()
     bench.write_csv(rows, out / "bench.csv")
     summaries = [((w, h, z), bench.summarise([r for r in rows if r["stack"] == f"{w}x{h}x{z}"]))
                  for w, h, z in sizes]

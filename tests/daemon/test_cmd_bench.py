@@ -136,3 +136,32 @@ def test_a_failing_peer_is_reported_with_its_error(tmp_path, monkeypatch):
     bench.run_bench(["occluder"], width=48, height=32, slices=3, configs=bench.configurations("tiny")[:1],
                     cache=tmp_path / "cache", progress=said.append, check_halo=False)
     assert any("enfuse failed (exit 3)" in line and "cannot open TIFF" in line for line in said), said
+
+
+def test_bench_shows_scene_k_of_n_on_a_terminal(tmp_path, monkeypatch, capsys):
+    """Issue 17 item 2: the bench draws scene k of n with elapsed and an estimate on a
+    terminal, its result lines above the bar; nothing with --quiet."""
+    import io as stdio
+
+    from focusd.daemon.commands import progress as progress_mod
+
+    class Tty(stdio.StringIO):
+        def isatty(self):
+            return True
+
+    drawn = {}
+    real = progress_mod.Progress.__init__
+
+    def on_a_terminal(self, label, *, quiet=False, stream=None, min_interval_s=0.1):
+        drawn[quiet] = Tty()
+        real(self, label, quiet=quiet, stream=drawn[quiet], min_interval_s=0.0)
+
+    monkeypatch.setattr(progress_mod.Progress, "__init__", on_a_terminal)
+    args = ["bench", "--scenes", "occluder,layers", "--sizes", "96x64x6", "--configs", "tiny",
+            "--repeats", "1", "--no-peers", "--no-halo-check", "--cache", str(tmp_path / "cache")]
+    assert main([*args, "-o", str(tmp_path / "a")]) == 0
+    bar = drawn[False].getvalue()
+    assert "focusd bench: scenes" in bar and "1/2" in bar and "2/2" in bar and "<" in bar
+    assert "balanced" in capsys.readouterr().out  # the result lines still reach stdout
+    assert main([*args, "-o", str(tmp_path / "b"), "--quiet"]) == 0
+    assert drawn[True].getvalue() == ""

@@ -65,3 +65,16 @@ def test_blur_estimate_leaves_no_full_size_sorted_index_behind(sim):
     assert "sorted_index" not in prepared.depth._maps
     np.testing.assert_array_equal(once, prepared.depth.sorted_index)  # the same map, kept now
     assert prepared.depth.uncached("sorted_index") is prepared.depth.sorted_index
+
+
+def test_freed_memory_goes_back_where_the_c_library_can(monkeypatch):
+    import platform
+
+    from focusd.pipeline import memory
+
+    returned = memory.return_freed_memory()
+    assert isinstance(returned, bool)
+    if platform.system() == "Linux" and platform.libc_ver()[0] == "glibc":
+        assert returned
+    monkeypatch.setattr(memory, "_malloc_trim", lambda: None)  # no glibc: nothing to do
+    assert memory.return_freed_memory() is False

@@ -18,8 +18,10 @@ Run::
     .venv/bin/python benchmarks/bench_files.py                       # both sizes, ~10 min
     .venv/bin/python benchmarks/bench_files.py --sizes 2304x1296 --no-peers
 
-Prints one table: input, tool, wall s, CPU %, peak RSS, RSS / raw stack, MP-slices/s.
-The stacks are written once into ``--workdir`` (default ``benchmarks/out/files``) and reused.
+Prints one table: input, tool, wall s, CPU %, peak RSS, RSS / raw stack, MP-slices/s
+(``--repeat N``: the tools run N times in turn and each keeps its fastest run; every wall time
+goes into ``bench_files.json``). The stacks are written once into ``--workdir`` (default
+``benchmarks/out/files``) and reused.
 """
 
 from __future__ import annotations
@@ -99,6 +101,9 @@ def main() -> int:
     parser.add_argument("--workdir", type=Path, default=ROOT / "benchmarks" / "out" / "files")
     parser.add_argument("--no-peers", action="store_true", help="focusd only")
     parser.add_argument("--preset", default="balanced")
+    parser.add_argument("--repeat", type=int, default=1, metavar="N",
+                        help="run each tool N times in turn and keep its fastest run (the "
+                        "machine is shared and noisy)")
     args = parser.parse_args()
     focusd = [sys.executable, "-m", "focusd.daemon.cli"]
     rows = []
@@ -124,8 +129,18 @@ def main() -> int:
                         "enfuse", "--exposure-weight=0", "--saturation-weight=0",
                         "--contrast-weight=1", "--hard-mask", "--gray-projector=luminance",
                         "-o", str(out / "enfuse.tif"), *files]))
-                for tool, cmd in runs:
-                    r = timed(cmd, ROOT)
+                fastest: dict[str, dict] = {}
+                walls: dict[str, list[float]] = {}
+                for _ in range(max(1, args.repeat)):
+                    for tool, cmd in runs:  # the tools in turn, so that noise hits them alike
+                        for f in out.iterdir():  # each run writes into an empty folder
+                            shutil.rmtree(f) if f.is_dir() else f.unlink()
+                        r = timed(cmd, ROOT)
+                        walls.setdefault(tool, []).append(r["wall_s"])
+                        if tool not in fastest or r["wall_s"] < fastest[tool]["wall_s"]:
+                            fastest[tool] = r
+                for tool, _ in runs:
+                    r = {**fastest[tool], "walls_s": walls[tool]}
                     processing = re.search(r", ([\d.]+) s$", r["stdout"].strip().splitlines()[0]) \
                         if tool == "focusd" else None
                     rows.append({"input": f"{kind} {width}x{height}x{args.slices}", "tool": tool,
@@ -139,7 +154,8 @@ def main() -> int:
         proc = "-" if r["processing_s"] is None else f"{r['processing_s']:.1f}"
         print(f"{r['input']:<26}{r['tool']:<20}{r['wall_s']:8.1f}{r['cpu_pct']:7.0f}{proc:>8}"
               f"{r['rss'] / 1e9:12.2f}{r['rss'] / r['raw']:8.2f}{r['mps_per_s']:8.1f}")
-    print(f"\n{os.cpu_count()} cores; raw = slices x width x height x channels x bytes per sample")
+    print(f"\n{os.cpu_count()} cores; raw = slices x width x height x channels x bytes per sample"
+          + (f"; fastest of {args.repeat} runs each" if args.repeat > 1 else ""))
     (args.workdir / "bench_files.json").write_text(json.dumps(
         [{k: v for k, v in r.items() if k != "stdout"} for r in rows], indent=1))
     return 0

@@ -230,11 +230,15 @@ def clipped_mask(frame: np.ndarray) -> np.ndarray | None:
     if float(channels.max()) < level:
         return None  # the common case, at the cost of one reduction
     if channels.ndim == 3:
-        planes = cv2.split(np.ascontiguousarray(channels))
-        brightest = planes[0]
+        # compare first, on the interleaved samples, then OR the channels' bytes: half the
+        # memory traffic of splitting and maximising 16-bit planes
+        h, w, c = channels.shape
+        hit = cv2.compare(np.ascontiguousarray(channels).reshape(h, w * c), level, cv2.CMP_GE)
+        planes = cv2.split(hit.reshape(h, w, c))
+        seen = planes[0]
         for plane in planes[1:]:
-            brightest = cv2.max(brightest, plane)
-        mask = brightest >= level
+            seen = cv2.max(seen, plane)
+        mask = seen > 0
     else:
         mask = channels >= level
     return mask if mask.any() else None

@@ -620,3 +620,18 @@ def test_no_pixel_beside_a_clipped_one_counts_as_supported(scene):
     assert not result.supported[beside].any()
     away = scene["textured"] & ~(cv2.dilate(clipped.astype(np.uint8), np.ones((9, 9))) > 0)
     assert result.supported[away].mean() > 0.5
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("shape", [(37, 53), (37, 53, 1), (37, 53, 3), (37, 53, 4)])
+def test_clipped_mask_is_any_colour_channel_at_the_top(dtype, shape):
+    from focusd.pipeline.depth import clipped_mask
+
+    top = np.iinfo(dtype).max
+    rng = np.random.default_rng(7)
+    frame = (rng.random(shape) * top * 1.01).clip(0, top).astype(dtype)
+    level = np.floor(top * 0.995)
+    colour = frame if frame.ndim == 2 else frame[..., :3]
+    expected = colour >= level if colour.ndim == 2 else (colour >= level).any(axis=-1)
+    np.testing.assert_array_equal(clipped_mask(frame), expected)
+    assert clipped_mask(np.zeros(shape, dtype)) is None

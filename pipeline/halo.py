@@ -868,6 +868,7 @@ def estimate_blur_per_step(
     n_tiles: int = 48,
     max_index_spread: float = 0.75,
     order=None,
+    before_reading=None,
 ) -> BlurPerStep:
     """Estimate how many pixels the blur radius grows per slice step, from the stack itself.
 
@@ -890,6 +891,11 @@ def estimate_blur_per_step(
     order : (Z,) int, optional
         Stack index of each rank when ``index_map`` counts slices in sorted focus order
         (e.g. ``DepthResult.order`` with ``DepthResult.sorted_index``); default identity.
+    before_reading : callable, optional
+        Called with the stack indices (sorted list of int) of the slices about to be read,
+        before any of them is: a stack whose slices are aligned on demand
+        (``PreparedStack(warp="selected")``) aligns only those. Slices it is not called for
+        are never read.
 
     Raises StackError when the stack has too few slices or no usable tile.
     """
@@ -912,19 +918,24 @@ def estimate_blur_per_step(
     ny, nx = (h - tile) // tile + 1, (w - tile) // tile + 1
     tiles = idx[: ny * tile, : nx * tile].reshape(ny, tile, nx, tile).transpose(0, 2, 1, 3)
     quartiles = np.percentile(tiles.reshape(ny, nx, tile * tile), [25, 50, 75], axis=-1)
+    flat = []
     for ty in range(ny):
         for tx in range(nx):
-            y, x = ty * tile, tx * tile
             q1, med, q3 = quartiles[:, ty, tx]
             k = int(round(med))
-            if q3 - q1 > max_index_spread or k < 1 or k > z - 2:
-                continue
-            sharp = _gray(st[rank_to_slice[k], y : y + tile, x : x + tile])
-            lap = cv2.Laplacian(sharp, cv2.CV_32F)
-            candidates.append((float(np.mean(lap * lap)), y, x, k))
+            if q3 - q1 <= max_index_spread and 1 <= k <= z - 2:
+                flat.append((ty * tile, tx * tile, k))
+    read = _reader(before_reading, rank_to_slice)
+    read({k for _, _, k in flat})
+    for y, x, k in flat:
+        sharp = _gray(st[rank_to_slice[k], y : y + tile, x : x + tile])
+        lap = cv2.Laplacian(sharp, cv2.CV_32F)
+        candidates.append((float(np.mean(lap * lap)), y, x, k))
     if not candidates:
         raise StackError("no flat, textured tile to measure the blur growth on; give the optics")
     candidates.sort(reverse=True)
+    read({k + d for _, _, _, k in candidates[:n_tiles]
+          for d in range(-max_offset, max_offset + 1) if 0 <= k + d < z})
     radii = np.arange(0.0, max_radius_px + 1e-9, 0.25)
     kernels = [_disc_kernel(r) for r in radii]
     per_tile = []
@@ -964,6 +975,21 @@ def estimate_blur_per_step(
     arr = np.asarray(per_tile)
     q1, med, q3 = np.percentile(arr, [25, 50, 75])
     return BlurPerStep(float(med), float(q3 - q1), int(arr.size), arr)
+
+
+def _reader(before_reading, rank_to_slice):
+    """``read(ranks)``: tells ``before_reading`` the stack indices of ``ranks`` (once each)."""
+    told: set[int] = set()
+
+    def read(ranks) -> None:
+        if before_reading is None:
+            return
+        new = sorted({int(rank_to_slice[r]) for r in ranks} - told)
+        if new:
+            before_reading(new)
+            told.update(new)
+
+    return read
 
 
 def _gray(a: np.ndarray) -> np.ndarray:

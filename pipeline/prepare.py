@@ -734,8 +734,10 @@ class PreparedStack:
             # composite reads it at map resolution), unless something else kept it already
             sorted_index = self.depth.uncached("sorted_index") \
                 if isinstance(self.depth, UpsampledDepth) else self.depth.sorted_index
+            # only the slices the estimate reads are aligned for it (warp="selected")
             self.blur_per_step = halo.estimate_blur_per_step(
-                self.frames, sorted_index, order=self.order
+                self.frames_for(None), sorted_index, order=self.order,
+                before_reading=self.warp_slices,
             )
             self.timings["blur_estimate"] = time.perf_counter() - t0
         return self.blur_per_step

@@ -145,3 +145,18 @@ def test_default_warps_everything_up_front_and_bad_warp_is_named(sim):
     assert unaligned.slices_warped.all() and unaligned.frames is ss.frames
     with pytest.raises(StackError, match="warp"):
         _prepared(ss, warp="some")
+
+
+def test_blur_estimate_without_optics_warps_only_the_slices_it_reads(sim):
+    # a stack without optics measures its blur growth per slice on the aligned slices; with
+    # warp="selected" only the slices the estimate reads are aligned for it, and it finds
+    # exactly what it finds when every slice was aligned first
+    ss = sim
+    lazy = process.PreparedStack(ss.frames, warp="selected")
+    eager = process.PreparedStack(ss.frames)
+    assert eager.slices_warped.all() and not lazy.slices_warped.any()
+    a, b = lazy.measure_blur_per_step(), eager.measure_blur_per_step()
+    assert a.px_per_step == b.px_per_step and a.n_tiles == b.n_tiles
+    read = lazy.slices_warped
+    assert 3 <= read.sum() < Z, read
+    np.testing.assert_array_equal(lazy.frames_for(read)[read], eager.frames[read])

@@ -914,17 +914,7 @@ def estimate_blur_per_step(
     pad = int(math.ceil(max_radius_px)) + 1
     tile = int(max(8, min(tile, min(h, w) // 4)))
     candidates = []
-    # Quartiles of every tile at once (one percentile call per tile cost ~1 s at 12 MP).
-    ny, nx = (h - tile) // tile + 1, (w - tile) // tile + 1
-    tiles = idx[: ny * tile, : nx * tile].reshape(ny, tile, nx, tile).transpose(0, 2, 1, 3)
-    quartiles = np.percentile(tiles.reshape(ny, nx, tile * tile), [25, 50, 75], axis=-1)
-    flat = []
-    for ty in range(ny):
-        for tx in range(nx):
-            q1, med, q3 = quartiles[:, ty, tx]
-            k = int(round(med))
-            if q3 - q1 <= max_index_spread and 1 <= k <= z - 2:
-                flat.append((ty * tile, tx * tile, k))
+    flat = _flat_tiles(idx, tile, max_index_spread, z)
     read = _reader(before_reading, rank_to_slice)
     read({k for _, _, k in flat})
     for y, x, k in flat:
@@ -975,6 +965,25 @@ def estimate_blur_per_step(
     arr = np.asarray(per_tile)
     q1, med, q3 = np.percentile(arr, [25, 50, 75])
     return BlurPerStep(float(med), float(q3 - q1), int(arr.size), arr)
+
+
+def _flat_tiles(idx: np.ndarray, tile: int, max_index_spread: float, z: int) -> list:
+    """``(y, x, k)`` of the tiles whose sharpest slice index is nearly constant (inter-quartile
+    range at most ``max_index_spread``), ``k`` its median rounded, with a slice on either
+    side; in row-major order."""
+    h, w = idx.shape
+    # Quartiles of every tile at once (one percentile call per tile cost ~1 s at 12 MP).
+    ny, nx = (h - tile) // tile + 1, (w - tile) // tile + 1
+    tiles = idx[: ny * tile, : nx * tile].reshape(ny, tile, nx, tile).transpose(0, 2, 1, 3)
+    quartiles = np.percentile(tiles.reshape(ny, nx, tile * tile), [25, 50, 75], axis=-1)
+    flat = []
+    for ty in range(ny):
+        for tx in range(nx):
+            q1, med, q3 = quartiles[:, ty, tx]
+            k = int(round(med))
+            if q3 - q1 <= max_index_spread and 1 <= k <= z - 2:
+                flat.append((ty * tile, tx * tile, k))
+    return flat
 
 
 def _reader(before_reading, rank_to_slice):

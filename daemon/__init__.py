@@ -9,7 +9,8 @@ from pathlib import Path
 def _installed_version() -> str:
     """The installed distribution's version, from its ``focusd-<version>.dist-info`` folder on
     ``sys.path`` (what ``importlib.metadata.version`` finds, without importing
-    ``importlib.metadata``: 80 ms of every command's start-up), else from
+    ``importlib.metadata``: 36-49 ms of every command's start-up, measured with
+    ``python -X importtime``), else from
     ``importlib.metadata``."""
     for entry in sys.path:
         try:

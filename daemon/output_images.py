@@ -97,7 +97,7 @@ def encode_for(fmt: str, image: np.ndarray, color: str, scale: float) -> np.ndar
     out = np.empty(image.shape, dtype)
     rows = _block_rows(image.shape)
     for y in range(0, image.shape[0], rows):
-        out[y:y + rows] = _encode_block(fmt, image[y:y + rows], color, scale)
+        out[y:y + rows] = _encode_block(fmt, image[y:y + rows], color, scale, dtype)
     return out
 
 
@@ -114,14 +114,15 @@ def _encoded_dtype(fmt: str, image: np.ndarray, scale: float) -> np.dtype | None
     return np.dtype(np.float32 if fmt == "exr" else np.uint16 if deep else np.uint8)
 
 
-def _encode_block(fmt: str, block: np.ndarray, color: str, scale: float) -> np.ndarray:
+def _encode_block(fmt: str, block: np.ndarray, color: str, scale: float,
+                  dtype: np.dtype) -> np.ndarray:
     from focusd.pipeline.io import linear_to_srgb, srgb_to_linear
 
     values = np.clip(block.astype(np.float32) / np.float32(scale), 0.0, None)
     if fmt == "exr":
         return srgb_to_linear(np.clip(values, 0, 1)) if color == "srgb" else values
     srgb = np.clip(linear_to_srgb(values) if color == "linear" else values, 0.0, 1.0)
-    if fmt == "tiff" or (fmt == "png" and float(scale) != 255.0):
+    if dtype == np.uint16:
         return (srgb * 65535.0 + 0.5).astype(np.uint16)
     return (srgb * 255.0 + 0.5).astype(np.uint8)
 
@@ -198,9 +199,11 @@ def encoded_bands(fmt: str, image: np.ndarray, color: str, scale: float):
     if dtype is None:
         return image
     shape = image.shape if image.ndim == 3 else (*image.shape, 1)
-    return RowBands(shape=tuple(shape), dtype=dtype, rows=_block_rows(image.shape),
-                    band=lambda y0, y1: _encode_block(fmt, image[y0:y1], color, scale).reshape(
-                        y1 - y0, *shape[1:]))
+
+    def band(y0: int, y1: int) -> np.ndarray:
+        return _encode_block(fmt, image[y0:y1], color, scale, dtype).reshape(y1 - y0, *shape[1:])
+
+    return RowBands(shape=tuple(shape), dtype=dtype, rows=_block_rows(image.shape), band=band)
 
 
 def _block_rows(shape) -> int:

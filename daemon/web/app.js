@@ -26,6 +26,7 @@ const state = {
   latestFinal: null,
   previewBusy: false, previewAgain: false, finalSeq: 0,
   awaiting: null,   // job id of a capture started here
+  lastStatus: null, // the last status event (they come only when the status changes)
   editable: null,   // job id -> editable (from the last listing)
 };
 window.focusd = state; // for debugging (and the browser tests)
@@ -314,23 +315,30 @@ ui.capture.addEventListener("click", async () => {
     const job = await api("POST", "/api/capture");
     state.awaiting = job.job;
     say(`capture ${job.job} started`);
+    // status events come only when the status changes: the one saying this job is done may
+    // have arrived before this reply did
+    if (state.lastStatus) awaitedDone(state.lastStatus);
   } catch (err) { say(`capture refused: ${err.message}`); }
   finally { ui.capture.disabled = false; }
 });
 
 // -- progress events ---------------------------------------------------------------------------
 function onStatus(doc) {
+  state.lastStatus = doc;
   const cur = doc.current;
   ui.status.textContent = cur && cur.frames ? `job ${cur.job}: sweeping ${cur.frames}` : doc.status_text;
-  if (state.awaiting) {
-    const done = (doc.recent || []).find((j) => j.job === state.awaiting && j.state === "done");
-    if (done) {
-      const job = state.awaiting;
-      state.awaiting = null;
-      if (done.status === "ok") refreshJobs(job).catch((e) => say(e.message));
-      else say(`capture ${job}: ${done.status}${done.error ? " (" + done.error + ")" : ""}`);
-    }
-  }
+  awaitedDone(doc);
+}
+
+// Open the capture started here once a status shows it done (or say how it failed).
+function awaitedDone(doc) {
+  if (!state.awaiting) return;
+  const done = (doc.recent || []).find((j) => j.job === state.awaiting && j.state === "done");
+  if (!done) return;
+  const job = state.awaiting;
+  state.awaiting = null;
+  if (done.status === "ok") refreshJobs(job).catch((e) => say(e.message));
+  else say(`capture ${job}: ${done.status}${done.error ? " (" + done.error + ")" : ""}`);
 }
 
 function listen() {

@@ -8,6 +8,10 @@ must change where the stroke was and nowhere far from it. Screenshots go to test
 
 from __future__ import annotations
 
+import json
+import time
+import urllib.request
+
 import cv2
 import numpy as np
 
@@ -154,6 +158,53 @@ def test_a_second_capture_opens_and_the_first_becomes_view_only(browser, web_dae
         assert page.get_attribute("#download", "href").endswith(f"{old_job}/files/allfocus.jpg")
         page.screenshot(path=str(artifacts / "10-view-only-job.png"))
         assert not problems, problems
+    finally:
+        page.close()
+
+
+def _wait_job_done(daemon, job: str, timeout_s: float = 60.0) -> None:
+    """Poll the daemon's status (not through the page) until ``job`` is done."""
+    request = urllib.request.Request(daemon.url.rstrip("/") + "/api/status",
+                                     headers={"Authorization": f"Bearer {daemon.token}"})
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        with urllib.request.urlopen(request, timeout=10) as resp:
+            recent = json.load(resp).get("recent") or []
+        if any(j.get("job") == job and j.get("state") == "done" for j in recent):
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"job {job} not done within {timeout_s} s")
+
+
+def test_a_capture_done_before_its_reply_arrives_still_opens(browser, web_daemon):
+    # The page learns that its capture is done from the status events, which the daemon sends
+    # only when its status changes. On a slow link or a busy daemon the reply to the capture
+    # request can arrive after the job is done, when that event has gone by: the page must
+    # open the job all the same. The reply is held here until the job is done and the page
+    # has had the status event (polled every 0.25 s).
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    held: list[str] = []
+
+    def hold_reply(route):
+        reply = route.fetch()
+        job = reply.json()["job"]
+        held.append(job)
+        _wait_job_done(web_daemon, job)
+        time.sleep(1.0)
+        route.fulfill(response=reply)
+
+    try:
+        page.goto(web_daemon.link)
+        page.wait_for_function("!document.querySelector('#status').textContent.includes('connect')")
+        page.route("**/api/capture", hold_reply)
+        page.click("#capture")
+        while not held:  # the handler runs while Playwright waits
+            page.wait_for_timeout(100)
+        # this capture's own job opened and rendered (not a job an earlier test left open)
+        page.wait_for_function(
+            "job => document.body.dataset.ready === job && window.focusd.job === job && "
+            "window.focusd.latestFinal", arg=held[0], timeout=30_000)
+        assert len(held) == 1
     finally:
         page.close()
 

@@ -869,6 +869,7 @@ def estimate_blur_per_step(
     max_index_spread: float = 0.75,
     order=None,
     before_reading=None,
+    guide=None,
 ) -> BlurPerStep:
     """Estimate how many pixels the blur radius grows per slice step, from the stack itself.
 
@@ -896,6 +897,12 @@ def estimate_blur_per_step(
         before any of them is: a stack whose slices are aligned on demand
         (``PreparedStack(warp="selected")``) aligns only those. Slices it is not called for
         are never read.
+    guide : (h, w) float array, optional
+        The luminance of each pixel's sharpest slice (``DepthResult.guide``), at the
+        resolution of ``index_map`` or a lower one. The tiles are then ranked by its
+        detail (mean squared 3x3 Laplacian over each tile) instead of by reading every
+        flat tile's sharpest slice: only the slices of the ``n_tiles`` tiles used are read
+        (at 12 MP a plain folder's estimate then aligns about half the slices, not all).
 
     Raises StackError when the stack has too few slices or no usable tile.
     """
@@ -913,14 +920,9 @@ def estimate_blur_per_step(
         raise StackError(f"index_map shape {idx.shape} does not match the stack's {(h, w)}")
     pad = int(math.ceil(max_radius_px)) + 1
     tile = int(max(8, min(tile, min(h, w) // 4)))
-    candidates = []
     flat = _flat_tiles(idx, tile, max_index_spread, z)
     read = _reader(before_reading, rank_to_slice)
-    read({k for _, _, k in flat})
-    for y, x, k in flat:
-        sharp = _gray(st[rank_to_slice[k], y : y + tile, x : x + tile])
-        lap = cv2.Laplacian(sharp, cv2.CV_32F)
-        candidates.append((float(np.mean(lap * lap)), y, x, k))
+    candidates = _tile_details(st, flat, tile, guide, rank_to_slice, read)
     if not candidates:
         raise StackError("no flat, textured tile to measure the blur growth on; give the optics")
     candidates.sort(reverse=True)
@@ -984,6 +986,43 @@ def _flat_tiles(idx: np.ndarray, tile: int, max_index_spread: float, z: int) -> 
             if q3 - q1 <= max_index_spread and 1 <= k <= z - 2:
                 flat.append((ty * tile, tx * tile, k))
     return flat
+
+
+def _tile_details(st, flat: list, tile: int, guide, rank_to_slice, read) -> list:
+    """``(detail, y, x, k)`` of each flat tile: the mean squared 3x3 Laplacian of its sharp
+    slice ``k``, or with ``guide`` of the guide over it (no slice read)."""
+    if guide is not None and flat:
+        detail = _guide_detail(flat, guide, tile, st.shape[1:3])
+        return [(float(e), y, x, k) for e, (y, x, k) in zip(detail, flat, strict=True)]
+    read({k for _, _, k in flat})
+    out = []
+    for y, x, k in flat:
+        sharp = _gray(st[rank_to_slice[k], y : y + tile, x : x + tile])
+        lap = cv2.Laplacian(sharp, cv2.CV_32F)
+        out.append((float(np.mean(lap * lap)), y, x, k))
+    return out
+
+
+def _guide_detail(flat: list, guide, tile: int, shape: tuple[int, int]) -> np.ndarray:
+    """The mean squared 3x3 Laplacian of ``guide`` over each tile ``(y, x, k)`` of ``flat``
+    (``tile`` px square in an image of ``shape``), the guide at that resolution or a lower one:
+    its footprint there, at least one pixel."""
+    g = np.asarray(guide, np.float32)
+    if g.ndim != 2:
+        raise StackError(f"guide must be a 2-D map, got shape {g.shape}")
+    gh, gw = g.shape
+    h, w = shape
+    if gh > h or gw > w:
+        raise StackError(f"guide {g.shape} is larger than the index map {(h, w)}")
+    lap = cv2.Laplacian(g, cv2.CV_32F)
+    sums = cv2.integral(lap * lap, sdepth=cv2.CV_64F)
+    corners = np.asarray([(y, x) for y, x, _ in flat], np.float64)
+    y0 = np.minimum(np.floor(corners[:, 0] * gh / h).astype(np.int64), gh - 1)
+    x0 = np.minimum(np.floor(corners[:, 1] * gw / w).astype(np.int64), gw - 1)
+    y1 = np.clip(np.ceil((corners[:, 0] + tile) * gh / h).astype(np.int64), y0 + 1, gh)
+    x1 = np.clip(np.ceil((corners[:, 1] + tile) * gw / w).astype(np.int64), x0 + 1, gw)
+    total = sums[y1, x1] - sums[y0, x1] - sums[y1, x0] + sums[y0, x0]
+    return total / ((y1 - y0) * (x1 - x0))
 
 
 def _reader(before_reading, rank_to_slice):

@@ -732,12 +732,15 @@ class PreparedStack:
             # the estimator walks slices in sorted focus order (no copy of the stack)
             # the full-size sorted index is made for the estimate and dropped after it (the
             # composite reads it at map resolution), unless something else kept it already
-            sorted_index = self.depth.uncached("sorted_index") \
-                if isinstance(self.depth, UpsampledDepth) else self.depth.sorted_index
-            # only the slices the estimate reads are aligned for it (warp="selected")
+            upsampled = isinstance(self.depth, UpsampledDepth)
+            sorted_index = self.depth.uncached("sorted_index") if upsampled \
+                else self.depth.sorted_index
+            # only the slices the estimate reads are aligned for it (warp="selected"), and it
+            # ranks its tiles by the depth's guide (at the map's resolution), reading none
             self.blur_per_step = halo.estimate_blur_per_step(
                 self.frames_for(None), sorted_index, order=self.order,
                 before_reading=self.warp_slices,
+                guide=self.depth.low.guide if upsampled else self.depth.guide,
             )
             self.timings["blur_estimate"] = time.perf_counter() - t0
         return self.blur_per_step

@@ -203,6 +203,38 @@ def test_estimate_blur_per_step_recovers_known_growth():
     assert again.px_per_step == pytest.approx(est.px_per_step, rel=1e-9)
 
 
+def test_estimate_ranked_by_the_guide_reads_only_the_slices_it_uses():
+    # three flat regions: strong texture sharp in slice 3 and 10, weak texture in slice 7; with
+    # the sharpest-slice luminance as guide the tiles are ranked without reading a slice, and
+    # only the strong tiles (and their neighbours +/- 2) are read
+    rng = np.random.default_rng(2)
+    h, w, z, b = 96, 288, 14, 1.25
+    texture = cv2.GaussianBlur(rng.random((h, w)).astype(np.float32), (0, 0), 0.7)
+    k_of = np.select([np.arange(w) < 96, np.arange(w) < 192], [3, 7], 10)[None, :].repeat(h, 0)
+    gain = np.where(k_of == 7, 0.1, 1.0).astype(np.float32)
+    stack = np.empty((z, h, w), np.float32)
+    for k in range(z):
+        for obj in (3, 7, 10):
+            blurred = _disc_blur(texture, b * abs(k - obj)) * gain + 0.5 * (1 - gain)
+            stack[k][k_of == obj] = blurred[k_of == obj]
+    frames = (stack * 255).astype(np.uint8)
+    sharp = np.choose(np.searchsorted([3, 7, 10], k_of), [stack[3], stack[7], stack[10]])
+    read_all, read_ranked = [], []
+    plain = halo.estimate_blur_per_step(frames, k_of.astype(np.float32), n_tiles=8,
+                                        before_reading=read_all.extend)
+    ranked = halo.estimate_blur_per_step(frames, k_of.astype(np.float32), n_tiles=8,
+                                         before_reading=read_ranked.extend, guide=sharp)
+    assert plain.px_per_step == pytest.approx(b, rel=0.15)
+    assert ranked.px_per_step == pytest.approx(b, rel=0.15)
+    assert 7 in read_all and sorted(read_ranked) == [1, 2, 3, 4, 5, 8, 9, 10, 11, 12]
+    # a guide at half the resolution ranks the same tiles
+    half = cv2.resize(sharp, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    again = halo.estimate_blur_per_step(frames, k_of.astype(np.float32), n_tiles=8, guide=half)
+    assert again.px_per_step == pytest.approx(ranked.px_per_step, rel=1e-9)
+    with pytest.raises(StackError, match="guide"):
+        halo.estimate_blur_per_step(frames, k_of.astype(np.float32), guide=np.zeros((h + 1, w)))
+
+
 def test_paper_linear_clamp_agrees_with_the_exact_log_form_to_first_order():
     s0 = _blocky_sensor_map(11, shape=(16, 16))
     log = halo.halo_free_reference(s0, clamp="log", **KW)

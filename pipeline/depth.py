@@ -37,6 +37,7 @@ guided and joint-bilateral fills); see ``benchmarks/bench_depth_align.py``.
 from __future__ import annotations
 
 import math
+import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields, replace
@@ -507,8 +508,11 @@ def _joint8(image: np.ndarray) -> np.ndarray:
     return cv2.convertScaleAbs(image, alpha=255.0)
 
 
-#: Slices whose focus measures are computed ahead of the one being scanned.
+#: Slices whose focus measures are computed ahead of the one being scanned, and the threads
+#: computing them when the slices are downscaled first (a 12 MP slice's clipped mask and
+#: downscale take one core for ~0.1 s).
 _PREFETCH = 2
+_DOWNSCALED_THREADS = 2
 
 
 def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guided=None,
@@ -526,8 +530,7 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
     the yielded luminance (the guide, once encoded: :func:`_guide_of`). ``clipped_union`` (a dict) collects under "mask" the union over slices
     of the clipped pixels (:func:`clipped_mask`), in the reference geometry at the measures'
     resolution, and under "slices" (sorted rank, bit-packed clipped pixels) of each slice that
-    has any (slices are measured one at a time on one worker thread, so both are updated in
-    order)."""
+    has any (both are updated in the slices' order)."""
     border = cv2.BORDER_REFLECT_101
 
     def one(src):
@@ -564,28 +567,37 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
             gray = _to_reference(gray, transforms[src])
             if rgb is not None:
                 rgb = _to_reference(rgb, transforms[src])
+        seen = None
         if clipped is not None and clipped_union is not None:
             seen = clipped.view(np.uint8)
             if transforms is not None:
                 seen = _to_reference(seen, transforms[src])
             seen = seen > 0
+        return src, fms, gray, rgb, seen
+
+    def in_order(src, fms, gray, rgb, seen):
+        # the steps that keep state run here, one slice at a time in sorted order
+        if seen is not None:
             union = clipped_union.get("mask")
             clipped_union["mask"] = seen if union is None else union | seen
             # each slice's own clipped pixels, packed (8 per byte), with its sorted rank, for
             # the bloom test
             rank = int(np.flatnonzero(order == src)[0])
             clipped_union.setdefault("slices", []).append((rank, np.packbits(seen.reshape(-1))))
-        if guided is not None:
+        if guided is not None:  # (one filter object: not shared between threads)
             fms[0] = np.maximum(guided.filter(fms[0]), 0.0)
         return fms, gray, rgb
 
     def raw():
-        # The next slices' measures are computed in a worker thread while this one updates
-        # the running peak state: OpenCV and numpy release the GIL, so two cores overlap
-        # (the maps are the same). At most
-        # _PREFETCH slices are in flight, so the extra state stays O(pixels); results come
-        # in the slices' order.
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="focus-measure") as pool:
+        # The next slices' measures are computed by worker threads while this one updates
+        # the running peak state: OpenCV and numpy release the GIL, so the cores overlap
+        # (the maps are the same). At most _PREFETCH slices are in flight, so the extra
+        # state stays O(pixels); results come in the slices' order.
+        # Measured at full resolution the peak update here costs about what a slice's measures
+        # do, and one worker balances two cores; measured downscaled, each slice's full-size
+        # work (clipped mask, downscale) is the bottleneck and takes more workers.
+        workers = 1 if size is None else max(1, min(_DOWNSCALED_THREADS, os.cpu_count() or 1))
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="focus-measure") as pool:
             sources = iter(order)
             pending = deque(pool.submit(one, src) for src in islice(sources, _PREFETCH))
             while pending:
@@ -593,7 +605,7 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
                 following = next(sources, None)
                 if following is not None:
                     pending.append(pool.submit(one, following))
-                yield result
+                yield in_order(*result)
 
     if not z_smooth:
         for k, (fms, gray, rgb) in enumerate(raw()):

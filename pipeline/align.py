@@ -517,13 +517,16 @@ def _choose(candidates: dict[str, float], margin: float) -> str:
 
 
 def _register_chain(frames, chain, pair_init, *, models, max_size, pairs=None,
-                    grays=None, levels=4, roi_margin=0.04):
+                    grays=None, kept=None, keep=False, levels=4, roi_margin=0.04):
     """Register neighbours along ``chain``: pair ``k`` is (chain[k-1] -> chain[k]).
 
     Returns ``{model: {k: (full-res 3x3 matrix, residual)}}`` for the pairs asked for (all
-    by default). ``grays`` caches the downscaled luminance per slice between calls.
+    by default). ``grays`` caches the downscaled luminance per slice between calls; ``kept``
+    the pyramids and templates of chain positions, which a call with ``keep`` adds to (a
+    few pairs' worth: another call over neighbouring pairs reuses them) and others read.
     """
     grays = {} if grays is None else grays
+    kept = {} if kept is None else kept
     wanted = list(range(1, len(chain))) if pairs is None else sorted(pairs)
 
     def small(k):
@@ -537,19 +540,34 @@ def _register_chain(frames, chain, pair_init, *, models, max_size, pairs=None,
     from_small = np.linalg.inv(to_small)
     per_model: dict = {m: {} for m in models}
     pyramids: dict = {}
+
+    def pyramid(j):
+        if j in kept:
+            return kept[j][0]
+        if j not in pyramids:
+            pyramids[j] = _Pyramid(small(j)[0], n_levels, roi_margin)
+            if keep:
+                kept[j] = (pyramids[j], None)
+        return pyramids[j]
+
+    def templates(j):
+        # a slice's templates (and their Hessians, once computed) serve every pair it leads
+        pyr = pyramid(j)
+        if j in kept and kept[j][1] is not None:
+            return kept[j][1]
+        made = [_Template(pyr.levels[lev], pyr.rois[lev]) for lev in range(n_levels)]
+        if j in kept:
+            kept[j] = (pyr, made)
+        return made
+
     for k in wanted:
-        for j in (k - 1, k):
-            if j not in pyramids:
-                pyramids[j] = _Pyramid(small(j)[0], n_levels, roi_margin)
-        pyr_prev, pyr = pyramids[k - 1], pyramids[k]
-        templates = [_Template(pyr_prev.levels[lev], pyr_prev.rois[lev]) for lev in
-                     range(n_levels)]
+        pyr = pyramid(k)
         init_small = to_small @ pair_init[k] @ from_small
-        fits = _register_pair(pyr, templates, init_small, models)
+        fits = _register_pair(pyr, templates(k - 1), init_small, models)
         for m in models:
             mat, res = fits[m]
             per_model[m][k] = (from_small @ mat @ to_small, res)
-        pyramids.pop(k - 1)  # keep O(1) pyramids alive
+        pyramids.pop(k - 1, None)  # keep O(1) pyramids alive (besides the kept ones)
     return per_model
 
 
@@ -724,8 +742,11 @@ def _model_fits(frames, chain, pair_init, *, model: str, max_size: int, margin: 
                                max_size=max_size, grays=grays)
         return fits, model
     probe = sorted({int(round(k)) for k in np.linspace(1, z - 1, min(z - 1, 6))})
+    # the probe pairs' pyramids and templates are kept for the pairs beside them (at most
+    # twelve slices' worth: with up to a dozen slices, every pyramid is built once)
+    kept: dict = {}
     fits = _register_chain(frames, chain, pair_init, models=list(MODELS),
-                           max_size=max_size, pairs=probe, grays=grays)
+                           max_size=max_size, pairs=probe, grays=grays, kept=kept, keep=True)
     for m in MODELS:
         res = np.array([fits[m][k][1] for k in probe])
         candidates[m] = float(np.sqrt(np.mean(res**2)))
@@ -734,7 +755,7 @@ def _model_fits(frames, chain, pair_init, *, model: str, max_size: int, margin: 
     if rest:
         more = _register_chain(frames, chain, pair_init,
                                models=list(dict.fromkeys(["none", chosen])),
-                               max_size=max_size, pairs=rest, grays=grays)
+                               max_size=max_size, pairs=rest, grays=grays, kept=kept)
         for m in more:
             fits[m].update(more[m])
     return fits, chosen

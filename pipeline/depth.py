@@ -1463,16 +1463,94 @@ def _take_fine(plan: _Plan, scan: dict, depth, confidence, unreliable: _Unreliab
 
 
 def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict) -> np.ndarray:
-    """``depth`` after the colour-guided edge snapping (step 5, :func:`_edge_snap`)."""
+    """``depth`` after the colour-guided edge snapping (step 5, :func:`_edge_snap`), its
+    colours in the band taken from the slice focused at the nearest depth around each pixel
+    (:func:`_near_focus_colours`)."""
     edge_snap = int(plan.fill.edge_snap)
     joint = scan["colour_guide"]
     joint = _joint8(guide if joint is None else joint)
     ramp = np.arange(plan.z, dtype=np.float64)
     s = np.interp(depth, plan.x_sorted, ramp).astype(np.float32)
+    if scan["colour_guide"] is not None:
+        joint = _near_focus_colours(plan, s, joint, edge_snap, extra)
     snapped, band = _edge_snap(s, joint, edge_snap, max(1, edge_snap // 4))
     extra["edge_snap"] = edge_snap
     extra["edge_band_fraction"] = float(band.mean())
     return np.interp(snapped, ramp, plan.x_sorted).astype(np.float32)
+
+
+def _near_focus_colours(plan: _Plan, s: np.ndarray, joint: np.ndarray, radius: int,
+                        extra: dict) -> np.ndarray:
+    """The colours edge snapping places a depth edge by: ``joint`` (uint8 RGB, each pixel's
+    sharpest slice) with every pixel of the snapping band (as :func:`_edge_snap` finds it in
+    ``s``, sorted-slice depth) taken instead from the slice focused at the nearest depth within
+    ``radius`` of it.
+
+    An occluding edge is where that slice shows it. There the near surface is in focus and
+    nothing spills over it: its rim is sharp and the far surface beside it is blurred only by
+    its own defocus. In a slice focused on the far surface the near one is defocused: its blur
+    spreads over the far surface, and the far surface shows through its rim (thin-lens
+    occlusion), so the sharpest-slice colours of a near object's rim (whose depth the window
+    may already give to the far surface) look like the far side's. On the simulator at
+    960x640x32 this moved the edge-band PSNR of occluder, layers and macro up 0.16-0.24 dB.
+    Each slice is read only over the box of the band pixels it serves."""
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    near = cv2.dilate(s, k)
+    band = cv2.compare(cv2.subtract(near, cv2.erode(s, k)), _SNAP_JUMP_SLICES, cv2.CMP_GT) > 0
+    if not band.any():
+        return joint
+    rank = np.clip(np.rint(near), 0, plan.z - 1).astype(np.int32)
+    out = joint.copy()
+    ranks = np.unique(rank[band])
+    for r in ranks:
+        served = band & (rank == r)
+        ys, xs = np.flatnonzero(served.any(axis=1)), np.flatnonzero(served.any(axis=0))
+        y0, y1, x0, x1 = int(ys[0]), int(ys[-1]) + 1, int(xs[0]), int(xs[-1]) + 1
+        rgb = _slice_colour_box(plan, int(plan.order[r]), (y0, y1, x0, x1))
+        if rgb is None:  # a grey stack: the sharpest slice's luminance stays the guide
+            return joint
+        served = served[y0:y1, x0:x1]
+        out[y0:y1, x0:x1][served] = rgb[served]
+    extra["edge_snap_slices_read"] = int(ranks.size)
+    return out
+
+
+def _slice_colour_box(plan: _Plan, src: int, box) -> np.ndarray | None:
+    """Slice ``src``'s colour as the scan sees it (:func:`_colour_of` at the measures'
+    resolution, in the reference geometry) over ``box`` = (y0, y1, x0, x1) of the reference
+    grid; None for grey frames. Only the part of the frame the box maps to is read: with an
+    integer downscale its area averages are the whole frame's."""
+    h, w = plan.h, plan.w
+    y0, y1, x0, x1 = box
+    frame = plan.frames[src]
+    m = None if plan.transforms is None else np.asarray(plan.transforms[src], np.float64)[:2]
+    if m is None:
+        sy0, sy1, sx0, sx1 = y0, y1, x0, x1
+    else:
+        # the slice pixels the box's corners map to, with the bilinear kernel's margin
+        cx = np.array([x0, x1 - 1, x0, x1 - 1], np.float64)
+        cy = np.array([y0, y0, y1 - 1, y1 - 1], np.float64)
+        sx, sy = m[0, 0] * cx + m[0, 1] * cy + m[0, 2], m[1, 0] * cx + m[1, 1] * cy + m[1, 2]
+        sy0, sy1 = max(0, int(np.floor(sy.min())) - 2), min(h, int(np.ceil(sy.max())) + 3)
+        sx0, sx1 = max(0, int(np.floor(sx.min())) - 2), min(w, int(np.ceil(sx.max())) + 3)
+    if plan.size is not None:
+        n = frame.shape[0] // h
+        if n * h == frame.shape[0] and n * w == frame.shape[1]:
+            crop = cv2.resize(frame[sy0 * n : sy1 * n, sx0 * n : sx1 * n],
+                              (sx1 - sx0, sy1 - sy0), interpolation=cv2.INTER_AREA)
+        else:
+            crop = cv2.resize(frame, plan.size, interpolation=cv2.INTER_AREA)[sy0:sy1, sx0:sx1]
+    else:
+        crop = frame[sy0:sy1, sx0:sx1]
+    rgb = _colour_of(np.ascontiguousarray(crop), plan.white)
+    if rgb is None or m is None:
+        return None if rgb is None else rgb[y0 - sy0 : y1 - sy0, x0 - sx0 : x1 - sx0]
+    # reference pixel (x0 + i, y0 + j) samples the crop at m (x0 + i, y0 + j) - (sx0, sy0)
+    shifted = m.copy()
+    shifted[:, 2] += m[:, 0] * x0 + m[:, 1] * y0 - np.array([sx0, sy0], np.float64)
+    return cv2.warpAffine(rgb, shifted, (x1 - x0, y1 - y0),
+                          flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
 
 
 def _final_depth(plan: _Plan, scan: dict, raw, confidence, unreliable: _Unreliable,

@@ -513,6 +513,60 @@ def test_edge_snapping_puts_the_background_beside_an_occluder_back(occluder_640)
     assert result.extra["edge_snap"] == 8 and 0 < result.extra["edge_band_fraction"] < 0.3
 
 
+def test_edge_snapping_reads_a_near_objects_rim_in_the_slice_focused_on_it(occluder_640,
+                                                                            monkeypatch):
+    """In a slice focused on the background the occluder's rim is defocused and shows the
+    background through it; in the slice focused on the occluder it is sharp and its own colour.
+    Snapping by those colours gives more of the rim its own depth."""
+    from focusd.pipeline import depth as depthing
+
+    sim, optics, positions, transforms = occluder_640
+    spacing = positions[1] - positions[0]
+    depth = sim.depth_dpt
+    jump = cv2.morphologyEx(depth, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 2 * spacing
+    dist = cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 5)
+    k = np.ones((31, 31), np.uint8)
+    near_side = depth > 0.5 * (cv2.dilate(depth, k) + cv2.erode(depth, k))
+    textured, interior = _evaluation_masks(sim, optics, positions, 17)
+    rim, beside = textured & near_side & (dist < 3), textured & ~near_side & (dist < 3)
+    wrong = {}
+    for colours in ("near focus", "sharpest slice"):
+        if colours == "sharpest slice":
+            monkeypatch.setattr(depthing, "_near_focus_colours",
+                                lambda plan, s, joint, radius, extra: joint)
+        result = depth_from_focus(sim.frames, positions, transforms=transforms)
+        off = np.abs((result.depth_dpt - depth) / spacing) > 1
+        wrong[colours] = (off[rim].mean(), off[beside].mean(), off[interior].mean())
+    # measured: the rim 0-3 px off by > 1 slice 58.0 % -> 50.8 %, the background beside it
+    # 7.2 % -> 7.6 %, the interior unchanged (0.01 %)
+    assert wrong["near focus"][0] < wrong["sharpest slice"][0] - 0.05
+    assert wrong["near focus"][1] < wrong["sharpest slice"][1] + 0.01
+    assert wrong["near focus"][2] <= wrong["sharpest slice"][2] + 1e-4
+
+
+@pytest.mark.parametrize("scale", [1, 2])
+def test_a_slice_box_is_read_as_the_scan_sees_the_whole_slice(scale):
+    # edge snapping reads a box of a slice (cropped, downscaled, warped); it must match the
+    # scan's colour of the whole slice (downscaled, warped) there, at the frame's border too
+    from types import SimpleNamespace
+
+    from focusd.pipeline.depth import _colour_of, _slice_colour_box, _to_reference
+
+    rng = np.random.default_rng(5)
+    h, w = 60, 90
+    frame = cv2.GaussianBlur(rng.integers(0, 256, (h * scale, w * scale, 3), dtype=np.uint8),
+                             (0, 0), 1.0)
+    transform = np.array([[1.03, 0.0, -1.2], [0.0, 1.03, -0.8]])  # a nearer slice's breathing
+    plan = SimpleNamespace(h=h, w=w, frames=[frame], transforms=[transform], white=1.0,
+                           size=None if scale == 1 else (w, h))
+    small = frame if scale == 1 else cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
+    whole = _to_reference(_colour_of(small), transform)
+    for y0, y1, x0, x1 in ((10, 30, 20, 50), (0, 15, 70, 90), (45, 60, 0, 25)):
+        box = _slice_colour_box(plan, 0, (y0, y1, x0, x1)).astype(int)
+        assert box.shape == (y1 - y0, x1 - x0, 3)
+        assert np.abs(box - whole[y0:y1, x0:x1]).max() <= 1
+
+
 def test_edge_snapping_beside_a_sharp_near_edge_with_and_without_positions():
     # the fattening case (near half strongly textured, far half weakly, same palette): the
     # far pixels beside the edge come out near; the snapping moves them back by colour,

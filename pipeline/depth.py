@@ -24,9 +24,11 @@ sub-slice and robust:
    fattening of sharp near edges, and near rims seen through).
 5. Colour-guided edge snapping (:func:`_edge_snap`): in the band around depth jumps each
    pixel is put on the side of the edge (near or far) whose nearby pixels look like it in
-   the sharpest slice's colour (kept while streaming, like the luminance guide), where two
-   colour votes agree and that side is within a few pixels: background pixels beside a
-   sharp near edge, whose every focus window holds the edge, come out near otherwise.
+   the colours of the slice focused at the nearest depth around it (where an occluding edge
+   is sharp and nothing spills over it: :func:`_near_focus_colours`; elsewhere the sharpest
+   slice's colour, kept while streaming), where two colour votes agree and that side is
+   within a few pixels: background pixels beside a sharp near edge, whose every focus
+   window holds the edge, come out near otherwise.
 
 The defaults (``measure="sml"``, a window growing with the image, ``regularize="auto"`` -> fast
 global smoother) were chosen by measurement against the simulator's true depth (SML, Laplacian

@@ -46,15 +46,34 @@ def _wait_final_after(page, previous: str | None, timeout_ms: float = 30_000) ->
     return page.evaluate("document.body.dataset.finalRender")
 
 
+def _page_state(page) -> str:
+    """What the page shows and knows, for a failure message."""
+    return page.evaluate(
+        "JSON.stringify({info: document.querySelector('#info').textContent, "
+        "status: document.querySelector('#status').textContent, "
+        "dataset: Object.assign({}, document.body.dataset), job: window.focusd.job, "
+        "awaiting: window.focusd.awaiting, editable: window.focusd.editable, "
+        "jobs: [...document.querySelectorAll('#jobs option')].map(o => o.textContent)})")
+
+
 def _capture_new_job(page, timeout_ms: float = 90_000) -> str:
     """Press capture and wait for that capture's own first final render (the page may show a
     job an earlier test made); returns the job id."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    # render ids count per job (every job's first is "r1"): the new job's own final render is
+    # the one that arrives once it is open (openJob clears latestFinal)
     before = page.evaluate("[document.body.dataset.job || '', document.body.dataset.finalRender || '']")
     page.click("#capture")
-    page.wait_for_function(
-        "prev => { const d = document.body.dataset; return d.job && d.job !== prev[0] && "
-        "d.finalRender && d.finalRender !== prev[1] && window.focusd && window.focusd.info; }",
-        arg=before, timeout=timeout_ms)
+    try:
+        page.wait_for_function(
+            "prev => { const d = document.body.dataset, f = window.focusd; return d.job && "
+            "d.job !== prev[0] && d.ready === d.job && f && f.job === d.job && f.info && "
+            "f.latestFinal && d.finalRender; }",
+            arg=before, timeout=timeout_ms)
+    except PlaywrightTimeout:
+        raise AssertionError(f"no final render of a new capture (before: {before}); the page: "
+                             f"{_page_state(page)}") from None
     return page.evaluate("document.body.dataset.job")
 
 

@@ -128,8 +128,10 @@ class DepthResult:
     supported:
         ``(H, W)`` bool: pixels whose own ``SUPPORT_WINDOW`` neighbourhood shows detail above
         noise (``SUPPORT_RATIO`` times the floor at its brightness) in the slice of their
-        focus peak, at least ``SUPPORT_SHARE`` of what it shows at its sharpest, and no
-        pixel clipped in any slice within that neighbourhood (a clipped value is only a lower
+        focus peak, at least ``SUPPORT_SHARE`` of what it shows at its sharpest, not on the
+        near side of a depth edge with the far side's colour in the slice focused there
+        (contested: see ``_edge_snap``), and no pixel clipped in any slice within that
+        neighbourhood (a clipped value is only a lower
         bound of its light, so the contrast beside it says nothing of the pixel's own focus;
         a blooming highlight's core, at the focus of its smallest clipped area, is the
         exception). Elsewhere the depth was won by detail
@@ -990,7 +992,9 @@ _SNAP_VAR_FLOOR = (4.0 / 255.0) ** 2
 
 
 def _edge_snap(s, joint, radius: int, reach: int):
-    """Colour-guided edge snapping in the band around depth jumps: ``(new s, band mask)``.
+    """Colour-guided edge snapping in the band around depth jumps: ``(new s, band mask,
+    contested mask)``, contested being the near-side band pixels the first vote gives to the
+    far side (moved or not).
 
     ``s`` is the depth in sorted-slice units, ``joint`` the uint8 colour (or luminance) of
     each pixel's sharpest slice. The band is where the depth's local max - min over
@@ -1020,7 +1024,7 @@ def _edge_snap(s, joint, radius: int, reach: int):
     near, far = cv2.dilate(s, k), cv2.erode(s, k)
     band = cv2.compare(cv2.subtract(near, far), _SNAP_JUMP_SLICES, cv2.CMP_GT) > 0
     if not band.any():
-        return s, band
+        return s, band, band
     mid = cv2.addWeighted(near, 0.5, far, 0.5, 0.0)
     side = (s > mid).astype(np.float32)  # 1 on the near side
     box = (2 * radius + 1, 2 * radius + 1)
@@ -1031,9 +1035,10 @@ def _edge_snap(s, joint, radius: int, reach: int):
     on_near = side > 0
     to_near = band & near_gf & ~on_near & (cv2.dilate(s, kr) > mid)
     to_far = band & ~near_gf & on_near & (cv2.erode(s, kr) <= mid)
+    contested = band & on_near & ~near_gf
     cand = np.flatnonzero(to_near | to_far)
     if cand.size == 0:
-        return s, band
+        return s, band, contested
     # vote 2 (the candidates only): the colour's likelihood under each side's local
     # per-channel Gaussian, colour in 0..255
     c = joint.astype(np.float32)
@@ -1069,7 +1074,7 @@ def _edge_snap(s, joint, radius: int, reach: int):
         value = np.where(goes_near, near_depth / frac, (all_depth - near_depth) / (1.0 - frac))
     out = s.copy()
     out.reshape(-1)[cand] = value
-    return out, band
+    return out, band, contested
 
 
 #: Guide levels (of 255) per sorted slice of the depth channel in the fast global smoother's
@@ -1383,6 +1388,7 @@ class _Unreliable:
     glare_cores: list  # (mask, rank): highlights, at the focus of their smallest clipped area
     always_clipped: np.ndarray | None  # clipped in every slice
     clipped: np.ndarray | None = None  # clipped in some slice (the union)
+    contested: np.ndarray | None = None  # near side of an edge, by colour the far side's
 
 
 def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict):
@@ -1464,10 +1470,10 @@ def _take_fine(plan: _Plan, scan: dict, depth, confidence, unreliable: _Unreliab
     extra["fine_nearer_fraction"] = float(nearer.mean())
 
 
-def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict) -> np.ndarray:
-    """``depth`` after the colour-guided edge snapping (step 5, :func:`_edge_snap`), its
+def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict):
+    """(``depth`` after the colour-guided edge snapping (step 5, :func:`_edge_snap`), its
     colours in the band taken from the slice focused at the nearest depth around each pixel
-    (:func:`_near_focus_colours`)."""
+    (:func:`_near_focus_colours`); the contested pixels, (H, W) bool)."""
     edge_snap = int(plan.fill.edge_snap)
     joint = scan["colour_guide"]
     joint = _joint8(guide if joint is None else joint)
@@ -1475,10 +1481,11 @@ def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict) -> np.ndarray:
     s = np.interp(depth, plan.x_sorted, ramp).astype(np.float32)
     if scan["colour_guide"] is not None:
         joint = _near_focus_colours(plan, s, joint, edge_snap, extra)
-    snapped, band = _edge_snap(s, joint, edge_snap, max(1, edge_snap // 4))
+    snapped, band, contested = _edge_snap(s, joint, edge_snap, max(1, edge_snap // 4))
     extra["edge_snap"] = edge_snap
     extra["edge_band_fraction"] = float(band.mean())
-    return np.interp(snapped, ramp, plan.x_sorted).astype(np.float32)
+    extra["edge_contested_fraction"] = float(contested.mean())
+    return np.interp(snapped, ramp, plan.x_sorted).astype(np.float32), contested
 
 
 def _near_focus_colours(plan: _Plan, s: np.ndarray, joint: np.ndarray, radius: int,
@@ -1575,7 +1582,7 @@ def _final_depth(plan: _Plan, scan: dict, raw, confidence, unreliable: _Unreliab
         if plan.use_fine:
             _take_fine(plan, scan, depth, confidence, unreliable, extra)
         if plan.use_snap:
-            depth = _snapped(plan, scan, depth, guide, extra)
+            depth, unreliable.contested = _snapped(plan, scan, depth, guide, extra)
     for core, rank in unreliable.glare_cores:
         # a highlight is sharpest where its clipped area is smallest: its own focus (a point
         # light can float in front of what surrounds it)
@@ -1612,6 +1619,11 @@ def _supported(plan: _Plan, scan: dict, unreliable: _Unreliable, extra: dict) ->
         # ... and its own neighbourhood is near its sharpest there: a pixel whose own detail
         # is much sharper in another slice had its peak from a neighbour's (fattening)
         supported &= scan["support"] >= np.float32(SUPPORT_SHARE) * scan["support_best"]
+        if unreliable.contested is not None:
+            # a near-side pixel of a depth edge whose colour, in the slice focused on the
+            # near side, edge snapping's first vote gives to the far side: which surface it
+            # shows is contested, so it is no evidence of the near one
+            supported &= ~unreliable.contested
         if unreliable.glare is not None:
             supported &= ~unreliable.glare
         if unreliable.always_clipped is not None:

@@ -544,6 +544,34 @@ def test_edge_snapping_reads_a_near_objects_rim_in_the_slice_focused_on_it(occlu
     assert wrong["near focus"][2] <= wrong["sharpest slice"][2] + 1e-4
 
 
+def test_contested_edge_pixels_are_no_halo_sources(occluder_640, monkeypatch):
+    """Near-side pixels of a depth edge whose colour (in the slice focused on the near side)
+    looks like the far side's are not ``supported``: among them, depths wrongly near are
+    twice as common as among the supported pixels by the edges."""
+    from focusd.pipeline import depth as depthing
+
+    sim, optics, positions, transforms = occluder_640
+    spacing = positions[1] - positions[0]
+    depth = sim.depth_dpt
+    jump = cv2.morphologyEx(depth, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 2 * spacing
+    by_edges = cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 5) < 4
+    result = depth_from_focus(sim.frames, positions, transforms=transforms)
+    snap = depthing._edge_snap
+    monkeypatch.setattr(depthing, "_edge_snap",
+                        lambda *a: (lambda out: (out[0], out[1], np.zeros_like(out[1])))(snap(*a)))
+    uncontested = depth_from_focus(sim.frames, positions, transforms=transforms)
+    too_near = ((result.depth_dpt - depth) / spacing > 1) & by_edges
+    assert np.array_equal(result.depth_dpt, uncontested.depth_dpt)  # the depth is the same
+    dropped = uncontested.supported & ~result.supported
+    assert not (result.supported & ~uncontested.supported).any()
+    # measured: 589 dropped by the edges, 8.3 % of them too near, against 4.1 % of the
+    # supported pixels by the edges; 476 -> 427 wrongly near halo sources there
+    kept = uncontested.supported & by_edges
+    assert (dropped & by_edges).sum() > 300
+    assert too_near[dropped & by_edges].mean() > 1.6 * too_near[kept].mean()
+    assert result.extra["edge_contested_fraction"] > 0
+
+
 @pytest.mark.parametrize("scale", [1, 2])
 def test_a_slice_box_is_read_as_the_scan_sees_the_whole_slice(scale):
     # edge snapping reads a box of a slice (cropped, downscaled, warped); it must match the

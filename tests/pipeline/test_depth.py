@@ -488,6 +488,15 @@ def test_simulated_occluder_interior_untouched_and_edges_not_crossed(occluder_64
     assert np.mean(off) < 0.095
 
 
+def _edge_geometry(depth, spacing):
+    """(distance in px to the nearest pixel of a > 2-slice depth jump, the near side of the
+    jump: nearer than the mid-depth of a 31 px square) of a true depth map."""
+    jump = cv2.morphologyEx(depth, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 2 * spacing
+    dist = cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 5)
+    k = np.ones((31, 31), np.uint8)
+    return dist, depth > 0.5 * (cv2.dilate(depth, k) + cv2.erode(depth, k))
+
+
 def test_edge_snapping_puts_the_background_beside_an_occluder_back(occluder_640):
     """The background 0-3 px from the occluder has the occluder's sharp edge in every focus
     window and comes out near; the colour-guided edge snapping gives it the depth of the
@@ -495,10 +504,7 @@ def test_edge_snapping_puts_the_background_beside_an_occluder_back(occluder_640)
     sim, optics, positions, transforms = occluder_640
     spacing = positions[1] - positions[0]
     depth = sim.depth_dpt
-    jump = cv2.morphologyEx(depth, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 2 * spacing
-    dist = cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 5)
-    k = np.ones((31, 31), np.uint8)
-    near_side = depth > 0.5 * (cv2.dilate(depth, k) + cv2.erode(depth, k))
+    dist, near_side = _edge_geometry(depth, spacing)
     textured, interior = _evaluation_masks(sim, optics, positions, 17)
     beside = textured & ~near_side & (dist < 3)
     off, interior_off = {}, {}
@@ -523,10 +529,7 @@ def test_edge_snapping_reads_a_near_objects_rim_in_the_slice_focused_on_it(occlu
     sim, optics, positions, transforms = occluder_640
     spacing = positions[1] - positions[0]
     depth = sim.depth_dpt
-    jump = cv2.morphologyEx(depth, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 2 * spacing
-    dist = cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 5)
-    k = np.ones((31, 31), np.uint8)
-    near_side = depth > 0.5 * (cv2.dilate(depth, k) + cv2.erode(depth, k))
+    dist, near_side = _edge_geometry(depth, spacing)
     textured, interior = _evaluation_masks(sim, optics, positions, 17)
     rim, beside = textured & near_side & (dist < 3), textured & ~near_side & (dist < 3)
     wrong = {}
@@ -553,8 +556,7 @@ def test_contested_edge_pixels_are_no_halo_sources(occluder_640, monkeypatch):
     sim, optics, positions, transforms = occluder_640
     spacing = positions[1] - positions[0]
     depth = sim.depth_dpt
-    jump = cv2.morphologyEx(depth, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 2 * spacing
-    by_edges = cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 5) < 4
+    by_edges = _edge_geometry(depth, spacing)[0] < 4
     result = depth_from_focus(sim.frames, positions, transforms=transforms)
     snap = depthing._edge_snap
     monkeypatch.setattr(depthing, "_edge_snap",

@@ -1473,7 +1473,8 @@ def _take_fine(plan: _Plan, scan: dict, depth, confidence, unreliable: _Unreliab
 def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict):
     """(``depth`` after the colour-guided edge snapping (step 5, :func:`_edge_snap`), its
     colours in the band taken from the slice focused at the nearest depth around each pixel
-    (:func:`_near_focus_colours`); the contested pixels, (H, W) bool)."""
+    (:func:`_near_focus_colours`); the contested pixels, (H, W) bool, or None for a grey
+    stack)."""
     edge_snap = int(plan.fill.edge_snap)
     joint = scan["colour_guide"]
     joint = _joint8(guide if joint is None else joint)
@@ -1484,7 +1485,10 @@ def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict):
     snapped, band, contested = _edge_snap(s, joint, edge_snap, max(1, edge_snap // 4))
     extra["edge_snap"] = edge_snap
     extra["edge_band_fraction"] = float(band.mean())
-    extra["edge_contested_fraction"] = float(contested.mean())
+    if scan["colour_guide"] is None:
+        contested = None  # a grey stack's vote read the sharpest slice, not the near focus
+    else:
+        extra["edge_contested_fraction"] = float(contested.mean())
     return np.interp(snapped, ramp, plan.x_sorted).astype(np.float32), contested
 
 

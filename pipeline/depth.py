@@ -130,7 +130,7 @@ class DepthResult:
         noise (``SUPPORT_RATIO`` times the floor at its brightness) in the slice of their
         focus peak, at least ``SUPPORT_SHARE`` of what it shows at its sharpest, not on the
         near side of a depth edge with the far side's colour in the slice focused there
-        (contested: see ``_edge_snap``), and no pixel clipped in any slice within that
+        (contested, colour stacks: see ``_edge_snap``), and no pixel clipped in any slice within that
         neighbourhood (a clipped value is only a lower
         bound of its light, so the contrast beside it says nothing of the pixel's own focus;
         a blooming highlight's core, at the focus of its smallest clipped area, is the
@@ -991,13 +991,23 @@ _SNAP_EPS = 1e-3
 _SNAP_VAR_FLOOR = (4.0 / 255.0) ** 2
 
 
-def _edge_snap(s, joint, radius: int, reach: int):
+def _snap_band(s: np.ndarray, radius: int):
+    """(nearest, farthest, band) of ``s`` (sorted-slice depth) over ``2 radius + 1`` px: the
+    snapping band is where the two differ by more than ``_SNAP_JUMP_SLICES``."""
+    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    near, far = cv2.dilate(s, k), cv2.erode(s, k)
+    band = cv2.compare(cv2.subtract(near, far), _SNAP_JUMP_SLICES, cv2.CMP_GT) > 0
+    return near, far, band
+
+
+def _edge_snap(s, joint, radius: int, reach: int, *, bands=None):
     """Colour-guided edge snapping in the band around depth jumps: ``(new s, band mask,
     contested mask)``, contested being the near-side band pixels the first vote gives to the
     far side (moved or not).
 
-    ``s`` is the depth in sorted-slice units, ``joint`` the uint8 colour (or luminance) of
-    each pixel's sharpest slice. The band is where the depth's local max - min over
+    ``s`` is the depth in sorted-slice units, ``joint`` the uint8 colour (or luminance) the
+    sides are told apart by (:func:`_near_focus_colours`); ``bands`` is :func:`_snap_band`
+    of ``s`` and ``radius`` when already made. The band is where the depth's local max - min over
     ``2 radius + 1`` px exceeds ``_SNAP_JUMP_SLICES``; there every pixel is on the near or
     the far side of the local mid-depth. Two colour votes over ``radius`` decide which side
     it looks like: a guided filter of the side indicator steered by ``joint`` (two-label
@@ -1020,9 +1030,7 @@ def _edge_snap(s, joint, radius: int, reach: int):
     colour (radius 8: 1.31 / 1.66 / 5.91 %) cost 0.23-0.32 s at 960x640 even on band tiles
     only, over the ~30 % time budget; the luminance guide instead of colour kept about half
     of the weighted median's gain."""
-    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
-    near, far = cv2.dilate(s, k), cv2.erode(s, k)
-    band = cv2.compare(cv2.subtract(near, far), _SNAP_JUMP_SLICES, cv2.CMP_GT) > 0
+    near, far, band = _snap_band(s, radius) if bands is None else bands
     if not band.any():
         return s, band, band
     mid = cv2.addWeighted(near, 0.5, far, 0.5, 0.0)
@@ -1480,9 +1488,11 @@ def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict):
     joint = _joint8(guide if joint is None else joint)
     ramp = np.arange(plan.z, dtype=np.float64)
     s = np.interp(depth, plan.x_sorted, ramp).astype(np.float32)
+    bands = _snap_band(s, edge_snap)
     if scan["colour_guide"] is not None:
-        joint = _near_focus_colours(plan, s, joint, edge_snap, extra)
-    snapped, band, contested = _edge_snap(s, joint, edge_snap, max(1, edge_snap // 4))
+        joint = _near_focus_colours(plan, joint, bands, extra)
+    snapped, band, contested = _edge_snap(s, joint, edge_snap, max(1, edge_snap // 4),
+                                          bands=bands)
     extra["edge_snap"] = edge_snap
     extra["edge_band_fraction"] = float(band.mean())
     if scan["colour_guide"] is None:
@@ -1492,12 +1502,11 @@ def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict):
     return np.interp(snapped, ramp, plan.x_sorted).astype(np.float32), contested
 
 
-def _near_focus_colours(plan: _Plan, s: np.ndarray, joint: np.ndarray, radius: int,
-                        extra: dict) -> np.ndarray:
+def _near_focus_colours(plan: _Plan, joint: np.ndarray, bands, extra: dict) -> np.ndarray:
     """The colours edge snapping places a depth edge by: ``joint`` (uint8 RGB, each pixel's
-    sharpest slice) with every pixel of the snapping band (as :func:`_edge_snap` finds it in
-    ``s``, sorted-slice depth) taken instead from the slice focused at the nearest depth within
-    ``radius`` of it.
+    sharpest slice) with every pixel of the snapping band taken instead from the slice focused
+    at the nearest depth around it (``bands``: :func:`_snap_band` of the sorted-slice
+    depth).
 
     An occluding edge is where that slice shows it. There the near surface is in focus and
     nothing spills over it: its rim is sharp and the far surface beside it is blurred only by
@@ -1507,9 +1516,7 @@ def _near_focus_colours(plan: _Plan, s: np.ndarray, joint: np.ndarray, radius: i
     may already give to the far surface) look like the far side's. On the simulator at
     960x640x32 this moved the edge-band PSNR of occluder, layers and macro up 0.16-0.24 dB.
     Each slice is read only over the box of the band pixels it serves."""
-    k = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
-    near = cv2.dilate(s, k)
-    band = cv2.compare(cv2.subtract(near, cv2.erode(s, k)), _SNAP_JUMP_SLICES, cv2.CMP_GT) > 0
+    near, _, band = bands
     if not band.any():
         return joint
     rank = np.clip(np.rint(near), 0, plan.z - 1).astype(np.int32)

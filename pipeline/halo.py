@@ -918,6 +918,11 @@ def estimate_blur_per_step(
     idx = _map2d("index_map", index_map)
     if idx.shape != (h, w):
         raise StackError(f"index_map shape {idx.shape} does not match the stack's {(h, w)}")
+    if guide is not None:
+        guide = np.asarray(guide, np.float32)
+        if guide.ndim != 2 or guide.shape[0] > h or guide.shape[1] > w:
+            raise StackError(f"guide must be a 2-D map no larger than the index map {(h, w)}, "
+                             f"got shape {guide.shape}")
     pad = int(math.ceil(max_radius_px)) + 1
     tile = int(max(8, min(tile, min(h, w) // 4)))
     flat = _flat_tiles(idx, tile, max_index_spread, z)
@@ -1008,12 +1013,8 @@ def _guide_detail(flat: list, guide, tile: int, shape: tuple[int, int]) -> np.nd
     (``tile`` px square in an image of ``shape``), the guide at that resolution or a lower one:
     its footprint there, at least one pixel."""
     g = np.asarray(guide, np.float32)
-    if g.ndim != 2:
-        raise StackError(f"guide must be a 2-D map, got shape {g.shape}")
     gh, gw = g.shape
     h, w = shape
-    if gh > h or gw > w:
-        raise StackError(f"guide {g.shape} is larger than the index map {(h, w)}")
     lap = cv2.Laplacian(g, cv2.CV_32F)
     sums = cv2.integral(lap * lap, sdepth=cv2.CV_64F)
     corners = np.asarray([(y, x) for y, x, _ in flat], np.float64)

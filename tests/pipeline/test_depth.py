@@ -536,7 +536,7 @@ def test_edge_snapping_reads_a_near_objects_rim_in_the_slice_focused_on_it(occlu
     for colours in ("near focus", "sharpest slice"):
         if colours == "sharpest slice":
             monkeypatch.setattr(depthing, "_near_focus_colours",
-                                lambda plan, s, joint, radius, extra: joint)
+                                lambda plan, joint, bands, extra: joint)
         result = depth_from_focus(sim.frames, positions, transforms=transforms)
         off = np.abs((result.depth_dpt - depth) / spacing) > 1
         wrong[colours] = (off[rim].mean(), off[beside].mean(), off[interior].mean())
@@ -560,7 +560,8 @@ def test_contested_edge_pixels_are_no_halo_sources(occluder_640, monkeypatch):
     result = depth_from_focus(sim.frames, positions, transforms=transforms)
     snap = depthing._edge_snap
     monkeypatch.setattr(depthing, "_edge_snap",
-                        lambda *a: (lambda out: (out[0], out[1], np.zeros_like(out[1])))(snap(*a)))
+                        lambda *a, **k: (lambda out: (out[0], out[1], np.zeros_like(out[1])))(
+                            snap(*a, **k)))
     uncontested = depth_from_focus(sim.frames, positions, transforms=transforms)
     too_near = ((result.depth_dpt - depth) / spacing > 1) & by_edges
     assert np.array_equal(result.depth_dpt, uncontested.depth_dpt)  # the depth is the same

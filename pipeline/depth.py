@@ -1091,6 +1091,27 @@ def _edge_snap(s, joint, radius: int, reach: int, *, bands=None):
 _DEPTH_GUIDE_LEVELS_PER_SLICE = 8.0
 
 
+#: The darkest white point (of the encoded [0, 1] guide) :func:`_exposure_normalised` scales
+#: up from: below it a stack is noise more than picture, and a larger gain would only raise it.
+_GUIDE_WHITE_FLOOR = 0.05
+
+
+def _exposure_normalised(guide: np.ndarray) -> np.ndarray:
+    """``guide`` (H, W) float32, encoded luminance in [0, 1], scaled so that its white point
+    (99.5th percentile) is 1.
+
+    The fill stops at guide edges of ``sigma_color`` (a fraction of white). A scene's edges
+    are ratios of reflectance and do not change with exposure, but an underexposed stack
+    holds them in a fraction of the range (at 8 % exposure about a third of it, encoded), so
+    with the guide as it is the fill would cross edges it stops at in a well exposed stack
+    of the same scene. Normalised, the edges it stops at are the scene's. A well exposed
+    guide is all but unchanged (its white point is near 1); it is never scaled down."""
+    white = float(np.percentile(guide[::4, ::4], 99.5)) if guide.size else 1.0
+    if not white < 1.0:
+        return guide
+    return guide * np.float32(1.0 / max(white, _GUIDE_WHITE_FLOOR))
+
+
 def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
                 sigma_color: float, min_weight_confidence: float,
                 depth_guide=None) -> np.ndarray:
@@ -1100,6 +1121,7 @@ def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
     luminance and that depth channel together, so it does not cross depth edges either."""
     if method == "none":
         return raw
+    guide = _exposure_normalised(guide)
     # Weak peaks in textureless areas are mostly noise; they must not outvote the confident
     # border around them. The floor keeps the normalisation finite everywhere.
     weights = np.where(confidence >= min_weight_confidence, confidence, 0.0).astype(np.float32)

@@ -314,6 +314,29 @@ def test_simulated_tilted_plane_meets_the_depth_targets():
     assert np.mean(np.abs(err) > 1) < 0.02
 
 
+def test_an_underexposed_stack_gets_the_depth_of_a_well_exposed_one(monkeypatch):
+    """The fill stops at the scene's edges, not at the exposure's: the same stack at 8 %
+    of its light (linear frames scaled, no other change) keeps its depth map. Without the
+    guide's exposure normalisation 0.37 % of the pixels move by more than a slice here."""
+    from focusd.pipeline import depth as depth_module
+    from focusd.pipeline.io import srgb_to_linear
+
+    sim, _, positions = _simulated("layers", 320, 213, 16)
+    spacing = positions[1] - positions[0]
+    linear = srgb_to_linear(sim.frames.astype(np.float32) / np.float32(255.0))
+
+    def moved(scale):
+        bright = depth_from_focus(linear, positions, color="linear")
+        dark = depth_from_focus(linear * np.float32(scale), positions, color="linear")
+        return float(np.mean(np.abs(dark.depth_dpt - bright.depth_dpt) > spacing))
+
+    assert moved(0.3) < 0.001
+    assert moved(0.08) < 0.001
+    # the check can fail: with the guide as it is, the dark stack's fill crosses edges
+    monkeypatch.setattr(depth_module, "_exposure_normalised", lambda guide: guide)
+    assert moved(0.08) > 0.002
+
+
 def test_simulated_layers_away_from_depth_edges():
     from focusd.pipeline.align import align_stack
 

@@ -1097,19 +1097,25 @@ _GUIDE_WHITE_FLOOR = 0.05
 
 
 def _exposure_normalised(guide: np.ndarray) -> np.ndarray:
-    """``guide`` (H, W) float32, encoded luminance in [0, 1], scaled so that its white point
-    (99.5th percentile) is 1.
+    """``guide`` (H, W[, C]), encoded luminance or colour (float32 in [0, 1] or uint8), scaled
+    so that its white point (99.5th percentile) is white; the same dtype.
 
-    The fill stops at guide edges of ``sigma_color`` (a fraction of white). A scene's edges
-    are ratios of reflectance and do not change with exposure, but an underexposed stack
-    holds them in a fraction of the range (at 8 % exposure about a third of it, encoded), so
-    with the guide as it is the fill would cross edges it stops at in a well exposed stack
-    of the same scene. Normalised, the edges it stops at are the scene's. A well exposed
-    guide is all but unchanged (its white point is near 1); it is never scaled down."""
-    white = float(np.percentile(guide[::4, ::4], 99.5)) if guide.size else 1.0
-    if not white < 1.0:
+    The fill and the edge snapping tell surfaces apart by guide differences of a fixed
+    fraction of white (``sigma_color``, ``_SNAP_EPS``). A scene's edges are ratios of
+    reflectance and do not change with exposure, but an underexposed stack holds them in a
+    fraction of the range (at 8 % exposure about a third of it, encoded), so with the guide
+    as it is the fill would cross edges it stops at in a well exposed stack of the same
+    scene. Normalised, the edges it stops at are the scene's. A well exposed guide is all
+    but unchanged (its white point is near white); it is never scaled down."""
+    white_level = 255.0 if guide.dtype == np.uint8 else 1.0
+    step = 4 if guide.shape[0] >= 8 and guide.shape[1] >= 8 else 1
+    white = float(np.percentile(guide[::step, ::step], 99.5)) if guide.size else white_level
+    if not white < white_level:
         return guide
-    return guide * np.float32(1.0 / max(white, _GUIDE_WHITE_FLOOR))
+    gain = white_level / max(white, _GUIDE_WHITE_FLOOR * white_level)
+    if guide.dtype == np.uint8:
+        return cv2.convertScaleAbs(guide, alpha=gain)
+    return guide * np.float32(gain)
 
 
 def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
@@ -1513,6 +1519,7 @@ def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict):
     bands = _snap_band(s, edge_snap)
     if scan["colour_guide"] is not None:
         joint = _near_focus_colours(plan, joint, bands, extra)
+    joint = _exposure_normalised(joint)
     snapped, band, contested = _edge_snap(s, joint, edge_snap, max(1, edge_snap // 4),
                                           bands=bands)
     extra["edge_snap"] = edge_snap

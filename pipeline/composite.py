@@ -22,6 +22,7 @@ import numpy as np
 
 from focusd.pipeline.errors import StackError
 from focusd.pipeline.optics import sorted_lens_positions
+from focusd.pipeline.threads import overlap_pays
 
 __all__ = [
     "BracketPlan",
@@ -505,7 +506,8 @@ def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: flo
     """``(j, measure, candidate)`` for each slice ``j`` of ``todo`` in turn: its sharpness
     (5x5 Laplacian energy of the encoded luminance) where it is a candidate (focused within
     ``[lo, hi]``, or the slice nearest the target), -inf elsewhere (weight exp(-inf) = 0).
-    The measures are computed a slice ahead in a worker (OpenCV releases the GIL)."""
+    The measures are computed a slice ahead in a worker (OpenCV releases the GIL) when the
+    frames are large enough for that to pay (:func:`~focusd.pipeline.threads.overlap_pays`)."""
     from focusd.pipeline.depth import encoded_luminance, focus_measure
 
     low = np.float32(-np.inf)
@@ -519,6 +521,10 @@ def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: flo
         e[~candidate] = low
         return j, e, candidate
 
+    if not overlap_pays(f.shape[1] * f.shape[2]):
+        for j in todo:
+            yield measured(j)
+        return
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="sharpest") as pool:
         pending = deque(pool.submit(measured, j) for j in todo[:2])
         for k in range(len(todo)):

@@ -49,6 +49,7 @@ import cv2
 import numpy as np
 
 from focusd.pipeline.errors import StackError
+from focusd.pipeline.threads import overlap_pays
 
 __all__ = [
     "DepthResult",
@@ -593,13 +594,15 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
         return fms, gray, rgb
 
     def raw():
-        # The next slices' measures are computed by worker threads while this one updates
-        # the running peak state: OpenCV and numpy release the GIL, so the cores overlap
-        # (the maps are the same). At most _PREFETCH slices are in flight, so the extra
-        # state stays O(pixels); results come in the slices' order.
-        # Measured at full resolution the peak update here costs about what a slice's measures
-        # do, and one worker balances two cores; measured downscaled, each slice's full-size
-        # work (clipped mask, downscale) is the bottleneck and takes more workers.
+        # The next slices' measures are computed by worker threads (on frames large enough
+        # for that to pay) while this one updates the running peak state: OpenCV and numpy
+        # release the GIL, so the cores overlap (the maps are the same). At most _PREFETCH
+        # slices are in flight, so the extra state stays O(pixels); results come in order.
+        # At full resolution one worker balances two cores; downscaled, each slice's
+        # full-size work (clipped mask, downscale) is the bottleneck and takes more workers.
+        if not overlap_pays(frames.shape[1] * frames.shape[2]):
+            yield from (in_order(*one(src)) for src in order)
+            return
         workers = 1 if size is None else max(1, min(_DOWNSCALED_THREADS, os.cpu_count() or 1))
         with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="focus-measure") as pool:
             sources = iter(order)

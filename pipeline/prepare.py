@@ -28,6 +28,7 @@ from focusd.pipeline.compositor import CompositeResult, composite_prepared, requ
 from focusd.pipeline.errors import StackError
 from focusd.pipeline.maps import UpsampledDepth, resize_map
 from focusd.pipeline.request import DepthOfField, HaloOptions
+from focusd.pipeline.threads import overlap_pays
 from focusd.pipeline.units import FocusOrder, IndexUnits, PhysicalUnits, require_optics
 
 __all__ = [
@@ -373,8 +374,9 @@ class PreparedStack:
         notes = self._focus_order(sweep)
         # the coverage maps need only the transforms and the focus order: they are made on
         # another thread while depth from focus (which leaves a core partly idle) runs
-        self._coverage_job = _background(self._coverage_now) if self.alignment is not None \
-            else None
+        pixels = frames.shape[1] * frames.shape[2]
+        self._coverage_job = _background(self._coverage_now, pixels=pixels) \
+            if self.alignment is not None else None
         self.report("depth", 0.2)
         self._measure_depth(depth_options or {})
         self.report("depth", 0.7)
@@ -478,7 +480,7 @@ class PreparedStack:
         if self.warp == "all" and self._pending is not None and self._stack is not self._raw:
             # depth reads the raw slices and the warps write a copy: the warps run beside it
             # (OpenCV releases the GIL; depth alone keeps about one of two cores busy)
-            warping = _background(lambda: _timed(self.warp_slices, np.arange(z)))
+            warping = _background(lambda: _timed(self.warp_slices, np.arange(z)), pixels=h * w)
         # Depth and every map derived from it (preliminary and halo-free sensor maps) live at
         # the resolution depth was measured at ("map resolution"): the maps hold no more
         # detail than the depth, and the halo envelope costs 1/scale^2 less there. Only the
@@ -904,10 +906,17 @@ def _timed(fn, *args) -> float:
     return time.perf_counter() - t0
 
 
-def _background(work) -> Future:
+def _background(work, *, pixels: int) -> Future:
     """``work()`` started on a thread of its own (a daemon thread: an abandoned result does
-    not keep the process alive); its Future."""
+    not keep the process alive), or done at once when frames of ``pixels`` pixels are too
+    small for that to pay (:func:`~focusd.pipeline.threads.overlap_pays`); its Future."""
     future: Future = Future()
+    if not overlap_pays(pixels):
+        try:
+            future.set_result(work())
+        except BaseException as exc:  # re-raised where the result is read, as on a thread
+            future.set_exception(exc)
+        return future
 
     def run():
         if future.set_running_or_notify_cancel():

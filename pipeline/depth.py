@@ -325,8 +325,15 @@ def _encode(light: np.ndarray) -> np.ndarray:
         from focusd.pipeline.io import linear_to_srgb
 
         _SRGB_ENCODE.append(linear_to_srgb(np.arange(_ENCODE_STEPS) / (_ENCODE_STEPS - 1.0)))
-    index = np.clip(np.rint(light * (_ENCODE_STEPS - 1)), 0, _ENCODE_STEPS - 1).astype(np.int32)
-    return _SRGB_ENCODE[0][index]
+    values = np.asarray(light, np.float32)
+    top = _ENCODE_STEPS - 1
+    if values.size < 8:  # (OpenCV would read an array of one or four values as a scalar)
+        return _SRGB_ENCODE[0][np.clip(np.rint(values * top), 0, top).astype(np.int32)]
+    # one OpenCV pass: scaled, rounded half to even (as np.rint) and saturated to 0..65535,
+    # as one row so that any shape and number of channels is taken alike
+    index = cv2.multiply(np.ascontiguousarray(values).reshape(1, -1), (float(top),),
+                         dtype=cv2.CV_16U)
+    return _SRGB_ENCODE[0][index.reshape(values.shape)]
 
 
 def focus_measure(gray: np.ndarray, *, measure: str = "sml", window: int = 9) -> np.ndarray:

@@ -272,6 +272,20 @@ def test_luminance_scales_dtypes_to_unit_range():
     np.testing.assert_allclose(luminance(np.full((2, 2), 0.25, np.float32)), 0.25)
 
 
+@pytest.mark.parametrize("shape", [(), (1,), (4,), (4, 1), (1, 4), (37, 53), (9, 11, 3),
+                                   (5, 7, 9)])
+def test_srgb_encoding_lookup_matches_the_formula_for_any_shape(shape):
+    from focusd.pipeline.depth import _encode
+    from focusd.pipeline.io import linear_to_srgb
+
+    light = np.random.default_rng(7).uniform(-0.1, 1.2, shape).astype(np.float32)
+    encoded = _encode(light)
+    assert np.shape(encoded) == shape
+    # a 16-bit table of the formula: within the slope at black (12.92) times half a step
+    np.testing.assert_allclose(encoded, linear_to_srgb(np.clip(light, 0.0, 1.0)),
+                               atol=12.92 * 0.5 / 65535 + 1e-6)
+
+
 # --- On the simulator's thin-lens scenes (true depth in the nearest-focus geometry) ---------
 
 

@@ -26,7 +26,7 @@ from focusd.pipeline import composite as compositing
 from focusd.pipeline import envelope
 from focusd.pipeline.errors import MissingOpticsError, StackError
 from focusd.pipeline.maps import FullSizeMap, full_rows, resize_map
-from focusd.pipeline.memory import return_freed_memory
+from focusd.pipeline.memory import TRIM_MIN_BYTES, return_freed_memory
 from focusd.pipeline.request import ALL_IN_FOCUS, DepthOfField, HaloOptions
 
 __all__ = [
@@ -423,7 +423,8 @@ def _gather(prepared, interpolation: str, halo_map: _HaloMap, out_dtype: str,
     timings["warp"] = time.perf_counter() - t_warp
     # what the warps and the maps before them freed goes back to the system before the
     # image-sized output is allocated (the gather is a composite's peak of memory)
-    return_freed_memory()
+    if frames.nbytes >= TRIM_MIN_BYTES:
+        return_freed_memory()
     if chosen is not None:
         image = compositing.composite_sharpest(
             frames,

@@ -14,7 +14,12 @@ import ctypes
 import ctypes.util
 import functools
 
-__all__ = ["return_freed_memory"]
+__all__ = ["TRIM_MIN_BYTES", "return_freed_memory"]
+
+#: Stacks from which a composite hands the freed memory back before its gather: below this
+#: the allocator holds a few MB free, and the walk (about a millisecond) and the page faults
+#: of the allocations after it cost more than it returns.
+TRIM_MIN_BYTES = 64 << 20
 
 
 @functools.cache

@@ -448,8 +448,13 @@ def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, mo
 
 def _level_matrix(matrix: np.ndarray, level: int) -> np.ndarray:
     """Convert a level-0 pixel matrix to pyramid ``level`` (pyrDown: x_coarse = x_fine/2)."""
-    d = np.diag([0.5**level, 0.5**level, 1.0])
-    return d @ matrix @ np.linalg.inv(d)
+    # diag(s, s, 1) @ matrix @ diag(1/s, 1/s, 1): the translation scales by s, the last row
+    # by 1/s; s is a power of two, so this is exact (as the matrix products were)
+    s = 0.5**level
+    out = np.array(matrix, dtype=np.float64)
+    out[:2, 2] *= s
+    out[2, :2] /= s
+    return out
 
 
 def _register_pair(img_pyr: _Pyramid, templates: list[_Template],

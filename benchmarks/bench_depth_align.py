@@ -40,9 +40,17 @@ of 1-2 slices. The estimate above is within 8 % of that ring on layers and occlu
 the 0.25 target is meaningful. It is wide (``window/2`` + the largest blur radius: it keeps 72,
 81 and 66 % of the textured pixels of layers, occluder, textureless); ``--edges`` also prints
 both figures for the textured pixels farther than 0, 2, 4, 6, 8 px from a depth jump. Beyond
-6 px (91, 92 and 83 % of them) every scene meets both targets: RMSE 0.245 / 0.160 / 0.176, off
-0.14 / 0.06 / 0.21 %; beyond 4 px, 0.256 / 0.217 / 0.238 and 0.27 / 0.12 / 0.43 %; beyond 0 px
-(all but the jump pixels themselves), 0.670 / 1.308 / 0.830 and 1.24 / 0.88 / 4.81 %.
+6 px (91, 92 and 83 % of them) every scene met both targets when this was first measured (RMSE
+0.245 / 0.160 / 0.176, off 0.14 / 0.06 / 0.21 %), on an earlier render of the scenes. Measured
+again on the current renders (``--quick --skip-align --edges``, after the exposure-normalised
+fill guide), beyond 6 px: layers 0.157 / 0.13 %, occluder 0.293 / 0.07 %, textureless 0.370 /
+0.42 %, and the tilted plane (no depth edges) 0.432 / 1.10 %: only layers meets the RMSE target.
+On the tilted plane half the squared error is on the 1.3 % of textured pixels at the frame's
+left border whose focus lies in slices that do not see them (breathing magnifies the nearer
+slices by up to 3.6 %: their measure there is their edge's, replicated), where the fill
+extrapolates the interior's depth; most of the rest is at near focus (slices 18-24), where the
+simulator's band-limited texture, magnified by breathing, measures lower (the measure is not
+corrected for scale: see ``depth._sorted_measures``) and the confidence is low.
 
 With the colour-guided edge snapping (``depth_from_focus(edge_snap=...)``; before it, same
 order: int 0.221 / 0.18 %, 0.184 / 0.09 %, 0.106 / 0.01 %, 0.140 / 0.08 %; all 0.221 /

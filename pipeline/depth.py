@@ -885,11 +885,14 @@ _BLOOM_NOISE_PX = 2
 
 
 #: Window (px) of the support measure: a pixel's own neighbourhood, in which its depth must
-#: show detail above noise for it to count as a surface (see ``DepthResult.supported``).
-SUPPORT_WINDOW = 5
-#: The support measure at the peak slice must reach this multiple of its noise floor (about
-#: three standard deviations of a 5 x 5 sum of noise above its mean).
-SUPPORT_RATIO = 2.0
+#: show detail above noise for it to count as a surface (see ``DepthResult.supported``). The
+#: smallest window with a centre: a wider one holds, for a background pixel within its
+#: half-width of a sharp near edge, that edge's contrast, and calls the pixel a near surface.
+SUPPORT_WINDOW = 3
+#: The support measure at the peak slice must reach this multiple of its noise floor: three
+#: standard deviations above the mean of a sum of ``SUPPORT_WINDOW**2`` squared-derivative
+#: noise samples (each about chi-square with one degree: deviation sqrt(2) times the mean).
+SUPPORT_RATIO = 1.0 + 3.0 * math.sqrt(2.0) / SUPPORT_WINDOW
 
 #: Share of its own sharpest support measure (over the sweep) a pixel's must keep at its
 #: focus peak: defocus that halves the contrast of the pixel's own neighbourhood is more than
@@ -1680,8 +1683,10 @@ def _supported(plan: _Plan, scan: dict, unreliable: _Unreliable, extra: dict) ->
             supported &= ~unreliable.always_clipped
         if unreliable.clipped is not None:
             # the support window of a pixel beside a clipped one measures that highlight's
-            # rim, whose contrast clipping caps in focus: no evidence of the pixel's focus
-            square = np.ones((SUPPORT_WINDOW, SUPPORT_WINDOW), np.uint8)
+            # rim, whose contrast clipping caps in focus: no evidence of the pixel's focus (its
+            # reach: the window's half-width and the derivative stencil's pixel beyond it)
+            reach = SUPPORT_WINDOW + 2
+            square = np.ones((reach, reach), np.uint8)
             supported &= cv2.dilate(unreliable.clipped.view(np.uint8), square) == 0
         for core, _ in unreliable.glare_cores:
             supported |= core

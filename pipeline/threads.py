@@ -4,11 +4,8 @@ The pipeline overlaps its per-slice work on worker threads (OpenCV and numpy rel
 depth from focus measures the next slices while the scan updates its running peak, the
 all-in-focus selection measures a slice ahead, and the slices are warped beside depth. Each
 hand-off (a queue, a wake-up, the GIL taken back) costs about the same whatever the frame size,
-while the work it overlaps grows with the pixels; on small frames the hand-offs cost more than
-the overlap gives. Measured (PreparedStack + all-in-focus, ``balanced``, the bench's quick
-scenes, median of alternating runs on 2 cores): 256x176x12 89 ms on the calling thread against
-109 ms with the workers, 480x320x16 0.40 s against 0.53 s, 640x426x16 even (0.84 s), and
-960x640x16 1.64 s against 1.46 s with the workers.
+while the work it overlaps grows with the pixels, so on small frames the hand-offs cost more
+than the overlap gives (docs/presets.md has the measured crossover).
 """
 
 from __future__ import annotations

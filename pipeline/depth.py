@@ -131,11 +131,11 @@ class DepthResult:
         noise (``SUPPORT_RATIO`` times the floor at its brightness) in the slice of their
         focus peak, at least ``SUPPORT_SHARE`` of what it shows at its sharpest, not on the
         near side of a depth edge with the far side's colour in the slice focused there
-        (contested, colour stacks: see ``_edge_snap``), and no pixel clipped in any slice within that
-        neighbourhood (a clipped value is only a lower
-        bound of its light, so the contrast beside it says nothing of the pixel's own focus;
-        a blooming highlight's core, at the focus of its smallest clipped area, is the
-        exception). Elsewhere the depth was won by detail
+        (contested, colour stacks: see ``_edge_snap``), and no pixel clipped in any slice
+        within that neighbourhood's reach (its half-width and the derivative stencil's pixel
+        beyond: a clipped value is only a lower bound of its light, so the contrast beside it
+        says nothing of the pixel's own focus; a blooming highlight's core, at the focus of
+        its smallest clipped area, is the exception). Elsewhere the depth was won by detail
         farther off (a flat surface beside a strong edge peaks where the edge's defocus
         reaches it) or filled in: it is no evidence of a surface there, and halo correction
         does not let such pixels constrain their neighbours.
@@ -1140,7 +1140,6 @@ def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
     luminance and that depth channel together, so it does not cross depth edges either."""
     if method == "none":
         return raw
-    guide = _exposure_normalised(guide)
     # Weak peaks in textureless areas are mostly noise; they must not outvote the confident
     # border around them. The floor keeps the normalisation finite everywhere.
     weights = np.where(confidence >= min_weight_confidence, confidence, 0.0).astype(np.float32)
@@ -1477,6 +1476,7 @@ def _filled(plan: _Plan, raw, confidence, guide, glare) -> np.ndarray:
         # its own (meaningless) depth through the edge-aware fill: smooth it there
         sigma = max(1.0, plan.measure.window / 2.0)
         fill_guide = np.where(glare, cv2.GaussianBlur(guide, (0, 0), sigma), guide)
+    fill_guide = _exposure_normalised(fill_guide)  # (once for both passes below)
     options = {"smoothness": f.smoothness, "sigma_color": f.sigma_color,
                "min_weight_confidence": f.min_weight_confidence}
     filled = _regularize(raw, confidence, fill_guide, f.regularize, **options)
@@ -1555,9 +1555,8 @@ def _near_focus_colours(plan: _Plan, joint: np.ndarray, bands, extra: dict) -> n
     its own defocus. In a slice focused on the far surface the near one is defocused: its blur
     spreads over the far surface, and the far surface shows through its rim (thin-lens
     occlusion), so the sharpest-slice colours of a near object's rim (whose depth the window
-    may already give to the far surface) look like the far side's. On the simulator at
-    960x640x32 this moved the edge-band PSNR of occluder, layers and macro up 0.16-0.24 dB.
-    Each slice is read only over the box of the band pixels it serves."""
+    may already give to the far surface) look like the far side's. Each slice is read only
+    over the box of the band pixels it serves."""
     near, _, band = bands
     if not band.any():
         return joint

@@ -577,8 +577,8 @@ def test_edge_snapping_reads_a_near_objects_rim_in_the_slice_focused_on_it(occlu
         result = depth_from_focus(sim.frames, positions, transforms=transforms)
         off = np.abs((result.depth_dpt - depth) / spacing) > 1
         wrong[colours] = (off[rim].mean(), off[beside].mean(), off[interior].mean())
-    # measured: the rim 0-3 px off by > 1 slice 58.0 % -> 50.8 %, the background beside it
-    # 7.2 % -> 7.6 %, the interior unchanged (0.01 %)
+    # measured: the rim 0-3 px off by > 1 slice 57.8 % -> 49.8 %, the background beside it
+    # 7.6 % -> 8.0 %, the interior unchanged (0.00 %)
     assert wrong["near focus"][0] < wrong["sharpest slice"][0] - 0.05
     assert wrong["near focus"][1] < wrong["sharpest slice"][1] + 0.01
     assert wrong["near focus"][2] <= wrong["sharpest slice"][2] + 1e-4
@@ -604,8 +604,8 @@ def test_contested_edge_pixels_are_no_halo_sources(occluder_640, monkeypatch):
     assert np.array_equal(result.depth_dpt, uncontested.depth_dpt)  # the depth is the same
     dropped = uncontested.supported & ~result.supported
     assert not (result.supported & ~uncontested.supported).any()
-    # measured: 589 dropped by the edges, 8.3 % of them too near, against 4.1 % of the
-    # supported pixels by the edges; 476 -> 427 wrongly near halo sources there
+    # measured: 534 dropped by the edges, 9.9 % of them too near, against 4.0 % of the
+    # supported pixels by the edges; 464 -> 411 wrongly near halo sources there
     kept = uncontested.supported & by_edges
     assert (dropped & by_edges).sum() > 300
     assert too_near[dropped & by_edges].mean() > 1.6 * too_near[kept].mean()

@@ -131,7 +131,8 @@ class DepthResult:
         noise (``SUPPORT_RATIO`` times the floor at its brightness) in the slice of their
         focus peak, at least ``SUPPORT_SHARE`` of what it shows at its sharpest, not on the
         near side of a depth edge with the far side's colour in the slice focused there
-        (contested, colour stacks: see ``_edge_snap``), and no pixel clipped in any slice
+        (contested, colour stacks: see ``_edge_snap``) or a colour within the noise of the
+        far side beside it (indistinct: see ``_indistinct``), and no pixel clipped in any slice
         within that neighbourhood's reach (its half-width and the derivative stencil's pixel
         beyond: a clipped value is only a lower bound of its light, so the contrast beside it
         says nothing of the pixel's own focus; a blooming highlight's core, at the focus of
@@ -497,6 +498,40 @@ def _scan(measures, h: int, w: int) -> dict:
     if fine is not None:
         out["fine"] = fine.result()
     return out
+
+
+def _colour_noise(a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """Per-channel noise (standard deviation, in the colours' own levels, float64 (C,)) of
+    one slice, from the colours ``a`` and ``b`` (uint8 (H, W, C)) of two neighbouring slices,
+    unwarped (a warp's interpolation averages the noise down by an amount that varies with
+    its sub-pixel phase): their difference holds both slices' noise, and what focus changes
+    in it is mostly in few pixels (an edge's, a texture's), which the estimate clips.
+
+    Clipped at three robust deviations (at least one level: 8-bit differences are whole
+    levels), the mean absolute difference of a normal variable is its deviation times
+    sqrt(2 / pi); of a difference of two slices, sqrt(2) times one slice's."""
+    d = (a[::2, ::2].astype(np.float32) - b[::2, ::2].astype(np.float32)).reshape(-1, a.shape[2])
+    if d.shape[0] == 0:
+        return None
+    a = np.abs(d)
+    kept = a <= 3.0 * np.maximum(1.4826 * np.median(a, axis=0), 1.0)
+    mean_abs = (a * kept).sum(axis=0, dtype=np.float64) / kept.sum(axis=0)
+    return mean_abs * math.sqrt(math.pi / 2.0) / math.sqrt(2.0)
+
+
+def _stack_colour_noise(plan) -> np.ndarray | None:
+    """:func:`_colour_noise` of the middle two slices of the sweep (sorted), as the scan sees
+    their colours (:func:`_colour_of`, at the measures' resolution) but unwarped; None for a
+    grey stack or a single slice."""
+    if plan.z < 2:
+        return None
+    pair = []
+    for src in plan.order[plan.z // 2 - 1 : plan.z // 2 + 1]:
+        frame = plan.frames[int(src)]
+        if plan.size is not None:
+            frame = cv2.resize(frame, plan.size, interpolation=cv2.INTER_AREA)
+        pair.append(_colour_of(frame, plan.white))
+    return None if pair[0] is None else _colour_noise(*pair)
 
 
 def _colour_of(frame: np.ndarray, white: float = 1.0):
@@ -1437,6 +1472,7 @@ class _Unreliable:
     always_clipped: np.ndarray | None  # clipped in every slice
     clipped: np.ndarray | None = None  # clipped in some slice (the union)
     contested: np.ndarray | None = None  # near side of an edge, by colour the far side's
+    indistinct: np.ndarray | None = None  # near side of an edge, in colour within noise of far
 
 
 def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict):
@@ -1519,11 +1555,54 @@ def _take_fine(plan: _Plan, scan: dict, depth, confidence, unreliable: _Unreliab
     extra["fine_nearer_fraction"] = float(nearer.mean())
 
 
+def _indistinct(s, colours, bands, noise, radius: int) -> np.ndarray:
+    """(H, W) bool: the near-side pixels of the snapping band whose colour is within the noise
+    of the far side beside them, so nothing in the picture shows that they are the near
+    surface.
+
+    ``s`` is the sorted-slice depth (after snapping), ``colours`` the uint8 (H, W, C) colours
+    of the slice focused at the nearest depth around each band pixel
+    (:func:`_near_focus_colours`), ``bands`` :func:`_snap_band` of the depth before snapping,
+    ``noise`` the colours' per-channel noise deviation (:func:`_colour_noise`). The far side
+    is the band's pixels at or beyond the local mid-depth within ``radius`` px (at least
+    three: a mean of fewer is noise itself). A pixel is indistinct when its squared
+    difference from their mean colour, in noise variances summed over the channels, is below
+    three standard deviations above that sum's mean for noise alone (chi-square, one degree
+    per channel: as for ``SUPPORT_RATIO``).
+
+    Such a pixel beside a depth edge got its near depth from the edge's contrast in its
+    focus windows, not from its own detail: in a dark or smooth far region the fill spreads
+    the near depth a few pixels over it, and edge snapping's votes, which compare it with
+    its neighbours' colours, find neighbours that are near by the same error. As a halo
+    source it would widen the near object's halo-free zone over background that shows no
+    halo: its light does not differ from the background's above the noise."""
+    near, far, band = bands
+    mid = cv2.addWeighted(near, 0.5, far, 0.5, 0.0)
+    far_side = (s <= mid).astype(np.float32)
+    out = np.zeros(s.shape, bool)
+    cand = np.flatnonzero(band & (far_side == 0))
+    if cand.size == 0:
+        return out
+    c = colours.astype(np.float32)
+    nch = 1 if c.ndim == 2 else c.shape[2]
+    box = (2 * radius + 1, 2 * radius + 1)
+    count = cv2.boxFilter(far_side, -1, box, normalize=False).reshape(-1)[cand]
+    weighted = c * (far_side[..., None] if nch > 1 else far_side)
+    sums = cv2.boxFilter(weighted, -1, box, normalize=False).reshape(-1, nch)[cand]
+    diff = c.reshape(-1, nch)[cand] - sums / np.maximum(count, 1.0)[:, None]
+    # (at least the variance of 8-bit rounding, a twelfth of a level squared)
+    variance = np.maximum(np.asarray(noise, np.float32) ** 2, np.float32(1.0 / 12.0))
+    z2 = (diff * diff / variance).sum(axis=1)
+    threshold = nch + 3.0 * math.sqrt(2.0 * nch)
+    out.reshape(-1)[cand] = (count >= 3) & (z2 < threshold)
+    return out
+
+
 def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict):
     """(``depth`` after the colour-guided edge snapping (step 5, :func:`_edge_snap`), its
     colours in the band taken from the slice focused at the nearest depth around each pixel
-    (:func:`_near_focus_colours`); the contested pixels, (H, W) bool, or None for a grey
-    stack)."""
+    (:func:`_near_focus_colours`); the contested pixels and the indistinct ones
+    (:func:`_indistinct`), (H, W) bool each, or None for a grey stack)."""
     edge_snap = int(plan.fill.edge_snap)
     joint = scan["colour_guide"]
     joint = _joint8(guide if joint is None else joint)
@@ -1532,16 +1611,27 @@ def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict):
     bands = _snap_band(s, edge_snap)
     if scan["colour_guide"] is not None:
         joint = _near_focus_colours(plan, joint, bands, extra)
+    colours = joint
     joint = _exposure_normalised(joint)
     snapped, band, contested = _edge_snap(s, joint, edge_snap, max(1, edge_snap // 4),
                                           bands=bands)
     extra["edge_snap"] = edge_snap
     extra["edge_band_fraction"] = float(band.mean())
+    indistinct = None
     if scan["colour_guide"] is None:
         contested = None  # a grey stack's vote read the sharpest slice, not the near focus
     else:
         extra["edge_contested_fraction"] = float(contested.mean())
-    return np.interp(snapped, ramp, plan.x_sorted).astype(np.float32), contested
+        noise = _stack_colour_noise(plan) if band.any() else None
+        if noise is not None:
+            # the far side within the fine window's width: past the pixels that window may
+            # have fattened (its half-width and one: see _fine_overrides)
+            radius = int(plan.measure.fine_window) or SUPPORT_WINDOW + 2
+            indistinct = _indistinct(snapped, colours, bands, noise, radius)
+            extra["edge_indistinct_fraction"] = float(indistinct.mean())
+            extra["colour_noise"] = [round(float(v), 3) for v in noise]
+    depth = np.interp(snapped, ramp, plan.x_sorted).astype(np.float32)
+    return depth, contested, indistinct
 
 
 def _near_focus_colours(plan: _Plan, joint: np.ndarray, bands, extra: dict) -> np.ndarray:
@@ -1634,7 +1724,8 @@ def _final_depth(plan: _Plan, scan: dict, raw, confidence, unreliable: _Unreliab
         if plan.use_fine:
             _take_fine(plan, scan, depth, confidence, unreliable, extra)
         if plan.use_snap:
-            depth, unreliable.contested = _snapped(plan, scan, depth, guide, extra)
+            depth, unreliable.contested, unreliable.indistinct = _snapped(plan, scan, depth,
+                                                                          guide, extra)
     for core, rank in unreliable.glare_cores:
         # a highlight is sharpest where its clipped area is smallest: its own focus (a point
         # light can float in front of what surrounds it)
@@ -1676,6 +1767,9 @@ def _supported(plan: _Plan, scan: dict, unreliable: _Unreliable, extra: dict) ->
             # near side, edge snapping's first vote gives to the far side: which surface it
             # shows is contested, so it is no evidence of the near one
             supported &= ~unreliable.contested
+        if unreliable.indistinct is not None:
+            # ... or nothing in its colour shows it is the near surface (_indistinct)
+            supported &= ~unreliable.indistinct
         if unreliable.glare is not None:
             supported &= ~unreliable.glare
         if unreliable.always_clipped is not None:

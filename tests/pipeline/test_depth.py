@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 import pytest
@@ -289,12 +291,13 @@ def test_srgb_encoding_lookup_matches_the_formula_for_any_shape(shape):
 # --- On the simulator's thin-lens scenes (true depth in the nearest-focus geometry) ---------
 
 
-def _simulated(name: str, width: int, height: int, slices: int):
+def _simulated(name: str, width: int, height: int, slices: int, exposure_scale: float = 1.0):
     import focusd.drivers.sim.render as sim_render
     import focusd.drivers.sim.scene as sim_scene
     optics = sim_scene.SimOptics.preset("dslr", width=width, height=height)
     positions = np.linspace(optics.lens_min_dpt, optics.lens_max_dpt, slices)
-    sim = sim_render.simulate_stack(sim_scene.make_scene(name), optics, positions, seed=0)
+    sim = sim_render.simulate_stack(sim_scene.make_scene(name), optics, positions, seed=0,
+                                    exposure_scale=exposure_scale)
     return sim, optics, positions
 
 
@@ -610,6 +613,63 @@ def test_contested_edge_pixels_are_no_halo_sources(occluder_640, monkeypatch):
     assert (dropped & by_edges).sum() > 300
     assert too_near[dropped & by_edges].mean() > 1.6 * too_near[kept].mean()
     assert result.extra["edge_contested_fraction"] > 0
+
+
+@pytest.mark.parametrize("sigma", [1.0, 3.0, 6.0])
+def test_colour_noise_is_measured_from_two_slices_whatever_their_focus_changes(sigma):
+    """Two slices of the same textured picture with independent noise of ``sigma`` levels per
+    channel, rounded to 8 bits, where 5 % of the pixels also change by focus (an edge's
+    pixels: by up to 60 levels): the estimate is the noise, not the picture's change."""
+    from focusd.pipeline.depth import _colour_noise
+
+    rng = np.random.default_rng(11)
+    h, w = 240, 320
+    picture = cv2.GaussianBlur(rng.uniform(40, 215, (h, w, 3)).astype(np.float32), (0, 0), 2)
+    changed = rng.random((h, w)) < 0.05
+    other = picture.copy()
+    other[changed] += rng.uniform(-60, 60, (int(changed.sum()), 3)).astype(np.float32)
+
+    def shot(image):
+        noisy = image + rng.normal(0.0, sigma, image.shape).astype(np.float32)
+        return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+
+    measured = _colour_noise(shot(picture), shot(other))
+    assert measured.shape == (3,)
+    # (8-bit rounding adds a twelfth of a level squared)
+    expected = math.sqrt(sigma**2 + 1.0 / 12.0)
+    assert np.all(np.abs(measured / expected - 1.0) < 0.1), measured
+
+
+def test_near_pixels_indistinct_from_the_background_are_no_halo_sources(monkeypatch):
+    """In a dark stack (layers at 8 % exposure) the fill spreads a near edge's depth a few
+    pixels over the smooth background beside it, and edge snapping's neighbours are near by
+    the same error. Near-side band pixels whose colour, in the slice focused on the near side,
+    is within the noise of the far side beside them are not ``supported``: most of them are
+    wrongly near."""
+    from focusd.pipeline import depth as depthing
+    from focusd.pipeline.align import align_stack
+
+    sim, optics, positions = _simulated("layers", 640, 400, 16, exposure_scale=0.08)
+    _, alignment = align_stack(sim.frames, positions, focal_length_mm=optics.focal_length_mm,
+                               model="none")
+    spacing = positions[1] - positions[0]
+    by_edges = _edge_geometry(sim.depth_dpt, spacing)[0] < 4
+    result = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
+    noise = result.extra["colour_noise"]
+    # the simulator's read and shot noise at this exposure: about 2 levels of sRGB
+    assert all(1.5 < v < 2.5 for v in noise), noise
+    monkeypatch.setattr(depthing, "_indistinct", lambda s, *a: np.zeros(s.shape, bool))
+    ungated = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
+    assert np.array_equal(result.depth_dpt, ungated.depth_dpt)  # the depth is the same
+    assert not (result.supported & ~ungated.supported).any()
+    dropped = ungated.supported & ~result.supported & by_edges
+    too_near = (result.depth_dpt - sim.depth_dpt) / spacing > 1
+    kept = result.supported & by_edges
+    # measured: 131 dropped by the edges, 67 % of them too near, against 16 % of the
+    # supported pixels by the edges; 951 -> 863 wrongly near halo sources there
+    assert dropped.sum() > 80
+    assert too_near[dropped].mean() > 3 * too_near[kept].mean()
+    assert 0 < result.extra["edge_indistinct_fraction"] < 0.1
 
 
 @pytest.mark.parametrize("scale", [1, 2])

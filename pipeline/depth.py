@@ -952,7 +952,10 @@ def _noise_floor_map(lowest: np.ndarray, brightness: np.ndarray) -> np.ndarray:
     step = max(1, b.size // 20_000)  # a sample is enough for 16 medians
     bs, ls = b[::step], low[::step]
     bins = min(_FLOOR_BINS, max(1, bs.size // 64))
-    order = np.argsort(bs)[: bs.size - bs.size % bins].reshape(bins, -1)  # equal classes
+    # equal classes, by brightness in 16-bit steps (encoded 0..1): a stable radix sort, ten
+    # times faster than a comparison sort of the floats, and ties kept in pixel order
+    keys = np.clip(bs * np.float32(65535.0) + np.float32(0.5), 0, 65535).astype(np.uint16)
+    order = np.argsort(keys, kind="stable")[: bs.size - bs.size % bins].reshape(bins, -1)
     centres = np.median(bs[order], axis=1)
     floors = np.median(ls[order], axis=1)
     overall = float(np.median(ls))

@@ -500,38 +500,60 @@ def _scan(measures, h: int, w: int) -> dict:
     return out
 
 
-def _colour_noise(a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
-    """Per-channel noise (standard deviation, in the colours' own levels, float64 (C,)) of
-    one slice, from the colours ``a`` and ``b`` (uint8 (H, W, C)) of two neighbouring slices,
-    unwarped (a warp's interpolation averages the noise down by an amount that varies with
-    its sub-pixel phase): their difference holds both slices' noise, and what focus changes
-    in it is mostly in few pixels (an edge's, a texture's), which the estimate clips.
+#: Share of the picture (its flattest part) over which :func:`_colour_noise` measures.
+_NOISE_FLAT_SHARE = 0.3
 
-    Clipped at three robust deviations (at least one level: 8-bit differences are whole
-    levels), the mean absolute difference of a normal variable is its deviation times
-    sqrt(2 / pi); of a difference of two slices, sqrt(2) times one slice's."""
-    d = (a[::2, ::2].astype(np.float32) - b[::2, ::2].astype(np.float32)).reshape(-1, a.shape[2])
-    if d.shape[0] == 0:
-        return None
-    a = np.abs(d)
-    kept = a <= 3.0 * np.maximum(1.4826 * np.median(a, axis=0), 1.0)
-    mean_abs = (a * kept).sum(axis=0, dtype=np.float64) / kept.sum(axis=0)
-    return mean_abs * math.sqrt(math.pi / 2.0) / math.sqrt(2.0)
+
+def _colour_noise(before: np.ndarray, middle: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Per-channel noise (standard deviation, in the colours' own levels, float64 (C,)) of
+    one slice, from the colours (uint8 (H, W, C)) of three consecutive slices of the sweep,
+    unwarped (a warp's interpolation averages the noise down by an amount that varies with
+    its sub-pixel phase).
+
+    ``middle - (before + after) / 2`` holds the three slices' noise (1.5 times one slice's
+    variance) and what focus changes in them beyond a steady trend; that change is where the
+    picture has structure, so only its flattest ``_NOISE_FLAT_SHARE`` counts (by the
+    gradient of the lightly smoothed middle slice, widest over 5x5), and what remains of it
+    is clipped at three robust deviations (at least one level: 8-bit values are whole
+    levels). The clipped mean absolute value of a normal variable is its deviation times
+    sqrt(2 / pi). The sparser the sweep, the more focus changes from slice to slice, and the
+    higher the estimate: it errs towards calling a colour difference noise."""
+    sub = (slice(None, None, 2), slice(None, None, 2))
+    a, b, c = (np.asarray(x[sub], np.float32) for x in (before, middle, after))
+    d = b - 0.5 * (a + c)
+    smooth = cv2.GaussianBlur(b, (0, 0), 1.5)
+    grey = smooth if smooth.ndim == 2 else smooth.mean(axis=2, dtype=np.float32)
+    slope = cv2.magnitude(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))
+    slope = cv2.dilate(slope, np.ones((5, 5), np.uint8))
+    flat = slope <= np.percentile(slope, 100.0 * _NOISE_FLAT_SHARE)
+    x = np.abs(d[flat]).reshape(-1, 1 if d.ndim == 2 else d.shape[2])
+    kept = x <= 3.0 * np.maximum(1.4826 * np.median(x, axis=0), 1.0)
+    mean_abs = (x * kept).sum(axis=0, dtype=np.float64) / np.maximum(kept.sum(axis=0), 1)
+    return mean_abs * math.sqrt(math.pi / 2.0) / math.sqrt(1.5)
 
 
 def _stack_colour_noise(plan) -> np.ndarray | None:
-    """:func:`_colour_noise` of the middle two slices of the sweep (sorted), as the scan sees
-    their colours (:func:`_colour_of`, at the measures' resolution) but unwarped; None for a
-    grey stack or a single slice."""
-    if plan.z < 2:
+    """:func:`_colour_noise` of the three slices in the middle of the sweep (sorted), as the
+    scan sees their colours (:func:`_colour_of`, at the measures' resolution) but unwarped,
+    over the central half of the frame in each direction (a quarter of the work of the whole
+    frame); None for a grey stack or fewer than three slices."""
+    if plan.z < 3:
         return None
-    pair = []
-    for src in plan.order[plan.z // 2 - 1 : plan.z // 2 + 1]:
+    first = max(0, plan.z // 2 - 1)
+    y0, y1, x0, x1 = plan.h // 4, plan.h - plan.h // 4, plan.w // 4, plan.w - plan.w // 4
+    colours = []
+    for src in plan.order[first : first + 3]:
         frame = plan.frames[int(src)]
-        if plan.size is not None:
-            frame = cv2.resize(frame, plan.size, interpolation=cv2.INTER_AREA)
-        pair.append(_colour_of(frame, plan.white))
-    return None if pair[0] is None else _colour_noise(*pair)
+        if plan.size is None:
+            crop = frame[y0:y1, x0:x1]
+        elif frame.shape[0] % plan.h == 0 and frame.shape[1] * plan.h == frame.shape[0] * plan.w:
+            n = frame.shape[0] // plan.h  # an integer downscale: the crop's areas are the frame's
+            crop = cv2.resize(frame[y0 * n : y1 * n, x0 * n : x1 * n], (x1 - x0, y1 - y0),
+                              interpolation=cv2.INTER_AREA)
+        else:
+            crop = cv2.resize(frame, plan.size, interpolation=cv2.INTER_AREA)[y0:y1, x0:x1]
+        colours.append(_colour_of(np.ascontiguousarray(crop), plan.white))
+    return None if colours[0] is None else _colour_noise(*colours)
 
 
 def _colour_of(frame: np.ndarray, white: float = 1.0):
@@ -1569,9 +1591,10 @@ def _indistinct(s, colours, bands, noise, radius: int) -> np.ndarray:
     ``noise`` the colours' per-channel noise deviation (:func:`_colour_noise`). The far side
     is the band's pixels at or beyond the local mid-depth within ``radius`` px (at least
     three: a mean of fewer is noise itself). A pixel is indistinct when its squared
-    difference from their mean colour, in noise variances summed over the channels, is below
-    three standard deviations above that sum's mean for noise alone (chi-square, one degree
-    per channel: as for ``SUPPORT_RATIO``).
+    difference from their mean colour, in the variances noise gives that difference (the
+    pixel's and the mean's) summed over the channels, is below three standard deviations
+    above that sum's mean for noise alone (chi-square, one degree per channel: as for
+    ``SUPPORT_RATIO``).
 
     Such a pixel beside a depth edge got its near depth from the edge's contrast in its
     focus windows, not from its own detail: in a dark or smooth far region the fill spreads
@@ -1592,10 +1615,12 @@ def _indistinct(s, colours, bands, noise, radius: int) -> np.ndarray:
     count = cv2.boxFilter(far_side, -1, box, normalize=False).reshape(-1)[cand]
     weighted = c * (far_side[..., None] if nch > 1 else far_side)
     sums = cv2.boxFilter(weighted, -1, box, normalize=False).reshape(-1, nch)[cand]
-    diff = c.reshape(-1, nch)[cand] - sums / np.maximum(count, 1.0)[:, None]
-    # (at least the variance of 8-bit rounding, a twelfth of a level squared)
+    count = np.maximum(count, 1.0)
+    diff = c.reshape(-1, nch)[cand] - sums / count[:, None]
+    # the noise of the difference: the pixel's and the mean's (at least the variance of
+    # 8-bit rounding, a twelfth of a level squared)
     variance = np.maximum(np.asarray(noise, np.float32) ** 2, np.float32(1.0 / 12.0))
-    z2 = (diff * diff / variance).sum(axis=1)
+    z2 = (diff * diff / variance).sum(axis=1) / (1.0 + 1.0 / count)
     threshold = nch + 3.0 * math.sqrt(2.0 * nch)
     out.reshape(-1)[cand] = (count >= 3) & (z2 < threshold)
     return out

@@ -616,28 +616,36 @@ def test_contested_edge_pixels_are_no_halo_sources(occluder_640, monkeypatch):
 
 
 @pytest.mark.parametrize("sigma", [1.0, 3.0, 6.0])
-def test_colour_noise_is_measured_from_two_slices_whatever_their_focus_changes(sigma):
-    """Two slices of the same textured picture with independent noise of ``sigma`` levels per
-    channel, rounded to 8 bits, where 5 % of the pixels also change by focus (an edge's
-    pixels: by up to 60 levels): the estimate is the noise, not the picture's change."""
+def test_colour_noise_is_measured_from_three_slices_whatever_their_focus_changes(sigma):
+    """Three consecutive slices of one picture, fine texture over 60 % of it and a smooth
+    field elsewhere, with independent noise of ``sigma`` levels per channel, rounded to 8
+    bits, the texture's focus changing from slice to slice (blurred by 0.6, 0.9 and 1.4 px):
+    the estimate is the noise, not the picture's change."""
     from focusd.pipeline.depth import _colour_noise
 
     rng = np.random.default_rng(11)
     h, w = 240, 320
-    picture = cv2.GaussianBlur(rng.uniform(40, 215, (h, w, 3)).astype(np.float32), (0, 0), 2)
-    changed = rng.random((h, w)) < 0.05
-    other = picture.copy()
-    other[changed] += rng.uniform(-60, 60, (int(changed.sum()), 3)).astype(np.float32)
+    field = cv2.GaussianBlur(rng.uniform(60, 190, (h, w, 3)).astype(np.float32), (0, 0), 8)
+    texture = rng.uniform(-40, 40, (h, w, 3)).astype(np.float32)
+    texture[:, int(0.6 * w):] = 0.0
 
-    def shot(image):
+    def shot(blur):
+        image = field + cv2.GaussianBlur(texture, (0, 0), blur)
         noisy = image + rng.normal(0.0, sigma, image.shape).astype(np.float32)
         return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
 
-    measured = _colour_noise(shot(picture), shot(other))
+    slices = shot(0.6), shot(0.9), shot(1.4)
+    measured = _colour_noise(*slices)
     assert measured.shape == (3,)
     # (8-bit rounding adds a twelfth of a level squared)
     expected = math.sqrt(sigma**2 + 1.0 / 12.0)
     assert np.all(np.abs(measured / expected - 1.0) < 0.1), measured
+    # the check can fail: the plain difference of two of the slices, clipped the same way,
+    # counts the focus change as noise
+    diff = np.abs(slices[0].astype(np.float32) - slices[1]).reshape(-1, 3)
+    kept = diff <= 3.0 * np.maximum(1.4826 * np.median(diff, axis=0), 1.0)
+    plain = (diff * kept).sum(axis=0) / kept.sum(axis=0) * math.sqrt(math.pi / 4.0)
+    assert np.all(plain > 1.05 * expected), plain  # measured: 2.4, 1.4, 1.1 times for 1, 3, 6
 
 
 def test_near_pixels_indistinct_from_the_background_are_no_halo_sources(monkeypatch):
@@ -656,8 +664,9 @@ def test_near_pixels_indistinct_from_the_background_are_no_halo_sources(monkeypa
     by_edges = _edge_geometry(sim.depth_dpt, spacing)[0] < 4
     result = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
     noise = result.extra["colour_noise"]
-    # the simulator's read and shot noise at this exposure: about 2 levels of sRGB
-    assert all(1.5 < v < 2.5 for v in noise), noise
+    # the simulator's noise at this exposure: 1.6-1.7 levels of sRGB (two renders of one
+    # slice that differ by noise only); measured 1.67, 1.82, 1.75
+    assert all(1.4 < v < 2.1 for v in noise), noise
     monkeypatch.setattr(depthing, "_indistinct", lambda s, *a: np.zeros(s.shape, bool))
     ungated = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
     assert np.array_equal(result.depth_dpt, ungated.depth_dpt)  # the depth is the same
@@ -665,8 +674,8 @@ def test_near_pixels_indistinct_from_the_background_are_no_halo_sources(monkeypa
     dropped = ungated.supported & ~result.supported & by_edges
     too_near = (result.depth_dpt - sim.depth_dpt) / spacing > 1
     kept = result.supported & by_edges
-    # measured: 131 dropped by the edges, 67 % of them too near, against 16 % of the
-    # supported pixels by the edges; 951 -> 863 wrongly near halo sources there
+    # measured: 107 dropped by the edges, 64 % of them too near, against 16 % of the
+    # supported pixels by the edges; 951 -> 882 wrongly near halo sources there
     assert dropped.sum() > 80
     assert too_near[dropped].mean() > 3 * too_near[kept].mean()
     assert 0 < result.extra["edge_indistinct_fraction"] < 0.1

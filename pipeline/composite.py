@@ -357,7 +357,7 @@ def sharpest_candidates(positions, target, lower, upper):
     needed[order[(ps >= lo) & (ps <= hi)]] = True
     ranks = np.arange(ps.size, dtype=np.float64)
     nearest = np.rint(np.interp(np.asarray(target, np.float64), ps, ranks)).astype(np.int64)
-    needed[order[np.unique(nearest)]] = True
+    needed[order[np.flatnonzero(np.bincount(nearest.reshape(-1), minlength=ps.size))]] = True
     return needed
 
 
@@ -534,6 +534,13 @@ def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: flo
             yield item
 
 
+#: The smallest exponent :func:`_weighted_sum` takes (exp(-87) is float32's smallest normal
+#: number, 1.2e-38, give or take); weights up to exp of it are zero: beside a weight of one,
+#: the best candidate's, they change no float32 sum.
+_EXP_FLOOR = -87.0
+_WEIGHT_FLOOR = float(np.exp(np.float32(_EXP_FLOOR)) * np.float32(1.0001))
+
+
 def _weighted_sum(f, measures, best, tau) -> np.ndarray:
     """(H, W, C) float32: the slices' mean weighted by ``exp((E_j - E_max) / tau)``."""
     z, h, w = f.shape[:3]
@@ -541,8 +548,11 @@ def _weighted_sum(f, measures, best, tau) -> np.ndarray:
     total = np.zeros((h, w), np.float32)
     acc = np.zeros((h, w, channels), np.float32)
     for j, e, _ in measures:
-        # (e - best) <= 0 on candidates, -inf on the others (they weigh nothing)
-        weight = cv2.exp(cv2.divide(cv2.subtract(e, best), tau))
+        # (e - best) <= 0 on candidates, -inf on the others (they weigh nothing). Below
+        # _EXP_FLOOR a weight would be subnormal or zero, which OpenCV's exp computes some
+        # thirty times slower than a normal one: such weights are made exactly zero instead.
+        ratio = cv2.max(cv2.divide(cv2.subtract(e, best), tau), _EXP_FLOOR)
+        weight = cv2.threshold(cv2.exp(ratio), _WEIGHT_FLOOR, 0.0, cv2.THRESH_TOZERO)[1]
         if not weight.any():
             continue
         total += weight

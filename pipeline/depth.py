@@ -28,7 +28,9 @@ sub-slice and robust:
    is sharp and nothing spills over it: :func:`_near_focus_colours`; elsewhere the sharpest
    slice's colour, kept while streaming), where two colour votes agree and that side is
    within a few pixels: background pixels beside a sharp near edge, whose every focus
-   window holds the edge, come out near otherwise.
+   window holds the edge, come out near otherwise. Near-side pixels of the band that still
+   look like the far side (contested) or whose colour is within the stack's noise of it
+   (indistinct, :func:`_indistinct`) are not ``supported``: no halo spreads from them.
 
 The defaults (``measure="sml"``, a window growing with the image, ``regularize="auto"`` -> fast
 global smoother) were chosen by measurement against the simulator's true depth (SML, Laplacian

@@ -1606,9 +1606,9 @@ def _indistinct(s, colours, bands, noise, radius: int) -> np.ndarray:
     halo: its light does not differ from the background's above the noise."""
     near, far, band = bands
     mid = cv2.addWeighted(near, 0.5, far, 0.5, 0.0)
-    far_side = (s <= mid).astype(np.float32)
+    far_side = ((s <= mid) & band).astype(np.float32)
     out = np.zeros(s.shape, bool)
-    cand = np.flatnonzero(band & (far_side == 0))
+    cand = np.flatnonzero(band & (s > mid))
     if cand.size == 0:
         return out
     c = colours.astype(np.float32)

@@ -241,15 +241,33 @@ def target_slices(positions, target, shape, *, object_rank_map=None, mode="inter
     rows_of = _target_rows(target, (h, w))
     use_object = mode != "nearest" and object_rank_map is not None
     order32 = order.astype(np.int32)
-    needed = np.zeros(ps.size, bool)
-    rows = _row_block(w)
-    for y0 in range(0, h, rows):
-        y1 = min(y0 + rows, h)
-        t = _finite_rows(rows_of(y0, y1), y1 - y0, w)
-        o = object_rank_map[y0:y1].ravel() if use_object else None
+
+    def read(t, o):
         lower, upper, weight = _bracket_block(ps, order32, t, o, mode)
-        needed |= np.bincount(lower, minlength=ps.size) > 0
-        needed |= np.bincount(upper[weight > 0], minlength=ps.size) > 0
+        return (np.bincount(lower, minlength=ps.size) > 0) | (
+            np.bincount(upper[weight > 0], minlength=ps.size) > 0)
+
+    def blocks(rows: int):
+        for y0 in range(0, h, rows):
+            y1 = min(y0 + rows, h)
+            t = _finite_rows(rows_of(y0, y1), y1 - y0, w)
+            yield t, object_rank_map[y0:y1].ravel() if use_object else None
+
+    needed = np.zeros(ps.size, bool)
+    if not overlap_pays(h * w):
+        for t, o in blocks(_row_block(w)):
+            needed |= read(t, o)
+        return needed
+    # as composite_target does: the target rows are read here, in order, and bracketed by
+    # the workers, at most 2 blocks per worker in flight
+    with ThreadPoolExecutor(max_workers=GATHER_THREADS) as pool:
+        pending: deque = deque()
+        for t, o in blocks(max(1, _GATHER_BLOCK_PX // max(w, 1))):
+            pending.append(pool.submit(read, t, o))
+            while len(pending) > 2 * GATHER_THREADS:
+                needed |= pending.popleft().result()
+        while pending:
+            needed |= pending.popleft().result()
     return needed
 
 

@@ -215,3 +215,8 @@ def test_blockwise_gather_passes_a_failing_target_on():
     bad[700, 3] = np.nan
     with pytest.raises(StackError, match="finite"):
         composite.composite_target(frames, [0.0, 1.0, 2.0], bad)
+    # so does target_slices, which brackets the blocks on the same workers
+    with pytest.raises(StackError, match="ran out"):
+        composite.target_slices([0.0, 1.0, 2.0], rows, (900, 400))
+    with pytest.raises(StackError, match="finite"):
+        composite.target_slices([0.0, 1.0, 2.0], bad, (900, 400))

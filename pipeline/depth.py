@@ -142,6 +142,13 @@ class DepthResult:
         farther off (a flat surface beside a strong edge peaks where the edge's defocus
         reaches it) or filled in: it is no evidence of a surface there, and halo correction
         does not let such pixels constrain their neighbours.
+    measured:
+        ``(H, W)`` bool: pixels whose depth is their own measurement, not the fill's: the fill
+        (step 4) outweighs a pixel's measured peak where its confidence keeps less than half
+        of it (below half of ``keep_confident``), and carried it elsewhere where the two
+        differ by more than ``_FINE_MARGIN_SLICES`` sorted slices. Such a pixel's depth is
+        its neighbours', however sharp its own detail is at its peak, so halo correction does
+        not let it constrain its neighbours either.
     """
 
     depth: np.ndarray
@@ -161,6 +168,7 @@ class DepthResult:
     noise_floor: float
     extra: dict = field(default_factory=dict)
     supported: np.ndarray | None = None
+    measured: np.ndarray | None = None
 
     @property
     def depth_dpt(self) -> np.ndarray | None:
@@ -1817,6 +1825,21 @@ def _supported(plan: _Plan, scan: dict, unreliable: _Unreliable, extra: dict) ->
     return supported
 
 
+def _measured(plan: _Plan, raw, confidence, sorted_index, extra: dict) -> np.ndarray:
+    """(H, W) bool: pixels whose final depth is their own measurement (see
+    ``DepthResult.measured``). ``raw`` is the measured peak, ``confidence`` as the final
+    depth left it (the fine window's and the highlights' raised), ``sorted_index`` the final
+    depth in sorted-slice units."""
+    if plan.z < 3:
+        return np.ones((plan.h, plan.w), bool)
+    ramp = np.arange(plan.z, dtype=np.float64)
+    raw_index = np.interp(raw, plan.x_sorted, ramp).astype(np.float32)
+    carried = np.abs(sorted_index - raw_index) > np.float32(_FINE_MARGIN_SLICES)
+    carried &= confidence < np.float32(0.5 * plan.fill.keep_confident)
+    extra["carried_fraction"] = float(carried.mean())
+    return ~carried
+
+
 def depth_from_focus(
     stack,
     lens_positions_dpt=None,
@@ -1889,6 +1912,7 @@ def depth_from_focus(
     depth = _final_depth(plan, scan, raw, confidence, unreliable, extra)
     index, sorted_index = _indices(plan, depth)
     supported = _supported(plan, scan, unreliable, extra)
+    measured = _measured(plan, raw, confidence, sorted_index, extra)
 
     best_idx = scan["best_idx"].astype(np.intp)
     confident_peak = confidence > 0.1
@@ -1915,6 +1939,7 @@ def depth_from_focus(
         noise_floor=noise_floor,
         extra=extra,
         supported=supported,
+        measured=measured,
     )
 
 

@@ -31,9 +31,13 @@ __all__ = [
 def trusted_pixels(map_depth, min_confidence: float) -> np.ndarray | None:
     """Pixels whose depth may constrain their neighbours (map resolution, (h, w) bool); None
     when all may. A pixel constrains its neighbours when its depth rests on detail of its own
-    (``DepthResult.supported``) and, with ``min_confidence``, is that confident."""
+    (``DepthResult.supported``), is its own measurement, not the fill's
+    (``DepthResult.measured``), and, with ``min_confidence``, is that confident."""
     supported = getattr(map_depth, "supported", None)
     trusted = None if supported is None else supported.copy()
+    measured = getattr(map_depth, "measured", None)
+    if measured is not None:
+        trusted = measured.copy() if trusted is None else trusted & measured
     if min_confidence > 0:
         confident = map_depth.confidence >= min_confidence
         trusted = confident if trusted is None else trusted & confident

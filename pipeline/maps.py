@@ -132,7 +132,7 @@ class UpsampledDepth:
     maps nobody reads are never allocated at full size. ``low`` is the measured result."""
 
     _MAPS = ("depth", "confidence", "index", "sorted_index", "peak_measure", "raw_depth",
-             "guide", "supported")
+             "guide", "supported", "measured")
 
     def __init__(self, low, shape: tuple[int, int], scale: float):
         self.low = low
@@ -165,8 +165,8 @@ class UpsampledDepth:
                 if name == "index" and self.low.index is self.low.sorted_index:
                     # an ascending sweep's index is its sorted index: one map, not two
                     self._maps[name] = self.sorted_index
-                elif name == "supported":
-                    low = self.low.supported
+                elif name in ("supported", "measured"):
+                    low = getattr(self.low, name, None)
                     self._maps[name] = None if low is None else cv2.resize(
                         low.view(np.uint8), self.shape[::-1], interpolation=cv2.INTER_NEAREST
                     ).astype(bool)

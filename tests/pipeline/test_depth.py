@@ -648,18 +648,28 @@ def test_colour_noise_is_measured_from_three_slices_whatever_their_focus_changes
     assert np.all(plain > 1.05 * expected), plain  # measured: 2.4, 1.4, 1.1 times for 1, 3, 6
 
 
-def test_near_pixels_indistinct_from_the_background_are_no_halo_sources(monkeypatch):
+@pytest.fixture(scope="module")
+def lowlight_640():
+    """The simulator's layers at 8 % exposure (the bench's lowlight), 640x400x16, with its
+    alignment by the optics' breathing."""
+    from focusd.pipeline.align import align_stack
+
+    sim, optics, positions = _simulated("layers", 640, 400, 16, exposure_scale=0.08)
+    _, alignment = align_stack(sim.frames, positions, focal_length_mm=optics.focal_length_mm,
+                               model="none")
+    return sim, positions, alignment
+
+
+def test_near_pixels_indistinct_from_the_background_are_no_halo_sources(lowlight_640,
+                                                                       monkeypatch):
     """In a dark stack (layers at 8 % exposure) the fill spreads a near edge's depth a few
     pixels over the smooth background beside it, and edge snapping's neighbours are near by
     the same error. Near-side band pixels whose colour, in the slice focused on the near side,
     is within the noise of the far side beside them are not ``supported``: most of them are
     wrongly near."""
     from focusd.pipeline import depth as depthing
-    from focusd.pipeline.align import align_stack
 
-    sim, optics, positions = _simulated("layers", 640, 400, 16, exposure_scale=0.08)
-    _, alignment = align_stack(sim.frames, positions, focal_length_mm=optics.focal_length_mm,
-                               model="none")
+    sim, positions, alignment = lowlight_640
     spacing = positions[1] - positions[0]
     by_edges = _edge_geometry(sim.depth_dpt, spacing)[0] < 4
     result = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
@@ -679,6 +689,33 @@ def test_near_pixels_indistinct_from_the_background_are_no_halo_sources(monkeypa
     assert dropped.sum() > 50
     assert too_near[dropped].mean() > 3 * too_near[kept].mean()
     assert 0 < result.extra["edge_indistinct_fraction"] < 0.1
+
+
+def test_pixels_whose_depth_the_fill_carried_are_no_halo_sources(lowlight_640):
+    """A pixel can show detail of its own at its measured peak (``supported``) and still end
+    with another depth: where its confidence is low the fill outweighs the measurement and
+    carries a neighbour's depth over it. Such pixels are not ``measured``, and halo correction
+    does not trust them; in the dark stack nearly all of them are wrong."""
+    from focusd.pipeline import envelope
+
+    sim, positions, alignment = lowlight_640
+    spacing = positions[1] - positions[0]
+    result = depth_from_focus(sim.frames, positions, transforms=alignment.transforms)
+    error = (result.depth_dpt - sim.depth_dpt) / spacing
+    carried = result.supported & ~result.measured
+    kept = result.supported & result.measured
+    # measured: 267 such pixels, 96 % of them off by more than a slice (72 % too near),
+    # against 3.4 % of the other supported pixels
+    assert carried.sum() > 150
+    assert np.mean(np.abs(error[carried]) > 1) > 0.8
+    assert np.mean(np.abs(error[kept]) > 1) < 0.1
+    assert 0 < result.extra["carried_fraction"] < 0.5
+    trusted = envelope.trusted_pixels(result, 0.0)
+    assert not (trusted & carried).any() and (trusted == kept).all()
+    # where the fill did not move a pixel's depth, or its measurement outweighs the fill, it is
+    # measured: its depth is its raw peak's, within two slices
+    raw_index = np.interp(result.raw_depth, np.sort(positions), np.arange(positions.size))
+    assert np.all(np.abs(result.sorted_index - raw_index)[~result.measured] > 2)
 
 
 @pytest.mark.parametrize("scale", [1, 2])

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from focusd.pipeline import composite as compositing
-from focusd.pipeline import halo, io, optics, process
+from focusd.pipeline import envelope, halo, io, optics, process
 from focusd.pipeline.errors import MissingOpticsError, StackError
 
 W, H, Z = 192, 128, 10
@@ -104,7 +104,7 @@ def test_reduced_dof_matches_the_wide_aperture_renderer(sim, prepared):
     # depth rests on the pixel's own detail; the other pixels constrain nobody and keep as
     # much of their request as the bound allows, from either side
     assert r.settings["halo_map_order"] == "background"
-    trusted = prepared.map_depth.supported
+    trusted = envelope.trusted_pixels(prepared.map_depth, 0.0)
     assert 0.3 < trusted.mean() < 1.0
     assert np.all(r.final_map[trusted] <= r.preliminary_map[trusted])
     assert np.any(r.final_map < r.preliminary_map)

@@ -43,3 +43,13 @@ def test_independent_scene_clears_the_floor(name):
     if not folder.is_dir():
         pytest.skip(f"independent scenes not found under {INDEPENDENT}")
     _check(*_figures(bench.load_recorded_scene(folder)))
+
+
+@pytest.mark.slow
+def test_halo_correction_costs_little_on_a_dark_stack_at_960(tmp_path):
+    """Lowlight (layers at 8 % exposure) at 960x640x32, the size at which edge snapping runs:
+    there halo correction cost 0.30 dB in the band while near-looking background pixels beside
+    near edges, and pixels whose depth the fill carried, were halo sources (measured 0.13 dB
+    since they are not: ``DepthResult.supported``, ``DepthResult.measured``). About 40 s, most
+    of it the render."""
+    _check(*_figures(bench.simulated_scene("lowlight", 960, 640, 32, cache=tmp_path)))

@@ -143,12 +143,12 @@ class DepthResult:
         reaches it) or filled in: it is no evidence of a surface there, and halo correction
         does not let such pixels constrain their neighbours.
     measured:
-        ``(H, W)`` bool: pixels whose depth is their own measurement, not the fill's: the fill
-        (step 4) outweighs a pixel's measured peak where its confidence keeps less than half
-        of it (below half of ``keep_confident``), and carried it elsewhere where the two
-        differ by more than ``_FINE_MARGIN_SLICES`` sorted slices. Such a pixel's depth is
-        its neighbours', however sharp its own detail is at its peak, so halo correction does
-        not let it constrain its neighbours either.
+        ``(H, W)`` bool: pixels whose depth is their own measurement, not the fill's. False
+        where the fill (step 4) outweighed the measured peak in the blend (confidence below
+        half of ``keep_confident``) and left the depth more than ``_FINE_MARGIN_SLICES``
+        sorted slices from that peak: such a pixel's depth is its neighbours', however sharp
+        its own detail is at its peak, so halo correction does not let it constrain its
+        neighbours either.
     """
 
     depth: np.ndarray
@@ -550,19 +550,8 @@ def _stack_colour_noise(plan) -> np.ndarray | None:
     if plan.z < 3:
         return None
     first = max(0, plan.z // 2 - 1)
-    y0, y1, x0, x1 = plan.h // 4, plan.h - plan.h // 4, plan.w // 4, plan.w - plan.w // 4
-    colours = []
-    for src in plan.order[first : first + 3]:
-        frame = plan.frames[int(src)]
-        if plan.size is None:
-            crop = frame[y0:y1, x0:x1]
-        elif frame.shape[0] % plan.h == 0 and frame.shape[1] * plan.h == frame.shape[0] * plan.w:
-            n = frame.shape[0] // plan.h  # an integer downscale: the crop's areas are the frame's
-            crop = cv2.resize(frame[y0 * n : y1 * n, x0 * n : x1 * n], (x1 - x0, y1 - y0),
-                              interpolation=cv2.INTER_AREA)
-        else:
-            crop = cv2.resize(frame, plan.size, interpolation=cv2.INTER_AREA)[y0:y1, x0:x1]
-        colours.append(_colour_of(np.ascontiguousarray(crop), plan.white))
+    box = (plan.h // 4, plan.h - plan.h // 4, plan.w // 4, plan.w - plan.w // 4)
+    colours = [_own_colour_box(plan, int(src), box) for src in plan.order[first : first + 3]]
     return None if colours[0] is None else _colour_noise(*colours)
 
 
@@ -1704,6 +1693,25 @@ def _near_focus_colours(plan: _Plan, joint: np.ndarray, bands, extra: dict) -> n
     return out
 
 
+def _own_colour_box(plan: _Plan, src: int, box) -> np.ndarray | None:
+    """Slice ``src``'s colour as the scan sees it (:func:`_colour_of` at the measures'
+    resolution), in the slice's own geometry, over ``box`` = (y0, y1, x0, x1) of the grid at
+    the measures' resolution; None for grey frames. Only the part of the frame the box covers
+    is read: with an integer downscale its area averages are the whole frame's."""
+    y0, y1, x0, x1 = box
+    frame = plan.frames[src]
+    if plan.size is None:
+        crop = frame[y0:y1, x0:x1]
+    else:
+        n = frame.shape[0] // plan.h
+        if n * plan.h == frame.shape[0] and n * plan.w == frame.shape[1]:
+            crop = cv2.resize(frame[y0 * n : y1 * n, x0 * n : x1 * n], (x1 - x0, y1 - y0),
+                              interpolation=cv2.INTER_AREA)
+        else:
+            crop = cv2.resize(frame, plan.size, interpolation=cv2.INTER_AREA)[y0:y1, x0:x1]
+    return _colour_of(np.ascontiguousarray(crop), plan.white)
+
+
 def _slice_colour_box(plan: _Plan, src: int, box) -> np.ndarray | None:
     """Slice ``src``'s colour as the scan sees it (:func:`_colour_of` at the measures'
     resolution, in the reference geometry) over ``box`` = (y0, y1, x0, x1) of the reference
@@ -1711,7 +1719,6 @@ def _slice_colour_box(plan: _Plan, src: int, box) -> np.ndarray | None:
     integer downscale its area averages are the whole frame's."""
     h, w = plan.h, plan.w
     y0, y1, x0, x1 = box
-    frame = plan.frames[src]
     m = None if plan.transforms is None else np.asarray(plan.transforms[src], np.float64)[:2]
     if m is None:
         sy0, sy1, sx0, sx1 = y0, y1, x0, x1
@@ -1722,16 +1729,7 @@ def _slice_colour_box(plan: _Plan, src: int, box) -> np.ndarray | None:
         sx, sy = m[0, 0] * cx + m[0, 1] * cy + m[0, 2], m[1, 0] * cx + m[1, 1] * cy + m[1, 2]
         sy0, sy1 = max(0, int(np.floor(sy.min())) - 2), min(h, int(np.ceil(sy.max())) + 3)
         sx0, sx1 = max(0, int(np.floor(sx.min())) - 2), min(w, int(np.ceil(sx.max())) + 3)
-    if plan.size is not None:
-        n = frame.shape[0] // h
-        if n * h == frame.shape[0] and n * w == frame.shape[1]:
-            crop = cv2.resize(frame[sy0 * n : sy1 * n, sx0 * n : sx1 * n],
-                              (sx1 - sx0, sy1 - sy0), interpolation=cv2.INTER_AREA)
-        else:
-            crop = cv2.resize(frame, plan.size, interpolation=cv2.INTER_AREA)[sy0:sy1, sx0:sx1]
-    else:
-        crop = frame[sy0:sy1, sx0:sx1]
-    rgb = _colour_of(np.ascontiguousarray(crop), plan.white)
+    rgb = _own_colour_box(plan, src, (sy0, sy1, sx0, sx1))
     if rgb is None or m is None:
         return None if rgb is None else rgb[y0 - sy0 : y1 - sy0, x0 - sx0 : x1 - sx0]
     # reference pixel (x0 + i, y0 + j) samples the crop at m (x0 + i, y0 + j) - (sx0, sy0)

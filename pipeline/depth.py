@@ -801,7 +801,8 @@ def _unseen_peaks(best_idx, transforms, order, shape):
     return unseen if unseen.any() else None
 
 
-def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float | None):
+def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float | None, *,
+                     slices: int):
     """Pixels whose focus measure a clipped highlight confounds, and each highlight's core
     (the pixels it clips where sharpest, dilated by a pixel) with the sorted rank of that
     slice, its own focus; or None.
@@ -831,6 +832,16 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     component's reach, where the surface it sits on is measured unconfounded: the ring's
     median, or its quartiles where it holds two surfaces.
 
+    A point no larger than the blur disc that clips in every one of the ``slices`` confounds
+    its reach too, though its clipped area may not grow: to stay clipped where the sweep
+    defocuses it most it holds many times the clipping level (``X >= ((r + R) / r)**2``), so
+    its unclipped glow outshines the surface around it wherever it is defocused, and where
+    it is sharp its contrast is capped. Its growth can hide: beside a near occluder part of
+    the glow falls behind it in the slices focused near, and a point of a few pixels may grow
+    by no more than noise could (an independent render's point light at a card's edge:
+    clipped area 2-6 px in all 16 slices, depth 1.9 dpt against its plane's 0.33). No slice
+    shows its focus, so it has no core.
+
     ``clipped`` holds the union ("mask") and each clipped slice's
     (rank, bit-packed pixels) ("slices"); without ``max_blur_px`` the reach and the disc are
     the window's half-width."""
@@ -840,7 +851,7 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     radius = window // 2 + (int(math.ceil(max_blur_px)) if max_blur_px else 0)
     n, labels = cv2.connectedComponents(union.view(np.uint8), connectivity=8)
     z = int(peak_rank.max()) + 1 if peak_rank.size else 1
-    z = max(z, 1 + max(rank for rank, _ in clipped["slices"]))
+    z = max(z, slices, 1 + max(rank for rank, _ in clipped["slices"]))
     areas = np.zeros((z, n), np.float64)
     for rank, bits in clipped["slices"]:
         areas[rank] = np.bincount(labels.reshape(-1)[np.unpackbits(bits)[: labels.size] > 0],
@@ -861,7 +872,7 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
         foci[int(c)] = sorted({int(np.percentile(ranks, q)) for q in (25, 50, 75)})
     blur = float(max_blur_px) if max_blur_px else float(window // 2)
     disc_area = math.pi * max(blur, 1.0) ** 2
-    blooms = []
+    blooms, steady = [], []
     for c in range(1, n):
         a = areas[:, c]
         candidates = [f for f in foci.get(c, []) if a[f] > 0 and f + 1 < z]
@@ -888,10 +899,13 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
             if smallest and grown >= _BLOOM_GROWTH * a[f] and grown - a[f] > _BLOOM_NOISE_PX:
                 blooms.append(c)
                 break
-    if not blooms:
+        else:
+            if a[:slices].min() > 0 and a.max() <= disc_area:
+                steady.append(c)  # a point clipped in every slice: no focus, all glow
+    if not blooms and not steady:
         return None
     lut = np.zeros(n, np.uint8)
-    lut[blooms] = 1
+    lut[blooms + steady] = 1
     zone = cv2.dilate(lut[labels], _disc(radius)) > 0
     # each bloom's own focus: where its clipped area is smallest (the middle of the slices
     # within noise of it); its core there, the pixels it clips in that slice
@@ -1511,7 +1525,8 @@ def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict):
         confidence[unseen] = 0.0
         extra["unseen_peak_fraction"] = float(unseen.mean())
     glare, glare_cores = None, []
-    found = _highlight_reach(clipped_union, scan["best_idx"], m.window, plan.max_blur_px)
+    found = _highlight_reach(clipped_union, scan["best_idx"], m.window, plan.max_blur_px,
+                             slices=plan.z)
     if found is not None:
         glare, glare_cores = found
         confidence[glare] = 0.0

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -21,6 +23,7 @@ from focusd.pipeline.depth import (
 )
 from focusd.pipeline.errors import StackError
 
+INDEPENDENT = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "independent"
 PX_PER_DPT = 4.0  # blur radius per dioptre of defocus: f=4.74 mm, f/2, 1.4 um pixels
 
 
@@ -848,6 +851,66 @@ def test_no_pixel_beside_a_clipped_one_counts_as_supported(scene):
     assert not result.supported[beside].any()
     away = scene["textured"] & ~(cv2.dilate(clipped.astype(np.uint8), np.ones((9, 9))) > 0)
     assert result.supported[away].mean() > 0.5
+
+
+def _clipped_record(masks):
+    """The scan's record of clipped pixels (``_sorted_measures(clipped_union=...)``) for
+    ``masks``, one (H, W) bool per sorted rank."""
+    union = np.logical_or.reduce(masks)
+    return {"mask": union, "slices": [(rank, np.packbits(m.reshape(-1)))
+                                      for rank, m in enumerate(masks) if m.any()]}
+
+
+def test_a_point_clipped_in_every_slice_confounds_its_reach():
+    # three clipped components over a 16-slice sweep whose largest blur is 2 px (blur disc
+    # 12.6 px): a 2 x 2 point clipped in every slice at a steady 3-4 px (its growth hidden, as
+    # beside an occluder), the same point missing from the last three slices (it stops
+    # clipping somewhere: a highlight that only touches the clipping level), and an 8 x 8
+    # block clipped everywhere (a bright surface, larger than the blur disc)
+    from focusd.pipeline.depth import _highlight_reach
+
+    slices, shape = 16, (48, 64)
+    masks = [np.zeros(shape, bool) for _ in range(slices)]
+    for rank, m in enumerate(masks):
+        m[10:12, 10:12] = True
+        if rank % 2:
+            m[11, 11] = False
+        if rank < slices - 3:
+            m[10:12, 40:42] = True
+        m[32:40, 28:36] = True
+    peak_rank = np.full(shape, 8, np.uint16)
+    found = _highlight_reach(_clipped_record(masks), peak_rank, 9, 2.0, slices=slices)
+    assert found is not None
+    zone, cores = found
+    assert cores == []  # no slice shows the point's focus
+    reach = 9 // 2 + 2
+    yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]]
+    within = np.hypot(yy - 10.5, xx - 10.5) <= reach
+    assert zone[within].all()
+    assert not zone[np.hypot(yy - 10.5, xx - 10.5) > reach + 2].any()
+    # without the point clipped everywhere, nothing is confounded
+    for m in masks:
+        m[10:12, 10:12] = False
+    assert _highlight_reach(_clipped_record(masks), peak_rank, 9, 2.0, slices=slices) is None
+
+
+@pytest.mark.skipif(not (INDEPENDENT / "highlights-small").is_dir(),
+                    reason="needs the shared independent scenes")
+def test_a_point_light_at_an_occluders_edge_takes_its_planes_depth():
+    # the independent render's point light on the far plane (0.33 dpt) at the edge of a card
+    # (1.43 dpt): clipped in all 16 slices at 2-6 px (part of its glow behind the card),
+    # it measured 1.9 dpt, and the composite showed it as a bright smear over the card's rim
+    from focusd.pipeline.process import PreparedStack
+    from focusd.pipeline.stack import read_stack
+
+    root = INDEPENDENT / "highlights-small"
+    truth = np.load(root / "truth" / "depth_dpt.npy")
+    spacing = json.loads((root / "truth" / "truth.json").read_text())["slice_spacing_dpt"]
+    result = PreparedStack(read_stack(root / "stack")).depth  # aligned as focusd composite does
+    point = (slice(127, 131), slice(68, 71))
+    assert np.all(truth[point] < 0.4)
+    assert np.abs(result.depth_dpt[point] - truth[point]).max() <= 1.5 * spacing
+    assert not result.supported[point].any()
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])

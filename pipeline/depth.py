@@ -101,7 +101,9 @@ class DepthResult:
         positions).
     confidence:
         Per-pixel confidence of the *measured* depth in [0, 1]; 0 means no usable focus peak
-        (textureless, single slice, identical slices) and the depth there was filled in.
+        (textureless, single slice, identical slices; a peak outside the slice's view, within
+        a clipped highlight's reach, on a pixel clipped in every slice, or on one whose own
+        neighbourhood shows no detail in any slice) and the depth there was filled in.
     index:
         Fractional slice index of the focus peak, in the stack's own slice numbering. For a
         monotonic sweep (either direction) the fraction interpolates between the two slices
@@ -1538,8 +1540,26 @@ def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict):
     if always_clipped is not None:
         confidence[always_clipped] = 0.0
         extra["always_clipped_fraction"] = float(always_clipped.mean())
+    if plan.z > 1:
+        # a pixel whose own neighbourhood, in every slice, varies less than defocus leaves a
+        # typical pixel of its brightness (the support measure's noise floor) shows no detail
+        # of its own anywhere (crushed shadows, a flat render): its focus curve is its
+        # window's other pixels', down to the defocused glow of a bright neighbour spreading
+        # over it (a black surface beside a highlight), so its depth comes from the fill
+        scan["support_floor"] = _support_floor(scan)
+        featureless = scan["support_best"] < scan["support_floor"]
+        confidence[featureless] = 0.0
+        extra["featureless_fraction"] = float(featureless.mean())
     return raw, confidence, noise_floor, _Unreliable(glare, glare_cores, always_clipped,
                                                      clipped_union.get("mask"))
+
+
+def _support_floor(scan: dict) -> np.ndarray:
+    """(H, W) float32: the support measure's noise floor at each pixel's brightness (that of
+    its ``SUPPORT_WINDOW`` neighbourhood in the sharpest slice, :func:`_noise_floor_map`)."""
+    seen = cv2.boxFilter(scan["guide"], cv2.CV_32F, (SUPPORT_WINDOW, SUPPORT_WINDOW),
+                         borderType=cv2.BORDER_REFLECT)
+    return _noise_floor_map(scan["support_lowest"], seen)
 
 
 def _filled(plan: _Plan, raw, confidence, guide, glare) -> np.ndarray:
@@ -1806,10 +1826,7 @@ def _supported(plan: _Plan, scan: dict, unreliable: _Unreliable, extra: dict) ->
     (see ``DepthResult.supported``)."""
     supported = np.zeros((plan.h, plan.w), bool)
     if plan.z > 1:
-        seen = cv2.boxFilter(scan["guide"], cv2.CV_32F, (SUPPORT_WINDOW, SUPPORT_WINDOW),
-                             borderType=cv2.BORDER_REFLECT)
-        support_floor = _noise_floor_map(scan["support_lowest"], seen)
-        supported = scan["support"] >= np.float32(SUPPORT_RATIO) * support_floor
+        supported = scan["support"] >= np.float32(SUPPORT_RATIO) * scan["support_floor"]
         # ... and its own neighbourhood is near its sharpest there: a pixel whose own detail
         # is much sharper in another slice had its peak from a neighbour's (fattening)
         supported &= scan["support"] >= np.float32(SUPPORT_SHARE) * scan["support_best"]

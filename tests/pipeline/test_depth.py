@@ -913,6 +913,33 @@ def test_a_point_light_at_an_occluders_edge_takes_its_planes_depth():
     assert not result.supported[point].any()
 
 
+def test_pixels_without_detail_in_any_slice_take_their_depth_from_the_fill():
+    # a flat plane (1 dpt) whose left half is dark texture, with a black patch in it and a
+    # bright blob at the patch's edge: the black pixels show nothing of their own in any
+    # slice (their neighbourhood varies less than a dark textured pixel's does at its most
+    # defocused), and their focus curves are the blob's defocused glow spreading into their
+    # windows, which peaks away from the plane's focus
+    h, w = 96, 128
+    tex = texture(h, w, seed=3)
+    tex[:, : w // 2] *= 0.25
+    yy, xx = np.mgrid[0:h, 0:w]
+    black = (np.abs(yy - 48) < 8) & (np.abs(xx - 32) < 12)
+    tex[black] = 0.0
+    blob = (yy - 48) ** 2 + (xx - 41) ** 2 <= 4
+    tex[blob] = 0.9
+    positions = np.linspace(0.0, 3.0, 12)
+    depth = np.full((h, w), 1.0, np.float32)
+    result = depth_from_focus(to_uint8(render(tex, depth, positions), 0.004), positions)
+    patch = black & ~(cv2.dilate(blob.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0)
+    off = np.abs(result.depth_dpt - depth) / (positions[1] - positions[0])
+    # (before the rule: mean 0.25 slices, 11 % off by more than one, at most 1.57)
+    assert off[patch].mean() < 0.2
+    assert np.mean(off[patch] > 1.0) < 0.02
+    assert np.mean(result.confidence[patch] == 0) > 0.3
+    assert np.mean(result.confidence[~black] == 0) < 0.02
+    assert result.extra["featureless_fraction"] <= black.mean()
+
+
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
 @pytest.mark.parametrize("shape", [(37, 53), (37, 53, 1), (37, 53, 3), (37, 53, 4)])
 def test_clipped_mask_is_any_colour_channel_at_the_top(dtype, shape):

@@ -426,6 +426,7 @@ def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, mo
     h, w = template.shape
     cx, cy, length = template.cx, template.cy, template.length
     jac_t = template.jac_t
+    corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float).T
     for _ in range(iterations):
         warped = cv2.warpAffine(image, matrix[:2], (w, h),
                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
@@ -439,7 +440,6 @@ def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, mo
         inc = _increment_matrix(step, cx, cy, length)
         matrix = matrix @ np.linalg.inv(inc)
         # Largest displacement of the increment over the image corners, in pixels.
-        corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float).T
         moved = float(np.abs((inc @ corners - corners)[:2]).max())
         if moved < tolerance_px:
             break

@@ -714,6 +714,14 @@ class PreparedStack:
         # each slice is downscaled as it is read (no downscaled copy of the stack)
         d = depthing.depth_from_focus(frames, self.lens_positions_dpt, scale=scale, **options)
         self.notes.append(f"depth measured at {scale:.3g}x resolution")
+        if d.extra.get("highlight_fraction"):
+            # downscaled, a point light is a pixel or two, and its clipped area no longer
+            # shows its focus (independent highlights-small: 32.74 dB at full resolution,
+            # 29.04 at half, below the naive argmax's 30.89)
+            self.notes.append(
+                f"clipped highlights reach {100 * d.extra['highlight_fraction']:.1f} % of the "
+                "frame: depth at reduced resolution may take them from defocused slices "
+                "(full-resolution depth: preset 'balanced')")
         return d
 
     def _max_blur_px(self) -> float | None:

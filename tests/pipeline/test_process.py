@@ -471,3 +471,23 @@ def test_lens_positions_without_the_other_optics_give_depth_in_dioptres(sim):
     assert r.units == "slice_index" and r.depth_units == "dpt"
     np.testing.assert_array_equal(r.depth_dpt, p.depth.depth)
     assert float(r.depth_dpt.max()) <= 2.5 + 1e-4 and float(r.depth_dpt.min()) >= -1e-4
+
+
+def test_downscaled_depth_says_when_clipped_highlights_need_full_resolution(sim):
+    # preview's half-resolution depth shrinks a point light to a pixel or two, whose clipped
+    # area no longer shows its focus: the stack's notes say so and name the way out, and a
+    # stack without clipped highlights gets no such note
+    import focusd.drivers.sim.render as render
+    from focusd.drivers.sim.scene import SimOptics, make_scene
+
+    opt = SimOptics.preset("dslr", width=240, height=160)
+    lights = render.simulate_stack(make_scene("highlights", seed=0), opt,
+                                   np.linspace(0, 2.5, 12), seed=0).to_focal_stack()
+    notes = process.PreparedStack(lights, preset="preview").notes
+    warned = [n for n in notes if n.startswith("clipped highlights reach")]
+    assert len(warned) == 1 and "preset 'balanced'" in warned[0]
+    assert not any("clipped highlights" in n for n in process.PreparedStack(lights).notes)
+    _, _, ss = sim
+    plain = process.PreparedStack(ss.to_focal_stack(), preset="preview").notes
+    assert "depth measured at 0.5x resolution" in plain
+    assert not any("clipped highlights" in n for n in plain)

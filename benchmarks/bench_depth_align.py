@@ -44,7 +44,12 @@ both figures for the textured pixels farther than 0, 2, 4, 6, 8 px from a depth 
 0.245 / 0.160 / 0.176, off 0.14 / 0.06 / 0.21 %), on an earlier render of the scenes. Measured
 again on the current renders (``--quick --skip-align --edges``, after the exposure-normalised
 fill guide), beyond 6 px: layers 0.157 / 0.13 %, occluder 0.293 / 0.07 %, textureless 0.370 /
-0.42 %, and the tilted plane (no depth edges) 0.432 / 1.10 %: only layers meets the RMSE target.
+0.42 %, and the tilted plane (no depth edges) 0.432 / 1.10 %: only layers met the RMSE target.
+Since pixels without detail of their own in any slice take the fill's depth (the flat wall's
+measured peaks were its neighbours'): layers 0.157 / 0.13 %, occluder 0.294 / 0.08 %,
+textureless 0.154 / 0.34 %, tilted 0.416 / 1.09 %. Occluder's RMSE comes from 200 pixels off
+by more than 3 slices (88 % of its squared error), in a few blobs 7-10 px from the occluder on
+dark, weakly textured background that the fill gave an intermediate depth.
 On the tilted plane half the squared error is on the 1.3 % of textured pixels at the frame's
 left border whose focus lies in slices that do not see them (breathing magnifies the nearer
 slices by up to 3.6 %: their measure there is their edge's, replicated), where the fill

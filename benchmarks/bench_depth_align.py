@@ -48,8 +48,9 @@ fill guide), beyond 6 px: layers 0.157 / 0.13 %, occluder 0.293 / 0.07 %, textur
 Since pixels without detail of their own in any slice take the fill's depth (the flat wall's
 measured peaks were its neighbours'): layers 0.157 / 0.13 %, occluder 0.294 / 0.08 %,
 textureless 0.154 / 0.34 %, tilted 0.416 / 1.09 %. Occluder's RMSE comes from 200 pixels off
-by more than 3 slices (88 % of its squared error), in a few blobs 7-10 px from the occluder on
-dark, weakly textured background that the fill gave an intermediate depth.
+by more than 3 slices (88 % of its squared error), in a few blobs of background 7-10 px from
+the occluder: the largest (87 px) dark and weakly textured, where the fill left a depth between
+the two surfaces, the next two (39 and 26 px) with the occluder's depth.
 On the tilted plane half the squared error is on the 1.3 % of textured pixels at the frame's
 left border whose focus lies in slices that do not see them (breathing magnifies the nearer
 slices by up to 3.6 %: their measure there is their edge's, replicated), where the fill

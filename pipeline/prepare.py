@@ -718,10 +718,16 @@ class PreparedStack:
             # downscaled, a point light is a pixel or two, and its clipped area no longer
             # shows its focus (independent highlights-small: 32.74 dB at full resolution,
             # 29.04 at half, below the naive argmax's 30.89)
+            finer = {name: depth_scale_for(settings, h, w) for name, settings in PRESETS.items()}
+            finest = max(finer.values())
+            remedy = ""
+            if finest > scale:  # the first (cheapest) preset that measures it finest
+                name = next(n for n, f in finer.items() if f == finest)
+                remedy = f" (preset {name!r} measures depth at {finest:.3g}x)"
             self.notes.append(
                 f"clipped highlights reach {100 * d.extra['highlight_fraction']:.1f} % of the "
-                "frame: depth at reduced resolution may take them from defocused slices "
-                "(full-resolution depth: preset 'balanced')")
+                f"frame: depth at {scale:.3g}x resolution may take them from defocused "
+                f"slices{remedy}")
         return d
 
     def _max_blur_px(self) -> float | None:

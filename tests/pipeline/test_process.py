@@ -485,7 +485,8 @@ def test_downscaled_depth_says_when_clipped_highlights_need_full_resolution(sim)
                                    np.linspace(0, 2.5, 12), seed=0).to_focal_stack()
     notes = process.PreparedStack(lights, preset="preview").notes
     warned = [n for n in notes if n.startswith("clipped highlights reach")]
-    assert len(warned) == 1 and "preset 'balanced'" in warned[0]
+    assert len(warned) == 1 and "depth at 0.5x resolution" in warned[0]
+    assert "preset 'balanced' measures depth at 1x" in warned[0]
     assert not any("clipped highlights" in n for n in process.PreparedStack(lights).notes)
     _, _, ss = sim
     plain = process.PreparedStack(ss.to_focal_stack(), preset="preview").notes

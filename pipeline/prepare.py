@@ -51,6 +51,10 @@ __all__ = [
 #: while the window (tens of pixels) limits the depth's resolution anyway; the cost falls with
 #: the square of the scale (figures in docs/presets.md).
 #: ``halo``: whether halo correction runs by default; ``halo_metric``: pixel metric of Eq. 4.
+#: ``best`` keeps the octagonal one, which is within the Euclidean bound: the exact Euclidean
+#: envelope runs one distance transform per level of a grid it first rounds the map up to (a
+#: quarter of one pixel's allowed change), which moves every target nearer by up to a quarter
+#: pixel of blur and measured lower (docs/presets.md).
 #: ``edge_snap``: ``depth_from_focus``'s colour-guided edge snapping radius (None: its default,
 #: 0: off). Off for ``preview``, whose composites skip halo correction: snapping moves the
 #: background beside an occluder to its true (far) depth, and a far slice there shows the
@@ -73,7 +77,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "warp_linear_above_mp": None,
     },
     "best": {
-        "depth_scale": 1.0, "depth_max_mp": 1.0, "halo": True, "halo_metric": "euclidean",
+        "depth_scale": 1.0, "depth_max_mp": 1.0, "halo": True, "halo_metric": "octagonal",
         "align_size": 1024, "edge_snap": None, "warp_interpolation": "cubic",
         "warp_linear_above_mp": None,
     },

@@ -229,9 +229,21 @@ def test_preview_preset_and_bad_requests(sim, prepared):
 
 
 def test_best_preset_is_halo_free_in_the_euclidean_metric(sim):
+    # best's octagonal envelope keeps the Euclidean bound (the brute-force checker's), and so
+    # does the exact Euclidean one, which stays available as an option
     _, _, ss = sim
     r = process.composite_stack(ss.to_focal_stack(), preset="best")
+    assert r.settings["halo_metric"] == "octagonal"
+    a = optics.aperture_radius_mm(28.0, F_NUMBER)
+    check = halo.halo_violations(r.final_map, aperture_radius_mm=a, pixel_pitch_mm=22.3 / W)
+    assert check.ok, check
+    from focusd.pipeline.request import HaloOptions
+
+    r = process.composite_stack(ss.to_focal_stack(), preset="best",
+                                halo=HaloOptions(metric="euclidean"))
     assert r.settings["halo_metric"] == "euclidean"
+    check = halo.halo_violations(r.final_map, aperture_radius_mm=a, pixel_pitch_mm=22.3 / W)
+    assert check.ok, check
     a = optics.aperture_radius_mm(28.0, F_NUMBER)
     check = halo.halo_violations(r.final_map, aperture_radius_mm=a, pixel_pitch_mm=22.3 / W)
     assert check.ok, check

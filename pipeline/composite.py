@@ -406,6 +406,7 @@ def composite_sharpest(
     window: int = SELECTION_WINDOW,
     out_dtype: str = "float32",
     slices=None,
+    spans=None,
 ) -> np.ndarray:
     """Each pixel from the slices focused within ``[lower, upper]`` (the focus the optics
     allow it), weighted by how sharp each is there after warping, relative to the noise of
@@ -446,6 +447,15 @@ def composite_sharpest(
     slices : (Z,) bool, optional
         The slices to consider (default :func:`sharpest_candidates`); frames of the others
         are never read (they need not be warped).
+    spans : (H, W) bool, optional
+        Pixels whose ``[lower, upper]`` spans a depth range beyond their own focus (their
+        depth does not rest on their own detail), so that some candidates are defocused
+        views of them. There a candidate clipped at the pixel, where the slice nearest the
+        target is not, weighs nothing: the pixel's light at its focus is below white, so the
+        clipped light is a highlight's glow that the candidate's defocus spreads over it
+        (point lights hold many times white, and their glow out-contrasts the pixel's
+        detail). Default: no pixel. Where every candidate is in focus, clipping among them
+        is a highlight's own light, or noise at the clipping level, and is kept.
 
     Returns
     -------
@@ -467,26 +477,33 @@ def composite_sharpest(
     todo = [int(j) for j in np.flatnonzero(use)]
     white = linear_white(f[todo]) if linear and f.dtype == np.float32 else 1.0
 
+    spans = None if spans is None else _spans_map(spans, (h, w))
+
     def each():
         return _candidate_measures(f, p, todo, lo, hi, nearest, linear=linear, white=white,
-                                   window=int(window))
+                                   window=int(window), clipped=spans is not None)
 
-    # pass 1: each pixel's best and least candidate measure (the temperature needs both);
-    # the measures are kept for pass 2 when they fit in SELECTION_CACHE_BYTES
+    # pass 1: each pixel's best and least candidate measure (the temperature needs both),
+    # and the same over its unclipped candidates (see ``spans``); the measures are kept for
+    # pass 2 when they fit in SELECTION_CACHE_BYTES
     best = np.full((h, w), -np.inf, np.float32)
     least = np.full((h, w), np.inf, np.float32)
     kept: list | None = [] if len(todo) * h * w * 4 <= SELECTION_CACHE_BYTES else None
+    glow = _Glow(nearest) if spans is not None else None
     high = np.float32(np.inf)
-    for j, e, candidate in each():
+    for j, e, candidate, clipped in each():
+        if glow is not None:
+            glow.add(j, e, candidate, clipped, best, least)
         cv2.max(best, e, dst=best)
         cv2.min(least, np.where(candidate, e, high), dst=least)
         if kept is not None:
-            kept.append((j, e, None))
+            kept.append((j, e, None, clipped))
+    dropped = None if glow is None else glow.dropped(spans, best, least)
     floor = float(np.percentile(least, SELECTION_FLOOR_PERCENTILE))
     tau = selection_temperature(best, floor, int(window))
     del least
     # pass 2: the weighted sum
-    acc = _weighted_sum(f, kept if kept is not None else each(), best, tau)
+    acc = _weighted_sum(f, kept if kept is not None else each(), best, tau, dropped)
     if out_dtype == "input" and f.dtype != np.float32:
         info = np.iinfo(f.dtype)
         np.rint(acc, out=acc)
@@ -519,14 +536,63 @@ def _selection_maps(target, lower, upper, shape: tuple[int, int]):
     return tuple(maps)
 
 
+def _spans_map(spans, shape: tuple[int, int]) -> np.ndarray:
+    """``spans`` as an (H, W) bool map of ``shape``."""
+    m = np.asarray(spans)
+    if m.shape != tuple(shape) or m.dtype != bool:
+        raise StackError(f"spans must be a bool map of shape {tuple(shape)}, "
+                         f"not {m.dtype} {m.shape}")
+    return m
+
+
+class _Glow:
+    """Pass-1 state of :func:`composite_sharpest`'s glow rule (see its ``spans``): whether
+    the slice nearest each pixel's target is clipped there, and the best and least measures
+    over the candidates not clipped at the pixel (made when the first clipped slice comes:
+    until then they equal the overall ones)."""
+
+    def __init__(self, nearest: np.ndarray):
+        self.nearest = nearest
+        self.nearest_clipped = self.best = self.least = None
+
+    def add(self, j, e, candidate, clipped, best, least) -> None:
+        """Take slice ``j`` (``best``, ``least``: the overall maps before it)."""
+        if clipped is None:
+            if self.best is not None:
+                cv2.max(self.best, e, dst=self.best)
+                cv2.min(self.least, np.where(candidate, e, np.float32(np.inf)), dst=self.least)
+            return
+        if self.best is None:
+            self.best, self.least = best.copy(), least.copy()
+            self.nearest_clipped = np.zeros(best.shape, bool)
+        self.nearest_clipped |= clipped & (self.nearest == j)
+        clear = candidate & ~clipped
+        cv2.max(self.best, np.where(clear, e, np.float32(-np.inf)), dst=self.best)
+        cv2.min(self.least, np.where(clear, e, np.float32(np.inf)), dst=self.least)
+
+    def dropped(self, spans, best, least) -> np.ndarray | None:
+        """(H, W) bool where clipped candidates weigh nothing, or None; ``best`` and
+        ``least`` are made the unclipped candidates' there."""
+        if self.best is None:
+            return None
+        # the nearest slice is always a candidate: unclipped, it keeps the best finite
+        drop = spans & ~self.nearest_clipped
+        np.copyto(best, self.best, where=drop)
+        np.copyto(least, self.least, where=drop)
+        return drop
+
+
 def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: float,
-                        window: int):
-    """``(j, measure, candidate)`` for each slice ``j`` of ``todo`` in turn: its sharpness
-    (5x5 Laplacian energy of the encoded luminance) where it is a candidate (focused within
-    ``[lo, hi]``, or the slice nearest the target), -inf elsewhere (weight exp(-inf) = 0).
-    The measures are computed a slice ahead in a worker (OpenCV releases the GIL) when the
-    frames are large enough for that to pay (:func:`~focusd.pipeline.threads.overlap_pays`)."""
-    from focusd.pipeline.depth import encoded_luminance, focus_measure
+                        window: int, clipped: bool = False):
+    """``(j, measure, candidate, clipped)`` for each slice ``j`` of ``todo`` in turn: its
+    sharpness (5x5 Laplacian energy of the encoded luminance) where it is a candidate
+    (focused within ``[lo, hi]``, or the slice nearest the target), -inf elsewhere (weight
+    exp(-inf) = 0), and with ``clipped`` its clipped pixels
+    (:func:`~focusd.pipeline.depth.clipped_mask`; None where it has none, or without
+    ``clipped``). The measures are computed a slice ahead in a worker (OpenCV releases the
+    GIL) when the frames are large enough for that to pay
+    (:func:`~focusd.pipeline.threads.overlap_pays`)."""
+    from focusd.pipeline.depth import clipped_mask, encoded_luminance, focus_measure
 
     low = np.float32(-np.inf)
 
@@ -537,7 +603,7 @@ def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: flo
         candidate = (lo <= pj) & (pj <= hi)
         candidate |= nearest == j
         e[~candidate] = low
-        return j, e, candidate
+        return j, e, candidate, clipped_mask(f[j]) if clipped else None
 
     if not overlap_pays(f.shape[1] * f.shape[2]):
         for j in todo:
@@ -559,13 +625,16 @@ _EXP_FLOOR = -87.0
 _WEIGHT_FLOOR = float(np.exp(np.float32(_EXP_FLOOR)) * np.float32(1.0001))
 
 
-def _weighted_sum(f, measures, best, tau) -> np.ndarray:
-    """(H, W, C) float32: the slices' mean weighted by ``exp((E_j - E_max) / tau)``."""
+def _weighted_sum(f, measures, best, tau, dropped=None) -> np.ndarray:
+    """(H, W, C) float32: the slices' mean weighted by ``exp((E_j - E_max) / tau)``, but
+    nothing where a slice is clipped within ``dropped``."""
     z, h, w = f.shape[:3]
     channels = f.shape[3] if f.ndim == 4 else 1
     total = np.zeros((h, w), np.float32)
     acc = np.zeros((h, w, channels), np.float32)
-    for j, e, _ in measures:
+    for j, e, _, clipped in measures:
+        if dropped is not None and clipped is not None:
+            e = np.where(clipped & dropped, np.float32(-np.inf), e)
         # (e - best) <= 0 on candidates, -inf on the others (they weigh nothing). Below
         # _EXP_FLOOR a weight would be subnormal or zero, which OpenCV's exp computes some
         # thirty times slower than a normal one: such weights are made exactly zero instead.

@@ -367,8 +367,9 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     near object's rim beside strong texture or a background pixel beside a sharp near
     edge), so the candidates span that range: from its nearest depth down to its farthest,
     but never farther than the halo-free map the trusted pixels impose (no focus beyond
-    it lets a near object's light in), half a pixel of blur beyond either end. The
-    candidates' measured sharpness, on a far finer window, decides among them."""
+    it lets a near object's light in), half a pixel of blur beyond either end (``spans``:
+    there a highlight's glow in a defocused candidate weighs nothing). The candidates'
+    measured sharpness, on a far finer window, decides among them."""
     units, shape = prepared.focus_units, prepared.shape[1:3]
     target = full_rows(rows, shape)
     radius = max(1, int(prepared.map_depth.window) // 2)
@@ -397,7 +398,10 @@ def selection(prepared, rows, halo_floor=None) -> dict:
         np.minimum(upper, ps[seen[1]], out=upper)
         np.maximum(lower, ps[seen[0]], out=lower)
     slices = compositing.sharpest_candidates(positions, target, lower, upper)
-    return {"target": target, "lower": lower, "upper": upper, "slices": slices}
+    # the pixels whose candidates span the depth range around them
+    spans = np.ones(shape, bool) if supported is None else ~np.asarray(supported, bool)
+    return {"target": target, "lower": lower, "upper": upper, "slices": slices,
+            "spans": spans}
 
 
 def _gather(prepared, interpolation: str, halo_map: _HaloMap, out_dtype: str,
@@ -435,6 +439,7 @@ def _gather(prepared, interpolation: str, halo_map: _HaloMap, out_dtype: str,
             linear=prepared.color == "linear",
             out_dtype=out_dtype,
             slices=chosen["slices"],
+            spans=chosen["spans"],
         )
     else:
         image = compositing.composite_target(

@@ -1,0 +1,78 @@
+"""The per-pixel selection among candidate slices (composite.composite_sharpest)."""
+import cv2
+import numpy as np
+import pytest
+
+from focusd.pipeline.composite import composite_sharpest
+from focusd.pipeline.errors import StackError
+
+SIZE = 48
+CENTRE = (SIZE // 2, SIZE // 2)
+
+
+def _surface(seed: int = 0) -> np.ndarray:
+    """(H, W, 3) uint8: a grey surface with fine detail (values 80..120)."""
+    rng = np.random.default_rng(seed)
+    detail = cv2.GaussianBlur(rng.normal(0, 1, (SIZE, SIZE)).astype(np.float32), (0, 0), 0.7)
+    grey = np.clip(100 + 20 * detail / detail.std(), 0, 255).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=2)
+
+
+def _disc(radius: float) -> np.ndarray:
+    y, x = np.indices((SIZE, SIZE))
+    return np.hypot(y - CENTRE[0], x - CENTRE[1]) <= radius
+
+
+def _glow_stack(core_radius: float = 0.0):
+    """Three slices of one surface: slice 0 in focus (with a clipped core of
+    ``core_radius`` px, if any), slices 1 and 2 defocused views in which a point light's
+    clipped glow covers 5 and 9 px around the centre."""
+    frames = np.stack([_surface()] * 3)
+    for k, radius in ((1, 5.0), (2, 9.0)):
+        frames[k][_disc(radius)] = 255
+    if core_radius:
+        frames[0][_disc(core_radius)] = 255
+    return frames
+
+
+def _select(frames, spans):
+    z = frames.shape[0]
+    positions = np.arange(z, dtype=np.float64)
+    target = np.zeros((SIZE, SIZE))  # slice 0's focus
+    lower = np.full((SIZE, SIZE), -0.5, np.float32)
+    upper = np.full((SIZE, SIZE), z - 0.5, np.float32)  # every slice a candidate
+    return composite_sharpest(frames, positions, target, lower=lower, upper=upper,
+                              out_dtype="input", spans=spans)
+
+
+def test_a_highlights_glow_in_a_defocused_candidate_weighs_nothing():
+    frames = _glow_stack()
+    glow = _disc(9.0)
+    # without the rule the glow's clipped rim out-contrasts the surface's detail
+    old = _select(frames, None)
+    assert np.abs(old[glow].astype(int) - frames[0][glow]).mean() > 50
+    # where the candidates span a depth range, the slice at the pixel's own focus is not
+    # clipped, so a clipped candidate is a highlight's glow: the surface comes back exactly
+    new = _select(frames, np.ones((SIZE, SIZE), bool))
+    np.testing.assert_array_equal(new[glow], frames[0][glow])
+    # where every candidate is in focus (spans False) nothing changes
+    kept = _select(frames, ~glow)
+    np.testing.assert_array_equal(kept, old)
+
+
+def test_a_highlight_clipped_at_its_own_focus_keeps_its_clipped_candidates():
+    frames = _glow_stack(core_radius=2.0)
+    out = _select(frames, np.ones((SIZE, SIZE), bool))
+    core, ring = _disc(2.0), _disc(9.0) & ~_disc(3.5)
+    # the highlight's own pixels stay white (every candidate is clipped there) ...
+    assert (out[core] == 255).all()
+    # ... and its glow's ring beyond the core's reach is the surface again
+    np.testing.assert_array_equal(out[ring], frames[0][ring])
+
+
+def test_spans_must_be_a_bool_map_of_the_frames_shape():
+    frames = _glow_stack()
+    with pytest.raises(StackError, match="spans"):
+        _select(frames, np.ones((SIZE, SIZE + 1), bool))
+    with pytest.raises(StackError, match="spans"):
+        _select(frames, np.ones((SIZE, SIZE), np.float32))

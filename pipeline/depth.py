@@ -909,12 +909,12 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     lut = np.zeros(n, np.uint8)
     lut[blooms + steady] = 1
     zone = cv2.dilate(lut[labels], _disc(radius)) > 0
-    # each bloom's own focus: where its clipped area is smallest (the middle of the slices
-    # within noise of it); its core there, the pixels it clips in that slice
+    # each bloom's own focus: the vertex of its clipped area's valley over the sweep; its
+    # core there, the pixels it clips in that slice
     packed = dict(clipped["slices"])
     cores = []
     for c in blooms:
-        rank = _smallest_area_rank(areas[:, c])
+        rank = _clipped_area_focus(areas[:, c])
         bits = np.unpackbits(packed[rank])[: labels.size].reshape(labels.shape) > 0
         core = bits & (labels == c)
         cores.append((cv2.dilate(core.view(np.uint8), _KERNEL3) > 0, rank))
@@ -930,6 +930,53 @@ def _smallest_area_rank(areas: np.ndarray) -> int:
     clipped_at = np.flatnonzero(areas > 0)
     low = clipped_at[areas[clipped_at] <= areas[clipped_at].min() + _BLOOM_NOISE_PX]
     return int(low[len(low) // 2])
+
+
+#: Step (sorted slice ranks) of the foci :func:`_clipped_area_focus` tries.
+_AREA_FOCUS_STEP = 0.25
+
+
+def _clipped_area_focus(areas: np.ndarray) -> int:
+    """The sorted rank where a blooming highlight is in focus, from its clipped area in each
+    slice (``areas``, (Z,) pixel counts by sorted rank): the vertex of the valley fitted to
+    the counts of the slices where it clips.
+
+    A spot of radius r under a blur of radius ``R = k |x - d|`` (thin lens: linear in
+    dioptres, x the slice's focus, d the spot's) clips over about ``pi (r + R)**2``
+    pixels, ``c0 + c1 |x - d| + c2 (x - d)**2`` with every coefficient >= 0: a convex
+    valley with its vertex at the spot's focus. Counts of a few pixels are noisy by a pixel
+    or two, and a spot whose focus lies near an end of the sweep shows one arm of the
+    valley only, over which the slices within noise of the smallest count can stretch
+    half-way into the sweep; a fit over every count is not pulled that way. The fit is
+    least squares with non-negative coefficients for each focus on a grid of
+    ``_AREA_FOCUS_STEP`` ranks over the clipped slices; the best focus (the middle of
+    those that fit equally well, as on a flat curve) is rounded to a slice that clips.
+    Slices where the spot does not clip (dimmed below the clipping level, or behind an
+    occluder) are left out."""
+    at = np.flatnonzero(areas > 0)
+    if at.size < 3:
+        return int(at[len(at) // 2])
+    x = at.astype(np.float64)
+    y = areas[at].astype(np.float64)
+    foci = np.arange(x[0], x[-1] + 1e-9, _AREA_FOCUS_STEP)
+    u = np.abs(x[None, :] - foci[:, None])  # (foci, slices)
+    basis = np.stack([np.ones_like(u), u, u * u], axis=2)  # (foci, slices, 3)
+    sse = np.full(foci.size, np.inf)
+    # non-negative least squares over 3 coefficients: the best feasible least-squares fit
+    # over each subset of them (the optimum is one of these)
+    for columns in ((0,), (1,), (2,), (0, 1), (0, 2), (1, 2), (0, 1, 2)):
+        a = basis[..., list(columns)]
+        gram = np.einsum("fsi,fsj->fij", a, a)
+        rhs = np.einsum("fsi,s->fi", a, y)
+        ok = np.abs(np.linalg.det(gram)) > 1e-12
+        coef = np.zeros(rhs.shape)
+        coef[ok] = np.linalg.solve(gram[ok], rhs[ok][..., None])[..., 0]
+        feasible = ok & np.all(coef >= -1e-12, axis=1)
+        err = ((np.einsum("fsi,fi->fs", a, coef) - y) ** 2).sum(axis=1)
+        sse = np.where(feasible & (err < sse), err, sse)
+    tied = np.flatnonzero(sse <= sse.min() * (1 + 1e-9) + 1e-9)
+    focus = foci[tied[len(tied) // 2]]
+    return int(at[np.abs(x - focus).argmin()])
 
 
 def _always_clipped(clipped: dict, z: int, shape: tuple[int, int]) -> np.ndarray | None:

@@ -953,3 +953,35 @@ def test_clipped_mask_is_any_colour_channel_at_the_top(dtype, shape):
     expected = colour >= level if colour.ndim == 2 else (colour >= level).any(axis=-1)
     np.testing.assert_array_equal(clipped_mask(frame), expected)
     assert clipped_mask(np.zeros(shape, dtype)) is None
+
+
+def _spot_areas(focus, slices, seed, *, radius=0.8, blur_per_rank=0.15):
+    """Clipped pixel counts by sorted rank of a spot of ``radius`` px focused at rank ``focus``
+    (thin lens: blur radius linear in the rank's distance), give or take a pixel of noise."""
+    rng = np.random.default_rng(seed)
+    ranks = np.arange(slices)
+    area = np.pi * (radius + blur_per_rank * np.abs(ranks - focus)) ** 2
+    return np.maximum(np.rint(area + rng.integers(-1, 2, slices)), 1.0)
+
+
+def test_a_blooming_highlights_focus_is_the_vertex_of_its_clipped_areas():
+    # counts of 2-9 px, noisy by a pixel: the slices within noise of the smallest count
+    # stretch over a third of the sweep, and from a focus near an end they reach inward
+    from focusd.pipeline.depth import _clipped_area_focus
+
+    slices = 16
+    errors = []
+    for focus in (0.0, 0.7, 2.5, 7.3, 12.0, 15.0):
+        for seed in range(20):
+            errors.append(abs(_clipped_area_focus(_spot_areas(focus, slices, seed)) - focus))
+    errors = np.array(errors)
+    # (the middle of the slices within noise of the smallest count: mean 0.7, up to 2)
+    assert errors.mean() < 0.5 and errors.max() <= 1.5, (errors.mean(), errors.max())
+    # a flat count says nothing: the middle of the slices where it clips
+    flat = np.zeros(slices)
+    flat[2:13] = 4
+    assert _clipped_area_focus(flat) == 7
+    # slices where the spot does not clip (behind an occluder, or dimmed) are left out
+    areas = _spot_areas(0.7, slices, 0)
+    areas[11:] = 0
+    assert _clipped_area_focus(areas) <= 2

@@ -492,10 +492,11 @@ def composite_sharpest(
     glow = _Glow(nearest) if spans is not None else None
     high = np.float32(np.inf)
     for j, e, candidate, clipped in each():
+        candidate_e = np.where(candidate, e, high)
         if glow is not None:
-            glow.add(j, e, candidate, clipped, best, least)
+            glow.add(j, e, candidate_e, clipped, best, least)
         cv2.max(best, e, dst=best)
-        cv2.min(least, np.where(candidate, e, high), dst=least)
+        cv2.min(least, candidate_e, dst=least)
         if kept is not None:
             kept.append((j, e, None, clipped))
     dropped = None if glow is None else glow.dropped(spans, best, least)
@@ -549,36 +550,39 @@ class _Glow:
     """Pass-1 state of :func:`composite_sharpest`'s glow rule (see its ``spans``): whether
     the slice nearest each pixel's target is clipped there, and the best and least measures
     over the candidates not clipped at the pixel (made when the first clipped slice comes:
-    until then they equal the overall ones)."""
+    until then they equal the overall ones). Clipped pixels are few, so a clipped slice
+    costs the overall update and a restore at its clipped pixels (flat indices)."""
 
     def __init__(self, nearest: np.ndarray):
-        self.nearest = nearest
+        self.nearest = nearest.reshape(-1)
         self.nearest_clipped = self.best = self.least = None
 
-    def add(self, j, e, candidate, clipped, best, least) -> None:
-        """Take slice ``j`` (``best``, ``least``: the overall maps before it)."""
-        if clipped is None:
-            if self.best is not None:
-                cv2.max(self.best, e, dst=self.best)
-                cv2.min(self.least, np.where(candidate, e, np.float32(np.inf)), dst=self.least)
-            return
+    def add(self, j, e, candidate_e, clipped, best, least) -> None:
+        """Take slice ``j``: its measure ``e``, the same with +inf where it is no candidate
+        (``candidate_e``), the flat indices of its clipped pixels (or None); ``best`` and
+        ``least`` are the overall maps before it."""
         if self.best is None:
+            if clipped is None:
+                return
             self.best, self.least = best.copy(), least.copy()
-            self.nearest_clipped = np.zeros(best.shape, bool)
-        self.nearest_clipped |= clipped & (self.nearest == j)
-        clear = candidate & ~clipped
-        cv2.max(self.best, np.where(clear, e, np.float32(-np.inf)), dst=self.best)
-        cv2.min(self.least, np.where(clear, e, np.float32(np.inf)), dst=self.least)
+            self.nearest_clipped = np.zeros(best.size, bool)
+        if clipped is not None:
+            self.nearest_clipped[clipped[self.nearest[clipped] == j]] = True
+            kept = self.best.reshape(-1)[clipped], self.least.reshape(-1)[clipped]
+        cv2.max(self.best, e, dst=self.best)
+        cv2.min(self.least, candidate_e, dst=self.least)
+        if clipped is not None:
+            self.best.reshape(-1)[clipped], self.least.reshape(-1)[clipped] = kept
 
     def dropped(self, spans, best, least) -> np.ndarray | None:
-        """(H, W) bool where clipped candidates weigh nothing, or None; ``best`` and
+        """(H * W,) bool where clipped candidates weigh nothing, or None; ``best`` and
         ``least`` are made the unclipped candidates' there."""
         if self.best is None:
             return None
         # the nearest slice is always a candidate: unclipped, it keeps the best finite
-        drop = spans & ~self.nearest_clipped
-        np.copyto(best, self.best, where=drop)
-        np.copyto(least, self.least, where=drop)
+        drop = spans.reshape(-1) & ~self.nearest_clipped
+        np.copyto(best.reshape(-1), self.best.reshape(-1), where=drop)
+        np.copyto(least.reshape(-1), self.least.reshape(-1), where=drop)
         return drop
 
 
@@ -587,7 +591,7 @@ def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: flo
     """``(j, measure, candidate, clipped)`` for each slice ``j`` of ``todo`` in turn: its
     sharpness (5x5 Laplacian energy of the encoded luminance) where it is a candidate
     (focused within ``[lo, hi]``, or the slice nearest the target), -inf elsewhere (weight
-    exp(-inf) = 0), and with ``clipped`` its clipped pixels
+    exp(-inf) = 0), and with ``clipped`` the flat indices of its clipped pixels
     (:func:`~focusd.pipeline.depth.clipped_mask`; None where it has none, or without
     ``clipped``). The measures are computed a slice ahead in a worker (OpenCV releases the
     GIL) when the frames are large enough for that to pay
@@ -603,7 +607,8 @@ def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: flo
         candidate = (lo <= pj) & (pj <= hi)
         candidate |= nearest == j
         e[~candidate] = low
-        return j, e, candidate, clipped_mask(f[j]) if clipped else None
+        seen = clipped_mask(f[j]) if clipped else None
+        return j, e, candidate, None if seen is None else np.flatnonzero(seen)
 
     if not overlap_pays(f.shape[1] * f.shape[2]):
         for j in todo:
@@ -627,14 +632,14 @@ _WEIGHT_FLOOR = float(np.exp(np.float32(_EXP_FLOOR)) * np.float32(1.0001))
 
 def _weighted_sum(f, measures, best, tau, dropped=None) -> np.ndarray:
     """(H, W, C) float32: the slices' mean weighted by ``exp((E_j - E_max) / tau)``, but
-    nothing where a slice is clipped within ``dropped``."""
+    nothing where a slice is clipped within ``dropped`` ((H * W,) bool)."""
     z, h, w = f.shape[:3]
     channels = f.shape[3] if f.ndim == 4 else 1
     total = np.zeros((h, w), np.float32)
     acc = np.zeros((h, w, channels), np.float32)
     for j, e, _, clipped in measures:
         if dropped is not None and clipped is not None:
-            e = np.where(clipped & dropped, np.float32(-np.inf), e)
+            e.reshape(-1)[clipped[dropped[clipped]]] = -np.inf  # (e is not used again)
         # (e - best) <= 0 on candidates, -inf on the others (they weigh nothing). Below
         # _EXP_FLOOR a weight would be subnormal or zero, which OpenCV's exp computes some
         # thirty times slower than a normal one: such weights are made exactly zero instead.

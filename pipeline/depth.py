@@ -246,21 +246,29 @@ def clipped_mask(frame: np.ndarray) -> np.ndarray | None:
             return None
         level = math.floor(level * 0.995)
     channels = frame if frame.ndim == 2 else frame[..., : min(3, frame.shape[2])]
-    if float(channels.max()) < level:
+    h, w = channels.shape[:2]
+    samples = np.ascontiguousarray(channels).reshape(h, -1)
+    if float(samples.max()) < level:
         return None  # the common case, at the cost of one reduction
+    # a highlight's few rows are all the mask needs to look at
+    rows = np.flatnonzero(samples.max(axis=1) >= level)
+    mask = np.zeros((h, w), bool)
+    # (a run of rows is a view; scattered rows are gathered)
+    span = slice(int(rows[0]), int(rows[-1]) + 1) if rows[-1] - rows[0] + 1 == rows.size \
+        else rows
     if channels.ndim == 3:
         # compare first, on the interleaved samples, then OR the channels' bytes: half the
         # memory traffic of splitting and maximising 16-bit planes
-        h, w, c = channels.shape
-        hit = cv2.compare(np.ascontiguousarray(channels).reshape(h, w * c), level, cv2.CMP_GE)
-        planes = cv2.split(hit.reshape(h, w, c))
+        c = channels.shape[2]
+        hit = cv2.compare(np.ascontiguousarray(samples[span]), level, cv2.CMP_GE)
+        planes = cv2.split(hit.reshape(-1, w, c))
         seen = planes[0]
         for plane in planes[1:]:
             seen = cv2.max(seen, plane)
-        mask = seen > 0
+        mask[span] = seen > 0
     else:
-        mask = channels >= level
-    return mask if mask.any() else None
+        mask[span] = samples[span] >= level
+    return mask
 
 
 _SRGB_DECODE: dict = {}

@@ -35,28 +35,41 @@ def _glow_stack(core_radius: float = 0.0):
     return frames
 
 
-def _select(frames, spans):
+def _select(frames, spans, linear=False):
     z = frames.shape[0]
     positions = np.arange(z, dtype=np.float64)
     target = np.zeros((SIZE, SIZE))  # slice 0's focus
     lower = np.full((SIZE, SIZE), -0.5, np.float32)
     upper = np.full((SIZE, SIZE), z - 0.5, np.float32)  # every slice a candidate
     return composite_sharpest(frames, positions, target, lower=lower, upper=upper,
-                              out_dtype="input", spans=spans)
+                              linear=linear, out_dtype="input", spans=spans)
 
 
-def test_a_highlights_glow_in_a_defocused_candidate_weighs_nothing():
-    frames = _glow_stack()
+def _as(kind: str, frames: np.ndarray) -> np.ndarray:
+    """The uint8 RGB stack as 16-bit grey or as linear float32 RGB (clipped at 1.0)."""
+    if kind == "uint16 grey":
+        return frames[..., 0].astype(np.uint16) * 257
+    if kind == "float32 linear":
+        return (frames.astype(np.float32) / 255.0) ** 2.2
+    return frames
+
+
+@pytest.mark.parametrize("kind", ["uint8 rgb", "uint16 grey", "float32 linear"])
+def test_a_highlights_glow_in_a_defocused_candidate_weighs_nothing(kind):
+    frames = _as(kind, _glow_stack())
+    linear = kind == "float32 linear"
     glow = _disc(9.0)
+    scale = {"uint8 rgb": 1.0, "uint16 grey": 257.0, "float32 linear": 1 / 255.0}[kind]
     # without the rule the glow's clipped rim out-contrasts the surface's detail
-    old = _select(frames, None)
-    assert np.abs(old[glow].astype(int) - frames[0][glow]).mean() > 50
+    old = _select(frames, None, linear)
+    assert np.abs(old[glow].astype(np.float64) - frames[0][glow]).mean() > 50 * scale
     # where the candidates span a depth range, the slice at the pixel's own focus is not
     # clipped, so a clipped candidate is a highlight's glow: the surface comes back exactly
-    new = _select(frames, np.ones((SIZE, SIZE), bool))
-    np.testing.assert_array_equal(new[glow], frames[0][glow])
+    new = _select(frames, np.ones((SIZE, SIZE), bool), linear)
+    # (float32 weights normalise to one within rounding)
+    np.testing.assert_allclose(new[glow], frames[0][glow], rtol=1e-6)
     # where every candidate is in focus (spans False) nothing changes
-    kept = _select(frames, ~glow)
+    kept = _select(frames, ~glow, linear)
     np.testing.assert_array_equal(kept, old)
 
 

@@ -942,6 +942,9 @@ def _smallest_area_rank(areas: np.ndarray) -> int:
 
 #: Step (sorted slice ranks) of the foci :func:`_clipped_area_focus` tries.
 _AREA_FOCUS_STEP = 0.25
+#: The subsets of the valley's coefficients (1, |x - d|, (x - d)**2) it fits.
+_AREA_FIT_SUBSETS = tuple(np.array(c) for c in ((0,), (1,), (2,), (0, 1), (0, 2), (1, 2),
+                                                 (0, 1, 2)))
 
 
 def _clipped_area_focus(areas: np.ndarray) -> int:
@@ -968,20 +971,23 @@ def _clipped_area_focus(areas: np.ndarray) -> int:
     y = areas[at].astype(np.float64)
     foci = np.arange(x[0], x[-1] + 1e-9, _AREA_FOCUS_STEP)
     u = np.abs(x[None, :] - foci[:, None])  # (foci, slices)
-    basis = np.stack([np.ones_like(u), u, u * u], axis=2)  # (foci, slices, 3)
+    # the normal equations of the basis (1, u, u**2) from the moments of u: for each focus,
+    # gram[i, j] = sum u**(i + j) and rhs[i] = sum u**i y
+    powers = [np.ones_like(u), u, u * u, u * u * u, (u * u) ** 2]
+    moments = np.stack([p.sum(axis=1) for p in powers], axis=1)  # (foci, 5)
+    rhs_all = np.stack([p @ y for p in powers[:3]], axis=1)  # (foci, 3)
+    yy = float(y @ y)
     sse = np.full(foci.size, np.inf)
     # non-negative least squares over 3 coefficients: the best feasible least-squares fit
     # over each subset of them (the optimum is one of these)
-    for columns in ((0,), (1,), (2,), (0, 1), (0, 2), (1, 2), (0, 1, 2)):
-        a = basis[..., list(columns)]
-        gram = np.einsum("fsi,fsj->fij", a, a)
-        rhs = np.einsum("fsi,s->fi", a, y)
-        ok = np.abs(np.linalg.det(gram)) > 1e-12
-        coef = np.zeros(rhs.shape)
-        coef[ok] = np.linalg.solve(gram[ok], rhs[ok][..., None])[..., 0]
-        feasible = ok & np.all(coef >= -1e-12, axis=1)
-        err = ((np.einsum("fsi,fi->fs", a, coef) - y) ** 2).sum(axis=1)
-        sse = np.where(feasible & (err < sse), err, sse)
+    for idx in _AREA_FIT_SUBSETS:
+        # (a vanishing ridge keeps the one degenerate system, u = 0 at a lone slice, solvable)
+        gram = moments[:, idx[:, None] + idx[None, :]] + 1e-9 * np.eye(idx.size)
+        rhs = rhs_all[:, idx]
+        coef = np.linalg.solve(gram, rhs[..., None])[..., 0]
+        # the least-squares residual: |A c - y|**2 = y.y - c.rhs where gram c = rhs
+        err = yy - (coef * rhs).sum(axis=1)
+        sse = np.where(np.all(coef >= -1e-12, axis=1) & (err < sse), err, sse)
     tied = np.flatnonzero(sse <= sse.min() * (1 + 1e-9) + 1e-9)
     focus = foci[tied[len(tied) // 2]]
     return int(at[np.abs(x - focus).argmin()])

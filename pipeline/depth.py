@@ -921,8 +921,9 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     # core there, the pixels it clips in that slice
     packed = dict(clipped["slices"])
     cores = []
-    for c in blooms:
-        rank = _clipped_area_focus(areas[:, c])
+    foci = _clipped_area_foci(areas[:, blooms]) if blooms else []
+    for c, rank in zip(blooms, foci, strict=True):
+        rank = int(rank)
         bits = np.unpackbits(packed[rank])[: labels.size].reshape(labels.shape) > 0
         core = bits & (labels == c)
         cores.append((cv2.dilate(core.view(np.uint8), _KERNEL3) > 0, rank))
@@ -940,17 +941,17 @@ def _smallest_area_rank(areas: np.ndarray) -> int:
     return int(low[len(low) // 2])
 
 
-#: Step (sorted slice ranks) of the foci :func:`_clipped_area_focus` tries.
+#: Step (sorted slice ranks) of the foci :func:`_clipped_area_foci` tries.
 _AREA_FOCUS_STEP = 0.25
 #: The subsets of the valley's coefficients (1, |x - d|, (x - d)**2) it fits.
 _AREA_FIT_SUBSETS = tuple(np.array(c) for c in ((0,), (1,), (2,), (0, 1), (0, 2), (1, 2),
                                                  (0, 1, 2)))
 
 
-def _clipped_area_focus(areas: np.ndarray) -> int:
-    """The sorted rank where a blooming highlight is in focus, from its clipped area in each
-    slice (``areas``, (Z,) pixel counts by sorted rank): the vertex of the valley fitted to
-    the counts of the slices where it clips.
+def _clipped_area_foci(areas: np.ndarray) -> np.ndarray:
+    """The sorted rank where each blooming highlight is in focus, from its clipped area in
+    each slice (``areas``, (Z, N) pixel counts by sorted rank, one column per highlight):
+    the vertex of the valley fitted to the counts of the slices where it clips; (N,) int.
 
     A spot of radius r under a blur of radius ``R = k |x - d|`` (thin lens: linear in
     dioptres, x the slice's focus, d the spot's) clips over about ``pi (r + R)**2``
@@ -963,34 +964,63 @@ def _clipped_area_focus(areas: np.ndarray) -> int:
     ``_AREA_FOCUS_STEP`` ranks over the clipped slices; the best focus (the middle of
     those that fit equally well, as on a flat curve) is rounded to a slice that clips.
     Slices where the spot does not clip (dimmed below the clipping level, or behind an
-    occluder) are left out."""
-    at = np.flatnonzero(areas > 0)
-    if at.size < 3:
-        return int(at[len(at) // 2])
-    x = at.astype(np.float64)
-    y = areas[at].astype(np.float64)
-    foci = np.arange(x[0], x[-1] + 1e-9, _AREA_FOCUS_STEP)
-    u = np.abs(x[None, :] - foci[:, None])  # (foci, slices)
-    # the normal equations of the basis (1, u, u**2) from the moments of u: for each focus,
-    # gram[i, j] = sum u**(i + j) and rhs[i] = sum u**i y
+    occluder) are left out. All highlights are fitted at once (a night scene has
+    thousands), the small systems solved in closed form."""
+    areas = np.asarray(areas, np.float64)
+    z, n = areas.shape
+    clipped = areas > 0
+    ranks = np.arange(z)
+    first = np.argmax(clipped, axis=0)
+    last = z - 1 - np.argmax(clipped[::-1], axis=0)
+    foci = np.arange(0.0, z - 1 + 1e-9, _AREA_FOCUS_STEP)
+    u = np.abs(ranks[None, :] - foci[:, None])  # (foci, slices)
     powers = [np.ones_like(u), u, u * u, u * u * u, (u * u) ** 2]
-    moments = np.stack([p.sum(axis=1) for p in powers], axis=1)  # (foci, 5)
-    rhs_all = np.stack([p @ y for p in powers[:3]], axis=1)  # (foci, 3)
-    yy = float(y @ y)
-    sse = np.full(foci.size, np.inf)
+    weight = clipped.astype(np.float64)
+    # the normal equations of the basis (1, u, u**2) over each highlight's clipped slices:
+    # gram[i, j] = sum u**(i + j), rhs[i] = sum u**i y, each (foci, highlights)
+    moments = [p @ weight for p in powers]
+    rhs_all = [p @ (weight * areas) for p in powers[:3]]
+    yy = (weight * areas * areas).sum(axis=0)[None, :]
+    sse = np.full((foci.size, n), np.inf)
     # non-negative least squares over 3 coefficients: the best feasible least-squares fit
     # over each subset of them (the optimum is one of these)
     for idx in _AREA_FIT_SUBSETS:
         # (a vanishing ridge keeps the one degenerate system, u = 0 at a lone slice, solvable)
-        gram = moments[:, idx[:, None] + idx[None, :]] + 1e-9 * np.eye(idx.size)
-        rhs = rhs_all[:, idx]
-        coef = np.linalg.solve(gram, rhs[..., None])[..., 0]
+        gram = [[moments[i + j] + (1e-9 if i == j else 0.0) for j in idx] for i in idx]
+        rhs = [rhs_all[i] for i in idx]
+        coef = _solve_small(gram, rhs)
         # the least-squares residual: |A c - y|**2 = y.y - c.rhs where gram c = rhs
-        err = yy - (coef * rhs).sum(axis=1)
-        sse = np.where(np.all(coef >= -1e-12, axis=1) & (err < sse), err, sse)
-    tied = np.flatnonzero(sse <= sse.min() * (1 + 1e-9) + 1e-9)
-    focus = foci[tied[len(tied) // 2]]
-    return int(at[np.abs(x - focus).argmin()])
+        err = yy - sum(c * r for c, r in zip(coef, rhs, strict=True))
+        feasible = np.logical_and.reduce([c >= -1e-12 for c in coef])
+        sse = np.where(feasible & (err < sse), err, sse)
+    sse[(foci[:, None] < first[None, :]) | (foci[:, None] > last[None, :])] = np.inf
+    out = np.empty(n, np.int64)
+    for c in range(n):
+        at = np.flatnonzero(clipped[:, c])
+        if at.size < 3:
+            out[c] = at[len(at) // 2]
+            continue
+        tied = np.flatnonzero(sse[:, c] <= sse[:, c].min() * (1 + 1e-9) + 1e-9)
+        out[c] = at[np.abs(at - foci[tied[len(tied) // 2]]).argmin()]
+    return out
+
+
+def _solve_small(gram, rhs):
+    """Solve the 1x1, 2x2 or 3x3 systems ``gram c = rhs`` elementwise (``gram`` a nested
+    list of equal-shape arrays, ``rhs`` a list): Cramer's rule; the coefficients as a list."""
+    k = len(rhs)
+    if k == 1:
+        return [rhs[0] / gram[0][0]]
+    if k == 2:
+        (a, b), (_, d) = gram
+        det = a * d - b * b
+        return [(rhs[0] * d - rhs[1] * b) / det, (rhs[1] * a - rhs[0] * b) / det]
+    (a, b, c), (_, e, f), (_, _, i) = gram  # symmetric
+    co = [e * i - f * f, c * f - b * i, b * f - c * e,
+          a * i - c * c, b * c - a * f, a * e - b * b]  # the adjugate's distinct entries
+    det = a * co[0] + b * co[1] + c * co[2]
+    adj = [[co[0], co[1], co[2]], [co[1], co[3], co[4]], [co[2], co[4], co[5]]]
+    return [sum(adj[r][m] * rhs[m] for m in range(3)) / det for r in range(3)]
 
 
 def _always_clipped(clipped: dict, z: int, shape: tuple[int, int]) -> np.ndarray | None:

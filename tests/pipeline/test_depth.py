@@ -967,7 +967,10 @@ def _spot_areas(focus, slices, seed, *, radius=0.8, blur_per_rank=0.15):
 def test_a_blooming_highlights_focus_is_the_vertex_of_its_clipped_areas():
     # counts of 2-9 px, noisy by a pixel: the slices within noise of the smallest count
     # stretch over a third of the sweep, and from a focus near an end they reach inward
-    from focusd.pipeline.depth import _clipped_area_focus
+    from focusd.pipeline.depth import _clipped_area_foci
+
+    def _clipped_area_focus(areas):
+        return int(_clipped_area_foci(areas[:, None])[0])
 
     slices = 16
     errors = []
@@ -985,3 +988,7 @@ def test_a_blooming_highlights_focus_is_the_vertex_of_its_clipped_areas():
     areas = _spot_areas(0.7, slices, 0)
     areas[11:] = 0
     assert _clipped_area_focus(areas) <= 2
+    # many highlights at once give each its own answer
+    columns = [_spot_areas(f, slices, 3) for f in (0.0, 7.3, 15.0)] + [flat]
+    together = _clipped_area_foci(np.stack(columns, axis=1))
+    np.testing.assert_array_equal(together, [_clipped_area_focus(c) for c in columns])

@@ -943,6 +943,8 @@ def _smallest_area_rank(areas: np.ndarray) -> int:
 
 #: Step (sorted slice ranks) of the foci :func:`_clipped_area_foci` tries.
 _AREA_FOCUS_STEP = 0.25
+#: Highlights :func:`_clipped_area_foci` fits together (its maps are foci x highlights).
+_AREA_FIT_CHUNK = 256
 #: The subsets of the valley's coefficients (1, |x - d|, (x - d)**2) it fits.
 _AREA_FIT_SUBSETS = tuple(np.array(c) for c in ((0,), (1,), (2,), (0, 1), (0, 2), (1, 2),
                                                  (0, 1, 2)))
@@ -968,6 +970,9 @@ def _clipped_area_foci(areas: np.ndarray) -> np.ndarray:
     thousands), the small systems solved in closed form."""
     areas = np.asarray(areas, np.float64)
     z, n = areas.shape
+    if n > _AREA_FIT_CHUNK:  # (a few MB of normal equations at a time)
+        return np.concatenate([_clipped_area_foci(areas[:, i:i + _AREA_FIT_CHUNK])
+                               for i in range(0, n, _AREA_FIT_CHUNK)])
     clipped = areas > 0
     ranks = np.arange(z)
     first = np.argmax(clipped, axis=0)

@@ -988,7 +988,7 @@ def test_a_blooming_highlights_focus_is_the_vertex_of_its_clipped_areas():
     areas = _spot_areas(0.7, slices, 0)
     areas[11:] = 0
     assert _clipped_area_focus(areas) <= 2
-    # many highlights at once give each its own answer
+    # many highlights at once (more than one chunk of them) give each its own answer
     columns = [_spot_areas(f, slices, 3) for f in (0.0, 7.3, 15.0)] + [flat]
-    together = _clipped_area_foci(np.stack(columns, axis=1))
-    np.testing.assert_array_equal(together, [_clipped_area_focus(c) for c in columns])
+    together = _clipped_area_foci(np.tile(np.stack(columns, axis=1), (1, 70)))
+    np.testing.assert_array_equal(together, [_clipped_area_focus(c) for c in columns] * 70)

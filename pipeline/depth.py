@@ -814,8 +814,8 @@ def _unseen_peaks(best_idx, transforms, order, shape):
 def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float | None, *,
                      slices: int):
     """Pixels whose focus measure a clipped highlight confounds, and each highlight's core
-    (the pixels it clips where sharpest, dilated by a pixel) with the sorted rank of that
-    slice, its own focus; or None.
+    (the pixels it clips where sharpest, dilated by a pixel, as (rows, cols) indices) with
+    the sorted rank of that slice, its own focus; or None.
 
     A spot of radius r whose radiance is X times the clipping level stays clipped, under a
     blur of radius R, while ``X (r / (r + R))**2 >= 1``: its clipped area is smallest where
@@ -859,7 +859,7 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     if union is None or not union.any():
         return None
     radius = window // 2 + (int(math.ceil(max_blur_px)) if max_blur_px else 0)
-    n, labels = cv2.connectedComponents(union.view(np.uint8), connectivity=8)
+    n, labels, boxes, _ = cv2.connectedComponentsWithStats(union.view(np.uint8), connectivity=8)
     z = int(peak_rank.max()) + 1 if peak_rank.size else 1
     z = max(z, slices, 1 + max(rank for rank, _ in clipped["slices"]))
     areas = np.zeros((z, n), np.float64)
@@ -877,9 +877,21 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     ring = (cv2.dilate(union.view(np.uint8), _disc(radius + max(2, window // 2))) > 0) & ~inner
     # beside a depth edge the ring holds two surfaces, and the component is on one of them
     foci: dict[int, list[int]] = {}
-    for c in np.unique(owner[ring]):
-        ranks = peak_rank[ring & (owner == c)]
-        foci[int(c)] = sorted({int(np.percentile(ranks, q)) for q in (25, 50, 75)})
+    # the quartiles of each owner's ring ranks from one sort by (owner, rank), interpolated
+    # as np.percentile does (a starfield has thousands of owners)
+    ring_owner, ring_rank = owner[ring], peak_rank[ring].astype(np.float64)
+    by_owner = np.lexsort((ring_rank, ring_owner))
+    ring_owner, ring_rank = ring_owner[by_owner], ring_rank[by_owner]
+    owners, starts, counts = np.unique(ring_owner, return_index=True, return_counts=True)
+    quartiles = []
+    for q in (0.25, 0.5, 0.75):
+        at = q * (counts - 1)
+        lo = np.floor(at).astype(np.int64)
+        hi = np.minimum(lo + 1, counts - 1)
+        low = ring_rank[starts + lo]
+        quartiles.append(low + (at - lo) * (ring_rank[starts + hi] - low))
+    for c, q25, q50, q75 in zip(owners, *quartiles, strict=True):
+        foci[int(c)] = sorted({int(q25), int(q50), int(q75)})
     blur = float(max_blur_px) if max_blur_px else float(window // 2)
     disc_area = math.pi * max(blur, 1.0) ** 2
     blooms, steady = [], []
@@ -919,15 +931,30 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     zone = cv2.dilate(lut[labels], _disc(radius)) > 0
     # each bloom's own focus: the vertex of its clipped area's valley over the sweep; its
     # core there, the pixels it clips in that slice
-    packed = dict(clipped["slices"])
-    cores = []
-    foci = _clipped_area_foci(areas[:, blooms]) if blooms else []
-    for c, rank in zip(blooms, foci, strict=True):
-        rank = int(rank)
-        bits = np.unpackbits(packed[rank])[: labels.size].reshape(labels.shape) > 0
-        core = bits & (labels == c)
-        cores.append((cv2.dilate(core.view(np.uint8), _KERNEL3) > 0, rank))
-    return zone, cores
+    return zone, _bloom_cores(blooms, _clipped_area_foci(areas[:, blooms]) if blooms else [],
+                              labels, boxes, dict(clipped["slices"]))
+
+
+def _bloom_cores(blooms, foci, labels, boxes, packed) -> list:
+    """Each bloom's core: ``((rows, cols), rank)``, the pixels component ``c`` of ``labels``
+    clips in the slice of sorted rank ``foci[i]`` (bit-packed in ``packed``), dilated by a
+    pixel; in the order of ``blooms``. A starfield has thousands of blooms: each is cut from
+    its own box (``boxes``, connected-component stats), one slice's clipped pixels unpacked
+    at a time."""
+    height, width = labels.shape
+    found: dict = {}
+    unpacked_rank, bits = None, None
+    for i in sorted(range(len(blooms)), key=lambda k: int(foci[k])):
+        c, rank = blooms[i], int(foci[i])
+        if rank != unpacked_rank:
+            bits = np.unpackbits(packed[rank])[: labels.size].reshape(labels.shape) > 0
+            unpacked_rank = rank
+        x, y, w, h = (int(v) for v in boxes[c, :4])
+        y0, y1, x0, x1 = max(0, y - 1), min(height, y + h + 1), max(0, x - 1), min(width, x + w + 1)
+        core = bits[y0:y1, x0:x1] & (labels[y0:y1, x0:x1] == c)
+        rows, cols = np.nonzero(cv2.dilate(core.view(np.uint8), _KERNEL3))
+        found[i] = ((rows + y0, cols + x0), rank)
+    return [found[i] for i in range(len(blooms))]
 
 
 _KERNEL3 = np.ones((3, 3), np.uint8)
@@ -1604,7 +1631,7 @@ class _Unreliable:
     """Pixels whose measured peak is no evidence of their own focus."""
 
     glare: np.ndarray | None  # reached by a clipped highlight's bloom
-    glare_cores: list  # (mask, rank): highlights, at the focus of their smallest clipped area
+    glare_cores: list  # ((rows, cols), rank): highlights, at their own focus
     always_clipped: np.ndarray | None  # clipped in every slice
     clipped: np.ndarray | None = None  # clipped in some slice (the union)
     contested: np.ndarray | None = None  # near side of an edge, by colour the far side's
@@ -1946,7 +1973,7 @@ def _supported(plan: _Plan, scan: dict, unreliable: _Unreliable, extra: dict) ->
             square = np.ones((reach, reach), np.uint8)
             supported &= cv2.dilate(unreliable.clipped.view(np.uint8), square) == 0
         for core, _ in unreliable.glare_cores:
-            supported |= core
+            supported[core] = True
         extra["supported_fraction"] = float(supported.mean())
     return supported
 

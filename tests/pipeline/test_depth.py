@@ -992,3 +992,35 @@ def test_a_blooming_highlights_focus_is_the_vertex_of_its_clipped_areas():
     columns = [_spot_areas(f, slices, 3) for f in (0.0, 7.3, 15.0)] + [flat]
     together = _clipped_area_foci(np.tile(np.stack(columns, axis=1), (1, 70)))
     np.testing.assert_array_equal(together, [_clipped_area_focus(c) for c in columns] * 70)
+
+
+def test_bloom_cores_are_each_lights_clipped_pixels_at_its_focus():
+    # blooming point lights (clipped radius 1 + 0.5 |rank - focus| px) at known foci: each core
+    # is that light's clipped pixels in the slice of its focus, dilated by a pixel, and no
+    # other light's (the cores are cut from each light's own box)
+    from focusd.pipeline.depth import _highlight_reach
+
+    slices, shape = 16, (64, 96)
+    lights = [((16, 20), 3.0), ((20, 70), 12.0), ((48, 45), 7.0)]
+    masks = []
+    for rank in range(slices):
+        m = np.zeros(shape, np.uint8)
+        for (y, x), focus in lights:
+            cv2.circle(m, (x, y), int(round(1 + 0.5 * abs(rank - focus))), 1, -1)
+        masks.append(m > 0)
+    # each light sits on a surface at its own focus (the ring around it measures that)
+    yy, xx = np.mgrid[0 : shape[0], 0 : shape[1]]
+    nearest = np.argmin([np.hypot(yy - y, xx - x) for (y, x), _ in lights], axis=0)
+    peak_rank = np.array([round(f) for _, f in lights], np.uint16)[nearest]
+    zone, cores = _highlight_reach(_clipped_record(masks), peak_rank, 9, 4.0, slices=slices)
+    assert len(cores) == len(lights)
+    for ((y, x), focus), (pixels, rank) in zip(sorted(lights), sorted(cores, key=lambda c: (
+            c[0][0].min(), c[0][1].min())), strict=True):
+        assert abs(rank - focus) <= 1
+        own = np.zeros(shape, np.uint8)
+        cv2.circle(own, (x, y), int(round(1 + 0.5 * abs(rank - focus))), 1, -1)
+        expected = cv2.dilate(own & masks[rank].astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        got = np.zeros(shape, bool)
+        got[pixels] = True
+        np.testing.assert_array_equal(got, expected)
+        assert zone[pixels].all()

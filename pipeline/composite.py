@@ -608,7 +608,11 @@ def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: flo
         candidate |= nearest == j
         e[~candidate] = low
         seen = clipped_mask(f[j]) if clipped else None
-        return j, e, candidate, None if seen is None else np.flatnonzero(seen)
+        if seen is None:
+            return j, e, candidate, None
+        # (int32 halves what a stack clipped over much of the frame keeps beside its measures)
+        index = np.int32 if seen.size < 2**31 else np.int64
+        return j, e, candidate, np.flatnonzero(seen).astype(index)
 
     if not overlap_pays(f.shape[1] * f.shape[2]):
         for j in todo:

@@ -579,8 +579,9 @@ class _Glow:
         ``least`` are made the unclipped candidates' there."""
         if self.best is None:
             return None
-        # the nearest slice is always a candidate: unclipped, it keeps the best finite
-        drop = spans.reshape(-1) & ~self.nearest_clipped
+        # the nearest slice is a candidate (unless ``slices`` left it out): unclipped, it
+        # keeps the best finite; a pixel with no unclipped candidate keeps them all
+        drop = spans.reshape(-1) & ~self.nearest_clipped & np.isfinite(self.best.reshape(-1))
         np.copyto(best.reshape(-1), self.best.reshape(-1), where=drop)
         np.copyto(least.reshape(-1), self.least.reshape(-1), where=drop)
         return drop

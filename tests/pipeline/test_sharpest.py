@@ -89,3 +89,17 @@ def test_spans_must_be_a_bool_map_of_the_frames_shape():
         _select(frames, np.ones((SIZE, SIZE + 1), bool))
     with pytest.raises(StackError, match="spans"):
         _select(frames, np.ones((SIZE, SIZE), np.float32))
+
+
+def test_a_pixel_whose_candidates_are_all_clipped_keeps_them():
+    # ``slices`` leaves out the slice at the target's focus: inside the glow every remaining
+    # candidate is clipped, and the pixel keeps them (white), not a division by no weight
+    frames = _glow_stack()
+    positions = np.arange(3, dtype=np.float64)
+    out = composite_sharpest(frames, positions, np.zeros((SIZE, SIZE)),
+                             lower=np.full((SIZE, SIZE), -0.5, np.float32),
+                             upper=np.full((SIZE, SIZE), 2.5, np.float32),
+                             spans=np.ones((SIZE, SIZE), bool),
+                             slices=np.array([False, True, True]))
+    assert np.isfinite(out).all()
+    assert (out[_disc(5.0)] == 255).all()

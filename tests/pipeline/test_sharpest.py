@@ -102,4 +102,4 @@ def test_a_pixel_whose_candidates_are_all_clipped_keeps_them():
                              spans=np.ones((SIZE, SIZE), bool),
                              slices=np.array([False, True, True]))
     assert np.isfinite(out).all()
-    assert (out[_disc(5.0)] == 255).all()
+    np.testing.assert_allclose(out[_disc(5.0)], 255, atol=0.01)

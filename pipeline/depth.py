@@ -895,7 +895,16 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     blur = float(max_blur_px) if max_blur_px else float(window // 2)
     disc_area = math.pi * max(blur, 1.0) ** 2
     blooms, steady = [], []
-    for c in range(1, n):
+    # a bloom grows by more than noise (so its largest count exceeds its smallest by that),
+    # a steady point clips in every slice: the rest (a noisy near-white surface clips in
+    # thousands of specks) need no look
+    smallest_count = np.where(areas > 0, areas, np.inf).min(axis=0)
+    may_bloom = areas.max(axis=0) - smallest_count > _BLOOM_NOISE_PX
+    may_be_steady = areas[:slices].min(axis=0) > 0
+    for c in np.flatnonzero(may_bloom | may_be_steady):
+        if c == 0:
+            continue  # (the background)
+        c = int(c)
         a = areas[:, c]
         candidates = [f for f in foci.get(c, []) if a[f] > 0 and f + 1 < z]
         # the mean over the nearer slices steadies small pixel counts

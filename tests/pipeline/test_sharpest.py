@@ -103,3 +103,15 @@ def test_a_pixel_whose_candidates_are_all_clipped_keeps_them():
                              slices=np.array([False, True, True]))
     assert np.isfinite(out).all()
     np.testing.assert_allclose(out[_disc(5.0)], 255, atol=0.01)
+
+
+def test_the_glow_rule_is_the_same_when_the_measures_are_measured_again(monkeypatch):
+    # a stack too large for the first pass's cache measures every slice again in the second
+    # pass: the clipped candidates it drops are the same
+    from focusd.pipeline import composite as compositing
+
+    frames = _glow_stack(core_radius=2.0)
+    spans = np.ones((SIZE, SIZE), bool)
+    cached = _select(frames, spans)
+    monkeypatch.setattr(compositing, "SELECTION_CACHE_BYTES", 0)
+    np.testing.assert_array_equal(_select(frames, spans), cached)

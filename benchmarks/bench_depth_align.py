@@ -47,7 +47,8 @@ fill guide), beyond 6 px: layers 0.157 / 0.13 %, occluder 0.293 / 0.07 %, textur
 0.42 %, and the tilted plane (no depth edges) 0.432 / 1.10 %: only layers met the RMSE target.
 Since pixels without detail of their own in any slice take the fill's depth (the flat wall's
 measured peaks were its neighbours'): layers 0.157 / 0.13 %, occluder 0.294 / 0.08 %,
-textureless 0.154 / 0.34 %, tilted 0.416 / 1.09 %. Occluder's RMSE comes from 200 pixels off
+textureless 0.154 / 0.34 %, tilted 0.416 / 1.09 % (layers 0.159 / 0.13 % since a blooming
+highlight's focus comes from its clipped-area valley). Occluder's RMSE comes from 200 pixels off
 by more than 3 slices (88 % of its squared error), in a few blobs of background 7-10 px from
 the occluder: the largest (87 px) dark and weakly textured, where the fill left a depth between
 the two surfaces, the next two (39 and 26 px) with the occluder's depth.

@@ -140,10 +140,11 @@ class DepthResult:
         within that neighbourhood's reach (its half-width and the derivative stencil's pixel
         beyond: a clipped value is only a lower bound of its light, so the contrast beside it
         says nothing of the pixel's own focus; a blooming highlight's core, at its own focus
-        (the vertex of its clipped area's valley over the sweep), is the exception). Elsewhere the depth was won by detail
-        farther off (a flat surface beside a strong edge peaks where the edge's defocus
-        reaches it) or filled in: it is no evidence of a surface there, and halo correction
-        does not let such pixels constrain their neighbours.
+        (the vertex of its clipped area's valley over the sweep), is the exception).
+        Elsewhere the depth was won by detail farther off (a flat surface beside a strong
+        edge peaks where the edge's defocus reaches it) or filled in: it is no evidence of a
+        surface there, and halo correction does not let such pixels constrain their
+        neighbours.
     measured:
         ``(H, W)`` bool: pixels whose depth is their own measurement, not the fill's. False
         where the fill (step 4) outweighed the measured peak in the blend (confidence below

@@ -1895,8 +1895,12 @@ def _slice_colour_box(plan: _Plan, src: int, box) -> np.ndarray | None:
         cx = np.array([x0, x1 - 1, x0, x1 - 1], np.float64)
         cy = np.array([y0, y0, y1 - 1, y1 - 1], np.float64)
         sx, sy = m[0, 0] * cx + m[0, 1] * cy + m[0, 2], m[1, 0] * cx + m[1, 1] * cy + m[1, 2]
-        sy0, sy1 = max(0, int(np.floor(sy.min())) - 2), min(h, int(np.ceil(sy.max())) + 3)
-        sx0, sx1 = max(0, int(np.floor(sx.min())) - 2), min(w, int(np.ceil(sx.max())) + 3)
+        # (a box at the border of the reference may map wholly outside a magnified slice,
+        # which sees its own edge there, replicated: the crop then keeps that edge)
+        sy0 = min(max(0, int(np.floor(sy.min())) - 2), h - 1)
+        sx0 = min(max(0, int(np.floor(sx.min())) - 2), w - 1)
+        sy1 = max(min(h, int(np.ceil(sy.max())) + 3), sy0 + 1)
+        sx1 = max(min(w, int(np.ceil(sx.max())) + 3), sx0 + 1)
     rgb = _own_colour_box(plan, src, (sy0, sy1, sx0, sx1))
     if rgb is None or m is None:
         return None if rgb is None else rgb[y0 - sy0 : y1 - sy0, x0 - sx0 : x1 - sx0]

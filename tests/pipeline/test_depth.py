@@ -722,9 +722,12 @@ def test_pixels_whose_depth_the_fill_carried_are_no_halo_sources(lowlight_640):
 
 
 @pytest.mark.parametrize("scale", [1, 2])
-def test_a_slice_box_is_read_as_the_scan_sees_the_whole_slice(scale):
+@pytest.mark.parametrize("magnification", [1.03, 1.1])
+def test_a_slice_box_is_read_as_the_scan_sees_the_whole_slice(scale, magnification):
     # edge snapping reads a box of a slice (cropped, downscaled, warped); it must match the
-    # scan's colour of the whole slice (downscaled, warped) there, at the frame's border too
+    # scan's colour of the whole slice (downscaled, warped) there, at the frame's border too,
+    # where a box of the reference may map wholly outside a magnified slice (which sees its
+    # own edge there, replicated: an empty crop made OpenCV raise)
     from types import SimpleNamespace
 
     from focusd.pipeline.depth import _colour_of, _slice_colour_box, _to_reference
@@ -733,12 +736,16 @@ def test_a_slice_box_is_read_as_the_scan_sees_the_whole_slice(scale):
     h, w = 60, 90
     frame = cv2.GaussianBlur(rng.integers(0, 256, (h * scale, w * scale, 3), dtype=np.uint8),
                              (0, 0), 1.0)
-    transform = np.array([[1.03, 0.0, -1.2], [0.0, 1.03, -0.8]])  # a nearer slice's breathing
+    # a nearer slice's breathing about the frame's centre, plus a small shift
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    transform = np.array([[magnification, 0.0, cx - magnification * cx - 0.3],
+                          [0.0, magnification, cy - magnification * cy + 0.2]])
     plan = SimpleNamespace(h=h, w=w, frames=[frame], transforms=[transform], white=1.0,
                            size=None if scale == 1 else (w, h))
     small = frame if scale == 1 else cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
     whole = _to_reference(_colour_of(small), transform)
-    for y0, y1, x0, x1 in ((10, 30, 20, 50), (0, 15, 70, 90), (45, 60, 0, 25)):
+    for y0, y1, x0, x1 in ((10, 30, 20, 50), (0, 15, 70, 90), (45, 60, 0, 25),
+                           (0, 2, 88, 90), (58, 60, 0, 2), (58, 60, 88, 90)):
         box = _slice_colour_box(plan, 0, (y0, y1, x0, x1)).astype(int)
         assert box.shape == (y1 - y0, x1 - x0, 3)
         assert np.abs(box - whole[y0:y1, x0:x1]).max() <= 1

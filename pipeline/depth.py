@@ -10,7 +10,10 @@ sub-slice and robust:
    running sum and minimum, and the luminance of the sharpest slice (a free all-in-focus
    guide). The stack is never copied to floating point. Optionally each slice is
    area-downscaled as it is read (``scale``), and a second, fine window is summed from the
-   same pointwise measure to undo the box window's fattening of sharp near edges.
+   same pointwise measure to undo the box window's fattening of sharp near edges. The
+   peak is taken on measures levelled for noise (:class:`_NoiseLevelling`): in linear light
+   the noise a measure reads grows with the brightness of its window, which the defocused
+   glow of a bright neighbour changes from slice to slice.
 2. Sub-slice interpolation: a Gaussian (parabola in log-measure) through the peak and its two
    neighbours, fitted in dioptres, so unevenly spaced sweeps are handled exactly.
 3. A confidence per pixel from the peak's contrast against the rest of the sweep and its
@@ -488,12 +491,104 @@ class _PeakState:
                 "best_idx": self.best_idx, "total": self.total, "lowest": self.lowest}
 
 
-def _scan(measures, h: int, w: int) -> dict:
+@dataclass(frozen=True)
+class _NoiseLevelling:
+    """The noise part of a focus measure, by the brightness of the slice it was taken in, to
+    be levelled before slices are compared at a pixel.
+
+    The measures are taken in linear light, but an sRGB-encoded stack's noise is about even in
+    its encoded values (a camera's processed output): one encoded step is
+    ``slope(b) = 1 / encode'(b)`` of linear light at level ``b``, so a window's noise adds
+    ``scale * mean(slope(b) ** power)`` over its pixels to the measure (``power`` 1 for SML,
+    which grows with contrast, 2 for the energy measures). A linear (float) stack is not
+    levelled: its noise is the sensor's, which this model does not describe (shot noise
+    grows as the square root of the light, and with the exposure). The brightness of a pixel's window changes along the sweep: a bright
+    neighbour's defocused glow spreads over a dark pixel in the slices focused away from it.
+    On weak detail (noise, a smooth surface) that extra noise out-measures the pixel's own
+    focus, and the peak goes to the slice where the pixel is brightest. Levelled,
+    ``measure - (noise - noise of the sweep's first slice)`` (never below 0), every slice is
+    compared at the same noise; where the brightness does not change the measure is as it
+    was, and where detail stands clear of the noise the levelling (at most the noise) does
+    not move the peak."""
+
+    scale: float
+    power: float
+    window: int
+    white: float = 1.0
+
+    def noise(self, light: np.ndarray) -> np.ndarray:
+        """(H, W) float32: the noise part of the measure of a slice whose linear luminance
+        (float32, 0..``white``) is ``light``."""
+        table = _noise_slopes(self.power)
+        top = (_ENCODE_STEPS - 1) / self.white
+        values = np.ascontiguousarray(light, np.float32)
+        if values.size < 8:  # (OpenCV would read an array of one or four values as a scalar)
+            index = np.clip(np.rint(values * top), 0, _ENCODE_STEPS - 1).astype(np.int32)
+        else:  # rounded and saturated to 0..65535 in one pass
+            index = cv2.multiply(values.reshape(1, -1), (float(top),),
+                                 dtype=cv2.CV_16U).reshape(values.shape)
+        slopes = table[index]
+        return cv2.boxFilter(slopes, cv2.CV_32F, (self.window, self.window), dst=slopes,
+                             normalize=True, borderType=cv2.BORDER_REFLECT_101) \
+            * np.float32(self.scale)
+
+    @staticmethod
+    def levelled(fm: np.ndarray, noise: np.ndarray, first_noise: np.ndarray) -> np.ndarray:
+        """``fm - (noise - first_noise)``, never below 0 (a new array)."""
+        out = cv2.subtract(fm, cv2.subtract(noise, first_noise))
+        return cv2.max(out, 0.0, dst=out)
+
+
+_NOISE_SLOPES: dict = {}
+
+
+def _noise_slopes(power: float) -> np.ndarray:
+    """``slope(b) ** power`` of :class:`_NoiseLevelling` at every linear level ``b`` in
+    1/65535 steps (float32): the linear light of one encoded sRGB step, ``1 / encode'(b)``
+    (``1 / 12.92`` on the linear segment)."""
+    table = _NOISE_SLOPES.get(power)
+    if table is None:
+        b = np.arange(_ENCODE_STEPS, dtype=np.float64) / (_ENCODE_STEPS - 1)
+        slope = np.where(b <= 0.0031308, 1.0 / 12.92,
+                         2.4 / 1.055 * np.power(np.maximum(b, 0.0031308), 1.0 - 1.0 / 2.4))
+        table = _NOISE_SLOPES[power] = (slope ** power).astype(np.float32)
+    return table
+
+
+def _noise_levelling(plan: _Plan) -> _NoiseLevelling | None:
+    """The levelling of the main measure (box windows, 3 slices or more), its scale read off
+    the first and last slices of the sweep: their lesser measure, where one of them is
+    focused far from the pixel, is mostly noise, and the median over pixels of its ratio to
+    ``mean(slope ** power)`` is the noise per unit. None for linear stacks, with guided
+    aggregation, or without a usable estimate."""
+    m = plan.measure
+    if plan.color != "srgb" or plan.z < 3 or m.aggregate != "box":
+        return None
+    power = 1.0 if m.measure == "sml" else 2.0
+    unit = _NoiseLevelling(1.0, power, int(m.window))
+    ends = [(fm, unit.noise(gray)) for _, fm, gray, *_ in _sorted_measures(
+        plan.frames, plan.order[[0, -1]], m.measure, m.window, None, False, size=plan.size)]
+    (fm0, n0), (fm1, n1) = ends
+    first_lower = fm0 <= fm1
+    lowest = np.where(first_lower, fm0, fm1)
+    unit_noise = np.where(first_lower, n0, n1)
+    step = max(1, lowest.size // 50_000)
+    ratio = (lowest.reshape(-1)[::step] / np.maximum(unit_noise.reshape(-1)[::step], 1e-12))
+    scale = float(np.median(ratio))
+    if not (math.isfinite(scale) and scale > 0.0):
+        return None
+    return _NoiseLevelling(scale, power, int(m.window))
+
+
+def _scan(measures, h: int, w: int, levelling: _NoiseLevelling | None = None) -> dict:
     """Stream the focus measures (items ``(k, fm, gray, fm_fine or None, colour or None,
     support measure)``), keeping O(pixels) state per measure (:class:`_PeakState`), the
     luminance of the sharpest slice, when colour is given its colour (a colour all-in-focus
-    guide), and the support measure at the peak slice and its least value over the sweep."""
+    guide), and the support measure at the peak slice and its least value over the sweep.
+    With ``levelling`` the main measure is levelled for noise (:class:`_NoiseLevelling`)
+    before it is compared."""
     main = _PeakState(h, w)
+    first_noise = None
     fine = None
     guide = np.zeros((h, w), dtype=np.float32)
     support = np.zeros((h, w), dtype=np.float32)
@@ -501,6 +596,10 @@ def _scan(measures, h: int, w: int) -> dict:
     support_best = np.zeros((h, w), dtype=np.float32)
     colour_guide = None
     for k, fm, gray, fm_fine, colour, fm_support in measures:
+        if levelling is not None:
+            noise = levelling.noise(gray)
+            first_noise = noise if first_noise is None else first_noise
+            fm = levelling.levelled(fm, noise, first_noise)
         better = main.update(k, fm)
         cv2.copyTo(gray, better, guide)
         cv2.copyTo(fm_support, better, support)
@@ -1619,7 +1718,7 @@ def _scan_stack(plan: _Plan, clipped_union: dict) -> dict:
                                   fine_window=m.fine_window if plan.use_fine else None,
                                   colour=plan.use_snap, clipped_union=clipped_union,
                                   linear=linear, white=plan.white),
-                 plan.h, plan.w)
+                 plan.h, plan.w, levelling=_noise_levelling(plan))
     scan["guide"] = _guide_of(scan["guide"], plan.white)
     if m.aggregate == "guided" and plan.z > 1:
         # Second pass: aggregate the pointwise measure with a guided filter steered by the

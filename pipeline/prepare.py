@@ -720,8 +720,8 @@ class PreparedStack:
         self.notes.append(f"depth measured at {scale:.3g}x resolution")
         if d.extra.get("highlight_fraction"):
             # downscaled, a point light is a pixel or two, and its clipped area no longer
-            # shows its focus (independent highlights-small: 33.89 dB at full resolution,
-            # 29.45 at half, below the naive argmax's 30.89)
+            # shows its focus (independent highlights-small: 34.15 dB at full resolution,
+            # 29.95 at half, below the naive argmax's 30.89)
             finer = {name: depth_scale_for(settings, h, w) for name, settings in PRESETS.items()}
             finest = max(finer.values())
             remedy = ""

@@ -1031,3 +1031,36 @@ def test_bloom_cores_are_each_lights_clipped_pixels_at_its_focus():
         got[pixels] = True
         np.testing.assert_array_equal(got, expected)
         assert zone[pixels].all()
+
+
+def test_a_bright_neighbours_glow_does_not_decide_a_dark_pixels_focus(monkeypatch):
+    # A dark, weakly textured surface with a bright stripe on it, in focus at slice 7 of 10;
+    # noise even in encoded values (an sRGB camera's). In the slices focused far from it the
+    # stripe's defocused glow brightens the dark pixels beside it, and in linear light their
+    # noise with it: without the noise levelling that noise, not their detail, has the peak,
+    # at the sweep's end. Levelled, the pixels beside the stripe are measured as well as
+    # those far from it (weak detail in noise: neither is exact).
+    from focusd.pipeline import depth as depthing
+
+    h, w, k = 64, 160, 7
+    positions = np.linspace(0.0, 5.4, 10)
+    tex = 0.06 + 0.15 * (texture(h, w, seed=4) - 0.5)
+    stripe = (np.arange(w) >= 70) & (np.arange(w) < 90)
+    tex[:, stripe] = 0.95
+    depth = np.full((h, w), positions[k], np.float32)
+    stack8 = to_uint8(render(np.clip(tex, 0, 1), depth, positions), 0.02)
+    beside = np.zeros(w, bool)
+    beside[54:68] = beside[92:106] = True
+    far = np.arange(w) < 40
+
+    def peaks():
+        index = np.interp(depth_from_focus(stack8, positions).raw_depth, positions,
+                          np.arange(positions.size))
+        return index[:, beside], index[:, far]
+
+    at_beside, at_far = peaks()
+    assert np.mean(at_beside < 0.5) < 0.1  # hardly any peak at the sweep's end
+    assert abs(np.median(at_beside) - k) <= abs(np.median(at_far) - k) + 0.5
+    monkeypatch.setattr(depthing, "_noise_levelling", lambda plan: None)
+    plain_beside, _ = peaks()
+    assert np.mean(plain_beside < 0.5) > 0.5  # the glow's noise wins without the levelling

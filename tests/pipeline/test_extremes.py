@@ -452,8 +452,18 @@ def _linear_decode(u16: np.ndarray) -> np.ndarray:
     return srgb_to_linear(u16.astype(np.float64) / 65535.0)
 
 
-def test_depth_same_for_16_bit_and_float_frames():
+def test_depth_same_for_16_bit_and_float_frames(monkeypatch):
+    # the same light gives the same depth however it is stored, but for the noise levelling,
+    # which only sRGB-encoded stacks get (their noise is even in encoded values; a linear
+    # stack's is the sensor's): compared without it
     frames, _ = layered_stack(POSITIONS)
+    plan = depth._plan(to_dtype(frames, np.uint16), POSITIONS, depth.MeasureOptions(),
+                       depth.FillOptions(), None, 1.0, None, None)
+    assert depth._noise_levelling(plan) is not None
+    linear_plan = depth._plan(_linear_decode(to_dtype(frames, np.uint16)), POSITIONS,
+                              depth.MeasureOptions(), depth.FillOptions(), None, 1.0, None, None)
+    assert depth._noise_levelling(linear_plan) is None
+    monkeypatch.setattr(depth, "_noise_levelling", lambda plan: None)
     d16 = depth.depth_from_focus(to_dtype(frames, np.uint16), POSITIONS)
     # the same light as float32 (linear, as float stacks are)
     d32 = depth.depth_from_focus(_linear_decode(to_dtype(frames, np.uint16)), POSITIONS)

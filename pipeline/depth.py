@@ -502,8 +502,10 @@ class _NoiseLevelling:
     ``scale * mean(slope(b) ** power)`` over its pixels to the measure (``power`` 1 for SML,
     which grows with contrast, 2 for the energy measures). A linear (float) stack is not
     levelled: its noise is the sensor's, which this model does not describe (shot noise
-    grows as the square root of the light, and with the exposure). The brightness of a pixel's window changes along the sweep: a bright
-    neighbour's defocused glow spreads over a dark pixel in the slices focused away from it.
+    grows as the square root of the light, and with the exposure).
+
+    The brightness of a pixel's window changes along the sweep: a bright neighbour's
+    defocused glow spreads over a dark pixel in the slices focused away from it.
     On weak detail (noise, a smooth surface) that extra noise out-measures the pixel's own
     focus, and the peak goes to the slice where the pixel is brightest. Levelled,
     ``measure - (noise - noise of the sweep's first slice)`` (never below 0), every slice is
@@ -514,16 +516,15 @@ class _NoiseLevelling:
     scale: float
     power: float
     window: int
-    white: float = 1.0
 
     def noise(self, light: np.ndarray) -> np.ndarray:
         """(H, W) float32: the noise part of the measure of a slice whose linear luminance
-        (float32, 0..``white``) is ``light``."""
+        (float32, 0..1) is ``light``."""
         table = _noise_slopes(self.power)
-        top = (_ENCODE_STEPS - 1) / self.white
+        top = _ENCODE_STEPS - 1
         values = np.ascontiguousarray(light, np.float32)
         if values.size < 8:  # (OpenCV would read an array of one or four values as a scalar)
-            index = np.clip(np.rint(values * top), 0, _ENCODE_STEPS - 1).astype(np.int32)
+            index = np.clip(np.rint(values * top), 0, top).astype(np.int32)
         else:  # rounded and saturated to 0..65535 in one pass
             index = cv2.multiply(values.reshape(1, -1), (float(top),),
                                  dtype=cv2.CV_16U).reshape(values.shape)
@@ -559,8 +560,9 @@ def _noise_levelling(plan: _Plan) -> _NoiseLevelling | None:
     """The levelling of the main measure (box windows, 3 slices or more), its scale read off
     the first and last slices of the sweep: their lesser measure, where one of them is
     focused far from the pixel, is mostly noise, and the median over pixels of its ratio to
-    ``mean(slope ** power)`` is the noise per unit. None for linear stacks, with guided
-    aggregation, or without a usable estimate."""
+    ``mean(slope ** power)`` is the noise per unit. (The two slices are measured again by the
+    scan, warped and smoothed along the sweep: two slice measures more per stack.) None for
+    linear stacks, with guided aggregation, or without a usable estimate."""
     m = plan.measure
     if plan.color != "srgb" or plan.z < 3 or m.aggregate != "box":
         return None

@@ -27,12 +27,14 @@ from focusd.pipeline.threads import overlap_pays
 __all__ = [
     "BracketPlan",
     "SELECTION_WINDOW",
+    "bilinear_noise_gain",
     "bracket",
     "composite",
     "composite_from_plan",
     "composite_sharpest",
     "composite_target",
     "object_rank",
+    "selection_luminance",
     "selection_temperature",
     "sharpest_candidates",
     "target_slices",
@@ -358,12 +360,93 @@ def composite(
 #: phase pattern of a warp changes over hundreds of pixels, so a small window is enough, and
 #: 5 x 5 steadies the measure against noise.
 SELECTION_WINDOW = 5
-#: Memory (bytes) :func:`composite_sharpest` may keep its first pass's measures in, so that the
-#: second pass need not measure again (above it, it does).
+#: Memory (bytes) :func:`composite_sharpest` may keep its first pass's measures (and the warps'
+#: noise gains, when levelled) in, so that the next pass need not make them again (above it,
+#: it does).
 SELECTION_CACHE_BYTES = 256 << 20
 #: Percentile over the image of each pixel's smallest candidate measure: the measure's noise
 #: floor, the level of a pixel where nothing in the window has detail.
 SELECTION_FLOOR_PERCENTILE = 20.0
+#: Scale of :func:`selection_luminance`'s uint16 values (encoded luminance 1.0).
+SELECTION_LUMINANCE_SCALE = 65535.0
+
+
+def selection_luminance(frame: np.ndarray, transform, *, linear: bool,
+                        white: float = 1.0) -> np.ndarray:
+    """(H, W) uint16: a slice's sRGB-encoded luminance (:func:`focusd.pipeline.depth.
+    encoded_luminance` of ``frame``, ``(H, W[, C])`` in its own geometry; 1.0 is
+    :data:`SELECTION_LUMINANCE_SCALE`) warped bilinearly into the reference geometry by
+    ``transform`` (2x3, reference pixel -> slice pixel; None: not resampled), what
+    :func:`composite_sharpest` measures a slice's sharpness on (its ``luminance``).
+
+    Bilinear, because its samples bound it: a cubic warp overshoots them beside a sharp
+    edge by up to a tenth of the step, and on a stack whose slices are all in focus the
+    selection then took that ringing, the interpolator's, for the sharpest detail (the
+    composite keeps the cubic warp's values). What a bilinear warp softens it softens by the
+    sub-pixel phase, as the cubic does, only more; its noise gain is known
+    (:func:`composite_sharpest`'s ``transforms``)."""
+    from focusd.pipeline.depth import encoded_luminance
+
+    if transform is not None:
+        h, w = frame.shape[:2]
+        frame = cv2.warpAffine(frame, np.asarray(transform, np.float64)[:2], (w, h),
+                               flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REPLICATE).reshape(frame.shape)
+    lum = encoded_luminance(frame, linear=linear, white=white)
+    np.clip(lum, 0.0, 1.0, out=lum)
+    return np.rint(lum * np.float32(SELECTION_LUMINANCE_SCALE)).astype(np.uint16)
+
+
+def _bilinear_gain_polynomial() -> np.ndarray:
+    """(3, 3) ``c``: ``sum c[i, j] a**i b**j`` is the white-noise energy the selection's
+    3x3 Laplacian reads after a bilinear warp at sub-pixel phase ``a`` (rows), ``b``
+    (columns), relative to an unwarped slice's. The warped pixel is bilinear in (a, b), so
+    the energy is biquadratic: three phases per axis fix it exactly."""
+    from focusd.pipeline.depth import _LAPLACIAN_3X3
+
+    lap = _LAPLACIAN_3X3.astype(np.float64)
+    knots = np.array([0.0, 0.5, 1.0])
+    energy = np.empty((3, 3))
+    for i, a in enumerate(knots):
+        for j, b in enumerate(knots):
+            kernel = np.outer([1.0 - a, a], [1.0 - b, b])
+            # (the Laplacian is symmetric: correlation and convolution give one energy)
+            full = np.zeros((4, 4))
+            for dy in range(3):
+                for dx in range(3):
+                    full[dy:dy + 2, dx:dx + 2] += lap[dy, dx] * kernel
+            energy[i, j] = float((full ** 2).sum())
+    powers = np.vander(knots, 3, increasing=True)  # rows [1, t, t^2]
+    inverse = np.linalg.inv(powers)
+    return inverse @ energy @ inverse.T / float((lap ** 2).sum())
+
+
+_BILINEAR_GAIN = _bilinear_gain_polynomial()
+
+
+def bilinear_noise_gain(transform, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) float32 of ``shape``: the share of a slice's white-noise energy, under the 3x3
+    Laplacian, that a bilinear warp by ``transform`` (2x3, reference pixel -> slice pixel)
+    leaves at each reference pixel: 1 where the sample point is whole, least (0.09) at half
+    a pixel in both axes, where the warp averages four pixels."""
+    m = np.asarray(transform, np.float64)[:2]
+    h, w = shape
+    c = _BILINEAR_GAIN
+    xs, ys = np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64)
+    if m[0, 1] == 0.0 and m[1, 0] == 0.0:  # no rotation or shear: the phases are separable
+        b = m[0, 0] * xs + m[0, 2]
+        a = m[1, 1] * ys + m[1, 2]
+        b, a = b - np.floor(b), a - np.floor(a)
+        rows = np.stack([np.ones_like(a), a, a * a], axis=1)  # (H, 3)
+        cols = np.stack([np.ones_like(b), b, b * b], axis=0)  # (3, W)
+        return (rows @ c @ cols).astype(np.float32)
+    b = m[0, 0] * xs[None, :] + m[0, 1] * ys[:, None] + m[0, 2]
+    a = m[1, 0] * xs[None, :] + m[1, 1] * ys[:, None] + m[1, 2]
+    b, a = b - np.floor(b), a - np.floor(a)
+    gain = np.zeros((h, w))
+    for i in range(2, -1, -1):  # Horner in a of the row polynomials in b
+        gain = gain * a + (c[i, 0] + b * (c[i, 1] + b * c[i, 2]))
+    return gain.astype(np.float32)
 
 
 def sharpest_candidates(positions, target, lower, upper):
@@ -407,6 +490,8 @@ def composite_sharpest(
     out_dtype: str = "float32",
     slices=None,
     spans=None,
+    luminance=None,
+    transforms=None,
 ) -> np.ndarray:
     """Each pixel from the slices focused within ``[lower, upper]`` (the focus the optics
     allow it), weighted by how sharp each is there after warping, relative to the noise of
@@ -418,8 +503,9 @@ def composite_sharpest(
     interpolated pixel is a weighted mean of its neighbours: least where the sub-pixel phase
     is whole, on the reference slice not at all, most at half a pixel) and their noise, which
     is independent from slice to slice. So each candidate ``j`` gets the weight
-    ``exp((E_j - E_max) / tau)``: ``E`` is the 5x5 Laplacian energy of its warped luminance,
-    ``tau`` the spread that noise alone gives two such measures
+    ``exp((E_j - E_max) / tau)``: ``E`` is the 5x5 Laplacian energy of its warped luminance
+    (bilinear and levelled for noise, given ``luminance``), ``tau`` the spread that noise
+    alone gives two such measures
     (:func:`selection_temperature`). A clearly sharper slice is taken alone (its detail is
     kept); slices whose sharpness differs by no more than noise are averaged (their noise
     falls with their number), as a blend of two resampled slices or an argmax of noisy
@@ -456,6 +542,17 @@ def composite_sharpest(
         (point lights hold many times white, and their glow out-contrasts the pixel's
         detail). Default: no pixel. Where every candidate is in focus, clipping among them
         is a highlight's own light, or noise at the clipping level, and is kept.
+    luminance, transforms : optional, together
+        ``luminance``: a (Z,) sequence holding, for every slice the selection reads, that
+        slice's :func:`selection_luminance` ((H, W) uint16: its luminance warped bilinearly
+        from its own geometry; None for the others), and ``transforms`` (Z, 2, 3) the warps
+        (reference pixel -> slice pixel). The sharpness is then measured on that luminance,
+        which no ringing reaches, and levelled for noise: each measure less the noise
+        floor times the share of its noise the warp left (:func:`bilinear_noise_gain`), the
+        floor being measured in an unwarped slice's terms. Without the levelling a warp's
+        smoothing of noise alone ranks candidates, and on a flat, noisy surface the
+        least-resampled slice, the noisiest, wins where averaging all of them would do
+        best. Default: measured on ``frames`` as they are (warped by whatever warped them).
 
     Returns
     -------
@@ -478,33 +575,33 @@ def composite_sharpest(
     white = linear_white(f[todo]) if linear and f.dtype == np.float32 else 1.0
 
     spans = None if spans is None else _spans_map(spans, (h, w))
-
-    def each():
-        return _candidate_measures(f, p, todo, lo, hi, nearest, linear=linear, white=white,
-                                   window=int(window), clipped=spans is not None)
+    measures = _SelectionMeasures(
+        f, p, todo, lo, hi, nearest, linear=linear, white=white, window=int(window),
+        clipped=spans is not None, luminance=luminance, transforms=transforms,
+        cache=len(todo) * h * w * (8 if transforms is not None else 4) <= SELECTION_CACHE_BYTES)
 
     # pass 1: each pixel's best and least candidate measure (the temperature needs both),
-    # and the same over its unclipped candidates (see ``spans``); the measures are kept for
-    # pass 2 when they fit in SELECTION_CACHE_BYTES
+    # and the same over its unclipped candidates (see ``spans``)
     best = np.full((h, w), -np.inf, np.float32)
     least = np.full((h, w), np.inf, np.float32)
-    kept: list | None = [] if len(todo) * h * w * 4 <= SELECTION_CACHE_BYTES else None
     glow = _Glow(nearest) if spans is not None else None
     high = np.float32(np.inf)
-    for j, e, candidate, clipped in each():
+    for j, e, candidate, clipped in measures.first():
         candidate_e = np.where(candidate, e, high)
         if glow is not None:
             glow.add(j, e, candidate_e, clipped, best, least)
         cv2.max(best, e, dst=best)
         cv2.min(least, candidate_e, dst=least)
-        if kept is not None:
-            kept.append((j, e, None, clipped))
     dropped = None if glow is None else glow.dropped(spans, best, least)
-    floor = float(np.percentile(least, SELECTION_FLOOR_PERCENTILE))
-    tau = selection_temperature(best, floor, int(window))
+    if measures.noise_floor is None:
+        floor = float(np.percentile(least, SELECTION_FLOOR_PERCENTILE))
+        tau = selection_temperature(best, floor, int(window))
+    else:  # (levelled measures: the noise floor they had added back for the spread)
+        floor = measures.noise_floor
+        tau = selection_temperature(best + np.float32(floor), floor, int(window))
     del least
     # pass 2: the weighted sum
-    acc = _weighted_sum(f, kept if kept is not None else each(), best, tau, dropped)
+    acc = _weighted_sum(f, measures.again(), best, tau, dropped)
     if out_dtype == "input" and f.dtype != np.float32:
         info = np.iinfo(f.dtype)
         np.rint(acc, out=acc)
@@ -587,8 +684,101 @@ class _Glow:
         return drop
 
 
+class _SelectionMeasures:
+    """The candidate measures of :func:`composite_sharpest`, made for its pass 1
+    (:meth:`first`) and again for pass 2 (:meth:`again`: kept from pass 1 when ``cache``,
+    else measured anew). With ``luminance`` and ``transforms`` they are levelled: pass 1 is
+    preceded by a pass that finds the noise floor (``noise_floor``, in an unwarped slice's
+    terms: the :data:`SELECTION_FLOOR_PERCENTILE` of each pixel's least measure over its
+    :func:`bilinear_noise_gain`, among all the slices read: the most defocused shows the
+    least detail), and each measure loses that floor times its gain."""
+
+    def __init__(self, f, p, todo, lo, hi, nearest, *, linear, white, window, clipped,
+                 luminance, transforms, cache: bool):
+        z, h, w = f.shape[:3]
+        self.luminance = _checked_luminance(luminance, transforms, todo, (z, h, w))
+        self.transforms = None if transforms is None else np.asarray(transforms, np.float64)
+        self.shape = (h, w)
+        self.cache = cache
+        self.kept: list | None = None
+        self.gains: dict[int, np.ndarray] = {}
+        self.noise_floor: float | None = None
+
+        def measured(masked: bool = True):
+            return _candidate_measures(f, p, todo, lo, hi, nearest, linear=linear, white=white,
+                                       window=window, clipped=clipped, luminance=self.luminance,
+                                       masked=masked)
+
+        self.measured = measured
+
+    def _gain(self, j: int, *, again: bool) -> np.ndarray:
+        """Slice ``j``'s noise gain; made for pass 0 and, with the cache, kept for pass 1
+        (``again``), which lets go of it."""
+        gain = self.gains.pop(j, None) if again else None
+        if gain is None:
+            gain = bilinear_noise_gain(self.transforms[j], self.shape)
+            if self.cache and not again:
+                self.gains[j] = gain
+        return gain
+
+    def _levelled(self, items):
+        floor = np.float32(self.noise_floor)
+        for j, e, candidate, clipped in items:
+            e -= floor * self._gain(j, again=True)  # (-inf, no candidate, stays -inf)
+            yield j, e, candidate, clipped
+
+    def first(self):
+        if self.transforms is None:
+            items = self.measured()
+        else:
+            least = np.full(self.shape, np.inf, np.float32)
+            kept = [] if self.cache else None
+            for item in self.measured(masked=False):
+                j, e, candidate, clipped = item
+                cv2.min(least, e / self._gain(j, again=False), dst=least)
+                if kept is not None:
+                    e[~candidate] = -np.inf
+                    kept.append(item)
+            self.noise_floor = float(np.percentile(least, SELECTION_FLOOR_PERCENTILE))
+            items = self._levelled(kept if kept is not None else self.measured())
+        self.kept = [] if self.cache else None
+        for j, e, candidate, clipped in items:
+            if self.kept is not None:
+                self.kept.append((j, e, None, clipped))
+            yield j, e, candidate, clipped
+
+    def again(self):
+        if self.kept is not None:
+            return self.kept
+        items = self.measured()
+        return items if self.noise_floor is None else self._levelled(items)
+
+
+def _checked_luminance(luminance, transforms, todo, shape) -> list | None:
+    """``luminance`` (:func:`composite_sharpest`) as a list, checked with ``transforms``."""
+    if luminance is None and transforms is None:
+        return None
+    z, h, w = shape
+    if luminance is None or transforms is None:
+        raise StackError("luminance and transforms go together (each slice's bilinear "
+                         "luminance and the warp it was made by); give both or neither")
+    m = np.asarray(transforms, np.float64)
+    if m.shape != (z, 2, 3) or not np.all(np.isfinite(m)):
+        raise StackError(f"transforms must be a finite ({z}, 2, 3) array, got {m.shape}")
+    entries = list(luminance)
+    if len(entries) != z:
+        raise StackError(f"luminance has {len(entries)} entries for {z} slices")
+    for j in todo:
+        lum = entries[j]
+        if lum is None or np.shape(lum) != (h, w) or np.asarray(lum).dtype != np.uint16:
+            raise StackError(f"luminance[{j}] must be slice {j}'s selection_luminance, a "
+                             f"({h}, {w}) uint16 map: the selection reads that slice")
+    return entries
+
+
 def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: float,
-                        window: int, clipped: bool = False):
+                        window: int, clipped: bool = False, luminance=None,
+                        masked: bool = True):
     """``(j, measure, candidate, clipped)`` for each slice ``j`` of ``todo`` in turn: its
     sharpness (5x5 Laplacian energy of the encoded luminance) where it is a candidate
     (focused within ``[lo, hi]``, or the slice nearest the target), -inf elsewhere (weight
@@ -596,18 +786,25 @@ def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: flo
     (:func:`~focusd.pipeline.depth.clipped_mask`; None where it has none, or without
     ``clipped``). The measures are computed a slice ahead in a worker (OpenCV releases the
     GIL) when the frames are large enough for that to pay
-    (:func:`~focusd.pipeline.threads.overlap_pays`)."""
+    (:func:`~focusd.pipeline.threads.overlap_pays`). With ``luminance`` (checked
+    :func:`selection_luminance` maps) the sharpness is measured on those; without ``masked``
+    the measure is left whole (the candidates still said)."""
     from focusd.pipeline.depth import clipped_mask, encoded_luminance, focus_measure
 
     low = np.float32(-np.inf)
 
     def measured(j):
-        e = focus_measure(encoded_luminance(f[j], linear=linear, white=white),
-                          measure="lape", window=window)
+        if luminance is None:
+            lum = encoded_luminance(f[j], linear=linear, white=white)
+        else:
+            lum = luminance[j].astype(np.float32)
+            lum *= np.float32(1.0 / SELECTION_LUMINANCE_SCALE)
+        e = focus_measure(lum, measure="lape", window=window)
         pj = np.float32(p[j])
         candidate = (lo <= pj) & (pj <= hi)
         candidate |= nearest == j
-        e[~candidate] = low
+        if masked:
+            e[~candidate] = low
         seen = clipped_mask(f[j]) if clipped else None
         if seen is None:
             return j, e, candidate, None

@@ -404,6 +404,17 @@ def selection(prepared, rows, halo_floor=None) -> dict:
             "spans": spans}
 
 
+def _selection_luminance(prepared, slices) -> dict:
+    """``composite_sharpest``'s ``luminance`` and ``transforms`` when every slice of
+    ``slices`` ((Z,) bool) has its bilinear luminance (:attr:`PreparedStack.
+    selection_luminance`); else none (the cubic-warped slices are measured, all of them: a
+    rule for some candidates only would hand the others their ringing's edge)."""
+    luminance = prepared.selection_luminance
+    if prepared.alignment is None or any(luminance[j] is None for j in np.flatnonzero(slices)):
+        return {}
+    return {"luminance": luminance, "transforms": prepared.alignment.transforms}
+
+
 def _gather(prepared, interpolation: str, halo_map: _HaloMap, out_dtype: str,
             timings: dict[str, float]):
     """(image, the target's rows as read) of the gather, warping only the slices it reads;
@@ -440,6 +451,7 @@ def _gather(prepared, interpolation: str, halo_map: _HaloMap, out_dtype: str,
             out_dtype=out_dtype,
             slices=chosen["slices"],
             spans=chosen["spans"],
+            **_selection_luminance(prepared, chosen["slices"]),
         )
     else:
         image = compositing.composite_target(

@@ -24,12 +24,23 @@ import numpy as np
 
 from focusd.pipeline import composite as compositing
 from focusd.pipeline import halo, optics
-from focusd.pipeline.compositor import CompositeResult, composite_prepared, requested_defocus
+from focusd.pipeline.compositor import (
+    SELECTION_BLUR_PX,
+    CompositeResult,
+    composite_prepared,
+    requested_defocus,
+)
 from focusd.pipeline.errors import StackError
 from focusd.pipeline.maps import UpsampledDepth, resize_map
 from focusd.pipeline.request import DepthOfField, HaloOptions
 from focusd.pipeline.threads import overlap_pays
-from focusd.pipeline.units import FocusOrder, IndexUnits, PhysicalUnits, require_optics
+from focusd.pipeline.units import (
+    FocusOrder,
+    IndexUnits,
+    PhysicalUnits,
+    optics_blur_step_px,
+    require_optics,
+)
 
 __all__ = [
     "PRESETS",
@@ -40,6 +51,7 @@ __all__ = [
     "check_working_memory",
     "depth_scale_for",
     "frames_and_optics",
+    "selection_regime",
     "warp_interpolation_for",
     "working_memory_bytes",
 ]
@@ -158,20 +170,40 @@ WORKING_BYTES_PER_CHANNEL = 16
 
 
 def working_memory_bytes(
-    shape, dtype, *, aligned_copy: bool = True, depth_scale: float = 1.0
+    shape, dtype, *, aligned_copy: bool = True, depth_scale: float = 1.0,
+    selection_luminance: bool = False,
 ) -> int:
     """Memory the pipeline allocates for a stack of ``shape`` (Z, H, W[, C]) and ``dtype``,
     beyond the stack itself: the aligned copy (when ``aligned_copy``), the downscaled copy for
-    depth (``depth_scale < 1``) and the per-pixel maps. An estimate that errs high."""
+    depth (``depth_scale < 1``), each slice's bilinear luminance (uint16, when
+    ``selection_luminance``: :func:`selection_regime`) and the per-pixel maps. An estimate
+    that errs high."""
     z, h, w = (int(v) for v in shape[:3])
     c = int(shape[3]) if len(shape) > 3 else 1
     stack_bytes = z * h * w * c * np.dtype(dtype).itemsize
     total = h * w * (WORKING_BYTES_PER_PIXEL + WORKING_BYTES_PER_CHANNEL * c)
+    if selection_luminance:
+        total += z * h * w * 2
     if aligned_copy and z > 1:
         total += stack_bytes
     if depth_scale < 1.0:
         total += int(stack_bytes * depth_scale * depth_scale)
     return int(total)
+
+
+def selection_regime(lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm) -> bool:
+    """Whether a stack's optics put it in the per-pixel selection's regime (its blur grows by
+    less than ``compositor.SELECTION_BLUR_PX`` per slice step), known before any warp: then
+    each slice keeps its bilinear luminance as it is warped
+    (:attr:`PreparedStack.selection_luminance`). Without the optics the regime is measured on
+    warped slices (:meth:`PreparedStack.measure_blur_per_step`), too late for them: those
+    stacks' selection measures the cubic-warped slices."""
+    f, n, pitch, positions = focal_length_mm, f_number, pixel_pitch_mm, lens_positions_dpt
+    if positions is None or f is None or n is None or pitch is None:
+        return False
+    step = optics_blur_step_px(optics.sensor_distance_mm(positions, f),
+                               optics.aperture_radius_mm(f, n), pitch)
+    return step is not None and step < SELECTION_BLUR_PX
 
 
 def check_working_memory(
@@ -181,13 +213,15 @@ def check_working_memory(
     memory_limit_bytes: int | None = None,
     aligned_copy: bool = True,
     depth_scale: float = 1.0,
+    selection_luminance: bool = False,
 ) -> int:
     """Raise StackError before any work when :func:`working_memory_bytes` exceeds
     ``memory_limit_bytes`` (default: 80 % of the memory the system has available now).
     Returns the estimate in bytes."""
     from focusd.pipeline.stack import available_memory_bytes
 
-    need = working_memory_bytes(shape, dtype, aligned_copy=aligned_copy, depth_scale=depth_scale)
+    need = working_memory_bytes(shape, dtype, aligned_copy=aligned_copy, depth_scale=depth_scale,
+                                selection_luminance=selection_luminance)
     if memory_limit_bytes is None:
         avail = available_memory_bytes()
         if avail is None:
@@ -355,6 +389,7 @@ class PreparedStack:
             memory_limit_bytes=memory_limit_bytes,
             aligned_copy=align != "none" and copy,
             depth_scale=float(settings["depth_scale"]),
+            selection_luminance=align != "none" and selection_regime(positions, f_mm, n, pitch),
         )
         self.preset = preset
         #: the preset's settings, ``preset_overrides`` applied (keys of :data:`PRESETS`)
@@ -461,6 +496,8 @@ class PreparedStack:
         self._stack = frames
         self._shape, self._dtype = tuple(frames.shape), frames.dtype
         self._pending: np.ndarray | None = None  # (Z,) bool: slices not warped yet
+        # per slice: compositing.selection_luminance, made as it is warped (see warp_slices)
+        self._selection_luminance: list = [None] * z
         self._warp_lock = threading.Lock()
         if align == "none" or z == 1:
             from focusd.pipeline.align import reference_slice
@@ -634,6 +671,7 @@ class PreparedStack:
         maps and the results already made stay readable; anything that needs the frames
         afterwards (:attr:`frames`, another composite) raises StackError."""
         self._raw = self._stack = None
+        self._selection_luminance = [None] * self._shape[0]
 
     def frames_for(self, slices=None) -> np.ndarray:
         """(Z, H, W, C) the stack with the slices ``slices`` ((Z,) bool, or None for none) in
@@ -649,6 +687,16 @@ class PreparedStack:
         if self._stack is None:
             raise StackError("this PreparedStack's frames were released (release_frames); "
                              "prepare the stack again to composite it")
+
+    @property
+    def selection_luminance(self) -> list:
+        """(Z,) list: each warped slice's luminance warped bilinearly
+        (:func:`focusd.pipeline.composite.selection_luminance`), which the per-pixel selection
+        measures sharpness on; None for a slice not warped (yet). Made only for stacks whose
+        optics put them in that selection's regime (the blur grows by less than
+        ``compositor.SELECTION_BLUR_PX`` per slice step): 2 bytes per pixel and slice, and
+        about a third of a warp's time."""
+        return list(self._selection_luminance)
 
     @property
     def slices_warped(self) -> np.ndarray:
@@ -670,8 +718,13 @@ class PreparedStack:
             interpolation = self.warp_interpolation
             identity = np.array([[1.0, 0, 0], [0, 1.0, 0]])
             buffer = None
+            selection = self._selection_regime()
             for i in todo:
                 transform = self.alignment.transforms[i]
+                if selection:  # (from the slice's own pixels, before a warp in place)
+                    self._selection_luminance[i] = compositing.selection_luminance(
+                        self._raw[i], transform, linear=self.color == "linear",
+                        white=self._selection_white())
                 if np.allclose(transform, identity, atol=1e-9):
                     if not in_place:
                         self._stack[i] = self._raw[i]
@@ -733,6 +786,21 @@ class PreparedStack:
                 f"frame: depth at {scale:.3g}x resolution may take them from defocused "
                 f"slices{remedy}")
         return d
+
+    def _selection_regime(self) -> bool:
+        return selection_regime(self.lens_positions_dpt, self.focal_length_mm, self.f_number,
+                                self.pixel_pitch_mm)
+
+    def _selection_white(self) -> float:
+        """The white a linear float stack's selection luminance is encoded relative to
+        (:func:`focusd.pipeline.depth.linear_white` of the whole stack; 1.0 otherwise)."""
+        if self.color != "linear" or self._dtype != np.float32:
+            return 1.0
+        if not hasattr(self, "_white"):
+            from focusd.pipeline.depth import linear_white
+
+            self._white = linear_white(self._raw)
+        return self._white
 
     def _max_blur_px(self) -> float | None:
         """The largest blur radius (pixels) the sweep produces, from the optics: an object at

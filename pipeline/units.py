@@ -30,7 +30,8 @@ from focusd.pipeline.errors import MissingOpticsError, StackError
 from focusd.pipeline.maps import sensor_map_mm
 from focusd.pipeline.request import check_reduced_request
 
-__all__ = ["OPTICS", "FocusOrder", "IndexUnits", "PhysicalUnits", "require_optics"]
+__all__ = ["OPTICS", "FocusOrder", "IndexUnits", "PhysicalUnits", "optics_blur_step_px",
+           "require_optics"]
 
 #: The stack's optics, as the pipeline's parameters name them.
 OPTICS = ("focal_length_mm", "f_number", "pixel_pitch_mm", "lens_positions_dpt")
@@ -47,6 +48,18 @@ def require_optics(what: str, optics: Mapping[str, Any], names, *,
             f"{what} needs optics the stack does not carry; supply {', '.join(missing)}",
             parameter=(*missing, *mentions),
         )
+
+
+def optics_blur_step_px(slice_sensor_mm, aperture_mm: float, pixel_pitch_mm: float
+                        ) -> float | None:
+    """Median change of the blur radius (pixels) from one slice to the next, from the optics:
+    ``A |S_j+1 - S_j| / S / pitch`` for the slices' sensor distances ``S`` (mm, any order),
+    aperture radius ``A`` (mm) and pixel pitch (mm); None for one slice."""
+    s = np.sort(np.asarray(slice_sensor_mm, np.float64).reshape(-1))
+    if s.size < 2:
+        return None
+    steps = aperture_mm * np.diff(s) / (0.5 * (s[1:] + s[:-1])) / pixel_pitch_mm
+    return float(np.median(steps))
 
 
 @dataclass(frozen=True, eq=False)
@@ -207,12 +220,7 @@ class PhysicalUnits:
     def blur_step_px(self) -> float | None:
         """Median change of the blur radius (pixels) from one slice to the next, from the
         optics: ``A |S_j+1 - S_j| / S / pitch``; None for one slice."""
-        if len(self.slice_focus) < 2:
-            return None
-        s = np.sort(self.slice_focus)
-        a = self.aperture_mm
-        steps = a * np.diff(s) / (0.5 * (s[1:] + s[:-1])) / self.pixel_pitch_mm
-        return float(np.median(steps))
+        return optics_blur_step_px(self.slice_focus, self.aperture_mm, self.pixel_pitch_mm)
 
     def check_blur(self, what: str) -> None:
         """Blur is known from the optics: nothing to check."""

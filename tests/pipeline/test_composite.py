@@ -220,3 +220,51 @@ def test_blockwise_gather_passes_a_failing_target_on():
         composite.target_slices([0.0, 1.0, 2.0], rows, (900, 400))
     with pytest.raises(StackError, match="finite"):
         composite.target_slices([0.0, 1.0, 2.0], bad, (900, 400))
+
+
+@pytest.mark.parametrize("transform", [
+    [[1.0, 0.0, 0.5], [0.0, 1.0, 0.5]],      # half a pixel both ways: the least left
+    [[1.0, 0.0, 0.25], [0.0, 1.0, 0.0]],
+    [[1.012, 0.0, -3.3], [0.0, 1.012, 2.6]],  # breathing: the phase sweeps the frame
+    [[0.999, -0.035, 1.2], [0.035, 0.999, -0.7]],  # a rotation (phases not separable)
+])
+def test_bilinear_noise_gain_is_the_share_of_white_noise_a_warp_leaves(transform):
+    from focusd.pipeline.composite import bilinear_noise_gain
+    from focusd.pipeline.depth import _LAPLACIAN_3X3
+
+    m = np.array(transform)
+    rng = np.random.default_rng(0)
+    n, h, w = 400, 96, 128  # noise fields, averaged per pixel
+    gain = bilinear_noise_gain(m, (h, w))
+    energy, warped_energy = np.zeros((h, w)), np.zeros((h, w))
+    for _ in range(n):
+        noise = rng.normal(0, 1, (h + 16, w + 16)).astype(np.float32)
+        shifted = m.copy()
+        shifted[:, 2] += 8  # (the noise is padded by 8 px: the same phases)
+        warped = cv2.warpAffine(noise, shifted, (w, h),
+                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        lap = cv2.filter2D(warped, cv2.CV_32F, _LAPLACIAN_3X3)
+        warped_energy += lap.astype(np.float64) ** 2
+        energy += cv2.filter2D(noise, cv2.CV_32F, _LAPLACIAN_3X3)[8:-8, 8:-8].astype(np.float64) ** 2
+    measured = warped_energy[2:-2, 2:-2] / energy.mean()
+    # per pixel within the sampling error of 400 fields (and OpenCV's 1/32 px phase steps)
+    error = np.abs(measured - gain[2:-2, 2:-2])
+    assert error.mean() < 0.03 and error.max() < 0.25
+    assert 0.09 <= gain.min() and gain.max() <= 1.0 + 1e-6
+
+
+def test_selection_luminance_is_the_bilinear_warp_of_the_encoded_luminance():
+    from focusd.pipeline.composite import SELECTION_LUMINANCE_SCALE, selection_luminance
+    from focusd.pipeline.depth import encoded_luminance
+
+    rng = np.random.default_rng(1)
+    frame = rng.integers(0, 255, (40, 56, 3)).astype(np.uint8)
+    own = selection_luminance(frame, None, linear=False)
+    assert own.dtype == np.uint16
+    np.testing.assert_allclose(own / SELECTION_LUMINANCE_SCALE,
+                               encoded_luminance(frame, linear=False), atol=0.6 / 65535)
+    m = np.array([[1.01, 0.0, 0.4], [0.0, 1.01, -0.3]])
+    warped = cv2.warpAffine(frame, m, (56, 40), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                            borderMode=cv2.BORDER_REPLICATE)
+    np.testing.assert_allclose(selection_luminance(frame, m, linear=False) / 65535.0,
+                               encoded_luminance(warped, linear=False), atol=0.6 / 65535)

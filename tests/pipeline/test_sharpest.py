@@ -115,3 +115,85 @@ def test_the_glow_rule_is_the_same_when_the_measures_are_measured_again(monkeypa
     cached = _select(frames, spans)
     monkeypatch.setattr(compositing, "SELECTION_CACHE_BYTES", 0)
     np.testing.assert_array_equal(_select(frames, spans), cached)
+
+
+def _lum(frame, transform=None):
+    from focusd.pipeline.composite import selection_luminance
+
+    return selection_luminance(frame, transform, linear=False)
+
+
+def test_the_sharpness_is_measured_on_the_bilinear_luminance_not_on_the_warped_values():
+    # slice 1's warped values ring (a checker of +-25 levels over a 12 px square, as a cubic
+    # warp leaves beside a sharp edge); its bilinear luminance, softer than slice 0, does not
+    sharp = _surface()
+    soft = cv2.GaussianBlur(sharp, (0, 0), 1.5)
+    rung = soft.astype(np.int16)
+    y, x = np.indices((SIZE, SIZE))
+    square = (abs(y - CENTRE[0]) < 6) & (abs(x - CENTRE[1]) < 6)
+    rung[square] += np.where((y + x) % 2 == 0, 25, -25)[square][:, None]
+    frames = np.stack([sharp, np.clip(rung, 0, 255).astype(np.uint8)])
+    inner = cv2.erode(square.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    # measured on the warped values, the ringing out-contrasts the in-focus slice
+    rang = _select_with(frames).astype(np.float32)
+    assert np.abs(rang - frames[1])[inner].mean() < 1.0
+    # measured on the luminance (unwarped transforms: nothing to level), slice 0 wins and
+    # the composite keeps each slice's own values
+    identity = np.stack([np.eye(2, 3)] * 2)
+    clean = _select_with(frames, luminance=[_lum(sharp), _lum(soft)], transforms=identity)
+    assert np.abs(clean.astype(np.float32) - frames[0])[inner].mean() < 1.0
+
+
+def test_levelled_measures_average_a_flat_noisy_surface_however_each_slice_was_warped():
+    """Four noisy views of one flat surface, three warped by a fraction of a pixel: the warp
+    smooths their noise, which alone made the unwarped slice, the noisiest, the sharpest
+    everywhere; levelled, they weigh alike and their noise averages."""
+    from focusd.pipeline.align import warp_slice
+
+    rng = np.random.default_rng(4)
+    flat = np.full((SIZE, SIZE), 120.0)
+    frames, luminance, transforms = [], [], []
+    for k, (dx, dy) in enumerate([(0.0, 0.0), (0.5, 0.5), (0.3, 0.6), (0.6, 0.2)]):
+        noisy = np.clip(np.rint(flat + rng.normal(0, 2.0, flat.shape)), 0, 255).astype(np.uint8)
+        own = np.repeat(noisy[..., None], 3, axis=2)
+        m = np.array([[1.0, 0, dx], [0, 1.0, dy]])
+        frames.append(warp_slice(own, m) if k else own)
+        luminance.append(_lum(own, m if k else None))
+        transforms.append(m)
+    frames = np.stack(frames)
+    inner = np.s_[4:-4, 4:-4]
+
+    def noise(image):
+        return float(np.std(image[inner][..., 0].astype(np.float32) - 120.0))
+
+    plain = noise(_select_with(frames, out_dtype="float32"))
+    levelled = noise(_select_with(frames, out_dtype="float32", luminance=luminance,
+                                  transforms=np.stack(transforms)))
+    unwarped = noise(frames[0])
+    assert levelled < 0.8 * unwarped
+    assert levelled < plain - 0.1
+
+
+def test_luminance_and_transforms_are_checked():
+    frames = np.stack([_surface(), _surface(1)])
+    lum = [_lum(f) for f in frames]
+    identity = np.stack([np.eye(2, 3)] * 2)
+    with pytest.raises(StackError, match="go together"):
+        _select_with(frames, luminance=lum)
+    with pytest.raises(StackError, match="transforms must be"):
+        _select_with(frames, luminance=lum, transforms=identity[:1])
+    with pytest.raises(StackError, match="2 slices"):
+        _select_with(frames, luminance=lum[:1], transforms=identity)
+    with pytest.raises(StackError, match=r"luminance\[1\]"):
+        _select_with(frames, luminance=[lum[0], None], transforms=identity)
+    with pytest.raises(StackError, match=r"luminance\[0\]"):
+        _select_with(frames, luminance=[lum[0].astype(np.float32), lum[1]], transforms=identity)
+
+
+def _select_with(frames, out_dtype="input", **kwargs):
+    z = frames.shape[0]
+    target = np.zeros((SIZE, SIZE))
+    lower = np.full((SIZE, SIZE), -0.5, np.float32)
+    upper = np.full((SIZE, SIZE), z - 0.5, np.float32)  # every slice a candidate
+    return composite_sharpest(frames, np.arange(z, dtype=np.float64), target, lower=lower,
+                              upper=upper, out_dtype=out_dtype, **kwargs)

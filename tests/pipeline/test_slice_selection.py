@@ -160,3 +160,31 @@ def test_blur_estimate_without_optics_warps_only_the_slices_it_reads(sim):
     read = lazy.slices_warped
     assert 3 <= read.sum() < Z, read
     np.testing.assert_array_equal(lazy.frames_for(read)[read], eager.frames[read])
+
+
+def test_slices_warped_in_the_selections_regime_keep_their_bilinear_luminance(sim):
+    from focusd.pipeline.composite import selection_luminance
+
+    ss = sim
+    # f/4.5 over 2.5 dpt in 16 slices: the blur grows by 0.16 px per step, the per-pixel
+    # selection's regime, which measures sharpness on each slice's bilinear luminance
+    prepared = _prepared(ss, warp="selected")
+    assert prepared.focus_units.blur_step_px() < compositor.SELECTION_BLUR_PX
+    prepared.composite(mode="allfocus")
+    kept = prepared.selection_luminance
+    warped = np.flatnonzero(prepared.slices_warped)
+    assert 0 < warped.size < Z
+    for j in range(Z):
+        if j not in warped:
+            assert kept[j] is None
+            continue
+        transform = prepared.alignment.transforms[j]
+        np.testing.assert_array_equal(
+            kept[j], selection_luminance(ss.frames[j], transform, linear=False))
+    # the same frames at f/0.56: 1.3 px per step, interpolated between slices: none kept
+    optics = {**_optics(ss), "f_number": ss.optics.f_number / 8}
+    wide = process.PreparedStack(ss.frames, ss.lens_positions_dpt(), **optics, warp="selected")
+    wide.composite(mode="allfocus")
+    assert wide.slices_warped.any() and all(v is None for v in wide.selection_luminance)
+    prepared.release_frames()
+    assert all(v is None for v in prepared.selection_luminance)

@@ -69,7 +69,9 @@ def source(tmp_path_factory):
     """A recorded stack, a larger one (for the Ctrl-C test) and a plain folder of images."""
     root = tmp_path_factory.mktemp("batch-sources")
     small = _simulated(root / "small" / "stack")
-    large = _simulated(root / "large" / "stack", slices=10, width=320, height=240, seed=2)
+    # (each of the Ctrl-C test's six takes about 0.7 s: the interrupt lands while several
+    # are left, also on a machine so busy that the test notices the first row late)
+    large = _simulated(root / "large" / "stack", slices=16, width=480, height=360, seed=2)
     plain = root / "plain"
     plain.mkdir()
     from focusd.pipeline.stack import read_stack

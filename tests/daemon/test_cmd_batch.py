@@ -452,3 +452,53 @@ def test_results_table_keeps_other_and_unfinished_rows(tmp_path):
         ("a", "ok"), ("b", "failed"), ("c", "ok")]
     assert second.counts() == {"ok": 1, "failed": 0, "skipped": 0}
     assert not list(tmp_path.glob(".results*"))  # written through temporary files, renamed
+
+
+def _worker_processes(pid: int) -> list:
+    """The Dask worker processes of the batch command ``pid`` (its spawned children, less
+    multiprocessing's resource tracker)."""
+    import psutil
+
+    found = []
+    for child in psutil.Process(pid).children(recursive=True):
+        try:
+            line = " ".join(child.cmdline())
+        except (psutil.NoSuchProcess, psutil.ZombieProcess):
+            continue
+        if "spawn_main" in line and "resource_tracker" not in line:
+            found.append(child)
+    return found
+
+
+@pytest.mark.slow
+def test_a_worker_killed_mid_stack_costs_the_batch_nothing(source, tmp_path):
+    """SIGKILL to the only worker while it processes a stack: the nanny starts a new worker,
+    the scheduler gives it the stack again, and the batch ends with every stack complete,
+    no half-written folder, and the table naming both workers."""
+    _need_dask()
+    stacks = [_copy(source["large"], tmp_path / "in" / f"s{i:02d}" / "stack") for i in range(4)]
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "focusd.daemon.cli", "batch", *map(str, stacks), "-o", str(out),
+         "--workers", "1", "--dashboard", "none"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True, cwd=tmp_path)
+    try:
+        _wait_for_row(out / "results.csv", proc)
+        # the next stack is under way now (each takes about 0.7 s)
+        workers = _worker_processes(proc.pid)
+        assert len(workers) == 1, workers
+        workers[0].kill()
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0, (stdout, stderr)
+    assert "Traceback" not in stderr
+    rows = _by_stack(_rows(out))
+    assert {s: r["status"] for s, r in rows.items()} == {str(p): "ok" for p in stacks}
+    assert len({r["worker"] for r in rows.values()}) == 2  # the killed one and its successor
+    assert [p.name for p in out.iterdir() if p.name.startswith(".")
+            and p.name != ".focusd.lock"] == []
+    for name in _folders(out):
+        assert json.loads((out / name / "job.json").read_text())["status"] == "ok"

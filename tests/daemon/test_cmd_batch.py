@@ -502,3 +502,33 @@ def test_a_worker_killed_mid_stack_costs_the_batch_nothing(source, tmp_path):
             and p.name != ".focusd.lock"] == []
     for name in _folders(out):
         assert json.loads((out / name / "job.json").read_text())["status"] == "ok"
+
+
+@pytest.mark.slow
+def test_shared_real_stacks_come_out_as_replay_makes_them(scheduler, tmp_path, capsys):
+    """Three of the shared real stacks (plain folders of JPEG/PNG slices from other projects)
+    on the cluster: every one ok, and each all-in-focus image the same pixels as
+    ``focusd replay`` makes of it (one processing path)."""
+    from focusd.pipeline.io import read_image
+
+    shared = REPO / ".." / "shared" / "data" / "stacks"
+    names = ["pcb-aimonen-7", "room-ricci-6", "keyboard-openfocus-32"]
+    stacks = [shared / n for n in names]
+    if not all(p.is_dir() for p in stacks):
+        pytest.skip(f"shared stacks not found under {shared}")
+    out = tmp_path / "batch"
+    code, text = _batch(capsys, *stacks, "-o", out, "--scheduler", scheduler)
+    assert code == 0, text
+    rows = _by_stack(_rows(out))
+    assert {s: r["status"] for s, r in rows.items()} == {str(p): "ok" for p in stacks}
+    replayed = tmp_path / "replay"
+    assert cli.main(["replay", *map(str, stacks), "-o", str(replayed), "-q"]) == 0
+    capsys.readouterr()
+    by_source = {}
+    for job in replayed.iterdir():
+        if job.is_dir() and (job / "job.json").is_file():
+            by_source[Path(json.loads((job / "job.json").read_text())["source"]).name] = job
+    for stack in stacks:
+        mine, _ = read_image(out / rows[str(stack)]["output"] / "allfocus.tif")
+        theirs, _ = read_image(by_source[stack.name] / "allfocus.tif")
+        np.testing.assert_array_equal(mine, theirs)

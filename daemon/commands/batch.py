@@ -695,19 +695,28 @@ def build_plan(stacks: list[str], manifest: str | None, defaults: dict[str, Any]
 
 def estimate_bytes(path: Path, settings: dict[str, Any]) -> int | None:
     """Memory processing the stack at ``path`` needs (its frames plus the pipeline's working
-    memory, :func:`focusd.pipeline.process.working_memory_bytes`), from the stack's
+    memory, :func:`focusd.pipeline.process.working_memory_bytes`, with the slices' selection
+    luminance when the stack's optics put it in that regime), from the stack's
     ``stack.json`` and first frame's header; None when they cannot be read (the stack then
     fails in its worker with the reason)."""
     import numpy as np
 
     from focusd.pipeline.io import loads_json, read_image_header
+    from focusd.pipeline.prepare import selection_regime
     from focusd.pipeline.process import PRESETS, working_memory_bytes
     from focusd.pipeline.stack import STACK_JSON, _frames_in_folder
 
+    in_regime = False
     try:
         if path.is_dir() and (path / STACK_JSON).is_file():
-            frames = loads_json((path / STACK_JSON).read_text())["frames"]
+            doc = loads_json((path / STACK_JSON).read_text())
+            frames = doc["frames"]
             count, first = len(frames), path / frames[0]["file"]
+            camera = doc.get("camera") or {}
+            positions = [f.get("lens_position_dpt") for f in frames]
+            in_regime = None not in positions and selection_regime(
+                positions, camera.get("focal_length_mm"), camera.get("f_number"),
+                camera.get("pixel_pitch_mm"))
         elif path.is_dir():
             files, _notes = _frames_in_folder(path, settings["read"].get("glob"))
             count, first = len(files), files[0]
@@ -720,7 +729,8 @@ def estimate_bytes(path: Path, settings: dict[str, Any]) -> int | None:
     stack_bytes = count * h * w * c * np.dtype(dtype).itemsize
     depth_scale = float(PRESETS[settings["preset"]]["depth_scale"])
     return int(stack_bytes + working_memory_bytes(shape, dtype, aligned_copy=False,
-                                                  depth_scale=depth_scale))
+                                                  depth_scale=depth_scale,
+                                                  selection_luminance=in_regime))
 
 
 def size_local_cluster(largest_bytes: int, todo: int, cores: int, available_bytes: int | None,

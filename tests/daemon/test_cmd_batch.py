@@ -532,3 +532,25 @@ def test_shared_real_stacks_come_out_as_replay_makes_them(scheduler, tmp_path, c
         mine, _ = read_image(out / rows[str(stack)]["output"] / "allfocus.tif")
         theirs, _ = read_image(by_source[stack.name] / "allfocus.tif")
         np.testing.assert_array_equal(mine, theirs)
+
+
+def test_the_memory_estimate_counts_the_selection_luminance_in_its_regime(source, tmp_path):
+    """A stack whose optics put it in the per-pixel selection's regime keeps each warped
+    slice's bilinear luminance (2 bytes per pixel and slice): its estimate says so."""
+    from focusd.daemon.commands.batch import estimate_bytes
+    from focusd.pipeline.prepare import selection_regime
+
+    settings = {"mode": "allfocus", "preset": "balanced", "read": {"glob": None}}
+    small = _copy(source["small"], tmp_path / "small" / "stack")  # 64 px over a DSLR sensor
+    fine = _copy(source["small"], tmp_path / "fine" / "stack")
+    doc = json.loads((fine / "stack.json").read_text())
+    doc["camera"]["pixel_pitch_mm"] = 0.0005  # the same optics on fine pixels: many px/step
+    (fine / "stack.json").write_text(json.dumps(doc))
+    cam = doc["camera"]
+    positions = [f["lens_position_dpt"] for f in doc["frames"]]
+    f, n = cam["focal_length_mm"], cam["f_number"]
+    coarse = json.loads((small / "stack.json").read_text())["camera"]["pixel_pitch_mm"]
+    assert selection_regime(positions, f, n, coarse)
+    assert not selection_regime(positions, f, n, 0.0005)
+    z, h, w = len(positions), cam["height"], cam["width"]
+    assert estimate_bytes(small, settings) - estimate_bytes(fine, settings) == z * h * w * 2

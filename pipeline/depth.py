@@ -895,22 +895,46 @@ def _peak_depth(scan: dict, x_sorted: np.ndarray, interpolate: str, measure: str
     return raw, confidence, noise_floor
 
 
-def _unseen_peaks(best_idx, transforms, order, shape):
-    """Pixels whose focus peak lies in a slice that did not see them, or None.
-
-    A slice magnified more than the reference (focused nearer) misses a thin border of its
-    view; its measure there is its own edge's, replicated, so a peak in it is no
-    measurement of that pixel: the fill takes the depth from the measured interior."""
+def _coverage(transforms, order, shape):
+    """(lo, hi) sorted ranks of the slices that see each pixel (:func:`coverage_rank`), or
+    None without transforms."""
     if transforms is None:
         return None
     from focusd.pipeline.align import coverage_rank
 
     ranks = np.empty(len(order), np.float64)
     ranks[order] = np.arange(len(order))
-    lo, hi = coverage_rank(transforms, shape, ranks)
+    return coverage_rank(transforms, shape, ranks)
+
+
+def _unseen_peaks(best_idx, coverage):
+    """Pixels whose focus peak lies in a slice that did not see them, or None.
+
+    A slice magnified more than the reference (focused nearer) misses a thin border of its
+    view; its measure there is its own edge's, replicated, so a peak in it is no
+    measurement of that pixel: the fill takes the depth from the measured interior."""
+    if coverage is None:
+        return None
+    lo, hi = coverage
     peak = best_idx.astype(np.float32)
     unseen = (peak < lo) | (peak > hi)
     return unseen if unseen.any() else None
+
+
+def _truncated_curves(coverage, z: int, confidence, min_weight_confidence: float):
+    """Pixels that some slices do not see and whose peak is too weak to weigh in the fill,
+    or None.
+
+    Their focus curve lacks the unseen slices' samples, and their focus may lie among
+    those. A clear peak among the seen slices still shows where the pixel is sharpest; a
+    weak one is where noise crests on a curve that may be rising toward the slices that
+    do not see the pixel, so it is no estimate of the pixel's depth at all, not even the
+    faint one a weak peak in a complete curve is (:func:`_regularize`'s ``unweighted``)."""
+    if coverage is None:
+        return None
+    lo, hi = coverage
+    truncated = ((lo > 0) | (hi < z - 1)) & (confidence < np.float32(min_weight_confidence))
+    return truncated if truncated.any() else None
 
 
 def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float | None, *,
@@ -1442,17 +1466,23 @@ def _exposure_normalised(guide: np.ndarray) -> np.ndarray:
 
 def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
                 sigma_color: float, min_weight_confidence: float,
-                depth_guide=None) -> np.ndarray:
+                depth_guide=None, unweighted=None) -> np.ndarray:
     """Fill low-confidence pixels from confident neighbours, respecting guide edges.
 
     With ``depth_guide`` (``(H, W)`` uint8, ``"fgs"`` only) the smoother is steered by the
-    luminance and that depth channel together, so it does not cross depth edges either."""
+    luminance and that depth channel together, so it does not cross depth edges either.
+    Pixels of ``unweighted`` (``(H, W)`` bool, optional) weigh nothing: their value comes
+    from their surroundings alone (where nothing reaches one, it keeps ``raw``)."""
     if method == "none":
         return raw
     # Weak peaks in textureless areas are mostly noise; they must not outvote the confident
-    # border around them. The floor keeps the normalisation finite everywhere.
+    # border around them. The floor keeps the normalisation finite everywhere; it also lets
+    # a region the guide encloses keep its own weak peaks, which is right only where those
+    # are estimates at all (not at ``unweighted`` pixels).
     weights = np.where(confidence >= min_weight_confidence, confidence, 0.0).astype(np.float32)
     weights = np.maximum(weights, np.float32(1e-4))
+    if unweighted is not None:
+        weights[unweighted] = 0.0
     weighted = (raw * weights).astype(np.float32)
     guide8 = np.clip(guide * 255.0 + 0.5, 0, 255).astype(np.uint8)
     if method == "fgs" and depth_guide is not None:
@@ -1478,9 +1508,11 @@ def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
                                                 diameter / 2.0)
     else:
         raise StackError(f"regularize={method!r} unknown: choose one of {REGULARIZERS}")
-    with np.errstate(divide="ignore", invalid="ignore"):
-        filled = num / np.maximum(den, np.float32(1e-6))
-    return filled.astype(np.float32)
+    # (every weight is at least the floor but the unweighted ones': only those, far inside
+    # an unweighted region, can see a vanishing sum)
+    filled = np.array(raw, dtype=np.float32)
+    np.divide(num, den, out=filled, where=den > np.float32(1e-6 * 1e-4))
+    return filled
 
 
 @dataclass(frozen=True)
@@ -1745,6 +1777,7 @@ class _Unreliable:
     glare_cores: list  # ((rows, cols), rank): highlights, at their own focus
     always_clipped: np.ndarray | None  # clipped in every slice
     clipped: np.ndarray | None = None  # clipped in some slice (the union)
+    truncated: np.ndarray | None = None  # unseen by some slices, and a weak peak
     contested: np.ndarray | None = None  # near side of an edge, by colour the far side's
     indistinct: np.ndarray | None = None  # near side of an edge, in colour within noise of far
 
@@ -1756,7 +1789,8 @@ def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict):
     m = plan.measure
     raw, confidence, noise_floor = _peak_depth(scan, plan.x_sorted, m.interpolate, m.measure,
                                                window=m.window, guide=scan["guide"])
-    unseen = _unseen_peaks(scan["best_idx"], plan.transforms, plan.order, (plan.h, plan.w))
+    coverage = _coverage(plan.transforms, plan.order, (plan.h, plan.w))
+    unseen = _unseen_peaks(scan["best_idx"], coverage)
     if unseen is not None:
         confidence[unseen] = 0.0
         extra["unseen_peak_fraction"] = float(unseen.mean())
@@ -1784,8 +1818,13 @@ def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict):
         featureless = scan["support_best"] < scan["support_floor"]
         confidence[featureless] = 0.0
         extra["featureless_fraction"] = float(featureless.mean())
+    truncated = _truncated_curves(coverage, plan.z, confidence,
+                                  plan.fill.min_weight_confidence)
+    if truncated is not None:
+        confidence[truncated] = 0.0
+        extra["truncated_fraction"] = float(truncated.mean())
     return raw, confidence, noise_floor, _Unreliable(glare, glare_cores, always_clipped,
-                                                     clipped_union.get("mask"))
+                                                     clipped_union.get("mask"), truncated)
 
 
 def _support_floor(scan: dict) -> np.ndarray:
@@ -1796,9 +1835,10 @@ def _support_floor(scan: dict) -> np.ndarray:
     return _noise_floor_map(scan["support_lowest"], seen)
 
 
-def _filled(plan: _Plan, raw, confidence, guide, glare) -> np.ndarray:
+def _filled(plan: _Plan, raw, confidence, guide, unreliable: _Unreliable) -> np.ndarray:
     """The regularised (filled-in) depth of every pixel (step 4)."""
     f, z = plan.fill, plan.z
+    glare = unreliable.glare
     fill_guide = guide
     if glare is not None:
         # the guide shows each highlight as an island of strong edges, which would keep
@@ -1807,7 +1847,8 @@ def _filled(plan: _Plan, raw, confidence, guide, glare) -> np.ndarray:
         fill_guide = np.where(glare, cv2.GaussianBlur(guide, (0, 0), sigma), guide)
     fill_guide = _exposure_normalised(fill_guide)  # (once for both passes below)
     options = {"smoothness": f.smoothness, "sigma_color": f.sigma_color,
-               "min_weight_confidence": f.min_weight_confidence}
+               "min_weight_confidence": f.min_weight_confidence,
+               "unweighted": unreliable.truncated}
     filled = _regularize(raw, confidence, fill_guide, f.regularize, **options)
     if f.regularize == "fgs" and plan.use_fine:
         # Second pass, steered by depth too: at the rim of a near object the guide (the
@@ -2025,7 +2066,7 @@ def _final_depth(plan: _Plan, scan: dict, raw, confidence, unreliable: _Unreliab
             # Nothing measurable: a constant depth (the middle of the sweep) is the honest answer.
             depth[...] = np.float32(np.median(x_sorted))
     else:
-        filled = _filled(plan, raw, confidence, guide, unreliable.glare)
+        filled = _filled(plan, raw, confidence, guide, unreliable)
         keep = np.clip(confidence / max(plan.fill.keep_confident, 1e-6), 0.0, 1.0)
         depth = (keep * raw + (1.0 - keep) * filled).astype(np.float32)
         lo, hi = float(x_sorted[0]), float(x_sorted[-1])

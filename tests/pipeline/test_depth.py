@@ -1064,3 +1064,35 @@ def test_a_bright_neighbours_glow_does_not_decide_a_dark_pixels_focus(monkeypatc
     monkeypatch.setattr(depthing, "_noise_levelling", lambda plan: None)
     plain_beside, _ = peaks()
     assert np.mean(plain_beside < 0.5) > 0.5  # the glow's noise wins without the levelling
+
+
+def test_a_weak_peak_of_a_pixel_some_slices_do_not_see_weighs_nothing_in_the_fill():
+    """A region the colour guide encloses keeps its own weak peaks through the fill (the
+    floor weight outvotes what leaks across its outline); at pixels whose curve some slices
+    did not sample, a weak peak is no estimate, and they take their surroundings' depth."""
+    from focusd.pipeline.depth import _regularize, _truncated_curves
+
+    h, w = 64, 96
+    guide = np.full((h, w), 0.6, np.float32)
+    guide[20:44, 0:24] = 0.1  # a dark patch at the left border, its outline a strong edge
+    patch = guide < 0.3
+    raw = np.where(patch, np.float32(0.5), np.float32(2.0)).astype(np.float32)
+    confidence = np.where(patch, np.float32(0.06), np.float32(0.9)).astype(np.float32)
+    options = {"smoothness": 400.0, "sigma_color": 0.02, "min_weight_confidence": 0.2}
+
+    kept = _regularize(raw, confidence, guide, "fgs", **options)
+    assert np.median(kept[patch]) < 1.0  # the floor keeps the patch's own peaks
+
+    # the slices of ranks 10-15 do not see the 30 px border: lo 0, hi 9 there
+    lo = np.zeros((h, w), np.float32)
+    hi = np.full((h, w), 15.0, np.float32)
+    hi[:, :30] = 9.0
+    truncated = _truncated_curves((lo, hi), 16, confidence, 0.2)
+    assert np.array_equal(truncated, patch)  # unseen by some slices, and a weak peak
+    filled = _regularize(raw, confidence, guide, "fgs", **options, unweighted=truncated)
+    np.testing.assert_allclose(filled[patch], 2.0, atol=0.05)
+    np.testing.assert_allclose(filled[~patch], kept[~patch], atol=0.02)
+    # a pixel every slice sees, or one with a clear peak, keeps its weight
+    assert _truncated_curves((lo, np.full((h, w), 15.0, np.float32)), 16, confidence,
+                             0.2) is None
+    assert _truncated_curves((lo, hi), 16, np.full((h, w), 0.5, np.float32), 0.2) is None

@@ -440,13 +440,35 @@ def bilinear_noise_gain(transform, shape: tuple[int, int]) -> np.ndarray:
         rows = np.stack([np.ones_like(a), a, a * a], axis=1)  # (H, 3)
         cols = np.stack([np.ones_like(b), b, b * b], axis=0)  # (3, W)
         return (rows @ c @ cols).astype(np.float32)
-    b = m[0, 0] * xs[None, :] + m[0, 1] * ys[:, None] + m[0, 2]
-    a = m[1, 0] * xs[None, :] + m[1, 1] * ys[:, None] + m[1, 2]
-    b, a = b - np.floor(b), a - np.floor(a)
-    gain = np.zeros((h, w))
-    for i in range(2, -1, -1):  # Horner in a of the row polynomials in b
-        gain = gain * a + (c[i, 0] + b * (c[i, 1] + b * c[i, 2]))
-    return gain.astype(np.float32)
+
+    def phase(per_x: float, per_y: float, offset: float) -> np.ndarray:
+        # the fractional parts of the column and the row terms first (in float64), their
+        # sum in float32: its fraction is then as exact as float32 holds a phase
+        cols = per_x * xs
+        cols -= np.floor(cols)
+        rows = per_y * ys + offset
+        rows -= np.floor(rows)
+        p = np.add.outer(rows.astype(np.float32), cols.astype(np.float32))
+        p -= np.floor(p)
+        return p
+
+    b, a = phase(m[0, 0], m[0, 1], m[0, 2]), phase(m[1, 0], m[1, 1], m[1, 2])
+    c32 = c.astype(np.float32)
+    # Horner in a of the row polynomials in b, in place
+    gain = np.full((h, w), c32[2, 2], np.float32)
+    gain *= b
+    gain += c32[2, 1]
+    gain *= b
+    gain += c32[2, 0]
+    term = np.empty_like(gain)
+    for i in (1, 0):
+        gain *= a
+        np.multiply(b, c32[i, 2], out=term)
+        term += c32[i, 1]
+        term *= b
+        term += c32[i, 0]
+        gain += term
+    return gain
 
 
 def sharpest_candidates(positions, target, lower, upper):

@@ -26,7 +26,11 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "browser"
 
 
-@pytest.fixture(scope="session")
+# Module scope, not session: Playwright's sync API keeps an asyncio loop running on the main
+# thread while it is open, and any later test calling asyncio.run() there would fail
+# ("cannot be called from a running event loop"); pytest closes it when the next test is
+# from another module.
+@pytest.fixture(scope="module")
 def browser():
     try:
         from playwright import sync_api

@@ -1586,7 +1586,8 @@ class FillOptions:
         Confidence above which the measured depth is kept unchanged; below it the result
         blends towards the filled-in depth (linearly in confidence).
     min_weight_confidence : float
-        Pixels below this confidence do not vote in the regulariser (they only receive).
+        Pixels below this confidence do not vote in the regulariser (they only receive);
+        where some slices do not see such a pixel, its peak carries no confidence at all.
     fine_confidence : float
         Confidence the fine measure's peak needs to override the regularised depth.
     edge_snap : int, optional
@@ -1785,7 +1786,8 @@ class _Unreliable:
 def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict):
     """(raw sub-slice depth, its confidence, noise floor, _Unreliable): the peak of every
     pixel's focus curve, with no confidence where the peak is no evidence (a peak outside the
-    slice's view, a highlight's bloom, a pixel clipped in every slice)."""
+    slice's view, a weak peak of a curve some slices did not sample, a highlight's bloom, a
+    pixel clipped in every slice)."""
     m = plan.measure
     raw, confidence, noise_floor = _peak_depth(scan, plan.x_sorted, m.interpolate, m.measure,
                                                window=m.window, guide=scan["guide"])

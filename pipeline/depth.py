@@ -17,7 +17,9 @@ sub-slice and robust:
 2. Sub-slice interpolation: a Gaussian (parabola in log-measure) through the peak and its two
    neighbours, fitted in dioptres, so unevenly spaced sweeps are handled exactly.
 3. A confidence per pixel from the peak's contrast against the rest of the sweep and its
-   strength against the stack's noise floor.
+   strength against the stack's noise floor; none where the peak is no evidence (e.g. a
+   weak peak of a pixel some slices, magnified by breathing, do not see: its curve lacks
+   their samples, so it does not weigh in the fill at all).
 4. Edge-aware regularisation: low-confidence (textureless) pixels take their depth from
    confident neighbours with an edge-aware filter guided by the all-in-focus luminance,
    normalised by the filtered confidence (``filter(depth * conf) / filter(conf)``); with the

@@ -1510,8 +1510,9 @@ def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
                                                 diameter / 2.0)
     else:
         raise StackError(f"regularize={method!r} unknown: choose one of {REGULARIZERS}")
-    # (every weight is at least the floor but the unweighted ones': only those, far inside
-    # an unweighted region, can see a vanishing sum)
+    # (every weight is at least the floor but the unweighted ones': a vanishing or negative
+    # sum is met far inside an unweighted region, or where the guided filter undershoots;
+    # there the pixel keeps its raw value)
     filled = np.array(raw, dtype=np.float32)
     np.divide(num, den, out=filled, where=den > np.float32(1e-6 * 1e-4))
     return filled

@@ -79,6 +79,8 @@ _BASES = {
     "affine": np.eye(6),
 }
 
+_BASIS_ROWS = {m: np.flatnonzero(np.any(b != 0, axis=1)).tolist() for m, b in _BASES.items()}
+
 
 @dataclass(frozen=True)
 class AlignmentResult:
@@ -416,6 +418,7 @@ def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, mo
                   *, iterations: int, tolerance_px: float) -> np.ndarray:
     """Inverse-compositional Gauss-Newton: refine ``matrix`` (template -> image pixels)."""
     basis = _BASES[model]
+    rows = _BASIS_ROWS[model]  # the parameters the model moves (the others' gradient is unused)
     hess = basis.T @ template.hessian @ basis
     try:
         hess_inv = np.linalg.inv(hess)
@@ -432,9 +435,11 @@ def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, mo
                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                 borderMode=cv2.BORDER_REPLICATE)
         err = (warped[template.roi] - template.values).ravel()
-        # Six BLAS dots, not one (6, N) @ (N,) product: a multi-threaded gemv is many times
-        # slower on a busy 2-core machine.
-        grad = np.array([np.dot(row, err) for row in jac_t], dtype=np.float64)
+        # One BLAS dot per parameter the model moves, not one (6, N) @ (N,) product: a
+        # multi-threaded gemv is many times slower on a busy 2-core machine.
+        grad = np.zeros(6)
+        for i in rows:
+            grad[i] = np.dot(jac_t[i], err)
         dq = hess_inv @ (basis.T @ grad)
         step = basis @ dq
         inc = _increment_matrix(step, cx, cy, length)
@@ -736,8 +741,8 @@ def _calibrated(frames, positions, calibration, reference) -> _Estimate:
 def _model_fits(frames, chain, pair_init, *, model: str, max_size: int, margin: float,
                 candidates: dict) -> tuple[dict, str]:
     """(fits of every chain pair by model, the model chosen). With ``model="auto"`` the model
-    is chosen on a few pairs spread over the sweep (their RMS residual per model goes to
-    ``candidates``), then only that one (and "none") is fitted everywhere else."""
+    is chosen on a few pairs spread over the sweep (their RMS residual per model tried goes
+    to ``candidates``), then only that one (and "none") is fitted everywhere else."""
     z = len(chain)
     grays: dict = {}
     all_pairs = list(range(1, z))
@@ -750,11 +755,19 @@ def _model_fits(frames, chain, pair_init, *, model: str, max_size: int, margin: 
     # the probe pairs' pyramids and templates are kept for the pairs beside them (at most
     # twelve slices' worth: with up to a dozen slices, every pyramid is built once)
     kept: dict = {}
-    fits = _register_chain(frames, chain, pair_init, models=list(MODELS),
+    # The models are nested, so the most general one's residual bounds the others' from
+    # below: when neither translation nor affine beats "none" by the least margin a model
+    # needs, no model can, and the two between them need not be fitted.
+    bounds = ["none", "translation", "affine"]
+    fits = _register_chain(frames, chain, pair_init, models=bounds,
                            max_size=max_size, pairs=probe, grays=grays, kept=kept, keep=True)
-    for m in MODELS:
-        res = np.array([fits[m][k][1] for k in probe])
-        candidates[m] = float(np.sqrt(np.mean(res**2)))
+    tried = {m: _chain_rms(fits[m], probe) for m in bounds}
+    least = margin * _DOF["translation"]  # (the fewest parameters a model adds)
+    if tried["none"] > 1e-4 and min(tried.values()) < tried["none"] * (1 - least):
+        fits = _register_chain(frames, chain, pair_init, models=list(MODELS),
+                               max_size=max_size, pairs=probe, grays=grays, kept=kept)
+        tried = {m: _chain_rms(fits[m], probe) for m in MODELS}
+    candidates.update(tried)
     chosen = _choose(candidates, margin)
     rest = [k for k in all_pairs if k not in probe]
     if rest:
@@ -764,6 +777,12 @@ def _model_fits(frames, chain, pair_init, *, model: str, max_size: int, margin: 
         for m in more:
             fits[m].update(more[m])
     return fits, chosen
+
+
+def _chain_rms(fits: dict, pairs) -> float:
+    """RMS of one model's residuals (``{pair: (matrix, residual)}``) over ``pairs``."""
+    res = np.array([fits[k][1] for k in pairs])
+    return float(np.sqrt(np.mean(res**2)))
 
 
 def _registered(frames, positions, chain, focal_length_mm, *, model: str, max_size: int,

@@ -149,6 +149,9 @@ def test_optics_prediction_alone_when_it_explains_the_data(scene):
     assert result.model == "none" and result.scale_source == "optics"
     assert result.reference_index == 4
     np.testing.assert_allclose(result.scales, scales, rtol=1e-9)
+    # the most general model explains no more than the optics, so the two models between
+    # translation and affine, which could explain no more either, were not fitted
+    assert set(result.candidates) == {"none", "translation", "affine"}
 
 
 def test_pure_translation_does_not_pick_a_richer_model(scene):
@@ -157,6 +160,8 @@ def test_pure_translation_does_not_pick_a_richer_model(scene):
     _, result = align_stack(stack)  # no positions: chained in stack order
     assert result.model == "translation"
     assert result.candidates["affine"] > result.candidates["translation"] * 0.97
+    assert set(result.candidates) == {"none", "translation", "scale+translation",
+                                      "similarity", "affine"}
 
 
 def test_rotation_picks_similarity(scene):

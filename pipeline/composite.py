@@ -367,7 +367,8 @@ SELECTION_CACHE_BYTES = 256 << 20
 #: Percentile over the image of each pixel's smallest candidate measure: the measure's noise
 #: floor, the level of a pixel where nothing in the window has detail.
 SELECTION_FLOOR_PERCENTILE = 20.0
-#: Scale of :func:`selection_luminance`'s uint16 values (encoded luminance 1.0).
+#: Scale of :func:`selection_luminance`'s uint16 values (encoded luminance 1.0): the codes of
+#: ``encoded_luminance(..., codes=True)``.
 SELECTION_LUMINANCE_SCALE = 65535.0
 
 
@@ -392,9 +393,7 @@ def selection_luminance(frame: np.ndarray, transform, *, linear: bool,
         frame = cv2.warpAffine(frame, np.asarray(transform, np.float64)[:2], (w, h),
                                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                borderMode=cv2.BORDER_REPLICATE).reshape(frame.shape)
-    lum = encoded_luminance(frame, linear=linear, white=white)
-    np.clip(lum, 0.0, 1.0, out=lum)
-    return np.rint(lum * np.float32(SELECTION_LUMINANCE_SCALE)).astype(np.uint16)
+    return encoded_luminance(frame, linear=linear, white=white, codes=True)
 
 
 def _bilinear_gain_polynomial() -> np.ndarray:

@@ -321,16 +321,18 @@ _ENCODE_STEPS = 1 << 16
 _SRGB_ENCODE: list = []
 
 
-def encoded_luminance(frame: np.ndarray, *, linear: bool, white: float = 1.0) -> np.ndarray:
+def encoded_luminance(frame: np.ndarray, *, linear: bool, white: float = 1.0,
+                      codes: bool = False) -> np.ndarray:
     """sRGB-encoded luminance of a frame's linear light, float32 0..1: the same for an sRGB
     frame (``linear=False``, uint8/uint16) and for its linear decode (``linear=True``,
     float32), so a measure on it does not depend on how a stack was stored. Linear frames
     are encoded relative to ``white`` (:func:`linear_white`). Encoding is a 16-bit lookup of
-    the linear luminance (1/65535 steps, below any frame's precision)."""
+    the linear luminance (1/65535 steps, below any frame's precision). With ``codes`` the
+    result is uint16, the encoded value times 65535 rounded (the same lookup, in one pass)."""
     if linear:
         light = luminance(frame)
-        return _encode(light / np.float32(white) if white != 1.0 else light)
-    return _encode(linear_luminance(frame))
+        return _encode(light / np.float32(white) if white != 1.0 else light, codes=codes)
+    return _encode(linear_luminance(frame), codes=codes)
 
 
 def linear_white(frames) -> float:
@@ -346,21 +348,25 @@ def _guide_of(light: np.ndarray, white: float) -> np.ndarray:
     return _encode(light / np.float32(white) if white != 1.0 else light)
 
 
-def _encode(light: np.ndarray) -> np.ndarray:
-    """sRGB encoding of linear values 0..1 (float32), by a 16-bit lookup."""
+def _encode(light: np.ndarray, *, codes: bool = False) -> np.ndarray:
+    """sRGB encoding of linear values 0..1 (float32), by a 16-bit lookup; with ``codes``
+    the encoded values times 65535, rounded, as uint16."""
     if not _SRGB_ENCODE:
         from focusd.pipeline.io import linear_to_srgb
 
-        _SRGB_ENCODE.append(linear_to_srgb(np.arange(_ENCODE_STEPS) / (_ENCODE_STEPS - 1.0)))
+        table = linear_to_srgb(np.arange(_ENCODE_STEPS) / (_ENCODE_STEPS - 1.0))
+        code_table = np.rint(np.clip(table, 0.0, 1.0) * np.float32(_ENCODE_STEPS - 1))
+        _SRGB_ENCODE.extend([table, code_table.astype(np.uint16)])
+    lookup = _SRGB_ENCODE[1 if codes else 0]
     values = np.asarray(light, np.float32)
     top = _ENCODE_STEPS - 1
     if values.size < 8:  # (OpenCV would read an array of one or four values as a scalar)
-        return _SRGB_ENCODE[0][np.clip(np.rint(values * top), 0, top).astype(np.int32)]
+        return lookup[np.clip(np.rint(values * top), 0, top).astype(np.int32)]
     # one OpenCV pass: scaled, rounded half to even (as np.rint) and saturated to 0..65535,
     # as one row so that any shape and number of channels is taken alike
     index = cv2.multiply(np.ascontiguousarray(values).reshape(1, -1), (float(top),),
                          dtype=cv2.CV_16U)
-    return _SRGB_ENCODE[0][index.reshape(values.shape)]
+    return lookup[index.reshape(values.shape)]
 
 
 def focus_measure(gray: np.ndarray, *, measure: str = "sml", window: int = 9) -> np.ndarray:

@@ -4,16 +4,22 @@
 checkout's own harness (0.1.0's traced its timed runs, so its times are not comparable). This
 script times ``PreparedStack(...)`` + one all-in-focus composite of the same stacks, the same way,
 for the working tree and for another revision's ``pipeline/`` (``git archive REV``, imported from a
-temporary folder), alternating between the two in each round so that both see the same load.
+temporary folder).
+
+Each side runs in a worker process of its own that stays up for the whole measurement, and the
+two take turns run by run (scene by scene, in alternating order), so that a burst of load on a
+shared machine (its steal time) falls on both alike; each side's time for a scene is its fastest
+of ``--repeats`` runs. Timing the sides in whole batches, one process after the other, gave
+ratios from 1.16x to 1.68x for the same two revisions within a day here.
 
 Run::
 
     .venv/bin/python benchmarks/bench_revisions.py 9a7a87d          # 0.1.0 against the tree
-    .venv/bin/python benchmarks/bench_revisions.py 9a7a87d --presets balanced,preview --rounds 5
+    .venv/bin/python benchmarks/bench_revisions.py 9a7a87d --presets balanced,preview --repeats 40
 
 The stacks are ``focusd bench --quick``'s four scenes at 256x176x12 (rendered by the working
-tree's simulator and handed to both as arrays with their optics). Prints, per preset, the
-median over rounds of each side's mean-over-scenes fastest-of-``--repeats`` time, and the ratio.
+tree's simulator and handed to both as arrays with their optics). Prints, per preset, each
+side's mean over the scenes of its fastest run, and the ratio.
 """
 
 from __future__ import annotations
@@ -21,7 +27,6 @@ from __future__ import annotations
 import argparse
 import os
 import pickle
-import statistics
 import subprocess
 import sys
 import tarfile
@@ -31,24 +36,20 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# Run in a child process with PYTHONPATH choosing which focusd.pipeline is imported.
-TIMER = r"""
+# A worker: PYTHONPATH chooses which focusd.pipeline it imports. Each line it reads names a
+# preset and a scene; it times one PreparedStack + all-in-focus composite and prints seconds.
+WORKER = r"""
 import pickle, sys, time
 from focusd.pipeline.process import PreparedStack
 stacks = pickle.load(open(sys.argv[1], "rb"))
-repeats = int(sys.argv[2])
-for preset in sys.argv[3].split(","):
-    times = []
-    for s in stacks.values():
-        best = float("inf")
-        for _ in range(repeats):
-            t = time.perf_counter()
-            p = PreparedStack(s["frames"], s["positions"], focal_length_mm=s["f"],
-                              f_number=s["n"], pixel_pitch_mm=s["pitch"], preset=preset)
-            p.composite(mode="allfocus")
-            best = min(best, time.perf_counter() - t)
-        times.append(best)
-    print(preset, sum(times) / len(times))
+for line in sys.stdin:
+    preset, name = line.split()
+    s = stacks[name]
+    t = time.perf_counter()
+    p = PreparedStack(s["frames"], s["positions"], focal_length_mm=s["f"], f_number=s["n"],
+                      pixel_pitch_mm=s["pitch"], preset=preset)
+    p.composite(mode="allfocus")
+    print(time.perf_counter() - t, flush=True)
 """
 
 
@@ -75,39 +76,69 @@ def quick_stacks(path: Path, cache: Path) -> None:
     path.write_bytes(pickle.dumps(stacks))
 
 
-def timed(import_root: str | None, stacks: Path, repeats: int, presets: str) -> dict[str, float]:
-    env = dict(os.environ)
-    if import_root is not None:
-        env["PYTHONPATH"] = os.pathsep.join([import_root, env.get("PYTHONPATH", "")])
-    out = subprocess.run([sys.executable, "-c", TIMER, str(stacks), str(repeats), presets],
-                         check=True, capture_output=True, text=True, env=env).stdout
-    return {line.split()[0]: float(line.split()[1]) for line in out.splitlines() if line.strip()}
+class Worker:
+    """One side's worker process (``import_root`` None: the working tree)."""
+
+    def __init__(self, import_root: str | None, stacks: Path):
+        env = dict(os.environ)
+        if import_root is not None:
+            env["PYTHONPATH"] = os.pathsep.join([import_root, env.get("PYTHONPATH", "")])
+        self.process = subprocess.Popen([sys.executable, "-c", WORKER, str(stacks)], env=env,
+                                        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+    def time(self, preset: str, scene: str) -> float:
+        self.process.stdin.write(f"{preset} {scene}\n")
+        self.process.stdin.flush()
+        answer = self.process.stdout.readline()
+        if not answer:
+            raise RuntimeError(f"the worker stopped (exit {self.process.wait()}) on {preset} "
+                               f"{scene}")
+        return float(answer)
+
+    def close(self) -> None:
+        self.process.stdin.close()
+        self.process.wait()
+
+
+def fastest(workers: dict, presets: list[str], scenes: list[str], repeats: int) -> dict:
+    """``{preset: {side: {scene: fastest seconds}}}``, the sides taking turns run by run."""
+    best: dict = {p: {side: dict.fromkeys(scenes, float("inf")) for side in workers}
+                  for p in presets}
+    sides = list(workers)
+    for r in range(repeats):
+        for i, scene in enumerate(scenes):
+            for preset in presets:
+                # alternate which side goes first, so neither always meets the same load
+                for side in sides if (r + i) % 2 == 0 else sides[::-1]:
+                    t = workers[side].time(preset, scene)
+                    best[preset][side][scene] = min(best[preset][side][scene], t)
+    return best
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("revision", help="the other revision (a commit, tag or branch)")
     ap.add_argument("--presets", default="balanced")
-    ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--repeats", type=int, default=7, help="runs per scene, fastest kept")
+    ap.add_argument("--repeats", type=int, default=25, help="runs per scene and side, fastest kept")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "focusd-bench-cache"))
     args = ap.parse_args()
+    presets = args.presets.split(",")
     with tempfile.TemporaryDirectory(prefix="focusd-revisions-") as tmp:
         other = str(export_revision(args.revision, Path(tmp) / "other"))
         stacks = Path(tmp) / "stacks.pkl"
         quick_stacks(stacks, Path(args.cache))
-        rows: dict[str, dict[str, list[float]]] = {}
-        for r in range(args.rounds):
-            # alternate which side goes first, so neither always meets the same load
-            sides = [("other", other), ("tree", None)]
-            for side, root in sides if r % 2 == 0 else sides[::-1]:
-                for preset, t in timed(root, stacks, args.repeats, args.presets).items():
-                    rows.setdefault(preset, {}).setdefault(side, []).append(t)
-    print(f"PreparedStack + all-in-focus, 4 scenes at 256x176x12 (mean of each scene's fastest of "
-          f"{args.repeats}), median of {args.rounds} alternating rounds")
+        scenes = list(pickle.loads(stacks.read_bytes()))
+        workers = {"other": Worker(other, stacks), "tree": Worker(None, stacks)}
+        try:
+            best = fastest(workers, presets, scenes, args.repeats)
+        finally:
+            for worker in workers.values():
+                worker.close()
+    print(f"PreparedStack + all-in-focus, {len(scenes)} scenes at 256x176x12 (mean of each "
+          f"scene's fastest of {args.repeats}, the two sides taking turns run by run)")
     print(f"{'preset':10} {args.revision[:12]:>12} {'tree':>10} {'tree / other':>13}")
-    for preset, sides in rows.items():
-        a, b = statistics.median(sides["other"]), statistics.median(sides["tree"])
+    for preset in presets:
+        a, b = (sum(best[preset][side].values()) / len(scenes) for side in ("other", "tree"))
         print(f"{preset:10} {1000 * a:9.1f} ms {1000 * b:7.1f} ms {b / a:12.2f}x")
 
 

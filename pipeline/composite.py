@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from focusd.pipeline.errors import StackError
-from focusd.pipeline.optics import sorted_lens_positions
+from focusd.pipeline.optics import fractional_rank, sorted_lens_positions
 from focusd.pipeline.threads import overlap_pays
 
 __all__ = [
@@ -64,8 +64,7 @@ def object_rank(positions, object_position) -> np.ndarray:
     composite repeatedly compute it once and pass it to :func:`bracket`."""
     ps, _ = sorted_lens_positions(positions)
     o = np.asarray(object_position, dtype=np.float64)
-    ranks = np.arange(ps.size, dtype=np.float64)
-    return np.interp(o, ps, ranks, left=-1.0, right=float(ps.size)).astype(np.float32)
+    return fractional_rank(o, ps, left=-1.0, right=float(ps.size)).astype(np.float32)
 
 
 def bracket(
@@ -139,7 +138,7 @@ def _bracket_block(ps, order32, t, o, mode):
         zeros = np.zeros(t.shape, np.int32)
         return zeros, zeros, np.zeros(t.shape, np.float32)
     # fractional rank of the target among the sorted positions (linear between slices)
-    frac = np.interp(t, ps, np.arange(z, dtype=np.float64)).astype(np.float32)
+    frac = fractional_rank(t, ps).astype(np.float32)
     j = frac.astype(np.int32)
     np.minimum(j, z - 2, out=j)
     w = frac
@@ -477,8 +476,7 @@ def sharpest_candidates(positions, target, lower, upper):
     lo, hi = float(np.min(lower)), float(np.max(upper))
     needed = np.zeros(ps.size, bool)
     needed[order[(ps >= lo) & (ps <= hi)]] = True
-    ranks = np.arange(ps.size, dtype=np.float64)
-    nearest = np.rint(np.interp(np.asarray(target, np.float64), ps, ranks)).astype(np.int64)
+    nearest = np.rint(fractional_rank(target, ps)).astype(np.int64)
     needed[order[np.flatnonzero(np.bincount(nearest.reshape(-1), minlength=ps.size))]] = True
     return needed
 
@@ -588,8 +586,7 @@ def composite_sharpest(
         raise StackError(f"window={window!r} must be a positive odd integer (pixels)")
     use = sharpest_candidates(positions, t, lo, hi) if slices is None \
         else np.asarray(slices, bool)
-    ranks = np.arange(ps.size, dtype=np.float64)
-    nearest = order[np.rint(np.interp(t, ps, ranks)).astype(np.int64)].astype(np.int32)
+    nearest = order[np.rint(fractional_rank(t, ps)).astype(np.int64)].astype(np.int32)
     del t
     p = np.asarray(positions, dtype=np.float64).reshape(-1)
     todo = [int(j) for j in np.flatnonzero(use)]

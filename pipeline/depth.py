@@ -56,6 +56,7 @@ import cv2
 import numpy as np
 
 from focusd.pipeline.errors import StackError
+from focusd.pipeline.optics import fractional_rank, position_at_rank
 from focusd.pipeline.threads import overlap_pays
 
 __all__ = [
@@ -1311,8 +1312,8 @@ def _fine_overrides(depth, fine_raw, fine_confident, x_sorted, window: int, fine
     z = x_sorted.size
     ramp = np.arange(z, dtype=np.float64)
     # in sorted-slice units (uneven sweeps too); ascending dioptres: larger is nearer
-    s_main = np.interp(depth, x_sorted, ramp).astype(np.float32)
-    s_fine = np.interp(fine_raw, x_sorted, ramp).astype(np.float32)
+    s_main = fractional_rank(depth, x_sorted).astype(np.float32)
+    s_fine = fractional_rank(fine_raw, x_sorted).astype(np.float32)
     reach = np.ones((2 * window + 1, 2 * window + 1), np.uint8)
     margin = np.float32(_FINE_MARGIN_SLICES)
     farthest_main = cv2.erode(s_main, reach)
@@ -1869,10 +1870,9 @@ def _filled(plan: _Plan, raw, confidence, guide, unreliable: _Unreliable) -> np.
         # at the object's edge, and the fill stops there. It helps only where the window
         # is large enough for the fine one (bench_depth_align), so it runs only with the
         # fine window.
-        ramp = np.arange(z, dtype=np.float64)
         levels = min(_DEPTH_GUIDE_LEVELS_PER_SLICE, 255.0 / (z - 1))
         steer = np.where(confidence >= f.min_weight_confidence, raw, filled)
-        steer8 = np.clip(np.interp(steer, plan.x_sorted, ramp) * levels + 0.5, 0,
+        steer8 = np.clip(fractional_rank(steer, plan.x_sorted) * levels + 0.5, 0,
                          255).astype(np.uint8)
         filled = _regularize(raw, confidence, fill_guide, f.regularize, **options,
                              depth_guide=steer8)
@@ -1954,8 +1954,7 @@ def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict):
     edge_snap = int(plan.fill.edge_snap)
     joint = scan["colour_guide"]
     joint = _joint8(guide if joint is None else joint)
-    ramp = np.arange(plan.z, dtype=np.float64)
-    s = np.interp(depth, plan.x_sorted, ramp).astype(np.float32)
+    s = fractional_rank(depth, plan.x_sorted).astype(np.float32)
     bands = _snap_band(s, edge_snap)
     if scan["colour_guide"] is not None:
         joint = _near_focus_colours(plan, joint, bands, extra)
@@ -1978,7 +1977,7 @@ def _snapped(plan: _Plan, scan: dict, depth, guide, extra: dict):
             indistinct = _indistinct(snapped, colours, bands, noise, radius)
             extra["edge_indistinct_fraction"] = float(indistinct.mean())
             extra["colour_noise"] = [round(float(v), 3) for v in noise]
-    depth = np.interp(snapped, ramp, plan.x_sorted).astype(np.float32)
+    depth = position_at_rank(snapped, plan.x_sorted).astype(np.float32)
     return depth, contested, indistinct
 
 
@@ -2098,8 +2097,7 @@ def _final_depth(plan: _Plan, scan: dict, raw, confidence, unreliable: _Unreliab
 def _indices(plan: _Plan, depth) -> tuple[np.ndarray, np.ndarray]:
     """(index in the stack's own numbering, sorted index), fractional, float32."""
     z = plan.z
-    ramp = np.arange(z, dtype=np.float64)
-    sorted_index = np.interp(depth, plan.x_sorted, ramp).astype(np.float32) if z > 1 else \
+    sorted_index = fractional_rank(depth, plan.x_sorted).astype(np.float32) if z > 1 else \
         np.zeros((plan.h, plan.w), np.float32)
     steps = np.diff(plan.positions)
     if z == 1 or np.all(steps > 0):
@@ -2152,8 +2150,7 @@ def _measured(plan: _Plan, raw, confidence, sorted_index, extra: dict) -> np.nda
     depth in sorted-slice units."""
     if plan.z < 3:
         return np.ones((plan.h, plan.w), bool)
-    ramp = np.arange(plan.z, dtype=np.float64)
-    raw_index = np.interp(raw, plan.x_sorted, ramp).astype(np.float32)
+    raw_index = fractional_rank(raw, plan.x_sorted).astype(np.float32)
     carried = np.abs(sorted_index - raw_index) > np.float32(_FINE_MARGIN_SLICES)
     carried &= confidence < np.float32(0.5 * plan.fill.keep_confident)
     extra["carried_fraction"] = float(carried.mean())

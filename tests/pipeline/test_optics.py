@@ -124,3 +124,27 @@ def test_sorted_positions_one_slice_and_duplicates():
         optics.sorted_lens_positions([1.0, 2.0, 1.0])
     with pytest.raises(StackError):
         optics.sorted_lens_positions([])
+
+
+@settings(max_examples=60, deadline=None)
+@given(first=st.floats(-3.0, 3.0), step=st.floats(0.01, 2.0), z=st.integers(1, 40),
+       uneven=st.booleans(), seed=st.integers(0, 2**16))
+def test_fractional_rank_and_its_inverse_are_np_interp(first, step, z, uneven, seed):
+    rng = np.random.default_rng(seed)
+    positions = first + step * np.arange(z, dtype=np.float64)
+    if uneven and z > 2:  # one step a tenth longer: the general path
+        positions[z // 2:] += 0.1 * step
+    ranks = np.arange(z, dtype=np.float64)
+    values = rng.uniform(positions[0] - 2 * step, positions[-1] + 2 * step, (7, 9))
+    values[0, 0] = positions[-1]  # the ends exactly
+    values[0, 1] = positions[0]
+    for left, right in ((None, None), (-1.0, float(z))):
+        expected = np.interp(values, positions, ranks, left=left, right=right)
+        got = optics.fractional_rank(values, positions, left=left, right=right)
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9)
+    r = rng.uniform(-2.0, z + 1.0, (5, 6))
+    np.testing.assert_allclose(optics.position_at_rank(r, positions),
+                               np.interp(r, ranks, positions), rtol=0, atol=1e-9 * (1 + step))
+    nan = np.array([np.nan])  # (NaN for two slices or more; a lone slice's rank, 0)
+    np.testing.assert_array_equal(optics.fractional_rank(nan, positions),
+                                  np.interp(nan, positions, ranks))

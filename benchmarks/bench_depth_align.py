@@ -58,6 +58,16 @@ slices by up to 3.6 %: their measure there is their edge's, replicated), where t
 extrapolates the interior's depth; most of the rest is at near focus (slices 18-24), where the
 simulator's band-limited texture, magnified by breathing, measures lower (the measure is not
 corrected for scale: see ``depth._sorted_measures``) and the confidence is low.
+Since the border pixels take their surroundings' depth (d0c1600) tilted is 0.260 / 0.81 %,
+and its error is a bias: -0.096 slices over the plane (-0.015 at slices 8-12, -0.22 at 20-24,
+textured pixels 24+ px from the frame's border; 0.242 RMSE without it). Scaling each slice's
+measure by its magnification squared (SML of a band-limited texture magnified s times reads
+1/s**2 of it) takes that interior to +0.025 bias and 0.190 RMSE, so the cause is breathing on
+the renderer's textures, which have no detail finer than their texels. The independent
+scenes' textures behave like natural ones (detail at every scale, a measure that does not
+change with magnification) and lose by it: phone-small 37.64 / 32.31 -> 37.12 / 32.43 dB,
+highlights-small 34.21 / 29.05 -> 33.90 / 28.59 (overall / band). Not kept: the correction
+depends on the texture's spectrum, which the stack does not give the measure.
 
 With the colour-guided edge snapping (``depth_from_focus(edge_snap=...)``; before it, same
 order: int 0.221 / 0.18 %, 0.184 / 0.09 %, 0.106 / 0.01 %, 0.140 / 0.08 %; all 0.221 /

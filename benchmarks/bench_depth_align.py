@@ -59,9 +59,9 @@ extrapolates the interior's depth; most of the rest is at near focus (slices 18-
 simulator's band-limited texture, magnified by breathing, measures lower (the measure is not
 corrected for scale: see ``depth._sorted_measures``) and the confidence is low.
 Since the border pixels take their surroundings' depth (d0c1600) tilted is 0.260 / 0.81 %,
-and its error is a bias: -0.096 slices over the plane (-0.015 at slices 8-12, -0.22 at 20-24,
-textured pixels 24+ px from the frame's border; 0.242 RMSE without it). Scaling each slice's
-measure by its magnification squared (SML of a band-limited texture magnified s times reads
+with a bias of -0.096 slices (0.242 RMSE without it). On the textured pixels 24+ px from the
+frame's border (RMSE 0.220, bias -0.089) the bias grows toward near focus: -0.015 at slices
+8-12, -0.22 at 20-24. Scaling each slice's measure by its magnification squared (SML of a band-limited texture magnified s times reads
 1/s**2 of it) takes that interior to +0.025 bias and 0.190 RMSE, so the cause is breathing on
 the renderer's textures, which have no detail finer than their texels. The independent
 scenes' textures behave like natural ones (detail at every scale, a measure that does not

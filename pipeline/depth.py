@@ -916,6 +916,22 @@ def _coverage(transforms, order, shape):
     return coverage_rank(transforms, shape, ranks)
 
 
+def _check_coverage(coverage, plan: _Plan) -> None:
+    """StackError unless ``coverage`` is None or a (lowest, highest) pair of rank maps of the
+    result's shape, given with the transforms they come from."""
+    if coverage is None:
+        return
+    if plan.transforms is None:
+        raise StackError("coverage is made from the slices' transforms: pass transforms too, "
+                         "or leave coverage out", parameter="coverage")
+    shapes = [np.shape(c) for c in coverage] if isinstance(coverage, tuple | list) else None
+    if shapes is None or len(shapes) != 2 or any(sh != (plan.h, plan.w) for sh in shapes):
+        raise StackError(f"coverage must be a (lowest, highest) pair of ({plan.h}, {plan.w}) "
+                         f"rank maps (the result's resolution), got "
+                         f"{shapes if shapes is not None else type(coverage).__name__}",
+                         parameter="coverage")
+
+
 def _unseen_peaks(best_idx, coverage):
     """Pixels whose focus peak lies in a slice that did not see them, or None.
 
@@ -1793,15 +1809,18 @@ class _Unreliable:
     indistinct: np.ndarray | None = None  # near side of an edge, in colour within noise of far
 
 
-def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict):
+def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict,
+                    coverage=None):
     """(raw sub-slice depth, its confidence, noise floor, _Unreliable): the peak of every
     pixel's focus curve, with no confidence where the peak is no evidence (a peak outside the
     slice's view, a weak peak of a curve some slices did not sample, a highlight's bloom, a
-    pixel clipped in every slice)."""
+    pixel clipped in every slice). ``coverage``: the caller's :func:`_coverage` maps, or None
+    to make them."""
     m = plan.measure
     raw, confidence, noise_floor = _peak_depth(scan, plan.x_sorted, m.interpolate, m.measure,
                                                window=m.window, guide=scan["guide"])
-    coverage = _coverage(plan.transforms, plan.order, (plan.h, plan.w))
+    if coverage is None:
+        coverage = _coverage(plan.transforms, plan.order, (plan.h, plan.w))
     unseen = _unseen_peaks(scan["best_idx"], coverage)
     if unseen is not None:
         confidence[unseen] = 0.0
@@ -2168,6 +2187,7 @@ def depth_from_focus(
     max_blur_px: float | None = None,
     color: str | None = None,
     min_used_fraction: float = 0.002,
+    coverage=None,
     **options,
 ) -> DepthResult:
     """Depth of every pixel from the slice where it is sharpest.
@@ -2211,6 +2231,11 @@ def depth_from_focus(
     min_used_fraction : float
         A slice is in ``slices_used`` when it is the confident peak of at least this fraction
         of the pixels.
+    coverage : ((H', W'), (H', W')) pair of arrays, optional
+        With ``transforms``, the lowest and highest sorted focus rank of the slices that see
+        each pixel at the result's resolution (:func:`focusd.pipeline.align.coverage_rank` of
+        the transforms, any real or integer dtype), when the caller has them already; made
+        from ``transforms`` otherwise.
     **options
         Fields of :class:`MeasureOptions` or :class:`FillOptions` by name, set on the one
         each belongs to (``window=15`` is ``measure_options=MeasureOptions(window=15)``).
@@ -2222,10 +2247,12 @@ def depth_from_focus(
     m, f = _grouped_options(measure_options, fill_options, options)
     plan = _plan(stack, lens_positions_dpt, m, f, transforms, scale, max_blur_px, color)
     z = plan.z
+    _check_coverage(coverage, plan)
     clipped_union: dict = {}
     scan = _scan_stack(plan, clipped_union)
     extra: dict = {}
-    raw, confidence, noise_floor, unreliable = _measured_depth(plan, scan, clipped_union, extra)
+    raw, confidence, noise_floor, unreliable = _measured_depth(plan, scan, clipped_union, extra,
+                                                               coverage)
     depth = _final_depth(plan, scan, raw, confidence, unreliable, extra)
     index, sorted_index = _indices(plan, depth)
     supported = _supported(plan, scan, unreliable, extra)

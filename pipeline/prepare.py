@@ -767,6 +767,12 @@ class PreparedStack:
             options = {"max_blur_px": blur, **options}
         options = {"color": self.color, **options}
         if scale >= 1.0:
+            job = self._coverage_job
+            if self.alignment is not None and (job is None or job.done()):
+                # at the frames' resolution depth's coverage maps are these (made at once
+                # on small frames; on large ones depth makes its own, later than it needs
+                # to wait for them)
+                options = {"coverage": self._coverage_full(), **options}
             return depthing.depth_from_focus(frames, self.lens_positions_dpt, **options)
         # each slice is downscaled as it is read (no downscaled copy of the stack)
         d = depthing.depth_from_focus(frames, self.lens_positions_dpt, scale=scale, **options)
@@ -846,6 +852,15 @@ class PreparedStack:
             job, self._coverage_job = self._coverage_job, None
             self._coverage_maps = job.result() if job is not None else self._coverage_now()
         return self._coverage_maps
+
+    def _coverage_full(self) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`coverage`, with the whole range at every pixel where it is None."""
+        maps = self.coverage()
+        if maps is not None:
+            return maps
+        z, h, w = self._raw.shape[:3]
+        dtype = np.uint8 if z <= 256 else np.uint16
+        return np.zeros((h, w), dtype), np.full((h, w), z - 1, dtype)
 
     def _coverage_now(self) -> tuple[np.ndarray, np.ndarray] | None:
         if self.alignment is None:

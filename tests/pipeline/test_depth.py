@@ -410,6 +410,30 @@ def test_transforms_measure_in_slice_geometry(scene):
     with pytest.raises(StackError, match="transforms"):
         depth_from_focus(breathing, positions, transforms=transforms[:3])
 
+    # the caller's coverage maps (a prepared stack has them) give the same result
+    from focusd.pipeline.align import coverage_rank
+
+    ranks = np.argsort(np.argsort(positions, kind="stable"), kind="stable")
+    lo, hi = coverage_rank(transforms, (h, w), ranks)
+    given = depth_from_focus(to_uint8(breathing, noise=0.005), positions,
+                             transforms=transforms,
+                             coverage=(lo.astype(np.uint8), hi.astype(np.uint8)))
+    np.testing.assert_array_equal(given.depth, result.depth)
+    np.testing.assert_array_equal(given.confidence, result.confidence)
+    # and they are what depth goes by: maps in which only the farthest slice sees the left
+    # half leave no peak there any confidence (it could only be in a slice that saw it)
+    blind = hi.astype(np.uint8)
+    blind[:, : w // 2] = 0
+    told = depth_from_focus(to_uint8(breathing, noise=0.005), positions,
+                            transforms=transforms, coverage=(lo.astype(np.uint8), blind))
+    assert np.mean(result.confidence[:, : w // 2] > 0) > 0.5
+    assert np.mean(told.confidence[:, : w // 2] > 0) < 0.2
+    with pytest.raises(StackError, match="coverage") as bad:
+        depth_from_focus(breathing, positions, transforms=transforms, coverage=(lo[1:], hi))
+    assert bad.value.parameter == "coverage"
+    with pytest.raises(StackError, match="transforms"):
+        depth_from_focus(breathing, positions, coverage=(lo, hi))
+
 
 def test_half_resolution_depth_streams_slices_and_finds_the_same_depth():
     from focusd.pipeline.align import align_stack

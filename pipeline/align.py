@@ -360,7 +360,8 @@ class _Pyramid:
 
 class _Template:
     """One pyramid level of the template; its steepest-descent images and Hessian are
-    computed when a fit first needs them (a residual alone does not)."""
+    computed when a fit first needs them (a residual alone does not), the six-parameter ones
+    only for a model beyond translation (the coarse levels fit translations alone)."""
 
     def __init__(self, image: np.ndarray, roi):
         h, w = image.shape
@@ -370,7 +371,28 @@ class _Template:
         self.length = max(w, h) / 2.0
         self.image = image
         self.values = image[roi]
-        self._jac_t = self._hessian = None
+        self._gradients = self._jac_t = self._hessian = None
+
+    def system(self, model: str) -> tuple[list, list[np.ndarray], np.ndarray]:
+        """(the indices of the parameters ``model`` moves, their steepest-descent rows
+        ((N,) float32 each), ``model``'s Gauss-Newton Hessian ((k, k) float64))."""
+        rows = _BASIS_ROWS[model]
+        if model == "translation" and self._jac_t is None:
+            g = self.gradients
+            return rows, [g[0], g[1]], np.dot(g, g.T).astype(np.float64)
+        basis = _BASES[model]
+        jac_t = self.jac_t
+        return rows, [jac_t[i] for i in rows], basis.T @ self._hessian @ basis
+
+    @property
+    def gradients(self) -> np.ndarray:
+        """(2, N) float32: the x and y gradients over the template's region, flattened."""
+        if self._gradients is None:
+            roi = self.roi
+            gx = cv2.Sobel(self.image, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)[roi]
+            gy = cv2.Sobel(self.image, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)[roi]
+            self._gradients = np.stack([gx.reshape(-1), gy.reshape(-1)])
+        return self._gradients
 
     @property
     def jac_t(self) -> np.ndarray:
@@ -385,10 +407,9 @@ class _Template:
         return self._hessian
 
     def _steepest_descent(self) -> None:
-        image, roi = self.image, self.roi
+        roi = self.roi
         h, w = self.shape
-        gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)[roi]
-        gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)[roi]
+        gx, gy = (g.reshape(self.values.shape) for g in self.gradients)
         ux = ((np.arange(w, dtype=np.float32)[roi[1]] - self.cx) / self.length)[None, :]
         uy = ((np.arange(h, dtype=np.float32)[roi[0]] - self.cy) / self.length)[:, None]
         # Rows match q = (Q11, Q12, Q21, Q22, t1, t2) with d = Q u + t, u = (x - c) / L:
@@ -418,8 +439,7 @@ def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, mo
                   *, iterations: int, tolerance_px: float) -> np.ndarray:
     """Inverse-compositional Gauss-Newton: refine ``matrix`` (template -> image pixels)."""
     basis = _BASES[model]
-    rows = _BASIS_ROWS[model]  # the parameters the model moves (the others' gradient is unused)
-    hess = basis.T @ template.hessian @ basis
+    rows, jac_rows, hess = template.system(model)
     try:
         hess_inv = np.linalg.inv(hess)
     except np.linalg.LinAlgError:
@@ -428,7 +448,6 @@ def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, mo
         return matrix  # textureless template: nothing to register against
     h, w = template.shape
     cx, cy, length = template.cx, template.cy, template.length
-    jac_t = template.jac_t
     corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float).T
     for _ in range(iterations):
         warped = cv2.warpAffine(image, matrix[:2], (w, h),
@@ -438,8 +457,8 @@ def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, mo
         # One BLAS dot per parameter the model moves, not one (6, N) @ (N,) product: a
         # multi-threaded gemv is many times slower on a busy 2-core machine.
         grad = np.zeros(6)
-        for i in rows:
-            grad[i] = np.dot(jac_t[i], err)
+        for i, row in zip(rows, jac_rows, strict=True):
+            grad[i] = np.dot(row, err)
         dq = hess_inv @ (basis.T @ grad)
         step = basis @ dq
         inc = _increment_matrix(step, cx, cy, length)

@@ -9,7 +9,8 @@ temporary folder).
 Each side runs in a worker process of its own that stays up for the whole measurement, and the
 two take turns run by run (scene by scene, in alternating order), so that a burst of load on a
 shared machine (its steal time) falls on both alike; each side's time for a scene is its fastest
-of ``--repeats`` runs. Timing the sides in whole batches, one process after the other, gave
+of ``--repeats`` runs. Process CPU time (all threads; steal time is not charged to it) is
+printed beside the wall time: on a busy machine it is the steadier ratio of the two. Timing the sides in whole batches, one process after the other, gave
 ratios from 1.16x to 1.68x for the same two revisions within a day here.
 
 Run::
@@ -19,7 +20,7 @@ Run::
 
 The stacks are ``focusd bench --quick``'s four scenes at 256x176x12 (rendered by the working
 tree's simulator and handed to both as arrays with their optics). Prints, per preset, each
-side's mean over the scenes of its fastest run, and the ratio.
+side's mean over the scenes of its fastest run (and of its least CPU time), and the ratios.
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 
 # A worker: PYTHONPATH chooses which focusd.pipeline it imports. Each line it reads names a
-# preset and a scene; it times one PreparedStack + all-in-focus composite and prints seconds.
+# preset and a scene; it times one PreparedStack + all-in-focus composite and prints its wall
+# and process CPU seconds.
 WORKER = r"""
 import pickle, sys, time
 from focusd.pipeline.process import PreparedStack
@@ -45,11 +47,11 @@ stacks = pickle.load(open(sys.argv[1], "rb"))
 for line in sys.stdin:
     preset, name = line.split()
     s = stacks[name]
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     p = PreparedStack(s["frames"], s["positions"], focal_length_mm=s["f"], f_number=s["n"],
                       pixel_pitch_mm=s["pitch"], preset=preset)
     p.composite(mode="allfocus")
-    print(time.perf_counter() - t, flush=True)
+    print(time.perf_counter() - t, time.process_time() - c, flush=True)
 """
 
 
@@ -86,14 +88,16 @@ class Worker:
         self.process = subprocess.Popen([sys.executable, "-c", WORKER, str(stacks)], env=env,
                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
 
-    def time(self, preset: str, scene: str) -> float:
+    def time(self, preset: str, scene: str) -> tuple[float, float]:
+        """(wall, process CPU) seconds of one run."""
         self.process.stdin.write(f"{preset} {scene}\n")
         self.process.stdin.flush()
         answer = self.process.stdout.readline()
         if not answer:
             raise RuntimeError(f"the worker stopped (exit {self.process.wait()}) on {preset} "
                                f"{scene}")
-        return float(answer)
+        wall, cpu = answer.split()
+        return float(wall), float(cpu)
 
     def close(self) -> None:
         self.process.stdin.close()
@@ -101,8 +105,9 @@ class Worker:
 
 
 def fastest(workers: dict, presets: list[str], scenes: list[str], repeats: int) -> dict:
-    """``{preset: {side: {scene: fastest seconds}}}``, the sides taking turns run by run."""
-    best: dict = {p: {side: dict.fromkeys(scenes, float("inf")) for side in workers}
+    """``{preset: {side: {scene: (fastest wall, least CPU) seconds}}}``, the sides taking
+    turns run by run."""
+    best: dict = {p: {side: dict.fromkeys(scenes, (float("inf"),) * 2) for side in workers}
                   for p in presets}
     sides = list(workers)
     for r in range(repeats):
@@ -111,7 +116,8 @@ def fastest(workers: dict, presets: list[str], scenes: list[str], repeats: int) 
                 # alternate which side goes first, so neither always meets the same load
                 for side in sides if (r + i) % 2 == 0 else sides[::-1]:
                     t = workers[side].time(preset, scene)
-                    best[preset][side][scene] = min(best[preset][side][scene], t)
+                    kept = best[preset][side][scene]
+                    best[preset][side][scene] = (min(kept[0], t[0]), min(kept[1], t[1]))
     return best
 
 
@@ -136,10 +142,12 @@ def main() -> None:
                 worker.close()
     print(f"PreparedStack + all-in-focus, {len(scenes)} scenes at 256x176x12 (mean of each "
           f"scene's fastest of {args.repeats}, the two sides taking turns run by run)")
-    print(f"{'preset':10} {args.revision[:12]:>12} {'tree':>10} {'tree / other':>13}")
+    print(f"{'preset':10} {'':5} {args.revision[:12]:>12} {'tree':>10} {'tree / other':>13}")
     for preset in presets:
-        a, b = (sum(best[preset][side].values()) / len(scenes) for side in ("other", "tree"))
-        print(f"{preset:10} {1000 * a:9.1f} ms {1000 * b:7.1f} ms {b / a:12.2f}x")
+        for i, kind in enumerate(("wall", "CPU")):
+            a, b = (sum(t[i] for t in best[preset][side].values()) / len(scenes)
+                    for side in ("other", "tree"))
+            print(f"{preset:10} {kind:5} {1000 * a:9.1f} ms {1000 * b:7.1f} ms {b / a:12.2f}x")
 
 
 if __name__ == "__main__":

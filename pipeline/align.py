@@ -310,10 +310,21 @@ def _centre_scale(scale: float, w: int, h: int) -> np.ndarray:
 
 def _increment_matrix(q: np.ndarray, cx: float, cy: float, length: float) -> np.ndarray:
     """Pixel-coordinate 3x3 matrix of x -> x + Q (x - c) / L + t (t in pixels)."""
-    a = np.eye(2) + np.array([[q[0], q[1]], [q[2], q[3]]]) / length
-    c = np.array([cx, cy])
-    t = c - a @ c + q[4:6]
-    return np.array([[a[0, 0], a[0, 1], t[0]], [a[1, 0], a[1, 1], t[1]], [0.0, 0.0, 1.0]])
+    # (in Python floats: a fit builds one per iteration, and small numpy arrays would cost
+    # many times the arithmetic)
+    q0, q1, q2, q3, t0, t1 = (float(v) for v in q)
+    a00, a01, a10, a11 = 1.0 + q0 / length, q1 / length, q2 / length, 1.0 + q3 / length
+    return np.array([[a00, a01, cx - (a00 * cx + a01 * cy) + t0],
+                     [a10, a11, cy - (a10 * cx + a11 * cy) + t1], [0.0, 0.0, 1.0]])
+
+
+def _affine_inverse(m: np.ndarray) -> np.ndarray:
+    """The inverse of a 3x3 affine matrix (last row 0, 0, 1), in closed form."""
+    (a, b, tx), (c, d, ty) = m[:2].tolist()
+    det = a * d - b * c
+    ia, ib, ic, id_ = d / det, -b / det, -c / det, a / det
+    return np.array([[ia, ib, -(ia * tx + ib * ty)], [ic, id_, -(ic * tx + id_ * ty)],
+                     [0.0, 0.0, 1.0]])
 
 
 def _luminance_small(frame: np.ndarray, max_size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -440,12 +451,14 @@ def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, mo
     """Inverse-compositional Gauss-Newton: refine ``matrix`` (template -> image pixels)."""
     basis = _BASES[model]
     rows, jac_rows, hess = template.system(model)
+    # one eigendecomposition of the symmetric Hessian gives both its condition and inverse
     try:
-        hess_inv = np.linalg.inv(hess)
+        eig, vec = np.linalg.eigh(hess)
     except np.linalg.LinAlgError:
         return matrix
-    if not np.all(np.isfinite(hess_inv)) or np.linalg.cond(hess) > 1e12:
+    if not (np.all(np.isfinite(eig)) and eig[0] > 0 and eig[-1] <= 1e12 * eig[0]):
         return matrix  # textureless template: nothing to register against
+    hess_inv = (vec / eig) @ vec.T
     h, w = template.shape
     cx, cy, length = template.cx, template.cy, template.length
     corners = np.array([[0, 0, 1], [w - 1, 0, 1], [0, h - 1, 1], [w - 1, h - 1, 1]], float).T
@@ -462,7 +475,7 @@ def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, mo
         dq = hess_inv @ (basis.T @ grad)
         step = basis @ dq
         inc = _increment_matrix(step, cx, cy, length)
-        matrix = matrix @ np.linalg.inv(inc)
+        matrix = matrix @ _affine_inverse(inc)
         # Largest displacement of the increment over the image corners, in pixels.
         moved = float(np.abs((inc @ corners - corners)[:2]).max())
         if moved < tolerance_px:

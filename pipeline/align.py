@@ -319,9 +319,12 @@ def _increment_matrix(q: np.ndarray, cx: float, cy: float, length: float) -> np.
 
 
 def _affine_inverse(m: np.ndarray) -> np.ndarray:
-    """The inverse of a 3x3 affine matrix (last row 0, 0, 1), in closed form."""
+    """The inverse of a 3x3 affine matrix (last row 0, 0, 1), in closed form;
+    ``np.linalg.LinAlgError`` for a singular one (as ``np.linalg.inv``)."""
     (a, b, tx), (c, d, ty) = m[:2].tolist()
     det = a * d - b * c
+    if det == 0.0 or not math.isfinite(det):
+        raise np.linalg.LinAlgError(f"affine matrix with determinant {det} has no inverse")
     ia, ib, ic, id_ = d / det, -b / det, -c / det, a / det
     return np.array([[ia, ib, -(ia * tx + ib * ty)], [ic, id_, -(ic * tx + id_ * ty)],
                      [0.0, 0.0, 1.0]])
@@ -475,7 +478,10 @@ def _lucas_kanade(template: _Template, image: np.ndarray, matrix: np.ndarray, mo
         dq = hess_inv @ (basis.T @ grad)
         step = basis @ dq
         inc = _increment_matrix(step, cx, cy, length)
-        matrix = matrix @ _affine_inverse(inc)
+        try:
+            matrix = matrix @ _affine_inverse(inc)
+        except np.linalg.LinAlgError:
+            return matrix  # a step that folds the image: the estimate before it stands
         # Largest displacement of the increment over the image corners, in pixels.
         moved = float(np.abs((inc @ corners - corners)[:2]).max())
         if moved < tolerance_px:

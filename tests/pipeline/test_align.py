@@ -337,3 +337,16 @@ def test_coverage_rank_knows_which_slices_see_the_border():
         inside = (u >= -0.5) & (u <= w - 0.5)
         seen = hi[h // 2] >= ranks[j]
         np.testing.assert_array_equal(seen, inside)
+
+
+def test_the_closed_form_affine_inverse_is_the_inverse_and_refuses_a_singular_matrix():
+    from focusd.pipeline.align import _affine_inverse
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        m = np.vstack([rng.normal(0, 1, (2, 3)), [0, 0, 1]])
+        np.testing.assert_allclose(_affine_inverse(m) @ m, np.eye(3), atol=1e-9)
+    with pytest.raises(np.linalg.LinAlgError):
+        _affine_inverse(np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 5.0], [0, 0, 1]]))
+    with pytest.raises(np.linalg.LinAlgError):
+        _affine_inverse(np.array([[np.nan, 0, 0], [0, 1.0, 0], [0, 0, 1]]))

@@ -768,7 +768,8 @@ class PreparedStack:
         options = {"color": self.color, **options}
         if scale >= 1.0:
             job = self._coverage_job
-            if self.alignment is not None and (job is None or job.done()):
+            full_size = float(options.get("scale", 1.0)) >= 1.0  # (depth_options may set it)
+            if self.alignment is not None and full_size and (job is None or job.done()):
                 # at the frames' resolution depth's coverage maps are these (made at once
                 # on small frames; on large ones depth makes its own, later than it needs
                 # to wait for them)

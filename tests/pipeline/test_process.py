@@ -371,6 +371,15 @@ def test_reduced_resolution_depth_is_upsampled_to_the_frames(sim):
     assert _psnr(p.composite(mode="allfocus", halo_correction=False).image / 255, truth) > 35.0
 
 
+def test_depth_options_may_set_the_depth_resolution_themselves(sim):
+    # the prepared stack hands depth its full-resolution coverage maps only when depth runs
+    # at full resolution: a scale in depth_options is the caller's to set
+    _, _, ss = sim
+    p = process.PreparedStack(ss.to_focal_stack(), depth_options={"scale": 0.5})
+    assert p.map_shape == (H // 2, W // 2)
+    assert p.composite(mode="allfocus").image.shape[:2] == (H, W)
+
+
 def test_maps_at_depth_resolution_are_halo_free_at_the_frames_resolution(sim, prepared):
     # depth (and so the preliminary and halo-free maps) at half resolution; the final map is
     # upsampled for the gather and must still satisfy Eq. 4 pixel by pixel at full size

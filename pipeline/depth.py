@@ -1325,8 +1325,6 @@ def _fine_overrides(depth, fine_raw, fine_confident, x_sorted, window: int, fine
     the farthest median-filtered fine depth within ``fine_window // 2 + 1`` px, below
     ``_FINE_FLAT_SLICES``) rejects. A wrongly near pixel costs more than a wrongly far one
     (halo correction spreads near depths outwards), hence the stricter tests."""
-    z = x_sorted.size
-    ramp = np.arange(z, dtype=np.float64)
     # in sorted-slice units (uneven sweeps too); ascending dioptres: larger is nearer
     s_main = fractional_rank(depth, x_sorted).astype(np.float32)
     s_fine = fractional_rank(fine_raw, x_sorted).astype(np.float32)
@@ -1346,7 +1344,7 @@ def _fine_overrides(depth, fine_raw, fine_confident, x_sorted, window: int, fine
         nearer &= (s_fine - farthest) < np.float32(_FINE_FLAT_SLICES)
     value = fine_raw
     if farther.any():
-        clamped = np.interp(np.maximum(s_fine, farthest_main), ramp, x_sorted)
+        clamped = position_at_rank(np.maximum(s_fine, farthest_main), x_sorted)
         value = np.where(farther, clamped, fine_raw).astype(np.float32)
     return farther, nearer, value
 

@@ -383,15 +383,18 @@ class PreparedStack:
         frames, positions, f_mm, n, pitch, color = frames_and_optics(
             stack, lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm
         )
+        # (the optics decide it once: each warp asks)
+        in_selection_regime = selection_regime(positions, f_mm, n, pitch)
         check_working_memory(
             frames.shape,
             frames.dtype,
             memory_limit_bytes=memory_limit_bytes,
             aligned_copy=align != "none" and copy,
             depth_scale=float(settings["depth_scale"]),
-            selection_luminance=align != "none" and selection_regime(positions, f_mm, n, pitch),
+            selection_luminance=align != "none" and in_selection_regime,
         )
         self.preset = preset
+        self._in_selection_regime = in_selection_regime
         #: the preset's settings, ``preset_overrides`` applied (keys of :data:`PRESETS`)
         self.preset_settings = settings
         #: how the slices are warped into the reference geometry (see PRESETS)
@@ -795,8 +798,8 @@ class PreparedStack:
         return d
 
     def _selection_regime(self) -> bool:
-        return selection_regime(self.lens_positions_dpt, self.focal_length_mm, self.f_number,
-                                self.pixel_pitch_mm)
+        """:func:`selection_regime` of this stack's optics (decided once, when prepared)."""
+        return self._in_selection_regime
 
     def _selection_white(self) -> float:
         """The white a linear float stack's selection luminance is encoded relative to

@@ -964,32 +964,48 @@ def _executing_keys(dask_worker) -> list[str]:
     return [str(ts.key) for ts in getattr(dask_worker.state, "executing", ())]
 
 
-def _ignore_interrupt_plugin():
-    """A Dask worker plugin for the local cluster: its workers ignore the terminal's Ctrl-C
-    (SIGINT reaches the whole process group); the command stops them itself. Made on first
-    use, as this module's ``IgnoreInterrupt`` (a worker unpickles it by that name, and a
-    restarted worker gets it too), so that importing the module does not import Dask."""
+def _local_worker_plugin():
+    """A Dask worker plugin for the local cluster, whose workers the command starts and stops
+    itself. Its workers ignore the terminal's Ctrl-C (SIGINT reaches the whole process group;
+    the command stops them), and say nothing once they are closing: a broken scheduler
+    connection is then the stop the command asked for, yet a heartbeat in flight logged it as
+    an error with a traceback. Made on first use, as this module's ``LocalWorker`` (a worker
+    unpickles it by that name, and a restarted worker gets it too), so that importing the
+    module does not import Dask."""
+    import logging
+
     from distributed.diagnostics.plugin import WorkerPlugin
 
-    class IgnoreInterrupt(WorkerPlugin):
-        name = "focusd-batch-ignore-sigint"
+    class LocalWorker(WorkerPlugin):
+        name = "focusd-batch-local-worker"
 
         def setup(self, worker) -> None:
             import threading
 
             if threading.current_thread() is threading.main_thread():
                 signal.signal(signal.SIGINT, signal.SIG_IGN)
+            quiet = _quiet_once_closing(worker)
+            for handler in logging.getLogger("distributed").handlers:
+                handler.addFilter(quiet)
 
-    IgnoreInterrupt.__module__ = __name__
-    IgnoreInterrupt.__qualname__ = "IgnoreInterrupt"
-    return IgnoreInterrupt
+    LocalWorker.__module__ = __name__
+    LocalWorker.__qualname__ = "LocalWorker"
+    return LocalWorker
+
+
+def _quiet_once_closing(worker):
+    """A logging filter that passes a worker's records until the worker starts closing."""
+    from distributed.core import Status
+
+    closing = {Status.closing, Status.closing_gracefully, Status.closed}
+    return lambda record: worker.status not in closing
 
 
 def __getattr__(name: str) -> Any:
-    if name == "IgnoreInterrupt":
+    if name == "LocalWorker":
         cls = globals().get(name)
         if cls is None:
-            cls = globals()[name] = _ignore_interrupt_plugin()
+            cls = globals()[name] = _local_worker_plugin()
         return cls
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
@@ -1285,7 +1301,7 @@ def _start_local(args, largest: int, todo: int, say):
                                silence_logs=logging.ERROR)
         try:
             client = Client(cluster)
-            client.register_plugin(__getattr__("IgnoreInterrupt")())
+            client.register_plugin(__getattr__("LocalWorker")())
         except BaseException:
             cluster.close()
             raise

@@ -433,6 +433,29 @@ def test_ctrl_c_leaves_only_complete_outputs(scheduler, source, tmp_path, capsys
         str(p): "skipped" if str(p) in done else "ok" for p in stacks}
 
 
+def test_a_local_worker_is_quiet_once_it_is_closing():
+    """A local worker's log records pass while it runs and are dropped once it closes (its
+    heartbeat failing then is the stop the command asked for, not an error to print)."""
+    _need_dask()
+    import logging
+
+    from distributed.core import Status
+
+    from focusd.daemon.commands.batch import _quiet_once_closing
+
+    worker = type("Worker", (), {"status": Status.running})()
+    quiet = _quiet_once_closing(worker)
+    record = logging.LogRecord("distributed.worker", logging.ERROR, __file__, 1,
+                               "Failed to communicate with scheduler during heartbeat.", (),
+                               None)
+    handler = logging.Handler()
+    handler.addFilter(quiet)
+    assert handler.filter(record)
+    for status in (Status.closing, Status.closing_gracefully, Status.closed):
+        worker.status = status
+        assert not handler.filter(record)
+
+
 def test_results_table_keeps_other_and_unfinished_rows(tmp_path):
     """The table covers every stack batched into OUTDIR: rows of stacks this run does not
     name stay, and so does the earlier row of a stack this run has not finished yet."""

@@ -156,9 +156,18 @@ def test_a_trickling_client_is_cut_off_at_the_request_deadline(tmp_path):
             t.start()
         for t in threads:
             t.join(10)
+        assert len(results) == 2
         for elapsed, data in results:
             assert elapsed < 2.5, elapsed  # cut at the deadline, not after 16 bytes x 0.1 s each
             assert b"not complete within" in data, data
-        assert request(srv.path, {"cmd": "status"})["ok"]  # the slots are free again
+        # the slots are free again: each is released as its server thread closes the
+        # connection, which may come a moment after the client has read the refusal
+        deadline = time.monotonic() + 5.0
+        reply = request(srv.path, {"cmd": "status"})
+        while not reply["ok"] and time.monotonic() < deadline:
+            assert "too many connections" in reply["error"], reply
+            time.sleep(0.05)
+            reply = request(srv.path, {"cmd": "status"})
+        assert reply["ok"], reply
     finally:
         srv.stop()

@@ -492,7 +492,9 @@ def selection_temperature(best, floor, window: int = SELECTION_WINDOW) -> np.nda
     ``4 floor E / n`` (n = window**2 / 4). The difference of two is ``sqrt(2)`` times wider.
     ``best`` (H, W) is each pixel's largest candidate measure; returns (H, W) float32."""
     n = max(1.0, window * window / 4.0)
-    f = np.float32(max(float(floor), 1e-30))
+    # (a noiseless flat stack's floor is 0: 1e-18, whose square float32 still holds, keeps
+    # the spread above 0, and equal measures then weigh equally instead of 0 / 0)
+    f = np.float32(max(float(floor), 1e-18))
     var = (2.0 / n) * f * f + (4.0 / n) * f * np.maximum(best, 0.0)
     return np.sqrt(2.0 * var).astype(np.float32)
 
@@ -857,19 +859,26 @@ def _weighted_sum(f, measures, best, tau, dropped=None) -> np.ndarray:
     channels = f.shape[3] if f.ndim == 4 else 1
     total = np.zeros((h, w), np.float32)
     acc = np.zeros((h, w, channels), np.float32)
+    tiny = h * w < 8  # (OpenCV reads an array of one or four values as a scalar)
     for j, e, _, clipped in measures:
         if dropped is not None and clipped is not None:
             e.reshape(-1)[clipped[dropped[clipped]]] = -np.inf  # (e is not used again)
         # (e - best) <= 0 on candidates, -inf on the others (they weigh nothing). Below
         # _EXP_FLOOR a weight would be subnormal or zero, which OpenCV's exp computes some
         # thirty times slower than a normal one: such weights are made exactly zero instead.
-        ratio = cv2.max(cv2.divide(cv2.subtract(e, best), tau), _EXP_FLOOR)
-        weight = cv2.threshold(cv2.exp(ratio), _WEIGHT_FLOOR, 0.0, cv2.THRESH_TOZERO)[1]
+        if tiny:
+            weight = np.exp(np.maximum((e - best) / tau, np.float32(_EXP_FLOOR)))
+            weight[weight <= _WEIGHT_FLOOR] = 0.0
+        else:
+            ratio = cv2.max(cv2.divide(cv2.subtract(e, best), tau), _EXP_FLOOR)
+            weight = cv2.threshold(cv2.exp(ratio), _WEIGHT_FLOOR, 0.0, cv2.THRESH_TOZERO)[1]
         if not weight.any():
             continue
         total += weight
         frame = f[j].reshape(h, w, channels)
-        if channels == 1:  # (the (H, W) view of acc is contiguous: OpenCV writes into it)
+        if tiny:
+            acc += frame.astype(np.float32) * weight[..., None]
+        elif channels == 1:  # (the (H, W) view of acc is contiguous: OpenCV writes into it)
             cv2.accumulateProduct(frame.reshape(h, w).astype(np.float32), weight, acc.reshape(h, w))
         else:
             cv2.accumulateProduct(frame.astype(np.float32), cv2.merge([weight] * channels), acc)

@@ -233,7 +233,10 @@ class BlockComposite:
     f_number_map : (H, W) float64 the equivalent f-number ``f / (2 A~)``.
     layout : BlockLayout.
     focal_stack : CompositeResult of the widest aperture alone (the focal-stack-only,
-        halo-corrected all-in-focus, for comparison), when ``compare=True``.
+        halo-corrected all-in-focus, interpolated between bracketing slices as the block's
+        gather is, for comparison), when ``compare=True``. (The default all-in-focus of
+        that stack selects the sharpest slice per pixel instead; on the test's occluder
+        block it is 0.3 dB below the block in the edge band and 0.2 dB above it overall.)
     prepared : the PreparedStack of the widest aperture's frames (alignment, depth).
     """
 
@@ -488,7 +491,9 @@ def composite_block(
         scale=scale,
     )
     t_comp = time.perf_counter() - t2
-    focal = prepared.composite(mode="allfocus", halo_correction=True) if compare else None
+    # (by the bracketing interpolation the block's own gather uses, as recompose redoes it)
+    focal = (prepared.composite(mode="allfocus", halo_correction=True,
+                                interpolation="interpolate") if compare else None)
 
     h, w = image.shape[:2]
     settings = _block_settings(stack, layout, prepared, gains, a_map, apertures, factor=factor,

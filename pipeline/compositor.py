@@ -42,7 +42,9 @@ PIPELINE_VERSION = "focusd-pipeline/1"
 #: ``interpolation`` values of :func:`composite_prepared`.
 INTERPOLATIONS = ("auto", "interpolate", "nearest", "sharpest")
 #: Blur radius (pixels) within which slices count as equally in focus for the "sharpest"
-#: all-in-focus selection: a blur disc of half a pixel's radius stays inside the pixel.
+#: all-in-focus selection: a blur disc of half a pixel's radius stays inside the pixel. Where
+#: the blur grows by more per slice step, the candidates reach one step instead
+#: (:func:`selection_reach_px`).
 SELECTION_BLUR_PX = 0.5
 
 
@@ -151,8 +153,16 @@ class CompositeResult:
 
 def _interpolation_for(prepared, mode: str, interpolation: str) -> str:
     """``interpolation`` checked against ``mode``, "auto" resolved: "sharpest" for
-    all-in-focus where the blur grows by less than :data:`SELECTION_BLUR_PX` per slice step,
-    else "interpolate"."""
+    all-in-focus wherever the blur per slice step is known (from the optics, or measured),
+    else "interpolate".
+
+    Blending the two slices that bracket a pixel's depth gives at best the sharper one's
+    detail, and less where the depth is off; choosing per pixel among the slices around it
+    by their measured sharpness keeps that detail. On sparse sweeps (the bench scenes at 4
+    slices, the independent ones thinned to 8 or 4; the blur growing by 0.6-1.9 px a step)
+    blending fell below the naive per-pixel argmax in the edge band on 6 of the 7 bench
+    scenes with depth edges (by 1.4-7.3 dB) and on 5 of the 6 thinned scenes; the selection,
+    its candidates reaching a step (:func:`selection_reach_px`), on 2 of those 13."""
     if interpolation not in INTERPOLATIONS:
         raise StackError(
             f"interpolation must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}",
@@ -168,8 +178,18 @@ def _interpolation_for(prepared, mode: str, interpolation: str) -> str:
         return interpolation
     if mode != "allfocus":
         return "interpolate"
-    step = prepared.focus_units.blur_step_px()
-    return "sharpest" if step is not None and step < SELECTION_BLUR_PX else "interpolate"
+    return "sharpest" if prepared.focus_units.blur_step_px() is not None else "interpolate"
+
+
+def selection_reach_px(blur_step_px: float | None) -> float:
+    """The blur radius (pixels) beyond a pixel's depth range that its "sharpest" candidates
+    reach: :data:`SELECTION_BLUR_PX`, or one slice step's blur growth where that is more.
+    Depth is measured on the sweep's slices, so where one step blurs by more than half a
+    pixel the pixel's focus is known to a step, and the slices either side of its depth
+    must both be candidates: the measured sharpness chooses between them."""
+    if blur_step_px is None or not blur_step_px > SELECTION_BLUR_PX:
+        return SELECTION_BLUR_PX
+    return float(blur_step_px)
 
 
 def resolve_focus(prepared, dof: DepthOfField) -> tuple[float | None, float]:
@@ -361,13 +381,13 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     units, and the slices that range reads.
 
     A pixel whose depth rests on its own detail (``DepthResult.supported``) takes its
-    candidates within :data:`SELECTION_BLUR_PX` of blur of its target. Elsewhere the depth
+    candidates within :func:`selection_reach_px` of blur of its target. Elsewhere the depth
     only says the pixel lies within the depth range around it (within the depth window's
     half-width: the window held both surfaces, or a textured neighbour won it, as at a
     near object's rim beside strong texture or a background pixel beside a sharp near
     edge), so the candidates span that range: from its nearest depth down to its farthest,
     but never farther than the halo-free map the trusted pixels impose (no focus beyond
-    it lets a near object's light in), half a pixel of blur beyond either end (``spans``:
+    it lets a near object's light in), the same reach beyond either end (``spans``:
     there a highlight's glow in a defocused candidate weighs nothing). The candidates'
     measured sharpness, on a far finer window, decides among them."""
     units, shape = prepared.focus_units, prepared.shape[1:3]
@@ -386,7 +406,7 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     supported = getattr(prepared.depth, "supported", None)
     lowest = np.minimum(own, far) if supported is None else np.where(
         supported, own, np.minimum(own, far))
-    lower, upper = units.selection_bounds(lowest, near, SELECTION_BLUR_PX)
+    lower, upper = units.selection_bounds(lowest, near, selection_reach_px(units.blur_step_px()))
     if sign < 0:
         lower, upper = -upper, -lower
     lower, upper = lower.astype(np.float32), upper.astype(np.float32)
@@ -496,7 +516,8 @@ def _settings(prepared, dof: DepthOfField, focus_dpt, focus_rank, halo: HaloOpti
         "interpolation": interpolation,
         "interpolation_requested": requested_interpolation,
         "blur_per_step_px_optics": prepared.focus_units.blur_step_px(),
-        "selection_blur_px": SELECTION_BLUR_PX if interpolation == "sharpest" else None,
+        "selection_blur_px": (selection_reach_px(prepared.focus_units.blur_step_px())
+                              if interpolation == "sharpest" else None),
         "preset": prepared.preset,
         "warp_interpolation": None if alignment is None else prepared.warp_interpolation,
         "units": prepared.units,
@@ -527,7 +548,7 @@ def _result(prepared, image, prelim, requested_px, target_rows, interpolation: s
         return full_rows(target_rows, shape)
 
     def achieved():
-        # the selection's blur differs from the target's by at most SELECTION_BLUR_PX;
+        # the selection's blur differs from the target's by at most its reach;
         # the map reports the target's (the bracketing the selection starts from)
         plan = compositing.bracket(
             positions, final_full(), object_rank_map=prepared.object_rank_map(),
@@ -578,11 +599,9 @@ def composite_prepared(
     interpolation : "auto" | "interpolate" | "nearest" | "sharpest"
         Blend bracketing slices (section 3.3), take the nearest slice only, or take per
         pixel the sharpest slice (after warping) among those focused within
-        :data:`SELECTION_BLUR_PX` of its target (:func:`composite.composite_sharpest`;
-        all-in-focus only). "auto": "sharpest" for all-in-focus where the blur grows by
-        less than :data:`SELECTION_BLUR_PX` per slice step (several slices are then in
-        focus at every depth, and the resampling of each decides which is sharpest),
-        else "interpolate".
+        :func:`selection_reach_px` of its target (:func:`composite.composite_sharpest`;
+        all-in-focus only). "auto": "sharpest" for all-in-focus wherever the blur per
+        slice step is known (:func:`_interpolation_for` says why), else "interpolate".
     out_dtype : "float32" | "input"
 
     Returns

@@ -192,12 +192,17 @@ def working_memory_bytes(
 
 
 def selection_regime(lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_mm) -> bool:
-    """Whether a stack's optics put it in the per-pixel selection's regime (its blur grows by
-    less than ``compositor.SELECTION_BLUR_PX`` per slice step), known before any warp: then
-    each slice keeps its bilinear luminance as it is warped
-    (:attr:`PreparedStack.selection_luminance`). Without the optics the regime is measured on
-    warped slices (:meth:`PreparedStack.measure_blur_per_step`), too late for them: those
-    stacks' selection measures the cubic-warped slices."""
+    """Whether a stack's optics put it in the small-blur regime of the per-pixel selection
+    (its blur grows by less than ``compositor.SELECTION_BLUR_PX`` per slice step), known
+    before any warp: then each slice keeps its bilinear luminance as it is warped
+    (:attr:`PreparedStack.selection_luminance`), which the selection measures. There
+    neighbouring slices are nearly as sharp, and the cubic warp's ringing beside an edge could
+    pass for the sharpest detail; where a step blurs by more, the slices' own sharpness
+    differs by more than that ringing and the cubic warp softens less by its sub-pixel phase,
+    so the selection measures the cubic-warped slices (on the bench scenes at 4 slices, 0.2-
+    1.4 dB better in the band than the bilinear luminance on 6 of 8). Without the optics the
+    regime is measured on warped slices (:meth:`PreparedStack.measure_blur_per_step`), too
+    late for them: those stacks' selection measures the cubic-warped slices."""
     f, n, pitch, positions = focal_length_mm, f_number, pixel_pitch_mm, lens_positions_dpt
     if positions is None or f is None or n is None or pitch is None:
         return False

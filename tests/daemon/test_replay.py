@@ -91,7 +91,8 @@ def test_known_answer_simulated_stack(simulated, tmp_path):
     truth = to_srgb8(sim.allinfocus)
     composite_psnr = _psnr(allfocus / 257.0, truth)
     best_slice_psnr = max(_psnr(f, truth) for f in sim.frames)
-    # 37.5 dB against the pinhole truth, 12.4 dB better than the best single slice (25.1)
+    # 39.6 dB against the pinhole truth (38.2 when such sweeps were blended; golden below),
+    # 11.7 dB better than the best single slice (27.8)
     assert composite_psnr > 30.0
     assert composite_psnr > best_slice_psnr + 6.0
 

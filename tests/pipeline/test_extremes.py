@@ -113,8 +113,10 @@ def test_reduced_focus_at_the_sweep_ends(dslr_prepared, focus_dpt, request_kind)
 
 
 def test_virtual_pinhole_equals_all_in_focus(dslr_prepared):
+    # (the pinhole is the interpolated all-in-focus; the default all-in-focus selects the
+    # sharpest candidate per pixel instead)
     prepared, _ = dslr_prepared
-    sharp = prepared.composite(mode="allfocus")
+    sharp = prepared.composite(mode="allfocus", interpolation="interpolate")
     pinhole = prepared.composite(mode="reduced", focus_dpt=1.0, f_number_virtual=math.inf)
     np.testing.assert_allclose(pinhole.image, sharp.image, atol=1e-5)
     np.testing.assert_array_equal(pinhole.requested_defocus, 0.0)

@@ -158,9 +158,11 @@ def bare(sim):
 def test_freeform_without_optics_works_in_measured_slice_steps(sim, bare):
     ss, prepared, masks = sim
     assert bare.units == "slice_index" and bare.nearest_is_high  # read from focus breathing
-    # a zero request is the all-in-focus composite, bit for bit
+    # a zero request is the interpolated all-in-focus composite, bit for bit (the default
+    # all-in-focus selects the sharpest candidate per pixel instead)
     zero = bare.composite(mode="freeform", defocus_px=np.zeros((H, W)))
-    np.testing.assert_array_equal(zero.image, bare.composite(mode="allfocus").image)
+    np.testing.assert_array_equal(
+        zero.image, bare.composite(mode="allfocus", interpolation="interpolate").image)
     # the same strokes as with optics: the pilot range is in slice ranks, the defocus stroke
     # blurs the cat only (measured: cat 7.0 -> 2.2, cup, rocket and background within 5 %;
     # pilot range 2.84..4.74 slices, truth 2.80..4.67; with and without optics 44.5 dB apart)

@@ -388,7 +388,10 @@ def test_maps_at_depth_resolution_are_halo_free_at_the_frames_resolution(sim, pr
     assert half.upsampled and half.map_shape == (H // 2, W // 2)
     a = optics.aperture_radius_mm(28.0, F_NUMBER)
     truth = io.linear_to_srgb(np.clip(ss.allinfocus, 0, 1))
-    for kwargs in ({"mode": "allfocus"}, {"mode": "reduced", "focus_dpt": 1.0, "k": 1.0}):
+    # (all-in-focus interpolated: the gather below rebuilds that; the default selection
+    # chooses among candidates around the same map)
+    for kwargs in ({"mode": "allfocus", "interpolation": "interpolate"},
+                   {"mode": "reduced", "focus_dpt": 1.0, "k": 1.0}):
         r = half.composite(halo_correction=True, **kwargs)
         assert r.final_map.shape == (H, W) and r.final_map.dtype == np.float64
         check = halo.halo_violations(r.final_map, aperture_radius_mm=a, pixel_pitch_mm=22.3 / W)
@@ -400,7 +403,8 @@ def test_maps_at_depth_resolution_are_halo_free_at_the_frames_resolution(sim, pr
             # are split into triangles, the preliminary map's are bilinear)
             c = halo.halo_slope_limit(aperture_radius_mm=a, pixel_pitch_mm=22.3 / W)
             assert np.all(np.log(r.final_map) >= np.log(r.preliminary_map) - 2 * c * 2)
-            full = prepared.composite(mode="allfocus", halo_correction=True)
+            full = prepared.composite(mode="allfocus", halo_correction=True,
+                                      interpolation="interpolate")
             # measured 36.9 dB with half-resolution maps vs 36.2 dB at full resolution
             assert _psnr(r.image / 255, truth) > _psnr(full.image / 255, truth) - 1.0
         # the image is the gather of exactly the map the result reports

@@ -812,17 +812,31 @@ def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: flo
     from focusd.pipeline.depth import clipped_mask, encoded_luminance, focus_measure
 
     low = np.float32(-np.inf)
+    h = f.shape[1]
+    # rows beyond the measure's reach (the 3x3 stencil, whose crop edge is zeroed, and the
+    # box) from the rows a slice is a candidate in do not change its measure there
+    margin = window // 2 + 2
 
     def measured(j):
-        if luminance is None:
-            lum = encoded_luminance(f[j], linear=linear, white=white)
-        else:
-            lum = luminance[j].astype(np.float32)
-            lum *= np.float32(1.0 / SELECTION_LUMINANCE_SCALE)
-        e = focus_measure(lum, measure="lape", window=window)
         pj = np.float32(p[j])
         candidate = (lo <= pj) & (pj <= hi)
         candidate |= nearest == j
+        y0, y1 = 0, h
+        if masked:  # measured only over the rows where the slice is a candidate
+            rows = np.flatnonzero(candidate.any(axis=1))
+            y0, y1 = (int(rows[0]), int(rows[-1]) + 1) if rows.size else (0, 0)
+        a, b = max(0, y0 - margin), min(h, y1 + margin)
+        if luminance is None:
+            lum = encoded_luminance(f[j][a:b], linear=linear, white=white)
+        else:
+            lum = luminance[j][a:b].astype(np.float32)
+            lum *= np.float32(1.0 / SELECTION_LUMINANCE_SCALE)
+        if (a, b) == (0, h):
+            e = focus_measure(lum, measure="lape", window=window)
+        else:
+            e = np.full(candidate.shape, low, np.float32)
+            if y1 > y0:
+                e[y0:y1] = focus_measure(lum, measure="lape", window=window)[y0 - a:y1 - a]
         if masked:
             e[~candidate] = low
         seen = clipped_mask(f[j]) if clipped else None
@@ -872,15 +886,21 @@ def _weighted_sum(f, measures, best, tau, dropped=None) -> np.ndarray:
         else:
             ratio = cv2.max(cv2.divide(cv2.subtract(e, best), tau), _EXP_FLOOR)
             weight = cv2.threshold(cv2.exp(ratio), _WEIGHT_FLOOR, 0.0, cv2.THRESH_TOZERO)[1]
-        if not weight.any():
+        rows = np.flatnonzero(weight.any(axis=1))
+        if not rows.size:
             continue
-        total += weight
-        frame = f[j].reshape(h, w, channels)
+        # only the rows the slice weighs in (a row block of a C-order array is contiguous,
+        # so OpenCV accumulates into it): a slice is a candidate around its own depths
+        y0, y1 = int(rows[0]), int(rows[-1]) + 1
+        weight, out = weight[y0:y1], acc[y0:y1]
+        total[y0:y1] += weight
+        frame = f[j][y0:y1].reshape(y1 - y0, w, channels)
         if tiny:
-            acc += frame.astype(np.float32) * weight[..., None]
+            out += frame.astype(np.float32) * weight[..., None]
         elif channels == 1:  # (the (H, W) view of acc is contiguous: OpenCV writes into it)
-            cv2.accumulateProduct(frame.reshape(h, w).astype(np.float32), weight, acc.reshape(h, w))
+            cv2.accumulateProduct(frame.reshape(y1 - y0, w).astype(np.float32), weight,
+                                  out.reshape(y1 - y0, w))
         else:
-            cv2.accumulateProduct(frame.astype(np.float32), cv2.merge([weight] * channels), acc)
+            cv2.accumulateProduct(frame.astype(np.float32), cv2.merge([weight] * channels), out)
     acc /= total[..., None]
     return acc

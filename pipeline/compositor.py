@@ -153,8 +153,10 @@ class CompositeResult:
 
 def _interpolation_for(prepared, mode: str, interpolation: str) -> str:
     """``interpolation`` checked against ``mode``, "auto" resolved: "sharpest" for
-    all-in-focus wherever the blur per slice step is known (from the optics, or measured),
-    else "interpolate".
+    all-in-focus wherever the blur per slice step is known (from the optics, or measured)
+    and either grows by less than :data:`SELECTION_BLUR_PX` a step, or the stack's measures
+    fit the selection's cache (:func:`selection_fits`), or the preset says
+    ``selection_beyond_cache`` (``best``); else "interpolate" (and a note says so).
 
     Blending the two slices that bracket a pixel's depth gives at best the sharper one's
     detail, and less where the depth is off; choosing per pixel among the slices around it
@@ -178,7 +180,29 @@ def _interpolation_for(prepared, mode: str, interpolation: str) -> str:
         return interpolation
     if mode != "allfocus":
         return "interpolate"
-    return "sharpest" if prepared.focus_units.blur_step_px() is not None else "interpolate"
+    step = prepared.focus_units.blur_step_px()
+    if step is None:
+        return "interpolate"
+    if (step < SELECTION_BLUR_PX or selection_fits(prepared.shape)
+            or prepared.preset_settings.get("selection_beyond_cache")):
+        return "sharpest"
+    note = (f"all-in-focus blended between bracketing slices: the per-pixel selection "
+            f"(sharper on a sweep whose blur grows by {step:.2g} px a step) would measure "
+            f"{prepared.shape[0]} slices of {prepared.shape[1] * prepared.shape[2] / 1e6:.3g} "
+            "MP, past its cache, in about twice the time; preset 'best' selects")
+    if note not in prepared.notes:
+        prepared.notes.append(note)
+    return "interpolate"
+
+
+def selection_fits(shape) -> bool:
+    """Whether a stack of ``shape`` (Z, H, W[, C]) keeps the per-pixel selection's measures of
+    all its slices in :data:`~focusd.pipeline.composite.SELECTION_CACHE_BYTES` (float32
+    each). Past that the selection measures every slice twice: at 4608x2592x32 it took
+    7.9 s against the blend's 0.4, and the whole command twice its time; a 960x640x32 stack
+    needs 79 MB."""
+    z, h, w = (int(v) for v in shape[:3])
+    return z * h * w * 4 <= compositing.SELECTION_CACHE_BYTES
 
 
 def selection_reach_px(blur_step_px: float | None) -> float:

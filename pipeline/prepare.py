@@ -77,21 +77,25 @@ __all__ = [
 #: ``warp_linear_above_mp``: frames of at least this many megapixels are warped bilinearly
 #: instead (None: never). ``preview`` does so from 4 MP, where the cubic warp is about half its
 #: time; below, the saving is small and the loss is not (docs/presets.md).
+#: ``selection_beyond_cache``: whether the all-in-focus selects per pixel also on stacks whose
+#: blur grows by half a pixel a step or more and whose measures exceed the selection's cache
+#: (``compositor.selection_fits``): there it takes about twice the time of blending. Only
+#: ``best`` does.
 PRESETS: dict[str, dict[str, Any]] = {
     "preview": {
         "depth_scale": 0.5, "depth_max_mp": 0.3, "halo": False, "halo_metric": "chessboard",
         "align_size": 256, "edge_snap": 0, "warp_interpolation": "cubic",
-        "warp_linear_above_mp": 4.0,
+        "warp_linear_above_mp": 4.0, "selection_beyond_cache": False,
     },
     "balanced": {
         "depth_scale": 1.0, "depth_max_mp": 0.7, "halo": True, "halo_metric": "octagonal",
         "align_size": 512, "edge_snap": None, "warp_interpolation": "cubic",
-        "warp_linear_above_mp": None,
+        "warp_linear_above_mp": None, "selection_beyond_cache": False,
     },
     "best": {
         "depth_scale": 1.0, "depth_max_mp": 1.0, "halo": True, "halo_metric": "octagonal",
         "align_size": 1024, "edge_snap": None, "warp_interpolation": "cubic",
-        "warp_linear_above_mp": None,
+        "warp_linear_above_mp": None, "selection_beyond_cache": True,
     },
 }
 #: Directions of a sweep without lens positions (``PreparedStack(sweep=...)``).

@@ -188,3 +188,30 @@ def test_slices_warped_in_the_selections_regime_keep_their_bilinear_luminance(si
     assert wide.slices_warped.any() and all(v is None for v in wide.selection_luminance)
     prepared.release_frames()
     assert all(v is None for v in prepared.selection_luminance)
+
+
+def test_past_the_small_blur_regime_the_selection_runs_where_its_measures_fit(sim, monkeypatch):
+    """A sweep whose blur grows by more than half a pixel a step (the same frames said to be
+    taken at a sixth of the f-number) is still composited by the per-pixel selection, its
+    candidates reaching a step; a stack whose measures exceed the selection's cache is
+    blended, with a note naming the preset that selects, and ``best`` selects all the same."""
+    from focusd.pipeline import composite as compositing
+
+    ss = sim
+    optics = {**_optics(ss), "f_number": ss.optics.f_number / 6}
+    p = process.PreparedStack(ss.frames, ss.lens_positions_dpt(), **optics)
+    step = p.focus_units.blur_step_px()
+    assert step > compositor.SELECTION_BLUR_PX
+    assert compositor.selection_reach_px(step) == step
+    assert compositor.selection_reach_px(0.1) == compositor.SELECTION_BLUR_PX
+    chosen = p.composite(mode="allfocus")
+    assert chosen.settings["interpolation"] == "sharpest"
+    assert chosen.settings["selection_blur_px"] == pytest.approx(step)
+    monkeypatch.setattr(compositing, "SELECTION_CACHE_BYTES", Z * H * W * 4 - 1)
+    assert not compositor.selection_fits(ss.frames.shape)
+    blended = p.composite(mode="allfocus")
+    assert blended.settings["interpolation"] == "interpolate"
+    assert sum("preset 'best' selects" in n for n in blended.settings["notes"]) == 1
+    assert p.composite(mode="allfocus").settings["notes"] == blended.settings["notes"]
+    best = process.PreparedStack(ss.frames, ss.lens_positions_dpt(), **optics, preset="best")
+    assert best.composite(mode="allfocus").settings["interpolation"] == "sharpest"

@@ -42,9 +42,9 @@ PIPELINE_VERSION = "focusd-pipeline/1"
 #: ``interpolation`` values of :func:`composite_prepared`.
 INTERPOLATIONS = ("auto", "interpolate", "nearest", "sharpest")
 #: Blur radius (pixels) within which slices count as equally in focus for the "sharpest"
-#: all-in-focus selection: a blur disc of half a pixel's radius stays inside the pixel. Where
-#: the blur grows by more per slice step, the candidates reach one step instead
-#: (:func:`selection_reach_px`).
+#: all-in-focus selection: a blur disc of half a pixel's radius stays inside the pixel. The
+#: candidates also reach one slice step beyond each pixel's depth range (a sparse sweep's
+#: neighbours: :func:`_a_step_beyond`).
 SELECTION_BLUR_PX = 0.5
 
 
@@ -164,7 +164,7 @@ def _interpolation_for(prepared, mode: str, interpolation: str) -> str:
     slices, the independent ones thinned to 8 or 4; the blur growing by 0.6-1.9 px a step)
     blending fell below the naive per-pixel argmax in the edge band on 6 of the 7 bench
     scenes with depth edges (by 1.4-7.3 dB) and on 5 of the 6 thinned scenes; the selection,
-    its candidates reaching a step (:func:`selection_reach_px`), on 2 of those 13."""
+    its candidates reaching a step (:func:`_a_step_beyond`), on 1 of those 13."""
     if interpolation not in INTERPOLATIONS:
         raise StackError(
             f"interpolation must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}",
@@ -203,17 +203,6 @@ def selection_fits(shape) -> bool:
     needs 79 MB."""
     z, h, w = (int(v) for v in shape[:3])
     return z * h * w * 4 <= compositing.SELECTION_CACHE_BYTES
-
-
-def selection_reach_px(blur_step_px: float | None) -> float:
-    """The blur radius (pixels) beyond a pixel's depth range that its "sharpest" candidates
-    reach: :data:`SELECTION_BLUR_PX`, or one slice step's blur growth where that is more.
-    Depth is measured on the sweep's slices, so where one step blurs by more than half a
-    pixel the pixel's focus is known to a step, and the slices either side of its depth
-    must both be candidates: the measured sharpness chooses between them."""
-    if blur_step_px is None or not blur_step_px > SELECTION_BLUR_PX:
-        return SELECTION_BLUR_PX
-    return float(blur_step_px)
 
 
 def resolve_focus(prepared, dof: DepthOfField) -> tuple[float | None, float]:
@@ -405,7 +394,8 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     units, and the slices that range reads.
 
     A pixel whose depth rests on its own detail (``DepthResult.supported``) takes its
-    candidates within :func:`selection_reach_px` of blur of its target. Elsewhere the depth
+    candidates within :data:`SELECTION_BLUR_PX` of blur of its target, and a slice step
+    (:func:`_a_step_beyond`). Elsewhere the depth
     only says the pixel lies within the depth range around it (within the depth window's
     half-width: the window held both surfaces, or a textured neighbour won it, as at a
     near object's rim beside strong texture or a background pixel beside a sharp near
@@ -430,9 +420,14 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     supported = getattr(prepared.depth, "supported", None)
     lowest = np.minimum(own, far) if supported is None else np.where(
         supported, own, np.minimum(own, far))
-    lower, upper = units.selection_bounds(lowest, near, selection_reach_px(units.blur_step_px()))
+    lower, upper = units.selection_bounds(lowest, near, SELECTION_BLUR_PX)
     if sign < 0:
         lower, upper = -upper, -lower
+    reached = lower, upper
+    lower, upper = _a_step_beyond(units.slice_focus, sign * lowest, sign * near, lower, upper)
+    # (where the step widened them, a defocused highlight's clipped glow in the neighbour
+    # weighs nothing, as where the candidates span a depth range: ``spans`` below)
+    widened = (lower < reached[0]) | (upper > reached[1])
     lower, upper = lower.astype(np.float32), upper.astype(np.float32)
     # the slices that see each pixel (the coverage clamp of the target)
     seen = prepared.coverage()
@@ -444,8 +439,32 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     slices = compositing.sharpest_candidates(positions, target, lower, upper)
     # the pixels whose candidates span the depth range around them
     spans = np.ones(shape, bool) if supported is None else ~np.asarray(supported, bool)
+    spans |= widened
     return {"target": target, "lower": lower, "upper": upper, "slices": slices,
             "spans": spans}
+
+
+def _a_step_beyond(slice_focus, end_a, end_b, lower, upper):
+    """``(lower, upper)`` (position units) widened to reach one slice step, in the sweep's own
+    spacing, beyond each pixel's depth range (between ``end_a`` and ``end_b``). Depth is
+    measured on the sweep's slices, so where one step blurs by more than half a pixel
+    (a sparse sweep) the pixel's focus is known to a step, and the slices either side of
+    its depth must both be candidates: the measured sharpness chooses between them.
+    (Reaching the median step's blur instead fell short where the steps grow, at the near
+    end of a sweep in sensor distance: macro at 4 slices lost the neighbour at 22 % of its
+    band pixels. Where the steps blur by less than half a pixel this widens nothing.)"""
+    from focusd.pipeline.optics import fractional_rank, position_at_rank
+
+    ps = np.sort(np.asarray(slice_focus, np.float64))
+    if ps.size < 2:
+        return lower, upper
+    # (a millionth of a step more, so that rounding cannot leave the neighbour out)
+    nearest_end = np.maximum(end_a, end_b)
+    farthest_end = np.minimum(end_a, end_b)
+    below = position_at_rank(fractional_rank(farthest_end, ps) - (1.0 + 1e-6), ps)
+    above = position_at_rank(fractional_rank(nearest_end, ps) + (1.0 + 1e-6), ps)
+    return (np.minimum(lower, below.astype(np.float32)),
+            np.maximum(upper, above.astype(np.float32)))
 
 
 def _selection_luminance(prepared, slices) -> dict:
@@ -540,8 +559,7 @@ def _settings(prepared, dof: DepthOfField, focus_dpt, focus_rank, halo: HaloOpti
         "interpolation": interpolation,
         "interpolation_requested": requested_interpolation,
         "blur_per_step_px_optics": prepared.focus_units.blur_step_px(),
-        "selection_blur_px": (selection_reach_px(prepared.focus_units.blur_step_px())
-                              if interpolation == "sharpest" else None),
+        "selection_blur_px": SELECTION_BLUR_PX if interpolation == "sharpest" else None,
         "preset": prepared.preset,
         "warp_interpolation": None if alignment is None else prepared.warp_interpolation,
         "units": prepared.units,
@@ -623,7 +641,8 @@ def composite_prepared(
     interpolation : "auto" | "interpolate" | "nearest" | "sharpest"
         Blend bracketing slices (section 3.3), take the nearest slice only, or take per
         pixel the sharpest slice (after warping) among those focused within
-        :func:`selection_reach_px` of its target (:func:`composite.composite_sharpest`;
+        :data:`SELECTION_BLUR_PX` of blur or a slice step of its target
+        (:func:`composite.composite_sharpest`;
         all-in-focus only). "auto": "sharpest" for all-in-focus wherever the blur per
         slice step is known (:func:`_interpolation_for` says why), else "interpolate".
     out_dtype : "float32" | "input"

@@ -37,17 +37,13 @@ def test_bench_scene_clears_the_floor(name, tmp_path):
     _check(*_figures(bench.simulated_scene(name, 320, 213, 32, cache=tmp_path)))
 
 
-@pytest.mark.parametrize("name", [
-    *(n for n in bench.SCENARIOS if n != "macro"),
-    pytest.param("macro", marks=pytest.mark.xfail(strict=True, reason=(
-        "4 slices over macro's range: 42.48 / 38.97 dB against the floor's 41.05 / 39.26, "
-        "0.29 dB short in the band (it was 32.02 there when such sweeps were blended)"))),
-])
+@pytest.mark.parametrize("name", list(bench.SCENARIOS))
 def test_bench_scene_clears_the_floor_on_a_sparse_sweep(name, tmp_path):
     """Four slices over the scene's range, the blur growing by 0.85-1.9 px a step: the
     all-in-focus choice is the per-pixel selection, among candidates that reach one slice step
     around each pixel's depth. Blending the bracketing slices there fell below the floor in
-    the band on 6 of the 7 scenes with depth edges (by 1.4-7.3 dB)."""
+    the band on 6 of the 7 scenes with depth edges (by 1.4-7.3 dB); reaching the median
+    step's blur instead of a step left macro 0.29 dB short in the band."""
     _check(*_figures(bench.simulated_scene(name, 320, 213, 4, cache=tmp_path)))
 
 

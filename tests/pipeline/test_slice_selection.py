@@ -193,7 +193,7 @@ def test_slices_warped_in_the_selections_regime_keep_their_bilinear_luminance(si
 def test_past_the_small_blur_regime_the_selection_runs_where_its_measures_fit(sim, monkeypatch):
     """A sweep whose blur grows by more than half a pixel a step (the same frames said to be
     taken at a sixth of the f-number) is still composited by the per-pixel selection, its
-    candidates reaching a step; a stack whose measures exceed the selection's cache is
+    candidates reaching a slice step; a stack whose measures exceed the selection's cache is
     blended, with a note naming the preset that selects, and ``best`` selects all the same."""
     from focusd.pipeline import composite as compositing
 
@@ -202,11 +202,14 @@ def test_past_the_small_blur_regime_the_selection_runs_where_its_measures_fit(si
     p = process.PreparedStack(ss.frames, ss.lens_positions_dpt(), **optics)
     step = p.focus_units.blur_step_px()
     assert step > compositor.SELECTION_BLUR_PX
-    assert compositor.selection_reach_px(step) == step
-    assert compositor.selection_reach_px(0.1) == compositor.SELECTION_BLUR_PX
     chosen = p.composite(mode="allfocus")
     assert chosen.settings["interpolation"] == "sharpest"
-    assert chosen.settings["selection_blur_px"] == pytest.approx(step)
+    # half a pixel of blur is less than a step here: the candidates reach a step instead,
+    # so every pixel has the slices either side of its depth (two at the least)
+    reads = compositor.selection(p, lambda a, b: chosen.final_map[a:b])
+    ps = np.asarray(p.focus_units.slice_focus, np.float32)
+    count = sum((reads["lower"] <= v) & (v <= reads["upper"]) for v in ps)
+    assert count.min() >= 2, count.min()
     monkeypatch.setattr(compositing, "SELECTION_CACHE_BYTES", Z * H * W * 4 - 1)
     assert not compositor.selection_fits(ss.frames.shape)
     blended = p.composite(mode="allfocus")

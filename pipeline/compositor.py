@@ -199,7 +199,7 @@ def selection_fits(shape) -> bool:
     """Whether a stack of ``shape`` (Z, H, W[, C]) keeps the per-pixel selection's measures of
     all its slices in :data:`~focusd.pipeline.composite.SELECTION_CACHE_BYTES` (float32
     each). Past that the selection measures every slice twice: at 4608x2592x32 it took
-    7.9 s against the blend's 0.4, and the whole command twice its time; a 960x640x32 stack
+    7.9 s against the blend's 0.5, and the whole command twice its time; a 960x640x32 stack
     needs 79 MB."""
     z, h, w = (int(v) for v in shape[:3])
     return z * h * w * 4 <= compositing.SELECTION_CACHE_BYTES
@@ -395,8 +395,8 @@ def selection(prepared, rows, halo_floor=None) -> dict:
 
     A pixel whose depth rests on its own detail (``DepthResult.supported``) takes its
     candidates within :data:`SELECTION_BLUR_PX` of blur of its target, and a slice step
-    (:func:`_a_step_beyond`). Elsewhere the depth
-    only says the pixel lies within the depth range around it (within the depth window's
+    (:func:`_a_step_beyond`). Elsewhere the depth only says the pixel lies within the depth
+    range around it (within the depth window's
     half-width: the window held both surfaces, or a textured neighbour won it, as at a
     near object's rim beside strong texture or a background pixel beside a sharp near
     edge), so the candidates span that range: from its nearest depth down to its farthest,
@@ -456,15 +456,18 @@ def _a_step_beyond(slice_focus, end_a, end_b, lower, upper):
     from focusd.pipeline.optics import fractional_rank, position_at_rank
 
     ps = np.sort(np.asarray(slice_focus, np.float64))
+    lower, upper = np.array(lower), np.array(upper)  # (copies, in their own dtypes)
     if ps.size < 2:
         return lower, upper
-    # (a millionth of a step more, so that rounding cannot leave the neighbour out)
-    nearest_end = np.maximum(end_a, end_b)
-    farthest_end = np.minimum(end_a, end_b)
-    below = position_at_rank(fractional_rank(farthest_end, ps) - (1.0 + 1e-6), ps)
-    above = position_at_rank(fractional_rank(nearest_end, ps) + (1.0 + 1e-6), ps)
-    return (np.minimum(lower, below.astype(np.float32)),
-            np.maximum(upper, above.astype(np.float32)))
+    step = 1.0 + 1e-6  # (a millionth of a step more: rounding must not leave the neighbour out)
+    for y0 in range(0, lower.shape[0], 256):  # (row blocks: the ranks are float64 maps)
+        rows = slice(y0, y0 + 256)
+        a, b = end_a[rows], end_b[rows]
+        below = position_at_rank(fractional_rank(np.minimum(a, b), ps) - step, ps)
+        above = position_at_rank(fractional_rank(np.maximum(a, b), ps) + step, ps)
+        np.minimum(lower[rows], below.astype(np.float32), out=lower[rows])
+        np.maximum(upper[rows], above.astype(np.float32), out=upper[rows])
+    return lower, upper
 
 
 def _selection_luminance(prepared, slices) -> dict:
@@ -642,9 +645,9 @@ def composite_prepared(
         Blend bracketing slices (section 3.3), take the nearest slice only, or take per
         pixel the sharpest slice (after warping) among those focused within
         :data:`SELECTION_BLUR_PX` of blur or a slice step of its target
-        (:func:`composite.composite_sharpest`;
-        all-in-focus only). "auto": "sharpest" for all-in-focus wherever the blur per
-        slice step is known (:func:`_interpolation_for` says why), else "interpolate".
+        (:func:`composite.composite_sharpest`; all-in-focus only). "auto": "sharpest" for
+        all-in-focus wherever the blur per slice step is known, within the limits
+        :func:`_interpolation_for` states, else "interpolate".
     out_dtype : "float32" | "input"
 
     Returns

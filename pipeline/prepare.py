@@ -203,8 +203,9 @@ def selection_regime(lens_positions_dpt, focal_length_mm, f_number, pixel_pitch_
     neighbouring slices are nearly as sharp, and the cubic warp's ringing beside an edge could
     pass for the sharpest detail; where a step blurs by more, the slices' own sharpness
     differs by more than that ringing and the cubic warp softens less by its sub-pixel phase,
-    so the selection measures the cubic-warped slices (on the bench scenes at 4 slices, 0.2-
-    1.4 dB better in the band than the bilinear luminance on 6 of 8). Without the optics the
+    so the selection measures the cubic-warped slices (on the bench scenes at 4 slices,
+    0.02-1.4 dB better in the band than the bilinear luminance on 6 of the 7 with depth
+    edges). Without the optics the
     regime is measured on warped slices (:meth:`PreparedStack.measure_blur_per_step`), too
     late for them: those stacks' selection measures the cubic-warped slices."""
     f, n, pitch, positions = focal_length_mm, f_number, pixel_pitch_mm, lens_positions_dpt

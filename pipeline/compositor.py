@@ -423,11 +423,14 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     lower, upper = units.selection_bounds(lowest, near, SELECTION_BLUR_PX)
     if sign < 0:
         lower, upper = -upper, -lower
-    reached = lower, upper
-    lower, upper = _a_step_beyond(units.slice_focus, sign * lowest, sign * near, lower, upper)
-    # (where the step widened them, a defocused highlight's clipped glow in the neighbour
-    # weighs nothing, as where the candidates span a depth range: ``spans`` below)
-    widened = (lower < reached[0]) | (upper > reached[1])
+    widened = None
+    if not _steps_within_reach(units):
+        reached = lower, upper
+        lower, upper = _a_step_beyond(units.slice_focus, sign * lowest, sign * near, lower,
+                                      upper)
+        # (where the step widened them, a defocused highlight's clipped glow in the
+        # neighbour weighs nothing, as where the candidates span a depth range: ``spans``)
+        widened = (lower < reached[0]) | (upper > reached[1])
     lower, upper = lower.astype(np.float32), upper.astype(np.float32)
     # the slices that see each pixel (the coverage clamp of the target)
     seen = prepared.coverage()
@@ -439,9 +442,28 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     slices = compositing.sharpest_candidates(positions, target, lower, upper)
     # the pixels whose candidates span the depth range around them
     spans = np.ones(shape, bool) if supported is None else ~np.asarray(supported, bool)
-    spans |= widened
+    if widened is not None:
+        spans |= widened
     return {"target": target, "lower": lower, "upper": upper, "slices": slices,
             "spans": spans}
+
+
+def _steps_within_reach(units) -> bool:
+    """Whether half a pixel of blur already reaches a slice step everywhere, so that
+    :func:`_a_step_beyond` would widen nothing: every step blurs by less than
+    :data:`SELECTION_BLUR_PX` (each measured from the farther slice of its pair, which
+    bounds it from either side; slice-index units have one measured step), with a margin
+    for rounding."""
+    step = units.blur_step_px()
+    if step is None:
+        return True
+    aperture = getattr(units, "aperture_mm", None)
+    if aperture is None:  # (slice-index units: one measured blur growth for every step)
+        largest = step
+    else:
+        s = np.sort(np.asarray(units.slice_focus, np.float64))
+        largest = float(np.max(aperture * np.diff(s) / s[:-1] / units.pixel_pitch_mm))
+    return largest < SELECTION_BLUR_PX * (1.0 - 1e-3)
 
 
 def _a_step_beyond(slice_focus, end_a, end_b, lower, upper):

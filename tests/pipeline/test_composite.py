@@ -268,3 +268,27 @@ def test_selection_luminance_is_the_bilinear_warp_of_the_encoded_luminance():
                             borderMode=cv2.BORDER_REPLICATE)
     np.testing.assert_allclose(selection_luminance(frame, m, linear=False) / 65535.0,
                                encoded_luminance(warped, linear=False), atol=0.6 / 65535)
+
+
+@pytest.mark.parametrize("band", [(0, 40), (17, 29), (50, 64), (3, 4)])
+def test_candidate_measures_over_the_candidate_rows_equal_the_whole_frames(band):
+    """A slice is measured only over the rows it is a candidate in (and the measure's reach
+    beyond them): there its measure is the whole frame's, bit for bit, and -inf elsewhere."""
+    from focusd.pipeline.depth import encoded_luminance, focus_measure
+
+    rng = np.random.default_rng(5)
+    z, h, w = 3, 64, 48
+    frames = rng.integers(0, 256, (z, h, w, 3), dtype=np.uint8)
+    p = np.array([0.0, 1.0, 2.0])
+    lo = np.full((h, w), 5.0, np.float32)  # no slice is a candidate ...
+    hi = np.full((h, w), 5.0, np.float32)
+    lo[band[0]:band[1], 7:30] = 0.5  # ... but slices 1 and 2 in a block of rows
+    nearest = np.zeros((h, w), np.intp)  # (slice 0, the nearest everywhere: all rows)
+    for j, e, candidate, _ in composite._candidate_measures(
+            frames, p, [0, 1, 2], lo, hi, nearest, linear=False, white=1.0,
+            window=composite.SELECTION_WINDOW):
+        whole = focus_measure(encoded_luminance(frames[j], linear=False), measure="lape",
+                              window=composite.SELECTION_WINDOW)
+        np.testing.assert_array_equal(e[candidate], whole[candidate])
+        assert np.all(e[~candidate] == -np.inf)
+        assert candidate.sum() == (h * w if j == 0 else (band[1] - band[0]) * 23)

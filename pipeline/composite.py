@@ -13,6 +13,8 @@ never converted to float as a whole.
 
 from __future__ import annotations
 
+import functools
+import math
 import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -513,6 +515,8 @@ def composite_sharpest(
     spans=None,
     luminance=None,
     transforms=None,
+    reached=None,
+    glow_radius_px=None,
 ) -> np.ndarray:
     """Each pixel from the slices focused within ``[lower, upper]`` (the focus the optics
     allow it), weighted by how sharp each is there after warping, relative to the noise of
@@ -574,6 +578,13 @@ def composite_sharpest(
         smoothing of noise alone ranks candidates, and on a flat, noisy surface the
         least-resampled slice, the noisiest, wins where averaging all of them would do
         best. Default: measured on ``frames`` as they are (warped by whatever warped them).
+    reached : pair of (H, W) float maps, optional
+        The ``[lower, upper]`` each pixel's depth range gives before a sparse sweep's slice
+        step was added to it (position units). A candidate outside it is a defocused view
+        of the pixel, and weighs nothing where a clipped highlight's glow is what makes it
+        brighter than the slice nearest the target (:class:`_Beyond`). Default: no rule.
+    glow_radius_px : float, with ``reached``
+        The largest blur growth of one slice step (px): how far that glow reaches.
 
     Returns
     -------
@@ -595,9 +606,11 @@ def composite_sharpest(
     white = linear_white(f[todo]) if linear and f.dtype == np.float32 else 1.0
 
     spans = None if spans is None else _spans_map(spans, (h, w))
+    beyond = None if reached is None else _Beyond(
+        reached, glow_radius_px, f, nearest, linear=linear, white=white)
     measures = _SelectionMeasures(
         f, p, todo, lo, hi, nearest, linear=linear, white=white, window=int(window),
-        clipped=spans is not None, luminance=luminance, transforms=transforms,
+        clipped=spans is not None, luminance=luminance, transforms=transforms, beyond=beyond,
         cache=len(todo) * h * w * (8 if transforms is not None else 4) <= SELECTION_CACHE_BYTES)
 
     # pass 1: each pixel's best and least candidate measure (the temperature needs both),
@@ -714,7 +727,7 @@ class _SelectionMeasures:
     least detail), and each measure loses that floor times its gain."""
 
     def __init__(self, f, p, todo, lo, hi, nearest, *, linear, white, window, clipped,
-                 luminance, transforms, cache: bool):
+                 luminance, transforms, cache: bool, beyond=None):
         z, h, w = f.shape[:3]
         self.luminance = _checked_luminance(luminance, transforms, todo, (z, h, w))
         self.transforms = None if transforms is None else np.asarray(transforms, np.float64)
@@ -727,7 +740,7 @@ class _SelectionMeasures:
         def measured(masked: bool = True):
             return _candidate_measures(f, p, todo, lo, hi, nearest, linear=linear, white=white,
                                        window=window, clipped=clipped, luminance=self.luminance,
-                                       masked=masked)
+                                       masked=masked, beyond=beyond)
 
         self.measured = measured
 
@@ -798,7 +811,7 @@ def _checked_luminance(luminance, transforms, todo, shape) -> list | None:
 
 def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: float,
                         window: int, clipped: bool = False, luminance=None,
-                        masked: bool = True):
+                        masked: bool = True, beyond=None):
     """``(j, measure, candidate, clipped)`` for each slice ``j`` of ``todo`` in turn: its
     sharpness (5x5 Laplacian energy of the encoded luminance) where it is a candidate
     (focused within ``[lo, hi]``, or the slice nearest the target), -inf elsewhere (weight
@@ -837,9 +850,13 @@ def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: flo
             e = np.full(candidate.shape, low, np.float32)
             if y1 > y0:
                 e[y0:y1] = focus_measure(lum, measure="lape", window=window)[y0 - a:y1 - a]
+        seen = clipped_mask(f[j]) if clipped or beyond is not None else None
+        if beyond is not None and seen is not None and y1 > y0:
+            candidate = beyond.without_glow(j, pj, candidate, seen, f[j], (y0, y1))
         if masked:
             e[~candidate] = low
-        seen = clipped_mask(f[j]) if clipped else None
+        if not clipped:
+            seen = None
         if seen is None:
             return j, e, candidate, None
         # (int32 halves what a stack clipped over much of the frame keeps beside its measures)
@@ -857,6 +874,100 @@ def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: flo
             if k + 2 < len(todo):
                 pending.append(pool.submit(measured, todo[k + 2]))
             yield item
+
+
+class _Beyond:
+    """:func:`composite_sharpest`'s rule for the candidates a slice step beyond a pixel's
+    depth range (its ``reached``): such a candidate is a defocused view of the pixel, and
+    where a clipped highlight lies within reach of the pixel in it, light beyond white (a
+    point light holds many times white) spreads over the pixel as a glow whose rim
+    out-contrasts the pixel's detail, clipped or not. So it weighs nothing where it is
+    within twice a step's blur (the widest a defocus disc's lit rim reaches beyond its
+    clipped core) of its own clipped pixels and brighter than the slice nearest the
+    pixel's target by more than three times the noise. A highlight's own light
+    (clipped in the nearest slice too) is kept."""
+
+    def __init__(self, reached, glow_radius_px, f, nearest, *, linear: bool, white: float):
+        from focusd.pipeline.depth import encoded_luminance
+
+        h, w = nearest.shape
+        if glow_radius_px is None or not math.isfinite(glow_radius_px) or glow_radius_px <= 0:
+            raise StackError(f"glow_radius_px must be a positive number of pixels with "
+                             f"reached, got {glow_radius_px!r}", parameter="glow_radius_px")
+        self.lower, self.upper = (_float_map(m, "reached", (h, w)) for m in reached)
+        self.nearest = nearest
+        # (beyond the frame's size every pixel is within reach: no larger radius is needed)
+        self.radius = min(int(math.ceil(2.0 * float(glow_radius_px))) + 1, h + w)
+        self.linear, self.white = linear, white
+        self.encoded = functools.partial(encoded_luminance, linear=linear, white=white)
+        self.bound = self._bound(f)
+
+    def _bound(self, f) -> np.ndarray:
+        """(H, W) float32: the encoded luminance of the slice nearest each pixel's target
+        plus three times the noise (one sensor's: measured once, on the slice nearest the
+        most pixels); +inf where that slice is clipped."""
+        from focusd.pipeline.depth import clipped_mask
+
+        bound = np.full(self.nearest.shape, np.inf, np.float32)
+        counts = np.bincount(self.nearest.reshape(-1), minlength=f.shape[0])
+        margin = None
+        for k in np.argsort(-counts)[:np.count_nonzero(counts)]:
+            lum = self.encoded(f[k])
+            if margin is None:
+                margin = np.float32(3.0 * _noise_sigma(lum))
+            mine = self.nearest == k
+            clipped = clipped_mask(f[k])
+            if clipped is not None:
+                mine &= ~clipped
+            bound[mine] = lum[mine] + margin
+        return bound
+
+    def without_glow(self, j, pj, candidate, clipped, frame, span) -> np.ndarray:
+        """``candidate`` ((H, W) bool, slice ``j`` at focus ``pj``) less the pixels of rows
+        ``span`` where the rule drops it; ``clipped`` is the slice's clipped mask."""
+        y0, y1 = span
+        rows = slice(y0, y1)
+        added = candidate[rows] & ((pj < self.lower[rows]) | (pj > self.upper[rows]))
+        added &= self.nearest[rows] != j
+        ys, xs = np.nonzero(added)
+        if not ys.size:
+            return candidate
+        # only the box of the added candidates is examined (with the radius's margin around
+        # it for the distances: a distance transform's cost does not grow with the radius)
+        h, w = clipped.shape
+        r = self.radius
+        ya, yb, xa, xb = y0 + int(ys[0]), y0 + int(ys[-1]) + 1, int(xs.min()), int(xs.max()) + 1
+        ma, mb, na, nb = max(0, ya - r), min(h, yb + r), max(0, xa - r), min(w, xb + r)
+        away = cv2.distanceTransform((~clipped[ma:mb, na:nb]).view(np.uint8), cv2.DIST_L2,
+                                     cv2.DIST_MASK_5)[ya - ma:yb - ma, xa - na:xb - na]
+        box = (slice(ya, yb), slice(xa, xb))
+        glow = added[ya - y0:yb - y0, xa:xb] & (away <= np.float32(r))
+        if not glow.any():
+            return candidate
+        glow &= self.encoded(frame[box]) > self.bound[box]
+        if not glow.any():
+            return candidate
+        candidate = candidate.copy()
+        candidate[box] &= ~glow
+        return candidate
+
+
+def _noise_sigma(lum: np.ndarray) -> float:
+    """A robust noise deviation of an encoded luminance map: the median absolute 4-neighbour
+    Laplacian (white noise's gain sqrt(20)) scaled to a deviation. Texture raises it, which
+    only makes the glow rule more cautious."""
+    lap = cv2.Laplacian(lum, cv2.CV_32F, ksize=1)
+    step = max(1, lap.size // 200_000)
+    return 1.4826 * float(np.median(np.abs(lap.reshape(-1)[::step]))) / math.sqrt(20.0)
+
+
+def _float_map(m, name: str, shape) -> np.ndarray:
+    """``m`` as a float32 map of ``shape``, or a StackError naming ``name``."""
+    a = np.asarray(m, np.float32)
+    if a.shape != tuple(shape):
+        raise StackError(f"{name} maps must have shape {tuple(shape)}, not {a.shape}",
+                         parameter=name)
+    return a
 
 
 #: The smallest exponent :func:`_weighted_sum` takes (exp(-87) is float32's smallest normal

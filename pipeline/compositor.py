@@ -423,9 +423,9 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     lower, upper = units.selection_bounds(lowest, near, SELECTION_BLUR_PX)
     if sign < 0:
         lower, upper = -upper, -lower
-    widened = None
+    widened = reached = None
     if not _steps_within_reach(units):
-        reached = lower, upper
+        reached = lower.astype(np.float32), upper.astype(np.float32)
         lower, upper = _a_step_beyond(units.slice_focus, sign * lowest, sign * near, lower,
                                       upper)
         # (where the step widened them, a defocused highlight's clipped glow in the
@@ -445,7 +445,8 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     if widened is not None:
         spans |= widened
     return {"target": target, "lower": lower, "upper": upper, "slices": slices,
-            "spans": spans}
+            "spans": spans, "reached": reached,
+            "glow_radius_px": None if reached is None else _largest_step_blur_px(units)}
 
 
 def _steps_within_reach(units) -> bool:
@@ -454,16 +455,21 @@ def _steps_within_reach(units) -> bool:
     :data:`SELECTION_BLUR_PX` (each measured from the farther slice of its pair, which
     bounds it from either side; slice-index units have one measured step), with a margin
     for rounding."""
+    largest = _largest_step_blur_px(units)
+    return largest is None or largest < SELECTION_BLUR_PX * (1.0 - 1e-3)
+
+
+def _largest_step_blur_px(units) -> float | None:
+    """The largest blur growth of one slice step (px), each measured from the farther slice
+    of its pair; None when it is not known."""
     step = units.blur_step_px()
     if step is None:
-        return True
+        return None
     aperture = getattr(units, "aperture_mm", None)
     if aperture is None:  # (slice-index units: one measured blur growth for every step)
-        largest = step
-    else:
-        s = np.sort(np.asarray(units.slice_focus, np.float64))
-        largest = float(np.max(aperture * np.diff(s) / s[:-1] / units.pixel_pitch_mm))
-    return largest < SELECTION_BLUR_PX * (1.0 - 1e-3)
+        return float(step)
+    s = np.sort(np.asarray(units.slice_focus, np.float64))
+    return float(np.max(aperture * np.diff(s) / s[:-1] / units.pixel_pitch_mm))
 
 
 def _a_step_beyond(slice_focus, end_a, end_b, lower, upper):
@@ -539,6 +545,8 @@ def _gather(prepared, interpolation: str, halo_map: _HaloMap, out_dtype: str,
             out_dtype=out_dtype,
             slices=chosen["slices"],
             spans=chosen["spans"],
+            reached=chosen["reached"],
+            glow_radius_px=chosen["glow_radius_px"],
             **_selection_luminance(prepared, chosen["slices"]),
         )
     else:

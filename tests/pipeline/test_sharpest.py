@@ -197,3 +197,64 @@ def _select_with(frames, out_dtype="input", **kwargs):
     upper = np.full((SIZE, SIZE), z - 0.5, np.float32)  # every slice a candidate
     return composite_sharpest(frames, np.arange(z, dtype=np.float64), target, lower=lower,
                               upper=upper, out_dtype=out_dtype, **kwargs)
+
+
+def _step_stack():
+    """Two slices a sparse sweep's step apart: slice 0 at the surface's focus, with a point
+    light's clipped core of 2 px, and slice 1 a step beyond, where the core has grown to
+    4 px and an unclipped lit rim (230, sharp-edged) surrounds it out to 7 px. Slice 1 also
+    holds the sharper view of a patch in a corner, away from the light (there slice 0 is
+    soft: the patch is slice 1's focus)."""
+    surface = _surface()
+    frames = np.stack([surface, surface])
+    frames[0][_disc(2.0)] = 255
+    frames[1][_disc(7.0)] = 230
+    frames[1][_disc(4.0)] = 255
+    patch = (slice(2, 14), slice(2, 14))
+    frames[0][patch] = cv2.GaussianBlur(surface, (0, 0), 2.0)[patch]
+    return frames, patch
+
+
+def _select_a_step_beyond(frames, *, rule: bool):
+    positions = np.arange(2, dtype=np.float64)
+    shape = (SIZE, SIZE)
+    reached = np.full(shape, -0.5, np.float32), np.full(shape, 0.5, np.float32)  # slice 0
+    lower, upper = reached[0], np.full(shape, 1.5, np.float32)  # widened by a step
+    return composite_sharpest(frames, positions, np.zeros(shape), lower=lower, upper=upper,
+                              out_dtype="input", spans=np.ones(shape, bool),
+                              reached=reached if rule else None,
+                              glow_radius_px=1.5 if rule else None)
+
+
+def test_an_unclipped_glow_a_step_beyond_the_depth_range_weighs_nothing(monkeypatch):
+    from focusd.pipeline import composite as compositing
+
+    frames, patch = _step_stack()
+    rim = _disc(7.0) & ~_disc(4.0)
+    # without the rule the rim's sharp edges out-contrast the surface's detail
+    old = _select_a_step_beyond(frames, rule=False)
+    assert np.abs(old[rim].astype(np.float64) - frames[0][rim]).mean() > 50
+    new = _select_a_step_beyond(frames, rule=True)
+    np.testing.assert_array_equal(new[rim], frames[0][rim])
+    # the light's own core stays white, and the patch whose focus is the step beyond keeps
+    # its sharper view there (the rule reads only the glow of clipped light)
+    assert (new[_disc(2.0)] == 255).all()
+    inner = new[patch][3:-3, 3:-3].astype(np.float64)
+    np.testing.assert_array_equal(inner, old[patch][3:-3, 3:-3])
+    to_sharp, to_soft = (np.abs(inner - frames[k][patch][3:-3, 3:-3]).mean() for k in (1, 0))
+    assert to_sharp < to_soft / 2
+    # measured again in the second pass (no cache), the rule drops the same candidates
+    monkeypatch.setattr(compositing, "SELECTION_CACHE_BYTES", 0)
+    np.testing.assert_array_equal(_select_a_step_beyond(frames, rule=True), new)
+
+
+def test_the_step_rule_needs_a_glow_radius_and_maps_of_the_frames_shape():
+    frames, _ = _step_stack()
+    shape = (SIZE, SIZE)
+    common = dict(lower=np.full(shape, -0.5, np.float32), upper=np.full(shape, 1.5, np.float32))
+    with pytest.raises(StackError, match="glow_radius_px"):
+        composite_sharpest(frames, np.arange(2.0), np.zeros(shape), **common,
+                           reached=(common["lower"], common["upper"]))
+    with pytest.raises(StackError, match="reached"):
+        composite_sharpest(frames, np.arange(2.0), np.zeros(shape), **common,
+                           reached=(np.zeros((4, 4)), np.zeros((4, 4))), glow_radius_px=1.0)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import threading
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 
@@ -883,9 +884,10 @@ class _Beyond:
     point light holds many times white) spreads over the pixel as a glow whose rim
     out-contrasts the pixel's detail, clipped or not. So it weighs nothing where it is
     within twice a step's blur (the widest a defocus disc's lit rim reaches beyond its
-    clipped core) of its own clipped pixels and brighter than the slice nearest the
-    pixel's target by more than three times the noise. A highlight's own light
-    (clipped in the nearest slice too) is kept."""
+    clipped core; a square's reach) of its own clipped pixels and brighter than the slice nearest the
+    pixel's target by more than three times the noise. A highlight's own light (clipped
+    in the nearest slice too, hence as bright as white there, which nothing exceeds) is
+    kept."""
 
     def __init__(self, reached, glow_radius_px, f, nearest, *, linear: bool, white: float):
         from focusd.pipeline.depth import encoded_luminance
@@ -898,29 +900,22 @@ class _Beyond:
         self.nearest = nearest
         # (beyond the frame's size every pixel is within reach: no larger radius is needed)
         self.radius = min(int(math.ceil(2.0 * float(glow_radius_px))) + 1, h + w)
-        self.linear, self.white = linear, white
+        self.kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * self.radius + 1,) * 2)
         self.encoded = functools.partial(encoded_luminance, linear=linear, white=white)
-        self.bound = self._bound(f)
+        # (measured when a glow is first suspected: a stack without clipped light never
+        # pays for it; the measures may run on a worker thread)
+        self.frames, self._margin, self._lock = f, None, threading.Lock()
 
-    def _bound(self, f) -> np.ndarray:
-        """(H, W) float32: the encoded luminance of the slice nearest each pixel's target
-        plus three times the noise (one sensor's: measured once, on the slice nearest the
-        most pixels); +inf where that slice is clipped."""
-        from focusd.pipeline.depth import clipped_mask
-
-        bound = np.full(self.nearest.shape, np.inf, np.float32)
-        counts = np.bincount(self.nearest.reshape(-1), minlength=f.shape[0])
-        margin = None
-        for k in np.argsort(-counts)[:np.count_nonzero(counts)]:
-            lum = self.encoded(f[k])
-            if margin is None:
-                margin = np.float32(3.0 * _noise_sigma(lum))
-            mine = self.nearest == k
-            clipped = clipped_mask(f[k])
-            if clipped is not None:
-                mine &= ~clipped
-            bound[mine] = lum[mine] + margin
-        return bound
+    @property
+    def margin(self) -> np.float32:
+        """Three times the noise deviation of the encoded luminance (one sensor's: measured
+        once, on the slice nearest the most pixels)."""
+        with self._lock:
+            if self._margin is None:
+                counts = np.bincount(self.nearest.reshape(-1), minlength=self.frames.shape[0])
+                lum = self.encoded(self.frames[int(np.argmax(counts))])
+                self._margin = np.float32(3.0 * _noise_sigma(lum))
+            return self._margin
 
     def without_glow(self, j, pj, candidate, clipped, frame, span) -> np.ndarray:
         """``candidate`` ((H, W) bool, slice ``j`` at focus ``pj``) less the pixels of rows
@@ -929,26 +924,30 @@ class _Beyond:
         rows = slice(y0, y1)
         added = candidate[rows] & ((pj < self.lower[rows]) | (pj > self.upper[rows]))
         added &= self.nearest[rows] != j
-        ys, xs = np.nonzero(added)
-        if not ys.size:
+        if not added.any():
             return candidate
-        # only the box of the added candidates is examined (with the radius's margin around
-        # it for the distances: a distance transform's cost does not grow with the radius)
-        h, w = clipped.shape
+        # within the radius of a clipped pixel (a square's reach: a separable dilation; rows
+        # y0..y1 read only the radius's rows around them)
         r = self.radius
-        ya, yb, xa, xb = y0 + int(ys[0]), y0 + int(ys[-1]) + 1, int(xs.min()), int(xs.max()) + 1
-        ma, mb, na, nb = max(0, ya - r), min(h, yb + r), max(0, xa - r), min(w, xb + r)
-        away = cv2.distanceTransform((~clipped[ma:mb, na:nb]).view(np.uint8), cv2.DIST_L2,
-                                     cv2.DIST_MASK_5)[ya - ma:yb - ma, xa - na:xb - na]
-        box = (slice(ya, yb), slice(xa, xb))
-        glow = added[ya - y0:yb - y0, xa:xb] & (away <= np.float32(r))
-        if not glow.any():
+        a, b = max(0, y0 - r), min(clipped.shape[0], y1 + r)
+        lit = cv2.dilate(clipped[a:b].view(np.uint8), self.kernel)[y0 - a:y1 - a].view(bool)
+        py, px = np.nonzero(added & lit)
+        if not py.size:
             return candidate
-        glow &= self.encoded(frame[box]) > self.bound[box]
-        if not glow.any():
+        py += y0
+        # the luminance of the few pixels in reach, here and in the slice nearest each's
+        # target (clipped there, it is white's, which nothing exceeds)
+        own = self.encoded(frame[py, px][None])[0]
+        near = self.nearest[py, px]
+        reference = np.empty(own.shape, np.float32)
+        for k in np.unique(near):
+            mine = near == k
+            reference[mine] = self.encoded(self.frames[k][py[mine], px[mine]][None])[0]
+        drop = own > reference + self.margin
+        if not drop.any():
             return candidate
         candidate = candidate.copy()
-        candidate[box] &= ~glow
+        candidate[py[drop], px[drop]] = False
         return candidate
 
 

@@ -215,13 +215,13 @@ def _step_stack():
     return frames, patch
 
 
-def _select_a_step_beyond(frames, *, rule: bool):
+def _select_a_step_beyond(frames, *, rule: bool, linear: bool = False):
     positions = np.arange(2, dtype=np.float64)
     shape = (SIZE, SIZE)
     reached = np.full(shape, -0.5, np.float32), np.full(shape, 0.5, np.float32)  # slice 0
     lower, upper = reached[0], np.full(shape, 1.5, np.float32)  # widened by a step
     return composite_sharpest(frames, positions, np.zeros(shape), lower=lower, upper=upper,
-                              out_dtype="input", spans=np.ones(shape, bool),
+                              out_dtype="input", spans=np.ones(shape, bool), linear=linear,
                               reached=reached if rule else None,
                               glow_radius_px=1.5 if rule else None)
 
@@ -246,6 +246,18 @@ def test_an_unclipped_glow_a_step_beyond_the_depth_range_weighs_nothing(monkeypa
     # measured again in the second pass (no cache), the rule drops the same candidates
     monkeypatch.setattr(compositing, "SELECTION_CACHE_BYTES", 0)
     np.testing.assert_array_equal(_select_a_step_beyond(frames, rule=True), new)
+
+
+@pytest.mark.parametrize("kind", ["uint16 grey", "float32 linear"])
+def test_the_step_rule_reads_grey_and_linear_stacks_alike(kind):
+    frames, _ = _step_stack()
+    frames = _as(kind, frames)
+    linear = kind == "float32 linear"
+    rim = _disc(7.0) & ~_disc(4.0)
+    old = _select_a_step_beyond(frames, rule=False, linear=linear)
+    new = _select_a_step_beyond(frames, rule=True, linear=linear)
+    assert not np.allclose(old[rim], frames[0][rim], rtol=0.05)
+    np.testing.assert_allclose(new[rim], frames[0][rim], rtol=1e-6)
 
 
 def test_the_step_rule_needs_a_glow_radius_and_maps_of_the_frames_shape():

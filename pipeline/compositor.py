@@ -394,9 +394,14 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     units, and the slices that range reads.
 
     A pixel whose depth rests on its own detail (``DepthResult.supported``) takes its
-    candidates within :data:`SELECTION_BLUR_PX` of blur of its target, and a slice step
-    (:func:`_a_step_beyond`). Elsewhere the depth only says the pixel lies within the depth
-    range around it (within the depth window's
+    candidates from within :data:`SELECTION_BLUR_PX` of blur beyond its target up to the
+    nearest depth within the depth window's half-width, and a slice step beyond that range
+    (:func:`_a_step_beyond`; below half a pixel a step it widens nothing). (Its target
+    alone, the same half pixel either side, cost 0.37 / 0.83 dB overall / in the band on
+    the independent dslr-small and 0.16 / 0.26 on phone-small, and raised highlights-small
+    by 0.40 / 0.85: a background pixel beside a near edge has detail of its own, and a
+    sharper candidate nearer than its depth.) Elsewhere the depth only says the pixel lies
+    within the depth range around it (within the depth window's
     half-width: the window held both surfaces, or a textured neighbour won it, as at a
     near object's rim beside strong texture or a background pixel beside a sharp near
     edge), so the candidates span that range: from its nearest depth down to its farthest,

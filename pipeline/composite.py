@@ -884,10 +884,11 @@ class _Beyond:
     point light holds many times white) spreads over the pixel as a glow whose rim
     out-contrasts the pixel's detail, clipped or not. So it weighs nothing where it is
     within twice a step's blur (the widest a defocus disc's lit rim reaches beyond its
-    clipped core; a square's reach) of its own clipped pixels and brighter than the slice nearest the
-    pixel's target by more than three times the noise. A highlight's own light (clipped
-    in the nearest slice too, hence as bright as white there, which nothing exceeds) is
-    kept."""
+    clipped core; a square's reach) of its own clipped pixels and brighter than the slice
+    nearest the pixel's target by more than three times the noise. A highlight's own
+    light (clipped in the nearest slice too, hence as bright as white there, which nothing
+    exceeds) is kept, and so is a darker candidate (the sharper view, where the depth was
+    a step off)."""
 
     def __init__(self, reached, glow_radius_px, f, nearest, *, linear: bool, white: float):
         from focusd.pipeline.depth import encoded_luminance

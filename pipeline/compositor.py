@@ -416,8 +416,13 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     # work in u = sign * position, so that nearer focus is larger u
     sign = units.nearer_sign
     obj = units.map_object.astype(np.float32) * np.float32(sign)
-    near = np.maximum(resize_map(cv2.dilate(obj, kernel), shape), sign * target)
-    far = resize_map(cv2.erode(obj, kernel), shape)
+    # a pixel's depth range comes from its neighbours' depths, but not from a lone one's
+    lone = _lone_unsupported(prepared.map_depth)
+    square = np.ones((3, 3), np.uint8)
+    nearest_of = obj if lone is None else np.where(lone, cv2.erode(obj, square), obj)
+    farthest_of = obj if lone is None else np.where(lone, cv2.dilate(obj, square), obj)
+    near = np.maximum(resize_map(cv2.dilate(nearest_of, kernel), shape), sign * target)
+    far = resize_map(cv2.erode(farthest_of, kernel), shape)
     own = np.asarray(sign * target, np.float32)
     if halo_floor is not None:
         floor = resize_map(np.asarray(halo_floor, np.float32) * np.float32(sign), shape)
@@ -452,6 +457,28 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     return {"target": target, "lower": lower, "upper": upper, "slices": slices,
             "spans": spans, "reached": reached,
             "glow_radius_px": None if reached is None else _largest_step_blur_px(units)}
+
+
+def _lone_unsupported(depth) -> np.ndarray | None:
+    """(h, w) bool at map resolution, or None: pixels whose depth rests on no detail of
+    their own (not ``DepthResult.supported``) and that no 8-neighbour shares to within a
+    slice (sorted-slice ranks). Such a depth is no evidence of a surface: a dark pixel beside
+    a bright rim can peak where the rim's defocused glow reaches its window, alone among
+    neighbours the fill gave the surface's depth, and through the depth window's dilation
+    it would widen every neighbour's candidates to that focus."""
+    supported = getattr(depth, "supported", None)
+    if supported is None:
+        return None
+    rank = np.asarray(depth.sorted_index, np.float32)
+    h, w = rank.shape
+    padded = np.pad(rank, 1, mode="edge")
+    shared = np.zeros((h, w), bool)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            if (dy, dx) != (1, 1):
+                shared |= np.abs(padded[dy:dy + h, dx:dx + w] - rank) <= np.float32(1.0)
+    lone = ~shared & ~np.asarray(supported, bool)
+    return lone if lone.any() else None
 
 
 def _steps_within_reach(units) -> bool:

@@ -63,3 +63,55 @@ def test_halo_correction_costs_little_on_a_dark_stack_at_960(tmp_path):
     since they are not: ``DepthResult.supported``, ``DepthResult.measured``). About 40 s, most
     of it the render."""
     _check(*_figures(bench.simulated_scene("lowlight", 960, 640, 32, cache=tmp_path)))
+
+
+def _flat_far_from_edges(truth, edges, *, share=0.2, distance_px=10):
+    """(H, W) bool: the flattest ``share`` of the truth (7x7 luminance variance), farther than
+    ``distance_px`` from a true depth edge, without the scorer's 4 % border."""
+    import cv2
+    import numpy as np
+
+    grey = truth.mean(axis=2).astype(np.float32)
+    variance = cv2.boxFilter(grey * grey, -1, (7, 7)) - cv2.boxFilter(grey, -1, (7, 7)) ** 2
+    flat = variance < np.percentile(variance, 100 * share)
+    away = cv2.distanceTransform((~edges).astype(np.uint8), cv2.DIST_L2, 5) > distance_px
+    h, w = flat.shape
+    inside = np.zeros_like(flat)
+    inside[round(0.04 * h):h - round(0.04 * h), round(0.04 * w):w - round(0.04 * w)] = True
+    return flat & away & inside
+
+
+@pytest.mark.parametrize("name", ["dslr-small", "phone-small", "highlights-small"])
+def test_flat_regions_are_no_worse_than_the_best_single_slice(name):
+    """Issue 14, item 4: where no slice is measurably sharper, the composite is no worse than
+    the best single slice there. On phone-small it was 0.72 dB worse (47.16 against 47.88 dB)
+    while one unsupported pixel's false near depth (a dark pixel beside the helmet's white
+    rim, alone among neighbours the fill had given the surface's depth) widened its
+    neighbours' candidates to the nearest slice, whose defocused glow of the rim won them."""
+    import numpy as np
+
+    from focusd.pipeline import io
+    from focusd.pipeline.process import PreparedStack
+
+    folder = INDEPENDENT / name
+    if not folder.is_dir():
+        pytest.skip(f"independent scenes not found under {INDEPENDENT}")
+    scene = bench.load_recorded_scene(folder)
+    stack, camera = scene.stack, scene.stack.camera
+    prepared = PreparedStack(stack.frames, stack.lens_positions_dpt(),
+                             focal_length_mm=camera.focal_length_mm, f_number=camera.f_number,
+                             pixel_pitch_mm=camera.pixel_pitch_mm)
+    truth, _ = scene.truths[prepared.reference_index]
+    edges, _ = io.read_image(folder / "truth" / "edges.png")
+    edges = np.asarray(edges)
+    mask = _flat_far_from_edges(truth, (edges[..., 0] if edges.ndim == 3 else edges) > 0)
+    assert mask.sum() > 1000
+    top = float(np.iinfo(stack.frames.dtype).max)
+
+    def psnr(image):
+        e2 = ((np.asarray(image, np.float64) / top - truth) ** 2).mean(axis=2)
+        return 10 * math.log10(1 / float(e2[mask].mean()))
+
+    composite = psnr(prepared.composite(mode="allfocus").image)
+    best_slice = max(psnr(frame) for frame in prepared.frames)
+    assert composite >= best_slice, (composite, best_slice)

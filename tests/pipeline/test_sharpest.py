@@ -270,3 +270,26 @@ def test_the_step_rule_needs_a_glow_radius_and_maps_of_the_frames_shape():
     with pytest.raises(StackError, match="reached"):
         composite_sharpest(frames, np.arange(2.0), np.zeros(shape), **common,
                            reached=(np.zeros((4, 4)), np.zeros((4, 4))), glow_radius_px=1.0)
+
+
+def test_a_lone_unsupported_depth_is_told_from_a_surface():
+    # compositor._lone_unsupported: an unsupported pixel whose depth no neighbour shares to
+    # within a slice widens nobody's candidates; a supported one, or two together, do
+    from types import SimpleNamespace
+
+    from focusd.pipeline.compositor import _lone_unsupported
+
+    rank = np.full((9, 9), 4.0, np.float32)
+    rank[2, 2] = 12.0  # alone
+    rank[6, 5:7] = 12.0  # two together
+    rank[2, 6] = 12.0  # alone, but supported
+    rank[4, 4] = 4.9  # within a slice of its neighbours
+    supported = np.zeros((9, 9), bool)
+    supported[2, 6] = True
+    lone = _lone_unsupported(SimpleNamespace(sorted_index=rank, supported=supported))
+    expected = np.zeros((9, 9), bool)
+    expected[2, 2] = True
+    np.testing.assert_array_equal(lone, expected)
+    assert _lone_unsupported(SimpleNamespace(sorted_index=rank, supported=None)) is None
+    assert _lone_unsupported(SimpleNamespace(sorted_index=np.full((4, 4), 3.0, np.float32),
+                                             supported=np.zeros((4, 4), bool))) is None

@@ -367,7 +367,7 @@ def _encode(light: np.ndarray, *, codes: bool = False) -> np.ndarray:
     # as one row so that any shape and number of channels is taken alike
     index = cv2.multiply(np.ascontiguousarray(values).reshape(1, -1), (float(top),),
                          dtype=cv2.CV_16U)
-    return lookup[index.reshape(values.shape)]
+    return np.take(lookup, index.reshape(values.shape))  # (a third faster than lookup[index])
 
 
 def focus_measure(gray: np.ndarray, *, measure: str = "sml", window: int = 9) -> np.ndarray:
@@ -537,7 +537,7 @@ class _NoiseLevelling:
         else:  # rounded and saturated to 0..65535 in one pass
             index = cv2.multiply(values.reshape(1, -1), (float(top),),
                                  dtype=cv2.CV_16U).reshape(values.shape)
-        slopes = table[index]
+        slopes = np.take(table, index)
         return cv2.boxFilter(slopes, cv2.CV_32F, (self.window, self.window), dst=slopes,
                              normalize=True, borderType=cv2.BORDER_REFLECT_101) \
             * np.float32(self.scale)
@@ -565,21 +565,29 @@ def _noise_slopes(power: float) -> np.ndarray:
     return table
 
 
-def _noise_levelling(plan: _Plan) -> _NoiseLevelling | None:
+def _levels_noise(plan: _Plan) -> bool:
+    """Whether the scan levels its main measure for noise (:func:`_noise_levelling`)."""
+    return plan.color == "srgb" and plan.z >= 3 and plan.measure.aggregate == "box"
+
+
+def _noise_levelling(plan: _Plan, ends: dict | None = None) -> _NoiseLevelling | None:
     """The levelling of the main measure (box windows, 3 slices or more), its scale read off
     the first and last slices of the sweep: their lesser measure, where one of them is
     focused far from the pixel, is mostly noise, and the median over pixels of its ratio to
-    ``mean(slope ** power)`` is the noise per unit. (The two slices are measured again by the
-    scan, warped and smoothed along the sweep: two slice measures more per stack.) None for
-    linear stacks, with guided aggregation, or without a usable estimate."""
+    ``mean(slope ** power)`` is the noise per unit. ``ends`` holds those two slices'
+    :func:`_slice_measures` (stack index -> measures, in the sweep's order; measured here
+    when None), which the scan then warps and smooths along the sweep as it does every
+    slice's. None for linear stacks, with guided aggregation, or without a usable
+    estimate."""
     m = plan.measure
-    if plan.color != "srgb" or plan.z < 3 or m.aggregate != "box":
+    if not _levels_noise(plan):
         return None
+    if ends is None:
+        ends = {int(src): _slice_measures(plan.frames[src], m.measure, m.window, size=plan.size)
+                for src in plan.order[[0, -1]]}
     power = 1.0 if m.measure == "sml" else 2.0
     unit = _NoiseLevelling(1.0, power, int(m.window))
-    ends = [(fm, unit.noise(gray)) for _, fm, gray, *_ in _sorted_measures(
-        plan.frames, plan.order[[0, -1]], m.measure, m.window, None, False, size=plan.size)]
-    (fm0, n0), (fm1, n1) = ends
+    (fm0, n0), (fm1, n1) = [(fms[0], unit.noise(light)) for _, light, _, fms in ends.values()]
     first_lower = fm0 <= fm1
     lowest = np.where(first_lower, fm0, fm1)
     unit_noise = np.where(first_lower, n0, n1)
@@ -704,9 +712,40 @@ _PREFETCH = 2
 _DOWNSCALED_THREADS = 2
 
 
+def _slice_measures(frame, measure, window, *, guided=False, size=None, fine_window=None,
+                    colour=False, linear=False, white=1.0):
+    """One slice's part of :func:`_sorted_measures`, in its own geometry: (its clipped mask
+    (:func:`clipped_mask`, or None), its linear luminance (float32), its colour
+    (:func:`_colour_of`, with ``colour``) and its focus measures (the main window's, 3 px
+    with ``guided`` (its pointwise measure is aggregated later), the fine window's or None,
+    the support window's)), downscaled first to ``size``."""
+    border = cv2.BORDER_REFLECT_101
+    clipped = clipped_mask(frame)
+    if size is not None:
+        frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
+        if clipped is not None:
+            # a downscaled pixel that holds any clipped pixel is clipped
+            clipped = cv2.resize(clipped.view(np.uint8), size,
+                                 interpolation=cv2.INTER_AREA) > 0
+    light = luminance(frame) if linear else linear_luminance(frame)
+    rgb = _colour_of(frame, white) if colour else None
+    windows = (3 if guided else window, fine_window, SUPPORT_WINDOW)
+    if measure != "gvar":
+        # one pointwise measure, up to three box sums: the window, the fine window, and
+        # the support window (the pixel's own neighbourhood)
+        pointwise = focus_measure(light, measure=measure, window=1)
+        fms = [cv2.boxFilter(pointwise, cv2.CV_32F, (win, win), borderType=border)
+               if win else None for win in windows]
+    else:
+        fms = [focus_measure(light, measure=measure, window=win) if win else None
+               for win in windows]
+    # (the luminance is the guide's light: encoded once, from the sharpest slice's, _guide_of)
+    return clipped, light, rgb, fms
+
+
 def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guided=None,
                      size=None, fine_window=None, colour=False, clipped_union=None,
-                     linear=False, white=1.0):
+                     linear=False, white=1.0, ready=None):
     """Yield (k, focus measure, luminance, fine measure or None, colour or None) for slices
     in sorted order, in the reference geometry; with ``z_smooth`` the measures are smoothed
     [1, 2, 1] / 4 along the sweep (one slice of delay, three maps of state each) to steady the
@@ -719,31 +758,15 @@ def _sorted_measures(frames, order, measure, window, transforms, z_smooth, guide
     the yielded luminance (the guide, once encoded: :func:`_guide_of`). ``clipped_union`` (a dict) collects under "mask" the union over slices
     of the clipped pixels (:func:`clipped_mask`), in the reference geometry at the measures'
     resolution, and under "slices" (sorted rank, bit-packed clipped pixels) of each slice that
-    has any (both are updated in the slices' order)."""
-    border = cv2.BORDER_REFLECT_101
+    has any (both are updated in the slices' order). ``ready`` (a dict, emptied as it is
+    read) holds slices already measured in their own geometry, by :func:`_slice_measures`
+    with these same options."""
 
     def one(src):
-        frame = frames[src]
-        clipped = clipped_mask(frame)
-        if size is not None:
-            frame = cv2.resize(frame, size, interpolation=cv2.INTER_AREA)
-            if clipped is not None:
-                # a downscaled pixel that holds any clipped pixel is clipped
-                clipped = cv2.resize(clipped.view(np.uint8), size,
-                                     interpolation=cv2.INTER_AREA) > 0
-        light = luminance(frame) if linear else linear_luminance(frame)
-        gray = light  # the guide's light: encoded once, from the sharpest slice's (_guide_of)
-        rgb = _colour_of(frame, white) if colour else None
-        if measure != "gvar":
-            # one pointwise measure, up to three box sums: the window, the fine window, and
-            # the support window (the pixel's own neighbourhood)
-            pointwise = focus_measure(light, measure=measure, window=1)
-            fms = [cv2.boxFilter(pointwise, cv2.CV_32F, (win, win), borderType=border)
-                   if win else None
-                   for win in (3 if guided else window, fine_window, SUPPORT_WINDOW)]
-        else:
-            fms = [focus_measure(light, measure=measure, window=win) if win else None
-                   for win in (3 if guided else window, fine_window, SUPPORT_WINDOW)]
+        own = ready.pop(int(src), None) if ready else None
+        clipped, gray, rgb, fms = own if own is not None else _slice_measures(
+            frames[src], measure, window, guided=guided is not None, size=size,
+            fine_window=fine_window, colour=colour, linear=linear, white=white)
         if transforms is not None:
             # The measure is warped as it is: a slice magnified s times shows a band-limited
             # texture's derivatives 1/s times smaller, but a natural scene's statistics are
@@ -1772,12 +1795,15 @@ def _scan_stack(plan: _Plan, clipped_union: dict) -> dict:
     second, guided pass with ``aggregate="guided"``."""
     m = plan.measure
     linear = plan.color == "linear"
+    own = {"size": plan.size, "fine_window": m.fine_window if plan.use_fine else None,
+           "colour": plan.use_snap, "linear": linear, "white": plan.white}
+    # the first and last slices, measured first for the noise levelling, and once only
+    ends = {int(src): _slice_measures(plan.frames[src], m.measure, m.window, **own)
+            for src in plan.order[[0, -1]]} if _levels_noise(plan) else {}
+    levelling = _noise_levelling(plan, ends)
     scan = _scan(_sorted_measures(plan.frames, plan.order, m.measure, m.window, plan.transforms,
-                                  plan.smooth_z, size=plan.size,
-                                  fine_window=m.fine_window if plan.use_fine else None,
-                                  colour=plan.use_snap, clipped_union=clipped_union,
-                                  linear=linear, white=plan.white),
-                 plan.h, plan.w, levelling=_noise_levelling(plan))
+                                  plan.smooth_z, clipped_union=clipped_union, ready=ends, **own),
+                 plan.h, plan.w, levelling=levelling)
     scan["guide"] = _guide_of(scan["guide"], plan.white)
     if m.aggregate == "guided" and plan.z > 1:
         # Second pass: aggregate the pointwise measure with a guided filter steered by the

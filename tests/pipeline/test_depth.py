@@ -1085,7 +1085,7 @@ def test_a_bright_neighbours_glow_does_not_decide_a_dark_pixels_focus(monkeypatc
     at_beside, at_far = peaks()
     assert np.mean(at_beside < 0.5) < 0.1  # hardly any peak at the sweep's end
     assert abs(np.median(at_beside) - k) <= abs(np.median(at_far) - k) + 0.5
-    monkeypatch.setattr(depthing, "_noise_levelling", lambda plan: None)
+    monkeypatch.setattr(depthing, "_noise_levelling", lambda plan, ends=None: None)
     plain_beside, _ = peaks()
     assert np.mean(plain_beside < 0.5) > 0.5  # the glow's noise wins without the levelling
 

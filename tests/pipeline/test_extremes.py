@@ -465,7 +465,7 @@ def test_depth_same_for_16_bit_and_float_frames(monkeypatch):
     linear_plan = depth._plan(_linear_decode(to_dtype(frames, np.uint16)), POSITIONS,
                               depth.MeasureOptions(), depth.FillOptions(), None, 1.0, None, None)
     assert depth._noise_levelling(linear_plan) is None
-    monkeypatch.setattr(depth, "_noise_levelling", lambda plan: None)
+    monkeypatch.setattr(depth, "_noise_levelling", lambda plan, ends=None: None)
     d16 = depth.depth_from_focus(to_dtype(frames, np.uint16), POSITIONS)
     # the same light as float32 (linear, as float stacks are)
     d32 = depth.depth_from_focus(_linear_decode(to_dtype(frames, np.uint16)), POSITIONS)

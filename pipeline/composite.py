@@ -440,7 +440,8 @@ def bilinear_noise_gain(transform, shape: tuple[int, int]) -> np.ndarray:
         b, a = b - np.floor(b), a - np.floor(a)
         rows = np.stack([np.ones_like(a), a, a * a], axis=1)  # (H, 3)
         cols = np.stack([np.ones_like(b), b, b * b], axis=0)  # (3, W)
-        return (rows @ c @ cols).astype(np.float32)
+        # (the (H, W) product in float32: half the time of float64's and its conversion)
+        return (rows @ c).astype(np.float32) @ cols.astype(np.float32)
 
     def phase(per_x: float, per_y: float, offset: float) -> np.ndarray:
         # the fractional parts of the column and the row terms first (in float64), their

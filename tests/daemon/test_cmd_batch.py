@@ -401,8 +401,13 @@ def test_ctrl_c_leaves_only_complete_outputs(scheduler, source, tmp_path, capsys
     stacks += [_copy(source["large"], tmp_path / "in" / f"s{i:02d}" / "stack") for i in range(1, 7)]
     out = tmp_path / "out"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # The command starts with Ctrl-C at Python's default, as from a terminal: a process inherits
+    # an ignored SIGINT (pytest run as a background job of a non-interactive shell, as `cmd &`
+    # in a script), and Python then keeps ignoring it, so the batch finished with 0.
+    command = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+               "from focusd.daemon.cli import main; sys.exit(main())")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "focusd.daemon.cli", "batch", *map(str, stacks), "-o", str(out),
+        [sys.executable, "-c", command, "batch", *map(str, stacks), "-o", str(out),
          "--workers", "1", "--dashboard", "127.0.0.1:0"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
         start_new_session=True, cwd=tmp_path)

@@ -367,8 +367,9 @@ class _Pyramid:
             my, mx = max(2, int(margin * h)), max(2, int(margin * w))
             roi = (slice(my, h - my), slice(mx, w - mx))
             mean, std = (float(v[0, 0]) for v in cv2.meanStdDev(img[roi]))
-            norm = (img - mean) / (std if std > 1e-12 else 1.0)
-            self.levels[i] = cv2.GaussianBlur(norm.astype(np.float32), (0, 0), _PRE_BLUR_SIGMA)
+            norm = np.subtract(img, mean, dtype=np.float32)
+            norm /= std if std > 1e-12 else 1.0  # (in place: one image-sized array a level)
+            self.levels[i] = cv2.GaussianBlur(norm, (0, 0), _PRE_BLUR_SIGMA)
             self.rois.append(roi)
 
 

@@ -599,13 +599,15 @@ def _noise_levelling(plan: _Plan, ends: dict | None = None) -> _NoiseLevelling |
     return _NoiseLevelling(scale, power, int(m.window))
 
 
-def _scan(measures, h: int, w: int, levelling: _NoiseLevelling | None = None) -> dict:
+def _scan(measures, h: int, w: int, levelling: _NoiseLevelling | None = None,
+          defocus: _DefocusedPeaks | None = None) -> dict:
     """Stream the focus measures (items ``(k, fm, gray, fm_fine or None, colour or None,
     support measure)``), keeping O(pixels) state per measure (:class:`_PeakState`), the
     luminance of the sharpest slice, when colour is given its colour (a colour all-in-focus
     guide), and the support measure at the peak slice and its least value over the sweep.
     With ``levelling`` the main measure is levelled for noise (:class:`_NoiseLevelling`)
-    before it is compared."""
+    before it is compared; with ``defocus`` the peaks in a defocused view of a neighbouring
+    slice are found (``"defocused"``: :class:`_DefocusedPeaks`)."""
     main = _PeakState(h, w)
     first_noise = None
     fine = None
@@ -620,6 +622,8 @@ def _scan(measures, h: int, w: int, levelling: _NoiseLevelling | None = None) ->
             first_noise = noise if first_noise is None else first_noise
             fm = levelling.levelled(fm, noise, first_noise)
         better = main.update(k, fm)
+        if defocus is not None:
+            defocus.update(gray, better)
         cv2.copyTo(gray, better, guide)
         cv2.copyTo(fm_support, better, support)
         cv2.min(support_lowest, fm_support, dst=support_lowest)
@@ -636,7 +640,94 @@ def _scan(measures, h: int, w: int, levelling: _NoiseLevelling | None = None) ->
            "support": support, "support_lowest": support_lowest, "support_best": support_best}
     if fine is not None:
         out["fine"] = fine.result()
+    if defocus is not None:
+        out["defocused"] = defocus.toward
     return out
+
+
+#: A slice whose step to its neighbour blurs by less than this (px) is the same picture as
+#: the neighbour within resampling and noise: :class:`_DefocusedPeaks` tells nothing there.
+_DEFOCUS_MIN_STEP_PX = 0.5
+#: :class:`_DefocusedPeaks`: one slice is a defocused view of its neighbour where it is
+#: explained as the neighbour blurred at least this many times better than the converse.
+_DEFOCUS_RATIO = 2.0
+
+
+class _DefocusedPeaks:
+    """The pixels whose focus peak lies in a defocused view of a neighbouring slice (sorted
+    order), streamed with the scan: such a peak is no evidence of focus there, and the
+    neighbour is the sharper view (``toward``: -1 or +1 sorted ranks, 0 for a peak that
+    stands).
+
+    Defocus is a linear blur of linear light. Where slice ``b`` is slice ``a`` blurred
+    further (``L_b = H L_a``, a blur ``H`` between the two), a blur ``G`` of ``a`` explains
+    ``b`` better than the same blur of ``b`` explains ``a``: at every frequency
+    ``|H - G| <= |1 - G H|`` for transfer functions between 0 and 1, so the window sums
+    ``box(|L_b - G L_a|^2) <= box(|L_a - G L_b|^2)``. A window measure can still peak in
+    ``b``: a bright feature's defocused light spreads into a dark pixel's window in ``b``
+    (a star's ring, a bright rim's ramp) where ``a`` shows the feature compact and outside
+    it; its contrast wins the measure, and the pixel's depth goes to a slice it is blurred
+    in. Such a peak (``b`` explained :data:`_DEFOCUS_RATIO` times better as ``a`` blurred
+    than the converse) moves to ``a``, with the confidence ``a``'s measure gives it
+    (:func:`_peak_depth`): little where the spread light alone made the peak, nearly as
+    much where the surface lies between the two slices and the measure favoured the wrong
+    one (a texture magnified by breathing measures higher). (No confidence at all instead:
+    the simulator's macro scene at 4 slices lost 1 dB in the band, its astronaut's
+    peaks being a step off, not false.) Where the two slices differ by noise only, or hold
+    different things (occlusion, a surface in focus in each), neither explains the other
+    and the peak stands. ``G`` is a Gaussian of half the largest blur one slice step adds in
+    the sweep (a pillbox of radius r has the deviation r / 2).
+
+    ``update(light, better)`` takes each slice in sorted order: its linear luminance in the
+    reference geometry and the pixels whose peak it became (:meth:`_PeakState.update`)."""
+
+    def __init__(self, h: int, w: int, *, sigma_px: float, window: int):
+        self.sigma = float(sigma_px)
+        self.box = (int(window), int(window))
+        # per pixel, the sorted-rank step from its peak to the sharper neighbour: -1, +1, or 0
+        self.toward = np.zeros((h, w), np.int8)
+        self._previous = None  # (light, light blurred, the pixels whose peak it became)
+
+    def update(self, light: np.ndarray, better: np.ndarray) -> None:
+        became = better > 0  # (OpenCV's 0 / 255 mask)
+        blurred = cv2.GaussianBlur(light, (0, 0), self.sigma, borderType=cv2.BORDER_REFLECT_101)
+        if self._previous is not None:
+            before, before_blurred, before_became = self._previous
+            # this slice as the previous one blurred, and the converse
+            this_as_blur = self._residual(light, before_blurred)
+            before_as_blur = self._residual(before, blurred)
+            ratio = np.float32(_DEFOCUS_RATIO)
+            # a peak that stays on the previous slice is judged against this one too (unless
+            # the slice before it was sharper already: then it is no peak either way); one
+            # that became this slice's, against the previous slice (so far)
+            ahead = before_became & ~became & (before_as_blur * ratio < this_as_blur)
+            self.toward[ahead & (self.toward == 0)] = 1
+            self.toward[became] = 0
+            self.toward[became & (this_as_blur * ratio < before_as_blur)] = -1
+        self._previous = (light, blurred, became)
+
+    def _residual(self, image: np.ndarray, model: np.ndarray) -> np.ndarray:
+        diff = cv2.subtract(image, model)
+        cv2.multiply(diff, diff, dst=diff)
+        return cv2.boxFilter(diff, cv2.CV_32F, self.box, borderType=cv2.BORDER_REFLECT_101)
+
+
+def _defocused_peaks(plan: _Plan) -> _DefocusedPeaks | None:
+    """The scan's :class:`_DefocusedPeaks` for a sweep whose slice step blurs by
+    :data:`_DEFOCUS_MIN_STEP_PX` or more (the mean step of ``max_blur_px``, the sweep's
+    blur range); None without the optics or below that."""
+    m, z = plan.max_blur_px, plan.z
+    if m is None or z < 2 or m / (z - 1) < _DEFOCUS_MIN_STEP_PX:
+        return None
+    step = m / (z - 1)
+    # the largest blur one step adds (radius, px): the step nearest the lens seen by an
+    # object at the far end, whose blur grows from m - step to m (Gaussian widths add in
+    # quadrature)
+    added = math.sqrt(max(m * m - (m - step) ** 2, 0.0))
+    # (a blur reaching past an eighth of the frame no longer models a defocus within it: at
+    # the optics' extremes, f/1 on 1 um pixels, it would be thousands of pixels wide)
+    sigma = min(max(0.5, added / 2.0), max(0.5, min(plan.h, plan.w) / 8.0))
+    return _DefocusedPeaks(plan.h, plan.w, sigma_px=sigma, window=int(plan.measure.window))
 
 
 #: Share of the picture (its flattest part) over which :func:`_colour_noise` measures.
@@ -875,11 +966,14 @@ def _fit_peak(x0, x1, x2, y0, y1, y2):
 
 
 def _peak_depth(scan: dict, x_sorted: np.ndarray, interpolate: str, measure: str,
-                window: int = 1, guide=None):
+                window: int = 1, guide=None, toward=None):
     """Sub-slice peak position (in the units of ``x_sorted``) and confidence from one
     :class:`_PeakState` result: (raw depth, confidence, noise floor). With ``guide`` (the
     peak slice's luminance) the noise floor is the one at the brightness the peak was
-    measured in: the mean of ``guide`` over the ``window``."""
+    measured in: the mean of ``guide`` over the ``window``. ``toward`` ((H, W) int8, -1, 0
+    or +1 sorted ranks; :class:`_DefocusedPeaks`) moves a peak in a defocused view of a
+    neighbouring slice to that neighbour, with the confidence the neighbour's measure
+    gives it (where only the defocused view's spread light made the peak, little)."""
     z = x_sorted.size
     best, best_prev, best_next = scan["best"], scan["best_prev"], scan["best_next"]
     best_idx = scan["best_idx"].astype(np.intp)
@@ -899,6 +993,11 @@ def _peak_depth(scan: dict, x_sorted: np.ndarray, interpolate: str, measure: str
         raw = np.where(inner, _fit_peak(x0, x1, x2, y0, y1, y2), x1).astype(np.float32)
     else:
         raw = x1
+    if toward is not None and np.any(toward):
+        moved = toward != 0
+        neighbour = np.clip(best_idx + toward, 0, z - 1)
+        raw = np.where(moved, x_sorted[neighbour].astype(np.float32), raw)
+        best = np.where(toward < 0, best_prev, np.where(toward > 0, best_next, best))
 
     # Confidence: contrast of the peak against the sweep's mean, times its strength against
     # the noise floor (the level of the measure where nothing is sharp in any slice).
@@ -1803,7 +1902,7 @@ def _scan_stack(plan: _Plan, clipped_union: dict) -> dict:
     levelling = _noise_levelling(plan, ends)
     scan = _scan(_sorted_measures(plan.frames, plan.order, m.measure, m.window, plan.transforms,
                                   plan.smooth_z, clipped_union=clipped_union, ready=ends, **own),
-                 plan.h, plan.w, levelling=levelling)
+                 plan.h, plan.w, levelling=levelling, defocus=_defocused_peaks(plan))
     scan["guide"] = _guide_of(scan["guide"], plan.white)
     if m.aggregate == "guided" and plan.z > 1:
         # Second pass: aggregate the pointwise measure with a guided filter steered by the
@@ -1815,7 +1914,7 @@ def _scan_stack(plan: _Plan, clipped_union: dict) -> dict:
         scan = _scan(_sorted_measures(plan.frames, plan.order, m.measure, m.window,
                                       plan.transforms, plan.smooth_z, guided=gf, size=plan.size,
                                       colour=plan.use_snap, linear=linear, white=plan.white),
-                     plan.h, plan.w)
+                     plan.h, plan.w, defocus=_defocused_peaks(plan))
         scan["guide"] = _guide_of(scan["guide"], plan.white)
     return scan
 
@@ -1842,7 +1941,10 @@ def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict,
     to make them."""
     m = plan.measure
     raw, confidence, noise_floor = _peak_depth(scan, plan.x_sorted, m.interpolate, m.measure,
-                                               window=m.window, guide=scan["guide"])
+                                               window=m.window, guide=scan["guide"],
+                                               toward=scan.get("defocused"))
+    if scan.get("defocused") is not None:
+        extra["defocused_peak_fraction"] = float(np.mean(scan["defocused"] != 0))
     if coverage is None:
         coverage = _coverage(plan.transforms, plan.order, (plan.h, plan.w))
     unseen = _unseen_peaks(scan["best_idx"], coverage)

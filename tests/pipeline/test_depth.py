@@ -1120,3 +1120,89 @@ def test_a_weak_peak_of_a_pixel_some_slices_do_not_see_weighs_nothing_in_the_fil
     assert _truncated_curves((lo, np.full((h, w), 15.0, np.float32)), 16, confidence,
                              0.2) is None
     assert _truncated_curves((lo, hi), 16, np.full((h, w), 0.5, np.float32), 0.2) is None
+
+
+def _spot_on_texture(h: int = 96, w: int = 96, seed: int = 5) -> np.ndarray:
+    """(h, w) float32 linear light: a faint texture on a dark surface, a bright spot (3 px
+    radius, 0.95) in the middle."""
+    rng = np.random.default_rng(seed)
+    light = 0.05 + 0.006 * cv2.GaussianBlur(rng.standard_normal((h, w)).astype(np.float32),
+                                            (0, 0), 0.8)
+    yy, xx = np.mgrid[:h, :w]
+    light[np.hypot(yy - h // 2, xx - w // 2) <= 3.0] = 0.95
+    return light.astype(np.float32)
+
+
+def test_a_slice_that_is_its_neighbour_blurred_hands_its_peaks_to_the_neighbour():
+    """The relative-blur test of :class:`depth._DefocusedPeaks` recovers which of two slices
+    is the other defocused: a peak in the blurred one points to the sharp one, a peak in
+    the sharp one stands, and noise alone decides nothing."""
+    from focusd.pipeline.depth import _DefocusedPeaks
+
+    rng = np.random.default_rng(1)
+    sharp = _spot_on_texture()
+    sharp[:, :24] = 0.05  # a flat strip: noise only
+    blurred = cv2.filter2D(sharp, -1, disc_kernel(4.0), borderType=cv2.BORDER_REFLECT)
+
+    def noisy(light):
+        return (light + rng.normal(0, 0.001, light.shape)).astype(np.float32)
+
+    sharp, blurred = noisy(sharp), noisy(blurred)
+    everywhere = np.full(sharp.shape, 255, np.uint8)
+    nowhere = np.zeros(sharp.shape, np.uint8)
+    structure = np.zeros(sharp.shape, bool)
+    structure[:, 32:] = True
+
+    def toward(first, second, second_wins):
+        test = _DefocusedPeaks(*sharp.shape, sigma_px=2.0, window=9)
+        test.update(first, everywhere)
+        test.update(second, everywhere if second_wins else nowhere)
+        return test.toward
+
+    # the peak went to the blurred slice: it points back to the sharp one
+    assert np.mean(toward(sharp, blurred, True)[structure] == -1) > 0.9
+    # the peak stayed on the blurred slice, the sharp one comes next: it points ahead
+    assert np.mean(toward(blurred, sharp, False)[structure] == 1) > 0.9
+    # peaks on the sharp slice stand, either way round
+    assert np.mean(toward(blurred, sharp, True) != 0) < 0.02
+    assert np.mean(toward(sharp, blurred, False) != 0) < 0.02
+    # in the flat strip the two differ by noise only
+    assert np.mean(toward(sharp, blurred, True)[:, 4:20] != 0) < 0.05
+    # two views of the same picture, differing by noise: no peak moves
+    assert np.mean(toward(noisy(sharp), noisy(sharp), True) != 0) < 0.02
+
+
+def test_a_bright_spots_defocused_ring_does_not_take_the_depth(monkeypatch):
+    """A faint texture in focus at the sweep's far end, a bright spot on it, four slices a
+    large blur step apart: in the nearer slices the spot's defocused disc reaches into the
+    windows of dark pixels around it, whose own detail is faint, and its rim wins their
+    measure there. Those peaks are in slices that are the far slice blurred: the depth test
+    hands them back (the truth is the far slice everywhere)."""
+    from focusd.pipeline import depth as depthing
+
+    light = _spot_on_texture(128, 128, seed=3)
+    rng = np.random.default_rng(4)
+    frames = []
+    for k in range(4):
+        kernel = disc_kernel(2.5 * k)
+        frame = cv2.filter2D(light, -1, kernel, borderType=cv2.BORDER_REFLECT)
+        frames.append(np.clip(frame + rng.normal(0, 0.002, frame.shape), 0, 1))
+    frames = np.stack(frames).astype(np.float32)
+    positions = [0.5, 1.0, 1.5, 2.0]
+    r = np.hypot(*(np.mgrid[:128, :128] - 64))
+    ring = (r > 8) & (r < 16)
+
+    def false_peaks():
+        d = depth_from_focus(frames, positions, max_blur_px=7.5, color="linear")
+        return int(np.count_nonzero(ring & (d.raw_depth >= 1.25))), d
+
+    with_test, d = false_peaks()
+    assert d.extra["defocused_peak_fraction"] > 0
+    monkeypatch.setattr(depthing, "_defocused_peaks", lambda plan: None)
+    without, plain = false_peaks()
+    assert "defocused_peak_fraction" not in plain.extra
+    assert without > 100 and with_test < 0.5 * without, (with_test, without)
+    # a sweep whose steps blur by less than half a pixel is not tested
+    monkeypatch.undo()
+    dense = depth_from_focus(frames, positions, max_blur_px=1.2, color="linear")
+    assert "defocused_peak_fraction" not in dense.extra

@@ -684,27 +684,37 @@ class _DefocusedPeaks:
     def __init__(self, h: int, w: int, *, sigma_px: float, window: int):
         self.sigma = float(sigma_px)
         self.box = (int(window), int(window))
-        # per pixel, the sorted-rank step from its peak to the sharper neighbour: -1, +1, or 0
-        self.toward = np.zeros((h, w), np.int8)
+        # per pixel, the sorted-rank step from its peak to the sharper neighbour: -1, +1 or 0,
+        # kept as uint8 codes (255 is -1 as int8) for OpenCV's masked copies
+        self._codes = np.zeros((h, w), np.uint8)
+        self._ones = np.ones((h, w), np.uint8)
         self._previous = None  # (light, light blurred, the pixels whose peak it became)
 
+    @property
+    def toward(self) -> np.ndarray:
+        """(H, W) int8: -1, +1 or 0 (a view of the state)."""
+        return self._codes.view(np.int8)
+
     def update(self, light: np.ndarray, better: np.ndarray) -> None:
-        became = better > 0  # (OpenCV's 0 / 255 mask)
         blurred = cv2.GaussianBlur(light, (0, 0), self.sigma, borderType=cv2.BORDER_REFLECT_101)
         if self._previous is not None:
-            before, before_blurred, before_became = self._previous
+            before, before_blurred, before_better = self._previous
             # this slice as the previous one blurred, and the converse
             this_as_blur = self._residual(light, before_blurred)
             before_as_blur = self._residual(before, blurred)
-            ratio = np.float32(_DEFOCUS_RATIO)
+            ratio = float(_DEFOCUS_RATIO)
+            back = cv2.compare(cv2.multiply(this_as_blur, ratio), before_as_blur, cv2.CMP_LT)
+            ahead = cv2.compare(cv2.multiply(before_as_blur, ratio), this_as_blur, cv2.CMP_LT)
             # a peak that stays on the previous slice is judged against this one too (unless
             # the slice before it was sharper already: then it is no peak either way); one
-            # that became this slice's, against the previous slice (so far)
-            ahead = before_became & ~became & (before_as_blur * ratio < this_as_blur)
-            self.toward[ahead & (self.toward == 0)] = 1
-            self.toward[became] = 0
-            self.toward[became & (this_as_blur * ratio < before_as_blur)] = -1
-        self._previous = (light, blurred, became)
+            # that became this slice's, against the previous slice (so far). (All masks are
+            # OpenCV's 0 / 255; 255 as int8 is -1.)
+            stays = cv2.bitwise_and(before_better, cv2.bitwise_not(better))
+            ahead = cv2.bitwise_and(cv2.bitwise_and(ahead, stays),
+                                    cv2.compare(self._codes, 0, cv2.CMP_EQ))
+            cv2.copyTo(self._ones, ahead, self._codes)
+            cv2.copyTo(back, better, self._codes)
+        self._previous = (light, blurred, better)
 
     def _residual(self, image: np.ndarray, model: np.ndarray) -> np.ndarray:
         diff = cv2.subtract(image, model)

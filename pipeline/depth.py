@@ -727,7 +727,9 @@ def _defocused_peaks(plan: _Plan) -> _DefocusedPeaks | None:
     :data:`_DEFOCUS_MIN_STEP_PX` or more (the mean step of ``max_blur_px``, the sweep's
     blur range); None without the optics or below that."""
     m, z = plan.max_blur_px, plan.z
-    if m is None or z < 2 or m / (z - 1) < _DEFOCUS_MIN_STEP_PX:
+    # (maps of under 8 pixels hold no window to test, and OpenCV would read an array of one
+    # or four values as a scalar)
+    if m is None or z < 2 or m / (z - 1) < _DEFOCUS_MIN_STEP_PX or plan.h * plan.w < 8:
         return None
     step = m / (z - 1)
     # the largest blur one step adds (radius, px): the step nearest the lens seen by an

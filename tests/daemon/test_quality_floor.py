@@ -55,6 +55,30 @@ def test_independent_scene_clears_the_floor(name):
     _check(*_figures(bench.load_recorded_scene(folder)))
 
 
+@pytest.mark.parametrize("name", ["dslr-small", "phone-small", "highlights-small"])
+def test_independent_scene_clears_the_floor_thinned_to_four_slices(name):
+    """The same scenes with every 8th of their 32 slices (every 4th of highlights-small's 16),
+    through the truth's middle slice: a sparse sweep of scenes focusd was not tuned to. There
+    a bright feature's defocused light in a dark pixel's window (a star's ring, the helmet
+    rim's ramp) had won the depth in the slices it is blurred in (``depth._DefocusedPeaks``:
+    highlights-small 31.72 -> 32.75 dB, phone-small 34.20 -> 34.80; the floor 30.20 and
+    32.69)."""
+    from focusd.pipeline.stack import FocalStack
+
+    folder = INDEPENDENT / name
+    if not folder.is_dir():
+        pytest.skip(f"independent scenes not found under {INDEPENDENT}")
+    scene = bench.load_recorded_scene(folder)
+    stack = scene.stack
+    z = stack.frames.shape[0]
+    step = max(1, z // 4)
+    keep = [k for k in range(z) if (k - z // 2) % step == 0]
+    assert len(keep) == 4
+    thinned = FocalStack(stack.frames[keep], [stack.info[k] for k in keep], stack.camera,
+                         color=stack.color)
+    _check(*_figures(bench.RecordedScene(f"{name} x4", thinned, scene.truths)))
+
+
 @pytest.mark.slow
 def test_halo_correction_costs_little_on_a_dark_stack_at_960(tmp_path):
     """Lowlight (layers at 8 % exposure) at 960x640x32, the size at which edge snapping runs:

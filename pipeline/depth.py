@@ -623,7 +623,7 @@ def _scan(measures, h: int, w: int, levelling: _NoiseLevelling | None = None,
             fm = levelling.levelled(fm, noise, first_noise)
         better = main.update(k, fm)
         if defocus is not None:
-            defocus.update(gray, better)
+            defocus.update(gray, fm, better)
         cv2.copyTo(gray, better, guide)
         cv2.copyTo(fm_support, better, support)
         cv2.min(support_lowest, fm_support, dst=support_lowest)
@@ -641,7 +641,7 @@ def _scan(measures, h: int, w: int, levelling: _NoiseLevelling | None = None,
     if fine is not None:
         out["fine"] = fine.result()
     if defocus is not None:
-        out["defocused"] = defocus.toward
+        out["defocused"] = (defocus.moved > 0, defocus.target, defocus.target_measure)
     return out
 
 
@@ -656,8 +656,8 @@ _DEFOCUS_RATIO = 2.0
 class _DefocusedPeaks:
     """The pixels whose focus peak lies in a defocused view of a neighbouring slice (sorted
     order), streamed with the scan: such a peak is no evidence of focus there, and the
-    neighbour is the sharper view (``toward``: -1 or +1 sorted ranks, 0 for a peak that
-    stands).
+    sharper view is where it moves (``moved``, ``target``: a sorted rank, and
+    ``target_measure``: the main measure there).
 
     Defocus is a linear blur of linear light. Where slice ``b`` is slice ``a`` blurred
     further (``L_b = H L_a``, a blur ``H`` between the two), a blur ``G`` of ``a`` explains
@@ -668,53 +668,78 @@ class _DefocusedPeaks:
     (a star's ring, a bright rim's ramp) where ``a`` shows the feature compact and outside
     it; its contrast wins the measure, and the pixel's depth goes to a slice it is blurred
     in. Such a peak (``b`` explained :data:`_DEFOCUS_RATIO` times better as ``a`` blurred
-    than the converse) moves to ``a``, with the confidence ``a``'s measure gives it
-    (:func:`_peak_depth`): little where the spread light alone made the peak, nearly as
-    much where the surface lies between the two slices and the measure favoured the wrong
-    one (a texture magnified by breathing measures higher). (No confidence at all instead:
-    the simulator's macro scene at 4 slices lost 1 dB in the band, its astronaut's
-    peaks being a step off, not false.) Where the two slices differ by noise only, or hold
-    different things (occlusion, a surface in focus in each), neither explains the other
-    and the peak stands. ``G`` is a Gaussian of half the largest blur one slice step adds in
-    the sweep (a pillbox of radius r has the deviation r / 2).
-
-    ``update(light, better)`` takes each slice in sorted order: its linear luminance in the
-    reference geometry and the pixels whose peak it became (:meth:`_PeakState.update`)."""
+    than the converse) moves to ``a``, and on along the run of slices each of which is the
+    one before it blurred (the run's sharp end is the view the others blur), with the
+    confidence the measure there gives it (:func:`_peak_depth`): little where the spread
+    light alone made the peak, nearly as much where the surface lies between two slices and
+    the measure favoured the wrong one (a texture magnified by breathing measures higher).
+    (No confidence at all instead: the simulator's macro scene at 4 slices lost 1 dB in the
+    band, its astronaut's peaks being a step off, not false. One step only: a peak two
+    steps off kept a blurred view, a line of false depth beside phone-small's helmet rim at
+    4 slices.) Where the two slices differ by noise only, or hold different things
+    (occlusion, a surface in focus in each), neither explains the other and the peak
+    stands. ``G`` is a Gaussian of half the largest blur one slice step adds in the sweep
+    (a pillbox of radius r has the deviation r / 2)."""
 
     def __init__(self, h: int, w: int, *, sigma_px: float, window: int):
         self.sigma = float(sigma_px)
         self.box = (int(window), int(window))
-        # per pixel, the sorted-rank step from its peak to the sharper neighbour: -1, +1 or 0,
-        # kept as uint8 codes (255 is -1 as int8) for OpenCV's masked copies
-        self._codes = np.zeros((h, w), np.uint8)
-        self._ones = np.ones((h, w), np.uint8)
-        self._previous = None  # (light, light blurred, the pixels whose peak it became)
+        # per pixel: whether its peak moves (0 / 255), the sorted rank it moves to and the
+        # main measure there; and the start of the run of slices, ending at the current one,
+        # each of which is the one before it blurred (its rank and measure)
+        self.moved = np.zeros((h, w), np.uint8)
+        self.target = np.zeros((h, w), np.uint8)
+        self.target_measure = np.zeros((h, w), np.float32)
+        self._run_start = np.zeros((h, w), np.uint8)
+        self._run_measure = np.zeros((h, w), np.float32)
+        self._rank = np.zeros((h, w), np.uint8)  # (this slice's rank, for masked copies)
+        self._all = np.full((h, w), 255, np.uint8)
+        self._k = -1
+        self._previous = None  # (light, light blurred)
 
-    @property
-    def toward(self) -> np.ndarray:
-        """(H, W) int8: -1, +1 or 0 (a view of the state)."""
-        return self._codes.view(np.int8)
-
-    def update(self, light: np.ndarray, better: np.ndarray) -> None:
+    def update(self, light: np.ndarray, measure: np.ndarray, better: np.ndarray) -> None:
+        """Take the next slice in sorted order: its linear luminance in the reference
+        geometry, its main measure as the scan compares it, and the pixels whose peak it
+        became (OpenCV's 0 / 255 mask, :meth:`_PeakState.update`)."""
+        self._k += 1
         blurred = cv2.GaussianBlur(light, (0, 0), self.sigma, borderType=cv2.BORDER_REFLECT_101)
-        if self._previous is not None:
-            before, before_blurred, before_better = self._previous
+        if self._previous is None:
+            back = np.zeros(light.shape, np.uint8)
+        else:
+            before, before_blurred = self._previous
             # this slice as the previous one blurred, and the converse
             this_as_blur = self._residual(light, before_blurred)
             before_as_blur = self._residual(before, blurred)
             ratio = float(_DEFOCUS_RATIO)
             back = cv2.compare(cv2.multiply(this_as_blur, ratio), before_as_blur, cv2.CMP_LT)
             ahead = cv2.compare(cv2.multiply(before_as_blur, ratio), this_as_blur, cv2.CMP_LT)
-            # a peak that stays on the previous slice is judged against this one too (unless
-            # the slice before it was sharper already: then it is no peak either way); one
-            # that became this slice's, against the previous slice (so far). (All masks are
-            # OpenCV's 0 / 255; 255 as int8 is -1.)
-            stays = cv2.bitwise_and(before_better, cv2.bitwise_not(better))
-            ahead = cv2.bitwise_and(cv2.bitwise_and(ahead, stays),
-                                    cv2.compare(self._codes, 0, cv2.CMP_EQ))
-            cv2.copyTo(self._ones, ahead, self._codes)
-            cv2.copyTo(back, better, self._codes)
-        self._previous = (light, blurred, better)
+            # a peak (or where it moved) on the previous slice, which is this one blurred,
+            # moves on to this one; a peak moved back from there is in a valley, and stays
+            stays = cv2.bitwise_and(ahead, cv2.bitwise_not(better))
+            stays = cv2.bitwise_and(stays, cv2.compare(self.target, self._k - 1, cv2.CMP_EQ))
+            self._moves(stays, self._rank_of(self._k), measure)
+        # a peak that became this slice's, which is the one before it blurred, moves back to
+        # the start of that run; one that did not stands (so far)
+        became_back = cv2.bitwise_and(better, back)
+        stands = cv2.bitwise_and(better, cv2.bitwise_not(back))
+        self._moves(became_back, self._run_start, self._run_measure)
+        cv2.copyTo(self._rank_of(self._k), stands, self.target)
+        cv2.copyTo(measure, stands, self.target_measure)
+        cv2.copyTo(np.zeros_like(self.moved), stands, self.moved)
+        # the run restarts here unless this slice is the one before it blurred
+        restart = cv2.bitwise_not(back)
+        cv2.copyTo(self._rank_of(self._k), restart, self._run_start)
+        cv2.copyTo(measure, restart, self._run_measure)
+        self._previous = (light, blurred)
+
+    def _rank_of(self, k: int) -> np.ndarray:
+        self._rank.fill(min(int(k), 255))
+        return self._rank
+
+    def _moves(self, mask, rank, measure) -> None:
+        cv2.copyTo(rank, mask, self.target)
+        cv2.copyTo(measure, mask, self.target_measure)
+        cv2.copyTo(self._all, mask, self.moved)
 
     def _residual(self, image: np.ndarray, model: np.ndarray) -> np.ndarray:
         diff = cv2.subtract(image, model)
@@ -978,14 +1003,15 @@ def _fit_peak(x0, x1, x2, y0, y1, y2):
 
 
 def _peak_depth(scan: dict, x_sorted: np.ndarray, interpolate: str, measure: str,
-                window: int = 1, guide=None, toward=None):
+                window: int = 1, guide=None, defocused=None):
     """Sub-slice peak position (in the units of ``x_sorted``) and confidence from one
     :class:`_PeakState` result: (raw depth, confidence, noise floor). With ``guide`` (the
     peak slice's luminance) the noise floor is the one at the brightness the peak was
-    measured in: the mean of ``guide`` over the ``window``. ``toward`` ((H, W) int8, -1, 0
-    or +1 sorted ranks; :class:`_DefocusedPeaks`) moves a peak in a defocused view of a
-    neighbouring slice to that neighbour, with the confidence the neighbour's measure
-    gives it (where only the defocused view's spread light made the peak, little)."""
+    measured in: the mean of ``guide`` over the ``window``. ``defocused`` ((moved (H, W) bool,
+    target (H, W) sorted ranks, the main measure there); :class:`_DefocusedPeaks`) moves a
+    peak in a defocused view of other slices to the sharp one, with the confidence that
+    slice's measure gives it (where only the defocused view's spread light made the peak,
+    little)."""
     z = x_sorted.size
     best, best_prev, best_next = scan["best"], scan["best_prev"], scan["best_next"]
     best_idx = scan["best_idx"].astype(np.intp)
@@ -1005,11 +1031,10 @@ def _peak_depth(scan: dict, x_sorted: np.ndarray, interpolate: str, measure: str
         raw = np.where(inner, _fit_peak(x0, x1, x2, y0, y1, y2), x1).astype(np.float32)
     else:
         raw = x1
-    if toward is not None and np.any(toward):
-        moved = toward != 0
-        neighbour = np.clip(best_idx + toward, 0, z - 1)
-        raw = np.where(moved, x_sorted[neighbour].astype(np.float32), raw)
-        best = np.where(toward < 0, best_prev, np.where(toward > 0, best_next, best))
+    if defocused is not None and np.any(defocused[0]):
+        moved, target, target_measure = defocused
+        raw = np.where(moved, x_sorted[np.minimum(target, z - 1)].astype(np.float32), raw)
+        best = np.where(moved, target_measure, best)
 
     # Confidence: contrast of the peak against the sweep's mean, times its strength against
     # the noise floor (the level of the measure where nothing is sharp in any slice).
@@ -1954,9 +1979,9 @@ def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict,
     m = plan.measure
     raw, confidence, noise_floor = _peak_depth(scan, plan.x_sorted, m.interpolate, m.measure,
                                                window=m.window, guide=scan["guide"],
-                                               toward=scan.get("defocused"))
+                                               defocused=scan.get("defocused"))
     if scan.get("defocused") is not None:
-        extra["defocused_peak_fraction"] = float(np.mean(scan["defocused"] != 0))
+        extra["defocused_peak_fraction"] = float(np.mean(scan["defocused"][0]))
     if coverage is None:
         coverage = _coverage(plan.transforms, plan.order, (plan.h, plan.w))
     unseen = _unseen_peaks(scan["best_idx"], coverage)

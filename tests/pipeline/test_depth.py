@@ -1135,41 +1135,65 @@ def _spot_on_texture(h: int = 96, w: int = 96, seed: int = 5) -> np.ndarray:
 
 def test_a_slice_that_is_its_neighbour_blurred_hands_its_peaks_to_the_neighbour():
     """The relative-blur test of :class:`depth._DefocusedPeaks` recovers which of two slices
-    is the other defocused: a peak in the blurred one points to the sharp one, a peak in
+    is the other defocused: a peak in the blurred one moves to the sharp one (with the
+    sharp one's measure), along a run of ever more blurred slices to its start; a peak in
     the sharp one stands, and noise alone decides nothing."""
     from focusd.pipeline.depth import _DefocusedPeaks
 
     rng = np.random.default_rng(1)
     sharp = _spot_on_texture()
     sharp[:, :24] = 0.05  # a flat strip: noise only
-    blurred = cv2.filter2D(sharp, -1, disc_kernel(4.0), borderType=cv2.BORDER_REFLECT)
+
+    def blurred(radius):
+        return cv2.filter2D(sharp, -1, disc_kernel(radius), borderType=cv2.BORDER_REFLECT)
 
     def noisy(light):
         return (light + rng.normal(0, 0.001, light.shape)).astype(np.float32)
 
-    sharp, blurred = noisy(sharp), noisy(blurred)
+    views = {"sharp": noisy(sharp), "blurred": noisy(blurred(4.0))}
+    # a run of three on a detailed texture, each step adding a 2 px disc (in quadrature; the
+    # spot's faint texture is gone after the first blur, and two flat views tell nothing)
+    detail = texture(96, 96, seed=2).mean(axis=2).astype(np.float32)
+    for name, radius in (("detail", 0.0), ("detail blurred", 2.0),
+                         ("detail more blurred", 2.0 * math.sqrt(2.0))):
+        views[name] = noisy(cv2.filter2D(detail, -1, disc_kernel(radius),
+                                         borderType=cv2.BORDER_REFLECT))
     everywhere = np.full(sharp.shape, 255, np.uint8)
     nowhere = np.zeros(sharp.shape, np.uint8)
     structure = np.zeros(sharp.shape, bool)
     structure[:, 32:] = True
 
-    def toward(first, second, second_wins):
-        test = _DefocusedPeaks(*sharp.shape, sigma_px=2.0, window=9)
-        test.update(first, everywhere)
-        test.update(second, everywhere if second_wins else nowhere)
-        return test.toward
+    def run(names, peaks, sigma_px=2.0):
+        """The test after slices ``names`` in sorted order, ``peaks[k]`` whether slice k
+        took every pixel's peak; each slice's measure is its rank + 10."""
+        test = _DefocusedPeaks(*sharp.shape, sigma_px=sigma_px, window=9)
+        for k, (name, peak) in enumerate(zip(names, peaks, strict=True)):
+            test.update(views[name], np.full(sharp.shape, 10.0 + k, np.float32),
+                        everywhere if peak else nowhere)
+        return test.moved > 0, test.target, test.target_measure
 
-    # the peak went to the blurred slice: it points back to the sharp one
-    assert np.mean(toward(sharp, blurred, True)[structure] == -1) > 0.9
-    # the peak stayed on the blurred slice, the sharp one comes next: it points ahead
-    assert np.mean(toward(blurred, sharp, False)[structure] == 1) > 0.9
+    # the peak went to the blurred slice: it moves back to the sharp one, with its measure
+    moved, target, measure = run(["sharp", "blurred"], [True, True])
+    assert np.mean(moved[structure] & (target[structure] == 0)) > 0.9
+    assert np.all(measure[moved] == 10.0)
+    # the peak stayed on the blurred slice, the sharp one comes next: it moves ahead
+    moved, target, measure = run(["blurred", "sharp"], [True, False])
+    assert np.mean(moved[structure] & (target[structure] == 1)) > 0.9
+    assert np.all(measure[moved] == 11.0)
+    # along a run of ever more blurred slices, to its start (either way round)
+    run_of_three = ["detail", "detail blurred", "detail more blurred"]
+    moved, target, _ = run(run_of_three, [True, True, True], sigma_px=1.0)
+    assert np.mean(moved & (target == 0)) > 0.9
+    moved, target, _ = run(run_of_three[::-1], [True, False, False], sigma_px=1.0)
+    assert np.mean(moved & (target == 2)) > 0.9
     # peaks on the sharp slice stand, either way round
-    assert np.mean(toward(blurred, sharp, True) != 0) < 0.02
-    assert np.mean(toward(sharp, blurred, False) != 0) < 0.02
+    assert np.mean(run(["blurred", "sharp"], [True, True])[0]) < 0.02
+    assert np.mean(run(["sharp", "blurred"], [True, False])[0]) < 0.02
     # in the flat strip the two differ by noise only
-    assert np.mean(toward(sharp, blurred, True)[:, 4:20] != 0) < 0.05
+    assert np.mean(run(["sharp", "blurred"], [True, True])[0][:, 4:20]) < 0.05
     # two views of the same picture, differing by noise: no peak moves
-    assert np.mean(toward(noisy(sharp), noisy(sharp), True) != 0) < 0.02
+    views["again"] = noisy(sharp)
+    assert np.mean(run(["sharp", "again"], [True, True])[0]) < 0.02
 
 
 def test_a_bright_spots_defocused_ring_does_not_take_the_depth(monkeypatch):

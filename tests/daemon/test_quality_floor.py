@@ -49,34 +49,38 @@ def test_bench_scene_clears_the_floor_on_a_sparse_sweep(name, tmp_path):
 
 @pytest.mark.parametrize("name", ["dslr-small", "phone-small", "highlights-small"])
 def test_independent_scene_clears_the_floor(name):
-    folder = INDEPENDENT / name
-    if not folder.is_dir():
-        pytest.skip(f"independent scenes not found under {INDEPENDENT}")
-    _check(*_figures(bench.load_recorded_scene(folder)))
+    _check(*_figures(_independent(name)[0]))
 
 
-@pytest.mark.parametrize("name", ["dslr-small", "phone-small", "highlights-small"])
-def test_independent_scene_clears_the_floor_thinned_to_four_slices(name):
-    """The same scenes with every 8th of their 32 slices (every 4th of highlights-small's 16),
-    through the truth's middle slice: a sparse sweep of scenes focusd was not tuned to. There
-    a bright feature's defocused light in a dark pixel's window (a star's ring, the helmet
-    rim's ramp) had won the depth in the slices it is blurred in (``depth._DefocusedPeaks``:
-    highlights-small 31.72 -> 32.75 dB, phone-small 34.20 -> 34.80; the floor 30.20 and
-    32.69)."""
-    from focusd.pipeline.stack import FocalStack
-
+def _independent(name: str, *, thinned: bool = False):
+    """(the independent scene ``name``, the original index of each of its slices); thinned,
+    every 8th of its 32 slices (every 4th of highlights-small's 16) through the middle one,
+    whose truth is there. Skips where the scenes are absent."""
     folder = INDEPENDENT / name
     if not folder.is_dir():
         pytest.skip(f"independent scenes not found under {INDEPENDENT}")
     scene = bench.load_recorded_scene(folder)
+    z = scene.stack.frames.shape[0]
+    if not thinned:
+        return scene, list(range(z))
+    from focusd.pipeline.stack import FocalStack
+
     stack = scene.stack
-    z = stack.frames.shape[0]
-    step = max(1, z // 4)
-    keep = [k for k in range(z) if (k - z // 2) % step == 0]
+    keep = [k for k in range(z) if (k - z // 2) % max(1, z // 4) == 0]
     assert len(keep) == 4
-    thinned = FocalStack(stack.frames[keep], [stack.info[k] for k in keep], stack.camera,
-                         color=stack.color)
-    _check(*_figures(bench.RecordedScene(f"{name} x4", thinned, scene.truths)))
+    thinned_stack = FocalStack(stack.frames[keep], [stack.info[k] for k in keep], stack.camera,
+                               color=stack.color)
+    return bench.RecordedScene(f"{name} x4", thinned_stack, scene.truths), keep
+
+
+@pytest.mark.parametrize("name", ["dslr-small", "phone-small", "highlights-small"])
+def test_independent_scene_clears_the_floor_thinned_to_four_slices(name):
+    """The same scenes thinned to 4 slices (:func:`_independent`): a sparse sweep of scenes
+    focusd was not tuned to. There a bright feature's defocused light in a dark pixel's
+    window (a star's ring, the helmet rim's ramp) had won the depth in the slices it is
+    blurred in (``depth._DefocusedPeaks``: highlights-small 31.72 -> 33.05 dB, phone-small
+    34.20 -> 34.91; the floor 30.20 and 32.69)."""
+    _check(*_figures(_independent(name, thinned=True)[0]))
 
 
 @pytest.mark.slow
@@ -105,28 +109,29 @@ def _flat_far_from_edges(truth, edges, *, share=0.2, distance_px=10):
     return flat & away & inside
 
 
+@pytest.mark.parametrize("thinned", [False, True], ids=["all slices", "4 slices"])
 @pytest.mark.parametrize("name", ["dslr-small", "phone-small", "highlights-small"])
-def test_flat_regions_are_no_worse_than_the_best_single_slice(name):
+def test_flat_regions_are_no_worse_than_the_best_single_slice(name, thinned):
     """Issue 14, item 4: where no slice is measurably sharper, the composite is no worse than
     the best single slice there. On phone-small it was 0.72 dB worse (47.16 against 47.88 dB)
     while one unsupported pixel's false near depth (a dark pixel beside the helmet's white
     rim, alone among neighbours the fill had given the surface's depth) widened its
-    neighbours' candidates to the nearest slice, whose defocused glow of the rim won them."""
+    neighbours' candidates to the nearest slice, whose defocused glow of the rim won them.
+    Thinned to 4 slices it was 3.1 dB worse (43.32 against 46.46 over the flat 20 %), until
+    depth stopped taking such pixels' peaks from the slices the rim is blurred in
+    (``depth._DefocusedPeaks``: 50.21 against 47.14 here)."""
     import numpy as np
 
     from focusd.pipeline import io
     from focusd.pipeline.process import PreparedStack
 
-    folder = INDEPENDENT / name
-    if not folder.is_dir():
-        pytest.skip(f"independent scenes not found under {INDEPENDENT}")
-    scene = bench.load_recorded_scene(folder)
+    scene, original = _independent(name, thinned=thinned)
     stack, camera = scene.stack, scene.stack.camera
     prepared = PreparedStack(stack.frames, stack.lens_positions_dpt(),
                              focal_length_mm=camera.focal_length_mm, f_number=camera.f_number,
                              pixel_pitch_mm=camera.pixel_pitch_mm)
-    truth, _ = scene.truths[prepared.reference_index]
-    edges, _ = io.read_image(folder / "truth" / "edges.png")
+    truth, _ = scene.truths[original[prepared.reference_index]]
+    edges, _ = io.read_image(INDEPENDENT / name / "truth" / "edges.png")
     edges = np.asarray(edges)
     mask = _flat_far_from_edges(truth, (edges[..., 0] if edges.ndim == 3 else edges) > 0)
     assert mask.sum() > 1000

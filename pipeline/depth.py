@@ -687,13 +687,15 @@ class _DefocusedPeaks:
         # per pixel: whether its peak moves (0 / 255), the sorted rank it moves to and the
         # main measure there; and the start of the run of slices, ending at the current one,
         # each of which is the one before it blurred (its rank and measure)
+        # (ranks as uint16, as the scan's peak index: a macro rail may take hundreds)
         self.moved = np.zeros((h, w), np.uint8)
-        self.target = np.zeros((h, w), np.uint8)
+        self.target = np.zeros((h, w), np.uint16)
         self.target_measure = np.zeros((h, w), np.float32)
-        self._run_start = np.zeros((h, w), np.uint8)
+        self._run_start = np.zeros((h, w), np.uint16)
         self._run_measure = np.zeros((h, w), np.float32)
-        self._rank = np.zeros((h, w), np.uint8)  # (this slice's rank, for masked copies)
+        self._rank = np.zeros((h, w), np.uint16)  # (this slice's rank, for masked copies)
         self._all = np.full((h, w), 255, np.uint8)
+        self._none = np.zeros((h, w), np.uint8)
         self._k = -1
         self._previous = None  # (light, light blurred)
 
@@ -702,9 +704,10 @@ class _DefocusedPeaks:
         geometry, its main measure as the scan compares it, and the pixels whose peak it
         became (OpenCV's 0 / 255 mask, :meth:`_PeakState.update`)."""
         self._k += 1
+        self._rank.fill(self._k)
         blurred = cv2.GaussianBlur(light, (0, 0), self.sigma, borderType=cv2.BORDER_REFLECT_101)
         if self._previous is None:
-            back = np.zeros(light.shape, np.uint8)
+            back = self._none
         else:
             before, before_blurred = self._previous
             # this slice as the previous one blurred, and the converse
@@ -717,24 +720,20 @@ class _DefocusedPeaks:
             # moves on to this one; a peak moved back from there is in a valley, and stays
             stays = cv2.bitwise_and(ahead, cv2.bitwise_not(better))
             stays = cv2.bitwise_and(stays, cv2.compare(self.target, self._k - 1, cv2.CMP_EQ))
-            self._moves(stays, self._rank_of(self._k), measure)
+            self._moves(stays, self._rank, measure)
         # a peak that became this slice's, which is the one before it blurred, moves back to
         # the start of that run; one that did not stands (so far)
         became_back = cv2.bitwise_and(better, back)
         stands = cv2.bitwise_and(better, cv2.bitwise_not(back))
         self._moves(became_back, self._run_start, self._run_measure)
-        cv2.copyTo(self._rank_of(self._k), stands, self.target)
+        cv2.copyTo(self._rank, stands, self.target)
         cv2.copyTo(measure, stands, self.target_measure)
-        cv2.copyTo(np.zeros_like(self.moved), stands, self.moved)
+        cv2.copyTo(self._none, stands, self.moved)
         # the run restarts here unless this slice is the one before it blurred
         restart = cv2.bitwise_not(back)
-        cv2.copyTo(self._rank_of(self._k), restart, self._run_start)
+        cv2.copyTo(self._rank, restart, self._run_start)
         cv2.copyTo(measure, restart, self._run_measure)
         self._previous = (light, blurred)
-
-    def _rank_of(self, k: int) -> np.ndarray:
-        self._rank.fill(min(int(k), 255))
-        return self._rank
 
     def _moves(self, mask, rank, measure) -> None:
         cv2.copyTo(rank, mask, self.target)

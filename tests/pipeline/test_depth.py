@@ -1230,3 +1230,18 @@ def test_a_bright_spots_defocused_ring_does_not_take_the_depth(monkeypatch):
     monkeypatch.undo()
     dense = depth_from_focus(frames, positions, max_blur_px=1.2, color="linear")
     assert "defocused_peak_fraction" not in dense.extra
+
+
+def test_the_relative_blur_test_counts_past_255_slices():
+    """A macro rail may sweep hundreds of slices: the test's ranks are the scan's (uint16)."""
+    from focusd.pipeline.depth import _DefocusedPeaks
+
+    rng = np.random.default_rng(0)
+    test = _DefocusedPeaks(16, 16, sigma_px=1.0, window=3)
+    everywhere = np.full((16, 16), 255, np.uint8)
+    for k in range(300):
+        test.update(rng.random((16, 16)).astype(np.float32), np.full((16, 16), k, np.float32),
+                    everywhere)
+    stands = test.moved == 0
+    assert stands.any()
+    assert np.all(test.target[stands] == 299) and np.all(test.target_measure[stands] == 299)

@@ -19,7 +19,11 @@ sub-slice and robust:
 3. A confidence per pixel from the peak's contrast against the rest of the sweep and its
    strength against the stack's noise floor; none where the peak is no evidence (e.g. a
    weak peak of a pixel some slices, magnified by breathing, do not see: its curve lacks
-   their samples, so it does not weigh in the fill at all).
+   their samples, so it does not weigh in the fill at all). On sparse sweeps a peak in a
+   slice that is its neighbour blurred (a relative-blur test of each neighbouring pair of
+   slices, streamed with step 1: :class:`_DefocusedPeaks`) moves to the sharp end of that
+   run of slices, with the confidence its measure there gives it: a bright feature's
+   defocused light in a dark pixel's window wins the measure in the slices it is blurred in.
 4. Edge-aware regularisation: low-confidence (textureless) pixels take their depth from
    confident neighbours with an edge-aware filter guided by the all-in-focus luminance,
    normalised by the filtered confidence (``filter(depth * conf) / filter(conf)``); with the

@@ -1988,6 +1988,13 @@ def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict,
     if coverage is None:
         coverage = _coverage(plan.transforms, plan.order, (plan.h, plan.w))
     unseen = _unseen_peaks(scan["best_idx"], coverage)
+    defocused = scan.get("defocused")
+    if defocused is not None and defocused[0].any():
+        # a peak that moved counts only where the slice it moved to sees the pixel too
+        moved_unseen = _unseen_peaks(np.where(defocused[0], defocused[1], scan["best_idx"]),
+                                     coverage)
+        if moved_unseen is not None:
+            unseen = moved_unseen if unseen is None else unseen | moved_unseen
     if unseen is not None:
         confidence[unseen] = 0.0
         extra["unseen_peak_fraction"] = float(unseen.mean())

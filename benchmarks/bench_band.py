@@ -14,12 +14,15 @@ share of focusd's squared error in the band, and the PSNR of
 * ``true slice``: each pixel from the slice focused nearest its true depth (what depth
   from focus aims at, without halo correction);
 * ``best slice``: each pixel from whichever slice is closest to the truth there (an
-  optimistic bound: it also picks by the noise).
+  optimistic bound: it also picks by the noise);
+* with ``--true-depth``, ``true depth``: focusd's composite with depth from focus's maps
+  replaced by the true depth (confident and supported everywhere), which tells the depth's
+  share of the error from the compositing's.
 
 The slices of the last two are focusd's, warped into the reference geometry. Run::
 
     .venv/bin/python benchmarks/bench_band.py --recorded ../shared/data/independent/phone-small
-    .venv/bin/python benchmarks/bench_band.py --scenes macro,occluder --size 960x640x4
+    .venv/bin/python benchmarks/bench_band.py --scenes macro,occluder --size 960x640x4 --true-depth
 
 A recorded scene is a folder in the independent scenes' layout whose truth holds the true
 depth of its reference slice (``truth/depth_dpt.npy``); a bench scene is rendered by the
@@ -34,13 +37,17 @@ import argparse
 import json
 import math
 import tempfile
+from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from focusd.daemon import bench
+from focusd.pipeline import depth as depthing
 from focusd.pipeline.naive import naive_argmax
+from focusd.pipeline.optics import fractional_rank
 from focusd.pipeline.process import PreparedStack
 
 RINGS = ((0, 2), (2, 4), (4, 7), (7, 12), (12, None))
@@ -64,6 +71,32 @@ def simulated(name: str, size: str, cache: Path):
     return scene, np.asarray(depth, np.float32), next(iter(scene.truths))
 
 
+@contextmanager
+def true_depth(depth_dpt: np.ndarray):
+    """Within it, depth from focus returns the true depth ``depth_dpt`` ((H, W) dioptres,
+    resized to its map) as its depth, raw depth and sorted index, confident and supported
+    everywhere (an oracle: only this benchmark replaces it)."""
+    measured = depthing.depth_from_focus
+
+    def oracle(*args, **kwargs):
+        d = measured(*args, **kwargs)
+        truth = np.asarray(depth_dpt, np.float32)
+        if truth.shape != d.depth.shape:
+            truth = cv2.resize(truth, d.depth.shape[::-1], interpolation=cv2.INTER_NEAREST)
+        xs = np.sort(np.asarray(d.positions, np.float64))
+        truth = np.clip(truth, xs[0], xs[-1])
+        ones = np.ones(truth.shape, bool)
+        return replace(d, depth=truth, raw_depth=truth, confidence=np.ones_like(truth),
+                       sorted_index=fractional_rank(truth, xs).astype(np.float32),
+                       supported=ones, measured=ones)
+
+    depthing.depth_from_focus = oracle
+    try:
+        yield
+    finally:
+        depthing.depth_from_focus = measured
+
+
 def unit(image, dtype) -> np.ndarray:
     image = np.asarray(image, np.float32)
     if np.issubdtype(dtype, np.integer):
@@ -71,7 +104,7 @@ def unit(image, dtype) -> np.ndarray:
     return image
 
 
-def squared_errors(scene, depth, reference: int, preset: str):
+def squared_errors(scene, depth, reference: int, preset: str, with_true_depth: bool = False):
     """({method: (H, W) squared error per pixel}, the band minus the scorer's border, the
     smallest slice spacing in dioptres)."""
     st, c = scene.stack, scene.stack.camera
@@ -90,6 +123,10 @@ def squared_errors(scene, depth, reference: int, preset: str):
         "naive": naive_argmax(st.frames, st.lens_positions_dpt(),
                               focal_length_mm=c.focal_length_mm),
     }
+    if with_true_depth:
+        with true_depth(depth):
+            oracle = PreparedStack(st.frames, st.lens_positions_dpt(), **args)
+        images["true depth"] = unit(oracle.composite(mode="allfocus").image, dtype)
     errors = {k: ((np.clip(v, 0, 1) - truth) ** 2).mean(axis=2) for k, v in images.items()}
     frames = prepared.frames
     per_slice = np.stack([((unit(f, dtype) - truth) ** 2).mean(axis=2) for f in frames])
@@ -114,10 +151,11 @@ def report(name: str, errors: dict, band: np.ndarray, depth: np.ndarray, spacing
     gradient = cv2.morphologyEx(depth, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8))
     jump = gradient > 0.5 * spacing
     dist = cv2.distanceTransform((~jump).astype(np.uint8), cv2.DIST_L2, 5)
+    methods = [m for m in METHODS if m in errors] + [m for m in errors if m not in METHODS]
     total = float(errors["focusd"][band].sum())
     print(f"\n{name}: band {int(band.sum())} px; PSNR dB "
-          + ", ".join(f"{m} {psnr(errors[m][band]):.2f}" for m in METHODS))
-    print(f"{'part':<14} {'px':>6} {'SE share':>8} " + " ".join(f"{m:>10}" for m in METHODS))
+          + ", ".join(f"{m} {psnr(errors[m][band]):.2f}" for m in methods))
+    print(f"{'part':<14} {'px':>6} {'SE share':>8} " + " ".join(f"{m:>10}" for m in methods))
     for side, mask in (("near", near_side), ("far", ~near_side)):
         for lo, hi in (((0, None),) + RINGS):
             part = band & mask & (dist >= lo) & (dist < (hi if hi is not None else np.inf))
@@ -127,7 +165,7 @@ def report(name: str, errors: dict, band: np.ndarray, depth: np.ndarray, spacing
             label = f"{side} {ring}"
             share = float(errors["focusd"][part].sum()) / max(total, 1e-12)
             print(f"{label:<14} {int(part.sum()):>6} {share:>8.2f} "
-                  + " ".join(f"{psnr(errors[m][part]):>10.2f}" for m in METHODS))
+                  + " ".join(f"{psnr(errors[m][part]):>10.2f}" for m in methods))
 
 
 def main() -> None:
@@ -136,6 +174,8 @@ def main() -> None:
     ap.add_argument("--scenes", default="", help="bench scenes, comma-separated")
     ap.add_argument("--size", default="320x213x32", help="bench scenes' WxHxSLICES")
     ap.add_argument("--preset", default="balanced")
+    ap.add_argument("--true-depth", action="store_true",
+                    help="also composite with the true depth in place of the measured one")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "focusd-bench-cache"))
     args = ap.parse_args()
     runs = [(Path(f).name, lambda f=f: recorded(Path(f))) for f in args.recorded]
@@ -145,7 +185,8 @@ def main() -> None:
         ap.error("give --recorded folders or --scenes")
     for name, load in runs:
         scene, depth, reference = load()
-        errors, band, spacing = squared_errors(scene, depth, reference, args.preset)
+        errors, band, spacing = squared_errors(scene, depth, reference, args.preset,
+                                               args.true_depth)
         report(name, errors, band, depth, spacing)
 
 

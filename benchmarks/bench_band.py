@@ -184,7 +184,10 @@ def main() -> None:
     if not runs:
         ap.error("give --recorded folders or --scenes")
     for name, load in runs:
-        scene, depth, reference = load()
+        try:
+            scene, depth, reference = load()
+        except bench.BenchError as exc:
+            raise SystemExit(f"bench_band: {exc}") from None
         errors, band, spacing = squared_errors(scene, depth, reference, args.preset,
                                                args.true_depth)
         report(name, errors, band, depth, spacing)

@@ -65,6 +65,8 @@ def recorded(folder: Path):
 
 
 def simulated(name: str, size: str, cache: Path):
+    """(bench scene ``name`` at ``size`` "WxHxZ", its true depth in dioptres, its reference
+    slice): the simulator's render, cached in ``cache``."""
     w, h, z = (int(v) for v in size.split("x"))
     scene = bench.simulated_scene(name, w, h, z, cache=cache)
     depth = bench.simulate(bench.SCENARIOS[name], w, h, z, cache=cache).depth_dpt
@@ -98,6 +100,8 @@ def true_depth(depth_dpt: np.ndarray):
 
 
 def unit(image, dtype) -> np.ndarray:
+    """``image`` as float32 in [0, 1] units of frames of ``dtype`` (integers scaled by their
+    maximum; float frames are already in [0, 1])."""
     image = np.asarray(image, np.float32)
     if np.issubdtype(dtype, np.integer):
         image = image / np.float32(np.iinfo(dtype).max)

@@ -47,6 +47,15 @@ def test_bench_scene_clears_the_floor_on_a_sparse_sweep(name, tmp_path):
     _check(*_figures(bench.simulated_scene(name, 320, 213, 4, cache=tmp_path)))
 
 
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
+    "known floor failure (issue 14): the dark visor beside the spoon takes the background's "
+    "depth, its edge inside a clipped reflection's glare, where the fill's guide is blurred; "
+    "36.31 against 37.34 dB in the band, and at 640x416 too (docs/presets.md, 'Where the "
+    "band's error lies'). When this passes, make it a plain test."))
+def test_macro_clears_the_floor_at_480x320():
+    _check(*_figures(bench.simulated_scene("macro", 480, 320, 16)))
+
+
 @pytest.mark.parametrize("name", ["dslr-small", "phone-small", "highlights-small"])
 def test_independent_scene_clears_the_floor(name):
     _check(*_figures(_independent(name)[0]))

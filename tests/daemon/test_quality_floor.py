@@ -1,6 +1,8 @@
 """The quality floor (issue 14): on the three independent scenes and on every bench scene, the
 default all-in-focus composite clears the naive per-pixel argmax by 0.5 dB overall and is not
 below it in the depth-edge band, and halo correction costs at most 0.2 dB in the band.
+One known exception is recorded as a strict xfail: macro at 480x320x16 (and at 640x416,
+not tested here) is below the floor in the band.
 
 Not timed. The bench scenes render at the independent scenes' size (320x213x32) in about two
 seconds each; the independent scenes live outside the repository (``../shared``) and are

@@ -73,13 +73,16 @@ def main() -> None:
     for n, specks in runs:
         clipped = starfield(n, width, height, args.slices, specks=specks)
         peak_rank = np.full((height, width), args.slices // 2, np.uint16)
+        # (as depth calls it: each pixel's reach judged in the slice of its peak)
+        options = {"slices": args.slices, "x_sorted": np.linspace(0.0, 2.0, args.slices),
+                   "focus_rank": peak_rank}
         best = float("inf")
         for _ in range(max(1, args.repeat)):
             t0 = time.perf_counter()
-            found = _highlight_reach(clipped, peak_rank, 25, 4.0, slices=args.slices)
+            found = _highlight_reach(clipped, peak_rank, 25, 4.0, **options)
             best = min(best, time.perf_counter() - t0)
         tracemalloc.start()
-        _highlight_reach(clipped, peak_rank, 25, 4.0, slices=args.slices)
+        _highlight_reach(clipped, peak_rank, 25, 4.0, **options)
         peak = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
         zone, cores = found if found is not None else (np.zeros(1, bool), [])

@@ -1125,7 +1125,7 @@ def _truncated_curves(coverage, z: int, confidence, min_weight_confidence: float
 
 
 def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float | None, *,
-                     slices: int):
+                     slices: int, x_sorted=None, focus_rank=None):
     """Pixels whose focus measure a clipped highlight confounds, and each highlight's core
     (the pixels it clips where sharpest, dilated by a pixel, as (rows, cols) indices) with
     the sorted rank of that slice, its own focus; or None.
@@ -1164,6 +1164,17 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     by no more than noise could (an independent render's point light at a card's edge:
     clipped area 2-6 px in all 16 slices, depth 1.9 dpt against its plane's 0.33). No slice
     shows its focus, so it has no core.
+
+    A bloom confounds a pixel's measure only in the slices where its glow reaches the
+    pixel's window: with ``x_sorted`` (the sorted lens positions) and ``focus_rank`` (each
+    pixel's peak, sorted rank) a pixel is in a bloom's reach only where, in the slice of its
+    peak, the bloom's blur (``max_blur_px`` times that slice's distance from the bloom's own
+    focus over the sweep's range) plus the window's half-width and the derivative stencil's
+    pixel reaches it from the bloom's core. A peak in a slice the glow does not reach is the
+    pixel's own detail, however near the light: a dark surface's edge beside a reflection
+    that is compact at the surface's focus (where the whole reach took it, the edge went to
+    the fill, whose guide is blurred there). A point clipped in every slice has no core and
+    keeps its whole reach.
 
     ``clipped`` holds the union ("mask") and each clipped slice's
     (rank, bit-packed pixels) ("slices"); without ``max_blur_px`` the reach and the disc are
@@ -1253,8 +1264,43 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     zone = cv2.dilate(lut[labels], _disc(radius)) > 0
     # each bloom's own focus: the vertex of its clipped area's valley over the sweep; its
     # core there, the pixels it clips in that slice
-    return zone, _bloom_cores(blooms, _clipped_area_foci(areas[:, blooms]) if blooms else [],
-                              labels, boxes, dict(clipped["slices"]))
+    cores = _bloom_cores(blooms, _clipped_area_foci(areas[:, blooms]) if blooms else [],
+                         labels, boxes, dict(clipped["slices"]))
+    if blooms and max_blur_px and x_sorted is not None and focus_rank is not None:
+        zone &= _glow_in_peak_slice(cores, steady, labels, radius, window, float(max_blur_px),
+                                    np.asarray(x_sorted, np.float64), focus_rank)
+    return zone, cores
+
+
+def _glow_in_peak_slice(cores, steady, labels, radius: int, window: int, max_blur_px: float,
+                        x_sorted: np.ndarray, focus_rank) -> np.ndarray:
+    """(H, W) bool: the pixels a bloom's glow reaches in the slice of their own peak
+    (:func:`_highlight_reach`), and the whole reach of the points clipped in every slice
+    (``steady`` components of ``labels``)."""
+    height, width = labels.shape
+    if steady:
+        lut = np.zeros(int(labels.max()) + 1, np.uint8)
+        lut[steady] = 1
+        reached = cv2.dilate(lut[labels], _disc(radius)) > 0
+    else:
+        reached = np.zeros((height, width), bool)
+    span = float(x_sorted[-1] - x_sorted[0]) if x_sorted.size > 1 else 0.0
+    if span <= 0.0:
+        return np.ones((height, width), bool)
+    top = x_sorted.size - 1
+    for (rows, cols), rank in cores:
+        if rows.size == 0:
+            continue
+        y0, y1 = max(0, int(rows.min()) - radius - 1), min(height, int(rows.max()) + radius + 2)
+        x0, x1 = max(0, int(cols.min()) - radius - 1), min(width, int(cols.max()) + radius + 2)
+        outside = np.ones((y1 - y0, x1 - x0), np.uint8)
+        outside[rows - y0, cols - x0] = 0
+        distance = cv2.distanceTransform(outside, cv2.DIST_L2, 5)
+        peak = np.clip(np.asarray(focus_rank[y0:y1, x0:x1], np.int64), 0, top)
+        glow = np.float32(max_blur_px / span) * np.abs(
+            x_sorted[peak] - x_sorted[min(int(rank), top)]).astype(np.float32)
+        reached[y0:y1, x0:x1] |= distance <= glow + np.float32(window // 2 + 1)
+    return reached
 
 
 def _bloom_cores(blooms, foci, labels, boxes, packed) -> list:
@@ -1999,8 +2045,12 @@ def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict,
         confidence[unseen] = 0.0
         extra["unseen_peak_fraction"] = float(unseen.mean())
     glare, glare_cores = None, []
+    # (the glow's reach is judged in the slice each pixel's depth comes from: where a peak
+    # moved, the slice it moved to)
+    focus_rank = scan["best_idx"] if defocused is None else np.where(
+        defocused[0], defocused[1], scan["best_idx"])
     found = _highlight_reach(clipped_union, scan["best_idx"], m.window, plan.max_blur_px,
-                             slices=plan.z)
+                             slices=plan.z, x_sorted=plan.x_sorted, focus_rank=focus_rank)
     if found is not None:
         glare, glare_cores = found
         confidence[glare] = 0.0

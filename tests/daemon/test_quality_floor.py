@@ -1,8 +1,7 @@
 """The quality floor (issue 14): on the three independent scenes and on every bench scene, the
 default all-in-focus composite clears the naive per-pixel argmax by 0.5 dB overall and is not
 below it in the depth-edge band, and halo correction costs at most 0.2 dB in the band.
-One known exception is recorded as a strict xfail: macro at 480x320x16 (and at 640x416,
-not tested here) is below the floor in the band.
+Also macro at 480x320x16, a middle size where it had fallen below the floor.
 
 Not timed. The bench scenes render at the independent scenes' size (320x213x32) in about two
 seconds each; the independent scenes live outside the repository (``../shared``) and are
@@ -49,12 +48,12 @@ def test_bench_scene_clears_the_floor_on_a_sparse_sweep(name, tmp_path):
     _check(*_figures(bench.simulated_scene(name, 320, 213, 4, cache=tmp_path)))
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    "known floor failure (issue 14): the dark visor beside the spoon takes the background's "
-    "depth, its edge inside a clipped reflection's glare, where the fill's guide is blurred; "
-    "36.31 against 37.34 dB in the band, and at 640x416 too (docs/presets.md, 'Where the "
-    "band's error lies'). When this passes, make it a plain test."))
 def test_macro_clears_the_floor_at_480x320():
+    """A middle size: macro was 36.31 against the floor's 37.34 dB in the band (and 1.8 dB
+    below it at 640x416), its dark visor beside the spoon taking the background's depth from
+    the fill, while a clipped reflection's glare took the confidence of every pixel within
+    the sweep's largest blur of it, also of those whose peak lies in a slice the reflection's
+    glow does not reach (``depth._glow_in_peak_slice``)."""
     _check(*_figures(bench.simulated_scene("macro", 480, 320, 16)))
 
 

@@ -1057,6 +1057,38 @@ def test_bloom_cores_are_each_lights_clipped_pixels_at_its_focus():
         assert zone[pixels].all()
 
 
+def test_a_blooms_reach_is_judged_in_the_slice_of_each_pixels_peak():
+    # one light blooming about its focus (sorted rank 3 of 16, clipped radius 1 + 0.5 |rank -
+    # 3| px), a sweep whose largest blur is 4 px and a 9 px window: a pixel 8 px from it lies
+    # within the whole reach (the window's half-width and the largest blur beyond the union
+    # of its clipped pixels), but the light's glow reaches its window only in the slices
+    # focused well away from the light's focus
+    from focusd.pipeline.depth import _highlight_reach
+
+    slices, shape, centre, focus = 16, (64, 64), (32, 32), 3
+    masks = []
+    for rank in range(slices):
+        m = np.zeros(shape, np.uint8)
+        cv2.circle(m, centre[::-1], int(round(1 + 0.5 * abs(rank - focus))), 1, -1)
+        masks.append(m > 0)
+    x_sorted = np.linspace(0.0, 1.5, slices)
+    pixel = (centre[0], centre[1] + 8)
+    whole, cores = _highlight_reach(_clipped_record(masks), np.full(shape, focus, np.uint16),
+                                    9, 4.0, slices=slices)
+    assert [rank for _, rank in cores] == [focus]
+    assert whole[pixel]
+    for peak, reached in ((focus, False), (focus + 1, False), (slices - 1, True)):
+        # glow 4 px x |x_peak - x_focus| / 1.5 dpt beyond the core (radius 1, dilated by a
+        # pixel: the pixel is 6 px beyond it), plus the window's half-width and a pixel: 5 px
+        # at the light's own focus, 5.27 a slice away, 8.2 at the sweep's end
+        zone, _ = _highlight_reach(_clipped_record(masks), np.full(shape, focus, np.uint16), 9,
+                                   4.0, slices=slices, x_sorted=x_sorted,
+                                   focus_rank=np.full(shape, peak, np.uint16))
+        assert zone[pixel] == reached, peak
+        assert not (zone & ~whole).any()  # never beyond the whole reach
+        assert zone[centre]  # the light itself, always
+
+
 def test_a_bright_neighbours_glow_does_not_decide_a_dark_pixels_focus(monkeypatch):
     # A dark, weakly textured surface with a bright stripe on it, in focus at slice 7 of 10;
     # noise even in encoded values (an sRGB camera's). In the slices focused far from it the

@@ -1259,34 +1259,46 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
                 steady.append(c)  # a point clipped in every slice: no focus, all glow
     if not blooms and not steady:
         return None
-    lut = np.zeros(n, np.uint8)
-    lut[blooms + steady] = 1
-    zone = cv2.dilate(lut[labels], _disc(radius)) > 0
     # each bloom's own focus: the vertex of its clipped area's valley over the sweep; its
     # core there, the pixels it clips in that slice
     cores = _bloom_cores(blooms, _clipped_area_foci(areas[:, blooms]) if blooms else [],
                          labels, boxes, dict(clipped["slices"]))
-    if blooms and max_blur_px and x_sorted is not None and focus_rank is not None:
-        zone &= _glow_in_peak_slice(cores, steady, labels, radius, window, float(max_blur_px),
-                                    np.asarray(x_sorted, np.float64), focus_rank)
-    return zone, cores
+    return _glare_zone(labels, radius, blooms, steady, cores, window, max_blur_px, x_sorted,
+                       focus_rank), cores
 
 
-def _glow_in_peak_slice(cores, steady, labels, radius: int, window: int, max_blur_px: float,
-                        x_sorted: np.ndarray, focus_rank) -> np.ndarray:
-    """(H, W) bool: the pixels a bloom's glow reaches in the slice of their own peak
-    (:func:`_highlight_reach`), and the whole reach of the points clipped in every slice
-    (``steady`` components of ``labels``)."""
-    height, width = labels.shape
-    if steady:
+def _glare_zone(labels, radius: int, blooms, steady, cores, window: int, max_blur_px,
+                x_sorted, focus_rank) -> np.ndarray:
+    """(H, W) bool: the pixels the ``blooms`` and ``steady`` components of ``labels``
+    confound (:func:`_highlight_reach`): each one's whole reach (``radius``), a bloom's only
+    where its glow reaches a pixel in the slice of its peak when ``x_sorted`` and
+    ``focus_rank`` are given."""
+    x_sorted = None if x_sorted is None else np.asarray(x_sorted, np.float64)
+    by_peak = (blooms and max_blur_px and focus_rank is not None and x_sorted is not None
+               and x_sorted.size > 1 and x_sorted[-1] > x_sorted[0])
+
+    def reach_of(components):
         lut = np.zeros(int(labels.max()) + 1, np.uint8)
-        lut[steady] = 1
-        reached = cv2.dilate(lut[labels], _disc(radius)) > 0
-    else:
-        reached = np.zeros((height, width), bool)
-    span = float(x_sorted[-1] - x_sorted[0]) if x_sorted.size > 1 else 0.0
-    if span <= 0.0:
-        return np.ones((height, width), bool)
+        lut[components] = 1
+        return cv2.dilate(lut[labels], _disc(radius)) > 0
+
+    if not by_peak:
+        return reach_of(blooms + steady)
+    zone = reach_of(blooms) & _glow_in_peak_slice(cores, labels.shape, radius, window,
+                                                  float(max_blur_px), x_sorted, focus_rank)
+    if steady:
+        zone |= reach_of(steady)
+    return zone
+
+
+def _glow_in_peak_slice(cores, shape, radius: int, window: int, max_blur_px: float,
+                        x_sorted: np.ndarray, focus_rank) -> np.ndarray:
+    """(H, W) bool of ``shape``: the pixels within ``radius`` + 1 px of a bloom's core
+    (``cores`` as :func:`_bloom_cores` gives them) that its glow reaches in the slice of
+    their own peak (``focus_rank``, sorted ranks; :func:`_highlight_reach`)."""
+    height, width = shape
+    reached = np.zeros((height, width), bool)
+    span = float(x_sorted[-1] - x_sorted[0])
     top = x_sorted.size - 1
     for (rows, cols), rank in cores:
         if rows.size == 0:

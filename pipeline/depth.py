@@ -1796,9 +1796,11 @@ class MeasureOptions:
         guided filter steered by the first pass's all-in-focus luminance.
     guide_eps : float
         Guided-filter regularisation (luminance units squared) for ``aggregate="guided"``.
-    z_smooth : bool
+    z_smooth : bool or None
         Smooth each pixel's focus curve [1, 2, 1] / 4 along the sweep before finding its
-        peak (needs Z >= 3).
+        peak (needs Z >= 3). None (default): unless ``max_blur_px`` shows that one slice
+        step blurs by :data:`Z_SMOOTH_MAX_STEP_PX` or more (:func:`smooths_along_sweep`);
+        True: always; False: never.
     interpolate : {"gaussian", "parabolic", "none"}
         Sub-slice peak fit through the peak slice and its two neighbours, in dioptres.
     """
@@ -1808,7 +1810,7 @@ class MeasureOptions:
     fine_window: int | None = None
     aggregate: str = "box"
     guide_eps: float = 1e-3
-    z_smooth: bool = True
+    z_smooth: bool | None = None
     interpolate: str = "gaussian"
 
 
@@ -1977,7 +1979,7 @@ def _plan(stack, lens_positions_dpt, m: MeasureOptions, f: FillOptions, transfor
         replace(f, regularize="fgs" if f.regularize == "auto" else f.regularize,
                 edge_snap=edge_snap),
         color, white, positions, units, order, positions[order], transforms, max_blur_px,
-        smooth_z=bool(m.z_smooth and z >= 3),
+        smooth_z=_smooths_z(m.z_smooth, positions, max_blur_px),
         # the fine window may thin a near object by half its width where it straddles the
         # edge; that is a net gain only against a main window at least three times wider
         use_fine=bool(fine_window and 3 * fine_window <= window and units == "dpt" and z >= 3
@@ -1985,6 +1987,48 @@ def _plan(stack, lens_positions_dpt, m: MeasureOptions, f: FillOptions, transfor
         # on small images (window below 13 px, under ~480 px) the band is much of the object
         use_snap=bool(edge_snap and z >= 3 and window >= _SNAP_MIN_WINDOW),
     )
+
+
+#: The blur growth of one slice step (pixels of blur radius) from which the focus curves are
+#: not smoothed along the sweep: the reach of the 3x3 Laplacian the measures are made of.
+Z_SMOOTH_MAX_STEP_PX = 1.0
+
+
+def smooths_along_sweep(positions_dpt, max_blur_px: float | None) -> bool:
+    """Whether :func:`depth_from_focus` smooths each focus curve [1, 2, 1] / 4 along a sweep
+    at ``positions_dpt`` ((Z,) dioptres, any order) whose largest blur radius is
+    ``max_blur_px`` (pixels of the depth maps; None: not known).
+
+    The smoothing assumes that neighbouring slices measure nearly the same blur, so that
+    averaging them steadies a broad focus curve against noise. That holds while one step
+    blurs by less than the measure's own stencil reaches (:data:`Z_SMOOTH_MAX_STEP_PX`, the
+    3x3 Laplacian's one pixel). Where the median step blurs by that much or more (a sparse
+    sweep: 4 or 8 slices at 960 x 640 on the bench's optics), a slice's neighbours show
+    detail its stencil no longer sees, the focus curve is about a slice wide, and the
+    smoothing flattens each peak into slices a blur step away: it lowers the peak's
+    contrast against the sweep, hence the confidence the fill gives the measured depth.
+    The step's blur is ``max_blur_px`` times the median step over the sweep's span, in
+    dioptres (a thin lens blurs in proportion to the dioptres of defocus)."""
+    ps = np.sort(np.asarray(positions_dpt, np.float64).reshape(-1))
+    if ps.size < 3:
+        return False
+    if max_blur_px is None or not math.isfinite(max_blur_px) or max_blur_px <= 0:
+        return True
+    span = float(ps[-1] - ps[0])
+    if not span > 0:
+        return True
+    step_blur_px = float(max_blur_px) * float(np.median(np.diff(ps))) / span
+    return step_blur_px < Z_SMOOTH_MAX_STEP_PX
+
+
+def _smooths_z(z_smooth, positions, max_blur_px) -> bool:
+    """``MeasureOptions.z_smooth`` resolved for a sweep (see there)."""
+    if z_smooth is None:
+        return smooths_along_sweep(positions, max_blur_px)
+    if not isinstance(z_smooth, bool | np.bool_):
+        raise StackError(f"z_smooth={z_smooth!r} must be True, False or None (by the sweep's "
+                         "blur per step)")
+    return bool(z_smooth) and np.asarray(positions).size >= 3
 
 
 def _scan_stack(plan: _Plan, clipped_union: dict) -> dict:

@@ -14,12 +14,14 @@ from hypothesis import strategies as st
 
 from focusd.pipeline.depth import (
     FOCUS_MEASURES,
+    Z_SMOOTH_MAX_STEP_PX,
     FillOptions,
     MeasureOptions,
     depth_from_focus,
     focus_measure,
     luminance,
     sharpest_slice_composite,
+    smooths_along_sweep,
 )
 from focusd.pipeline.errors import StackError
 
@@ -332,6 +334,72 @@ def test_simulated_tilted_plane_meets_the_depth_targets():
     assert textured.mean() > 0.9
     assert np.sqrt(np.mean(err**2)) <= 0.25
     assert np.mean(np.abs(err) > 1) < 0.02
+
+
+def _largest_blur_px(optics, positions) -> float:
+    """The sweep's largest blur radius in pixels, as a prepared stack gives depth it."""
+    from focusd.pipeline import optics as thin_lens
+
+    s = thin_lens.sensor_distance_mm(positions, optics.focal_length_mm)
+    radius = thin_lens.aperture_radius_mm(optics.focal_length_mm, optics.f_number)
+    return float(radius * (s.max() / s.min() - 1.0) / optics.pixel_pitch_mm)
+
+
+def test_a_sparse_sweeps_focus_curves_are_not_smoothed_along_it():
+    """Four slices over the dslr's range at 320 x 213: each step blurs by 1.1 px, beyond
+    the 3x3 Laplacian's reach, so neighbouring slices measure different blurs and smoothing
+    the focus curves [1, 2, 1] / 4 along the sweep flattens every peak into its neighbours
+    (occluder: RMSE 0.58 slice spacings away from the depth edges smoothed, 0.17 as
+    measured; median confidence 0.19 against 0.27)."""
+    from focusd.pipeline.align import align_stack
+
+    sim, optics, positions = _simulated("occluder", 320, 213, 4)
+    spacing = positions[1] - positions[0]
+    _, alignment = align_stack(sim.frames, positions, focal_length_mm=optics.focal_length_mm,
+                               model="none")
+    blur = _largest_blur_px(optics, positions)
+    assert blur / 3 > Z_SMOOTH_MAX_STEP_PX
+    textured, inner = _evaluation_masks(sim, optics, positions, 9)
+    results = {}
+    for z_smooth in (None, True):
+        r = depth_from_focus(sim.frames, positions, transforms=alignment.transforms,
+                             max_blur_px=blur, z_smooth=z_smooth)
+        err = (r.depth_dpt - sim.depth_dpt) / spacing
+        results[z_smooth] = (math.sqrt(float(np.mean(err[inner] ** 2))),
+                             float(np.median(r.confidence[textured])))
+    assert inner.mean() > 0.5
+    assert results[None][0] <= 0.25 < results[True][0]
+    assert results[None][1] > results[True][1]
+
+
+def test_a_dense_sweeps_focus_curves_are_smoothed_along_it(scene):
+    """Where a step blurs by less than a pixel the default smooths, as ``z_smooth=True``."""
+    frames, positions = to_uint8(scene["stack"], noise=0.005), scene["positions"]
+    blur = 0.5 * (len(positions) - 1)  # half a pixel a step
+    default = depth_from_focus(frames, positions, max_blur_px=blur)
+    smoothed = depth_from_focus(frames, positions, max_blur_px=blur, z_smooth=True)
+    unsmoothed = depth_from_focus(frames, positions, max_blur_px=blur, z_smooth=False)
+    np.testing.assert_array_equal(default.depth_dpt, smoothed.depth_dpt)
+    assert not np.array_equal(default.confidence, unsmoothed.confidence)
+
+
+@pytest.mark.parametrize(("slices", "largest_blur_px", "smooths"), [
+    (32, 9.7, True),     # 0.31 px a step
+    (8, 9.7, False),     # 1.39 px a step
+    (4, 2.0, True),      # 0.67 px a step
+    (4, 3.0, False),     # exactly one pixel a step
+    (4, None, True),     # no optics: the step's blur is not known
+    (2, 1.0, False),     # fewer than three slices have no curve to smooth
+])
+def test_smoothing_along_the_sweep_follows_the_blur_of_a_step(slices, largest_blur_px,
+                                                              smooths):
+    positions = np.linspace(0.0, 2.5, slices)[::-1]  # (any order)
+    assert smooths_along_sweep(positions, largest_blur_px) is smooths
+
+
+def test_z_smooth_must_be_a_bool_or_none(scene):
+    with pytest.raises(StackError, match="z_smooth"):
+        depth_from_focus(scene["stack"], scene["positions"], z_smooth="yes")
 
 
 def test_an_underexposed_stack_gets_the_depth_of_a_well_exposed_one(monkeypatch):

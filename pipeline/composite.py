@@ -519,6 +519,7 @@ def composite_sharpest(
     transforms=None,
     reached=None,
     glow_radius_px=None,
+    halo_free=None,
 ) -> np.ndarray:
     """Each pixel from the slices focused within ``[lower, upper]`` (the focus the optics
     allow it), weighted by how sharp each is there after warping, relative to the noise of
@@ -587,6 +588,12 @@ def composite_sharpest(
         brighter than the slice nearest the target (:class:`_Beyond`). Default: no rule.
     glow_radius_px : float, with ``reached``
         The largest blur growth of one slice step (px): how far that glow reaches.
+    halo_free : pair of (H, W) float maps, optional
+        The ``[lower, upper]`` each pixel's candidates had before ``lower`` reached down to its
+        own depth, farther than the halo-free map lets it focus (position units). A candidate
+        outside it lets a nearer surface's defocused light over the pixel, and is taken only
+        where that halo costs less than the detail it adds (:class:`_HaloTrade`). Default: no
+        rule.
 
     Returns
     -------
@@ -610,10 +617,12 @@ def composite_sharpest(
     spans = None if spans is None else _spans_map(spans, (h, w))
     beyond = None if reached is None else _Beyond(
         reached, glow_radius_px, f, nearest, linear=linear, white=white)
+    trade = None if halo_free is None else _HaloTrade(halo_free, f, p, todo, nearest, lo, hi)
     measures = _SelectionMeasures(
         f, p, todo, lo, hi, nearest, linear=linear, white=white, window=int(window),
         clipped=spans is not None, luminance=luminance, transforms=transforms, beyond=beyond,
-        cache=len(todo) * h * w * (8 if transforms is not None else 4) <= SELECTION_CACHE_BYTES)
+        cache=len(todo) * h * w * (8 if transforms is not None else 4) <= SELECTION_CACHE_BYTES,
+        trade=trade)
 
     # pass 1: each pixel's best and least candidate measure (the temperature needs both),
     # and the same over its unclipped candidates (see ``spans``)
@@ -729,7 +738,7 @@ class _SelectionMeasures:
     least detail), and each measure loses that floor times its gain."""
 
     def __init__(self, f, p, todo, lo, hi, nearest, *, linear, white, window, clipped,
-                 luminance, transforms, cache: bool, beyond=None):
+                 luminance, transforms, cache: bool, beyond=None, trade=None):
         z, h, w = f.shape[:3]
         self.luminance = _checked_luminance(luminance, transforms, todo, (z, h, w))
         self.transforms = None if transforms is None else np.asarray(transforms, np.float64)
@@ -742,7 +751,7 @@ class _SelectionMeasures:
         def measured(masked: bool = True):
             return _candidate_measures(f, p, todo, lo, hi, nearest, linear=linear, white=white,
                                        window=window, clipped=clipped, luminance=self.luminance,
-                                       masked=masked, beyond=beyond)
+                                       masked=masked, beyond=beyond, trade=trade)
 
         self.measured = measured
 
@@ -813,7 +822,7 @@ def _checked_luminance(luminance, transforms, todo, shape) -> list | None:
 
 def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: float,
                         window: int, clipped: bool = False, luminance=None,
-                        masked: bool = True, beyond=None):
+                        masked: bool = True, beyond=None, trade=None):
     """``(j, measure, candidate, clipped)`` for each slice ``j`` of ``todo`` in turn: its
     sharpness (5x5 Laplacian energy of the encoded luminance) where it is a candidate
     (focused within ``[lo, hi]``, or the slice nearest the target), -inf elsewhere (weight
@@ -836,6 +845,8 @@ def _candidate_measures(f, p, todo, lo, hi, nearest, *, linear: bool, white: flo
         pj = np.float32(p[j])
         candidate = (lo <= pj) & (pj <= hi)
         candidate |= nearest == j
+        if trade is not None:
+            trade.apply(j, candidate)
         y0, y1 = 0, h
         if masked:  # measured only over the rows where the slice is a candidate
             rows = np.flatnonzero(candidate.any(axis=1))
@@ -951,6 +962,90 @@ class _Beyond:
         candidate = candidate.copy()
         candidate[py[drop], px[drop]] = False
         return candidate
+
+
+class _HaloTrade:
+    """:func:`composite_sharpest`'s rule for the candidates focused farther than the halo-free
+    map lets a pixel focus (outside its ``halo_free`` range, down to its own depth): in such a
+    slice the pixel's own detail is sharper, and a nearer surface within blur reach spreads its
+    defocused light over it (a halo). Against the slice nearest the pixel's target (halo-free),
+    the candidate moves the pixel's local mean colour (5x5) by that light, the halo's bias, and
+    adds the detail the halo-free slice's defocus took (the energy of a 3x3 high-pass, 5x5
+    mean): a halo-free composite errs by the detail it lacks, the candidate by its bias. So the
+    candidate weighs nothing where its squared bias is not below the detail it adds (per
+    channel, on sRGB values in [0, 1], or the frames' own linear ones): there it would raise
+    the expected squared error.
+
+    The statistics are taken at the tested pixels only (7 x 7 patches, the frame's edge
+    repeated), from each candidate slice and each pixel's nearest slice: a few percent of the
+    frame, near the depth edges whose halos the map removed."""
+
+    def __init__(self, halo_free, f, p, todo, nearest: np.ndarray, lo, hi):
+        h, w = nearest.shape
+        lower, upper = (_float_map(m, "halo_free", (h, w)) for m in halo_free)
+        # only where the candidates reach beyond the halo-free range (a few pixels)
+        beyond = np.flatnonzero((lo < lower) | (hi > upper))
+        flat_nearest = nearest.reshape(-1)[beyond]
+        lo_b, hi_b = lo.reshape(-1)[beyond], hi.reshape(-1)[beyond]
+        lower_b, upper_b = lower.reshape(-1)[beyond], upper.reshape(-1)[beyond]
+        outside = {}
+        for j in todo:
+            pj = np.float32(p[j])
+            out = (lo_b <= pj) & (pj <= hi_b) & ((pj < lower_b) | (pj > upper_b))
+            out &= flat_nearest != j
+            if out.any():
+                outside[j] = beyond[out]
+        self.drops: dict[int, np.ndarray] = {}
+        if not outside:
+            return
+        tested = np.unique(np.concatenate(list(outside.values())))
+        ys, xs = np.divmod(tested, w)
+        ref_mean = ref_detail = None
+        near_of = nearest.reshape(-1)[tested]
+        for k in np.unique(near_of):
+            mine = near_of == k
+            mean, detail = _patch_statistics(f[int(k)], ys[mine], xs[mine])
+            if ref_mean is None:
+                ref_mean = np.empty((tested.size, mean.shape[1]), np.float32)
+                ref_detail = np.empty(tested.size, np.float32)
+            ref_mean[mine], ref_detail[mine] = mean, detail
+        for j, pixels in outside.items():
+            at = np.searchsorted(tested, pixels)
+            mean, detail = _patch_statistics(f[j], ys[at], xs[at])
+            bias = mean - ref_mean[at]
+            squared_bias = np.mean(bias * bias, axis=1)
+            drop = squared_bias >= np.maximum(detail - ref_detail[at], 0.0)
+            if drop.any():
+                self.drops[j] = pixels[drop]
+
+    def apply(self, j: int, candidate: np.ndarray) -> None:
+        """Clear (in place) slice ``j``'s candidacy where the rule drops it."""
+        dropped = self.drops.get(j)
+        if dropped is not None:
+            candidate.reshape(-1)[dropped] = False
+
+
+def _patch_statistics(frame: np.ndarray, ys: np.ndarray, xs: np.ndarray):
+    """((n, C) mean colour over the 5x5 box around each pixel (``ys``, ``xs``), (n,) mean over
+    that box and the channels of the squared 3x3 high-pass (value less its 3x3 mean)) of
+    ``frame`` ((H, W[, C]), integers scaled to [0, 1]), from 7 x 7 patches (edge repeated)."""
+    h, w = frame.shape[:2]
+    offsets = np.arange(-3, 4)
+    rows = np.clip(ys[:, None] + offsets, 0, h - 1)
+    cols = np.clip(xs[:, None] + offsets, 0, w - 1)
+    patch = frame[rows[:, :, None], cols[:, None, :]].astype(np.float32)
+    if patch.ndim == 3:
+        patch = patch[..., None]
+    if np.issubdtype(frame.dtype, np.integer):
+        patch *= np.float32(1.0 / np.iinfo(frame.dtype).max)
+    inner = patch[:, 1:6, 1:6]
+    mean = inner.mean(axis=(1, 2))
+    # 3x3 box sums at the inner 5 x 5, separably (rows, then columns)
+    rows3 = patch[:, 0:5] + patch[:, 1:6] + patch[:, 2:7]
+    box3 = rows3[:, :, 0:5] + rows3[:, :, 1:6] + rows3[:, :, 2:7]
+    high = inner - box3 * np.float32(1.0 / 9.0)
+    detail = np.mean(high * high, axis=(1, 2, 3))
+    return mean, detail.astype(np.float32)
 
 
 def _noise_sigma(lum: np.ndarray) -> float:

@@ -46,6 +46,10 @@ INTERPOLATIONS = ("auto", "interpolate", "nearest", "sharpest")
 #: candidates also reach one slice step beyond each pixel's depth range (a sparse sweep's
 #: neighbours: :func:`_a_step_beyond`).
 SELECTION_BLUR_PX = 0.5
+#: Blur (pixels) by which the halo-free map must have raised a supported pixel's focus above its
+#: own depth before the slices at that depth become its candidates too (:func:`selection`):
+#: below it the light the map keeps off spreads over less than a pixel.
+HALO_TRADE_BLUR_PX = 1.0
 
 
 class _Lazy:
@@ -408,7 +412,18 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     but never farther than the halo-free map the trusted pixels impose (no focus beyond
     it lets a near object's light in), the same reach beyond either end (``spans``:
     there a highlight's glow in a defocused candidate weighs nothing). The candidates'
-    measured sharpness, on a far finer window, decides among them."""
+    measured sharpness, on a far finer window, decides among them.
+
+    Where the slice steps blur by less than half a pixel, a supported pixel whose focus the
+    halo-free map raised by :data:`HALO_TRADE_BLUR_PX` or more above its own depth also takes
+    candidates down to that depth (``halo_free`` holds the range before): they show its detail
+    sharper with the nearer surface's light spread over it, and each is taken only where that
+    halo costs less than the detail it adds (:func:`composite.composite_sharpest`'s rule). On
+    the independent phone-small that halo-free map had cost 0.6 dB within 2 px of the far side
+    of its edges against no halo correction: the background's blur at a nearer focus cost more
+    than the spread light. (Where the steps blur by more, the candidates already reach a step
+    beyond each pixel's range, and reaching down to its own depth lost on 960x640x8 and
+    320x213x4 scenes: 0.1-0.3 dB.)"""
     units, shape = prepared.focus_units, prepared.shape[1:3]
     target = full_rows(rows, shape)
     radius = max(1, int(prepared.map_depth.window) // 2)
@@ -431,10 +446,26 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     lowest = np.minimum(own, far) if supported is None else np.where(
         supported, own, np.minimum(own, far))
     lower, upper = units.selection_bounds(lowest, near, SELECTION_BLUR_PX)
+    dense = _steps_within_reach(units)
+    halo_free = None
+    if dense and supported is not None:
+        # where the halo-free map raised a supported pixel's focus by a pixel of blur or more,
+        # the slices at its own depth show its detail sharper, with a nearer surface's light
+        # spread over it: they become candidates too, each taken only where that halo costs
+        # less than the detail it adds (composite_sharpest's ``halo_free`` rule)
+        mine = resize_map(obj, shape)
+        raised = np.asarray(supported, bool) & (
+            mine < units.selection_bounds(own, near, HALO_TRADE_BLUR_PX)[0])
+        if raised.any():
+            halo_free = (lower, upper)
+            reach_down = units.selection_bounds(np.minimum(mine, own), near, SELECTION_BLUR_PX)[0]
+            lower = np.where(raised, reach_down, lower)
     if sign < 0:
         lower, upper = -upper, -lower
+        if halo_free is not None:
+            halo_free = (-halo_free[1], -halo_free[0])
     widened = reached = None
-    if not _steps_within_reach(units):
+    if not dense:
         reached = lower.astype(np.float32), upper.astype(np.float32)
         lower, upper = _a_step_beyond(units.slice_focus, sign * lowest, sign * near, lower,
                                       upper)
@@ -454,8 +485,10 @@ def selection(prepared, rows, halo_floor=None) -> dict:
     spans = np.ones(shape, bool) if supported is None else ~np.asarray(supported, bool)
     if widened is not None:
         spans |= widened
+    if halo_free is not None:
+        halo_free = tuple(np.asarray(m, np.float32) for m in halo_free)
     return {"target": target, "lower": lower, "upper": upper, "slices": slices,
-            "spans": spans, "reached": reached,
+            "spans": spans, "reached": reached, "halo_free": halo_free,
             "glow_radius_px": None if reached is None else _largest_step_blur_px(units)}
 
 
@@ -579,6 +612,7 @@ def _gather(prepared, interpolation: str, halo_map: _HaloMap, out_dtype: str,
             spans=chosen["spans"],
             reached=chosen["reached"],
             glow_radius_px=chosen["glow_radius_px"],
+            halo_free=chosen["halo_free"],
             **_selection_luminance(prepared, chosen["slices"]),
         )
     else:

@@ -293,3 +293,67 @@ def test_a_lone_unsupported_depth_is_told_from_a_surface():
     assert _lone_unsupported(SimpleNamespace(sorted_index=rank, supported=None)) is None
     assert _lone_unsupported(SimpleNamespace(sorted_index=np.full((4, 4), 3.0, np.float32),
                                              supported=np.zeros((4, 4), bool))) is None
+
+
+def _halo_stack():
+    """Two slices of a textured surface focused at position 0: slice 1 (position 1, the
+    halo-free focus) shows it blurred; slice 0 (its own depth) shows it sharp, and on the
+    left half a nearer surface's defocused light over it (a halo: +60 codes of red)."""
+    sharp = _surface(3)
+    soft = cv2.GaussianBlur(sharp, (0, 0), 1.5)
+    halo = sharp.astype(np.int16)
+    halo[:, : SIZE // 2, 0] += 60
+    return np.stack([np.clip(halo, 0, 255).astype(np.uint8), soft]), sharp, soft
+
+
+def _select_beyond_halo_free(frames, *, rule: bool):
+    shape = (SIZE, SIZE)
+    target = np.ones(shape)  # the halo-free map: slice 1
+    lower, upper = np.full(shape, -0.25, np.float32), np.full(shape, 1.25, np.float32)
+    halo_free = (np.full(shape, 0.75, np.float32), upper) if rule else None
+    return composite_sharpest(frames, np.arange(2.0), target, lower=lower, upper=upper,
+                              out_dtype="input", halo_free=halo_free)
+
+
+def test_a_candidate_beyond_the_halo_free_map_is_taken_only_where_its_halo_costs_less():
+    """Slice 0 lies beyond the halo-free range: it is kept where it adds detail and no halo
+    (the right half: its sharp view), and weighs nothing where its halo's squared bias is
+    above the detail it adds (the left half: the blurred, halo-free view)."""
+    frames, sharp, soft = _halo_stack()
+    inner = np.s_[4:-4]
+    left, right = np.s_[inner, 4:SIZE // 2 - 4], np.s_[inner, SIZE // 2 + 4:-4]
+    # without the rule the sharper slice wins everywhere, halo and all
+    old = _select_beyond_halo_free(frames, rule=False)
+    np.testing.assert_array_equal(old[left], frames[0][left])
+    new = _select_beyond_halo_free(frames, rule=True)
+    np.testing.assert_array_equal(new[left], soft[left])
+    np.testing.assert_array_equal(new[right], sharp[right])
+
+
+def test_the_halo_rule_keeps_every_candidate_inside_the_halo_free_range():
+    frames, _, _ = _halo_stack()
+    shape = (SIZE, SIZE)
+    common = dict(lower=np.full(shape, -0.25, np.float32), upper=np.full(shape, 1.25, np.float32))
+    plain = composite_sharpest(frames, np.arange(2.0), np.ones(shape), **common)
+    wide = composite_sharpest(frames, np.arange(2.0), np.ones(shape), **common,
+                              halo_free=(common["lower"], common["upper"]))
+    np.testing.assert_array_equal(plain, wide)
+    with pytest.raises(StackError, match="halo_free"):
+        composite_sharpest(frames, np.arange(2.0), np.ones(shape), **common,
+                           halo_free=(np.zeros((4, 4)), np.zeros((4, 4))))
+
+
+def test_patch_statistics_are_the_box_means_and_high_pass_energy():
+    from focusd.pipeline.composite import _patch_statistics
+
+    rng = np.random.default_rng(1)
+    frame = (rng.random((20, 30, 3)) * 255).astype(np.uint8)
+    ys, xs = np.array([0, 7, 19]), np.array([0, 12, 29])
+    mean, detail = _patch_statistics(frame, ys, xs)
+    values = np.pad(frame.astype(np.float64) / 255.0, ((3, 3), (3, 3), (0, 0)), mode="edge")
+    for k, (y, x) in enumerate(zip(ys, xs, strict=True)):
+        patch = values[y:y + 7, x:x + 7]
+        box3 = np.array([[patch[r - 1:r + 2, c - 1:c + 2].mean(axis=(0, 1)) for c in range(1, 6)]
+                         for r in range(1, 6)])
+        np.testing.assert_allclose(mean[k], patch[1:6, 1:6].mean(axis=(0, 1)), atol=1e-6)
+        np.testing.assert_allclose(detail[k], ((patch[1:6, 1:6] - box3) ** 2).mean(), rtol=1e-4)

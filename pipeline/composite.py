@@ -976,9 +976,9 @@ class _HaloTrade:
     channel, on sRGB values in [0, 1], or the frames' own linear ones): there it would raise
     the expected squared error.
 
-    The statistics are taken at the tested pixels only (7 x 7 patches, the frame's edge
-    repeated), from each candidate slice and each pixel's nearest slice: a few percent of the
-    frame, near the depth edges whose halos the map removed."""
+    The statistics are taken at the tested pixels only (7 x 7 windows), from each candidate
+    slice and each pixel's nearest slice: under a percent of the frame, near the depth edges
+    whose halos the map removed."""
 
     def __init__(self, halo_free, f, p, todo, nearest: np.ndarray, lo, hi):
         h, w = nearest.shape
@@ -1028,24 +1028,29 @@ class _HaloTrade:
 def _patch_statistics(frame: np.ndarray, ys: np.ndarray, xs: np.ndarray):
     """((n, C) mean colour over the 5x5 box around each pixel (``ys``, ``xs``), (n,) mean over
     that box and the channels of the squared 3x3 high-pass (value less its 3x3 mean)) of
-    ``frame`` ((H, W[, C]), integers scaled to [0, 1]), from 7 x 7 patches (edge repeated)."""
+    ``frame`` ((H, W[, C]), integers scaled to [0, 1]), from the 7 x 7 window centred on each
+    pixel (within 3 px of the frame's edge, the nearest window inside it)."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    if frame.shape[0] < 7 or frame.shape[1] < 7:
+        pad = [(0, max(0, 7 - frame.shape[0])), (0, max(0, 7 - frame.shape[1]))]
+        frame = np.pad(frame, pad + [(0, 0)] * (frame.ndim - 2), mode="edge")
     h, w = frame.shape[:2]
-    offsets = np.arange(-3, 4)
-    rows = np.clip(ys[:, None] + offsets, 0, h - 1)
-    cols = np.clip(xs[:, None] + offsets, 0, w - 1)
-    patch = frame[rows[:, :, None], cols[:, None, :]].astype(np.float32)
+    windows = sliding_window_view(frame, (7, 7), axis=(0, 1))  # (h-6, w-6[, C], 7, 7), a view
+    patch = windows[np.clip(ys - 3, 0, h - 7), np.clip(xs - 3, 0, w - 7)].astype(np.float32)
     if patch.ndim == 3:
-        patch = patch[..., None]
+        patch = patch[:, None]
     if np.issubdtype(frame.dtype, np.integer):
         patch *= np.float32(1.0 / np.iinfo(frame.dtype).max)
-    inner = patch[:, 1:6, 1:6]
-    mean = inner.mean(axis=(1, 2))
+    n, channels = patch.shape[:2]
+    inner = np.ascontiguousarray(patch[:, :, 1:6, 1:6])
+    mean = inner.reshape(n, channels, 25).mean(axis=2)
     # 3x3 box sums at the inner 5 x 5, separably (rows, then columns)
-    rows3 = patch[:, 0:5] + patch[:, 1:6] + patch[:, 2:7]
-    box3 = rows3[:, :, 0:5] + rows3[:, :, 1:6] + rows3[:, :, 2:7]
+    rows3 = patch[:, :, 0:5] + patch[:, :, 1:6] + patch[:, :, 2:7]
+    box3 = rows3[..., 0:5] + rows3[..., 1:6] + rows3[..., 2:7]
     high = inner - box3 * np.float32(1.0 / 9.0)
-    detail = np.mean(high * high, axis=(1, 2, 3))
-    return mean, detail.astype(np.float32)
+    high *= high
+    return mean, high.reshape(n, -1).mean(axis=1).astype(np.float32)
 
 
 def _noise_sigma(lum: np.ndarray) -> float:

@@ -977,8 +977,8 @@ class _HaloTrade:
     the expected squared error.
 
     The statistics are taken at the tested pixels only (7 x 7 windows), from each candidate
-    slice and each pixel's nearest slice: under a percent of the frame, near the depth edges
-    whose halos the map removed."""
+    slice and each pixel's nearest slice: 0.2-1 % of the frame on the scenes measured, near
+    the depth edges whose halos the map removed."""
 
     def __init__(self, halo_free, f, p, todo, nearest: np.ndarray, lo, hi):
         h, w = nearest.shape

@@ -2091,20 +2091,20 @@ def _measured_depth(plan: _Plan, scan: dict, clipped_union: dict, extra: dict,
         coverage = _coverage(plan.transforms, plan.order, (plan.h, plan.w))
     unseen = _unseen_peaks(scan["best_idx"], coverage)
     defocused = scan.get("defocused")
-    if defocused is not None and defocused[0].any():
+    moved = defocused is not None and bool(defocused[0].any())
+    # each pixel's peak slice: where a peak moved, the slice it moved to
+    focus_rank = np.where(defocused[0], defocused[1], scan["best_idx"]) if moved \
+        else scan["best_idx"]
+    if moved:
         # a peak that moved counts only where the slice it moved to sees the pixel too
-        moved_unseen = _unseen_peaks(np.where(defocused[0], defocused[1], scan["best_idx"]),
-                                     coverage)
+        moved_unseen = _unseen_peaks(focus_rank, coverage)
         if moved_unseen is not None:
             unseen = moved_unseen if unseen is None else unseen | moved_unseen
     if unseen is not None:
         confidence[unseen] = 0.0
         extra["unseen_peak_fraction"] = float(unseen.mean())
     glare, glare_cores = None, []
-    # (the glow's reach is judged in the slice each pixel's depth comes from: where a peak
-    # moved, the slice it moved to)
-    focus_rank = scan["best_idx"] if defocused is None else np.where(
-        defocused[0], defocused[1], scan["best_idx"])
+    # (the glow's reach is judged in the slice each pixel's depth comes from)
     found = _highlight_reach(clipped_union, scan["best_idx"], m.window, plan.max_blur_px,
                              slices=plan.z, x_sorted=plan.x_sorted, focus_rank=focus_rank)
     if found is not None:

@@ -351,15 +351,17 @@ def test_patch_statistics_are_the_box_means_and_high_pass_energy():
     ys, xs = np.array([0, 7, 19]), np.array([0, 12, 29])
     mean, detail = _patch_statistics(frame, ys, xs)
     values = frame.astype(np.float64) / 255.0
+    grey_mean, grey_detail = _patch_statistics(frame[..., 1], ys, xs)
     for k, (y, x) in enumerate(zip(ys, xs, strict=True)):
         # (within 3 px of the edge: the nearest whole window)
         y0, x0 = min(max(y - 3, 0), 20 - 7), min(max(x - 3, 0), 30 - 7)
         patch = values[y0:y0 + 7, x0:x0 + 7]
         box3 = np.array([[patch[r - 1:r + 2, c - 1:c + 2].mean(axis=(0, 1)) for c in range(1, 6)]
                          for r in range(1, 6)])
+        high = patch[1:6, 1:6] - box3
         np.testing.assert_allclose(mean[k], patch[1:6, 1:6].mean(axis=(0, 1)), atol=1e-6)
-        np.testing.assert_allclose(detail[k], ((patch[1:6, 1:6] - box3) ** 2).mean(), rtol=1e-4)
-    grey_mean, grey_detail = _patch_statistics(frame[..., 1], ys, xs)
-    np.testing.assert_allclose(grey_mean[:, 0], mean[:, 1], atol=1e-6)
+        np.testing.assert_allclose(detail[k], (high ** 2).mean(), rtol=1e-4)
+        np.testing.assert_allclose(grey_mean[k, 0], mean[k, 1], atol=1e-6)
+        np.testing.assert_allclose(grey_detail[k], (high[..., 1] ** 2).mean(), rtol=1e-4)
     tiny_mean, _ = _patch_statistics(frame[:4, :5], np.array([1]), np.array([2]))
     assert tiny_mean.shape == (1, 3) and np.isfinite(tiny_mean).all()

@@ -1410,7 +1410,8 @@ def _clipped_area_foci(areas: np.ndarray) -> np.ndarray:
     for c in range(n):
         at = np.flatnonzero(clipped[:, c])
         if at.size < 3:
-            out[c] = at[len(at) // 2]
+            # two counts fit any valley: its vertex is on the smaller one's side
+            out[c] = _smallest_area_rank(areas[:, c])
             continue
         tied = np.flatnonzero(sse[:, c] <= sse[:, c].min() * (1 + 1e-9) + 1e-9)
         out[c] = at[np.abs(at - foci[tied[len(tied) // 2]]).argmin()]

@@ -1093,6 +1093,25 @@ def test_a_blooming_highlights_focus_is_the_vertex_of_its_clipped_areas():
     np.testing.assert_array_equal(together, [_clipped_area_focus(c) for c in columns] * 70)
 
 
+def test_a_highlight_clipped_in_two_slices_is_in_focus_where_its_area_is_smaller():
+    # two counts fit any valley, so there is no vertex to fit; its vertex lies on the smaller
+    # count's side. (The middle of the two, the later one, was taken: every point light of
+    # highlights-small thinned to 2 slices got its focus in the slice it is blurred most in.)
+    from focusd.pipeline.depth import _clipped_area_foci
+
+    def focus(*counts):
+        return int(_clipped_area_foci(np.array(counts, np.float64)[:, None])[0])
+
+    assert focus(7, 14) == 0
+    assert focus(14, 7) == 1
+    # within the bloom test's noise of each other: no side, the middle of the two as before
+    assert focus(7, 8) == 1
+    # a slice where it does not clip is left out; one clipping slice is its own focus
+    assert focus(0, 7, 14) == 1
+    assert focus(0, 14, 7) == 2
+    assert focus(0, 5, 0) == 1
+
+
 def test_bloom_cores_are_each_lights_clipped_pixels_at_its_focus():
     # blooming point lights (clipped radius 1 + 0.5 |rank - focus| px) at known foci: each core
     # is that light's clipped pixels in the slice of its focus, dilated by a pixel, and no

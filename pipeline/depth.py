@@ -1169,7 +1169,8 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     pixel's window: with ``x_sorted`` (the sorted lens positions) and ``focus_rank`` (each
     pixel's peak, sorted rank) a pixel is in a bloom's reach only where, in the slice of its
     peak, the bloom's blur (``max_blur_px`` times that slice's distance from the bloom's own
-    focus over the sweep's range) plus the window's half-width and the derivative stencil's
+    focus over the sweep's range; a bloom in focus in the farthest slice, from infinity when
+    the sweep stops short of it) plus the window's half-width and the derivative stencil's
     pixel reaches it from the bloom's core. A peak in a slice the glow does not reach is the
     pixel's own detail, however near the light: a dark surface's edge beside a reflection
     that is compact at the surface's focus (where the whole reach took it, the edge went to
@@ -1277,17 +1278,21 @@ def _glare_zone(labels, radius: int, blooms, steady, cores, window: int, max_blu
     by_peak = (blooms and max_blur_px and focus_rank is not None and x_sorted is not None
                and x_sorted.size > 1 and x_sorted[-1] > x_sorted[0])
 
-    def reach_of(components):
+    def reach_of(components, reach: int):
         lut = np.zeros(int(labels.max()) + 1, np.uint8)
         lut[components] = 1
-        return cv2.dilate(lut[labels], _disc(radius)) > 0
+        return cv2.dilate(lut[labels], _disc(reach)) > 0
 
     if not by_peak:
-        return reach_of(blooms + steady)
-    zone = reach_of(blooms) & _glow_in_peak_slice(cores, labels.shape, radius, window,
-                                                  float(max_blur_px), x_sorted, focus_rank)
+        return reach_of(blooms + steady, radius)
+    # a bloom in focus in the farthest slice may be focused beyond it, up to infinity: its
+    # reach is that of the largest blur a light that far shows in the sweep
+    widest = float(x_sorted[-1] - min(float(x_sorted[0]), 0.0)) / float(x_sorted[-1] - x_sorted[0])
+    bloom_reach = max(radius, window // 2 + int(math.ceil(float(max_blur_px) * widest)))
+    zone = reach_of(blooms, bloom_reach) & _glow_in_peak_slice(
+        cores, labels.shape, bloom_reach, window, float(max_blur_px), x_sorted, focus_rank)
     if steady:
-        zone |= reach_of(steady)
+        zone |= reach_of(steady, radius)
     return zone
 
 
@@ -1295,7 +1300,10 @@ def _glow_in_peak_slice(cores, shape, radius: int, window: int, max_blur_px: flo
                         x_sorted: np.ndarray, focus_rank) -> np.ndarray:
     """(H, W) bool of ``shape``: the pixels within ``radius`` + 1 px of a bloom's core
     (``cores`` as :func:`_bloom_cores` gives them) that its glow reaches in the slice of
-    their own peak (``focus_rank``, sorted ranks; :func:`_highlight_reach`)."""
+    their own peak (``focus_rank``, sorted ranks; :func:`_highlight_reach`). A bloom in focus
+    in the farthest slice (rank 0) is reckoned at infinity (0 dpt) when the sweep stops short
+    of it: its clipped area is smallest there, but its focus may lie beyond, and a light
+    there shows a larger blur in every slice than one focused on that slice."""
     height, width = shape
     reached = np.zeros((height, width), bool)
     span = float(x_sorted[-1] - x_sorted[0])
@@ -1309,8 +1317,8 @@ def _glow_in_peak_slice(cores, shape, radius: int, window: int, max_blur_px: flo
         outside[rows - y0, cols - x0] = 0
         distance = cv2.distanceTransform(outside, cv2.DIST_L2, 5)
         peak = np.clip(np.asarray(focus_rank[y0:y1, x0:x1], np.int64), 0, top)
-        glow = np.float32(max_blur_px / span) * np.abs(
-            x_sorted[peak] - x_sorted[min(int(rank), top)]).astype(np.float32)
+        focus = min(float(x_sorted[0]), 0.0) if int(rank) == 0 else x_sorted[min(int(rank), top)]
+        glow = np.float32(max_blur_px / span) * np.abs(x_sorted[peak] - focus).astype(np.float32)
         reached[y0:y1, x0:x1] |= distance <= glow + np.float32(window // 2 + 1)
     return reached
 

@@ -1176,6 +1176,38 @@ def test_a_blooms_reach_is_judged_in_the_slice_of_each_pixels_peak():
         assert zone[centre]  # the light itself, always
 
 
+def test_a_bloom_in_focus_at_the_far_end_of_a_sweep_short_of_infinity_glows_as_from_infinity():
+    # a light blooming from the farthest slice (sorted rank 0; clipped radius 1 + 0.5 rank px)
+    # of a sweep whose largest blur is 4 px over its 1.5 dpt: focused on that slice it would
+    # show 4 px of blur in the nearest one, but its clipped area is smallest there wherever
+    # beyond it the light lies, and from infinity it shows 4 px x 2.5 / 1.5 = 6.7 px. A pixel
+    # 12 px from it (10 px beyond the core: its radius 1, dilated by a pixel), peaking in the
+    # nearest slice, is reached (6.7 + the window's half-width and a pixel = 11.7) where the
+    # sweep stops at 1 dpt, and not where it reaches infinity (4 + 5 = 9)
+    from focusd.pipeline.depth import _highlight_reach
+
+    slices, shape, centre = 16, (64, 64), (32, 32)
+    masks = []
+    for rank in range(slices):
+        m = np.zeros(shape, np.uint8)
+        cv2.circle(m, centre[::-1], int(round(1 + 0.5 * rank)), 1, -1)
+        masks.append(m > 0)
+    pixel = (centre[0], centre[1] + 12)
+    for x_sorted, reached in ((np.linspace(1.0, 2.5, slices), True),
+                              (np.linspace(0.0, 1.5, slices), False)):
+        zone, cores = _highlight_reach(_clipped_record(masks), np.zeros(shape, np.uint16), 9,
+                                       4.0, slices=slices, x_sorted=x_sorted,
+                                       focus_rank=np.full(shape, slices - 1, np.uint16))
+        assert [rank for _, rank in cores] == [0]
+        assert zone[pixel] == reached, x_sorted[0]
+        # peaking in the light's own slice it is reached neither way (from infinity the glow
+        # there is 4 px x 1.0 / 1.5 = 2.7 px, plus 5)
+        zone, _ = _highlight_reach(_clipped_record(masks), np.zeros(shape, np.uint16), 9, 4.0,
+                                   slices=slices, x_sorted=x_sorted,
+                                   focus_rank=np.zeros(shape, np.uint16))
+        assert not zone[pixel]
+
+
 def test_a_bright_neighbours_glow_does_not_decide_a_dark_pixels_focus(monkeypatch):
     # A dark, weakly textured surface with a bright stripe on it, in focus at slice 7 of 10;
     # noise even in encoded values (an sRGB camera's). In the slices focused far from it the

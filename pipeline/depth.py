@@ -1286,9 +1286,10 @@ def _glare_zone(labels, radius: int, blooms, steady, cores, window: int, max_blu
     if not by_peak:
         return reach_of(blooms + steady, radius)
     # a bloom in focus in the farthest slice may be focused beyond it, up to infinity: its
-    # reach is that of the largest blur a light that far shows in the sweep
+    # reach is that of the largest blur a light that far shows in the sweep, with the
+    # window's half-width and the derivative stencil's pixel, as _glow_in_peak_slice has it
     widest = float(x_sorted[-1] - min(float(x_sorted[0]), 0.0)) / float(x_sorted[-1] - x_sorted[0])
-    bloom_reach = max(radius, window // 2 + int(math.ceil(float(max_blur_px) * widest)))
+    bloom_reach = max(radius, window // 2 + 1 + int(math.ceil(float(max_blur_px) * widest)))
     zone = reach_of(blooms, bloom_reach) & _glow_in_peak_slice(
         cores, labels.shape, bloom_reach, window, float(max_blur_px), x_sorted, focus_rank)
     if steady:

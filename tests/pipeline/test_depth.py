@@ -1176,6 +1176,28 @@ def test_a_blooms_reach_is_judged_in_the_slice_of_each_pixels_peak():
         assert zone[centre]  # the light itself, always
 
 
+def test_a_blooms_reach_includes_the_derivative_stencils_pixel_beyond_its_glow():
+    # a light that hardly grows (clipped radius 1 at its focus, rank 0, and 2 elsewhere), a
+    # largest blur of 4 px and a 9 px window: in the nearest slice its glow reaches 4 px past
+    # its core (radius 2 once dilated), and the measure reads it from the window's half-width
+    # and the 3x3 stencil's pixel beyond: 11 px from its centre. The zone was cut a pixel short
+    # there (at the union of its clipped pixels dilated by the half-width and the blur alone).
+    from focusd.pipeline.depth import _highlight_reach
+
+    slices, shape, centre = 16, (64, 64), (32, 32)
+    masks = []
+    for rank in range(slices):
+        m = np.zeros(shape, np.uint8)
+        cv2.circle(m, centre[::-1], 1 if rank == 0 else 2, 1, -1)
+        masks.append(m > 0)
+    zone, cores = _highlight_reach(_clipped_record(masks), np.zeros(shape, np.uint16), 9, 4.0,
+                                   slices=slices, x_sorted=np.linspace(0.0, 1.5, slices),
+                                   focus_rank=np.full(shape, slices - 1, np.uint16))
+    assert [rank for _, rank in cores] == [0]
+    assert zone[centre[0], centre[1] + 11]
+    assert not zone[centre[0], centre[1] + 12]
+
+
 def test_a_bloom_in_focus_at_the_far_end_of_a_sweep_short_of_infinity_glows_as_from_infinity():
     # a light blooming from the farthest slice (sorted rank 0; clipped radius 1 + 0.5 rank px)
     # of a sweep whose largest blur is 4 px over its 1.5 dpt: focused on that slice it would

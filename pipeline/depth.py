@@ -1151,7 +1151,10 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     larger than the sweep's blur disc, at no such focus does that mean stay at or below the
     area there (a bright surface clipping where it is sharp; a point's few clipped pixels are
     too few for their trend to tell its focus from a neighbouring surface's).
-    The foci are the peak (``peak_rank``, sorted slice ranks) in a ring just beyond the
+    The sweep's blur disc is that of the largest blur a light shows in the sweep wherever it
+    lies, from infinity when the sweep stops short of it (:func:`_beyond_far_end`; a starfield
+    beyond a 2-slice sweep clips 7-13 px per light, several times the disc of the sweep's own
+    blur). The foci are the peak (``peak_rank``, sorted slice ranks) in a ring just beyond the
     component's reach, where the surface it sits on is measured unconfounded: the ring's
     median, or its quartiles where it holds two surfaces.
 
@@ -1183,7 +1186,10 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
     union = clipped.get("mask")
     if union is None or not union.any():
         return None
-    radius = window // 2 + (int(math.ceil(max_blur_px)) if max_blur_px else 0)
+    # the largest blur a light shows in the sweep, wherever it lies: from infinity, when the
+    # sweep stops short of it (as a bloom in focus in the farthest slice: _glow_in_peak_slice)
+    largest = float(max_blur_px) * _beyond_far_end(x_sorted) if max_blur_px else None
+    radius = window // 2 + (int(math.ceil(largest)) if largest else 0)
     n, labels, boxes, _ = cv2.connectedComponentsWithStats(union.view(np.uint8), connectivity=8)
     z = int(peak_rank.max()) + 1 if peak_rank.size else 1
     z = max(z, slices, 1 + max(rank for rank, _ in clipped["slices"]))
@@ -1217,7 +1223,7 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
         quartiles.append(low + (at - lo) * (ring_rank[starts + hi] - low))
     for c, q25, q50, q75 in zip(owners, *quartiles, strict=True):
         foci[int(c)] = sorted({int(q25), int(q50), int(q75)})
-    blur = float(max_blur_px) if max_blur_px else float(window // 2)
+    blur = largest if largest else float(window // 2)
     disc_area = math.pi * max(blur, 1.0) ** 2
     blooms, steady = [], []
     # a bloom grows by more than noise (so its largest count exceeds its smallest by that),
@@ -1288,13 +1294,25 @@ def _glare_zone(labels, radius: int, blooms, steady, cores, window: int, max_blu
     # a bloom in focus in the farthest slice may be focused beyond it, up to infinity: its
     # reach is that of the largest blur a light that far shows in the sweep, with the
     # window's half-width and the derivative stencil's pixel, as _glow_in_peak_slice has it
-    widest = float(x_sorted[-1] - min(float(x_sorted[0]), 0.0)) / float(x_sorted[-1] - x_sorted[0])
+    widest = _beyond_far_end(x_sorted)
     bloom_reach = max(radius, window // 2 + 1 + int(math.ceil(float(max_blur_px) * widest)))
     zone = reach_of(blooms, bloom_reach) & _glow_in_peak_slice(
         cores, labels.shape, bloom_reach, window, float(max_blur_px), x_sorted, focus_rank)
     if steady:
         zone |= reach_of(steady, radius)
     return zone
+
+
+def _beyond_far_end(x_sorted) -> float:
+    """How much larger than ``max_blur_px`` (the largest blur between the sweep's own ends) the
+    blur of a light at infinity is in the sweep's nearest slice: ``x_max / (x_max - x_min)``
+    for a sweep (sorted dioptres) that stops short of infinity, else (or unknown) 1."""
+    if x_sorted is None or len(x_sorted) < 2:
+        return 1.0
+    lo, hi = float(np.min(x_sorted)), float(np.max(x_sorted))
+    if not hi > lo or lo <= 0.0:
+        return 1.0
+    return hi / (hi - lo)
 
 
 def _glow_in_peak_slice(cores, shape, radius: int, window: int, max_blur_px: float,

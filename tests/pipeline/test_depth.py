@@ -1198,6 +1198,30 @@ def test_a_blooms_reach_includes_the_derivative_stencils_pixel_beyond_its_glow()
     assert not zone[centre[0], centre[1] + 12]
 
 
+def test_a_point_is_told_from_a_surface_by_the_largest_blur_a_light_can_show_in_the_sweep():
+    # a light of 13 clipped pixels in both slices of a 2-slice sweep, the sweep's largest blur
+    # 1.25 px: larger than that blur's disc (4.9 px), so where the sweep reaches infinity it is
+    # a bright surface clipping where it is sharp, and confounds nothing. Where the sweep stops
+    # at 1 dpt a light beyond it shows up to 1.25 x 2 / 1 = 2.5 px of blur, a disc of 19.6 px:
+    # it may be a point light clipped in every slice (highlights-small thinned to 2 slices, its
+    # lights at 0.33 dpt), which confounds its whole reach
+    from focusd.pipeline.depth import _highlight_reach
+
+    shape, centre = (48, 48), (24, 24)
+    m = np.zeros(shape, np.uint8)
+    cv2.circle(m, centre[::-1], 2, 1, -1)
+    assert (m > 0).sum() == 13
+    masks = [m > 0, m > 0]
+    options = {"slices": 2, "focus_rank": np.ones(shape, np.uint16)}
+    short = _highlight_reach(_clipped_record(masks), np.zeros(shape, np.uint16), 5, 1.25,
+                             x_sorted=np.array([1.0, 2.0]), **options)
+    assert short is not None
+    zone, cores = short
+    assert cores == [] and zone[centre] and zone[centre[0], centre[1] + 6]
+    assert _highlight_reach(_clipped_record(masks), np.zeros(shape, np.uint16), 5, 1.25,
+                            x_sorted=np.array([0.0, 1.0]), **options) is None
+
+
 def test_a_bloom_in_focus_at_the_far_end_of_a_sweep_short_of_infinity_glows_as_from_infinity():
     # a light blooming from the farthest slice (sorted rank 0; clipped radius 1 + 0.5 rank px)
     # of a sweep whose largest blur is 4 px over its 1.5 dpt: focused on that slice it would

@@ -1277,7 +1277,8 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
 def _glare_zone(labels, radius: int, blooms, steady, cores, window: int, max_blur_px,
                 x_sorted, focus_rank) -> np.ndarray:
     """(H, W) bool: the pixels the ``blooms`` and ``steady`` components of ``labels``
-    confound (:func:`_highlight_reach`): each one's whole reach (``radius``), a bloom's only
+    confound (:func:`_highlight_reach`): each one's whole reach (``radius``: the window's
+    half-width and the largest blur a light shows in the sweep), a bloom's only
     where its glow reaches a pixel in the slice of its peak when ``x_sorted`` and
     ``focus_rank`` are given."""
     x_sorted = None if x_sorted is None else np.asarray(x_sorted, np.float64)
@@ -1291,11 +1292,10 @@ def _glare_zone(labels, radius: int, blooms, steady, cores, window: int, max_blu
 
     if not by_peak:
         return reach_of(blooms + steady, radius)
-    # a bloom in focus in the farthest slice may be focused beyond it, up to infinity: its
-    # reach is that of the largest blur a light that far shows in the sweep, with the
-    # window's half-width and the derivative stencil's pixel, as _glow_in_peak_slice has it
-    widest = _beyond_far_end(x_sorted)
-    bloom_reach = max(radius, window // 2 + 1 + int(math.ceil(float(max_blur_px) * widest)))
+    # (``radius`` holds the largest blur a light shows in the sweep, from infinity when the
+    # sweep stops short of it, and the window's half-width; a bloom's glow reaches the
+    # derivative stencil's pixel beyond, as _glow_in_peak_slice reckons it)
+    bloom_reach = radius + 1
     zone = reach_of(blooms, bloom_reach) & _glow_in_peak_slice(
         cores, labels.shape, bloom_reach, window, float(max_blur_px), x_sorted, focus_rank)
     if steady:

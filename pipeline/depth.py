@@ -1225,7 +1225,7 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
         foci[int(c)] = sorted({int(q25), int(q50), int(q75)})
     blur = largest if largest else float(window // 2)
     disc_area = math.pi * max(blur, 1.0) ** 2
-    blooms, steady = [], []
+    blooms, steady, passed = [], [], []
     # a bloom grows by more than noise (so its largest count exceeds its smallest by that),
     # a steady point clips in every slice: the rest (a noisy near-white surface clips in
     # thousands of specks) need no look
@@ -1260,18 +1260,40 @@ def _highlight_reach(clipped: dict, peak_rank, window: int, max_blur_px: float |
             grown = float(a[f + 1 :].max()) if a.max() <= disc_area else float(a[f + 1 :].mean())
             if smallest and grown >= _BLOOM_GROWTH * a[f] and grown - a[f] > _BLOOM_NOISE_PX:
                 blooms.append(c)
+                passed.append(f)
                 break
         else:
             if a[:slices].min() > 0 and a.max() <= disc_area:
                 steady.append(c)  # a point clipped in every slice: no focus, all glow
     if not blooms and not steady:
         return None
-    # each bloom's own focus: the vertex of its clipped area's valley over the sweep; its
-    # core there, the pixels it clips in that slice
-    cores = _bloom_cores(blooms, _clipped_area_foci(areas[:, blooms]) if blooms else [],
-                         labels, boxes, dict(clipped["slices"]))
+    # each bloom's own focus: the vertex of its clipped area's valley over the sweep (short of
+    # where its glow fades: _unfaded_foci); its core there, the pixels it clips in that slice
+    foci_fit = _unfaded_foci(areas, blooms, passed) if blooms else []
+    cores = _bloom_cores(blooms, foci_fit, labels, boxes, dict(clipped["slices"]))
     return _glare_zone(labels, radius, blooms, steady, cores, window, max_blur_px, x_sorted,
                        focus_rank), cores
+
+
+def _unfaded_foci(areas: np.ndarray, blooms: list, grew_from: list) -> np.ndarray:
+    """(N,) int: each bloom's focus (sorted rank), the vertex :func:`_clipped_area_foci` fits
+    to its clipped areas (``areas[:, blooms[i]]``), unless that lies beyond the largest count
+    on the nearer side of ``grew_from[i]``, the focus from which the bloom test saw it grow.
+
+    A bloom's clipped area grows away from its focus only while its glow stays above the
+    clipping level; farther out the glow dims and the count falls, down to a few pixels or
+    none, which the valley does not model. A light beyond a sparse sweep's far end, or a
+    moderately bright one, can then clip least in the slice where its glow has faded (counts
+    11, 24, 23, 5 over four slices), and its core there would put its depth in that slice,
+    where it is blurred most, for the halo-free map to spread. Such a vertex is replaced by
+    the smallest count before the largest one (:func:`_smallest_area_rank`)."""
+    foci = np.array(_clipped_area_foci(areas[:, blooms]), np.int64)
+    for i, (c, f) in enumerate(zip(blooms, grew_from, strict=True)):
+        a = areas[:, c]
+        largest = f + 1 + int(np.argmax(a[f + 1 :]))
+        if foci[i] > largest:
+            foci[i] = _smallest_area_rank(a[: largest + 1])
+    return foci
 
 
 def _glare_zone(labels, radius: int, blooms, steady, cores, window: int, max_blur_px,

@@ -1176,6 +1176,23 @@ def test_a_blooms_reach_is_judged_in_the_slice_of_each_pixels_peak():
         assert zone[centre]  # the light itself, always
 
 
+def test_a_blooms_focus_is_not_where_its_glow_has_faded():
+    # counts 11, 24, 23, 5 over four slices, seen to grow from the farthest: past its largest
+    # count the glow dims below the clipping level, and the valley's vertex (the fewest, 5 px
+    # in the nearest slice, where it is blurred most) is no focus; the smallest count before
+    # the largest one is. A valley whose vertex lies before its largest count is kept.
+    from focusd.pipeline.depth import _clipped_area_foci, _unfaded_foci
+
+    hill = np.array([11, 24, 23, 5], np.float64)[:, None]
+    assert _clipped_area_foci(hill)[0] == 3
+    assert _unfaded_foci(hill, [0], [0])[0] == 0
+    valley = np.array([20, 10, 5, 10, 20], np.float64)[:, None]
+    assert _unfaded_foci(valley, [0], [2])[0] == _clipped_area_foci(valley)[0] == 2
+    # two blooms at once, each by its own counts
+    both = np.concatenate([hill, np.array([[3], [24], [23], [26]], np.float64)], axis=1)
+    np.testing.assert_array_equal(_unfaded_foci(both, [0, 1], [0, 0]), [0, 0])
+
+
 def test_a_blooms_reach_includes_the_derivative_stencils_pixel_beyond_its_glow():
     # a light that hardly grows (clipped radius 1 at its focus, rank 0, and 2 elsewhere), a
     # largest blur of 4 px and a 9 px window: in the nearest slice its glow reaches 4 px past

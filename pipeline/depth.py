@@ -1325,16 +1325,22 @@ def _glare_zone(labels, radius: int, blooms, steady, cores, window: int, max_blu
     return zone
 
 
+def _farthest_light_dpt(x_sorted) -> float:
+    """The farthest focus (dpt) a light seen in a sweep (sorted dioptres) can have: infinity
+    (0 dpt), or the sweep's far end where that lies beyond it."""
+    return min(float(np.min(x_sorted)), 0.0)
+
+
 def _beyond_far_end(x_sorted) -> float:
     """How much larger than ``max_blur_px`` (the largest blur between the sweep's own ends) the
-    blur of a light at infinity is in the sweep's nearest slice: ``x_max / (x_max - x_min)``
-    for a sweep (sorted dioptres) that stops short of infinity, else (or unknown) 1."""
+    blur of the farthest light (:func:`_farthest_light_dpt`) is in the sweep's nearest slice:
+    ``x_max / (x_max - x_min)`` for a sweep that stops short of infinity, else (or unknown) 1."""
     if x_sorted is None or len(x_sorted) < 2:
         return 1.0
     lo, hi = float(np.min(x_sorted)), float(np.max(x_sorted))
-    if not hi > lo or lo <= 0.0:
+    if not hi > lo:
         return 1.0
-    return hi / (hi - lo)
+    return (hi - _farthest_light_dpt(x_sorted)) / (hi - lo)
 
 
 def _glow_in_peak_slice(cores, shape, radius: int, window: int, max_blur_px: float,
@@ -1358,7 +1364,7 @@ def _glow_in_peak_slice(cores, shape, radius: int, window: int, max_blur_px: flo
         outside[rows - y0, cols - x0] = 0
         distance = cv2.distanceTransform(outside, cv2.DIST_L2, 5)
         peak = np.clip(np.asarray(focus_rank[y0:y1, x0:x1], np.int64), 0, top)
-        focus = min(float(x_sorted[0]), 0.0) if int(rank) == 0 else x_sorted[min(int(rank), top)]
+        focus = _farthest_light_dpt(x_sorted) if int(rank) == 0 else x_sorted[min(int(rank), top)]
         glow = np.float32(max_blur_px / span) * np.abs(x_sorted[peak] - focus).astype(np.float32)
         reached[y0:y1, x0:x1] |= distance <= glow + np.float32(window // 2 + 1)
     return reached

@@ -490,11 +490,16 @@ def selection_temperature(best, floor, window: int = SELECTION_WINDOW) -> np.nda
     1/e: the standard deviation of the difference of two windowed Laplacian energies that
     differ by noise only.
 
-    A box of ``window**2`` squared Laplacians of noise (3x3 Laplacian: neighbouring values
-    share pixels, about a quarter of them independent) has mean ``floor`` (the noise floor)
+    A box of ``window**2`` squared Laplacians of noise has mean ``floor`` (the noise floor)
     and variance ``2 floor**2 / n``; on detail of energy ``E`` the noise adds the cross term
-    ``4 floor E / n`` (n = window**2 / 4). The difference of two is ``sqrt(2)`` times wider.
-    ``best`` (H, W) is each pixel's largest candidate measure; returns (H, W) float32."""
+    ``4 floor E / n``. The difference of two is ``sqrt(2)`` times wider. ``n`` is taken as
+    ``window**2 / 4``, a wider spread than white noise gives: under this 3x3 Laplacian its
+    neighbouring values correlate by only -0.31, and a 5x5 box has the spread of 19.1
+    independent samples, not 6.25. With that value the independent scenes lost 0.1-0.25 dB
+    (docs/presets.md, "What the remaining misses are made of"): averaging candidates that
+    differ by noise is worth more than the white-noise width allows, and a camera's noise need
+    not be white. ``best`` (H, W) is each pixel's largest candidate measure; returns (H, W)
+    float32."""
     n = max(1.0, window * window / 4.0)
     # (a noiseless flat stack's floor is 0: 1e-18, whose square float32 still holds, keeps
     # the spread above 0, and equal measures then weigh equally instead of 0 / 0)

@@ -496,10 +496,11 @@ def selection_temperature(best, floor, window: int = SELECTION_WINDOW) -> np.nda
     ``window**2 / 4``, a wider spread than white noise gives: under this 3x3 Laplacian its
     neighbouring values correlate by only -0.31, and a 5x5 box has the spread of 19.1
     independent samples, not 6.25. With that value the independent scenes lost 0.1-0.25 dB
-    (docs/presets.md, "What the remaining misses are made of"): averaging candidates that
-    differ by noise is worth more than the white-noise width allows, and a camera's noise need
-    not be white. ``best`` (H, W) is each pixel's largest candidate measure; returns (H, W)
-    float32."""
+    (docs/presets.md, "What the remaining misses are made of"), and so did most of the
+    simulator's, whose noise is white: where the candidates near a pixel's focus show the
+    same detail, averaging them is worth more than that width allows (equal weights are the
+    best estimate from equally sharp views). ``best`` (H, W) is each pixel's largest
+    candidate measure; returns (H, W) float32."""
     n = max(1.0, window * window / 4.0)
     # (a noiseless flat stack's floor is 0: 1e-18, whose square float32 still holds, keeps
     # the spread above 0, and equal measures then weigh equally instead of 0 / 0)

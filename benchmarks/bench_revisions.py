@@ -18,9 +18,10 @@ Run::
     .venv/bin/python benchmarks/bench_revisions.py 9a7a87d          # 0.1.0 against the tree
     .venv/bin/python benchmarks/bench_revisions.py 9a7a87d --presets balanced,preview --repeats 40
 
-The stacks are ``focusd bench --quick``'s four scenes at 256x176x12 (rendered by the working
-tree's simulator and handed to both as arrays with their optics). Prints, per preset, each
-side's mean over the scenes of its fastest run (and of its least CPU time), and the ratios.
+The stacks are ``focusd bench --quick``'s four scenes at 256x176x12 (``--size WxHxZ`` for
+others), rendered by the working tree's simulator and handed to both as arrays with their
+optics. Prints, per preset, each side's mean over the scenes of its fastest run (and of its
+least CPU time), and the ratios.
 """
 
 from __future__ import annotations
@@ -66,12 +67,12 @@ def export_revision(rev: str, dest: Path) -> Path:
     return dest
 
 
-def quick_stacks(path: Path, cache: Path) -> None:
+def quick_stacks(path: Path, cache: Path, size: tuple[int, int, int]) -> None:
     from focusd.daemon import bench
 
     stacks = {}
     for name in bench.QUICK_SCENARIOS:
-        st = bench.simulate(bench.SCENARIOS[name], 256, 176, 12, cache=cache).to_focal_stack()
+        st = bench.simulate(bench.SCENARIOS[name], *size, cache=cache).to_focal_stack()
         c = st.camera
         stacks[name] = {"frames": st.frames, "positions": st.lens_positions_dpt(),
                         "f": c.focal_length_mm, "n": c.f_number, "pitch": c.pixel_pitch_mm}
@@ -126,13 +127,21 @@ def main() -> None:
     ap.add_argument("revision", help="the other revision (a commit, tag or branch)")
     ap.add_argument("--presets", default="balanced")
     ap.add_argument("--repeats", type=int, default=25, help="runs per scene and side, fastest kept")
+    ap.add_argument("--size", default="256x176x12",
+                    help="WxHxZ of the stacks (default: focusd bench --quick's)")
     ap.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "focusd-bench-cache"))
     args = ap.parse_args()
     presets = args.presets.split(",")
+    try:
+        size = tuple(int(v) for v in args.size.lower().split("x"))
+        if len(size) != 3 or min(size) < 1:
+            raise ValueError
+    except ValueError:
+        ap.error(f"--size {args.size!r}: give width x height x slices, e.g. 480x320x16")
     with tempfile.TemporaryDirectory(prefix="focusd-revisions-") as tmp:
         other = str(export_revision(args.revision, Path(tmp) / "other"))
         stacks = Path(tmp) / "stacks.pkl"
-        quick_stacks(stacks, Path(args.cache))
+        quick_stacks(stacks, Path(args.cache), size)
         scenes = list(pickle.loads(stacks.read_bytes()))
         workers = {"other": Worker(other, stacks), "tree": Worker(None, stacks)}
         try:
@@ -140,7 +149,7 @@ def main() -> None:
         finally:
             for worker in workers.values():
                 worker.close()
-    print(f"PreparedStack + all-in-focus, {len(scenes)} scenes at 256x176x12 (mean of each "
+    print(f"PreparedStack + all-in-focus, {len(scenes)} scenes at {args.size} (mean of each "
           f"scene's fastest of {args.repeats}, the two sides taking turns run by run)")
     print(f"{'preset':10} {'':5} {args.revision[:12]:>12} {'tree':>10} {'tree / other':>13}")
     for preset in presets:

@@ -61,7 +61,7 @@ import numpy as np
 
 from focusd.pipeline.errors import StackError
 from focusd.pipeline.optics import fractional_rank, position_at_rank
-from focusd.pipeline.threads import overlap_pays
+from focusd.pipeline.threads import OPENCV_SPLIT_LOCK, overlap_pays
 
 __all__ = [
     "DepthResult",
@@ -1787,10 +1787,11 @@ def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
     if method == "fgs" and depth_guide is not None:
         guide8 = cv2.merge([guide8, depth_guide, depth_guide])
     if method == "fgs":
-        fgs = cv2.ximgproc.createFastGlobalSmootherFilter(
-            guide8, float(smoothness), float(sigma_color * 255.0))
-        num = fgs.filter(weighted)
-        den = fgs.filter(weights)
+        with OPENCV_SPLIT_LOCK:  # (its result depends on the OpenCV threads free)
+            fgs = cv2.ximgproc.createFastGlobalSmootherFilter(
+                guide8, float(smoothness), float(sigma_color * 255.0))
+            num = fgs.filter(weighted)
+            den = fgs.filter(weights)
     elif method == "guided":
         h, w = raw.shape
         radius = max(4, round(0.02 * max(h, w)))

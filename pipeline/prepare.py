@@ -33,7 +33,7 @@ from focusd.pipeline.compositor import (
 from focusd.pipeline.errors import StackError
 from focusd.pipeline.maps import UpsampledDepth, resize_map
 from focusd.pipeline.request import DepthOfField, HaloOptions
-from focusd.pipeline.threads import overlap_pays
+from focusd.pipeline.threads import OPENCV_SPLIT_LOCK, overlap_pays
 from focusd.pipeline.units import (
     FocusOrder,
     IndexUnits,
@@ -426,8 +426,10 @@ class PreparedStack:
         notes = self._focus_order(sweep)
         # the coverage maps need only the transforms and the focus order: they are made on
         # another thread while depth from focus (which leaves a core partly idle) runs
+        # (on small frames it is made at once: on a thread it would not be ready when depth
+        # asks, and depth would make its own)
         pixels = frames.shape[1] * frames.shape[2]
-        self._coverage_job = _background(self._coverage_now, pixels=pixels) \
+        self._coverage_job = _background(self._coverage_now, inline=not overlap_pays(pixels)) \
             if self.alignment is not None else None
         self.report("depth", 0.2)
         self._measure_depth(depth_options or {})
@@ -533,8 +535,11 @@ class PreparedStack:
         warping = None
         if self.warp == "all" and self._pending is not None and self._stack is not self._raw:
             # depth reads the raw slices and the warps write a copy: the warps run beside it
-            # (OpenCV releases the GIL; depth alone keeps about one of two cores busy)
-            warping = _background(lambda: _timed(self.warp_slices, np.arange(z)), pixels=h * w)
+            # (OpenCV releases the GIL; depth alone keeps about one of two cores busy), at any
+            # frame size: one hand-off for the whole stage, where overlap_pays weighs one a
+            # slice (256x176x12, balanced, PreparedStack + all-in-focus 0.92x of the time
+            # with the warps on the calling thread: docs/presets.md)
+            warping = _background(lambda: _timed(self.warp_slices, np.arange(z)))
         # Depth and every map derived from it (preliminary and halo-free sensor maps) live at
         # the resolution depth was measured at ("map resolution"): the maps hold no more
         # detail than the depth, and the halo envelope costs 1/scale^2 less there. Only the
@@ -733,29 +738,31 @@ class PreparedStack:
             buffer = None
             selection = self._selection_regime()
             for i in todo:
-                transform = self.alignment.transforms[i]
-                if selection:  # (from the slice's own pixels, before a warp in place)
-                    self._selection_luminance[i] = compositing.selection_luminance(
-                        self._raw[i], transform, linear=self.color == "linear",
-                        white=self._selection_white())
-                if np.allclose(transform, identity, atol=1e-9):
-                    if not in_place:
-                        self._stack[i] = self._raw[i]
-                elif in_place:
-                    if buffer is None:
-                        buffer = np.empty_like(self._raw[0])
-                    aligning.warp_slice(self._raw[i], transform, out=buffer,
-                                        interpolation=interpolation)
-                    self._stack[i] = buffer
-                else:
-                    dst = self._stack[i]
-                    warped = aligning.warp_slice(self._raw[i], transform, out=dst,
-                                                 interpolation=interpolation)
-                    if not np.shares_memory(warped, dst):  # OpenCV could not write in place
-                        dst[...] = warped
-                if self._clip is not None:
-                    np.clip(self._stack[i], *self._clip, out=self._stack[i])
-                self._pending[i] = False
+                # (one slice at a time: the fill's smoother waits at most one warp)
+                with OPENCV_SPLIT_LOCK:
+                    transform = self.alignment.transforms[i]
+                    if selection:  # (from the slice's own pixels, before a warp in place)
+                        self._selection_luminance[i] = compositing.selection_luminance(
+                            self._raw[i], transform, linear=self.color == "linear",
+                            white=self._selection_white())
+                    if np.allclose(transform, identity, atol=1e-9):
+                        if not in_place:
+                            self._stack[i] = self._raw[i]
+                    elif in_place:
+                        if buffer is None:
+                            buffer = np.empty_like(self._raw[0])
+                        aligning.warp_slice(self._raw[i], transform, out=buffer,
+                                            interpolation=interpolation)
+                        self._stack[i] = buffer
+                    else:
+                        dst = self._stack[i]
+                        warped = aligning.warp_slice(self._raw[i], transform, out=dst,
+                                                     interpolation=interpolation)
+                        if not np.shares_memory(warped, dst):  # OpenCV could not write in place
+                            dst[...] = warped
+                    if self._clip is not None:
+                        np.clip(self._stack[i], *self._clip, out=self._stack[i])
+                    self._pending[i] = False
         return len(todo)
 
     def _depth(self, options: dict):
@@ -1021,12 +1028,11 @@ def _timed(fn, *args) -> float:
     return time.perf_counter() - t0
 
 
-def _background(work, *, pixels: int) -> Future:
+def _background(work, *, inline: bool = False) -> Future:
     """``work()`` started on a thread of its own (a daemon thread: an abandoned result does
-    not keep the process alive), or done at once when frames of ``pixels`` pixels are too
-    small for that to pay (:func:`~focusd.pipeline.threads.overlap_pays`); its Future."""
+    not keep the process alive), or with ``inline`` done at once; its Future."""
     future: Future = Future()
-    if not overlap_pays(pixels):
+    if inline:
         try:
             future.set_result(work())
         except BaseException as exc:  # re-raised where the result is read, as on a thread

@@ -28,5 +28,7 @@ def overlap_pays(pixels: int) -> bool:
 #: threads are free when it runs: the fast global smoother (depth's fill) splits its passes
 #: among them and its output changes in the last bits with the split (31 of 100 calls on one
 #: input differed with a cubic warp running on another thread). Held around each, it keeps a
-#: prepared stack's depth the same from run to run.
+#: prepared stack's depth the same from run to run; OpenCV work that a caller runs on threads
+#: of its own at the same time (a second stack prepared beside the first) can still move
+#: those last bits.
 OPENCV_SPLIT_LOCK = threading.Lock()

@@ -58,6 +58,9 @@ slices by up to 3.6 %: their measure there is their edge's, replicated), where t
 extrapolates the interior's depth; most of the rest is at near focus (slices 18-24), where the
 simulator's band-limited texture, magnified by breathing, measures lower (the measure is not
 corrected for scale: see ``depth._sorted_measures``) and the confidence is low.
+Since the second fill pass fits a plane through each pixel's voters where they lie on one
+(``depth._planar_fill``, 2026-12-22) tilted is 0.241 / 0.74 %: the mean of one-sided voters,
+thinning out towards the near end, had been biased by the ramp's slope.
 Since the border pixels take their surroundings' depth (d0c1600) tilted is 0.260 / 0.81 %,
 with a bias of -0.096 slices (0.242 RMSE without it). On the textured pixels 24+ px from the
 frame's border (RMSE 0.220, bias -0.089) the bias grows toward near focus: -0.015 at slices

@@ -1763,15 +1763,91 @@ def _exposure_normalised(guide: np.ndarray) -> np.ndarray:
     return guide * np.float32(gain)
 
 
+#: The slope prior of :func:`_planar_fill` (pixels): the slope of voters spread over fewer
+#: pixels than this is shrunk towards flat. A numerical guard only: 1, 3 and 10 px gave the
+#: same depth on the bench's tilted plane (RMSE 0.241, 0.241 and 0.242 slices).
+_PLANAR_RIDGE_PX = 1.0
+
+
+def _planar_fill(fgs, raw, weights, num, den, *, flat, resolution: float) -> np.ndarray:
+    """(H, W) float32: the fast global smoother's fill with a plane fitted to each pixel's
+    voters instead of their mean (first order, not zeroth), where that plane is one.
+
+    The smoother's output at a pixel is a weighted mean of the raw depths around it
+    (``num / den``: its filter applied to ``raw * weights`` and to ``weights``). On a tilted
+    surface the voters lie on a ramp, and where they are one-sided (the confident pixels thin
+    out towards one side: the near end of a receding plane, whose magnified texture measures
+    weakly) their mean is biased by the ramp's slope times their offset. The same filter
+    applied to the weighted moments of the pixel coordinates and the depth (x, y, x², xy,
+    y², d x, d y, d²) gives each pixel the weighted least-squares plane through its voters,
+    evaluated at the pixel. The mean is kept where:
+
+    * the voters do not lie within ``resolution`` (depth units: a slice spacing) of their
+      plane (their residual deviation): they hold a step between two surfaces, not a slope,
+      and a plane through a step would carry a near object's rim pixels towards the far
+      side;
+    * ``flat`` ((H, W) bool or None): pixels with no evidence of their own (not seen by some
+      slices, within a highlight's glow), whose plane would be extrapolated beyond the voters
+      around them, its slope's noise growing with the distance.
+
+    Moments are taken about the frame's centre in coordinates scaled to [-1, 1] and about the
+    median raw depth, so float32 holds them; ``raw`` is (H, W) float32 in depth units,
+    ``num`` and ``den`` the filter's outputs for ``raw * weights`` and ``weights``."""
+    h, w = raw.shape
+    scale = np.float32(2.0 / max(h, w, 1))
+    x = (np.arange(w, dtype=np.float32) - np.float32(w / 2.0)) * scale
+    y = (np.arange(h, dtype=np.float32) - np.float32(h / 2.0)) * scale
+    xg = np.broadcast_to(x[None, :], (h, w))
+    yg = np.broadcast_to(y[:, None], (h, w))
+    finite = raw[np.isfinite(raw)]
+    origin = np.float32(np.median(finite)) if finite.size else np.float32(0.0)
+    wd = weights * (raw - origin)
+    wx, wy = weights * xg, weights * yg
+    first = fgs.filter(cv2.merge([wx, wy, wx * xg, wx * yg]))
+    second = fgs.filter(cv2.merge([wy * yg, wd * xg, wd * yg, wd * (raw - origin)]))
+    del wd, wx, wy
+    # (the mean exactly as the zeroth-order fill divides it: where no plane is taken the
+    # result is that fill's to the bit)
+    valid = den > np.float32(1e-6 * 1e-4)
+    mean = np.array(raw, dtype=np.float32)
+    np.divide(num, den, out=mean, where=valid)
+    inv = np.zeros(den.shape, np.float32)
+    np.divide(np.float32(1.0), den, out=inv, where=valid)
+    md = mean - origin
+    mx, my = first[..., 0] * inv, first[..., 1] * inv
+    vxx = first[..., 2] * inv - mx * mx
+    vxy = first[..., 3] * inv - mx * my
+    vyy = second[..., 0] * inv - my * my
+    cxd = second[..., 1] * inv - mx * md
+    cyd = second[..., 2] * inv - my * md
+    vdd = second[..., 3] * inv - md * md
+    del first, second
+    ridge = np.float32((_PLANAR_RIDGE_PX * float(scale)) ** 2)
+    a11, a22 = vxx + ridge, vyy + ridge
+    det = a11 * a22 - vxy * vxy
+    det = np.where(det > 0, det, np.float32(np.inf))
+    bx = (a22 * cxd - vxy * cyd) / det
+    by = (a11 * cyd - vxy * cxd) / det
+    residual = vdd - (bx * cxd + by * cyd)
+    plane = valid & (residual <= np.float32(resolution) ** 2)
+    if flat is not None:
+        plane &= ~flat
+    correction = bx * (xg - mx) + by * (yg - my)
+    plane &= np.isfinite(correction)
+    return np.where(plane, mean + correction, mean).astype(np.float32)
+
+
 def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
                 sigma_color: float, min_weight_confidence: float,
-                depth_guide=None, unweighted=None) -> np.ndarray:
+                depth_guide=None, unweighted=None, planar=None) -> np.ndarray:
     """Fill low-confidence pixels from confident neighbours, respecting guide edges.
 
     With ``depth_guide`` (``(H, W)`` uint8, ``"fgs"`` only) the smoother is steered by the
     luminance and that depth channel together, so it does not cross depth edges either.
     Pixels of ``unweighted`` (``(H, W)`` bool, optional) weigh nothing: their value comes
-    from their surroundings alone (where nothing reaches one, it keeps ``raw``)."""
+    from their surroundings alone (where nothing reaches one, it keeps ``raw``). With
+    ``planar`` (``"fgs"`` only: ``(flat, resolution)``, see :func:`_planar_fill`) each pixel
+    takes the plane through its voters rather than their mean."""
     if method == "none":
         return raw
     # Weak peaks in textureless areas are mostly noise; they must not outvote the confident
@@ -1792,6 +1868,10 @@ def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
                 guide8, float(smoothness), float(sigma_color * 255.0))
             num = fgs.filter(weighted)
             den = fgs.filter(weights)
+            if planar is not None:
+                flat, resolution = planar
+                return _planar_fill(fgs, np.asarray(raw, np.float32), weights, num, den,
+                                    flat=flat, resolution=resolution)
     elif method == "guided":
         h, w = raw.shape
         radius = max(4, round(0.02 * max(h, w)))
@@ -2229,8 +2309,14 @@ def _filled(plan: _Plan, raw, confidence, guide, unreliable: _Unreliable) -> np.
         steer = np.where(confidence >= f.min_weight_confidence, raw, filled)
         steer8 = np.clip(fractional_rank(steer, plan.x_sorted) * levels + 0.5, 0,
                          255).astype(np.uint8)
+        # (and a plane through each pixel's voters, not their mean: _planar_fill)
+        flat = glare if unreliable.truncated is None else (
+            unreliable.truncated if glare is None else unreliable.truncated | glare)
+        if unreliable.always_clipped is not None:
+            flat = unreliable.always_clipped if flat is None else flat | unreliable.always_clipped
+        spacing = float(np.median(np.diff(plan.x_sorted)))
         filled = _regularize(raw, confidence, fill_guide, f.regularize, **options,
-                             depth_guide=steer8)
+                             depth_guide=steer8, planar=(flat, spacing))
     return filled
 
 

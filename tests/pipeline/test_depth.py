@@ -799,9 +799,10 @@ def test_pixels_whose_depth_the_fill_carried_are_no_halo_sources(lowlight_640):
     error = (result.depth_dpt - sim.depth_dpt) / spacing
     carried = result.supported & ~result.measured
     kept = result.supported & result.measured
-    # measured: 267 such pixels, 96 % of them off by more than a slice (72 % too near),
-    # against 3.4 % of the other supported pixels
-    assert carried.sum() > 150
+    # measured: 146 such pixels, 92 % of them off by more than a slice (57 % too near),
+    # against 3.7 % of the other supported pixels (267, 96 % and 3.4 % before the second
+    # fill pass took the plane through each pixel's voters: the fill then moved fewer)
+    assert carried.sum() > 100
     assert np.mean(np.abs(error[carried]) > 1) > 0.8
     assert np.mean(np.abs(error[kept]) > 1) < 0.1
     assert 0 < result.extra["carried_fraction"] < 0.5
@@ -1459,3 +1460,81 @@ def test_the_relative_blur_test_counts_past_255_slices():
     stands = test.moved == 0
     assert stands.any()
     assert np.all(test.target[stands] == 299) and np.all(test.target_measure[stands] == 299)
+
+
+def _ramp_voters(h: int = 64, w: int = 160, seed: int = 3):
+    """A plane receding left to right (depth 3.0 -> 1.0 dpt), its confident voters thinning
+    out towards the left (every 8th pixel at the left, every pixel at the right), the
+    rest weak: (raw, confidence, true depth, flat guide)."""
+    rng = np.random.default_rng(seed)
+    truth = np.broadcast_to(np.linspace(3.0, 1.0, w, dtype=np.float32)[None], (h, w)).copy()
+    density = np.linspace(0.125, 1.0, w)[None]
+    confident = rng.random((h, w)) < density
+    raw = np.where(confident, truth, np.float32(2.0)).astype(np.float32)
+    confidence = np.where(confident, np.float32(0.9), np.float32(0.05)).astype(np.float32)
+    return raw, confidence, truth, np.full((h, w), 0.5, np.float32)
+
+
+FILL = {"smoothness": 2000.0, "sigma_color": 0.02, "min_weight_confidence": 0.2}
+
+
+def test_the_planar_fill_recovers_a_ramp_that_the_mean_of_one_sided_voters_biases():
+    """The fill's mean of the voters around a weak pixel errs by the ramp's slope times the
+    voters' offset, which grows where they thin out; the plane through them does not."""
+    from focusd.pipeline.depth import _regularize
+
+    raw, confidence, truth, guide = _ramp_voters()
+    weak = confidence < 0.2
+    mean = _regularize(raw, confidence, guide, "fgs", **FILL)
+    plane = _regularize(raw, confidence, guide, "fgs", **FILL, planar=(None, 0.1))
+    mean_err = np.sqrt(np.mean((mean - truth)[weak] ** 2))
+    plane_err = np.sqrt(np.mean((plane - truth)[weak] ** 2))
+    assert plane_err < 0.5 * mean_err, (plane_err, mean_err)
+    assert plane_err < 0.05  # dpt, on a ramp of 2 dpt over 160 px
+    # its confident voters are its own measurements either way
+    np.testing.assert_allclose(plane[~weak], truth[~weak], atol=0.02)
+
+
+def test_the_planar_fill_keeps_the_mean_at_a_step_and_where_a_pixel_has_no_evidence():
+    """Voters that hold two surfaces do not lie within a slice of one plane: a plane through
+    that step would carry each side towards the other, so the mean is kept. Pixels marked
+    ``flat`` (no evidence of their own) keep the mean too."""
+    from focusd.pipeline.depth import _regularize
+
+    h, w = 64, 96
+    guide = np.full((h, w), 0.5, np.float32)
+    truth = np.where(np.arange(w)[None] < w // 2, np.float32(3.0), np.float32(1.0))
+    truth = np.broadcast_to(truth, (h, w)).astype(np.float32)
+    rng = np.random.default_rng(1)
+    confident = rng.random((h, w)) < 0.3
+    raw = np.where(confident, truth, np.float32(2.0)).astype(np.float32)
+    confidence = np.where(confident, np.float32(0.9), np.float32(0.05)).astype(np.float32)
+    mean = _regularize(raw, confidence, guide, "fgs", **FILL)
+    plane = _regularize(raw, confidence, guide, "fgs", **FILL, planar=(None, 0.1))
+    band = np.zeros((h, w), bool)
+    band[:, w // 2 - 12: w // 2 + 12] = True  # voters of both surfaces within reach
+    np.testing.assert_allclose(plane[band], mean[band], atol=1e-5)
+
+    raw, confidence, truth, guide = _ramp_voters()
+    flat = np.zeros(raw.shape, bool)
+    flat[:, :20] = True
+    mean = _regularize(raw, confidence, guide, "fgs", **FILL)
+    plane = _regularize(raw, confidence, guide, "fgs", **FILL, planar=(flat, 0.1))
+    np.testing.assert_array_equal(plane[flat], mean[flat])
+    assert np.abs(plane - mean)[~flat].max() > 0.05  # elsewhere the plane moved them
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.2, 20.0), st.integers(0, 2**16))
+def test_the_planar_fill_of_a_constant_depth_is_that_depth(depth, seed):
+    """No voter arrangement makes a slope out of one depth (the moments' float32 holds)."""
+    from focusd.pipeline.depth import _regularize
+
+    rng = np.random.default_rng(seed)
+    h, w = 40, 56
+    confidence = np.where(rng.random((h, w)) < 0.2, np.float32(0.9),
+                          np.float32(0.01)).astype(np.float32)
+    raw = np.full((h, w), np.float32(depth), np.float32)
+    guide = rng.random((h, w)).astype(np.float32)
+    plane = _regularize(raw, confidence, guide, "fgs", **FILL, planar=(None, 0.05))
+    np.testing.assert_allclose(plane, depth, rtol=1e-4)

@@ -1787,8 +1787,9 @@ def _planar_fill(fgs, raw, weights, num, den, *, flat, resolution: float) -> np.
       and a plane through a step would carry a near object's rim pixels towards the far
       side;
     * ``flat`` ((H, W) bool or None): pixels with no evidence of their own (not seen by some
-      slices, within a highlight's glow), whose plane would be extrapolated beyond the voters
-      around them, its slope's noise growing with the distance.
+      slices, within a highlight's glow, clipped in every slice), whose plane would be
+      extrapolated beyond the voters around them, its slope's noise growing with the
+      distance.
 
     Moments are taken about the frame's centre in coordinates scaled to [-1, 1] and about the
     median raw depth, so float32 holds them; ``raw`` is (H, W) float32 in depth units,
@@ -2309,11 +2310,11 @@ def _filled(plan: _Plan, raw, confidence, guide, unreliable: _Unreliable) -> np.
         steer = np.where(confidence >= f.min_weight_confidence, raw, filled)
         steer8 = np.clip(fractional_rank(steer, plan.x_sorted) * levels + 0.5, 0,
                          255).astype(np.uint8)
-        # (and a plane through each pixel's voters, not their mean: _planar_fill)
-        flat = glare if unreliable.truncated is None else (
-            unreliable.truncated if glare is None else unreliable.truncated | glare)
-        if unreliable.always_clipped is not None:
-            flat = unreliable.always_clipped if flat is None else flat | unreliable.always_clipped
+        # (and a plane through each pixel's voters, not their mean, but at the pixels whose
+        # peak is no evidence: _planar_fill)
+        masks = [m for m in (unreliable.truncated, glare, unreliable.always_clipped)
+                 if m is not None]
+        flat = np.logical_or.reduce(masks) if masks else None
         spacing = float(np.median(np.diff(plan.x_sorted)))
         filled = _regularize(raw, confidence, fill_guide, f.regularize, **options,
                              depth_guide=steer8, planar=(flat, spacing))

@@ -1793,7 +1793,8 @@ def _planar_fill(fgs, raw, weights, num, den, *, flat, resolution: float) -> np.
 
     Moments are taken about the frame's centre in coordinates scaled to [-1, 1] and about the
     median raw depth, so float32 holds them; ``raw`` is (H, W) float32 in depth units,
-    ``num`` and ``den`` the filter's outputs for ``raw * weights`` and ``weights``."""
+    ``num`` and ``den`` the filter's outputs for ``raw * weights`` and ``weights``. The
+    filter's passes take ``OPENCV_SPLIT_LOCK``, as :func:`_regularize`'s do."""
     h, w = raw.shape
     scale = np.float32(2.0 / max(h, w, 1))
     x = (np.arange(w, dtype=np.float32) - np.float32(w / 2.0)) * scale
@@ -1804,8 +1805,9 @@ def _planar_fill(fgs, raw, weights, num, den, *, flat, resolution: float) -> np.
     origin = np.float32(np.median(finite)) if finite.size else np.float32(0.0)
     wd = weights * (raw - origin)
     wx, wy = weights * xg, weights * yg
-    first = fgs.filter(cv2.merge([wx, wy, wx * xg, wx * yg]))
-    second = fgs.filter(cv2.merge([wy * yg, wd * xg, wd * yg, wd * (raw - origin)]))
+    with OPENCV_SPLIT_LOCK:  # (the smoother's passes only: the rest is numpy)
+        first = fgs.filter(cv2.merge([wx, wy, wx * xg, wx * yg]))
+        second = fgs.filter(cv2.merge([wy * yg, wd * xg, wd * yg, wd * (raw - origin)]))
     del wd, wx, wy
     # (the mean exactly as the zeroth-order fill divides it: where no plane is taken the
     # result is that fill's to the bit)
@@ -1869,10 +1871,10 @@ def _regularize(raw, confidence, guide, method: str, *, smoothness: float,
                 guide8, float(smoothness), float(sigma_color * 255.0))
             num = fgs.filter(weighted)
             den = fgs.filter(weights)
-            if planar is not None:
-                flat, resolution = planar
-                return _planar_fill(fgs, np.asarray(raw, np.float32), weights, num, den,
-                                    flat=flat, resolution=resolution)
+        if planar is not None:
+            flat, resolution = planar
+            return _planar_fill(fgs, np.asarray(raw, np.float32), weights, num, den,
+                                flat=flat, resolution=resolution)
     elif method == "guided":
         h, w = raw.shape
         radius = max(4, round(0.02 * max(h, w)))

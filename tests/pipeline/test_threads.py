@@ -20,7 +20,7 @@ def test_the_fill_is_the_same_while_slices_are_warped_beside_it():
     fast global smoother splits its passes among OpenCV's free threads, and its last bits
     change with that split, so the two take ``OPENCV_SPLIT_LOCK`` and a stack's depth is the
     same from run to run. Without the lock in ``_regularize`` 18 of these 40 fills differed
-    in their last bits."""
+    in their last bits, and without it around the planar fill's moments 19 of its 20."""
     from focusd.pipeline.depth import _regularize
 
     rng = np.random.default_rng(7)
@@ -31,7 +31,9 @@ def test_the_fill_is_the_same_while_slices_are_warped_beside_it():
     confidence = rng.random((h, w)).astype(np.float32)
     options = {"smoothness": 400.0, "sigma_color": 0.05, "min_weight_confidence": 0.2,
                "depth_guide": depth_guide}
+    planar = (None, 0.1)  # (the second pass's planar fill: its smoother passes too)
     alone = _regularize(raw, confidence, guide, "fgs", **options)
+    alone_planar = _regularize(raw, confidence, guide, "fgs", **options, planar=planar)
 
     frame = (rng.random((640, 960, 3)) * 255).astype(np.uint8)
     transform = np.array([[1.001, 0.0, 0.3], [0.0, 1.001, 0.2]])
@@ -49,6 +51,9 @@ def test_the_fill_is_the_same_while_slices_are_warped_beside_it():
     try:
         differ = sum(not np.array_equal(_regularize(raw, confidence, guide, "fgs", **options),
                                         alone) for _ in range(40))
+        differ += sum(not np.array_equal(
+            _regularize(raw, confidence, guide, "fgs", **options, planar=planar), alone_planar)
+            for _ in range(20))
     finally:
         stop.set()
         worker.join()
